@@ -1,0 +1,1 @@
+"""Typer apps, one module per command group. No logic beyond parsing arguments and printing."""

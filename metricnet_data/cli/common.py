@@ -1,0 +1,49 @@
+"""Shared CLI helpers: exit codes and error printing."""
+
+from __future__ import annotations
+
+import functools
+
+import typer
+
+from ..progress import console
+
+EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE, EXIT_REJECTED = 0, 1, 2, 3
+
+
+def fail(message: str, code: int = EXIT_USAGE):
+    console.print(f"[red]error:[/red] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def user_errors(fn):
+    """Turn the library's user-facing errors into a clear message and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        from ..core.trajectory import SourceError
+        from ..store.layout import DatasetError
+
+        try:
+            return fn(*a, **kw)
+        except (DatasetError, SourceError, FileNotFoundError, ValueError) as e:
+            fail(str(e))
+
+    return wrapper
+
+
+def parse_sets(sets: list[str] | None) -> dict:
+    """``--set a.b=1`` pairs into a nested dict (values parsed as YAML scalars)."""
+    import yaml
+
+    out: dict = {}
+    for s in sets or []:
+        if "=" not in s:
+            fail(f"--set expects key=value, got {s!r}")
+        k, v = s.split("=", 1)
+        node = out
+        parts = k.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(v)
+    return out

@@ -1,0 +1,57 @@
+"""YAML configuration files: pipelines (how to read a source) and training recipes. Parsed with safe_load only."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import yaml
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PIPELINES_DIR = PROJECT_ROOT / "pipelines"
+TRAIN_DIR = PROJECT_ROOT / "train"
+MANIFESTS_DIR = PROJECT_ROOT / "manifests"
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in (over or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such configuration file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: not valid YAML ({e})") from e
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def _resolve(name_or_path: str | Path, folder: Path, kind: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return p
+    cand = folder / f"{name_or_path}.yaml"
+    if cand.is_file():
+        return cand
+    known = ", ".join(sorted(x.stem for x in folder.glob("*.yaml"))) if folder.is_dir() else "none"
+    raise FileNotFoundError(f"no {kind} named {name_or_path!r} (looked for {cand}; known: {known})")
+
+
+def load_pipeline(name_or_path: str | Path, overrides: dict | None = None) -> dict:
+    """A pipeline file from ``pipelines/`` by name, or a path; ``overrides`` deep-merged on top."""
+    return deep_merge(load_yaml(_resolve(name_or_path, PIPELINES_DIR, "pipeline")), overrides or {})
+
+
+def load_recipe(name_or_path: str | Path, overrides: dict | None = None) -> dict:
+    """A training recipe from ``train/`` by name, or a path."""
+    return deep_merge(load_yaml(_resolve(name_or_path, TRAIN_DIR, "training recipe")), overrides or {})

@@ -1,0 +1,299 @@
+"""The dataset writer: sources -> units -> shards (+ records) -> segments + manifest.
+
+Work is cut into *units*: fixed groups of sources in sorted order, one shard each. A unit is written under a
+temporary name and renamed with its record (``part-NNNNN.json``) when complete, so a crash loses at most the
+units in flight and a rerun skips the rest. Units depend only on the sorted source list and the configuration,
+never on the number of workers or slices, so every way of running gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+from .. import FORMAT_VERSION, __version__
+from ..core.trajectory import SourceError, Trajectory
+from ..progress import bar, console
+from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, commit_file, tmp_path_for
+from .shard_writer import ShardWriter
+
+EXIT_OK, EXIT_USAGE, EXIT_REJECTED = 0, 2, 3
+
+
+@dataclass(frozen=True)
+class Source:
+    """One raw input: a file (hashed by content) or a virtual source such as a procedural scene (hashed by params)."""
+
+    key: str  # stable id, the path relative to the input root for files
+    path: str | None = None  # absolute path of a file, if any
+    params: dict = field(default_factory=dict, hash=False, compare=False)
+
+
+ReadFn = Callable[[Source, dict], Iterable[Trajectory]]
+
+
+def file_digest(path: str | Path, chunk: int = 1 << 22) -> tuple[int, str]:
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            size += len(b)
+            h.update(b)
+    return size, h.hexdigest()
+
+
+def config_hash(cfg: dict) -> str:
+    reading = {k: v for k, v in cfg.items() if k not in ("labels", "execution")}
+    return hashlib.sha256(json.dumps(reading, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _source_stamp(src: Source) -> dict:
+    if src.path:
+        st = os.stat(src.path)
+        return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    return {"params": hashlib.sha256(json.dumps(src.params, sort_keys=True).encode()).hexdigest()}
+
+
+def plan_units(sources: list[Source], per_unit: int) -> list[list[Source]]:
+    srcs = sorted(sources, key=lambda s: s.key)
+    keys = [s.key for s in srcs]
+    if len(set(keys)) != len(keys):
+        raise DatasetError("two sources share one key: " + ", ".join(sorted({k for k in keys if keys.count(k) > 1})))
+    per_unit = max(1, int(per_unit))
+    return [srcs[i : i + per_unit] for i in range(0, len(srcs), per_unit)]
+
+
+def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
+    """Convert one unit into one shard and its record. Runs in a worker process; never raises for bad data."""
+    layout = DatasetLayout(Path(root))
+    final = layout.shard(index)
+    tmp = tmp_path_for(final)
+    layout.shards_dir.mkdir(parents=True, exist_ok=True)
+    records, summaries = [], []
+    t0 = time.perf_counter()
+    check_jpeg = bool(cfg.get("store", {}).get("check_jpeg", True))
+    with ShardWriter(tmp) as w:
+        for src in sources:
+            rec = {"key": src.key, **_source_stamp(src), "status": "ok", "reason": "", "trajectories": 0, "frames": 0}
+            if src.path:
+                rec["sha256"] = file_digest(src.path)[1]
+            else:
+                rec["sha256"] = rec.pop("params")
+            written: list[str] = []
+            try:
+                for traj in read_fn(src, cfg):
+                    row = w.add(traj, check_jpeg=check_jpeg)
+                    written.append(traj.traj_id)
+                    summaries.append(row | {"shard": final.name})
+                    rec["trajectories"] += 1
+                    rec["frames"] += row["frames"]
+                if not written:
+                    raise SourceError(src.key, "no usable trajectory in this source")
+            except SourceError as e:
+                for tid in written:
+                    w.remove(tid)
+                summaries = [s for s in summaries if s["traj_id"] not in written]
+                rec.update(status="rejected", reason=e.reason, trajectories=0, frames=0)
+            except Exception as e:  # a reader bug or an unexpected format problem: still never silent
+                for tid in written:
+                    w.remove(tid)
+                summaries = [s for s in summaries if s["traj_id"] not in written]
+                rec.update(status="rejected", reason=f"{type(e).__name__}: {e}", trajectories=0, frames=0)
+            records.append(rec)
+        n_traj = w.count
+    shard = None
+    if n_traj:
+        commit_file(tmp, final)
+        size, digest = file_digest(final)
+        shard = {"file": final.name, "sha256": digest, "bytes": size, "trajectories": n_traj,
+                 "frames": sum(s["frames"] for s in summaries)}
+    else:
+        os.unlink(tmp)
+        if final.exists():
+            os.unlink(final)
+    record = {
+        "unit": index,
+        "config_hash": chash,
+        "sources": records,
+        "shard": shard,
+        "trajectories": summaries,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    atomic_write_json(layout.shard_record(index), record)
+    return record
+
+
+def _record_current(layout: DatasetLayout, index: int, unit: list[Source], chash: str) -> bool:
+    p = layout.shard_record(index)
+    if not p.exists():
+        return False
+    try:
+        rec = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    if rec.get("config_hash") != chash or [s["key"] for s in rec["sources"]] != [s.key for s in unit]:
+        return False
+    for r, src in zip(rec["sources"], unit):
+        stamp = _source_stamp(src)
+        if "size" in stamp and (r.get("size") != stamp["size"] or r.get("mtime_ns") != stamp["mtime_ns"]):
+            return False
+        if "params" in stamp and r.get("sha256") != stamp["params"]:
+            return False
+    if rec.get("shard"):
+        sp = layout.shards_dir / rec["shard"]["file"]
+        if not sp.exists() or sp.stat().st_size != rec["shard"]["bytes"]:
+            return False
+    return True
+
+
+@dataclass
+class BuildResult:
+    root: Path
+    complete: bool
+    units_total: int
+    units_done: int
+    units_run: int
+    rejected: list[dict]
+    manifest: dict | None
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_REJECTED if self.rejected else EXIT_OK
+
+
+def _clear_dataset(layout: DatasetLayout) -> None:
+    for p in [layout.manifest, layout.segments, layout.trajectories, layout.plan]:
+        if p.exists():
+            p.unlink()
+    if layout.shards_dir.exists():
+        for p in layout.shards_dir.iterdir():
+            p.unlink()
+
+
+def build_dataset(
+    out: str | Path,
+    name: str,
+    sources: list[Source],
+    read_fn: ReadFn,
+    cfg: dict,
+    *,
+    workers: int = 1,
+    force: bool = False,
+    num_shards: int = 1,
+    shard_index: int = 0,
+    executor: str = "local",
+    input_root: str = "",
+) -> BuildResult:
+    """Convert ``sources`` with ``read_fn`` into the dataset ``out`` (resumable, deterministic)."""
+    layout = DatasetLayout(Path(out))
+    if num_shards < 1 or not (0 <= shard_index < num_shards):
+        raise DatasetError(f"--shard-index must be in [0, {num_shards}) (got {shard_index})")
+    if not sources:
+        raise DatasetError(f"{input_root or out}: no sources found to convert")
+    chash = config_hash(cfg)
+    units = plan_units(sources, cfg.get("store", {}).get("sources_per_shard", 1))
+    plan = {"config_hash": chash, "name": name, "units": [[s.key for s in u] for u in units]}
+    layout.root.mkdir(parents=True, exist_ok=True)
+    lock_name = "" if num_shards == 1 else f"slice-{shard_index}-of-{num_shards}"
+    with FolderLock(layout.lock(lock_name)):
+        if force:
+            if num_shards > 1:
+                raise DatasetError(f"{layout.root}: --force cannot be combined with slices; clear the dataset first")
+            _clear_dataset(layout)
+        elif layout.plan.exists():
+            if json.loads(layout.plan.read_text()) != plan:
+                raise DatasetError(
+                    f"{layout.root} holds a dataset built from other sources or another configuration; "
+                    f"pass --force to overwrite it, or choose another --out"
+                )
+        elif layout.manifest.exists() or (layout.shards_dir.exists() and any(layout.shards_dir.iterdir())):
+            raise DatasetError(f"{layout.root} already holds data; pass --force to overwrite it")
+        atomic_write_json(layout.plan, plan)
+        mine = [i for i in range(len(units)) if i % num_shards == shard_index]
+        todo = [i for i in mine if not _record_current(layout, i, units[i], chash)]
+        if todo and layout.manifest.exists():
+            layout.manifest.unlink()  # the dataset is about to change: it is incomplete until finalized
+        _execute(todo, units, read_fn, cfg, layout, chash, workers, executor)
+    # finalize when every unit is done (any slice may; the main lock serialises it)
+    from .finalize import finalize_dataset
+
+    done = sum(1 for i in range(len(units)) if _record_current(layout, i, units[i], chash))
+    manifest = None
+    if done == len(units):
+        with FolderLock(layout.lock()) if num_shards > 1 else _nullctx():
+            manifest = finalize_dataset(layout, name=name, cfg=cfg, input_root=input_root)
+    records = [json.loads(layout.shard_record(i).read_text()) for i in range(len(units)) if layout.shard_record(i).exists()]
+    rejected = [s for r in records for s in r["sources"] if s["status"] != "ok"]
+    return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest)
+
+
+class _nullctx:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> None:
+    if not todo:
+        return
+    root = str(layout.root)
+    with bar(f"{layout.root.name}: units", total=len(todo)) as b:
+        if executor == "ray":
+            try:
+                import ray
+            except ImportError as e:  # pragma: no cover - optional dependency
+                raise DatasetError("--executor ray needs the optional dependency: pip install 'metricnet-data[ray]'") from e
+            if not ray.is_initialized():
+                ray.init(address=os.environ.get("RAY_ADDRESS") or None, ignore_reinit_error=True)
+            remote = ray.remote(run_unit)
+            pending = [remote.remote(i, units[i], read_fn, cfg, root, chash) for i in todo]
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                ray.get(ready)
+                b.advance()
+        elif executor != "local":
+            raise DatasetError(f"unknown executor {executor!r} (local or ray)")
+        elif workers <= 1 or len(todo) == 1:
+            for i in todo:
+                run_unit(i, units[i], read_fn, cfg, root, chash)
+                b.advance()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            ctx = mp.get_context("forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork")
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
+                futs = [pool.submit(run_unit, i, units[i], read_fn, cfg, root, chash) for i in todo]
+                for f in as_completed(futs):
+                    f.result()
+                    b.advance()
+
+
+def summarise(result: BuildResult) -> list[str]:
+    lines = []
+    if result.complete and result.manifest:
+        t = result.manifest["totals"]
+        lines.append(
+            f"{result.root}: {t['trajectories']} trajectories, {t['frames']} frames, {t['segments']} segments "
+            f"in {t['shards']} shards ({result.units_run} units converted now, {result.units_total - result.units_run} reused)"
+        )
+    else:
+        lines.append(f"{result.root}: {result.units_done}/{result.units_total} units done; the manifest is written when all are")
+    for r in result.rejected:
+        lines.append(f"REJECTED {r['key']}: {r['reason']}")
+    return lines
+
+
+def print_summary(result: BuildResult) -> None:
+    for line in summarise(result):
+        console.print(line, style="red" if line.startswith("REJECTED") else None, highlight=False)

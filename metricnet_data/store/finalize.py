@@ -1,0 +1,130 @@
+"""Finish a dataset: segment index, trajectory table, manifest (written last, atomically)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from .. import FORMAT_VERSION, __version__
+from .layout import DatasetError, DatasetLayout, atomic_write_bytes, atomic_write_json
+from .segments import LabelConfig, build_segments, label_statistics, trajectory_split
+from .shard_reader import read_poses
+
+
+def parquet_bytes(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False, engine="pyarrow", compression="zstd")
+    return buf.getvalue()
+
+
+def _created() -> str:
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    t = float(epoch) if epoch else time.time()
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
+
+
+def load_records(layout: DatasetLayout) -> list[dict]:
+    if not layout.plan.exists():
+        raise DatasetError(f"{layout.root}: no plan.json; this folder was not written by metricnet-data")
+    plan = json.loads(layout.plan.read_text())
+    out = []
+    for i in range(len(plan["units"])):
+        p = layout.shard_record(i)
+        if not p.exists():
+            raise DatasetError(f"{layout.root}: unit {i} is not converted yet ({p.name} missing); rerun the command")
+        out.append(json.loads(p.read_text()))
+    return out
+
+
+def all_poses(layout: DatasetLayout, records: list[dict]):
+    poses = []
+    for r in records:
+        if r.get("shard"):
+            poses.extend(read_poses(layout.shards_dir / r["shard"]["file"], r["shard"]["file"]))
+    return poses
+
+
+def write_index(layout: DatasetLayout, poses, labels: LabelConfig):
+    segs, sstats = build_segments(poses, labels)
+    atomic_write_bytes(layout.segments, parquet_bytes(segs))
+    return segs, sstats
+
+
+def finalize_dataset(layout: DatasetLayout, name: str, cfg: dict, input_root: str = "") -> dict:
+    records = load_records(layout)
+    labels = LabelConfig.from_dict(cfg.get("labels"))
+    poses = all_poses(layout, records)
+    segs, sstats = write_index(layout, poses, labels)
+    trajs = pd.DataFrame([t for r in records for t in r["trajectories"]])
+    if len(trajs):
+        split_of = {tp.traj_id: trajectory_split(tp, labels) for tp in poses}
+        trajs["split"] = trajs["traj_id"].map(split_of)
+        trajs = trajs.sort_values(["dataset", "traj_id"], kind="stable").reset_index(drop=True)
+    atomic_write_bytes(layout.trajectories, parquet_bytes(trajs))
+    manifest = make_manifest(layout, name, cfg, records, segs, sstats, poses, labels, input_root)
+    atomic_write_json(layout.manifest, manifest)
+    return manifest
+
+
+def make_manifest(layout, name, cfg, records, segs, sstats, poses, labels, input_root="") -> dict:
+    import hashlib
+
+    sources = [s for r in records for s in r["sources"]]
+    shards = [r["shard"] for r in records if r.get("shard")]
+    frames = sum(s["frames"] for s in shards)
+    seg_sha = hashlib.sha256(layout.segments.read_bytes()).hexdigest()
+    traj_sha = hashlib.sha256(layout.trajectories.read_bytes()).hexdigest()
+    per_split = segs.groupby("split").size().to_dict() if len(segs) else {}
+    return {
+        "format_version": FORMAT_VERSION,
+        "tool_version": __version__,
+        "name": name,
+        "created": _created(),
+        "input_root": input_root,
+        "config": cfg,
+        "labels": labels.to_dict(),
+        "sources": sources,
+        "shards": shards,
+        "index": {"segments": {"file": layout.segments.name, "sha256": seg_sha},
+                  "trajectories": {"file": layout.trajectories.name, "sha256": traj_sha}},
+        "totals": {
+            "sources": len(sources),
+            "sources_ok": sum(1 for s in sources if s["status"] == "ok"),
+            "sources_rejected": sum(1 for s in sources if s["status"] != "ok"),
+            "shards": len(shards),
+            "trajectories": len(poses),
+            "frames": frames,
+            "segments": int(len(segs)),
+            "segments_per_split": {k: int(v) for k, v in sorted(per_split.items())},
+            "excluded_stationary": sstats.excluded_stationary,
+            "excluded_after_collision": sstats.excluded_target,
+        },
+        "label_stats": label_statistics(segs, poses, labels),
+        "split": {"rule": labels.to_dict()["split_rule"], "seed": labels.seed, "test_fraction": labels.test_fraction,
+                  "fixed_by_source": any(tp.attrs.get("split") in ("train", "test") for tp in poses)},
+    }
+
+
+def reindex(root: str | Path, labels: dict) -> dict:
+    """Rebuild segments.parquet (and the manifest's label parts) with other labelling parameters."""
+    from .layout import FolderLock
+
+    layout = DatasetLayout(Path(root))
+    if not layout.manifest.exists():
+        raise DatasetError(f"{layout.manifest}: missing; the dataset is incomplete (rerun the command that writes it)")
+    manifest = json.loads(layout.manifest.read_text())
+    with FolderLock(layout.lock()):
+        cfg = dict(manifest["config"])
+        cfg["labels"] = {**cfg.get("labels", {}), **labels}
+        records = load_records(layout)
+        lab = LabelConfig.from_dict(cfg["labels"])
+        poses = all_poses(layout, records)
+        segs, sstats = write_index(layout, poses, lab)
+        new = make_manifest(layout, manifest["name"], cfg, records, segs, sstats, poses, lab, manifest.get("input_root", ""))
+        atomic_write_json(layout.manifest, new)
+    return new
