@@ -1,9 +1,123 @@
-"""inspect / stats / verify / index / export / merge (filled in by the foundation work)."""
+"""Dataset commands: inspect, stats, verify, index, export gnm, merge."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import List, Optional
+
 import typer
+from rich.table import Table
+
+from ..progress import out as console
+from .common import EXIT_PROBLEMS, user_errors
+
+export_app = typer.Typer(help="Write a dataset in another layout.", no_args_is_help=True)
+
+
+@user_errors
+def inspect(dataset: Path = typer.Argument(..., help="Dataset folder (format v1).")):
+    """What is in a dataset: datasets, trajectories, frames, segments, cameras, phi_gt summary."""
+    from ..store.summary import dataset_stats
+
+    s = dataset_stats(dataset)
+    t = s["totals"]
+    console.print(f"[bold]{s['name']}[/bold]  format v{s['format_version']}  (tool {s['tool_version']}, {s['created']})")
+    console.print(f"{t['trajectories']} trajectories, {t['frames']} frames, {t['segments']} segments, {t['shards']} shards; "
+                  f"sources {t['sources_ok']} ok / {t['sources_rejected']} rejected; "
+                  f"excluded: {t['excluded_stationary']} stationary, {t['excluded_after_collision']} after collision")
+    tab = Table("dataset", "traj", "frames", "km", "h", "step m", "segments", "train/test", "phi mean", "phi p05-p95", "env")
+    for ds, d in s["datasets"].items():
+        p = d["phi_gt"]
+        tab.add_row(ds, str(d["trajectories"]), str(d["frames"]), f"{d['length_km']:.2f}", f"{d['hours']:.2f}",
+                    f"{d['mean_step_m']:.3f}", str(d["segments"]),
+                    f"{d['segments_per_split'].get('train', 0)}/{d['segments_per_split'].get('test', 0)}",
+                    f"{p['mean']:.3f}" if p["mean"] is not None else "-",
+                    f"{p['p05']:.3f}-{p['p95']:.3f}" if p["mean"] is not None else "-", ",".join(d["environment"]))
+    console.print(tab)
+    console.print("cameras: " + ", ".join(f"{k} ({v})" for k, v in s["cameras"].items()))
+    lab = s["labels"]
+    console.print(f"labels: horizon {lab['horizon']}, context {lab['context']}, strides {lab['strides']}, min phi {lab['min_phi']} m")
+    for r in s["rejected"]:
+        console.print(f"[red]rejected[/red] {r['source']}: {r['reason']}", highlight=False)
+
+
+@user_errors
+def stats(dataset: Path = typer.Argument(...), as_json: bool = typer.Option(False, "--json", help="Print JSON.")):
+    """Statistics of a dataset (per source, per stride, phi_gt, action deltas)."""
+    from ..store.summary import dataset_stats
+
+    s = dataset_stats(dataset)
+    if as_json:
+        typer.echo(json.dumps(s, indent=2, sort_keys=True))
+        return
+    for ds, d in s["datasets"].items():
+        console.print(f"[bold]{ds}[/bold]: {json.dumps(d, sort_keys=True)}", highlight=False)
+    console.print(f"delta min/max: {s['delta']}", highlight=False)
+
+
+@user_errors
+def verify(dataset: Path = typer.Argument(...), no_images: bool = typer.Option(False, "--no-images", help="Skip decoding every image."),
+           as_json: bool = typer.Option(False, "--json")):
+    """Re-hash every shard, check the schema, decode every image, check poses and segments. Exit 1 on problems."""
+    from ..store.verify import verify_dataset
+
+    rep = verify_dataset(dataset, decode_images=not no_images)
+    if as_json:
+        typer.echo(json.dumps({"ok": rep.ok, "problems": rep.problems, "checked": rep.checked}, indent=2))
+    else:
+        for p in rep.problems:
+            console.print(f"[red]problem[/red] {p}", highlight=False)
+        if rep.ok:
+            c = rep.checked
+            console.print(f"[green]ok[/green] {dataset}: {c['shards']} shards, {c['trajectories']} trajectories, "
+                          f"{c['frames']} frames, {c['images_decoded']} images decoded")
+    if not rep.ok:
+        raise typer.Exit(EXIT_PROBLEMS)
+
+
+@user_errors
+def index(dataset: Path = typer.Argument(...),
+          strides: Optional[str] = typer.Option(None, help="Strides, e.g. '1-5' or '1,2,4'."),
+          horizon: Optional[int] = typer.Option(None, help="Future waypoints T_A."),
+          context: Optional[int] = typer.Option(None, help="Context frames including the current one."),
+          min_phi: Optional[float] = typer.Option(None, help="Stationary threshold (m)."),
+          seed: Optional[int] = typer.Option(None, help="Split seed."),
+          test_fraction: Optional[float] = typer.Option(None)):
+    """Rebuild segments.parquet with other labelling parameters, without touching the shards."""
+    from ..store.finalize import reindex
+
+    labels = {k: v for k, v in dict(strides=strides, horizon=horizon, context=context, min_phi=min_phi, seed=seed,
+                                    test_fraction=test_fraction).items() if v is not None}
+    m = reindex(dataset, labels)
+    console.print(f"{dataset}: {m['totals']['segments']} segments (strides {m['labels']['strides']}, horizon {m['labels']['horizon']})")
+
+
+@user_errors
+def merge(out: Path = typer.Argument(..., help="Dataset folder to complete."),
+          parts: Optional[List[Path]] = typer.Argument(None, help="Slice folders written elsewhere (omit if slices share OUT).")):
+    """Combine slices (--num-shards/--shard-index runs) into one complete dataset and write its manifest."""
+    from ..store.finalize import merge_slices
+
+    m = merge_slices(out, list(parts or []))
+    t = m["totals"]
+    console.print(f"{out}: {t['trajectories']} trajectories, {t['frames']} frames, {t['segments']} segments in {t['shards']} shards")
+
+
+@export_app.command("gnm")
+@user_errors
+def export_gnm_cmd(dataset: Path = typer.Argument(...), dest: Path = typer.Argument(...), force: bool = typer.Option(False, "--force")):
+    """The GNM layout (N.jpg + traj_data.pkl per trajectory, traj_names.txt splits) read by NoMaD/FlowNav/MetricNet code."""
+    from ..store.export_gnm import export_gnm
+
+    r = export_gnm(dataset, dest, force=force)
+    console.print(f"{dest}: {r['trajectories']} trajectories, {r['frames']} frames; splits in {dest / 'splits'}")
 
 
 def register(app: typer.Typer) -> None:
-    pass
+    app.command("inspect")(inspect)
+    app.command("stats")(stats)
+    app.command("verify")(verify)
+    app.command("index")(index)
+    app.command("merge")(merge)
+    app.add_typer(export_app, name="export")

@@ -125,7 +125,6 @@ def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root
         "sources": records,
         "shard": shard,
         "trajectories": summaries,
-        "seconds": round(time.perf_counter() - t0, 3),
     }
     atomic_write_json(layout.shard_record(index), record)
     return record
@@ -200,7 +199,8 @@ def build_dataset(
         raise DatasetError(f"{input_root or out}: no sources found to convert")
     chash = config_hash(cfg)
     units = plan_units(sources, cfg.get("store", {}).get("sources_per_shard", 1))
-    plan = {"config_hash": chash, "name": name, "units": [[s.key for s in u] for u in units]}
+    plan = {"config_hash": chash, "name": name, "units": [[s.key for s in u] for u in units], "config": cfg,
+            "input_root": input_root}
     layout.root.mkdir(parents=True, exist_ok=True)
     lock_name = "" if num_shards == 1 else f"slice-{shard_index}-of-{num_shards}"
     with FolderLock(layout.lock(lock_name)):
@@ -209,7 +209,7 @@ def build_dataset(
                 raise DatasetError(f"{layout.root}: --force cannot be combined with slices; clear the dataset first")
             _clear_dataset(layout)
         elif layout.plan.exists():
-            if json.loads(layout.plan.read_text()) != plan:
+            if not _same_plan(json.loads(layout.plan.read_text()), plan):
                 raise DatasetError(
                     f"{layout.root} holds a dataset built from other sources or another configuration; "
                     f"pass --force to overwrite it, or choose another --out"
@@ -233,6 +233,10 @@ def build_dataset(
     records = [json.loads(layout.shard_record(i).read_text()) for i in range(len(units)) if layout.shard_record(i).exists()]
     rejected = [s for r in records for s in r["sources"] if s["status"] != "ok"]
     return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest)
+
+
+def _same_plan(a: dict, b: dict) -> bool:
+    return all(a.get(k) == b.get(k) for k in ("config_hash", "name", "units"))
 
 
 class _nullctx:

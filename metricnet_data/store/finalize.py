@@ -128,3 +128,56 @@ def reindex(root: str | Path, labels: dict) -> dict:
         new = make_manifest(layout, manifest["name"], cfg, records, segs, sstats, poses, lab, manifest.get("input_root", ""))
         atomic_write_json(layout.manifest, new)
     return new
+
+
+def merge_slices(out: str | Path, parts: list[str | Path], link: bool = True) -> dict:
+    """Combine dataset slices written on different machines (same plan, disjoint units) into ``out``.
+
+    With ``parts`` empty, ``out`` itself holds every unit (slices written to one shared folder) and is finalized.
+    """
+    import shutil
+
+    from .layout import FolderLock
+
+    layout = DatasetLayout(Path(out))
+    plans = []
+    for part in parts:
+        pl = DatasetLayout(Path(part))
+        if not pl.plan.exists():
+            raise DatasetError(f"{pl.root}: no plan.json; not a metricnet-data dataset slice")
+        plans.append((pl, json.loads(pl.plan.read_text())))
+    if plans:
+        ref = plans[0][1]
+        for pl, p in plans[1:]:
+            if any(p.get(k) != ref.get(k) for k in ("config_hash", "name", "units")):
+                raise DatasetError(f"{pl.root}: built from other sources or another configuration than {plans[0][0].root}")
+        if layout.plan.exists():
+            mine = json.loads(layout.plan.read_text())
+            if any(mine.get(k) != ref.get(k) for k in ("config_hash", "name", "units")):
+                raise DatasetError(f"{layout.root}: holds another dataset; choose an empty --out")
+    layout.root.mkdir(parents=True, exist_ok=True)
+    with FolderLock(layout.lock()):
+        layout.shards_dir.mkdir(exist_ok=True)
+        for pl, plan in plans:
+            for rec_path in sorted(pl.shards_dir.glob("part-*.json")):
+                rec = json.loads(rec_path.read_text())
+                if rec.get("config_hash") != plan["config_hash"]:
+                    continue
+                if rec.get("shard"):
+                    src = pl.shards_dir / rec["shard"]["file"]
+                    dst = layout.shards_dir / rec["shard"]["file"]
+                    if not dst.exists():
+                        tmp = dst.with_name(f".{dst.name}.merge.tmp")
+                        try:
+                            if link:
+                                os.link(src, tmp)
+                            else:
+                                raise OSError
+                        except OSError:
+                            shutil.copyfile(src, tmp)
+                        os.replace(tmp, dst)
+                atomic_write_json(layout.shard_record(rec["unit"]), rec)
+            if not layout.plan.exists():
+                atomic_write_json(layout.plan, plan)
+        plan = json.loads(layout.plan.read_text())
+        return finalize_dataset(layout, name=plan["name"], cfg=plan.get("config", {}), input_root=plan.get("input_root", ""))
