@@ -1,0 +1,24 @@
+# Two entry points: `make demo` (the whole mission end to end on procedural scenes) and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+DEMO_OUT ?= demo-out
+
+.PHONY: demo test env clean-demo
+
+env: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+demo: env
+	$(BIN)/metricnet-data demo --out $(DEMO_OUT)
+
+test: env
+	$(BIN)/python -m pytest -q
+
+clean-demo:
+	rm -rf $(DEMO_OUT)
