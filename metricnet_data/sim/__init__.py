@@ -1,0 +1,1 @@
+"""Simulation: cameras, scenes, the ray-casting renderer, navigable grids and synthetic trajectory generation."""
