@@ -1,0 +1,1 @@
+"""Self-contained HTML reports with PNG figures, for datasets, training runs and evaluations."""
