@@ -1,0 +1,231 @@
+"""Controllers that turn a metric trajectory into robot motion, and the scale variants that make it metric.
+
+Both controllers move a disc robot kinematically and check a collision predicate along the motion (not
+only at its end), so a controller that cuts a corner through a wall is caught. Conventions follow
+``specs/method.md``: waypoints are in the robot frame (x forward, y left), ``T_W`` is the 0-based index of the
+executed waypoint (3: waypoints 0..3 are executed by position control, waypoint 3 is the target of
+velocity control).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ..core.geometry import to_world, wrap_angle
+from ..core.labels import phi_from_waypoints
+
+CollisionFn = Callable[[float, float], bool]
+"""``collides(x, y) -> bool``: whether the robot's footprint centred at world (x, y) hits an obstacle."""
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Robot limits and control period. Defaults: NoMaD's deployment (0.2 m/s, 0.4 rad/s at 4 Hz)."""
+
+    rate_hz: float = 4.0
+    v_max: float = 0.2
+    w_max: float = 0.4
+    target_index: int = 3  # T_W
+    check_step: float = 0.02  # metres between collision checks along a translation
+    check_angle: float = 0.2  # radians between collision checks along an in-place rotation
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def constant_phi(self) -> float:
+        """The community's hand-tuned scale v_max / f (metres per normalised unit)."""
+        return self.v_max / self.rate_hz
+
+
+@dataclass
+class Motion:
+    """The result of executing one command: the poses passed through and whether (and where) it collided."""
+
+    path: np.ndarray  # (M, 3) x, y, yaw from the start pose to the final (or last collision-free) pose
+    distance: float  # metres travelled without collision
+    collided: bool = False
+    collision_point: tuple[float, float] | None = None
+
+    @property
+    def final(self) -> np.ndarray:
+        return self.path[-1]
+
+
+def _never(_x: float, _y: float) -> bool:
+    return False
+
+
+def unicycle_step(pose: np.ndarray, v: float, w: float, t: float) -> np.ndarray:
+    """Exact unicycle integration of constant (v, w) for t seconds (an arc, or a line when w = 0)."""
+    x, y, th = (float(p) for p in pose)
+    if abs(w) < 1e-12:
+        return np.array([x + v * t * math.cos(th), y + v * t * math.sin(th), th])
+    th2 = th + w * t
+    r = v / w
+    return np.array([x + r * (math.sin(th2) - math.sin(th)), y - r * (math.cos(th2) - math.cos(th)), th2])
+
+
+def velocity_command(waypoint: np.ndarray, cfg: ControlConfig) -> tuple[float, float]:
+    """The paper's velocity controller: v = |a| / dt, w = atan2(y, x) / dt, each clipped to its limit."""
+    x, y = float(waypoint[0]), float(waypoint[1])
+    v = math.hypot(x, y) / cfg.dt
+    w = math.atan2(y, x) / cfg.dt if (x != 0.0 or y != 0.0) else 0.0
+    v = min(v, cfg.v_max)
+    w = max(-cfg.w_max, min(cfg.w_max, w))
+    return v, w
+
+
+def execute_velocity(
+    pose: np.ndarray, waypoints: np.ndarray, cfg: ControlConfig, collides: CollisionFn = _never
+) -> Motion:
+    """Drive towards waypoint ``T_W`` with the clipped (v, w) for one control period, unicycle kinematics.
+
+    The arc is cut into substeps no longer than ``cfg.check_step`` (and ``cfg.check_angle``); the robot stops
+    at the last collision-free substep when one collides.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    v, w = velocity_command(np.asarray(waypoints)[cfg.target_index], cfg)
+    length, turn = v * cfg.dt, abs(w) * cfg.dt
+    n = max(1, int(math.ceil(max(length / cfg.check_step, turn / cfg.check_angle))))
+    h = cfg.dt / n
+    path = [pose.copy()]
+    cur = pose
+    for _ in range(n):
+        nxt = unicycle_step(cur, v, w, h)
+        if collides(float(nxt[0]), float(nxt[1])):
+            return Motion(np.stack(path), v * h * (len(path) - 1), True, (float(nxt[0]), float(nxt[1])))
+        path.append(nxt)
+        cur = nxt
+    cur[2] = float(wrap_angle(cur[2]))
+    return Motion(np.stack(path), length, False)
+
+
+def _translate(pose: np.ndarray, goal_xy: np.ndarray, cfg: ControlConfig, collides: CollisionFn, path: list):
+    """Straight line from pose to goal_xy keeping the heading; returns (pose, distance, collision point)."""
+    start = pose[:2].copy()
+    d = goal_xy - start
+    length = float(np.hypot(d[0], d[1]))
+    n = max(1, int(math.ceil(length / cfg.check_step)))
+    done = 0.0
+    for i in range(1, n + 1):
+        p = start + d * (i / n)
+        if collides(float(p[0]), float(p[1])):
+            return pose, done, (float(p[0]), float(p[1]))
+        pose = np.array([p[0], p[1], pose[2]])
+        path.append(pose)
+        done = length * i / n
+    return pose, done, None
+
+
+def execute_position(
+    pose: np.ndarray, waypoints: np.ndarray, cfg: ControlConfig, collides: CollisionFn = _never
+) -> Motion:
+    """Visit waypoints 0..T_W one after another: rotate in place towards the next one, then translate.
+
+    Waypoints are in the frame of ``pose`` (the pose at planning time). The footprint is a disc, so an in-place
+    rotation cannot collide; the position is still checked once per rotation in case the start is in contact.
+    """
+    pose = np.asarray(pose, dtype=np.float64).copy()
+    world = to_world(np.asarray(waypoints, dtype=np.float64)[: cfg.target_index + 1], pose[:2], float(pose[2]))
+    path = [pose.copy()]
+    distance = 0.0
+    for target in world:
+        d = target - pose[:2]
+        if float(np.hypot(d[0], d[1])) < 1e-9:
+            continue
+        pose = np.array([pose[0], pose[1], float(wrap_angle(math.atan2(d[1], d[0])))])
+        path.append(pose)
+        pose, done, hit = _translate(pose, target, cfg, collides, path)
+        distance += done
+        if hit is not None:
+            return Motion(np.stack(path), distance, True, hit)
+    return Motion(np.stack(path), distance, False)
+
+
+def execute(
+    kind: str, pose: np.ndarray, waypoints: np.ndarray, cfg: ControlConfig, collides: CollisionFn = _never
+) -> Motion:
+    if kind == "velocity":
+        return execute_velocity(pose, waypoints, cfg, collides)
+    if kind == "position":
+        return execute_position(pose, waypoints, cfg, collides)
+    raise ValueError(f"unknown controller {kind!r}: use 'position' or 'velocity'")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Scales: normalised waypoints (mean step ~1) -> metres
+
+
+@dataclass
+class ScaleContext:
+    """What a scale may look at: the current frame and, for the oracle, the true path ahead (robot frame)."""
+
+    frame: np.ndarray | None = None
+    true_path_ahead: np.ndarray | None = None  # (8, 2) metric waypoints of the true path ahead
+
+
+class Scale(Protocol):
+    name: str
+
+    def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:  # (K,) metres
+        ...
+
+
+@dataclass
+class ConstantScale:
+    """The hand-tuned v_max / f (0.05 m for NoMaD at 0.2 m/s and 4 Hz)."""
+
+    phi: float = 0.05
+    name: str = "constant"
+
+    def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:
+        return np.full(len(waypoints_norm), float(self.phi))
+
+
+@dataclass
+class OracleScale:
+    """Ground truth: phi (mean step length) of the true path ahead of the robot."""
+
+    name: str = "oracle"
+    fallback: float = 0.25
+
+    def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:
+        if ctx.true_path_ahead is None:
+            return np.full(len(waypoints_norm), self.fallback)
+        phi = float(phi_from_waypoints(ctx.true_path_ahead))
+        return np.full(len(waypoints_norm), phi if phi > 1e-6 else self.fallback)
+
+
+@dataclass
+class NetworkScale:
+    """MetricNet: ``handle.predict(frame, waypoints_norm (K, 8, 2)) -> (K,)`` metres."""
+
+    handle: object
+    name: str = "scalenet"
+    min_phi: float = 1e-3
+
+    def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:
+        phi = np.asarray(self.handle.predict(ctx.frame, np.asarray(waypoints_norm, dtype=np.float32)), dtype=np.float64)
+        return np.maximum(phi.reshape(-1), self.min_phi)
+
+
+def metric_waypoints(waypoints_norm: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Renormalise to mean step 1 (what MetricNet was trained on), then multiply by phi: (K, H, 2) metres."""
+    wp = np.asarray(waypoints_norm, dtype=np.float64)
+    own = np.maximum(phi_from_waypoints(wp), 1e-9)
+    return wp / own[..., None, None] * np.asarray(phi, dtype=np.float64)[..., None, None]
+
+
+@dataclass
+class ControllerSpec:
+    """One controller/scale combination as a picklable record (for worker processes)."""
+
+    control: str = "position"
+    scale: str = "oracle"  # "constant", "oracle", "scalenet:RUN"
+    cfg: ControlConfig = field(default_factory=ControlConfig)

@@ -1,0 +1,361 @@
+"""MetricNav: metric-scale guidance of a diffusion/flow navigation policy (``specs/method.md``).
+
+Pipeline on the current frame: metric depth (the renderer's depth, or Depth-Anything-V2 metric from local
+weights) -> back projection through the episode's real camera model -> RANSAC ground plane -> obstacle points
+below 3 m -> a smoothed, truncated signed distance field on a 0.04 m grid over x 0..8 m, y -3..3 m (positive in
+free space, negative inside obstacles) -> differentiable collision cost (bilinear ``grid_sample``) over every
+waypoint and its left/right boundary points, plus a goal cost 1 - cos(waypoint N, goal direction). The goal
+direction comes from K samples by spherical k-means; guidance runs in the last denoising steps through the
+policy's ``guidance`` callback; the final sample maximises gamma * goal score + (1 - gamma) * collision score.
+
+Every function below works on robot-frame coordinates: x forward, y left, z up (metres, z = 0 on the floor).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class MetricNavConfig:
+    num_samples: int = 40  # K
+    clusters: int = 3  # spherical k-means k
+    goal_waypoint: int = 4  # 0-based index of the waypoint whose direction defines a sample's heading (5th)
+    alpha: float = 0.5  # goal cost weight
+    beta: float = 0.01  # collision cost weight
+    mu: float = 0.1  # guidance step size
+    gamma: float = 0.5  # final choice: goal vs collision score
+    guided_steps: int = 2  # guidance in the last steps only (k < 2)
+    boundary: float = 0.15  # +- metres along the path normal for the left/right boundary points
+    resolution: float = 0.04
+    x_range: tuple[float, float] = (0.0, 8.0)
+    y_range: tuple[float, float] = (-3.0, 3.0)
+    ransac_threshold: float = 0.2
+    ransac_iterations: int = 100
+    max_obstacle_height: float = 3.0
+    truncation: float = 1.0  # metres: the SDF saturates beyond this distance from an obstacle
+    smoothing: float = 1.5  # Gaussian sigma in cells
+    max_depth: float = 20.0
+    variant: str = "metricnav"  # or "navidiffusor": collision guidance only, choice by collision score
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Point cloud and ground plane
+
+
+@dataclass
+class Plane:
+    normal: np.ndarray  # unit, pointing up (n_z > 0)
+    offset: float  # n . p + offset = 0 on the plane
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.offset
+
+
+def fit_ground_plane(
+    points: np.ndarray,
+    threshold: float = 0.2,
+    iterations: int = 100,
+    seed: int = 0,
+    max_tilt_deg: float = 30.0,
+) -> tuple[Plane | None, np.ndarray]:
+    """RANSAC plane among roughly horizontal candidates; returns (plane, inlier mask).
+
+    Only planes within ``max_tilt_deg`` of horizontal are considered, so a large wall cannot win. Among
+    candidates with similar support the lower one is preferred (ties broken by inlier count). Returns
+    ``(None, all False)`` when no horizontal plane exists.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    none = np.zeros(n, dtype=bool)
+    if n < 3:
+        return None, none
+    rng = np.random.default_rng(seed)
+    cos_tilt = math.cos(math.radians(max_tilt_deg))
+    best, best_count = None, 0
+    idx = rng.integers(0, n, size=(iterations, 3))
+    for i, j, k in idx:
+        a, b, c = pts[i], pts[j], pts[k]
+        nrm = np.cross(b - a, c - a)
+        ln = float(np.linalg.norm(nrm))
+        if ln < 1e-9:
+            continue
+        nrm = nrm / ln
+        if nrm[2] < 0:
+            nrm = -nrm
+        if nrm[2] < cos_tilt:
+            continue
+        off = -float(nrm @ a)
+        count = int((np.abs(pts @ nrm + off) < threshold).sum())
+        if count > best_count:
+            best, best_count = Plane(nrm, off), count
+    if best is None:
+        return None, none
+    # refine by least squares on the inliers (z = a x + b y + c)
+    inl = np.abs(best.distance(pts)) < threshold
+    if inl.sum() >= 3:
+        A = np.c_[pts[inl, 0], pts[inl, 1], np.ones(int(inl.sum()))]
+        coef, *_ = np.linalg.lstsq(A, pts[inl, 2], rcond=None)
+        nrm = np.array([-coef[0], -coef[1], 1.0])
+        ln = float(np.linalg.norm(nrm))
+        if nrm[2] / ln >= cos_tilt:
+            best = Plane(nrm / ln, -coef[2] / ln)
+            inl = np.abs(best.distance(pts)) < threshold
+    return best, inl
+
+
+def obstacle_points(points: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -> np.ndarray:
+    """Points that are neither ground (RANSAC inliers) nor above ``max_obstacle_height``: (M, 2) x, y."""
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    plane, inl = fit_ground_plane(pts, cfg.ransac_threshold, cfg.ransac_iterations, seed)
+    h = plane.distance(pts) if plane is not None else pts[:, 2]
+    keep = (~inl) & (h < cfg.max_obstacle_height) & (h > -cfg.ransac_threshold)
+    return pts[keep, :2]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cost map
+
+
+@dataclass
+class CostMap:
+    """Signed distance (metres) on a grid: rows along robot x, columns along robot y (cell centres)."""
+
+    sdf: np.ndarray  # (Nx, Ny) float32, > 0 free, < 0 inside obstacles
+    x0: float
+    y0: float
+    resolution: float
+    _tensor: torch.Tensor | None = field(default=None, repr=False)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.sdf.shape
+
+    def tensor(self) -> torch.Tensor:
+        if self._tensor is None:
+            self._tensor = torch.from_numpy(np.ascontiguousarray(self.sdf, dtype=np.float32))[None, None]
+        return self._tensor
+
+    def cell(self, x: float, y: float) -> tuple[int, int]:
+        return int(round((x - self.x0) / self.resolution)), int(round((y - self.y0) / self.resolution))
+
+    def sample(self, xy: torch.Tensor) -> torch.Tensor:
+        """Bilinear SDF at metric points xy (..., 2) (differentiable); border values outside the map."""
+        nx, ny = self.shape
+        shp = xy.shape[:-1]
+        flat = xy.reshape(1, -1, 1, 2).to(torch.float32)
+        # grid_sample's (u, v) index (width = columns = y, height = rows = x) in [-1, 1], align_corners=True
+        u = (flat[..., 1] - self.y0) / (self.resolution * max(ny - 1, 1)) * 2.0 - 1.0
+        v = (flat[..., 0] - self.x0) / (self.resolution * max(nx - 1, 1)) * 2.0 - 1.0
+        grid = torch.stack([u, v], dim=-1)
+        out = F.grid_sample(self.tensor(), grid, mode="bilinear", padding_mode="border", align_corners=True)
+        return out.reshape(shp)
+
+
+def cost_map_from_obstacles(obstacles_xy: np.ndarray, cfg: MetricNavConfig) -> CostMap:
+    """Rasterise obstacle points and build a smoothed, truncated SDF (free > 0, obstacle < 0)."""
+    res = cfg.resolution
+    x0, x1 = cfg.x_range
+    y0, y1 = cfg.y_range
+    nx = int(round((x1 - x0) / res)) + 1
+    ny = int(round((y1 - y0) / res)) + 1
+    occ = np.zeros((nx, ny), dtype=bool)
+    pts = np.asarray(obstacles_xy, dtype=np.float64).reshape(-1, 2)
+    if len(pts):
+        i = np.round((pts[:, 0] - x0) / res).astype(np.int64)
+        j = np.round((pts[:, 1] - y0) / res).astype(np.int64)
+        ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        occ[i[ok], j[ok]] = True
+    if occ.any():
+        outside = ndimage.distance_transform_edt(~occ) * res
+        inside = ndimage.distance_transform_edt(occ) * res
+        # half a cell either side of the boundary so the zero crossing sits on the obstacle's edge
+        sdf = np.where(occ, -(inside - 0.5 * res), outside - 0.5 * res)
+    else:
+        sdf = np.full((nx, ny), cfg.truncation, dtype=np.float64)
+    sdf = np.clip(sdf, -cfg.truncation, cfg.truncation)
+    if cfg.smoothing > 0:
+        sdf = ndimage.gaussian_filter(sdf, cfg.smoothing, mode="nearest")
+        # smoothing must not flip any cell's sign: occupied cells stay negative, free cells positive
+        eps = 0.05 * res
+        sdf = np.where(occ, np.minimum(sdf, -eps), np.maximum(sdf, eps))
+    return CostMap(sdf.astype(np.float32), x0, y0, res)
+
+
+def cost_map_from_points(points_robot: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -> CostMap:
+    return cost_map_from_obstacles(obstacle_points(points_robot, cfg, seed), cfg)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Costs on metric waypoints (torch, differentiable)
+
+
+def boundary_points(wp: torch.Tensor, half_width: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Left and right points at +-half_width along the path normal of each waypoint (K, H, 2)."""
+    origin = torch.zeros_like(wp[:, :1])
+    full = torch.cat([origin, wp], dim=1)
+    tangent = full[:, 1:] - full[:, :-1]
+    tangent = tangent / (tangent.norm(dim=-1, keepdim=True) + 1e-6)
+    normal = torch.stack([-tangent[..., 1], tangent[..., 0]], dim=-1)  # left of the heading
+    return wp + half_width * normal, wp - half_width * normal
+
+
+def collision_cost(wp: torch.Tensor, cmap: CostMap, cfg: MetricNavConfig) -> torch.Tensor:
+    """F_coll (K,): sum over waypoints and boundary points of the cost -SDF (high near and in obstacles)."""
+    left, right = boundary_points(wp, cfg.boundary)
+    pts = torch.stack([wp, left, right], dim=1)  # (K, 3, H, 2)
+    return -cmap.sample(pts).sum(dim=(1, 2))
+
+
+def goal_cost(wp: torch.Tensor, goal_dir: torch.Tensor, cfg: MetricNavConfig) -> torch.Tensor:
+    """F_goal (K,) = 1 - cos(waypoint N, goal direction)."""
+    v = wp[:, cfg.goal_waypoint]
+    g = goal_dir.to(v.dtype).reshape(1, 2)
+    cos = (v * g).sum(-1) / (v.norm(dim=-1) * g.norm(dim=-1) + 1e-6)
+    return 1.0 - cos
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Goal direction: spherical k-means on the directions of waypoint N
+
+
+def spherical_kmeans(
+    directions: np.ndarray, k: int = 3, iterations: int = 20, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cluster unit vectors by cosine similarity; returns (centres (k, D), labels (N,)).
+
+    Deterministic: farthest-point initialisation starting at the sample nearest the mean direction (the seed
+    only breaks exact ties).
+    """
+    x = np.asarray(directions, dtype=np.float64)
+    x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+    n = len(x)
+    k = max(1, min(k, n))
+    mean = x.mean(axis=0)
+    first = int(np.argmax(x @ mean)) if np.linalg.norm(mean) > 1e-9 else int(np.random.default_rng(seed).integers(n))
+    centres = [x[first]]
+    for _ in range(1, k):
+        sim = np.max(np.stack([x @ c for c in centres]), axis=0)
+        centres.append(x[int(np.argmin(sim))])
+    c = np.stack(centres)
+    labels = np.zeros(n, dtype=np.int64)
+    for _ in range(iterations):
+        new = np.argmax(x @ c.T, axis=1)
+        for j in range(k):
+            m = x[new == j]
+            if len(m):
+                s = m.sum(axis=0)
+                ln = np.linalg.norm(s)
+                if ln > 1e-12:
+                    c[j] = s / ln
+        if np.array_equal(new, labels) and _ > 0:
+            break
+        labels = new
+    labels = np.argmax(x @ c.T, axis=1)
+    return c, labels
+
+
+def goal_direction(waypoints: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -> np.ndarray:
+    """Unit direction (2,) of the member closest to the centre of the largest cluster of waypoint-N headings."""
+    v = np.asarray(waypoints, dtype=np.float64)[:, cfg.goal_waypoint]
+    norms = np.linalg.norm(v, axis=1)
+    ok = norms > 1e-9
+    if not ok.any():
+        return np.array([1.0, 0.0])
+    d = v[ok] / norms[ok, None]
+    centres, labels = spherical_kmeans(d, cfg.clusters, seed=seed)
+    counts = np.bincount(labels, minlength=len(centres))
+    big = int(np.argmax(counts))
+    members = np.flatnonzero(labels == big)
+    best = members[int(np.argmax(d[members] @ centres[big]))]
+    return d[best]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Guidance callback and final selection
+
+
+def make_guidance(
+    cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig
+) -> Callable[[torch.Tensor, int, int], torch.Tensor | None]:
+    """The ``guidance(waypoints (K, 8, 2) normalised, step_index, num_steps)`` callback of a policy.
+
+    Returns ``-mu * grad(alpha F_goal + beta F_coll)`` with respect to the normalised waypoints in the last
+    ``cfg.guided_steps`` steps, None before. Costs are computed on metric waypoints ``phi * A``.
+    """
+    g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
+    use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0
+
+    def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
+        if step_index < num_steps - cfg.guided_steps:
+            return None
+        with torch.enable_grad():
+            a = wp.detach().to(torch.float32).clone().requires_grad_(True)
+            metric = a * float(phi)
+            total = cfg.beta * collision_cost(metric, cmap, cfg).sum()
+            if use_goal:
+                total = total + cfg.alpha * goal_cost(metric, g, cfg).sum()
+            (grad,) = torch.autograd.grad(total, a)
+        return (-cfg.mu * grad).to(wp.dtype)
+
+    return guidance
+
+
+def _minmax(x: np.ndarray) -> np.ndarray:
+    lo, hi = float(np.min(x)), float(np.max(x))
+    if hi - lo < 1e-12:
+        return np.zeros_like(x)
+    return (x - lo) / (hi - lo)
+
+
+def select(
+    metric_wp: np.ndarray, cmap: CostMap, goal_dir: np.ndarray | None, cfg: MetricNavConfig
+) -> tuple[int, dict]:
+    """Index of the sample with the best gamma * goal score + (1 - gamma) * collision score (min-max normed)."""
+    wp = torch.as_tensor(np.asarray(metric_wp, dtype=np.float32))
+    with torch.no_grad():
+        coll_score = (-collision_cost(wp, cmap, cfg)).numpy().astype(np.float64)
+        if goal_dir is not None and cfg.variant == "metricnav":
+            goal_score = (1.0 - goal_cost(wp, torch.as_tensor(goal_dir, dtype=torch.float32), cfg)).numpy()
+            total = cfg.gamma * _minmax(goal_score.astype(np.float64)) + (1 - cfg.gamma) * _minmax(coll_score)
+        else:
+            goal_score = np.zeros(len(wp))
+            total = _minmax(coll_score)
+    best = int(np.argmax(total))
+    return best, {"goal_score": goal_score, "collision_score": coll_score, "total": total}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Depth -> robot-frame points
+
+
+def points_from_depth(
+    depth: np.ndarray, camera, stride: int = 1, max_depth: float = 20.0, kind: str = "range"
+) -> np.ndarray:
+    """Back-project a depth image through the camera model into robot-frame points (N, 3), z up from the floor.
+
+    Uses ``sim.camera.Camera``: ``unproject`` (pixel centres at integer coordinates, fisheye models exact) and
+    ``camera_to_robot`` (mounting height and pitch). ``kind`` is ``"range"`` (the renderer's depth: distance
+    along the ray) or ``"z"`` (z-depth, e.g. a pinhole-trained depth network's output).
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    h, w = d.shape[:2]
+    vs, us = np.mgrid[0:h:stride, 0:w:stride]
+    dd = d[vs, us].reshape(-1)
+    pix = np.stack([us.reshape(-1), vs.reshape(-1)], axis=1).astype(np.float64)
+    ok = np.isfinite(dd) & (dd > 0) & (dd < max_depth)
+    if not ok.any():
+        return np.zeros((0, 3))
+    pc = np.asarray(camera.unproject(pix[ok], dd[ok], kind=kind), dtype=np.float64)
+    pc = pc[np.isfinite(pc).all(axis=1)]
+    return np.asarray(camera.camera_to_robot(pc), dtype=np.float64)

@@ -1,0 +1,111 @@
+"""Controllers' kinematics with exact numbers, and the scale variants."""
+
+import math
+
+import numpy as np
+import pytest
+
+from metricnet_data.evaluation.controllers import (
+    ConstantScale,
+    ControlConfig,
+    OracleScale,
+    ScaleContext,
+    execute_position,
+    execute_velocity,
+    metric_waypoints,
+    unicycle_step,
+    velocity_command,
+)
+
+CFG = ControlConfig(rate_hz=4.0, v_max=0.2, w_max=0.4)
+
+
+def _wps(target):
+    wp = np.zeros((8, 2))
+    wp[3] = target
+    wp[:3] = np.linspace(0, 1, 5)[1:4, None] * np.asarray(target)
+    return wp
+
+
+def test_constant_phi_is_vmax_over_rate():
+    assert CFG.constant_phi == pytest.approx(0.05)
+    assert CFG.dt == 0.25
+
+
+def test_velocity_command_formula_and_clipping():
+    # small target: no clipping, v = |a| / dt, w = atan2(y, x) / dt
+    v, w = velocity_command(np.array([0.04, 0.0]), CFG)
+    assert v == pytest.approx(0.16) and w == 0.0
+    v, w = velocity_command(np.array([0.02, 0.02 * math.tan(0.05)]), CFG)
+    assert w == pytest.approx(0.2)
+    assert v == pytest.approx(math.hypot(0.02, 0.02 * math.tan(0.05)) / 0.25)
+    # large target: both clipped
+    v, w = velocity_command(np.array([1.0, 1.0]), CFG)
+    assert v == pytest.approx(0.2) and w == pytest.approx(0.4)
+    v, w = velocity_command(np.array([1.0, -1.0]), CFG)
+    assert w == pytest.approx(-0.4)
+
+
+def test_unicycle_arc_exact():
+    p = unicycle_step(np.array([0.0, 0.0, 0.0]), 0.2, 0.4, 0.25)
+    r = 0.2 / 0.4
+    assert p[0] == pytest.approx(r * math.sin(0.1))
+    assert p[1] == pytest.approx(r * (1 - math.cos(0.1)))
+    assert p[2] == pytest.approx(0.1)
+    q = unicycle_step(np.array([1.0, 2.0, math.pi / 2]), 0.2, 0.0, 0.5)
+    assert q[0] == pytest.approx(1.0) and q[1] == pytest.approx(2.1)
+
+
+def test_velocity_control_integrates_one_period():
+    m = execute_velocity(np.array([0.0, 0.0, 0.0]), _wps([1.0, 1.0]), CFG)
+    r = 0.5
+    assert not m.collided
+    assert m.final[0] == pytest.approx(r * math.sin(0.1))
+    assert m.final[1] == pytest.approx(r * (1 - math.cos(0.1)))
+    assert m.final[2] == pytest.approx(0.1)
+    assert m.distance == pytest.approx(0.05)
+    # substeps: the path is sampled at least every check_step metres
+    assert len(m.path) >= 3
+
+
+def test_velocity_control_uses_waypoint_tw_only():
+    wp = _wps([1.0, 0.0])
+    wp[4:] = [[0.0, 5.0]] * 4  # later waypoints must not matter
+    m = execute_velocity(np.array([2.0, 3.0, math.pi]), wp, CFG)
+    assert m.final[0] == pytest.approx(2.0 - 0.05)
+    assert m.final[1] == pytest.approx(3.0)
+
+
+def test_position_control_visits_waypoints_rotate_then_translate():
+    wp = np.array([[0.5, 0.0], [0.5, 0.5], [1.0, 0.5], [1.0, 1.0], [9, 9], [9, 9], [9, 9], [9, 9]])
+    m = execute_position(np.array([1.0, 1.0, math.pi / 2]), wp, CFG)
+    # robot at (1, 1) facing +y: local x -> world +y, local y -> world -x
+    assert m.final[0] == pytest.approx(0.0)
+    assert m.final[1] == pytest.approx(2.0)
+    assert abs(m.final[2]) == pytest.approx(math.pi)  # last leg heads along world -x
+    assert m.distance == pytest.approx(2.0)
+    assert not m.collided
+    # the path passes through every executed waypoint (rotation first: same position, new heading)
+    for corner in ([1.0, 1.5], [0.5, 1.5], [0.5, 2.0]):
+        assert np.min(np.linalg.norm(m.path[:, :2] - corner, axis=1)) < 1e-9
+
+
+def test_collision_stops_motion_along_the_way():
+    wall = lambda x, y: x > 0.3  # noqa: E731
+    wp = np.array([[1.0, 0.0]] * 8) * np.arange(1, 9)[:, None] * 0.25
+    m = execute_position(np.array([0.0, 0.0, 0.0]), wp, CFG, wall)
+    assert m.collided
+    assert m.final[0] <= 0.3 and m.final[0] > 0.25
+    assert m.collision_point[0] > 0.3
+    # velocity control: 0.05 m per period never reaches the wall from 0.28
+    m = execute_velocity(np.array([0.28, 0.0, 0.0]), wp, CFG, wall)
+    assert m.collided and m.final[0] <= 0.3
+
+
+def test_scales():
+    wp = np.tile(np.stack([np.arange(1, 9), np.zeros(8)], 1)[None], (3, 1, 1)).astype(float)
+    assert np.allclose(ConstantScale(0.05)(wp, ScaleContext()), 0.05)
+    truth = np.stack([np.arange(1, 9) * 0.3, np.zeros(8)], 1)
+    assert np.allclose(OracleScale()(wp, ScaleContext(true_path_ahead=truth)), 0.3)
+    m = metric_waypoints(wp * 2.0, np.array([0.3, 0.3, 0.3]))
+    assert np.allclose(m[0, :, 0], np.arange(1, 9) * 0.3)
