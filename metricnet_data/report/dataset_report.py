@@ -24,16 +24,24 @@ def _project_ground(camera: dict, wp: np.ndarray):
         cam = Camera.from_dict(camera)
     except Exception:  # noqa: BLE001 - real datasets often lack a usable camera model
         return None
-    h = float(camera.get("height_m", 0.0) or 0.0)
-    if h <= 0:
-        return None
-    pts = np.concatenate([wp, np.full((len(wp), 1), -h)], axis=1)
+    pts = np.concatenate([wp, np.zeros((len(wp), 1))], axis=1)  # on the floor, robot frame
     try:
-        uv, ok = cam.project(pts)
+        uv, ok = cam.project(cam.robot_to_camera(pts))
     except Exception:  # noqa: BLE001
         return None
     uv = np.asarray(uv)
     return uv[np.asarray(ok, dtype=bool)] if ok is not None else uv
+
+
+def _hfov(camera: dict):
+    if camera.get("hfov_deg"):
+        return float(camera["hfov_deg"])
+    try:
+        from ..sim.camera import Camera
+
+        return float(Camera.from_dict(camera).horizontal_fov_deg())
+    except Exception:  # noqa: BLE001 - unknown or partial camera description
+        return None
 
 
 def dataset_report(root: str | Path, out: str | Path, samples: int = 6, seed: int = 0) -> Path:
@@ -82,7 +90,7 @@ def dataset_report(root: str | Path, out: str | Path, samples: int = 6, seed: in
         models.plot.bar(ax=axes[0])
     axes[0].set_title("camera models (trajectories)")
     heights = [c.get("height_m") for c in cams if c.get("height_m")]
-    fov = [c.get("hfov_deg") for c in cams if c.get("hfov_deg")]
+    fov = [f for f in (_hfov(c) for c in cams) if f]
     if heights:
         axes[1].hist(heights, bins=20, alpha=0.7, label="height (m)")
     if fov:
