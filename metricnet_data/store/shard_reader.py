@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,33 +65,64 @@ def read_poses(shard_path: Path, shard_name: str | None = None) -> list[Trajecto
 
 
 class ShardReader:
-    """Random access to frames. Opens HDF5 files lazily and per process (safe with DataLoader workers)."""
+    """Random access to frames. Opens HDF5 files lazily and per process (safe with DataLoader workers).
 
-    def __init__(self, root: Path):
+    At most ``max_open`` shard files stay open (least recently used closed first), so a worker sampling a
+    dataset of thousands of shards stays within the file-descriptor limit and flat in memory; the image
+    dataset handles of recently used trajectories are kept too (a group lookup costs more than a frame read).
+    """
+
+    def __init__(self, root: Path, max_open: int = 64, max_trajectories: int = 256):
         self.root = Path(root)
-        self._files: dict[str, h5py.File] = {}
+        self.max_open = max(1, int(max_open))
+        self.max_trajectories = max(1, int(max_trajectories))
+        self._files: OrderedDict[str, h5py.File] = OrderedDict()
+        self._images: OrderedDict[tuple[str, str], h5py.Dataset] = OrderedDict()
         self._pid = None
 
     def _file(self, shard: str) -> h5py.File:
-        import os
-
         if self._pid != os.getpid():  # forked into a worker: never reuse the parent's handles
-            self._files = {}
+            self._files = OrderedDict()
+            self._images = OrderedDict()
             self._pid = os.getpid()
         f = self._files.get(shard)
         if f is None:
+            while len(self._files) >= self.max_open:
+                old, fh = self._files.popitem(last=False)
+                for key in [k for k in self._images if k[0] == old]:
+                    del self._images[key]
+                try:
+                    fh.close()
+                except Exception:
+                    pass
             f = h5py.File(self.root / "shards" / shard, "r")
             self._files[shard] = f
+        else:
+            self._files.move_to_end(shard)
         return f
 
     def group(self, shard: str, traj_id: str) -> h5py.Group:
         return self._file(shard)["trajectories"][traj_id]
 
+    def images(self, shard: str, traj_id: str) -> h5py.Dataset:
+        """The (cached) vlen image dataset of one trajectory."""
+        self._file(shard)  # resets caches after a fork, marks the file recently used
+        key = (shard, traj_id)
+        ds = self._images.get(key)
+        if ds is None:
+            ds = self.group(shard, traj_id)["images"]
+            self._images[key] = ds
+            while len(self._images) > self.max_trajectories:
+                self._images.popitem(last=False)
+        else:
+            self._images.move_to_end(key)
+        return ds
+
     def jpeg(self, shard: str, traj_id: str, index: int) -> bytes:
-        return self.group(shard, traj_id)["images"][index].tobytes()
+        return self.images(shard, traj_id)[int(index)].tobytes()
 
     def jpegs(self, shard: str, traj_id: str, indices) -> list[bytes]:
-        ds = self.group(shard, traj_id)["images"]
+        ds = self.images(shard, traj_id)
         return [ds[int(i)].tobytes() for i in indices]
 
     def array(self, shard: str, traj_id: str, name: str, index=None) -> np.ndarray:
@@ -97,15 +130,17 @@ class ShardReader:
         return ds[()] if index is None else ds[index]
 
     def close(self):
+        self._images = OrderedDict()
         for f in self._files.values():
             try:
                 f.close()
             except Exception:
                 pass
-        self._files = {}
+        self._files = OrderedDict()
 
     def __getstate__(self):
-        return {"root": self.root, "_files": {}, "_pid": None}
+        return {"root": self.root, "max_open": self.max_open, "max_trajectories": self.max_trajectories,
+                "_files": OrderedDict(), "_images": OrderedDict(), "_pid": None}
 
     def __del__(self):
         self.close()
