@@ -55,17 +55,21 @@ def write_index(layout: DatasetLayout, poses, labels: LabelConfig):
     return segs, sstats
 
 
-def finalize_dataset(layout: DatasetLayout, name: str, cfg: dict, input_root: str = "") -> dict:
-    records = load_records(layout)
-    labels = LabelConfig.from_dict(cfg.get("labels"))
-    poses = all_poses(layout, records)
-    segs, sstats = write_index(layout, poses, labels)
+def write_trajectory_table(layout: DatasetLayout, records: list[dict], poses, labels: LabelConfig) -> None:
     trajs = pd.DataFrame([t for r in records for t in r["trajectories"]])
     if len(trajs):
         split_of = {tp.traj_id: trajectory_split(tp, labels) for tp in poses}
         trajs["split"] = trajs["traj_id"].map(split_of)
         trajs = trajs.sort_values(["dataset", "traj_id"], kind="stable").reset_index(drop=True)
     atomic_write_bytes(layout.trajectories, parquet_bytes(trajs))
+
+
+def finalize_dataset(layout: DatasetLayout, name: str, cfg: dict, input_root: str = "") -> dict:
+    records = load_records(layout)
+    labels = LabelConfig.from_dict(cfg.get("labels"))
+    poses = all_poses(layout, records)
+    segs, sstats = write_index(layout, poses, labels)
+    write_trajectory_table(layout, records, poses, labels)
     manifest = make_manifest(layout, name, cfg, records, segs, sstats, poses, labels, input_root)
     atomic_write_json(layout.manifest, manifest)
     return manifest
@@ -125,6 +129,7 @@ def reindex(root: str | Path, labels: dict) -> dict:
         lab = LabelConfig.from_dict(cfg["labels"])
         poses = all_poses(layout, records)
         segs, sstats = write_index(layout, poses, lab)
+        write_trajectory_table(layout, records, poses, lab)
         new = make_manifest(layout, manifest["name"], cfg, records, segs, sstats, poses, lab, manifest.get("input_root", ""))
         atomic_write_json(layout.manifest, new)
     return new
