@@ -1,0 +1,1 @@
+"""Training: torch datasets over the store, preprocessing (and, later, the training loops and checkpoints)."""

@@ -1,0 +1,443 @@
+"""Torch datasets over one or more format-v1 datasets: MetricNet samples and policy (NoMaD/FlowNav) samples.
+
+What is held in memory: the segment index (a few numpy arrays, ~20 bytes per segment) and every trajectory's
+poses (read once at start, 24 bytes per frame). Images stay in the HDF5 shards and are read per sample through
+:class:`~metricnet_data.store.shard_reader.ShardReader`, which opens files lazily in each process (DataLoader
+workers open their own handles) and keeps a bounded number open. Each JPEG a sample needs is decoded once, at
+the smallest DCT-reduced resolution that still covers the output size (see ``preprocess.decode_jpeg``).
+
+Every sample is a pure function of (index, seed, epoch): random goal draws of :class:`PolicyDataset` use a
+generator seeded with ``(seed, epoch, index)``; call ``set_epoch`` before each epoch (it reaches DataLoader
+workers when they are started per epoch, i.e. ``persistent_workers=False``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from .. import FORMAT_VERSION
+from ..core.geometry import to_local
+from ..core.labels import deltas
+from ..core.normalization import MinMax, to_unit_range
+from ..store.layout import DatasetError, DatasetLayout
+from ..store.shard_reader import ShardReader, read_poses
+from .preprocess import PREPROCESS_CONFIG, decode_jpeg, crop_resize, normalise
+
+SPLITS = ("train", "test", "all")
+
+
+@dataclass(frozen=True)
+class PolicyPlan:
+    """Which frames one policy sample uses (cheap to compute; what ``__getitem__`` then loads)."""
+
+    index: int
+    traj: int  # trajectory number inside the dataset object
+    traj_id: str
+    t: int
+    stride: int
+    context_frames: tuple[int, ...]  # oldest first, the current frame t last
+    goal_traj: int
+    goal_traj_id: str
+    goal_frame: int
+    distance: int  # strided steps from t to the goal (max_goal_dist for negatives)
+    negative: bool
+    action_mask: bool
+
+
+class _SegmentDataset(Dataset):
+    """Segments and poses of several datasets, and per-process image access. Not used directly."""
+
+    def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, horizon: int = 8,
+                 context: int = 1, seed: int = 0):
+        if isinstance(roots, (str, Path)):
+            roots = [roots]
+        self.roots = [str(r) for r in roots]
+        if not self.roots:
+            raise ValueError("no dataset given: pass at least one dataset folder")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if weights is not None:
+            weights = [float(w) for w in weights]
+            if len(weights) != len(self.roots):
+                raise ValueError(f"{len(weights)} sampling weights for {len(self.roots)} datasets")
+            if any(not np.isfinite(w) or w < 0 for w in weights) or sum(weights) <= 0:
+                raise ValueError(f"sampling weights must be finite, >= 0 and not all 0 (got {weights})")
+        self.split = split
+        self.weights = weights
+        self.horizon = int(horizon)
+        self.context = int(context)
+        self.seed = int(seed)
+        self.epoch = 0
+        self.manifests: list[dict] = []
+        self._load()
+        self._readers: list[ShardReader] | None = None
+
+    # ---- index ----------------------------------------------------------------------------------------
+    def _open_manifest(self, root: str) -> dict:
+        layout = DatasetLayout(Path(root))
+        if not layout.root.is_dir():
+            raise DatasetError(f"{root}: no such dataset folder")
+        if not layout.manifest.is_file():
+            raise DatasetError(
+                f"{root}: no manifest.json, so this dataset is incomplete (its writer was interrupted or is still "
+                f"running) or is not a metricnet-data dataset; rerun the ingest/synth command that writes it "
+                f"(it resumes), then check it with `metricnet-data verify {root}`")
+        try:
+            manifest = json.loads(layout.manifest.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise DatasetError(f"{layout.manifest}: unreadable ({e}); run `metricnet-data verify {root}`") from e
+        if manifest.get("format_version") != FORMAT_VERSION:
+            raise DatasetError(f"{layout.manifest}: format version {manifest.get('format_version')!r}, this tool "
+                               f"reads {FORMAT_VERSION}; convert it again with this version")
+        labels = manifest.get("labels", {})
+        if int(labels.get("horizon", -1)) != self.horizon:
+            raise DatasetError(
+                f"{root}: its segments were labelled with horizon {labels.get('horizon')}, the loader asks for "
+                f"{self.horizon}; rebuild the index (`metricnet-data index {root}` with horizon {self.horizon}) or "
+                f"pass horizon={labels.get('horizon')}")
+        if int(labels.get("context", 1)) < self.context:
+            raise DatasetError(
+                f"{root}: its segments guarantee {labels.get('context')} context frames, the loader needs "
+                f"{self.context}; rebuild the index with context {self.context} (`metricnet-data index {root}`)")
+        if not layout.segments.is_file():
+            raise DatasetError(f"{layout.segments}: missing although the manifest exists; run `metricnet-data "
+                               f"index {root}` to rebuild it")
+        return manifest
+
+    def _load(self) -> None:
+        pos, yaw, traj_len, traj_root, traj_shard, traj_ids = [], [], [], [], [], []
+        seg_traj, seg_t, seg_stride, seg_phi, seg_root = [], [], [], [], []
+        self._shards: list[str] = []
+        shard_code: dict[tuple[int, str], int] = {}
+        for r, root in enumerate(self.roots):
+            manifest = self._open_manifest(root)
+            self.manifests.append(manifest)
+            layout = DatasetLayout(Path(root))
+            segs = pd.read_parquet(layout.segments, columns=["traj_id", "shard", "t", "stride", "phi_gt", "split"])
+            if self.split != "all":
+                segs = segs[segs["split"] == self.split]
+            wanted = set(segs["traj_id"].unique())
+            local: dict[str, int] = {}
+            for sh in sorted(set(segs["shard"].unique())):
+                path = layout.shards_dir / sh
+                if not path.is_file():
+                    raise DatasetError(f"{path}: shard missing; run `metricnet-data verify {root}`")
+                code = shard_code.setdefault((r, sh), len(self._shards))
+                if code == len(self._shards):
+                    self._shards.append(sh)
+                for tp in read_poses(path, sh):
+                    if tp.traj_id not in wanted or tp.traj_id in local:
+                        continue
+                    local[tp.traj_id] = len(traj_ids)
+                    traj_ids.append(tp.traj_id)
+                    pos.append(tp.position)
+                    yaw.append(tp.yaw)
+                    traj_len.append(tp.num_frames)
+                    traj_root.append(r)
+                    traj_shard.append(code)
+            k = segs["traj_id"].map(local)
+            if k.isna().any():
+                missing = sorted(set(segs["traj_id"][k.isna()]))[:5]
+                raise DatasetError(f"{root}: segments name trajectories absent from their shards ({missing}); "
+                                   f"run `metricnet-data verify {root}`")
+            seg_traj.append(k.to_numpy(np.int64))
+            seg_t.append(segs["t"].to_numpy(np.int64))
+            seg_stride.append(segs["stride"].to_numpy(np.int64))
+            seg_phi.append(segs["phi_gt"].to_numpy(np.float64))
+            seg_root.append(np.full(len(segs), r, dtype=np.int64))
+        self._traj_ids = np.array(traj_ids, dtype=object)
+        self._traj_len = np.asarray(traj_len, dtype=np.int64)
+        self._traj_root = np.asarray(traj_root, dtype=np.int64)
+        self._traj_shard = np.asarray(traj_shard, dtype=np.int64)
+        self._traj_start = np.concatenate([[0], np.cumsum(self._traj_len)[:-1]]).astype(np.int64)
+        self._pos = np.concatenate(pos) if pos else np.zeros((0, 2))
+        self._yaw = np.concatenate(yaw) if yaw else np.zeros(0)
+        self._seg_traj = np.concatenate(seg_traj)
+        self._seg_t = np.concatenate(seg_t)
+        self._seg_stride = np.concatenate(seg_stride)
+        self._seg_phi = np.concatenate(seg_phi)
+        self._seg_root = np.concatenate(seg_root)
+        self.root_counts = np.bincount(self._seg_root, minlength=len(self.roots))
+        if len(self._seg_t) == 0:
+            raise DatasetError(f"no {self.split} segments in {', '.join(self.roots)}")
+        n = self._traj_len[self._seg_traj]
+        lo = self._seg_t - (self.context - 1) * self._seg_stride
+        hi = self._seg_t + self.horizon * self._seg_stride
+        bad = (lo < 0) | (hi >= n) | (self._seg_phi <= 0) | ~np.isfinite(self._seg_phi)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            root = self.roots[int(self._seg_root[i])]
+            raise DatasetError(f"{root}: segment of {self._traj_ids[self._seg_traj[i]]} at t={self._seg_t[i]} "
+                               f"stride {self._seg_stride[i]} points outside its trajectory or has phi_gt "
+                               f"{self._seg_phi[i]}; run `metricnet-data verify {root}`")
+
+    @property
+    def label_config(self) -> dict:
+        """The labelling definitions the samples follow (for checkpoints): common fields plus each dataset's."""
+        first = self.manifests[0].get("labels", {})
+        return {
+            "horizon": self.horizon,
+            "context": self.context,
+            "phi_definition": first.get("phi_definition", ""),
+            "waypoints": "future poses t + k*stride (k = 1..horizon) in the frame of pose t (x forward, y left), "
+                         "divided by phi_gt",
+            "split": self.split,
+            "datasets": [{"root": root, "name": m.get("name", ""), "labels": m.get("labels", {}),
+                          "segments": int(c)} for root, m, c in zip(self.roots, self.manifests, self.root_counts)],
+            "preprocess": PREPROCESS_CONFIG,
+        }
+
+    def __len__(self) -> int:
+        return len(self._seg_t)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def sample_weights(self) -> np.ndarray:
+        """Per-sample probabilities: each dataset drawn with its weight, uniformly within it."""
+        w = np.asarray(self.weights if self.weights is not None else self.root_counts, dtype=np.float64)
+        counts = np.maximum(self.root_counts, 1)
+        p = (w / w.sum() / counts)[self._seg_root]
+        return p / p.sum()
+
+    # ---- one segment ----------------------------------------------------------------------------------
+    def segment(self, i: int) -> tuple[int, int, int, float]:
+        """(trajectory number, t, stride, phi_gt) of sample i."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range (dataset has {len(self)})")
+        return int(self._seg_traj[i]), int(self._seg_t[i]), int(self._seg_stride[i]), float(self._seg_phi[i])
+
+    def traj_id(self, k: int) -> str:
+        return str(self._traj_ids[k])
+
+    def metric_waypoints(self, i: int) -> np.ndarray:
+        """The horizon future poses (H, 2) of sample i in metres, in the current frame."""
+        k, t, s, _ = self.segment(i)
+        base = self._traj_start[k]
+        idx = base + t + s * np.arange(1, self.horizon + 1)
+        return to_local(self._pos[idx], self._pos[base + t], float(self._yaw[base + t]))
+
+    def normalised_waypoints(self, i: int) -> np.ndarray:
+        return self.metric_waypoints(i) / self.segment(i)[3]
+
+    def _reader(self, r: int) -> ShardReader:
+        if self._readers is None:
+            self._readers = [ShardReader(Path(root)) for root in self.roots]
+        return self._readers[r]
+
+    def jpegs(self, k: int, frames: Sequence[int]) -> list[bytes]:
+        """JPEG bytes of frames of trajectory number k."""
+        return self._reader(int(self._traj_root[k])).jpegs(self._shards[self._traj_shard[k]], self.traj_id(k), frames)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_readers"] = None  # every process opens its own files
+        return state
+
+
+class MetricNetDataset(_SegmentDataset):
+    """MetricNet samples: the current frame and the normalised future trajectory, with phi_gt as the target.
+
+    Sample: ``image`` float32 (3, S, S) ImageNet-normalised RGB (4:3 centre crop), ``waypoints`` float32 (H, 2)
+    = A / phi_gt in the current frame, ``phi`` float32 () metres, ``stride`` int64, ``dataset_index`` int64
+    (position of its dataset in ``roots``).
+    """
+
+    def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 224,
+                 horizon: int = 8, seed: int = 0):
+        super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed)
+        self.image_size = int(image_size)
+
+    def __getitem__(self, i: int) -> dict:
+        k, t, s, phi = self.segment(int(i))
+        wp = self.metric_waypoints(int(i)) / phi
+        rgb = decode_jpeg(self.jpegs(k, [t])[0], self.image_size)
+        return {
+            "image": normalise(crop_resize(rgb, self.image_size)),
+            "waypoints": torch.from_numpy(wp.astype(np.float32)),
+            "phi": torch.tensor(phi, dtype=torch.float32),
+            "stride": torch.tensor(s, dtype=torch.int64),
+            "dataset_index": torch.tensor(int(self._seg_root[i]), dtype=torch.int64),
+        }
+
+
+class PolicyDataset(_SegmentDataset):
+    """Policy samples as NoMaD trains: context frames, a goal frame (or a negative), normalised actions.
+
+    Goal: with probability ``negative_prob`` a random frame of another trajectory of the same dataset and split
+    (a *negative*: ``distance`` = ``max_goal_dist``, ``action_mask`` 0); otherwise frame ``t + d*stride`` of the
+    same trajectory, d uniform in ``[min_goal_dist, min(max_goal_dist, (T-1-t)//stride)]``. ``action_mask`` is 1
+    for positives with ``min_action_dist <= d <= max_action_dist`` (NoMaD: 3 < d < 20, i.e. 4..19).
+    NoMaD itself never draws d = 0 as a positive (offset 0 means "negative"); set ``min_goal_dist=1`` for that.
+
+    Sample: ``obs`` float32 (3*context, S, S) frames t-(context-1)*stride .. t, oldest first, stacked on
+    channels; ``goal`` float32 (3, S, S); ``actions`` float32 (H, 2) deltas of A / phi_gt mapped to [-1, 1] with
+    ``action_stats`` (not clipped); ``waypoints`` float32 (H, 2) = A / phi_gt; ``distance`` int64;
+    ``action_mask`` float32; ``phi`` float32; ``goal_is_negative`` bool; ``stride``, ``dataset_index`` int64.
+    """
+
+    def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 96,
+                 context: int = 4, horizon: int = 8, max_goal_dist: int = 20, min_goal_dist: int = 0,
+                 min_action_dist: int = 4, max_action_dist: int = 19, negative_prob: float = 0.05, seed: int = 0,
+                 action_stats: MinMax | dict | None = None):
+        super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed)
+        if not 0 <= min_goal_dist <= max_goal_dist:
+            raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist (got {min_goal_dist}, {max_goal_dist})")
+        if not 0.0 <= negative_prob <= 1.0:
+            raise ValueError(f"negative_prob must be in [0, 1] (got {negative_prob})")
+        self.image_size = int(image_size)
+        self.max_goal_dist = int(max_goal_dist)
+        self.min_goal_dist = int(min_goal_dist)
+        self.min_action_dist = int(min_action_dist)
+        self.max_action_dist = int(max_action_dist)
+        self.negative_prob = float(negative_prob)
+        self.action_stats, self.action_stats_source = self._action_stats(action_stats)
+        self._build_negative_pools()
+
+    def _action_stats(self, given) -> tuple[MinMax, str]:
+        if given is not None:
+            return (given if isinstance(given, MinMax) else MinMax.from_dict(given)), "given"
+        merged = None
+        for m in self.manifests:
+            d = m.get("label_stats", {}).get("delta")
+            if not d or d.get("fallback") or not d.get("count"):
+                continue
+            mm = MinMax.from_dict(d)
+            merged = mm if merged is None else merged.merge(mm)
+        if merged is None:
+            return MinMax.nomad_default(), "nomad_default"
+        return merged, "manifest"
+
+    @property
+    def label_config(self) -> dict:
+        cfg = super().label_config
+        cfg.update({
+            "actions": "per-step deltas of waypoints / phi_gt mapped to [-1, 1] per axis with action_stats",
+            "action_stats": self.action_stats.to_dict(),
+            "action_stats_source": self.action_stats_source,
+            "max_goal_dist": self.max_goal_dist, "min_goal_dist": self.min_goal_dist,
+            "action_distance": [self.min_action_dist, self.max_action_dist], "negative_prob": self.negative_prob,
+        })
+        return cfg
+
+    def _build_negative_pools(self) -> None:
+        # trajectory numbers are contiguous per dataset (loaded root by root)
+        n = len(self._traj_ids)
+        self._root_first = np.searchsorted(self._traj_root, np.arange(len(self.roots)), side="left")
+        self._root_last = np.searchsorted(self._traj_root, np.arange(len(self.roots)), side="right")
+        self._has_negatives = n > 1 and self.negative_prob > 0
+
+    def _other_trajectory(self, k: int, rng: np.random.Generator) -> int:
+        r = int(self._traj_root[k])
+        lo, hi = int(self._root_first[r]), int(self._root_last[r])
+        if hi - lo < 2:  # alone in its dataset: take one from any dataset
+            lo, hi = 0, len(self._traj_ids)
+        j = lo + int(rng.integers(hi - lo - 1))
+        return j + 1 if j >= k else j
+
+    def plan(self, i: int) -> PolicyPlan:
+        """The frames sample i uses; deterministic in (seed, epoch, i)."""
+        k, t, s, _ = self.segment(int(i))
+        rng = np.random.default_rng([self.seed, self.epoch, int(i)])
+        context = tuple(t - s * c for c in range(self.context - 1, -1, -1))
+        negative = self._has_negatives and rng.random() < self.negative_prob
+        if negative:
+            g = self._other_trajectory(k, rng)
+            frame = int(rng.integers(self._traj_len[g]))
+            d = self.max_goal_dist
+        else:
+            g = k
+            top = max(min(self.max_goal_dist, (int(self._traj_len[k]) - 1 - t) // s), self.min_goal_dist)
+            d = int(rng.integers(self.min_goal_dist, top + 1))
+            frame = t + d * s
+        mask = (not negative) and self.min_action_dist <= d <= self.max_action_dist
+        return PolicyPlan(int(i), k, self.traj_id(k), t, s, context, g, self.traj_id(g), frame, d, bool(negative),
+                          bool(mask))
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        p = self.plan(i)
+        size = self.image_size
+        frames = list(p.context_frames)
+        if not p.negative and p.goal_frame not in frames:
+            frames.append(p.goal_frame)  # read with the context frames; d = 0 reuses the current frame
+        decoded = {f: normalise(crop_resize(decode_jpeg(b, size), size)) for f, b in zip(frames, self.jpegs(p.traj, frames))}
+        if p.negative:
+            goal = normalise(crop_resize(decode_jpeg(self.jpegs(p.goal_traj, [p.goal_frame])[0], size), size))
+        else:
+            goal = decoded[p.goal_frame]
+        wp = self.metric_waypoints(i) / self._seg_phi[i]
+        actions = to_unit_range(deltas(wp), self.action_stats)
+        return {
+            "obs": torch.cat([decoded[f] for f in p.context_frames], dim=0),
+            "goal": goal,
+            "actions": torch.from_numpy(actions.astype(np.float32)),
+            "waypoints": torch.from_numpy(wp.astype(np.float32)),
+            "distance": torch.tensor(p.distance, dtype=torch.int64),
+            "action_mask": torch.tensor(1.0 if p.action_mask else 0.0, dtype=torch.float32),
+            "phi": torch.tensor(float(self._seg_phi[i]), dtype=torch.float32),
+            "goal_is_negative": torch.tensor(p.negative, dtype=torch.bool),
+            "stride": torch.tensor(p.stride, dtype=torch.int64),
+            "dataset_index": torch.tensor(int(self._seg_root[i]), dtype=torch.int64),
+        }
+
+
+class WeightedDatasetSampler(Sampler[int]):
+    """Draws sample indices with replacement: dataset r with probability weights[r] / sum, uniform within it.
+
+    Two-stage draws (dataset, then index) scale to any number of samples (``torch.multinomial`` is limited to
+    2**24 categories). Deterministic in (seed, epoch); ``set_epoch`` chooses the epoch, otherwise each pass
+    over the sampler advances it by one.
+    """
+
+    def __init__(self, dataset: _SegmentDataset, seed: int = 0, num_samples: int | None = None,
+                 weights: Sequence[float] | None = None):
+        w = weights if weights is not None else dataset.weights
+        w = np.asarray(w if w is not None else dataset.root_counts, dtype=np.float64)
+        counts = np.asarray(dataset.root_counts)
+        if len(w) != len(counts):
+            raise ValueError(f"{len(w)} weights for {len(counts)} datasets")
+        for r in np.flatnonzero((counts == 0) & (w > 0)):
+            raise DatasetError(f"{dataset.roots[r]}: weight {w[r]} but no {dataset.split} segments to draw")
+        self.probabilities = torch.as_tensor(w / w.sum(), dtype=torch.float64)
+        self.counts = torch.as_tensor(counts, dtype=torch.int64)
+        order = np.argsort(dataset._seg_root, kind="stable")  # sample indices grouped by dataset
+        self._by_root = torch.as_tensor(order, dtype=torch.int64)
+        self._first = torch.as_tensor(np.concatenate([[0], np.cumsum(counts)[:-1]]), dtype=torch.int64)
+        self.num_samples = int(num_samples if num_samples is not None else len(dataset))
+        self.seed = int(seed)
+        self.epoch = 0
+        self.generator = torch.Generator()
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def __iter__(self) -> Iterator[int]:
+        self.generator.manual_seed(self.seed * 1_000_003 + self.epoch)
+        self.epoch += 1
+        chunk = 1 << 16
+        left = self.num_samples
+        while left > 0:
+            n = min(chunk, left)
+            r = torch.multinomial(self.probabilities, n, replacement=True, generator=self.generator)
+            u = torch.rand(n, generator=self.generator, dtype=torch.float64)
+            within = torch.clamp((u * self.counts[r]).long(), max=self.counts[r] - 1)
+            yield from self._by_root[self._first[r] + within].tolist()
+            left -= n
+
+
+def make_weighted_sampler(dataset: _SegmentDataset, seed: int = 0, num_samples: int | None = None,
+                          weights: Sequence[float] | None = None) -> WeightedDatasetSampler:
+    """A sampler drawing each dataset with its weight (the dataset's ``weights`` unless given), whatever its size."""
+    return WeightedDatasetSampler(dataset, seed=seed, num_samples=num_samples, weights=weights)
