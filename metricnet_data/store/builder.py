@@ -37,7 +37,28 @@ class Source:
 ReadFn = Callable[[Source, dict], Iterable[Trajectory]]
 
 
+def tree_files(path: str | Path) -> list[Path]:
+    """Regular files under a folder source (a ROS2 bag folder, a GNM trajectory folder), sorted; links not followed."""
+    root = Path(path)
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        dirnames.sort()
+        for name in sorted(filenames):
+            f = Path(dirpath) / name
+            if not f.is_symlink():
+                out.append(f)
+    return sorted(out, key=lambda f: f.relative_to(root).as_posix())
+
+
 def file_digest(path: str | Path, chunk: int = 1 << 22) -> tuple[int, str]:
+    if os.path.isdir(path):  # a folder source: hash of (relative name, size, content hash) of every file
+        h = hashlib.sha256()
+        size = 0
+        for f in tree_files(path):
+            n, d = file_digest(f, chunk)
+            size += n
+            h.update(f"{f.relative_to(path).as_posix()}\0{n}\0{d}\n".encode())
+        return size, h.hexdigest()
     h = hashlib.sha256()
     size = 0
     with open(path, "rb") as f:
@@ -56,6 +77,11 @@ def config_hash(cfg: dict) -> str:
 
 
 def _source_stamp(src: Source) -> dict:
+    if src.path and os.path.isdir(src.path):
+        files = tree_files(src.path)
+        stats = [f.stat() for f in files]
+        return {"size": sum(st.st_size for st in stats), "mtime_ns": max((st.st_mtime_ns for st in stats), default=0),
+                "files": len(files)}
     if src.path:
         st = os.stat(src.path)
         return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
@@ -142,7 +168,8 @@ def _record_current(layout: DatasetLayout, index: int, unit: list[Source], chash
         return False
     for r, src in zip(rec["sources"], unit):
         stamp = _source_stamp(src)
-        if "size" in stamp and (r.get("size") != stamp["size"] or r.get("mtime_ns") != stamp["mtime_ns"]):
+        if "size" in stamp and (r.get("size") != stamp["size"] or r.get("mtime_ns") != stamp["mtime_ns"]
+                                or r.get("files") != stamp.get("files")):
             return False
         if "params" in stamp and r.get("sha256") != stamp["params"]:
             return False

@@ -1,0 +1,102 @@
+"""Ingest one raw dataset: pipeline + dataset card -> configuration, discovery, the store's builder, the summary."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from ..config import MANIFESTS_DIR, load_pipeline, load_yaml
+from ..store.builder import BuildResult, build_dataset
+from ..store.layout import DatasetLayout
+from . import REGISTRY
+from .gnm import read_splits, splits_digest
+
+CARD_FIELDS = ("robot", "environment", "camera", "metric_waypoint_spacing")
+
+
+def load_card(name: str) -> dict:
+    """The parts of ``manifests/<name>.yaml`` that travel with every trajectory."""
+    path = MANIFESTS_DIR / f"{name}.yaml"
+    if not path.is_file():
+        return {}
+    c = load_yaml(path)
+    out = {k: c[k] for k in CARD_FIELDS if k in c}
+    out["card"] = name
+    return out
+
+
+def ingest_config(kind: str, pipeline: str | None = None, overrides: dict | None = None, name: str | None = None) -> dict:
+    if kind not in REGISTRY:
+        raise ValueError(f"unknown source kind {kind!r} (known: {', '.join(sorted(REGISTRY))})")
+    cfg = load_pipeline(pipeline or REGISTRY[kind][2], overrides)
+    if name:
+        cfg["dataset"] = name
+    card_name = cfg.get("card") if isinstance(cfg.get("card"), str) else None
+    card = load_card(card_name) if card_name else dict(cfg.get("card") or {})
+    by_name = (load_yaml(MANIFESTS_DIR / f"{card_name}.yaml").get("metric_waypoint_spacing_by_name") or {}
+               if card_name and (MANIFESTS_DIR / f"{card_name}.yaml").is_file() else {})
+    if name and name in by_name:
+        card["metric_waypoint_spacing"] = by_name[name]
+    cfg["card"] = card
+    cfg.setdefault("source_kind", kind)
+    return cfg
+
+
+@dataclass
+class IngestResult:
+    build: BuildResult
+    measured_spacing_m: float | None
+    hand_spacing_m: float | None
+    steps: int
+
+    @property
+    def exit_code(self) -> int:
+        return self.build.exit_code
+
+    def spacing_line(self) -> str:
+        if self.measured_spacing_m is None:
+            return "measured spacing: not available (no trajectory written)"
+        hand = "not recorded" if self.hand_spacing_m is None else f"{self.hand_spacing_m:g} m"
+        return (f"measured spacing {self.measured_spacing_m:.4f} m between kept frames (mean of {self.steps} steps); "
+                f"community's hand-typed metric_waypoint_spacing: {hand}")
+
+
+def measured_spacing(root: str | Path) -> tuple[float | None, int]:
+    """Mean step length between consecutive kept frames over the whole dataset (from trajectories.parquet)."""
+    p = DatasetLayout(Path(root)).trajectories
+    if not p.exists():
+        return None, 0
+    t = pd.read_parquet(p)
+    if not len(t):
+        return None, 0
+    steps = int((t["frames"] - 1).clip(lower=0).sum())
+    return (float(t["length_m"].sum() / steps) if steps else None), steps
+
+
+def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None = None, overrides: dict | None = None,
+           name: str | None = None, splits: str | Path | None = None, workers: int = 1, num_shards: int = 1,
+           shard_index: int = 0, executor: str = "local", force: bool = False) -> IngestResult:
+    discover, read, _ = REGISTRY.get(kind, (None, None, None))
+    if discover is None:
+        raise ValueError(f"unknown source kind {kind!r} (known: {', '.join(sorted(REGISTRY))})")
+    cfg = ingest_config(kind, pipeline, overrides, name)
+    root, sources = discover(src, cfg)
+    if read is REGISTRY["gnm"][1]:
+        split_of: dict[str, str] = {}
+        if splits is not None:
+            split_of = read_splits(splits, str(cfg.get("dataset")))
+            cfg["splits"] = {"dir": str(Path(splits).resolve()), "sha256": splits_digest(split_of),
+                             "listed": len(split_of)}
+        sources = [dataclasses.replace(s, params={**s.params, "root": str(root),
+                                                  "split": split_of.get(s.key.rsplit("/", 1)[-1], "")})
+                   for s in sources]
+    elif splits is not None:
+        raise ValueError("--splits applies to GNM-layout sources only")
+    result = build_dataset(out, str(cfg.get("dataset") or kind), sources, read, cfg, workers=workers, force=force,
+                           num_shards=num_shards, shard_index=shard_index, executor=executor, input_root=str(root))
+    spacing, steps = measured_spacing(out) if result.complete else (None, 0)
+    hand = cfg.get("card", {}).get("metric_waypoint_spacing")
+    return IngestResult(result, spacing, None if hand is None else float(hand), steps)

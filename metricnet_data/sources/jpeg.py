@@ -1,0 +1,141 @@
+"""JPEG frames: validity checks without decoding, size from the SOF marker, and the one encode path for raw frames."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+SOI = b"\xff\xd8"
+EOI = b"\xff\xd9"
+# start-of-frame markers that carry the image size (baseline, progressive, lossless, ...; not DHT/JPG/DAC)
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def strip_padding(raw: bytes) -> bytes | None:
+    """A JPEG stored in a fixed-length zero-padded string, cut right after its end marker; None if it has none.
+
+    Zero bytes are stripped from the end only: a JPEG always ends with FF D9, so trailing zeros are padding.
+    """
+    b = raw.rstrip(b"\x00")
+    if b.endswith(EOI):
+        return b
+    end = b.rfind(EOI)
+    return b[: end + 2] if end > 0 else None
+
+
+def is_complete(b: bytes) -> bool:
+    """Starts with SOI and ends with EOI (a cheap test that catches truncated and non-JPEG data)."""
+    return len(b) > 4 and b.startswith(SOI) and b.endswith(EOI)
+
+
+def jpeg_size(b: bytes) -> tuple[int, int] | None:
+    """(width, height) read from the first SOF marker, or None when the header is not a readable JPEG."""
+    if not b.startswith(SOI):
+        return None
+    i, n = 2, len(b)
+    while i + 4 <= n:
+        if b[i] != 0xFF:
+            return None
+        marker = b[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", b[i + 2 : i + 4])
+        if marker in _SOF:
+            if i + 9 > n:
+                return None
+            h, w = struct.unpack(">HH", b[i + 5 : i + 9])
+            return int(w), int(h)
+        if marker == 0xDA:  # start of scan before any SOF
+            return None
+        i += 2 + length
+    return None
+
+
+def center_crop(img: np.ndarray, aspect: float) -> np.ndarray:
+    """Largest centred crop with width/height == aspect."""
+    h, w = img.shape[:2]
+    if w / h > aspect:
+        nw = int(round(h * aspect))
+        x0 = (w - nw) // 2
+        return img[:, x0 : x0 + nw]
+    nh = int(round(w / aspect))
+    y0 = (h - nh) // 2
+    return img[y0 : y0 + nh]
+
+
+def parse_aspect(spec) -> float | None:
+    """'4:3' -> 1.333..; a number -> itself; None/'none'/'' -> None."""
+    if spec in (None, "", "none", False):
+        return None
+    if isinstance(spec, (int, float)):
+        return float(spec)
+    a, b = str(spec).split(":")
+    return float(a) / float(b)
+
+
+class FramePolicy:
+    """What happens to each frame: copied as is, or (crop/resize set) decoded once, transformed, encoded once."""
+
+    def __init__(self, images_cfg: dict | None):
+        cfg = dict(images_cfg or {})
+        self.aspect = parse_aspect(cfg.get("crop"))
+        size = cfg.get("resize")
+        self.size = (int(size[0]), int(size[1])) if size else None  # (width, height)
+        self.quality = int(cfg.get("quality", 95))
+        if not 1 <= self.quality <= 100:
+            raise ValueError(f"images.quality must be in 1..100 (got {self.quality})")
+
+    @property
+    def copies(self) -> bool:
+        return self.aspect is None and self.size is None
+
+    def transform(self, img: np.ndarray) -> np.ndarray:
+        import cv2
+
+        if self.aspect is not None:
+            img = center_crop(img, self.aspect)
+        if self.size is not None and (img.shape[1], img.shape[0]) != self.size:
+            img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
+        return img
+
+    def encode(self, bgr_or_gray: np.ndarray) -> bytes:
+        """Encode a BGR (or single-channel) array once, after the crop/resize policy."""
+        import cv2
+
+        img = self.transform(bgr_or_gray)
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img), [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok:
+            raise ValueError("OpenCV could not encode the frame as JPEG")
+        return buf.tobytes()
+
+    def from_jpeg(self, b: bytes) -> bytes | None:
+        """A JPEG frame after the policy: the same bytes when copying; None when it does not decode."""
+        if self.copies:
+            return b
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            return None
+        return self.encode(img)
+
+    def output_size(self, width: int, height: int) -> tuple[int, int]:
+        w, h = width, height
+        if self.aspect is not None:
+            if w / h > self.aspect:
+                w = int(round(h * self.aspect))
+            else:
+                h = int(round(w / self.aspect))
+        if self.size is not None:
+            w, h = self.size
+        return w, h
+
+    def describe(self) -> dict:
+        return {"crop": None if self.aspect is None else round(self.aspect, 6),
+                "resize": list(self.size) if self.size else None,
+                "reencoded": not self.copies, "quality": None if self.copies else self.quality}

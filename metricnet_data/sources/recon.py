@@ -1,0 +1,144 @@
+"""RECON: one HDF5 file per trajectory (``images/rgb_left`` JPEGs in a zero-padded ``|S<n>`` array,
+``jackal/position``, ``jackal/yaw``, ``collision/*``). Frames are copied byte for byte."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+
+from ..core.trajectory import SourceError, Trajectory
+from ..store.builder import Source
+from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
+from .discovery import check_refused, discover, safe_id
+from .jpeg import jpeg_size, strip_padding
+from .motion import clean, traj_suffix
+
+DEFAULT_KEYS = {"image": "images/rgb_left", "position": "jackal/position", "yaw": "jackal/yaw"}
+DEFAULT_COLLISION = ["collision/any"]
+_CHUNK = 64  # frames read from the HDF5 image array at a time
+
+
+def is_recon_file(path: Path) -> bool:
+    return path.suffix.lower() in (".hdf5", ".h5")
+
+
+def discover_recon(src: str | Path, cfg: dict | None = None) -> tuple[Path, list[Source]]:
+    """Every ``*.hdf5`` under SRC (with or without a ``recon_release/`` folder)."""
+    return discover(src, is_recon_file)
+
+
+def _frame_bytes(row, index: int, key: str, source: str) -> bytes:
+    if isinstance(row, np.ndarray) and row.dtype == np.uint8:  # variable-length uint8 storage
+        raw = row.tobytes()
+    else:
+        raw = bytes(row)
+    b = strip_padding(raw)
+    if b is None or not b.startswith(b"\xff\xd8"):
+        raise SourceError(source, f"frame {index} of {key} is not a complete JPEG (no start or end marker): "
+                                  f"the file is corrupt or truncated")
+    return b
+
+
+def _read_rows(ds: h5py.Dataset, a: int, b: int):
+    """Rows a..b-1 of the image array as raw bytes, padding included (fixed-length strings are not stripped)."""
+    block = ds[a:b]
+    if block.dtype.kind == "S":
+        raw = block.view(np.uint8).reshape(len(block), block.dtype.itemsize)
+        return [raw[i].tobytes() for i in range(len(block))]
+    return list(block)
+
+
+def _frames(path: str, source: str, key: str, a: int, b: int, policy) -> Iterator[bytes]:
+    """Stream frames a..b-1 from the file (reopened here so nothing stays in memory between trajectories)."""
+    with h5py.File(path, "r") as f:
+        ds = f[key]
+        for c in range(a, b, _CHUNK):
+            for j, row in enumerate(_read_rows(ds, c, min(b, c + _CHUNK))):
+                out = policy.from_jpeg(_frame_bytes(row, c + j, key, source))
+                if out is None:
+                    raise SourceError(source, f"frame {c + j} of {key} does not decode as an image")
+                yield out
+
+
+def _open(source: Source) -> h5py.File:
+    try:
+        return h5py.File(source.path, "r")
+    except OSError as e:
+        raise SourceError(source.key, f"not a readable HDF5 file ({e}); the file may be truncated: download it again")
+
+
+def _need(f: h5py.File, key: str, source: str) -> h5py.Dataset:
+    if key not in f or not isinstance(f[key], h5py.Dataset):
+        have = sorted(f.keys())
+        raise SourceError(source, f"missing dataset {key!r} (top-level groups: {', '.join(have) or 'none'}); "
+                                  f"is this a RECON file? (set keys.* in the pipeline for another layout)")
+    return f[key]
+
+
+def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
+    check_refused(source)
+    keys = {**DEFAULT_KEYS, **(cfg.get("keys") or {})}
+    policy = frame_policy(cfg)
+    motion = motion_config(cfg)
+    rate = float(cfg.get("rate_hz") or 0.0)
+    with _open(source) as f:
+        try:
+            img = _need(f, keys["image"], source.key)
+            pos = np.asarray(_need(f, keys["position"], source.key)[()], dtype=np.float64)
+            yaw = np.asarray(_need(f, keys["yaw"], source.key)[()], dtype=np.float64).reshape(-1)
+        except (OSError, KeyError) as e:
+            raise SourceError(source.key, f"cannot read the arrays ({e}); the file may be truncated")
+        n = len(img)
+        if pos.ndim != 2 or pos.shape[1] < 2:
+            raise SourceError(source.key, f"{keys['position']} has shape {pos.shape}; expected (T, 2) or (T, 3)")
+        if len(pos) != n or len(yaw) != n:
+            raise SourceError(source.key, f"{n} images but {len(pos)} positions and {len(yaw)} yaws")
+        if n == 0:
+            raise SourceError(source.key, "no frames")
+        position = np.ascontiguousarray(pos[:, :2])
+        collision = np.zeros(n, dtype=bool)
+        coll_keys = [k for k in (cfg.get("collision_keys") or DEFAULT_COLLISION) if k in f]
+        for k in coll_keys:
+            c = np.asarray(f[k][()]).reshape(n, -1).any(axis=1)
+            collision |= c
+        target_ok = None
+        if coll_keys:
+            first = np.flatnonzero(collision)
+            target_ok = np.ones(n, dtype=bool)
+            if len(first):
+                target_ok[first[0]:] = False  # from the first collision on, no frame is a target
+        extras = {}
+        for k in cfg.get("extras") or []:
+            if k in f and isinstance(f[k], h5py.Dataset) and f[k].shape[:1] == (n,) and f[k].dtype.kind in "biuf":
+                extras[k.replace("/", "_")] = np.asarray(f[k][()])
+        first_jpeg = _frame_bytes(_read_rows(img, 0, 1)[0], 0, keys["image"], source.key)
+    size = jpeg_size(first_jpeg)
+    if size is None:
+        raise SourceError(source.key, f"frame 0 of {keys['image']} has no readable JPEG header")
+    cleaned = clean(position, yaw, motion, source=source.key)
+    if not cleaned.pieces:
+        raise SourceError(source.key, "no usable frames after cleaning " + str(cleaned.notes())
+                          + (f"; {cleaned.warning}" if cleaned.warning else ""))
+    c = card(cfg)
+    base = safe_id(source.key)
+    for i, (a, b) in enumerate(cleaned.pieces):
+        yield Trajectory(
+            traj_id=base + traj_suffix(i, len(cleaned.pieces)),
+            dataset=dataset_name(cfg),
+            source=source.key,
+            images=_frames(source.path, source.key, keys["image"], a, b, policy),
+            position=position[a:b],
+            yaw=yaw[a:b],
+            time=(a + np.arange(b - a)) / rate if rate > 0 else None,
+            camera=camera_for(cfg, policy, size),
+            robot=str(c.get("robot", "")),
+            environment=str(c.get("environment", "")),
+            rate_hz=rate,
+            extras={k: v[a:b] for k, v in extras.items()},
+            target_ok=None if target_ok is None else target_ok[a:b],
+            attrs=trajectory_attrs(cfg, position[a:b], cleaned, {"frames_in_source": n, "first_frame": a,
+                                                                   "collision_frames": int(collision.sum())}),
+        )

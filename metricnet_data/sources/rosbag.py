@@ -1,0 +1,475 @@
+"""ROS bags (SCAND, TartanDrive, SACSoN): ROS1 ``.bag`` files, ROS2 bag folders, bare ``.mcap`` / ``.db3`` files.
+
+Two streaming passes over each bag, so memory stays flat in bag length:
+
+1. *Index pass*: the image and odometry topics only. Image messages are not deserialised: their header stamp is
+   read from the first bytes of the raw message (ROS1 and CDR both put ``header.stamp`` at bytes 4..12).
+   Odometry is deserialised (it is small and every sample is needed for interpolation). From the image stamps
+   the reader chooses which frames to keep (nearest image to each tick of the pipeline's rate) and interpolates
+   odometry at each kept image's stamp (position linearly, yaw linearly on the unwrapped angle).
+2. *Frame pass* (lazy, driven by the store as it writes): the image topic again; only the kept messages are
+   deserialised. JPEGs are copied; raw images are encoded once.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import re
+import struct
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..core.geometry import wrap_angle, yaw_from_quaternion
+from ..core.trajectory import SourceError, Trajectory
+from ..store.builder import Source
+from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
+from .discovery import check_refused, discover, safe_id
+from .jpeg import SOI, is_complete, jpeg_size
+from .motion import MotionConfig, clean, split_ranges, traj_suffix
+
+log = logging.getLogger("metricnet_data.sources")
+
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+RAW = "sensor_msgs/msg/Image"
+ODOMETRY = "nav_msgs/msg/Odometry"
+IMAGE_TYPES = (COMPRESSED, RAW)
+RAW_ENCODINGS = {"bgr8": 3, "rgb8": 3, "mono8": 1, "bgra8": 4, "rgba8": 4}
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+
+_STORES: dict = {}
+
+
+def is_bag_file(path: Path) -> bool:
+    return path.suffix.lower() in BAG_SUFFIXES
+
+
+def is_ros2_folder(path: Path) -> bool:
+    return (path / "metadata.yaml").is_file()
+
+
+def discover_bags(src: str | Path, cfg: dict | None = None) -> tuple[Path, list[Source]]:
+    """ROS1 ``*.bag`` files, ROS2 bag folders (with ``metadata.yaml``) and bare ``*.mcap`` / ``*.db3`` files."""
+    return discover(src, is_bag_file, is_ros2_folder)
+
+
+# ---------------------------------------------------------------------------------------------------- bag access
+
+
+def _typestore(ros2: bool):
+    from rosbags.typesys import Stores, get_typestore
+
+    key = "ros2" if ros2 else "ros1"
+    if key not in _STORES:
+        _STORES[key] = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    return _STORES[key]
+
+
+class Bag:
+    """One bag opened with rosbags' own reader; deserialisers chosen per connection."""
+
+    def __init__(self, path: str, key: str):
+        self.path = Path(path)
+        self.key = key
+        self.ros2 = self.path.is_dir() or self.path.suffix.lower() in (".mcap", ".db3")
+        self.reader = None
+        self._stores: dict[int, object] = {}
+
+    def __enter__(self) -> "Bag":
+        try:
+            if self.ros2:
+                from rosbags.rosbag2 import Reader
+            else:
+                from rosbags.rosbag1 import Reader
+            self.reader = Reader(self.path)
+            self.reader.open()
+        except Exception as e:  # rosbags raises ReaderError, but a damaged file can raise anything
+            self.reader = None
+            raise SourceError(self.key, f"not a readable {'ROS2' if self.ros2 else 'ROS1'} bag "
+                                        f"({type(e).__name__}: {e}); the file may be truncated or still being copied")
+        return self
+
+    def __exit__(self, *exc):
+        if self.reader is not None:
+            try:
+                self.reader.close()
+            except Exception:
+                pass
+            self.reader = None
+        return False
+
+    @property
+    def topics(self) -> dict:
+        return self.reader.topics
+
+    def choose(self, candidates: list, role: str, allowed: tuple[str, ...]) -> tuple[str, str, list]:
+        """The first candidate topic with messages and an allowed type: (topic, msgtype, connections)."""
+        topics = self.topics
+        tried = []
+        for cand in candidates:
+            topic = cand["topic"] if isinstance(cand, dict) else str(cand)
+            want = cand.get("type") if isinstance(cand, dict) else None
+            info = topics.get(topic)
+            if info is None or not info.msgcount:
+                tried.append(f"{topic} (absent)" if info is None else f"{topic} (no messages)")
+                continue
+            conns = [c for c in info.connections if c.msgtype in allowed and (want is None or c.msgtype == want)]
+            if not conns:
+                have = sorted({c.msgtype for c in info.connections})
+                tried.append(f"{topic} (type {', '.join(have)}, expected {want or ' or '.join(allowed)})")
+                continue
+            return topic, conns[0].msgtype, conns
+        present = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(topics.items())) or "none"
+        raise SourceError(self.key, f"no usable {role} topic: tried {'; '.join(tried) or 'nothing'}. "
+                                    f"Topics in the bag: {present}. Set the {role} topics in the pipeline file")
+
+    def _store_for(self, conn):
+        st = self._stores.get(conn.id)
+        if st is not None:
+            return st
+        st = _typestore(self.ros2)
+        if not self.ros2 and conn.digest and conn.msgtype in st.fielddefs:
+            if st.generate_msgdef(conn.msgtype)[1] != conn.digest and conn.msgdef.data:
+                from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+                st = get_typestore(Stores.EMPTY)  # the bag embeds a different definition: use the bag's own
+                st.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
+        self._stores[conn.id] = st
+        return st
+
+    def deserialize(self, raw: bytes, conn):
+        st = self._store_for(conn)
+        if self.ros2:
+            return st.deserialize_cdr(raw, conn.msgtype)
+        return st.deserialize_ros1(raw, conn.msgtype)
+
+    def messages(self, conns: list, start: int | None = None, stop: int | None = None):
+        try:
+            yield from self.reader.messages(connections=conns, start=start, stop=stop)
+        except SourceError:
+            raise
+        except Exception as e:
+            raise SourceError(self.key, f"bag data is corrupt ({type(e).__name__}: {e}); the file may be truncated")
+
+
+def header_stamp_ns(raw: bytes, ros2: bool) -> int:
+    """``header.stamp`` of a raw message whose first field is a std_msgs/Header, without deserialising it."""
+    if len(raw) < 12:
+        raise ValueError("message shorter than its header")
+    if ros2:
+        fmt = "<iI" if raw[1] in (1, 3) else ">iI"  # CDR encapsulation: 0x0001 / 0x0003 little endian
+        sec, nsec = struct.unpack_from(fmt, raw, 4)
+    else:
+        sec, nsec = struct.unpack_from("<II", raw, 4)
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+# ---------------------------------------------------------------------------------------------------- planning
+
+
+def parse_angle(v) -> float:
+    """An angle in radians from a number or an expression like ``pi/2``, ``-pi``, ``0.5*pi``."""
+    if isinstance(v, (int, float)):
+        return float(v)
+    s = str(v).replace(" ", "").lower()
+    m = re.fullmatch(r"([+-]?)(\d*\.?\d*)\*?pi(?:/(\d*\.?\d+))?", s)
+    if m:
+        sign = -1.0 if m.group(1) == "-" else 1.0
+        mult = float(m.group(2)) if m.group(2) else 1.0
+        div = float(m.group(3)) if m.group(3) else 1.0
+        return sign * mult * np.pi / div
+    try:
+        return float(s)
+    except ValueError:
+        raise ValueError(f"bag.yaw_offset: cannot read {v!r} as an angle (a number in radians, or pi/2, -pi, ...)")
+
+
+@dataclass
+class BagConfig:
+    image_topics: list
+    odom_topics: list
+    yaw_offset: float = 0.0
+    time_source: str = "header"  # header | receive
+    max_odom_gap_s: float = 0.5  # an image farther than this from odometry on either side is dropped
+    max_speed_mps: float = 10.0  # odometry faster than this between two samples is a jump: split
+
+    @classmethod
+    def from_cfg(cls, cfg: dict) -> "BagConfig":
+        b = dict(cfg.get("bag") or {})
+        if not b.get("image_topics") or not b.get("odom_topics"):
+            raise ValueError("the pipeline needs bag.image_topics and bag.odom_topics")
+        off = parse_angle(b.get("yaw_offset", 0.0))
+        c = cls(image_topics=list(b["image_topics"]), odom_topics=list(b["odom_topics"]), yaw_offset=float(off),
+                time_source=str(b.get("time_source", "header")), max_odom_gap_s=float(b.get("max_odom_gap_s", 0.5)),
+                max_speed_mps=float(b.get("max_speed_mps", 10.0)))
+        if c.time_source not in ("header", "receive"):
+            raise ValueError(f"bag.time_source must be header or receive (got {c.time_source!r})")
+        return c
+
+
+def resample(stamps: np.ndarray, rate: float) -> np.ndarray:
+    """Indices of the frames nearest to each tick t0 + k/rate (within half a period), unique and in order.
+
+    Ticks are laid on the first frame's time, so the output rate is the nominal one and does not drift.
+    """
+    n = len(stamps)
+    if n == 0 or rate <= 0:
+        return np.arange(n)
+    period = 1.0 / rate
+    ticks = stamps[0] + period * np.arange(int(np.floor((stamps[-1] - stamps[0]) / period + 1e-9)) + 1)
+    j = np.clip(np.searchsorted(stamps, ticks), 1, max(n - 1, 1))
+    left = np.clip(j - 1, 0, n - 1)
+    right = np.clip(j, 0, n - 1)
+    pick = np.where(np.abs(stamps[left] - ticks) <= np.abs(stamps[right] - ticks), left, right)
+    ok = np.abs(stamps[pick] - ticks) <= 0.5 * period + 1e-9
+    return np.unique(pick[ok])
+
+
+@dataclass
+class Plan:
+    topic: str
+    msgtype: str
+    keep: np.ndarray  # indices (in message order on the image topic) of the kept frames
+    recv: np.ndarray  # receive time (ns) of every image message, in message order
+    stamps_ns: np.ndarray  # stamp (ns) of every image message
+    time: np.ndarray  # seconds, kept frames
+    position: np.ndarray
+    yaw: np.ndarray
+    breaks: np.ndarray  # (kept-1,) bool: another odometry run / an image stamp reset between two kept frames
+    by_receive: bool
+    size: tuple[int, int] | None
+    notes: dict
+
+
+def _odometry_runs(t: np.ndarray, x: np.ndarray, y: np.ndarray, bc: BagConfig) -> list[tuple[int, int]]:
+    n = len(t)
+    bad = ~(np.isfinite(t) & np.isfinite(x) & np.isfinite(y))
+    if n < 2:
+        return [(0, n)] if n and not bad[0] else []
+    dt = np.diff(t)
+    with np.errstate(invalid="ignore"):
+        step = np.hypot(np.diff(x), np.diff(y))
+        cut = (dt <= 0) | (dt > bc.max_odom_gap_s) | (step > bc.max_speed_mps * np.maximum(dt, 0) + 0.05)
+    return [(a, b) for a, b in split_ranges(n, bad, cut) if b - a >= 2]
+
+
+def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
+    topic, msgtype, iconns = bag.choose(bc.image_topics, "image", IMAGE_TYPES)
+    otopic, _, oconns = bag.choose(bc.odom_topics, "odometry", (ODOMETRY,))
+    image_ids = {c.id for c in iconns}
+    recv, istamp = array("q"), array("q")
+    ot, orecv, ox, oy, oyaw = array("q"), array("q"), array("d"), array("d"), array("d")
+    first_image = None
+    bad_odom = 0
+    for conn, t, raw in bag.messages(iconns + oconns):
+        if conn.id in image_ids:
+            try:
+                stamp = header_stamp_ns(raw, bag.ros2)
+            except ValueError:
+                raise SourceError(bag.key, f"image message {len(recv)} on {topic} is truncated")
+            recv.append(t)
+            istamp.append(stamp)
+            if first_image is None:
+                first_image = (bytes(raw), conn)
+        else:
+            try:
+                m = bag.deserialize(raw, conn)
+                q = m.pose.pose.orientation
+                p = m.pose.pose.position
+                st = m.header.stamp
+                ot.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))
+                orecv.append(t)
+                ox.append(float(p.x))
+                oy.append(float(p.y))
+                oyaw.append(float(yaw_from_quaternion(q.x, q.y, q.z, q.w)))
+            except Exception:
+                bad_odom += 1
+    notes: dict = {"image_topic": topic, "odometry_topic": otopic, "image_messages": len(recv),
+                   "odometry_messages": len(ot)}
+    if bad_odom:
+        notes["odometry_undecodable"] = bad_odom
+    if not len(recv):
+        raise SourceError(bag.key, f"{topic} has no readable messages")
+    if len(ot) < 2:
+        raise SourceError(bag.key, f"{otopic} has {len(ot)} readable odometry messages; at least 2 are needed")
+    recv_a = np.frombuffer(recv, dtype=np.int64).copy()
+    stamps = np.frombuffer(istamp, dtype=np.int64).copy()
+    otime = np.frombuffer(ot, dtype=np.int64).copy()
+    use_receive = bc.time_source == "receive"
+    if not use_receive and (not stamps.any() or not otime.any()):
+        use_receive = True
+        notes["time_source"] = "receive (header stamps are zero)"
+        log.warning("%s: header stamps are zero; pairing by receive time", bag.key)
+    if use_receive:
+        stamps = recv_a.copy()
+        otime = np.frombuffer(orecv, dtype=np.int64).copy()
+    notes.setdefault("time_source", "receive" if use_receive else "header")
+    ti = stamps.astype(np.float64) * 1e-9
+    to = otime.astype(np.float64) * 1e-9
+    oxa, oya = np.asarray(ox), np.asarray(oy)
+    oyawa = np.asarray(oyaw) + bc.yaw_offset
+    runs = _odometry_runs(to, oxa, oya, bc)
+    notes["odometry_runs"] = len(runs)
+    if not runs:
+        raise SourceError(bag.key, f"{otopic}: no run of valid odometry (non-finite values, jumps or stamps "
+                                   f"that do not increase)")
+    # image pieces: split where the image stamps do not increase; resample each piece to the pipeline's rate
+    rate = float(cfg.get("rate_hz") or 0.0)
+    ipieces = split_ranges(len(ti), None, np.diff(ti) <= 0)
+    notes["image_stamp_resets"] = len(ipieces) - 1
+    keep_parts, piece_of = [], []
+    for k, (a, b) in enumerate(ipieces):
+        sel = a + resample(ti[a:b], rate)
+        keep_parts.append(sel)
+        piece_of.append(np.full(len(sel), k))
+    keep = np.concatenate(keep_parts)
+    piece = np.concatenate(piece_of)
+    # pair each kept image with the one odometry run that covers its stamp
+    run_of = np.full(len(keep), -1)
+    covered = np.zeros(len(keep), dtype=int)
+    for r, (a, b) in enumerate(runs):
+        inside = (ti[keep] >= to[a]) & (ti[keep] <= to[b - 1])
+        run_of[inside] = r
+        covered += inside
+    ok = covered == 1
+    notes["frames_without_odometry"] = int((covered == 0).sum())
+    notes["frames_ambiguous_odometry"] = int((covered > 1).sum())
+    keep, piece, run_of = keep[ok], piece[ok], run_of[ok]
+    t_k = ti[keep]
+    pos = np.empty((len(keep), 2))
+    yaw = np.empty(len(keep))
+    for r, (a, b) in enumerate(runs):
+        m = run_of == r
+        if not m.any():
+            continue
+        tr = to[a:b]
+        pos[m, 0] = np.interp(t_k[m], tr, oxa[a:b])
+        pos[m, 1] = np.interp(t_k[m], tr, oya[a:b])
+        yaw[m] = wrap_angle(np.interp(t_k[m], tr, np.unwrap(oyawa[a:b])))
+    breaks = (np.diff(run_of) != 0) | (np.diff(piece) != 0) if len(keep) > 1 else np.zeros(0, dtype=bool)
+    size = None
+    if first_image is not None:
+        size = _image_size(bag, *first_image)
+    return Plan(topic, msgtype, keep, recv_a, stamps, t_k, pos, yaw, breaks, use_receive, size, notes)
+
+
+def _image_size(bag: Bag, raw: bytes, conn) -> tuple[int, int] | None:
+    try:
+        m = bag.deserialize(raw, conn)
+    except Exception:
+        return None
+    if conn.msgtype == RAW:
+        return int(m.width), int(m.height)
+    return jpeg_size(m.data.tobytes())
+
+
+# ---------------------------------------------------------------------------------------------------- frames
+
+
+def to_jpeg(msg, msgtype: str, policy, where: str, key: str) -> bytes:
+    """One kept message as JPEG bytes: compressed JPEGs copied, everything else encoded once."""
+    import cv2
+
+    if msgtype == COMPRESSED:
+        data = msg.data.tobytes()
+        fmt = str(msg.format).lower()
+        if data.startswith(SOI) or "jpeg" in fmt or "jpg" in fmt:
+            if not is_complete(data):
+                raise SourceError(key, f"{where}: compressed image is not a complete JPEG (corrupt or truncated)")
+            out = policy.from_jpeg(data)
+            if out is None:
+                raise SourceError(key, f"{where}: JPEG does not decode")
+            return out
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise SourceError(key, f"{where}: compressed image ({msg.format!r}) does not decode")
+        return policy.encode(img)
+    enc = str(msg.encoding).lower()
+    ch = RAW_ENCODINGS.get(enc)
+    if ch is None:
+        raise SourceError(key, f"{where}: raw image encoding {msg.encoding!r} is not supported "
+                               f"({', '.join(RAW_ENCODINGS)}); convert the bag or choose another topic")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = msg.data
+    if step < w * ch or len(data) < h * step:
+        raise SourceError(key, f"{where}: {enc} image {w}x{h} with step {step} has {len(data)} bytes")
+    img = np.asarray(data[: h * step]).reshape(h, step)[:, : w * ch].reshape(h, w, ch)
+    if enc == "rgb8":
+        img = img[:, :, ::-1]
+    elif enc == "rgba8":
+        img = img[:, :, [2, 1, 0]]
+    elif enc == "bgra8":
+        img = img[:, :, :3]
+    elif ch == 1:
+        img = img[:, :, 0]
+    return policy.encode(img)
+
+
+def _frames(path: str, key: str, cfg: dict, topic: str, msgtype: str, indices: np.ndarray, recv: np.ndarray,
+            stamps: np.ndarray, by_receive: bool) -> Iterator[bytes]:
+    """Frame pass: reopen the bag, walk the image topic from the first kept message, deserialise only kept ones."""
+    policy = frame_policy(cfg)
+    if not len(indices):
+        return
+    with Bag(path, key) as bag:
+        conns = [c for c in bag.topics[topic].connections if c.msgtype == msgtype]
+        k = bisect.bisect_left(recv.tolist(), int(recv[indices[0]]))
+        want = iter(indices.tolist())
+        nxt = next(want)
+        for conn, t, raw in bag.messages(conns, start=int(recv[indices[0]]), stop=int(recv[indices[-1]]) + 1):
+            if k == nxt:
+                where = f"{topic} message {k}"
+                got = t if by_receive else header_stamp_ns(raw, bag.ros2)
+                if got != int(stamps[k]):
+                    raise SourceError(key, f"{where}: the bag changed between the index pass and the frame pass")
+                try:
+                    msg = bag.deserialize(raw, conn)
+                except Exception as e:
+                    raise SourceError(key, f"{where} does not deserialise ({type(e).__name__}: {e})")
+                yield to_jpeg(msg, msgtype, policy, where, key)
+                nxt = next(want, None)
+                if nxt is None:
+                    return
+            k += 1
+    raise SourceError(key, f"{topic}: the frame pass ended before message {nxt}; the bag changed while reading")
+
+
+def read_bag(source: Source, cfg: dict) -> Iterator[Trajectory]:
+    check_refused(source)
+    bc = BagConfig.from_cfg(cfg)
+    policy = frame_policy(cfg)
+    motion: MotionConfig = motion_config(cfg)
+    with Bag(source.path, source.key) as bag:
+        plan = plan_bag(bag, cfg, bc)
+    if not len(plan.keep):
+        raise SourceError(source.key, f"no image on {plan.topic} falls inside the odometry ({plan.notes})")
+    cleaned = clean(plan.position, plan.yaw, motion, time=plan.time, source=source.key, breaks=plan.breaks)
+    if not cleaned.pieces:
+        raise SourceError(source.key, "no usable frames after cleaning " + str(cleaned.notes())
+                          + (f"; {cleaned.warning}" if cleaned.warning else ""))
+    c = card(cfg)
+    base = safe_id(source.key)
+    camera = camera_for(cfg, policy, plan.size)
+    rate = float(cfg.get("rate_hz") or 0.0)
+    for i, (a, b) in enumerate(cleaned.pieces):
+        extra = {k: v for k, v in plan.notes.items()}
+        extra["yaw_offset"] = bc.yaw_offset
+        yield Trajectory(
+            traj_id=base + traj_suffix(i, len(cleaned.pieces)),
+            dataset=dataset_name(cfg),
+            source=source.key,
+            images=_frames(source.path, source.key, cfg, plan.topic, plan.msgtype, plan.keep[a:b], plan.recv,
+                           plan.stamps_ns, plan.by_receive),
+            position=plan.position[a:b],
+            yaw=plan.yaw[a:b],
+            time=plan.time[a:b],
+            camera=camera,
+            robot=str(c.get("robot", "")),
+            environment=str(c.get("environment", "")),
+            rate_hz=rate,
+            attrs=trajectory_attrs(cfg, plan.position[a:b], cleaned, extra),
+        )
