@@ -1,0 +1,382 @@
+"""Navigable grids from a scene mesh, start/goal sampling, geodesic shortest paths and collision queries.
+
+How a grid is built (one per floor level):
+1. Rays cast straight down from above the scene at every cell centre, keeping every hit. Up-facing hits
+   (normal z > ``floor_normal_z``) are floor candidates; levels are the floor heights that cover at least
+   ``min_level_area_m2``.
+2. Obstacles for a level at height L: any surface hit between L + ``floor_clearance_m`` and L + ``obstacle_top_m``
+   above a cell (table tops, low ceilings) and the mesh cross-sections at several heights in that band (walls,
+   furniture sides), rasterised.
+3. ``clearance(x, y)``: the distance from (x, y) to the nearest obstacle: the cross-section segments (sampled every
+   centimetre, so exact to ~5 mm) and the boundary of the cells without floor or with a column obstacle. A cell is
+   navigable for the robot centre when its clearance exceeds ``robot_radius_m + margin_m``.
+4. Connected components (8-connected) of navigable cells; start/goal pairs are drawn inside one component at
+   least ``min_geodesic_m`` apart (geodesic distance on the grid), paths are minimum-cost paths that prefer
+   clearance (cost grows near obstacles), smoothed, resampled every ``spacing`` metres, and checked: every
+   resampled pose keeps at least the robot radius of clearance, or the path is rejected.
+
+Coordinates are the scene's (z-up, metres); grids index cells as [ix, iy].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .scenes import Scene
+
+DEFAULT_NAV = {
+    "cell_m": 0.05,
+    "robot_radius_m": 0.17,
+    "margin_m": 0.05,
+    "floor_clearance_m": 0.05,  # surfaces lower than this above the floor are walkable (rugs, thresholds)
+    "obstacle_top_m": 1.1,  # the robot (and its camera) occupies the floor up to this height
+    "floor_normal_z": 0.95,
+    "min_level_area_m2": 4.0,
+    "level_window_m": 0.4,  # floor heights within this of a level belong to it
+    "section_heights": 6,
+    "cost_clearance_m": 0.6,  # paths pay extra within this distance of obstacles
+    "cost_weight": 3.0,
+    "smoothing_m": 0.4,
+    "min_geodesic_m": 7.5,
+    "max_geodesic_m": 30.0,
+    "max_height_range_m": 0.05,
+}
+
+
+class PathError(Exception):
+    """No acceptable start/goal pair or path could be found."""
+
+
+def _multi_hits(renderer, xs, ys, ztop, max_layers=24):
+    """Downward rays at (xs, ys) from ztop: lists of hit z and face index per layer, (L, N) arrays (nan/-1 padded)."""
+    n = len(xs)
+    zs = np.full((max_layers, n), np.nan)
+    faces = np.full((max_layers, n), -1, np.int64)
+    z0 = np.full(n, ztop, dtype=np.float64)
+    active = np.arange(n)
+    down = np.zeros((n, 3), np.float32)
+    down[:, 2] = -1.0
+    for layer in range(max_layers):
+        if len(active) == 0:
+            break
+        o = np.stack([xs[active], ys[active], z0[active]], 1)
+        prim, dist = renderer.cast(o, down[: len(active)])
+        hit = prim >= 0
+        a = active[hit]
+        zh = z0[a] - dist[hit]
+        zs[layer, a] = zh
+        faces[layer, a] = prim[hit]
+        z0[a] = zh - 1e-4
+        active = a
+    return zs, faces
+
+
+def mesh_sections(scene: Scene, height: float) -> np.ndarray:
+    """Cross-section of the mesh with the plane z = height: (S, 2, 2) segments in x, y."""
+    tri = scene.vertices[scene.faces]
+    s = tri[:, :, 2] - height
+    s = np.where(s == 0.0, 1e-9, s)
+    cross = (s.min(axis=1) < 0) & (s.max(axis=1) > 0)
+    tri, s = tri[cross], s[cross]
+    pts = []
+    masks = []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        si, sj = s[:, i], s[:, j]
+        m = (si * sj) < 0
+        t = np.where(m, si / np.where(m, si - sj, 1.0), 0.0)
+        p = tri[:, i, :2] + t[:, None] * (tri[:, j, :2] - tri[:, i, :2])
+        pts.append(p)
+        masks.append(m)
+    pts = np.stack(pts, 1)  # (F, 3, 2)
+    masks = np.stack(masks, 1)
+    ok = masks.sum(axis=1) == 2
+    return pts[ok][masks[ok]].reshape(-1, 2, 2)
+
+
+def _sample_segments(seg: np.ndarray, step: float) -> np.ndarray:
+    if len(seg) == 0:
+        return np.zeros((0, 2))
+    ln = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
+    k = np.maximum(1, np.ceil(ln / step).astype(int))
+    rep = np.repeat(np.arange(len(seg)), k + 1)
+    starts = np.cumsum(k + 1) - (k + 1)
+    t = (np.arange(rep.size) - np.repeat(starts, k + 1)) / np.repeat(k, k + 1)
+    return seg[rep, 0] + t[:, None] * (seg[rep, 1] - seg[rep, 0])
+
+
+@dataclass
+class NavGrid:
+    origin: np.ndarray  # (2,) world x, y of cell [0, 0]'s centre
+    cell: float
+    level_z: float
+    floor: np.ndarray  # (nx, ny) floor height, nan where there is none
+    free: np.ndarray  # (nx, ny) bool, navigable for the robot centre
+    components: np.ndarray  # (nx, ny) int, 0 = not navigable
+    cell_clearance: np.ndarray  # (nx, ny) clearance at cell centres (m)
+    obstacle_points: np.ndarray  # (K, 2)
+    cfg: dict = field(default_factory=dict)
+    _tree: object = None
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.free.shape
+
+    def to_cell(self, xy) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64)
+        return np.rint((xy - self.origin) / self.cell).astype(np.int64)
+
+    def to_world(self, ij) -> np.ndarray:
+        return self.origin + np.asarray(ij, dtype=np.float64) * self.cell
+
+    def _inside(self, ij) -> np.ndarray:
+        return (ij[..., 0] >= 0) & (ij[..., 1] >= 0) & (ij[..., 0] < self.shape[0]) & (ij[..., 1] < self.shape[1])
+
+    def tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            pts = self.obstacle_points if len(self.obstacle_points) else np.array([[1e9, 1e9]])
+            self._tree = cKDTree(pts)
+        return self._tree
+
+    def clearance(self, x, y) -> np.ndarray | float:
+        """Distance (m) from (x, y) to the nearest obstacle of this floor; 0 off the floor. Vectorised."""
+        xy = np.stack(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)), -1)
+        d, _ = self.tree().query(xy.reshape(-1, 2))
+        ij = self.to_cell(xy.reshape(-1, 2))
+        inside = self._inside(ij)
+        on_floor = np.zeros(len(ij), bool)
+        on_floor[inside] = np.isfinite(self.floor[ij[inside, 0], ij[inside, 1]])
+        d = np.where(on_floor, d, 0.0).reshape(xy.shape[:-1])
+        return float(d) if d.ndim == 0 else d
+
+    def collides(self, x, y, radius: float = 0.17) -> np.ndarray | bool:
+        """True where a disc of ``radius`` centred at (x, y) touches an obstacle (or leaves the floor)."""
+        c = self.clearance(x, y)
+        return (c < radius) if isinstance(c, np.ndarray) else bool(c < radius)
+
+    def floor_height(self, x, y) -> np.ndarray | float:
+        ij = self.to_cell(np.stack(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)), -1))
+        flat = ij.reshape(-1, 2)
+        out = np.full(len(flat), self.level_z)
+        ok = self._inside(flat)
+        h = self.floor[flat[ok, 0], flat[ok, 1]]
+        out[ok] = np.where(np.isfinite(h), h, self.level_z)
+        out = out.reshape(ij.shape[:-1])
+        return float(out) if out.ndim == 0 else out
+
+    def is_free(self, x, y) -> np.ndarray | bool:
+        ij = self.to_cell(np.stack(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)), -1))
+        flat = ij.reshape(-1, 2)
+        out = np.zeros(len(flat), bool)
+        ok = self._inside(flat)
+        out[ok] = self.free[flat[ok, 0], flat[ok, 1]]
+        out = out.reshape(ij.shape[:-1])
+        return bool(out) if out.ndim == 0 else out
+
+    @property
+    def free_area_m2(self) -> float:
+        return float(self.free.sum()) * self.cell * self.cell
+
+    # ------------------------------------------------------------------ paths
+    def _cost(self) -> np.ndarray:
+        c = self.cfg
+        pref = c["cost_clearance_m"]
+        extra = np.clip((pref - (self.cell_clearance - c["robot_radius_m"])) / pref, 0.0, 1.0)
+        cost = 1.0 + c["cost_weight"] * extra
+        return np.where(self.free, cost, np.inf)
+
+    def geodesic_from(self, start_ij) -> np.ndarray:
+        """Geodesic distance (m) over navigable cells from one cell to every cell (inf where unreachable)."""
+        from skimage.graph import MCP_Geometric
+
+        m = MCP_Geometric(np.where(self.free, 1.0, np.inf), fully_connected=True)
+        cum, _ = m.find_costs([tuple(int(v) for v in start_ij)])
+        return cum * self.cell
+
+    def shortest_path(self, start_xy, goal_xy) -> np.ndarray:
+        """A clearance-preferring shortest path (M, 2) in world coordinates between two navigable points."""
+        from skimage.graph import MCP_Geometric
+
+        s, g = self.to_cell(start_xy), self.to_cell(goal_xy)
+        for p, name in ((s, "start"), (g, "goal")):
+            if not (self._inside(p) and self.free[p[0], p[1]]):
+                raise PathError(f"{name} {tuple(np.round(self.to_world(p), 3))} is not navigable")
+        if self.components[s[0], s[1]] != self.components[g[0], g[1]]:
+            raise PathError("start and goal are not connected")
+        m = MCP_Geometric(self._cost(), fully_connected=True)
+        m.find_costs([tuple(int(v) for v in s)], [tuple(int(v) for v in g)])
+        cells = np.array(m.traceback(tuple(int(v) for v in g)))
+        return self.to_world(cells)
+
+    def smooth_path(self, path: np.ndarray) -> np.ndarray:
+        """Moving-average smoothing over ``smoothing_m``; points that would lose clearance keep their place."""
+        w = max(1, int(round(self.cfg["smoothing_m"] / self.cell)))
+        if len(path) < 3 or w < 2:
+            return path
+        pad = np.concatenate([np.repeat(path[:1], w, 0), path, np.repeat(path[-1:], w, 0)])
+        ker = np.ones(2 * w + 1) / (2 * w + 1)
+        sm = np.stack([np.convolve(pad[:, k], ker, mode="valid") for k in range(2)], 1)
+        sm[0], sm[-1] = path[0], path[-1]
+        need = self.cfg["robot_radius_m"] + 0.5 * self.cfg["margin_m"]
+        ok = self.clearance(sm[:, 0], sm[:, 1]) >= need
+        return np.where(ok[:, None], sm, path)
+
+    def sample_pair(self, rng: np.random.Generator, min_geodesic: float | None = None, tries: int = 30):
+        """A (start_xy, goal_xy, geodesic_m) pair in one component, at least ``min_geodesic`` apart."""
+        c = self.cfg
+        lo = c["min_geodesic_m"] if min_geodesic is None else float(min_geodesic)
+        hi = max(lo, c["max_geodesic_m"])
+        ids, counts = np.unique(self.components[self.components > 0], return_counts=True)
+        if len(ids) == 0:
+            raise PathError("no navigable cells on this floor")
+        prob = counts / counts.sum()
+        for _ in range(tries):
+            comp = ids[rng.choice(len(ids), p=prob)]
+            cells = np.argwhere(self.components == comp)
+            s = cells[rng.integers(len(cells))]
+            geo = self.geodesic_from(s)
+            cand = np.argwhere((geo >= lo) & (geo <= hi) & np.isfinite(geo))
+            if len(cand) == 0:
+                continue
+            g = cand[rng.integers(len(cand))]
+            return self.to_world(s), self.to_world(g), float(geo[g[0], g[1]])
+        raise PathError(f"no start/goal pair at least {lo} m apart (geodesic) after {tries} tries")
+
+
+def resample_path(path: np.ndarray, spacing: float) -> np.ndarray:
+    """Points every ``spacing`` metres of arc length along a polyline (the end point included when it fits)."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    path = path[keep]
+    s = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
+    if s[-1] < spacing:
+        return path[[0, -1]] if len(path) > 1 else path
+    t = np.arange(0.0, s[-1] + 1e-9, spacing)
+    return np.stack([np.interp(t, s, path[:, 0]), np.interp(t, s, path[:, 1])], 1)
+
+
+def path_yaw(points: np.ndarray) -> np.ndarray:
+    """Heading along a resampled path (central differences; the ends use one-sided ones)."""
+    if len(points) < 2:
+        return np.zeros(len(points))
+    g = np.gradient(points, axis=0)
+    return np.arctan2(g[:, 1], g[:, 0])
+
+
+def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list[NavGrid]:
+    """One NavGrid per floor level of the scene (largest navigable area first)."""
+    from scipy import ndimage
+
+    from .render import Renderer
+
+    c = dict(DEFAULT_NAV)
+    c.update(cfg or {})
+    r = renderer or Renderer(scene, threads=1)
+    res = float(c["cell_m"])
+    lo, hi = scene.bounds
+    nx = int(math.ceil((hi[0] - lo[0]) / res)) + 1
+    ny = int(math.ceil((hi[1] - lo[1]) / res)) + 1
+    origin = lo[:2].astype(np.float64)
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    xs = origin[0] + ix.ravel() * res
+    ys = origin[1] + iy.ravel() * res
+    zs, faces = _multi_hits(r, xs, ys, hi[2] + 0.5)
+    normals = scene.face_normals()
+    nz = np.where(faces >= 0, normals[np.maximum(faces, 0), 2], 0.0)
+    is_floor = (faces >= 0) & (nz > c["floor_normal_z"])
+
+    # floor levels: heights (0.1 m bins) covering enough area, merged within the window
+    fz = zs[is_floor]
+    if len(fz) == 0:
+        return []
+    bins = np.round(fz / 0.1).astype(np.int64)
+    ub, uc = np.unique(bins, return_counts=True)
+    order = np.argsort(-uc)
+    levels: list[float] = []
+    min_cells = c["min_level_area_m2"] / (res * res)
+    for k in order:
+        if uc[k] < min_cells:
+            break
+        z = float(np.median(fz[bins == ub[k]]))
+        if all(abs(z - L) > 2 * c["level_window_m"] for L in levels):
+            levels.append(z)
+
+    grids = []
+    for L in levels:
+        win = is_floor & (np.abs(zs - L) <= c["level_window_m"])
+        # the highest floor candidate within the window (a rug above the floor wins over the floor)
+        zf = np.where(win, zs, -np.inf).max(axis=0)
+        has = np.isfinite(zf)
+        band_lo = zf + c["floor_clearance_m"]
+        band_hi = zf + c["obstacle_top_m"]
+        col = ((zs > band_lo[None]) & (zs < band_hi[None]) & (faces >= 0)).any(axis=0)
+        floor = np.where(has, zf, np.nan).reshape(nx, ny)
+        blocked = (~has | col).reshape(nx, ny)
+        heights = L + c["floor_clearance_m"] + (np.arange(c["section_heights"]) + 0.5) / c["section_heights"] * (
+            c["obstacle_top_m"] - c["floor_clearance_m"]) + 0.00137
+        segs = np.concatenate([mesh_sections(scene, h) for h in heights]) if len(heights) else np.zeros((0, 2, 2))
+        sec_pts = _sample_segments(segs, 0.01)
+        sec_ij = np.rint((sec_pts - origin) / res).astype(np.int64)
+        ok = (sec_ij[:, 0] >= 0) & (sec_ij[:, 1] >= 0) & (sec_ij[:, 0] < nx) & (sec_ij[:, 1] < ny)
+        sec_mask = np.zeros((nx, ny), bool)
+        sec_mask[sec_ij[ok, 0], sec_ij[ok, 1]] = True
+        occupied = blocked | sec_mask
+        # boundary cells of blocked areas that no section explains (floor edges, column obstacles)
+        edge = blocked & ~sec_mask & ndimage.binary_dilation(~occupied, structure=np.ones((3, 3), bool))
+        pts = np.concatenate([sec_pts, origin + np.argwhere(edge) * res])
+        g = NavGrid(origin=origin, cell=res, level_z=float(L), floor=floor, free=np.zeros((nx, ny), bool),
+                    components=np.zeros((nx, ny), np.int32), cell_clearance=np.zeros((nx, ny)),
+                    obstacle_points=pts, cfg=c)
+        cand = ~occupied
+        clear = np.zeros((nx, ny))
+        if cand.any():
+            cx_, cy_ = np.nonzero(cand)
+            d, _ = g.tree().query(np.stack([origin[0] + cx_ * res, origin[1] + cy_ * res], 1))
+            clear[cx_, cy_] = d
+        g.cell_clearance = clear
+        g.free = cand & (clear > c["robot_radius_m"] + c["margin_m"])
+        lab, _ = ndimage.label(g.free, structure=np.ones((3, 3), bool))
+        g.components = lab.astype(np.int32)
+        grids.append(g)
+    grids.sort(key=lambda g: -g.free_area_m2)
+    return grids
+
+
+@dataclass
+class Episode:
+    """A planned path: resampled poses on one floor, plus how it was made."""
+
+    position: np.ndarray  # (T, 2)
+    yaw: np.ndarray  # (T,)
+    floor_z: np.ndarray  # (T,)
+    start: np.ndarray
+    goal: np.ndarray
+    geodesic_m: float
+    level_z: float
+
+
+def plan_episode(grid: NavGrid, rng: np.random.Generator, spacing: float, tries: int = 10) -> Episode:
+    """Sample start/goal, plan, smooth, resample every ``spacing`` m, and check height range and clearance."""
+    c = grid.cfg
+    last = "no attempt"
+    for _ in range(tries):
+        start, goal, geo = grid.sample_pair(rng)
+        path = grid.smooth_path(grid.shortest_path(start, goal))
+        pts = resample_path(path, spacing)
+        if len(pts) < 2:
+            last = "path too short"
+            continue
+        fz = grid.floor_height(pts[:, 0], pts[:, 1])
+        if float(fz.max() - fz.min()) > c["max_height_range_m"]:
+            last = f"height range {fz.max() - fz.min():.3f} m (stairs)"
+            continue
+        if np.any(grid.clearance(pts[:, 0], pts[:, 1]) <= c["robot_radius_m"]):
+            last = "a resampled pose lost clearance"
+            continue
+        return Episode(pts, path_yaw(pts), fz, start, goal, geo, grid.level_z)
+    raise PathError(f"no acceptable path after {tries} tries (last: {last})")

@@ -1,0 +1,307 @@
+"""Synthetic trajectories: scenes -> navigable grids -> shortest paths -> rendered frames -> format v1.
+
+``synthesize(...)`` is what ``metricnet-data synth`` calls. Every scene is one ``Source`` processed by the store's
+``build_dataset`` (workers, resume and byte-for-byte determinism come from it); ``read_scene`` is the
+module-level reader it runs in worker processes.
+
+Purposes: ``scalenet`` (frames every 0.10 m, MetricNet data), ``policy`` (every 0.25 m) and ``benchmark``
+(evaluation episodes: topomap images every 0.25 m along shortest paths of at least 7.5 m; attribute ``episode``
+holds the scene spec, start pose, goal, camera and navigation settings needed to re-create it).
+
+Randomness: trajectory k of scene s draws from ``default_rng([seed, scene_seed, k])`` only, so results depend on
+neither the worker count nor on which other trajectories failed.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import load_pipeline
+from ..core.trajectory import SourceError, Trajectory
+from .camera import DEPTH_CONVENTION, Camera, sample_camera
+from .navgrid import PathError, build_navgrids, plan_episode
+
+PURPOSES = ("scalenet", "policy", "benchmark")
+SCENE_KINDS = ("procedural", "mp3d", "hm3d")
+BACKENDS = ("embree", "habitat")
+ROBOT = "sim-disc-r0.17"
+
+
+def _scene_seed(seed: int, key: str) -> int:
+    return int.from_bytes(hashlib.sha256(f"{seed}:{key}".encode()).digest()[:4], "little")
+
+
+def _safe(key: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in key)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    if not ok:  # pragma: no cover - cv2 failure
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def encode_depth(depth: np.ndarray, kind: str) -> np.ndarray | None:
+    if kind == "float16":
+        return np.minimum(depth, 65000.0).astype(np.float16)
+    if kind == "uint16_mm":
+        return np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
+    if kind in ("none", None, False):
+        return None
+    raise ValueError(f"depth.store must be float16, uint16_mm or none, got {kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = None, *, purpose: str = "scalenet",
+                   spacing: float | None = None, image_size: tuple[int, int] | None = None,
+                   backend: str = "embree", seed: int = 0) -> dict:
+    """The pipeline file plus command-line choices, as the one dict recorded in the manifest."""
+    if purpose not in PURPOSES:
+        raise ValueError(f"--purpose must be one of {', '.join(PURPOSES)}, got {purpose!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    cfg = load_pipeline(pipeline or "synth", overrides)
+    cfg = copy.deepcopy(cfg)
+    cfg["purpose"] = purpose
+    cfg["backend"] = backend
+    cfg["seed"] = int(seed)
+    pur = cfg.get("purposes", {}).get(purpose, {})
+    cfg["spacing_m"] = float(spacing if spacing is not None else pur.get("spacing_m", 0.25))
+    if cfg["spacing_m"] <= 0:
+        raise ValueError(f"--spacing must be positive, got {cfg['spacing_m']}")
+    if image_size is not None:
+        cfg["image_size"] = [int(image_size[0]), int(image_size[1])]
+    w, h = cfg.get("image_size", [224, 224])
+    if int(w) < 8 or int(h) < 8:
+        raise ValueError(f"image size must be at least 8x8, got {w}x{h}")
+    cfg["image_size"] = [int(w), int(h)]
+    nav = dict(cfg.get("nav", {}))
+    nav.update(pur.get("nav", {}))
+    cfg["nav"] = nav
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------- sources
+def procedural_sources(trajectories: int, per_scene: int, seed: int, params: dict | None = None):
+    from ..store.builder import Source
+
+    if trajectories < 1 or per_scene < 1:
+        raise ValueError("--trajectories and --per-scene must be at least 1")
+    n_scenes = math.ceil(trajectories / per_scene)
+    out = []
+    for i in range(n_scenes):
+        key = f"procedural/scene-{i:04d}"
+        count = min(per_scene, trajectories - i * per_scene)
+        spec = {"kind": "procedural", "seed": _scene_seed(seed, key), "params": dict(params or {})}
+        out.append(Source(key=key, params={"scene": spec, "trajectories": count, "index": i}))
+    return out
+
+
+def mesh_sources(kind: str, scene_dir: str | Path, trajectories: int | None, per_scene: int):
+    from ..store.builder import Source
+    from .scenes import find_scene_files
+
+    found = find_scene_files(kind, scene_dir)
+    if trajectories is not None:
+        n = math.ceil(trajectories / per_scene)
+        found = found[:n]
+    total = trajectories if trajectories is not None else per_scene * len(found)
+    out = []
+    for i, (key, path) in enumerate(found):
+        count = min(per_scene, total - i * per_scene)
+        if count < 1:
+            break
+        out.append(Source(key=key, path=str(path), params={"trajectories": count, "index": i}))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- the reader
+@dataclass
+class _SceneContext:
+    scene: object
+    renderer: object
+    grids: list
+    spec: dict
+
+
+def _open_scene(source, cfg) -> _SceneContext:
+    from .render import Renderer
+    from .scenes import load_scene
+
+    where = source.path or source.key
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if source.path:
+                scene = load_scene(source.path, up=cfg.get("scene_up", "y"))
+            else:
+                spec = dict(source.params["scene"])
+                spec.setdefault("params", {})
+                scene = load_scene(spec)
+        notes = [str(w.message) for w in caught]
+    except (FileNotFoundError, ValueError) as e:
+        raise SourceError(where, str(e)) from e
+    if notes:
+        scene.spec["warnings"] = sorted(set(notes))
+    threads = cfg.get("render", {}).get("threads") or int(os.environ.get("METRICNET_RENDER_THREADS", "0")) or None
+    renderer = Renderer(scene, antialias=bool(cfg.get("render", {}).get("antialias", True)), threads=threads)
+    grids = [g for g in build_navgrids(scene, cfg.get("nav"), renderer) if g.free_area_m2 >= 2.0]
+    if not grids:
+        raise SourceError(where, "no navigable floor found (no up-facing surface with room for a 0.17 m robot); "
+                                 "check the scene's up axis (scene_up) and scale (metres)")
+    return _SceneContext(scene, renderer, grids, scene.spec)
+
+
+def read_scene(source, cfg: dict):
+    """The ``read_fn`` for ``build_dataset``: every trajectory of one scene (a Source)."""
+    if cfg.get("backend", "embree") == "habitat":
+        from .habitat_backend import read_scene_habitat
+
+        yield from read_scene_habitat(source, cfg)
+        return
+    ctx = _open_scene(source, cfg)
+    yield from _trajectories(source, cfg, ctx, backend="embree")
+
+
+def _camera_for(rng, cfg) -> Camera:
+    w, h = cfg["image_size"]
+    return sample_camera(rng, cfg.get("camera"), width=w, height=h)
+
+
+def _trajectories(source, cfg, ctx, backend: str):
+    n = int(source.params.get("trajectories", cfg.get("per_scene", 20)))
+    seed = int(cfg.get("seed", 0))
+    sseed = _scene_seed(seed, source.key)
+    purpose = cfg["purpose"]
+    spacing = cfg["spacing_m"]
+    quality = int(cfg.get("jpeg_quality", 90))
+    depth_kind = cfg.get("depth", {}).get("store", "float16")
+    speed = float(cfg.get("speed_mps", 0.5))
+    batch = int(cfg.get("render", {}).get("batch", 64))
+    made, failures = 0, []
+    areas = np.array([g.free_area_m2 for g in ctx.grids])
+    for k in range(n):
+        rng = np.random.default_rng([seed, sseed, k])
+        camera = _camera_for(rng, cfg)
+        grid = ctx.grids[int(rng.choice(len(ctx.grids), p=areas / areas.sum()))]
+        try:
+            ep = plan_episode(grid, rng, spacing, tries=int(cfg.get("plan_tries", 10)))
+        except PathError as e:
+            failures.append(str(e))
+            continue
+        poses = np.c_[ep.position, ep.yaw]
+        images, depths = [], []
+        for i in range(0, len(poses), batch):
+            rgb, dep = ctx.renderer.render_batch(poses[i : i + batch], camera, floor_z=ep.floor_z[i : i + batch])
+            images.extend(encode_jpeg(im, quality) for im in rgb)
+            depths.append(dep)
+        depth = np.concatenate(depths)
+        extras = {}
+        d = encode_depth(depth, depth_kind)
+        if d is not None:
+            extras["depth"] = d
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ep.position, axis=0), axis=1))])
+        attrs = {
+            "scene": ctx.spec,
+            "purpose": purpose,
+            "backend": backend,
+            "spacing_m": spacing,
+            "depth_convention": DEPTH_CONVENTION,
+            "depth_encoding": depth_kind,
+            "floor_z": float(ep.level_z),
+            "geodesic_m": round(float(ep.geodesic_m), 6),
+            "path_length_m": round(float(arc[-1]), 6),
+            "start": [float(ep.position[0, 0]), float(ep.position[0, 1]), float(ep.yaw[0])],
+            "goal": [float(ep.goal[0]), float(ep.goal[1])],
+        }
+        if purpose == "benchmark":
+            attrs["episode"] = {
+                "scene": ctx.spec,
+                "start": attrs["start"],
+                "goal": [float(ep.position[-1, 0]), float(ep.position[-1, 1]), float(ep.yaw[-1])],
+                "floor_z": float(ep.level_z),
+                "camera": camera.to_dict(),
+                "robot_radius_m": float(grid.cfg["robot_radius_m"]),
+                "nav": grid.cfg,
+                "topomap_spacing_m": spacing,
+                "geodesic_m": attrs["geodesic_m"],
+                "path_length_m": attrs["path_length_m"],
+                "backend": backend,
+            }
+        made += 1
+        yield Trajectory(
+            traj_id=f"{_safe(source.key)}_{k:03d}",
+            dataset=cfg.get("dataset", "sim"),
+            source=source.key,
+            images=images,
+            position=ep.position,
+            yaw=ep.yaw,
+            time=arc / speed,
+            camera=camera.to_dict(),
+            robot=ROBOT,
+            environment="sim",
+            rate_hz=speed / spacing,
+            extras=extras,
+            attrs=attrs,
+        )
+    if made == 0:
+        raise SourceError(source.path or source.key, f"no trajectory could be planned ({n} tried; "
+                                                      f"last reason: {failures[-1] if failures else 'none'})")
+
+
+# ---------------------------------------------------------------------------------------------- entry point
+def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | Path | None = None,
+               purpose: str = "scalenet", trajectories: int | None = None, per_scene: int = 20,
+               spacing: float | None = None, backend: str = "embree", seed: int = 0, workers: int = 1,
+               image_size: tuple[int, int] | None = None, pipeline: str | Path | None = None,
+               overrides: dict | None = None, force: bool = False, name: str | None = None,
+               num_shards: int = 1, shard_index: int = 0, executor: str = "local"):
+    """Generate a synthetic dataset (format v1). Returns the store's BuildResult (``.exit_code`` 0 or 3)."""
+    from ..store.builder import build_dataset
+
+    if scenes not in SCENE_KINDS:
+        raise ValueError(f"--scenes must be one of {', '.join(SCENE_KINDS)}, got {scenes!r}")
+    if workers < 1:
+        raise ValueError("--workers must be at least 1")
+    cfg = resolve_config(pipeline, overrides, purpose=purpose, spacing=spacing, image_size=image_size,
+                         backend=backend, seed=seed)
+    if backend == "habitat":
+        from .habitat_backend import require_habitat
+
+        require_habitat()
+    cfg["dataset"] = name or cfg.get("dataset") or f"sim-{scenes}"
+    cfg["scenes"] = scenes
+    cfg["per_scene"] = int(per_scene)
+    render = dict(cfg.get("render", {}))
+    if not render.get("threads"):
+        render["threads"] = max(1, (os.cpu_count() or 1) // max(1, workers))
+    cfg["render"] = render
+    if scenes == "procedural":
+        if trajectories is None:
+            trajectories = int(cfg.get("trajectories", per_scene))
+        sources = procedural_sources(trajectories, per_scene, seed, cfg.get("procedural", {}))
+        input_root = ""
+    else:
+        if scene_dir is None:
+            raise ValueError(f"--scenes {scenes} needs --scene-dir DIR (the folder holding the {scenes} scenes)")
+        sources = mesh_sources(scenes, scene_dir, trajectories, per_scene)
+        input_root = str(Path(scene_dir).resolve())
+    # threads only change speed, never bytes: keep them out of the configuration hash (resume across machines)
+    exec_cfg = cfg.pop("render")
+    cfg["render"] = {k: v for k, v in exec_cfg.items() if k != "threads"}
+    cfg.setdefault("execution", {})["render_threads"] = exec_cfg["threads"]
+    os.environ["METRICNET_RENDER_THREADS"] = str(exec_cfg["threads"])
+    return build_dataset(out, cfg["dataset"], sources, read_scene, cfg, workers=workers, force=force,
+                         num_shards=num_shards, shard_index=shard_index, executor=executor,
+                         input_root=input_root)
