@@ -63,7 +63,7 @@ def test_collision_gradient_pushes_away_from_obstacle():
     corr = guid(wp, 9, 10)
     assert corr.shape == wp.shape
     near = (wp[0, :, 0] > 1.9) & (wp[0, :, 0] < 2.7)
-    assert (corr[0, near, 1] > 0).all()  # moved further left, away from the box
+    assert ((wp - corr)[0, near, 1] > wp[0, near, 1]).all()  # A - correction: further left, away from the box
     # a path through the box costs more than one beside it
     through = wp.clone()
     through[..., 1] = 0.0
@@ -74,7 +74,7 @@ def test_goal_guidance_turns_towards_goal():
     cmap = cost_map_from_obstacles(np.zeros((0, 2)), CFG)
     wp = torch.tensor(np.stack([np.arange(1, 9) * 0.25, np.zeros(8)], 1)[None], dtype=torch.float32)
     corr = make_guidance(cmap, np.array([0.0, 1.0]), 1.0, CFG)(wp, 9, 10)
-    assert corr[0, CFG.goal_waypoint, 1] > 0
+    assert (wp - corr)[0, CFG.goal_waypoint, 1] > 0
 
 
 def test_spherical_kmeans_picks_majority_direction():

@@ -290,8 +290,9 @@ def make_guidance(
 ) -> Callable[[torch.Tensor, int, int], torch.Tensor | None]:
     """The ``guidance(waypoints (K, 8, 2) normalised, step_index, num_steps)`` callback of a policy.
 
-    Returns ``-mu * grad(alpha F_goal + beta F_coll)`` with respect to the normalised waypoints in the last
-    ``cfg.guided_steps`` steps, None before. Costs are computed on metric waypoints ``phi * A``.
+    Returns ``mu * grad(alpha F_goal + beta F_coll)`` with respect to the normalised waypoints in the last
+    ``cfg.guided_steps`` steps, None before; the policy applies ``A <- A - returned`` (``models.nomad``'s
+    convention). Costs are computed on metric waypoints ``phi * A``.
     """
     g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
     use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0
@@ -306,7 +307,7 @@ def make_guidance(
             if use_goal:
                 total = total + cfg.alpha * goal_cost(metric, g, cfg).sum()
             (grad,) = torch.autograd.grad(total, a)
-        return (-cfg.mu * grad).to(wp.dtype)
+        return (cfg.mu * grad).to(wp.dtype)
 
     return guidance
 

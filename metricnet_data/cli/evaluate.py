@@ -1,0 +1,157 @@
+"""``metricnet-data eval sim`` and ``metricnet-data eval combine``: the closed-loop simulation benchmark."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .common import fail, user_errors
+
+eval_app = typer.Typer(help="Closed-loop evaluation in simulation (navigation / exploration, MetricNav).",
+                       no_args_is_help=True)
+
+
+def _conditions(policies, scales, controls, guidance):
+    from ..evaluation.closed_loop import Condition
+
+    out = []
+    for p, g, s, c in itertools.product(policies, guidance, scales, controls):
+        if c not in ("position", "velocity"):
+            fail(f"--control must be position or velocity, got {c!r}")
+        if g not in ("none", "metricnav", "navidiffusor"):
+            fail(f"--guidance must be none, metricnav or navidiffusor, got {g!r}")
+        if not (s in ("constant", "oracle") or s.startswith("constant:") or s.startswith("scalenet:")):
+            fail(f"--scale must be constant, constant:PHI, oracle or scalenet:RUN, got {s!r}")
+        if s.startswith("scalenet:") and not Path(s.split(":", 1)[1]).exists():
+            fail(f"--scale {s}: no such MetricNet run folder {s.split(':', 1)[1]!r} (train one with "
+                 f"`metricnet-data train scalenet --out RUN`)")
+        if p != "oracle" and not Path(p).exists():
+            fail(f"--policy {p}: no such run folder (a `metricnet-data train nomad|flownav --out RUN` folder, or oracle)")
+        out.append(Condition(policy=p, scale=s, control=c, guidance=g))
+    return out
+
+
+@eval_app.command("sim")
+@user_errors
+def sim(
+    episodes: Path = typer.Option(..., "--episodes", help="Benchmark dataset written by `synth --purpose benchmark`."),
+    policy: List[str] = typer.Option(["oracle"], "--policy", help="Policy run folder, or 'oracle' (repeatable)."),
+    scale: List[str] = typer.Option(["oracle"], "--scale",
+                                    help="constant | constant:PHI | oracle | scalenet:RUN (repeatable)."),
+    control: List[str] = typer.Option(["position"], "--control", help="position | velocity (repeatable)."),
+    metricnav: bool = typer.Option(False, "--metricnav", help="Run with MetricNav guidance (same as --guidance metricnav)."),
+    guidance: List[str] = typer.Option([], "--guidance",
+                                       help="none | metricnav | navidiffusor (repeatable; default none)."),
+    depth_source: str = typer.Option("sim", "--depth-source", help="MetricNav depth: sim (renderer) or model."),
+    weights_depth: Optional[Path] = typer.Option(None, "--weights-depth",
+                                                 help="Depth-Anything-V2 metric weights (folder or file)."),
+    seeds: int = typer.Option(5, "--seeds", help="Seeds per episode (0..N-1)."),
+    max_steps: int = typer.Option(500, "--max-steps"),
+    workers: int = typer.Option(1, "--workers", help="Worker processes over (episode, seed)."),
+    mode: List[str] = typer.Option(["navigation"], "--mode", help="navigation | exploration (repeatable)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
+    render_size: int = typer.Option(96, "--render-size", help="Observation size in pixels (square; 0 = camera's)."),
+    samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
+    v_max: float = typer.Option(0.2, "--v-max", help="m/s"),
+    w_max: float = typer.Option(0.4, "--w-max", help="rad/s"),
+    rate: float = typer.Option(4.0, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
+    plots: int = typer.Option(3, "--trajectory-plots", help="Top-down trajectory plots for the first N episodes."),
+    out: Path = typer.Option(..., "--out", help="Report folder."),
+):
+    """Run every policy x guidance x scale x controller on the same episodes and seeds; write one report."""
+    from dataclasses import replace
+
+    from ..evaluation.closed_loop import LoopConfig
+    from ..evaluation.controllers import ControlConfig
+    from ..evaluation.episodes import load_episodes
+    from ..evaluation.metricnav import MetricNavConfig
+    from ..evaluation.report import write_report
+    from ..evaluation.runner import run_benchmark, steps_per_second
+    from ..progress import bar, console
+
+    g = list(guidance) or (["metricnav"] if metricnav else ["none"])
+    if metricnav and "metricnav" not in g:
+        g.append("metricnav")
+    if depth_source not in ("sim", "model"):
+        fail(f"--depth-source must be sim or model, got {depth_source!r}")
+    if depth_source == "model" and weights_depth is None and any(x != "none" for x in g):
+        fail("--depth-source model needs --weights-depth FILE (a local Depth-Anything-V2 metric checkpoint)")
+    for m in mode:
+        if m not in ("navigation", "exploration"):
+            fail(f"--mode must be navigation or exploration, got {m!r}")
+    if seeds < 1 or max_steps < 1 or workers < 1:
+        fail("--seeds, --max-steps and --workers must be at least 1")
+    conds = _conditions(policy, scale, control, g)
+    eps = load_episodes(episodes, limit=limit)
+    ids = [e.episode_id for e in eps]
+    size = None if render_size <= 0 else (render_size, render_size)
+    base = LoopConfig(
+        max_steps=max_steps,
+        control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max),
+        metricnav=MetricNavConfig(num_samples=samples),
+        depth_source=depth_source,
+    )
+    console.print(f"{len(eps)} episodes x {seeds} seeds x {len(conds)} conditions x {len(mode)} mode(s), "
+                  f"{workers} worker(s)")
+    rows, results_all, rates = [], [], {}
+    for m in mode:
+        cfg = replace(base, mode=m)
+        with bar(f"eval {m}", len(ids) * seeds) as b:
+            res = run_benchmark(episodes, ids, list(range(seeds)), conds, cfg, workers=workers, render_size=size,
+                                depth_weights=str(weights_depth) if weights_depth else None, progress=b.advance)
+        results_all.extend(res)
+        rows.extend(r.row() for r in res)
+        rates[m] = steps_per_second(res)
+    figs = _trajectory_figures(out, episodes, eps[: max(0, plots)], results_all, size, base)
+    settings = {
+        "episodes": str(episodes), "episode_ids": ids, "seeds": seeds, "conditions": [c.__dict__ for c in conds],
+        "modes": list(mode), "loop": base.to_dict(), "render_size": size, "steps_per_second_per_worker": rates,
+        "weights_depth": str(weights_depth) if weights_depth else None,
+    }
+    tables = write_report(out, rows, settings, figs)
+    for m, t in tables.items():
+        console.print(f"[bold]{m}[/bold]")
+        console.print(json.dumps(t, indent=1))
+    console.print(f"closed-loop steps/s per worker: {json.dumps({k: round(v, 1) for k, v in rates.items()})}")
+    console.print(f"report: {out}/index.html")
+
+
+def _trajectory_figures(out: Path, root: Path, eps, results, size, cfg) -> list[str]:
+    from ..evaluation.report import trajectory_plot
+    from ..evaluation.sim_world import SimWorld
+
+    figs = []
+    for ep in eps:
+        world = SimWorld(ep, render_size=size, robot_radius=cfg.robot_radius)
+        paths = {}
+        for r in results:
+            if r.episode_id == ep.episode_id and r.seed == 0 and r.path is not None:
+                tag = f"{r.condition.label} {r.mode[:3]} {r.fraction:.2f}" + (" [collided]" if r.collided else "")
+                paths[tag] = r.path
+        name = f"trajectories/{ep.episode_id}.png"
+        trajectory_plot(world.occupancy(), ep.positions, paths, f"episode {ep.episode_id} (seed 0)", Path(out) / name)
+        figs.append(name)
+    return figs
+
+
+@eval_app.command("combine")
+@user_errors
+def combine(
+    reports: List[Path] = typer.Argument(..., help="Report folders written by `eval sim --out`."),
+    out: Path = typer.Option(..., "--out", help="Combined report folder."),
+):
+    """Merge several reports (e.g. one run per policy or per machine) into one table and box plots."""
+    from ..evaluation.report import combine_reports
+    from ..progress import console
+
+    tables = combine_reports(list(reports), out)
+    console.print(json.dumps(tables, indent=1))
+    console.print(f"report: {out}/index.html")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(eval_app, name="eval")

@@ -1,0 +1,252 @@
+"""Evaluation reports: raw results (CSV + JSON), the paper's table (markdown + HTML), box plots, trajectory plots.
+
+A report folder holds::
+
+    results.csv          one row per (condition, episode, seed)
+    results.json         the same rows plus the run's settings
+    table.md / table.html  mean score per condition: rows = controller, columns = policy [+ guidance] / scale
+    boxplot_navigation.png, boxplot_exploration.png   one box per condition, grouped by controller
+    trajectories/*.png   top-down paths over the occupancy grid for a few episodes
+    index.html           everything above on one page
+
+``combine_reports([REPORT, ...], OUT)`` merges several report folders (e.g. one run per policy, or slices run on
+different machines) into one table: rows are concatenated, duplicates of the same (condition, episode, seed)
+keep the first.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..store.layout import atomic_write_bytes, atomic_write_json
+
+KEY = ["policy", "guidance", "scale", "control", "mode", "episode", "seed"]
+
+
+def column_label(row) -> str:
+    pol = "oracle" if row["policy"] == "oracle" else Path(str(row["policy"])).name
+    g = {"metricnav": "MetricNav", "navidiffusor": "NaviDiffusor"}.get(row["guidance"], "")
+    name = f"{pol} + {g}" if g else pol
+    sc = "MetricNet" if str(row["scale"]).startswith("scalenet") else str(row["scale"])
+    return f"{name} ({sc})"
+
+
+def score_column(mode: str) -> str:
+    return "fraction" if mode == "navigation" else "distance"
+
+
+def summary_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
+    """Mean score: rows Velocity/Position control, columns policy (+ guidance) and scale."""
+    d = df[df["mode"] == mode].copy()
+    if d.empty:
+        return pd.DataFrame()
+    d["column"] = d.apply(column_label, axis=1)
+    d["row"] = d["control"].map({"velocity": "Vel. control", "position": "Pos. control"}).fillna(d["control"])
+    t = d.pivot_table(index="row", columns="column", values=score_column(mode), aggfunc="mean")
+    order = [r for r in ("Vel. control", "Pos. control") if r in t.index] + [
+        r for r in t.index if r not in ("Vel. control", "Pos. control")
+    ]
+    return t.loc[order]
+
+
+def _counts(df: pd.DataFrame, mode: str) -> pd.DataFrame:
+    d = df[df["mode"] == mode].copy()
+    d["column"] = d.apply(column_label, axis=1)
+    return d.groupby(["control", "column"]).agg(
+        runs=("seed", "size"), success=("success", "mean"), collided=("collided", "mean"), steps=("steps", "mean")
+    )
+
+
+def table_markdown(t: pd.DataFrame, mode: str) -> str:
+    if t.empty:
+        return ""
+    what = "Goal reached (fraction of the topomap)" if mode == "navigation" else "Distance before collision (m)"
+    cols = list(t.columns)
+    lines = [f"**{what}, mean over episodes and seeds**", "", "| Method | " + " | ".join(cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    for r, vals in t.iterrows():
+        best = np.nanmax(vals.values) if np.isfinite(vals.values).any() else np.nan
+        cells = []
+        for v in vals.values:
+            s = "-" if not np.isfinite(v) else f"{v:.2f}"
+            cells.append(f"**{s}**" if np.isfinite(v) and v == best and len(cols) > 1 else s)
+        lines.append(f"| {r} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_html(t: pd.DataFrame, mode: str) -> str:
+    if t.empty:
+        return ""
+    what = "Goal reached &uarr;" if mode == "navigation" else "Distance before collision (m) &uarr;"
+    cols = list(t.columns)
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
+    rows = []
+    for r, vals in t.iterrows():
+        best = np.nanmax(vals.values) if np.isfinite(vals.values).any() else np.nan
+        cells = "".join(
+            "<td>-</td>" if not np.isfinite(v) else (f"<td><b>{v:.2f}</b></td>" if v == best and len(cols) > 1
+                                                       else f"<td>{v:.2f}</td>")
+            for v in vals.values
+        )
+        rows.append(f"<tr><th>{html.escape(str(r))}</th>{cells}</tr>")
+    return (
+        f"<table border='1' cellpadding='4' style='border-collapse:collapse'><caption>{what}</caption>"
+        f"<tr><th>Method</th>{head}</tr>{''.join(rows)}</table>"
+    )
+
+
+def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:
+    """One box per condition (score per episode and seed), velocity and position control side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = df[df["mode"] == mode].copy()
+    if d.empty:
+        return False
+    d["column"] = d.apply(column_label, axis=1)
+    cols = sorted(d["column"].unique())
+    controls = [c for c in ("velocity", "position") if c in set(d["control"])]
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(cols) * len(controls)), 3.6))
+    colours = plt.get_cmap("tab10")
+    width = 0.8 / max(len(controls), 1)
+    for ci, ctl in enumerate(controls):
+        data, pos = [], []
+        for j, col in enumerate(cols):
+            v = d[(d["control"] == ctl) & (d["column"] == col)][score_column(mode)].to_numpy(dtype=float)
+            if len(v):
+                data.append(v)
+                pos.append(j + (ci - (len(controls) - 1) / 2) * width)
+        if not data:
+            continue
+        bp = ax.boxplot(data, positions=pos, widths=width * 0.9, patch_artist=True, showmeans=True)
+        for b in bp["boxes"]:
+            b.set_facecolor(colours(ci))
+            b.set_alpha(0.6)
+        ax.plot([], [], color=colours(ci), lw=8, alpha=0.6, label=f"{ctl} control")
+    ax.set_xticks(range(len(cols)))
+    ax.set_xticklabels(cols, rotation=15, ha="right", fontsize=8)
+    ax.set_ylabel("fraction of topomap reached" if mode == "navigation" else "distance before collision (m)")
+    ax.set_title("Navigation" if mode == "navigation" else "Exploration")
+    if mode == "navigation":
+        ax.set_ylim(-0.05, 1.05)
+    ax.legend(fontsize=8, loc="best")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray], title: str, path: Path) -> None:
+    """Top-down view: occupancy grid (obstacles dark), topomap nodes, one line per condition, x at collisions.
+
+    ``occupancy``: None or ``(blocked bool (H, W), origin (x0, y0), resolution)`` with rows along y, columns
+    along x (image layout, origin at cell (0, 0)).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    if occupancy is not None:
+        blocked, (x0, y0), res = occupancy
+        h, w = blocked.shape
+        ax.imshow(~np.asarray(blocked), cmap="gray", origin="lower", vmin=0, vmax=1.5,
+                  extent=(x0, x0 + w * res, y0, y0 + h * res), interpolation="nearest")
+    tm = np.asarray(topomap)
+    ax.plot(tm[:, 0], tm[:, 1], ".", color="tab:green", ms=3, label="topomap")
+    ax.plot(tm[0, 0], tm[0, 1], "o", color="tab:green", ms=7)
+    ax.plot(tm[-1, 0], tm[-1, 1], "*", color="tab:green", ms=12)
+    cm = plt.get_cmap("tab10")
+    for i, (label, p) in enumerate(paths.items()):
+        p = np.asarray(p)
+        if p is None or len(p) == 0:
+            continue
+        collided = label.endswith("[collided]")
+        ax.plot(p[:, 0], p[:, 1], "-", color=cm(i % 10), lw=1.4, label=label)
+        if collided:
+            ax.plot(p[-1, 0], p[-1, 1], "x", color=cm(i % 10), ms=9, mew=2)
+    pad = 1.5
+    ax.set_xlim(min(tm[:, 0].min(), *(np.asarray(p)[:, 0].min() for p in paths.values() if len(p))) - pad,
+                max(tm[:, 0].max(), *(np.asarray(p)[:, 0].max() for p in paths.values() if len(p))) + pad)
+    ax.set_ylim(min(tm[:, 1].min(), *(np.asarray(p)[:, 1].min() for p in paths.values() if len(p))) - pad,
+                max(tm[:, 1].max(), *(np.asarray(p)[:, 1].max() for p in paths.values() if len(p))) + pad)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=6, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: list[str] | None = None) -> dict:
+    """Write results.csv/json, tables, box plots and index.html; returns {mode: table as nested dict}."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    df = pd.DataFrame(rows)
+    if not df.empty:
+        df = df.sort_values(KEY, kind="stable").reset_index(drop=True)
+    atomic_write_bytes(out / "results.csv", df.to_csv(index=False).encode())
+    atomic_write_json(out / "results.json", {"settings": settings, "results": df.to_dict(orient="records")})
+    tables: dict = {}
+    md_parts, html_parts, figs = ["# Closed-loop simulation benchmark\n"], [], []
+    for mode in ("navigation", "exploration"):
+        if df.empty or not (df["mode"] == mode).any():
+            continue
+        t = summary_table(df, mode)
+        tables[mode] = {r: {c: (None if not np.isfinite(v) else float(v)) for c, v in vals.items()}
+                        for r, vals in t.to_dict(orient="index").items()}
+        md_parts.append(f"## {mode.capitalize()}\n\n" + table_markdown(t, mode))
+        cnt = _counts(df, mode)
+        md_parts.append("\n| control | condition | runs | success | collided | mean steps |\n|---|---|---|---|---|---|\n" +
+                        "".join(f"| {c} | {col} | {int(r.runs)} | {r.success:.2f} | {r.collided:.2f} | {r.steps:.1f} |\n"
+                                for (c, col), r in cnt.iterrows()))
+        html_parts.append(f"<h2>{mode.capitalize()}</h2>" + table_html(t, mode))
+        png = out / f"boxplot_{mode}.png"
+        if boxplot(df, mode, png):
+            figs.append(png.name)
+            md_parts.append(f"\n![{mode}]({png.name})\n")
+            html_parts.append(f"<p><img src='{png.name}'></p>")
+    for f in trajectory_figs or []:
+        md_parts.append(f"\n![trajectory]({f})\n")
+        html_parts.append(f"<p><img src='{html.escape(f)}'></p>")
+    md = "\n".join(md_parts)
+    atomic_write_bytes(out / "table.md", md.encode())
+    body = "".join(html_parts)
+    atomic_write_bytes(out / "table.html", f"<html><body>{body}</body></html>".encode())
+    settings_html = html.escape(json.dumps(settings, indent=2, default=str))
+    atomic_write_bytes(out / "index.html", (
+        "<html><head><meta charset='utf-8'><title>metricnet-data eval sim</title></head><body>"
+        f"<h1>Closed-loop simulation benchmark</h1>{body}<h2>Settings</h2><pre>{settings_html}</pre>"
+        "<p>Raw results: <a href='results.csv'>results.csv</a>, <a href='results.json'>results.json</a></p>"
+        "</body></html>").encode())
+    return tables
+
+
+def combine_reports(reports: list[Path], out: Path) -> dict:
+    """Merge the raw results of several report folders into one report (tables and box plots, no new runs)."""
+    rows: list[dict] = []
+    settings = {"combined_from": [str(r) for r in reports]}
+    seen = set()
+    for r in reports:
+        p = Path(r) / "results.json"
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: not an evaluation report (no results.json); pass folders `eval sim --out` wrote")
+        data = json.loads(p.read_text())
+        for row in data.get("results", []):
+            k = tuple(row.get(c) for c in KEY)
+            if k in seen:
+                continue
+            seen.add(k)
+            rows.append(row)
+    return write_report(Path(out), rows, settings)

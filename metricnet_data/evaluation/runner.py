@@ -1,0 +1,131 @@
+"""Run a grid of conditions over episodes x seeds, in worker processes, deterministically.
+
+The unit of work is one (episode, seed): a worker builds the episode's world once (scene, renderer, navigable
+grid) and runs every condition on it, so all conditions see exactly the same episodes and seeds. Results do not
+depend on the number of workers or the order in which units finish (each unit seeds its own generator from
+(episode id, seed); results are sorted before writing).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .closed_loop import Condition, EpisodeResult, LoopConfig, run_episode
+
+
+@dataclass
+class Unit:
+    root: str
+    episode_id: str
+    seed: int
+
+
+_WORLDS: dict = {}
+
+
+def _episode_and_world(root: str, episode_id: str, cfg: LoopConfig, render_size):
+    key = (root, episode_id, render_size)
+    hit = _WORLDS.get(key)
+    if hit is None:
+        from .episodes import load_episodes
+        from .sim_world import SimWorld
+
+        if len(_WORLDS) >= 2:
+            _WORLDS.clear()
+        ep = load_episodes(root, ids=[episode_id])[0]
+        world = SimWorld(ep, render_size=render_size, robot_radius=cfg.robot_radius)
+        topomap = ep.images(size=(world.camera.width, world.camera.height))
+        hit = (ep, world, topomap)
+        _WORLDS[key] = hit
+    return hit
+
+
+_DEPTH = {}
+
+
+def _depth_model(weights: str | None):
+    if weights not in _DEPTH:
+        from .depth import DepthModel
+
+        _DEPTH[weights] = DepthModel(weights)
+    return _DEPTH[weights]
+
+
+def run_unit(unit: Unit, conditions: list[Condition], cfg: LoopConfig, render_size, depth_weights=None):
+    import torch
+
+    torch.set_num_threads(1)
+    ep, world, topomap = _episode_and_world(unit.root, unit.episode_id, cfg, render_size)
+    dm = None
+    if cfg.depth_source == "model" and any(c.guidance != "none" for c in conditions):
+        dm = _depth_model(depth_weights)
+    out = []
+    for cond in conditions:
+        out.append(run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm))
+    return out
+
+
+def _init_worker():
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except Exception:
+        pass
+
+
+def run_benchmark(
+    root: Path | str,
+    episode_ids: list[str],
+    seeds: list[int],
+    conditions: list[Condition],
+    cfg: LoopConfig,
+    workers: int = 1,
+    render_size: tuple[int, int] | None = (96, 96),
+    depth_weights: str | None = None,
+    progress=None,
+) -> list[EpisodeResult]:
+    """Every condition on every (episode, seed); sorted by (condition order, episode, seed)."""
+    units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
+    results: list[EpisodeResult] = []
+    if workers <= 1 or len(units) <= 1:
+        for u in units:
+            results.extend(run_unit(u, conditions, cfg, render_size, depth_weights))
+            if progress:
+                progress(1)
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as ex:
+            futs = [ex.submit(run_unit, u, conditions, cfg, render_size, depth_weights) for u in units]
+            for f in as_completed(futs):
+                results.extend(f.result())
+                if progress:
+                    progress(1)
+    order = {c: i for i, c in enumerate(conditions)}
+    results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
+    return results
+
+
+def steps_per_second(results: list[EpisodeResult]) -> float:
+    steps = sum(r.steps for r in results)
+    secs = sum(r.seconds for r in results)
+    return steps / secs if secs > 0 else float("nan")
+
+
+def summarise(results: list[EpisodeResult]) -> dict:
+    out: dict = {}
+    for r in results:
+        d = out.setdefault(r.condition.label, {"fraction": [], "distance": [], "success": [], "collided": []})
+        d["fraction"].append(r.fraction)
+        d["distance"].append(r.distance)
+        d["success"].append(float(r.success))
+        d["collided"].append(float(r.collided))
+    return {k: {m: float(np.mean(v)) for m, v in d.items()} for k, d in out.items()}

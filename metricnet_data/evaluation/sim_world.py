@@ -1,0 +1,88 @@
+"""The simulator behind the closed loop: an episode's scene, its renderer, camera and navigable grid."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..store.layout import DatasetError
+
+
+def resize_camera(camera, width: int, height: int):
+    """The same camera rendering a (width, height) image (intrinsics scaled; pixel centres at integers)."""
+    from dataclasses import replace
+
+    sx, sy = width / camera.width, height / camera.height
+    return replace(
+        camera,
+        width=int(width),
+        height=int(height),
+        fx=camera.fx * sx,
+        fy=camera.fy * sy,
+        cx=(camera.cx + 0.5) * sx - 0.5,
+        cy=(camera.cy + 0.5) * sy - 0.5,
+    )
+
+
+def _nav_cfg(attrs: dict) -> dict | None:
+    for k in ("nav", "navgrid", "nav_cfg"):
+        v = attrs.get(k)
+        if isinstance(v, dict):
+            return v
+    return None
+
+
+class SimWorld:
+    """``render(x, y, yaw)`` and ``collides(x, y)`` for one episode; ``occupancy()`` for plots.
+
+    Collisions are the navigable grid's: a disc of ``robot_radius`` whose centre is closer than that to the mesh
+    cross-sections (walls, furniture between the floor clearance and the robot's height) or off the floor.
+    """
+
+    def __init__(self, episode, render_size: tuple[int, int] | None = (96, 96), robot_radius: float = 0.17):
+        from ..sim.camera import Camera
+        from ..sim.navgrid import build_navgrids
+        from ..sim.render import Renderer
+        from ..sim.scenes import load_scene
+
+        self.episode = episode
+        try:
+            self.scene = load_scene(episode.scene)
+        except (FileNotFoundError, ValueError) as e:
+            raise DatasetError(f"episode {episode.episode_id}: cannot rebuild its scene ({e})") from e
+        self.renderer = Renderer(self.scene, threads=1)
+        grids = build_navgrids(self.scene, _nav_cfg(episode.attrs), renderer=self.renderer)
+        if not grids:
+            raise DatasetError(f"episode {episode.episode_id}: the scene has no navigable floor")
+        self.grid = self._grid_for(grids, episode)
+        cam = Camera.from_dict(episode.camera) if episode.camera else Camera()
+        self.native_camera = cam
+        self.camera = resize_camera(cam, *render_size) if render_size else cam
+        self.robot_radius = float(robot_radius)
+
+    @staticmethod
+    def _grid_for(grids, episode):
+        level = episode.attrs.get("level_z")
+        if level is not None:
+            return min(grids, key=lambda g: abs(g.level_z - float(level)))
+        x, y = float(episode.start[0]), float(episode.start[1])
+        on = [g for g in grids if np.isfinite(g.floor_height(x, y)) and g.clearance(x, y) > 0]
+        return on[0] if on else grids[0]
+
+    def floor_z(self, x: float, y: float) -> float:
+        return float(self.grid.floor_height(x, y))
+
+    def render(self, x: float, y: float, yaw: float):
+        return self.renderer.render(x, y, yaw, self.camera, floor_z=self.floor_z(x, y))
+
+    def collides(self, x: float, y: float) -> bool:
+        return bool(self.grid.collides(x, y, self.robot_radius))
+
+    def collides_many(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        return np.asarray(self.grid.collides(xy[:, 0], xy[:, 1], self.robot_radius), dtype=bool).reshape(-1)
+
+    def occupancy(self):
+        """(blocked (H=ny, W=nx) image rows along y, (x0, y0) lower-left corner, cell size) for top-down plots."""
+        g = self.grid
+        blocked = (g.cell_clearance <= 1e-9) | ~np.isfinite(g.floor)
+        return blocked.T, (float(g.origin[0] - g.cell / 2), float(g.origin[1] - g.cell / 2)), float(g.cell)

@@ -1,0 +1,203 @@
+"""The closed loop on a small procedural benchmark (real format v1, real renderer and navigable grid)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from metricnet_data.core.trajectory import Trajectory
+from metricnet_data.store.builder import Source, build_dataset
+
+SIZE = 48
+
+
+def read_benchmark_source(source: Source, cfg: dict):
+    """One benchmark episode per procedural scene, laid out as `synth --purpose benchmark` writes it."""
+    from metricnet_data.sim.camera import Camera
+    from metricnet_data.sim.navgrid import build_navgrids, plan_episode
+    from metricnet_data.sim.render import Renderer
+    from metricnet_data.sim.scenes import generate_scene
+
+    p = source.params
+    scene = generate_scene(p["scene_seed"])
+    r = Renderer(scene, threads=1)
+    grid = build_navgrids(scene, renderer=r)[0]
+    ep = plan_episode(grid, np.random.default_rng(p["scene_seed"]), spacing=0.25)
+    cam = Camera(model="double_sphere", width=SIZE, height=SIZE, fx=SIZE * 0.45, fy=SIZE * 0.45,
+                 cx=(SIZE - 1) / 2, cy=(SIZE - 1) / 2, xi=0.6, height_m=0.5)
+    poses = np.c_[ep.position, ep.yaw]
+    rgb, _ = r.render_batch(poses, cam, floor_z=ep.floor_z)
+    jpgs = [cv2.imencode(".jpg", im[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes() for im in rgb]
+    yield Trajectory(
+        traj_id=f"ep{p['scene_seed']:03d}", dataset="bench", source=source.key, images=jpgs,
+        position=ep.position, yaw=ep.yaw, camera=cam.to_dict(), robot="turtlebot4", environment="sim", rate_hz=4.0,
+        attrs={"scene": json.dumps(scene.spec), "start_pose": json.dumps([*map(float, poses[0])]),
+               "level_z": float(ep.level_z)},
+    )
+
+
+def make_benchmark(path: Path, scene_seeds=(0, 1, 2)) -> Path:
+    cfg = {"labels": {"horizon": 8, "context": 4, "strides": [1], "min_phi": 0.01, "seed": 0, "test_fraction": 0.0},
+           "store": {"sources_per_shard": 4}}
+    sources = [Source(key=f"scene{s}", params={"scene_seed": int(s)}) for s in scene_seeds]
+    res = build_dataset(path, "bench", sources, read_benchmark_source, cfg)
+    assert res.exit_code == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory) -> Path:
+    return make_benchmark(tmp_path_factory.mktemp("eval") / "bench")
+
+
+def test_episodes_load(bench):
+    from metricnet_data.evaluation.episodes import load_episodes
+
+    eps = load_episodes(bench)
+    assert [e.episode_id for e in eps] == ["ep000", "ep001", "ep002"]
+    for e in eps:
+        assert e.length >= 7.0 and abs(e.spacing - 0.25) < 0.02
+        assert e.scene["kind"] == "procedural"
+        assert np.allclose(e.start[:2], e.positions[0])
+        imgs = e.images(size=(32, 32))
+        assert len(imgs) == e.num_nodes and imgs[0].shape == (32, 32, 3)
+
+
+def test_oracle_position_reaches_goals_and_beats_constant_velocity(bench):
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.runner import run_benchmark
+
+    from metricnet_data.evaluation.episodes import load_episodes
+
+    ids = [e.episode_id for e in load_episodes(bench)]
+    best = Condition("oracle", "oracle", "position")
+    base = Condition("oracle", "constant", "velocity")
+    cfg = LoopConfig(max_steps=150)
+    res = run_benchmark(bench, ids, [0, 1], [best, base], cfg, workers=1, render_size=(32, 32))
+    a = [r for r in res if r.condition == best]
+    b = [r for r in res if r.condition == base]
+    assert len(a) == len(b) == 6
+    assert np.mean([r.fraction for r in a]) >= 0.95
+    assert sum(r.success for r in a) >= 5
+    assert np.mean([r.fraction for r in a]) > np.mean([r.fraction for r in b])
+    # same episode and seed: identical results when run again (determinism)
+    again = run_benchmark(bench, ids[:1], [0], [best], cfg, workers=1, render_size=(32, 32))
+    assert again[0].fraction == a[0].fraction and np.array_equal(again[0].path, a[0].path)
+
+
+class TinyDiffusionPolicy:
+    """A stand-in for a trained policy with the models' sampling protocol: a few denoising steps from noise
+    towards a straight path ahead, calling ``guidance(waypoints, i, n)`` and subtracting its correction."""
+
+    def __init__(self, steps: int = 4):
+        import torch
+
+        self.steps = steps
+        self.target = torch.stack([torch.arange(1, 9, dtype=torch.float32), torch.zeros(8)], 1)
+        self.calls = 0
+
+    def sample(self, context, goal, num_samples, guidance=None, generator=None):
+        import torch
+
+        assert len(context) == 4 and context[-1].dtype == np.uint8
+        x = torch.randn((num_samples, 8, 2), generator=generator) * 1.5 + self.target
+        for i in range(self.steps):
+            x = x + 0.5 * (self.target - x)
+            if guidance is not None:
+                c = guidance(x.clone(), i, self.steps)
+                if c is not None:
+                    self.calls += 1
+                    x = x - c
+        return x.numpy()
+
+
+class FixedScale:
+    def predict(self, frame, waypoints_norm):
+        assert frame.ndim == 3
+        return np.full(len(waypoints_norm), 0.25, dtype=np.float32)
+
+
+def test_metricnav_runs_end_to_end_with_sim_depth(bench):
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.controllers import NetworkScale
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.metricnav import MetricNavConfig
+    from metricnet_data.evaluation.sim_world import SimWorld
+
+    ep = load_episodes(bench)[0]
+    world = SimWorld(ep, render_size=(32, 32))
+    topo = ep.images(size=(32, 32))
+    pol = TinyDiffusionPolicy()
+    cfg = LoopConfig(max_steps=6, metricnav=MetricNavConfig(num_samples=12), depth_source="sim")
+    out = {}
+    for g in ("metricnav", "navidiffusor", "none"):
+        r = run_episode(ep, world, topo, Condition("tiny", "scalenet:x", "position", g), cfg, seed=1,
+                        camera=world.camera, policy=pol, scale=NetworkScale(FixedScale()))
+        assert r.steps >= 1 and r.path is not None and 0.0 <= r.fraction <= 1.0
+        out[g] = r
+    assert pol.calls > 0  # guidance was applied in the last denoising steps
+    r2 = run_episode(ep, world, topo, Condition("tiny", "scalenet:x", "position", "metricnav"), cfg, seed=1,
+                     camera=world.camera, policy=TinyDiffusionPolicy(), scale=NetworkScale(FixedScale()))
+    assert np.array_equal(r2.path, out["metricnav"].path)
+
+
+def test_exploration_scores_distance(bench):
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.runner import run_benchmark
+
+    res = run_benchmark(bench, ["ep001"], [0], [Condition("oracle", "oracle", "position")],
+                        LoopConfig(max_steps=5, mode="exploration"), render_size=(32, 32))
+    r = res[0]
+    assert r.mode == "exploration" and r.steps == 5 and r.distance > 3.0
+
+
+def test_cli_eval_sim_writes_report(bench, tmp_path):
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    out = tmp_path / "report"
+    res = CliRunner().invoke(app, [
+        "eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--scale", "oracle", "--scale", "constant",
+        "--control", "position", "--control", "velocity", "--seeds", "2", "--max-steps", "40", "--limit", "2",
+        "--render-size", "32", "--trajectory-plots", "1", "--workers", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    import pandas as pd
+
+    df = pd.read_csv(out / "results.csv")
+    assert len(df) == 2 * 2 * 4
+    assert set(df["condition"]) == {"oracle/oracle/position", "oracle/constant/position", "oracle/oracle/velocity",
+                                    "oracle/constant/velocity"}
+    table = (out / "table.md").read_text()
+    assert "Vel. control" in table and "Pos. control" in table
+    for f in ("boxplot_navigation.png", "index.html", "results.json", "trajectories/ep000.png"):
+        assert (out / f).exists(), f
+    assert (out / "boxplot_navigation.png").read_bytes()[:4] == b"\x89PNG"
+    # one report from two runs
+    out2 = tmp_path / "report2"
+    res = CliRunner().invoke(app, [
+        "eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--scale", "oracle", "--control", "position",
+        "--metricnav", "--samples", "6", "--seeds", "1", "--max-steps", "3", "--limit", "1", "--render-size", "32",
+        "--trajectory-plots", "0", "--out", str(out2)])
+    assert res.exit_code == 0, res.output
+    comb = tmp_path / "combined"
+    res = CliRunner().invoke(app, ["eval", "combine", str(out), str(out2), "--out", str(comb)])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(comb / "results.csv")
+    assert len(df) == 16 + 1 and (df["guidance"] == "metricnav").sum() == 1
+
+
+def test_cli_errors_name_the_problem(tmp_path):
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    res = CliRunner().invoke(app, ["eval", "sim", "--episodes", str(tmp_path / "nope"), "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "nope" in res.output
+    res = CliRunner().invoke(app, ["eval", "sim", "--episodes", str(tmp_path), "--scale", "bogus",
+                                   "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--scale" in res.output
