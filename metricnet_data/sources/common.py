@@ -40,7 +40,7 @@ def trajectory_attrs(cfg: dict, position: np.ndarray, cleaned: Cleaned, extra: d
     """Attributes kept on every trajectory: measured vs hand-typed spacing, cleaning notes, warnings."""
     hand = card(cfg).get("metric_waypoint_spacing")
     attrs = {
-        "measured_spacing_m": round(mean_step(position), 6),
+        "measured_spacing_m": mean_step(position),
         "cleaning": json.dumps(cleaned.notes(), sort_keys=True),
     }
     if hand is not None:

@@ -308,8 +308,10 @@ def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
         stamps = recv_a.copy()
         otime = np.frombuffer(orecv, dtype=np.int64).copy()
     notes.setdefault("time_source", "receive" if use_receive else "header")
-    ti = stamps.astype(np.float64) * 1e-9
-    to = otime.astype(np.float64) * 1e-9
+    # interpolate on times relative to the bag's first stamp: epoch seconds in float64 only resolve ~0.2 us
+    origin = int(min(stamps.min(), otime.min()))
+    ti = (stamps - origin).astype(np.float64) * 1e-9
+    to = (otime - origin).astype(np.float64) * 1e-9
     oxa, oya = np.asarray(ox), np.asarray(oy)
     oyawa = np.asarray(oyaw) + bc.yaw_offset
     runs = _odometry_runs(to, oxa, oya, bc)
@@ -340,6 +342,7 @@ def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
     notes["frames_ambiguous_odometry"] = int((covered > 1).sum())
     keep, piece, run_of = keep[ok], piece[ok], run_of[ok]
     t_k = ti[keep]
+    t_abs = (stamps[keep] // 1_000_000_000).astype(np.float64) + (stamps[keep] % 1_000_000_000).astype(np.float64) * 1e-9
     pos = np.empty((len(keep), 2))
     yaw = np.empty(len(keep))
     for r, (a, b) in enumerate(runs):
@@ -354,7 +357,7 @@ def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
     size = None
     if first_image is not None:
         size = _image_size(bag, *first_image)
-    return Plan(topic, msgtype, keep, recv_a, stamps, t_k, pos, yaw, breaks, use_receive, size, notes)
+    return Plan(topic, msgtype, keep, recv_a, stamps, t_abs, pos, yaw, breaks, use_receive, size, notes)
 
 
 def _image_size(bag: Bag, raw: bytes, conn) -> tuple[int, int] | None:
