@@ -2,50 +2,25 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
-from metricnet_data.core.trajectory import Trajectory
-from metricnet_data.store.builder import Source, build_dataset
 
 SIZE = 48
 
 
-def read_benchmark_source(source: Source, cfg: dict):
-    """One benchmark episode per procedural scene, laid out as `synth --purpose benchmark` writes it."""
-    from metricnet_data.sim.camera import Camera
-    from metricnet_data.sim.navgrid import build_navgrids, plan_episode
-    from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.scenes import generate_scene
+def make_benchmark(path: Path, episodes: int = 3, size: int = SIZE) -> Path:
+    """A small benchmark written by the real producer: `metricnet-data synth --purpose benchmark`."""
+    from typer.testing import CliRunner
 
-    p = source.params
-    scene = generate_scene(p["scene_seed"])
-    r = Renderer(scene, threads=1)
-    grid = build_navgrids(scene, renderer=r)[0]
-    ep = plan_episode(grid, np.random.default_rng(p["scene_seed"]), spacing=0.25)
-    cam = Camera(model="double_sphere", width=SIZE, height=SIZE, fx=SIZE * 0.45, fy=SIZE * 0.45,
-                 cx=(SIZE - 1) / 2, cy=(SIZE - 1) / 2, xi=0.6, height_m=0.5)
-    poses = np.c_[ep.position, ep.yaw]
-    rgb, _ = r.render_batch(poses, cam, floor_z=ep.floor_z)
-    jpgs = [cv2.imencode(".jpg", im[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes() for im in rgb]
-    yield Trajectory(
-        traj_id=f"ep{p['scene_seed']:03d}", dataset="bench", source=source.key, images=jpgs,
-        position=ep.position, yaw=ep.yaw, camera=cam.to_dict(), robot="turtlebot4", environment="sim", rate_hz=4.0,
-        attrs={"scene": json.dumps(scene.spec), "start_pose": json.dumps([*map(float, poses[0])]),
-               "level_z": float(ep.level_z)},
-    )
+    from metricnet_data.cli.main import app
 
-
-def make_benchmark(path: Path, scene_seeds=(0, 1, 2)) -> Path:
-    cfg = {"labels": {"horizon": 8, "context": 4, "strides": [1], "min_phi": 0.01, "seed": 0, "test_fraction": 0.0},
-           "store": {"sources_per_shard": 4}}
-    sources = [Source(key=f"scene{s}", params={"scene_seed": int(s)}) for s in scene_seeds]
-    res = build_dataset(path, "bench", sources, read_benchmark_source, cfg)
-    assert res.exit_code == 0
+    res = CliRunner().invoke(app, ["synth", "--scenes", "procedural", "--purpose", "benchmark", "--trajectories",
+                                   str(episodes), "--per-scene", "1", "--image-size", f"{size}x{size}", "--seed", "0",
+                                   "--out", str(path)])
+    assert res.exit_code == 0, res.output
     return path
 
 
@@ -58,7 +33,7 @@ def test_episodes_load(bench):
     from metricnet_data.evaluation.episodes import load_episodes
 
     eps = load_episodes(bench)
-    assert [e.episode_id for e in eps] == ["ep000", "ep001", "ep002"]
+    assert len(eps) == 3 and [e.episode_id for e in eps] == sorted(e.episode_id for e in eps)
     for e in eps:
         assert e.length >= 7.0 and abs(e.spacing - 0.25) < 0.02
         assert e.scene["kind"] == "procedural"
@@ -76,6 +51,8 @@ def test_oracle_position_reaches_goals_and_beats_constant_velocity(bench):
     ids = [e.episode_id for e in load_episodes(bench)]
     best = Condition("oracle", "oracle", "position")
     base = Condition("oracle", "constant", "velocity")
+    # equal step budget (each step = one policy call and one control period): 150 steps of v_max / f = 0.05 m
+    # cover at most 7.5 m, less than any topomap; metric waypoints executed in full cover ~1 m per step
     cfg = LoopConfig(max_steps=150)
     res = run_benchmark(bench, ids, [0, 1], [best, base], cfg, workers=1, render_size=(32, 32))
     a = [r for r in res if r.condition == best]
@@ -149,7 +126,10 @@ def test_exploration_scores_distance(bench):
     from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
     from metricnet_data.evaluation.runner import run_benchmark
 
-    res = run_benchmark(bench, ["ep001"], [0], [Condition("oracle", "oracle", "position")],
+    from metricnet_data.evaluation.episodes import load_episodes
+
+    eid = load_episodes(bench)[1].episode_id
+    res = run_benchmark(bench, [eid], [0], [Condition("oracle", "oracle", "position")],
                         LoopConfig(max_steps=5, mode="exploration"), render_size=(32, 32))
     r = res[0]
     assert r.mode == "exploration" and r.steps == 5 and r.distance > 3.0
@@ -174,8 +154,9 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
                                     "oracle/constant/velocity"}
     table = (out / "table.md").read_text()
     assert "Vel. control" in table and "Pos. control" in table
-    for f in ("boxplot_navigation.png", "index.html", "results.json", "trajectories/ep000.png"):
+    for f in ("boxplot_navigation.png", "index.html", "results.json"):
         assert (out / f).exists(), f
+    assert len(list((out / "trajectories").glob("*.png"))) == 1
     assert (out / "boxplot_navigation.png").read_bytes()[:4] == b"\x89PNG"
     # one report from two runs
     out2 = tmp_path / "report2"

@@ -109,3 +109,29 @@ def test_scales():
     assert np.allclose(OracleScale()(wp, ScaleContext(true_path_ahead=truth)), 0.3)
     m = metric_waypoints(wp * 2.0, np.array([0.3, 0.3, 0.3]))
     assert np.allclose(m[0, :, 0], np.arange(1, 9) * 0.3)
+
+
+class _NarrowL:
+    """A 0.5 m wide L-shaped corridor (clearance 0.08 m for the 0.17 m robot) and a trivial camera."""
+
+    def render(self, x, y, yaw):
+        return np.zeros((8, 8, 3), np.uint8), np.ones((8, 8), np.float32)
+
+    def collides(self, x, y, r=0.17):
+        a = (-0.25 + r < x < 4.25 - r) and (-0.25 + r < y < 0.25 - r)
+        b = (3.75 + r < x < 4.25 - r) and (-0.25 + r < y < 4.0 - r)
+        return not (a or b)
+
+
+def test_velocity_control_cuts_the_corner_position_control_does_not():
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.episodes import Episode
+
+    pts = np.array([(x, 0.0) for x in np.arange(0, 4.0, 0.25)] + [(4.0, y) for y in np.arange(0.0, 3.8, 0.25)])
+    ep = Episode("narrow-l", "-", pts, np.zeros(len(pts)), {}, {"kind": "toy"}, np.array([0.0, 0.0, 0.0]))
+    topo = [np.zeros((8, 8, 3), np.uint8)] * len(pts)
+    cfg = LoopConfig(max_steps=500)
+    pos = run_episode(ep, _NarrowL(), topo, Condition("oracle", "oracle", "position"), cfg, seed=0)
+    vel = run_episode(ep, _NarrowL(), topo, Condition("oracle", "constant", "velocity"), cfg, seed=0)
+    assert pos.success and not pos.collided
+    assert vel.collided and vel.fraction < 0.6

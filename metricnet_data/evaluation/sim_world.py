@@ -24,6 +24,10 @@ def resize_camera(camera, width: int, height: int):
 
 
 def _nav_cfg(attrs: dict) -> dict | None:
+    """The navigation settings the episode was planned with (``synth`` records them under ``episode.nav``)."""
+    ep = attrs.get("episode")
+    if isinstance(ep, dict) and isinstance(ep.get("nav"), dict):
+        return ep["nav"]
     for k in ("nav", "navgrid", "nav_cfg"):
         v = attrs.get(k)
         if isinstance(v, dict):
@@ -61,7 +65,7 @@ class SimWorld:
 
     @staticmethod
     def _grid_for(grids, episode):
-        level = episode.attrs.get("level_z")
+        level = episode.attrs.get("level_z", episode.attrs.get("floor_z"))
         if level is not None:
             return min(grids, key=lambda g: abs(g.level_z - float(level)))
         x, y = float(episode.start[0]), float(episode.start[1])
