@@ -65,8 +65,9 @@ def draw_frame(index: int, frame: int, yaw: float, size: tuple[int, int], seed: 
             x = int((0.5 - bearing / (np.pi / 3)) * w)
             colour = tuple(int(c) for c in ((40 * k) % 255, (90 + 50 * k) % 255, (200 - 30 * k) % 255))
             cv2.rectangle(img, (x - w // 40, horizon - h // 4), (x + w // 40, horizon + h // 10), colour, -1)
-    if noise > 0:
-        n = rng.normal(0.0, noise, size=(h, w, 3)).astype(np.float32)
+    if noise > 0:  # grain at half resolution: texture like gravel or carpet, and cheap to draw
+        n = rng.standard_normal(((h + 1) // 2, (w + 1) // 2, 3), dtype=np.float32) * np.float32(noise)
+        n = cv2.resize(n, (w, h), interpolation=cv2.INTER_LINEAR)
         img = np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)
     scale = max(h / 240.0, 0.3)
     cv2.putText(img, f"{index}:{frame}", (2, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,

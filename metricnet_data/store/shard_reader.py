@@ -122,8 +122,18 @@ class ShardReader:
         return self.images(shard, traj_id)[int(index)].tobytes()
 
     def jpegs(self, shard: str, traj_id: str, indices) -> list[bytes]:
+        """Several frames in one HDF5 read (an element selection keeps the order given)."""
         ds = self.images(shard, traj_id)
-        return [ds[int(i)].tobytes() for i in indices]
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size == 0:
+            return []
+        if idx.min() < 0 or idx.max() >= ds.shape[0]:
+            raise IndexError(f"{shard}:{traj_id}: frame index out of range 0..{ds.shape[0] - 1}: {idx.tolist()}")
+        out = np.empty(idx.size, dtype=object)
+        fspace = ds.id.get_space()
+        fspace.select_elements(idx.astype(np.uint64).reshape(-1, 1))
+        ds.id.read(h5py.h5s.create_simple((idx.size,)), fspace, out)
+        return [a.tobytes() for a in out]
 
     def array(self, shard: str, traj_id: str, name: str, index=None) -> np.ndarray:
         ds = self.group(shard, traj_id)[name]
