@@ -123,7 +123,7 @@ class Bag:
                 tried.append(f"{topic} (type {', '.join(have)}, expected {want or ' or '.join(allowed)})")
                 continue
             return topic, conns[0].msgtype, conns
-        present = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(topics.items())) or "none"
+        present = ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(topics.items())) or "none"
         raise SourceError(self.key, f"no usable {role} topic: tried {'; '.join(tried) or 'nothing'}. "
                                     f"Topics in the bag: {present}. Set the {role} topics in the pipeline file")
 
