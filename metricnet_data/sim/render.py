@@ -5,8 +5,9 @@ Embree together, and frames are spread over threads (Embree releases the GIL). C
 colours lit by two fixed directional lights plus ambient (precomputed per face, so shading is one table lookup).
 Depth is *range* along each ray in metres (see ``camera.py``); 0 where there is no measurement.
 
-Anti-aliasing (``antialias=True``): pixels on a triangle boundary (their face differs from a 4-neighbour's) are
-re-cast with 4 sub-pixel rays and averaged; typically 5-15% of the pixels, so it costs far less than 4x.
+Anti-aliasing (``antialias=True``): pixels on a visible edge (R+G+B differs from a 4-neighbour's by more than
+``_AA_THRESHOLD``) get two more rays at sub-pixel offsets (-0.3, -0.3) and (+0.3, +0.3), averaged with the centre
+sample; typically ~10% of the pixels, so it costs about a third more, not 3x. Depth always comes from the pixel-centre ray.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from .scenes import Scene
 
 BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
+_AA_THRESHOLD = 48  # difference of R+G+B (0..765) between neighbours that marks a visible edge
 
 
 def _rot_z(yaw: float) -> np.ndarray:
@@ -57,6 +59,7 @@ class Renderer:
                                   vertices=(scene.vertices - self.origin).astype(np.float32),
                                   indices=np.ascontiguousarray(scene.faces, dtype=np.int32))
         self.lut = shade_faces(scene, ambient)
+        self.lum = self.lut.sum(axis=1, dtype=np.int16)  # brightness per face (edge detection)
         self._ray_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
@@ -133,50 +136,72 @@ class Renderer:
 
     def _render_frames(self, frames, poses, fz, camera, dirs, idx, rgb, depth):
         P = len(idx)
-        k = len(frames)
-        d_all = np.empty((k, P, 3), np.float32)
+        f0, f1 = frames[0], frames[-1] + 1  # groups are contiguous
+        k = f1 - f0
+        c, s = np.cos(poses[f0:f1, 2]), np.sin(poses[f0:f1, 2])
+        rt = np.zeros((k, 3, 3), np.float32)  # transposed yaw rotations: row vectors times rt
+        rt[:, 0, 0], rt[:, 0, 1], rt[:, 1, 0], rt[:, 1, 1], rt[:, 2, 2] = c, s, -s, c, 1.0
+        d_all = np.matmul(dirs[None], rt)
+        org = np.stack([poses[f0:f1, 0], poses[f0:f1, 1], fz[f0:f1] + camera.height_m], 1) - self.origin
         o_all = np.empty((k, P, 3), np.float32)
-        for j, f in enumerate(frames):
-            x, y, yaw = poses[f]
-            rz = _rot_z(yaw).astype(np.float32)
-            np.matmul(dirs, rz.T, out=d_all[j])
-            o_all[j] = (np.array([x, y, fz[f] + camera.height_m]) - self.origin).astype(np.float32)
+        o_all[:] = org.astype(np.float32)[:, None, :]
         res = self._embree.run(o_all.reshape(-1, 3), d_all.reshape(-1, 3), output=1)
         prim = np.asarray(res["primID"]).reshape(k, P)
         tfar = np.asarray(res["tfar"], dtype=np.float32).reshape(k, P)
-        for j, f in enumerate(frames):
-            pj = prim[j]
-            rgb[f, idx] = self.lut[pj]
-            depth[f, idx] = np.where(pj >= 0, tfar[j], np.float32(0.0))
-            if self.antialias:
-                self._antialias(f, pj, poses[f], fz[f], camera, idx, rgb)
+        full = P == rgb.shape[1]
+        if full:
+            rgb[f0:f1] = self.lut[prim]
+            depth[f0:f1] = np.where(prim >= 0, tfar, np.float32(0.0))
+        else:
+            rgb[f0:f1, idx] = self.lut[prim]
+            depth[f0:f1, idx] = np.where(prim >= 0, tfar, np.float32(0.0))
+        if self.antialias:
+            if full:
+                lum = self.lum[prim]
+            else:
+                lum = np.zeros((k, rgb.shape[1]), np.int16)
+                lum[:, idx] = self.lum[prim]
+            self._antialias(f0, f1, rt, org, camera, rgb, lum)
 
-    def _antialias(self, f, prim_valid, pose, fz, camera, idx, rgb):
+    def _sub_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """(H*W, S, 3) float32 robot-frame directions of S sub-pixel rays per pixel, and their (H*W, S) valid mask."""
+        import json
+
+        key = "aa:" + json.dumps(camera.to_dict(), sort_keys=True)
+        hit = self._ray_cache.get(key)
+        if hit is None:
+            u, v = camera.pixel_grid()
+            offs = np.array([[-0.3, -0.3], [0.3, 0.3]])
+            d, ok = camera.rays_at(u.reshape(-1, 1) + offs[None, :, 0], v.reshape(-1, 1) + offs[None, :, 1])
+            hit = ((d @ camera.robot_from_camera().T).astype(np.float32), ok)
+            self._ray_cache[key] = hit
+        return hit
+
+    def _antialias(self, f0, f1, rt, org, camera, rgb, lum):
+        """Re-cast pixels on a visible edge (brightness differs from a 4-neighbour's) with 2 more sub-pixel rays."""
         H, W = camera.height, camera.width
-        pid = np.full(H * W, -2, np.int64)
-        pid[idx] = prim_valid
-        pid = pid.reshape(H, W)
-        edge = np.zeros((H, W), bool)
-        dh = pid[:, 1:] != pid[:, :-1]
-        dv = pid[1:, :] != pid[:-1, :]
-        edge[:, 1:] |= dh
-        edge[:, :-1] |= dh
-        edge[1:, :] |= dv
-        edge[:-1, :] |= dv
-        edge &= pid != -2
-        rows, cols = np.nonzero(edge)
-        if len(rows) == 0:
+        lum = lum.reshape(-1, H, W)
+        dh = np.abs(lum[:, :, 1:] - lum[:, :, :-1]) > _AA_THRESHOLD
+        dv = np.abs(lum[:, 1:] - lum[:, :-1]) > _AA_THRESHOLD
+        edge = np.zeros(lum.shape, bool)
+        edge[:, :, 1:] |= dh
+        edge[:, :, :-1] |= dh
+        edge[:, 1:] |= dv
+        edge[:, :-1] |= dv
+        fr, pix = np.nonzero(edge.reshape(len(lum), -1))
+        if len(fr) == 0:
             return
-        offs = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
-        u = cols[:, None] + offs[None, :, 0]
-        v = rows[:, None] + offs[None, :, 1]
-        d, ok = camera.rays_at(u, v)
-        x, y, yaw = pose
-        rot = _rot_z(yaw) @ camera.robot_from_camera()
-        dw = (d.reshape(-1, 3) @ rot.T).astype(np.float32)
-        o = np.broadcast_to((np.array([x, y, fz + camera.height_m]) - self.origin).astype(np.float32), dw.shape)
-        res = self._embree.run(np.ascontiguousarray(o), np.ascontiguousarray(dw), output=0)
-        p = np.asarray(res).reshape(-1, 4)
-        p = np.where(ok, p, -1)
-        col = self.lut[p].astype(np.uint16).sum(axis=1)
-        rgb[f, rows * W + cols] = ((col + 2) // 4).astype(np.uint8)
+        sub, ok = self._sub_rays(camera)
+        d = sub[pix]  # (E, 4, 3)
+        bounds = np.searchsorted(fr, np.arange(len(lum) + 1))
+        for j in range(len(lum)):
+            a, b = bounds[j], bounds[j + 1]
+            if b > a:
+                d[a:b] = d[a:b] @ rt[j]
+        ns = d.shape[1]
+        o = np.repeat(org.astype(np.float32)[fr], ns, axis=0)
+        p = np.asarray(self._embree.run(o, d.reshape(-1, 3), output=0)).reshape(-1, ns)
+        p = np.where(ok[pix], p, -1)
+        flat = rgb[f0:f1]
+        col = self.lut[p].sum(axis=1, dtype=np.uint16) + flat[fr, pix]
+        flat[fr, pix] = ((col + (ns + 1) // 2) // (ns + 1)).astype(np.uint8)

@@ -154,7 +154,7 @@ def _open_scene(source, cfg) -> _SceneContext:
         raise SourceError(where, str(e)) from e
     if notes:
         scene.spec["warnings"] = sorted(set(notes))
-    threads = cfg.get("render", {}).get("threads") or int(os.environ.get("METRICNET_RENDER_THREADS", "0")) or None
+    threads = int(os.environ.get("METRICNET_RENDER_THREADS", "0")) or None
     renderer = Renderer(scene, antialias=bool(cfg.get("render", {}).get("antialias", True)), threads=threads)
     grids = [g for g in build_navgrids(scene, cfg.get("nav"), renderer) if g.free_area_m2 >= 2.0]
     if not grids:
@@ -283,10 +283,6 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
     cfg["dataset"] = name or cfg.get("dataset") or f"sim-{scenes}"
     cfg["scenes"] = scenes
     cfg["per_scene"] = int(per_scene)
-    render = dict(cfg.get("render", {}))
-    if not render.get("threads"):
-        render["threads"] = max(1, (os.cpu_count() or 1) // max(1, workers))
-    cfg["render"] = render
     if scenes == "procedural":
         if trajectories is None:
             trajectories = int(cfg.get("trajectories", per_scene))
@@ -297,11 +293,13 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
             raise ValueError(f"--scenes {scenes} needs --scene-dir DIR (the folder holding the {scenes} scenes)")
         sources = mesh_sources(scenes, scene_dir, trajectories, per_scene)
         input_root = str(Path(scene_dir).resolve())
-    # threads only change speed, never bytes: keep them out of the configuration hash (resume across machines)
-    exec_cfg = cfg.pop("render")
-    cfg["render"] = {k: v for k, v in exec_cfg.items() if k != "threads"}
-    cfg.setdefault("execution", {})["render_threads"] = exec_cfg["threads"]
-    os.environ["METRICNET_RENDER_THREADS"] = str(exec_cfg["threads"])
+    # renderer threads share the cores with the worker processes; they change speed, never bytes, so they stay
+    # out of the configuration hash (a dataset resumes on a machine with another core count)
+    render = dict(cfg.get("render", {}))
+    threads = render.pop("threads", None) or max(1, (os.cpu_count() or 1) // max(1, min(workers, len(sources))))
+    cfg["render"] = render
+    cfg.setdefault("execution", {})["render_threads"] = int(threads)
+    os.environ["METRICNET_RENDER_THREADS"] = str(int(threads))
     return build_dataset(out, cfg["dataset"], sources, read_scene, cfg, workers=workers, force=force,
                          num_shards=num_shards, shard_index=shard_index, executor=executor,
                          input_root=input_root)
