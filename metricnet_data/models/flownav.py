@@ -1,0 +1,99 @@
+"""FlowNav: NoMaD's goal-masked encoder plus one depth token, and conditional flow matching instead of DDPM.
+
+* depth token: a frozen DINOv2 (Depth-Anything-V2's ViT-S encoder by default) on the current frame, resized to
+  ``depth_image_size``; the mean of its patch tokens (after the final LayerNorm) is projected to ``encoding`` and
+  appended to the transformer's input as one extra token;
+* flow matching: x0 ~ N(0, I), x1 = the normalised actions, t ~ U(0, 1), x_t = t x1 + (1 - t) x0; the U-Net
+  predicts the velocity x1 - x0 (MSE, masked by ``action_mask``); the loss keeps NoMaD's
+  alpha * distance MSE + (1 - alpha) * action term;
+* sampling: 10 Euler steps from t = 0 to t = 1.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .backbones import build_dinov2, dinov2_patch_tokens, set_frozen
+from .nomad import Guidance, NoMaD
+
+
+class FlowNav(NoMaD):
+    kind = "flownav"
+
+    def __init__(self, cfg=None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
+        super().__init__(cfg, delta_min, delta_max)
+        c = self.cfg
+        if c.depth_image_size % c.depth.patch_size:
+            raise ValueError(
+                f"depth_image_size {c.depth_image_size} is not a multiple of the depth patch size {c.depth.patch_size}"
+            )
+        self.depth_encoder = build_dinov2(c.depth)
+        set_frozen(self.depth_encoder, c.depth.frozen)
+        self.depth_proj = nn.Linear(c.depth.hidden_size, c.encoding)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if getattr(self, "depth_encoder", None) is not None and self.cfg.depth.frozen:
+            self.depth_encoder.eval()
+        return self
+
+    def _extra_tokens(self) -> int:
+        return 1
+
+    def _time_scale(self) -> float:
+        return 100.0  # t in [0, 1] spread over the sinusoidal embedding's range
+
+    def _build_sampler(self) -> None:
+        self.scheduler = None
+
+    def extra_tokens(self, obs: torch.Tensor) -> torch.Tensor:
+        current = obs[:, -3:]
+        s = self.cfg.depth_image_size
+        if current.shape[-1] != s:
+            current = F.interpolate(current, size=(s, s), mode="bilinear", align_corners=False)
+        if self.cfg.depth.frozen:
+            with torch.no_grad():
+                tok = dinov2_patch_tokens(self.depth_encoder, current)
+        else:
+            tok = dinov2_patch_tokens(self.depth_encoder, current)
+        return self.depth_proj(tok.mean(dim=1))[:, None, :]
+
+    def generative_loss(self, ctx: torch.Tensor, actions: torch.Tensor, gen: torch.Generator | None):
+        B = actions.shape[0]
+        x0 = torch.randn(actions.shape, generator=gen, device=actions.device, dtype=actions.dtype)
+        t = torch.rand((B,), generator=gen, device=actions.device, dtype=actions.dtype)
+        xt = t[:, None, None] * actions + (1 - t[:, None, None]) * x0
+        v = self.noise_net(xt, t, ctx)
+        return ((v.float() - (actions - x0).float()) ** 2).mean(dim=(1, 2))
+
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        ctx: torch.Tensor,
+        num_samples: int,
+        guidance: Guidance | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """K action sequences by Euler integration of the velocity field, t_i = i / N, i = 0..N-1.
+
+        At step i the clean estimate is x1 = x + (1 - t_i) v; when ``guidance`` is given it is called with the
+        waypoints of x1, and the step uses the velocity that points at the corrected x1'
+        (x_{i+1} = x + dt v + dt / (1 - t_i) (x1' - x1); exact at the last step).
+        """
+        n = self.cfg.num_steps
+        dev = ctx.device
+        cond = ctx.expand(num_samples, -1)
+        x = torch.randn((num_samples, self.cfg.horizon, 2), generator=generator, device="cpu").to(dev)
+        dt = 1.0 / n
+        for i in range(n):
+            t = i / n
+            v = self.noise_net(x, torch.full((num_samples,), t, device=dev), cond).float()
+            nxt = x + dt * v
+            x1 = x + (1 - t) * v
+            corrected = self._apply_guidance(x1, guidance, i, n, clip=False)
+            if corrected is not None:
+                nxt = nxt + dt / (1 - t) * (corrected - x1)
+            x = nxt
+        return x.clamp(-1.0, 1.0)

@@ -1,0 +1,178 @@
+"""Inference handles over a trained run folder: the sampling API the evaluation builds on.
+
+``load_policy(run_dir, device="cpu") -> PolicyHandle`` (NoMaD or FlowNav) and
+``load_scalenet(run_dir, device="cpu") -> ScaleHandle`` read ``run_dir/last`` (or a checkpoint folder given
+directly), rebuild the model from the checkpoint's ``meta.json`` and load its weights (policies: the EMA weights).
+Images are preprocessed exactly as in training, with the sizes the checkpoint records
+(``metricnet_data.training.preprocess.preprocess_policy`` / ``preprocess_metricnet``).
+
+Sampling and guidance (``PolicyHandle.sample``):
+
+* the context vector is computed once for the observation; K trajectories are drawn in one batch;
+* ``guidance(waypoints, step_index, num_steps)`` is called once per denoising (NoMaD, DDPM) or integration
+  (FlowNav, Euler) step, ``step_index = 0 .. num_steps - 1`` in order (0 the noisiest / t = 0, num_steps - 1 the
+  last step), with ``waypoints`` a (K, 8, 2) float32 tensor: the model's current estimate of the *clean*
+  trajectory in normalised waypoint units (cumulative sum of the unnormalised deltas, current robot frame,
+  x forward, y left, mean step ~1). It runs under ``torch.enable_grad()`` on a detached copy, so it may call
+  ``waypoints.requires_grad_()`` and differentiate a cost. It returns ``None`` (no change) or a (K, 8, 2)
+  correction that is *subtracted* from those waypoints (e.g. ``mu * grad``); the step then proceeds from the
+  corrected clean estimate (DDPM: the posterior mean uses the corrected x0; Euler: the velocity points at the
+  corrected endpoint). A correction at the last step therefore moves the returned trajectory by exactly
+  ``-correction`` (up to the [-1, 1] clipping of the normalised deltas). Choosing the steps to act on (MetricNav:
+  the last two) is the callback's business.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..training import checkpoint as ckpt
+
+Guidance = Callable[[torch.Tensor, int, int], "torch.Tensor | None"]
+
+
+def _preprocessors():
+    from ..training.preprocess import preprocess_metricnet, preprocess_policy
+
+    return preprocess_metricnet, preprocess_policy
+
+
+def _check_frame(frame, what: str) -> np.ndarray:
+    a = np.asarray(frame)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{what}: expected an RGB uint8 image HxWx3, got dtype {a.dtype} shape {a.shape}")
+    return a
+
+
+@dataclass
+class PolicyHandle:
+    model: torch.nn.Module
+    meta: dict
+    device: torch.device
+    checkpoint: Path
+
+    @property
+    def kind(self) -> str:
+        return self.meta["kind"]
+
+    @property
+    def context_size(self) -> int:
+        return int(self.model.cfg.context)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.model.cfg.num_steps)
+
+    @property
+    def action_stats(self) -> dict:
+        return self.meta.get("action_normalisation", {})
+
+    def _inputs(self, context: list, goal) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        _, prep = _preprocessors()
+        size = int(self.meta["preprocessing"]["image_size"])
+        if len(context) != self.context_size:
+            raise ValueError(f"expected {self.context_size} context frames (oldest first, current last), "
+                             f"got {len(context)}")
+        frames = [prep(_check_frame(f, f"context frame {i}"), size) for i, f in enumerate(context)]
+        obs = torch.cat(frames, dim=0)[None].to(self.device)
+        if goal is None:
+            g = torch.zeros(1, 3, size, size, device=self.device)
+            mask = torch.ones(1, device=self.device)
+        else:
+            g = prep(_check_frame(goal, "goal image"), size)[None].to(self.device)
+            mask = torch.zeros(1, device=self.device)
+        return obs, g, mask
+
+    @torch.no_grad()
+    def sample(
+        self,
+        context: list[np.ndarray],
+        goal: np.ndarray | None,
+        num_samples: int,
+        guidance: Guidance | None = None,
+        generator: torch.Generator | None = None,
+    ) -> np.ndarray:
+        """(K, 8, 2) float32 normalised waypoints; goal None masks the goal (exploration)."""
+        obs, g, mask = self._inputs(context, goal)
+        ctx = self.model.context(obs, g, mask)
+        actions = self.model.sample_actions(ctx, int(num_samples), guidance=guidance, generator=generator)
+        wp = self.model.normaliser.actions_to_waypoints(actions.float())
+        return wp.cpu().numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def predict_distance(self, context: list[np.ndarray], goal: np.ndarray) -> float:
+        """Predicted temporal distance (in frames of the training stride) from the observation to the goal."""
+        if goal is None:
+            raise ValueError("predict_distance needs a goal image")
+        obs, g, mask = self._inputs(context, goal)
+        return float(self.model.predict_distance(self.model.context(obs, g, mask))[0])
+
+
+@dataclass
+class ScaleHandle:
+    model: torch.nn.Module
+    meta: dict
+    device: torch.device
+    checkpoint: Path
+
+    @torch.no_grad()
+    def predict(self, frame: np.ndarray, waypoints_norm: np.ndarray) -> np.ndarray:
+        """phi (K,) in metres for K normalised trajectories (any mean step: renormalised to 1) seen from ``frame``."""
+        from .metricnet import MM_PER_M, renormalise_mean_step_torch
+
+        prep, _ = _preprocessors()
+        size = int(self.meta["preprocessing"]["image_size"])
+        img = prep(_check_frame(frame, "frame"), size)[None].to(self.device)
+        wp = torch.as_tensor(np.asarray(waypoints_norm, dtype=np.float32))
+        if wp.ndim == 2:
+            wp = wp[None]
+        if wp.ndim != 3 or wp.shape[-1] != 2:
+            raise ValueError(f"waypoints_norm: expected (K, H, 2), got {tuple(wp.shape)}")
+        wp1, _ = renormalise_mean_step_torch(wp)
+        mm = self.model(img, wp1.to(self.device))
+        return (mm.float().cpu().numpy() / MM_PER_M).astype(np.float32)
+
+    def metric_waypoints(self, frame: np.ndarray, waypoints_norm: np.ndarray) -> np.ndarray:
+        """(K, H, 2) metric waypoints: the renormalised trajectories times their predicted phi."""
+        from ..core.labels import renormalise_mean_step
+
+        wp1, _ = renormalise_mean_step(np.asarray(waypoints_norm, dtype=np.float64))
+        return (wp1 * self.predict(frame, waypoints_norm)[:, None, None]).astype(np.float32)
+
+
+def _load(run_dir, device, kinds: tuple[str, ...]):
+    folder = ckpt.latest_checkpoint(run_dir)
+    meta = ckpt.read_meta(folder)
+    kind = meta.get("kind")
+    if kind not in kinds:
+        raise ValueError(f"{folder}: a {kind!r} checkpoint, expected {' or '.join(kinds)}")
+    dev = torch.device(device)
+    if kind == "scalenet":
+        from .metricnet import MetricNet
+
+        model = MetricNet(meta["model"])
+        state = ckpt.read_weights(folder)
+    else:
+        from .nomad import build_policy
+
+        st = meta.get("action_normalisation") or {}
+        model = build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
+        state = ckpt.read_weights(folder, ema=True)
+    model.load_state_dict(state, strict=True)
+    model.to(dev).eval()
+    return model, meta, dev, folder
+
+
+def load_policy(run_dir: str | Path, device: str = "cpu") -> PolicyHandle:
+    model, meta, dev, folder = _load(run_dir, device, ("nomad", "flownav"))
+    return PolicyHandle(model, meta, dev, folder)
+
+
+def load_scalenet(run_dir: str | Path, device: str = "cpu") -> ScaleHandle:
+    model, meta, dev, folder = _load(run_dir, device, ("scalenet",))
+    return ScaleHandle(model, meta, dev, folder)

@@ -1,0 +1,249 @@
+"""MetricNet (ScaleNet in the CLI): predicts the metric scale phi of a normalised trajectory from the current frame.
+
+Architecture (``specs/method.md``; the defaults below are the paper's):
+
+* waypoint token: Conv1d(2->64, k3, s2, p1) -> BN -> GELU -> Conv1d(64->128, k3, s2, p1) -> BN -> GELU ->
+  flatten (128 x 2 = 256) -> Linear(256->D) -> BN -> GELU: one token;
+* image tokens: EfficientNet-B0 ``extract_features`` (7 x 7 x 1280 at 224) -> residual projection block to D;
+* depth tokens: DINOv2 ViT-S/14 (Depth-Anything-V2's encoder), last block after the final LayerNorm, class token
+  dropped (16 x 16 = 256 tokens of 384 at 224) -> residual MLP block to D; frozen by default;
+* transformer encoder over [CLS, image, depth, waypoint] (307 tokens at the paper config): 3 layers, 6 heads,
+  D 384, feed-forward 1536, dropout 0.1, fixed sinusoidal positions;
+* head on CLS: LayerNorm -> Linear(D->128) -> GELU -> Linear(128->64) -> GELU -> Linear(64->1), in millimetres;
+* loss: lambda * MSE(phi_pred_mm, phi_gt_mm), lambda = 1e-3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from .backbones import (
+    DepthEncoderConfig,
+    EfficientNetConfig,
+    build_dinov2,
+    build_efficientnet,
+    dinov2_patch_tokens,
+    efficientnet_feature_dim,
+    efficientnet_feature_grid,
+    set_frozen,
+)
+
+MM_PER_M = 1000.0
+
+
+@dataclass
+class MetricNetConfig:
+    image_size: int = 224
+    horizon: int = 8
+    d_model: int = 384
+    num_layers: int = 3
+    num_heads: int = 6
+    ff_dim: int = 1536
+    dropout: float = 0.1
+    loss_lambda: float = 1e-3
+    use_depth: bool = True
+    effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
+    depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "MetricNetConfig":
+        d = dict(d or {})
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown MetricNet model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
+        return cls(
+            **known,
+            effnet=EfficientNetConfig.from_dict(d.get("effnet")),
+            depth=DepthEncoderConfig.from_dict(d.get("depth")),
+        )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def image_tokens(self) -> int:
+        return efficientnet_feature_grid(self.image_size) ** 2
+
+    @property
+    def depth_tokens(self) -> int:
+        return (self.image_size // self.depth.patch_size) ** 2 if self.use_depth else 0
+
+    @property
+    def num_tokens(self) -> int:
+        """CLS + image + depth + waypoint tokens (307 at the paper config)."""
+        return 1 + self.image_tokens + self.depth_tokens + 1
+
+
+def sinusoidal_table(length: int, dim: int) -> torch.Tensor:
+    """Fixed (length, dim) sine/cosine position table (Vaswani et al.)."""
+    pos = torch.arange(length, dtype=torch.float32)[:, None]
+    i = torch.arange(0, dim, 2, dtype=torch.float32)
+    freq = torch.exp(-math.log(10000.0) * i / dim)
+    table = torch.zeros(length, dim)
+    table[:, 0::2] = torch.sin(pos * freq)
+    table[:, 1::2] = torch.cos(pos * freq[: table[:, 1::2].shape[1]])
+    return table
+
+
+class ResidualProjection(nn.Module):
+    """Linear projection to D followed by one residual MLP block: y = P x; y + MLP(LN(y))."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int | None = None):
+        super().__init__()
+        hidden = hidden or out_dim
+        self.proj = nn.Linear(in_dim, out_dim)
+        self.norm = nn.LayerNorm(out_dim)
+        self.fc1 = nn.Linear(out_dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.proj(x)
+        return y + self.fc2(self.act(self.fc1(self.norm(y))))
+
+
+class WaypointEncoder(nn.Module):
+    """(B, H, 2) normalised waypoints -> (B, D): the 1-D conv encoder of the paper."""
+
+    def __init__(self, horizon: int, d_model: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv1d(2, 64, kernel_size=3, stride=2, padding=1),
+            nn.BatchNorm1d(64),
+            nn.GELU(),
+            nn.Conv1d(64, 128, kernel_size=3, stride=2, padding=1),
+            nn.BatchNorm1d(128),
+            nn.GELU(),
+            nn.Flatten(),
+        )
+        length = horizon
+        for _ in range(2):
+            length = (length + 2 - 3) // 2 + 1
+        self.flat_dim = 128 * length  # 256 for the 8-waypoint horizon
+        self.out = nn.Sequential(nn.Linear(self.flat_dim, d_model), nn.BatchNorm1d(d_model), nn.GELU())
+
+    def forward(self, waypoints: torch.Tensor) -> torch.Tensor:
+        return self.out(self.net(waypoints.transpose(1, 2)))
+
+
+class MetricNet(nn.Module):
+    def __init__(self, cfg: MetricNetConfig | dict | None = None):
+        super().__init__()
+        cfg = cfg if isinstance(cfg, MetricNetConfig) else MetricNetConfig.from_dict(cfg)
+        self.cfg = cfg
+        D = cfg.d_model
+        self.image_encoder = build_efficientnet(cfg.effnet, cfg.image_size)
+        self.image_proj = ResidualProjection(efficientnet_feature_dim(self.image_encoder), D)
+        if cfg.use_depth:
+            if cfg.image_size % cfg.depth.patch_size:
+                raise ValueError(
+                    f"image_size {cfg.image_size} is not a multiple of the depth patch size {cfg.depth.patch_size}"
+                )
+            self.depth_encoder = build_dinov2(cfg.depth)
+            self.depth_proj = ResidualProjection(cfg.depth.hidden_size, D)
+            set_frozen(self.depth_encoder, cfg.depth.frozen)
+        else:
+            self.depth_encoder = None
+            self.depth_proj = None
+        self.waypoint_encoder = WaypointEncoder(cfg.horizon, D)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, D))
+        nn.init.normal_(self.cls_token, std=0.02)
+        self.register_buffer("positions", sinusoidal_table(cfg.num_tokens, D)[None], persistent=False)
+        layer = nn.TransformerEncoderLayer(
+            D, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True
+        )
+        self.transformer = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
+        self.head = nn.Sequential(
+            nn.LayerNorm(D),
+            nn.Linear(D, 128),
+            nn.GELU(),
+            nn.Linear(128, 64),
+            nn.GELU(),
+            nn.Linear(64, 1),
+        )
+
+    # A frozen depth encoder stays in eval mode (no dropout / drop-path) while the rest trains.
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.depth_encoder is not None and self.cfg.depth.frozen:
+            self.depth_encoder.eval()
+        return self
+
+    def set_output_bias_mm(self, value_mm: float) -> None:
+        """Start the head at a given scale (the training-set mean phi): only an initialisation."""
+        with torch.no_grad():
+            self.head[-1].bias.fill_(float(value_mm))
+
+    def frame_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        """Image (+ depth) tokens (B, T, D) of preprocessed frames, before positions."""
+        feats = self.image_encoder.extract_features(images)  # (B, F, h, w)
+        parts = [self.image_proj(feats.flatten(2).transpose(1, 2))]
+        if self.depth_encoder is not None:
+            if self.cfg.depth.frozen:
+                with torch.no_grad():
+                    depth = dinov2_patch_tokens(self.depth_encoder, images)
+            else:
+                depth = dinov2_patch_tokens(self.depth_encoder, images)
+            parts.append(self.depth_proj(depth))
+        return torch.cat(parts, dim=1)
+
+    def tokens(self, frame_tokens: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
+        """The (B, num_tokens, D) input sequence [CLS, image, depth, waypoint] with positions added."""
+        B = waypoints.shape[0]
+        if frame_tokens.shape[0] != B:
+            frame_tokens = frame_tokens.expand(B, -1, -1)
+        seq = torch.cat(
+            [self.cls_token.expand(B, -1, -1), frame_tokens, self.waypoint_encoder(waypoints)[:, None, :]], dim=1
+        )
+        if seq.shape[1] != self.positions.shape[1]:
+            raise ValueError(
+                f"MetricNet got {seq.shape[1]} tokens, configured for {self.positions.shape[1]} "
+                f"(check the image size against image_size {self.cfg.image_size})"
+            )
+        return seq + self.positions.to(seq.dtype)
+
+    def forward_tokens(self, frame_tokens: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
+        out = self.transformer(self.tokens(frame_tokens, waypoints))
+        return self.head(out[:, 0]).squeeze(-1)
+
+    def forward(self, images: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
+        """phi in millimetres, shape (B,). ``images`` ImageNet-normalised (B, 3, S, S) or one frame (1, 3, S, S)
+        shared by all B trajectories; ``waypoints`` (B, H, 2) with mean step 1."""
+        return self.forward_tokens(self.frame_tokens(images), waypoints)
+
+    def loss(self, phi_pred_mm: torch.Tensor, phi_gt_m: torch.Tensor) -> torch.Tensor:
+        return self.cfg.loss_lambda * torch.mean((phi_pred_mm.float() - phi_gt_m.float() * MM_PER_M) ** 2)
+
+
+def renormalise_mean_step_torch(waypoints: torch.Tensor, eps: float = 1e-9) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., H, 2) waypoints rescaled to mean step 1 (origin -> wp1 included); returns (waypoints, old mean step)."""
+    origin = torch.zeros_like(waypoints[..., :1, :])
+    steps = torch.linalg.vector_norm(torch.diff(torch.cat([origin, waypoints], dim=-2), dim=-2), dim=-1)
+    phi = steps.mean(dim=-1)
+    return waypoints / phi.clamp_min(eps)[..., None, None], phi
+
+
+@torch.no_grad()
+def scale_trajectories(model: MetricNet, frames: torch.Tensor, waypoints_norm: torch.Tensor) -> torch.Tensor:
+    """Metric waypoints (K, H, 2) in metres from normalised ones of any mean step.
+
+    ``frames``: preprocessed (K, 3, S, S) or one frame (1, 3, S, S) / (3, S, S) shared by all K trajectories.
+    The trajectories are renormalised to mean step 1 first (what MetricNet saw in training), then multiplied by
+    the predicted phi.
+    """
+    was_training = model.training
+    model.eval()
+    wp = torch.as_tensor(waypoints_norm, dtype=torch.float32)
+    if wp.ndim == 2:
+        wp = wp[None]
+    wp1, _ = renormalise_mean_step_torch(wp)
+    fr = frames if frames.ndim == 4 else frames[None]
+    dev = next(model.parameters()).device
+    phi_m = model(fr.to(dev), wp1.to(dev)).float().cpu() / MM_PER_M
+    model.train(was_training)
+    return wp1 * phi_m[:, None, None]

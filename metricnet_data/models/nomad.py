@@ -1,0 +1,316 @@
+"""NoMaD: goal-masked vision encoder + temporal-distance head + DDPM over normalised action deltas.
+
+* observation encoder: EfficientNet-B0 (random init, BatchNorm replaced by GroupNorm) applied to each of the
+  ``context`` frames (oldest first, current last), average-pooled and projected to ``encoding`` (256);
+* goal encoder: EfficientNet-B0 over [current, goal] stacked on channels (6 channels) -> ``encoding``;
+* a transformer (4 layers, 4 heads, width 256) over [obs_1..obs_C, goal] with fixed sinusoidal positions; goal
+  masking: the goal token is removed from attention and from the average pool when ``goal_mask`` is 1
+  (probability 0.5 in training; always for exploration);
+* the context vector (mean of the unmasked output tokens) conditions a 1-D U-Net noise predictor (FiLM) and a
+  distance head (256 -> 64 -> 16 -> 1, regression of the temporal distance, classes 0..max_goal_dist);
+* DDPM with 10 steps, squared-cosine schedule, epsilon prediction, clipped x0 (diffusers' ``DDPMScheduler``);
+* loss = alpha * distance MSE (goal not masked) + (1 - alpha) * noise MSE masked by ``action_mask``, alpha 1e-4.
+
+Action space: ``actions`` (B, 8, 2) are per-step deltas of the normalised trajectory mapped to [-1, 1] with
+per-axis min/max statistics (``DeltaNormaliser``); waypoints are the cumulative sum of the unmapped deltas.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import torch
+from torch import nn
+
+from .backbones import (
+    DepthEncoderConfig,
+    EfficientNetConfig,
+    build_efficientnet,
+    efficientnet_feature_dim,
+    replace_batchnorm_with_groupnorm,
+)
+from .metricnet import sinusoidal_table
+from .unet1d import ConditionalUnet1D
+
+Guidance = Callable[[torch.Tensor, int, int], "torch.Tensor | None"]
+
+
+@dataclass
+class PolicyConfig:
+    image_size: int = 96
+    context: int = 4  # frames including the current one
+    horizon: int = 8
+    encoding: int = 256
+    num_layers: int = 4
+    num_heads: int = 4
+    ff_mult: int = 4
+    dropout: float = 0.0
+    goal_mask_prob: float = 0.5
+    max_goal_dist: int = 20
+    alpha: float = 1e-4
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    time_embed_dim: int = 256
+    unet_kernel: int = 5
+    unet_groups: int = 8
+    num_steps: int = 10  # DDPM steps / Euler steps
+    beta_schedule: str = "squaredcos_cap_v2"
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
+    depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)  # FlowNav only
+    depth_image_size: int = 224  # FlowNav only: the current frame is resized to this for the DINOv2 token
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "PolicyConfig":
+        d = dict(d or {})
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown policy model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
+        if "down_dims" in known:
+            known["down_dims"] = tuple(int(x) for x in known["down_dims"])
+        return cls(
+            **known,
+            effnet=EfficientNetConfig.from_dict(d.get("effnet")),
+            depth=DepthEncoderConfig.from_dict(d.get("depth")),
+        )
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["down_dims"] = list(self.down_dims)
+        return d
+
+
+class DeltaNormaliser(nn.Module):
+    """Per-axis min/max of the normalised deltas; maps deltas <-> [-1, 1] and actions <-> waypoints (torch)."""
+
+    def __init__(self, dmin=(-2.5, -4.0), dmax=(5.0, 4.0)):
+        super().__init__()
+        self.register_buffer("dmin", torch.tensor(dmin, dtype=torch.float32))
+        self.register_buffer("dmax", torch.tensor(dmax, dtype=torch.float32))
+
+    def span(self) -> torch.Tensor:
+        s = self.dmax - self.dmin
+        return torch.where(s > 0, s, torch.ones_like(s))
+
+    def to_unit(self, d: torch.Tensor) -> torch.Tensor:
+        return (d - self.dmin) / self.span() * 2.0 - 1.0
+
+    def from_unit(self, a: torch.Tensor) -> torch.Tensor:
+        return (a + 1.0) / 2.0 * self.span() + self.dmin
+
+    def actions_to_waypoints(self, a: torch.Tensor) -> torch.Tensor:
+        return torch.cumsum(self.from_unit(a), dim=-2)
+
+    def waypoints_to_actions(self, w: torch.Tensor) -> torch.Tensor:
+        origin = torch.zeros_like(w[..., :1, :])
+        return self.to_unit(torch.diff(torch.cat([origin, w], dim=-2), dim=-2))
+
+
+class VisionGoalEncoder(nn.Module):
+    """[context frames, goal] -> (B, encoding) context vector with goal masking."""
+
+    def __init__(self, cfg: PolicyConfig, extra_tokens: int = 0):
+        super().__init__()
+        self.cfg = cfg
+        E = cfg.encoding
+        self.obs_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 3))
+        self.goal_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 6))
+        self.obs_proj = nn.Linear(efficientnet_feature_dim(self.obs_encoder), E)
+        self.goal_proj = nn.Linear(efficientnet_feature_dim(self.goal_encoder), E)
+        self.num_tokens = cfg.context + 1 + extra_tokens
+        self.register_buffer("positions", sinusoidal_table(self.num_tokens, E)[None], persistent=False)
+        layer = nn.TransformerEncoderLayer(
+            E, cfg.num_heads, cfg.ff_mult * E, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.transformer = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
+
+    @staticmethod
+    def _pool(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        return net.extract_features(x).mean(dim=(2, 3))
+
+    def forward(
+        self,
+        obs: torch.Tensor,
+        goal: torch.Tensor,
+        goal_mask: torch.Tensor,
+        extra: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """obs (B, 3*C, S, S) oldest first; goal (B, 3, S, S); goal_mask (B,) 1 = masked; extra (B, k, E) tokens."""
+        B, C3, S, _ = obs.shape
+        C = C3 // 3
+        frames = obs.reshape(B * C, 3, S, S)
+        obs_tok = self.obs_proj(self._pool(self.obs_encoder, frames)).reshape(B, C, -1)
+        current = obs[:, -3:]
+        goal_tok = self.goal_proj(self._pool(self.goal_encoder, torch.cat([current, goal], dim=1)))[:, None]
+        parts = [obs_tok, goal_tok]
+        if extra is not None:
+            parts.append(extra)
+        seq = torch.cat(parts, dim=1) + self.positions.to(obs_tok.dtype)
+        pad = torch.zeros(B, seq.shape[1], dtype=torch.bool, device=seq.device)
+        pad[:, C] = goal_mask.bool()
+        out = self.transformer(seq, src_key_padding_mask=pad)
+        keep = (~pad).to(out.dtype)[..., None]
+        return (out * keep).sum(1) / keep.sum(1)
+
+
+def distance_head(E: int) -> nn.Module:
+    return nn.Sequential(nn.Linear(E, E // 4), nn.ReLU(), nn.Linear(E // 4, E // 16), nn.ReLU(), nn.Linear(E // 16, 1))
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of per-sample values (B, ...) over the samples where mask (B,) is 1; 0 when none is."""
+    v = values.reshape(values.shape[0], -1).mean(dim=1)
+    m = mask.to(v.dtype)
+    return (v * m).sum() / m.sum().clamp_min(1.0)
+
+
+class NoMaD(nn.Module):
+    kind = "nomad"
+
+    def __init__(self, cfg: PolicyConfig | dict | None = None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
+        super().__init__()
+        cfg = cfg if isinstance(cfg, PolicyConfig) else PolicyConfig.from_dict(cfg)
+        self.cfg = cfg
+        self.encoder = VisionGoalEncoder(cfg, extra_tokens=self._extra_tokens())
+        self.noise_net = ConditionalUnet1D(
+            input_dim=2,
+            cond_dim=cfg.encoding,
+            down_dims=cfg.down_dims,
+            time_embed_dim=cfg.time_embed_dim,
+            kernel_size=cfg.unet_kernel,
+            groups=cfg.unet_groups,
+            time_scale=self._time_scale(),
+        )
+        self.dist_head = distance_head(cfg.encoding)
+        self.normaliser = DeltaNormaliser(delta_min, delta_max)
+        self._build_sampler()
+
+    # --- hooks FlowNav overrides -------------------------------------------------------------------------
+    def _extra_tokens(self) -> int:
+        return 0
+
+    def _time_scale(self) -> float:
+        return 1.0
+
+    def extra_tokens(self, obs: torch.Tensor) -> torch.Tensor | None:
+        return None
+
+    def _build_sampler(self) -> None:
+        from diffusers import DDPMScheduler
+
+        self.scheduler = DDPMScheduler(
+            num_train_timesteps=self.cfg.num_steps,
+            beta_schedule=self.cfg.beta_schedule,
+            clip_sample=True,
+            prediction_type="epsilon",
+        )
+
+    # --- model --------------------------------------------------------------------------------------------
+    def context(self, obs: torch.Tensor, goal: torch.Tensor, goal_mask: torch.Tensor) -> torch.Tensor:
+        return self.encoder(obs, goal, goal_mask, extra=self.extra_tokens(obs))
+
+    def predict_distance(self, ctx: torch.Tensor) -> torch.Tensor:
+        return self.dist_head(ctx).squeeze(-1)
+
+    def generative_loss(self, ctx: torch.Tensor, actions: torch.Tensor, gen: torch.Generator | None):
+        """Per-sample epsilon MSE (B,) at random DDPM steps."""
+        B = actions.shape[0]
+        noise = torch.randn(actions.shape, generator=gen, device=actions.device, dtype=actions.dtype)
+        steps = torch.randint(0, self.cfg.num_steps, (B,), generator=gen, device=actions.device)
+        noisy = self.scheduler.add_noise(actions, noise, steps)
+        pred = self.noise_net(noisy, steps, ctx)
+        return ((pred.float() - noise.float()) ** 2).mean(dim=(1, 2))
+
+    def losses(self, batch: dict, gen: torch.Generator | None = None, train: bool = True) -> dict:
+        """The training objective on one batch; goal masking drawn from ``gen`` (probability goal_mask_prob)."""
+        obs, goal = batch["obs"], batch["goal"]
+        B = obs.shape[0]
+        if train:
+            u = torch.rand(B, generator=gen, device=obs.device)
+            goal_mask = (u < self.cfg.goal_mask_prob).float()
+        else:
+            goal_mask = torch.zeros(B, device=obs.device)
+        ctx = self.context(obs, goal, goal_mask)
+        dist_pred = self.predict_distance(ctx)
+        dist_err = (dist_pred.float() - batch["distance"].float()) ** 2
+        dist_loss = masked_mean(dist_err, 1.0 - goal_mask)
+        gen_err = self.generative_loss(ctx, batch["actions"], gen)
+        action_loss = masked_mean(gen_err, batch["action_mask"])
+        a = self.cfg.alpha
+        loss = a * dist_loss + (1 - a) * action_loss
+        correct = (torch.round(dist_pred.detach()).clamp(0, self.cfg.max_goal_dist) == batch["distance"].float())
+        unmasked = 1.0 - goal_mask
+        return {
+            "loss": loss,
+            "dist_loss": dist_loss.detach(),
+            "action_loss": action_loss.detach(),
+            "dist_correct": (correct.float() * unmasked).sum().detach(),
+            "dist_count": unmasked.sum().detach(),
+        }
+
+    def forward(self, batch: dict, gen: torch.Generator | None = None, train: bool = True) -> dict:
+        """The losses (so DistributedDataParallel can wrap the policy)."""
+        return self.losses(batch, gen=gen, train=train)
+
+    # --- sampling -----------------------------------------------------------------------------------------
+    def _apply_guidance(
+        self, x0: torch.Tensor, guidance: Guidance | None, i: int, n: int, clip: bool = True
+    ) -> torch.Tensor | None:
+        """Corrected clean actions after ``guidance`` on the clean waypoint estimate, or None."""
+        if guidance is None:
+            return None
+        with torch.enable_grad():
+            wp = self.normaliser.actions_to_waypoints(x0.detach().float()).clone()
+            corr = guidance(wp, i, n)
+        if corr is None:
+            return None
+        corrected = self.normaliser.waypoints_to_actions(wp - corr.detach().to(wp.dtype).to(wp.device))
+        return corrected.clamp(-1.0, 1.0) if clip else corrected
+
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        ctx: torch.Tensor,
+        num_samples: int,
+        guidance: Guidance | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """K clean normalised action sequences (K, H, 2) for one context (1, E) by DDPM.
+
+        At each of the ``num_steps`` reverse steps i = 0..N-1 (i = 0 the noisiest, timestep N-1-i) the noise
+        predictor gives the clean estimate x0 (clipped to [-1, 1]); when ``guidance`` is given it is called
+        with the waypoints of x0, and the step's posterior mean is recomputed with the corrected x0
+        (x_{t-1} += c0_t * (x0' - x0), c0_t the DDPM posterior coefficient of x0; exact at the last step).
+        """
+        sched = self.scheduler
+        sched.set_timesteps(self.cfg.num_steps)
+        dev = ctx.device
+        cond = ctx.expand(num_samples, -1)
+        x = torch.randn((num_samples, self.cfg.horizon, 2), generator=generator, device="cpu").to(dev)
+        n = len(sched.timesteps)
+        for i, t in enumerate(sched.timesteps):
+            eps = self.noise_net(x, t.to(dev).expand(num_samples), cond).float()
+            out = sched.step(eps.cpu(), int(t), x.cpu(), generator=generator)
+            prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
+            corrected = self._apply_guidance(x0, guidance, i, n)
+            if corrected is not None:
+                tt = int(t)
+                prev_t = int(sched.previous_timestep(tt))
+                a_t = sched.alphas_cumprod[tt]
+                a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else torch.tensor(1.0)
+                c0 = (a_prev.sqrt() * (1 - a_t / a_prev) / (1 - a_t)).item()
+                prev = prev + c0 * (corrected - x0)
+            x = prev
+        return x.clamp(-1.0, 1.0)
+
+
+def build_policy(kind: str, cfg: dict | PolicyConfig, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)) -> NoMaD:
+    if kind == "nomad":
+        return NoMaD(cfg, delta_min, delta_max)
+    if kind == "flownav":
+        from .flownav import FlowNav
+
+        return FlowNav(cfg, delta_min, delta_max)
+    raise ValueError(f"unknown policy kind {kind!r} (nomad, flownav)")

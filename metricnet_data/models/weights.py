@@ -1,0 +1,227 @@
+"""Loading pretrained encoder weights from local files: strict, hashed, never from the network.
+
+* ``--weights-effnet FILE``: the ImageNet EfficientNet-B0 state dict as efficientnet-pytorch names it
+  (``_conv_stem.weight``, ``_blocks.0._depthwise_conv.weight``, ..., ``_fc.weight``), a ``.pth`` loaded with
+  ``torch.load(weights_only=True)`` or a ``.safetensors`` file.
+* ``--weights-depth FILE``: either the original ``depth_anything_v2_vits.pth`` (keys ``pretrained.*`` for the
+  DINOv2 encoder, ``depth_head.*`` for the DPT head, which is not used), a ``.safetensors`` file, or a transformers
+  folder (``Dinov2Model`` or ``DepthAnythingForDepthEstimation`` saved with safetensors). Keys are mapped onto
+  transformers' ``Dinov2Model`` names by :func:`map_depth_anything_keys`.
+
+Every mismatch (missing, unexpected, wrong shape) is an error naming the file and the keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+
+class WeightsError(ValueError):
+    """A weight file that does not fit the model (names the file, the keys and the fix)."""
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_tensor_file(path: Path) -> dict[str, torch.Tensor]:
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    try:
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as e:  # unpickling refused or not a torch file
+        raise WeightsError(
+            f"{path}: cannot be read as a PyTorch state dict with weights_only=True ({type(e).__name__}: {e}); "
+            "pass a plain state-dict .pth or a .safetensors file"
+        ) from e
+    for key in ("state_dict", "model"):  # common wrappers
+        if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
+            obj = obj[key]
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise WeightsError(f"{path}: not a state dict of tensors; pass the encoder's state-dict file")
+    return dict(obj)
+
+
+def _summarise(keys, limit: int = 8) -> str:
+    keys = sorted(keys)
+    more = f" ... (+{len(keys) - limit} more)" if len(keys) > limit else ""
+    return ", ".join(keys[:limit]) + more
+
+
+def load_strict(module: nn.Module, state: dict[str, torch.Tensor], path: Path, what: str) -> None:
+    """Copy ``state`` into ``module`` only if keys and shapes match exactly; else a WeightsError naming them."""
+    own = module.state_dict()
+    missing = set(own) - set(state)
+    unexpected = set(state) - set(own)
+    wrong = [
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in sorted(set(own) & set(state))
+        if tuple(state[k].shape) != tuple(own[k].shape)
+    ]
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing keys [{_summarise(missing)}]")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected keys [{_summarise(unexpected)}]")
+        if wrong:
+            parts.append(f"{len(wrong)} shape mismatches [{'; '.join(wrong[:6])}{' ...' if len(wrong) > 6 else ''}]")
+        raise WeightsError(
+            f"{path}: does not fit the {what}: " + "; ".join(parts) + f". Pass the {what} weight file this model "
+            "expects (see docs of --weights-effnet / --weights-depth) or change the model settings to match it."
+        )
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True)
+
+
+def load_effnet_weights(net: nn.Module, path: str | Path) -> str:
+    """Load an efficientnet-pytorch state dict into ``net`` strictly; returns the file's sha256."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such EfficientNet weight file (--weights-effnet)")
+    digest = sha256_of(path)
+    state = _read_tensor_file(path)
+    load_strict(net, state, path, "EfficientNet image encoder (efficientnet-pytorch key names)")
+    return digest
+
+
+_DAV2_BLOCK = re.compile(r"^pretrained\.blocks\.(\d+)\.(.+)$")
+_DAV2_BLOCK_PARTS = {
+    "norm1.weight": "norm1.weight",
+    "norm1.bias": "norm1.bias",
+    "norm2.weight": "norm2.weight",
+    "norm2.bias": "norm2.bias",
+    "attn.proj.weight": "attention.o_proj.weight",
+    "attn.proj.bias": "attention.o_proj.bias",
+    "ls1.gamma": "layer_scale1.lambda1",
+    "ls2.gamma": "layer_scale2.lambda1",
+    "mlp.fc1.weight": "mlp.fc1.weight",
+    "mlp.fc1.bias": "mlp.fc1.bias",
+    "mlp.fc2.weight": "mlp.fc2.weight",
+    "mlp.fc2.bias": "mlp.fc2.bias",
+}
+_DAV2_TOP = {
+    "pretrained.cls_token": "embeddings.cls_token",
+    "pretrained.mask_token": "embeddings.mask_token",
+    "pretrained.pos_embed": "embeddings.position_embeddings",
+    "pretrained.patch_embed.proj.weight": "embeddings.patch_embeddings.projection.weight",
+    "pretrained.patch_embed.proj.bias": "embeddings.patch_embeddings.projection.bias",
+    "pretrained.norm.weight": "layernorm.weight",
+    "pretrained.norm.bias": "layernorm.bias",
+}
+# Older transformers releases named the attention projections differently.
+_HF_LEGACY = [
+    (".attention.attention.query.", ".attention.q_proj."),
+    (".attention.attention.key.", ".attention.k_proj."),
+    (".attention.attention.value.", ".attention.v_proj."),
+    (".attention.output.dense.", ".attention.o_proj."),
+]
+
+
+def map_depth_anything_keys(state: dict[str, torch.Tensor], path: Path) -> dict[str, torch.Tensor]:
+    """Original Depth-Anything-V2 keys (``pretrained.*``) -> transformers ``Dinov2Model`` keys.
+
+    ``pretrained.blocks.i.attn.qkv.{weight,bias}`` (3C, C) is split into ``q_proj``/``k_proj``/``v_proj``;
+    ``depth_head.*`` (the DPT decoder) is dropped; any other key is reported as unexpected.
+    """
+    out: dict[str, torch.Tensor] = {}
+    unknown = []
+    for k, v in state.items():
+        if k.startswith("depth_head."):
+            continue
+        if k in _DAV2_TOP:
+            out[_DAV2_TOP[k]] = v
+            continue
+        m = _DAV2_BLOCK.match(k)
+        if m:
+            i, rest = m.group(1), m.group(2)
+            base = f"encoder.layer.{i}."
+            if rest in ("attn.qkv.weight", "attn.qkv.bias"):
+                kind = rest.rsplit(".", 1)[1]
+                q, kk, vv = torch.chunk(v, 3, dim=0)
+                out[base + f"attention.q_proj.{kind}"] = q.clone()
+                out[base + f"attention.k_proj.{kind}"] = kk.clone()
+                out[base + f"attention.v_proj.{kind}"] = vv.clone()
+                continue
+            if rest in _DAV2_BLOCK_PARTS:
+                out[base + _DAV2_BLOCK_PARTS[rest]] = v
+                continue
+        unknown.append(k)
+    if unknown:
+        raise WeightsError(
+            f"{path}: keys that are not part of a Depth-Anything-V2 ViT checkpoint: [{_summarise(unknown)}]; "
+            "pass depth_anything_v2_vits.pth (original key names) or a transformers Dinov2/DepthAnything folder"
+        )
+    if "embeddings.mask_token" in out and out["embeddings.mask_token"].ndim == 3:
+        out["embeddings.mask_token"] = out["embeddings.mask_token"].reshape(1, -1)
+    return out
+
+
+def _map_transformers_keys(state: dict[str, torch.Tensor], path: Path) -> dict[str, torch.Tensor]:
+    """A transformers Dinov2Model / DepthAnythingForDepthEstimation state dict -> Dinov2Model keys."""
+    has_backbone = any(k.startswith("backbone.") for k in state)
+    out = {}
+    for k, v in state.items():
+        if has_backbone:
+            if not k.startswith("backbone."):
+                continue  # the DPT neck / head of DepthAnythingForDepthEstimation
+            k = k[len("backbone."):]
+        for old, new in _HF_LEGACY:
+            k = k.replace(old, new)
+        out[k] = v
+    return out
+
+
+def read_depth_state(path: str | Path) -> tuple[dict[str, torch.Tensor], Path]:
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(path.glob("*.safetensors"))
+        if not files:
+            raise WeightsError(f"{path}: a folder without *.safetensors files; pass a transformers model folder")
+        state: dict[str, torch.Tensor] = {}
+        for f in files:
+            state.update(_read_tensor_file(f))
+        return _map_transformers_keys(state, path), path
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such depth-encoder weight file or folder (--weights-depth)")
+    state = _read_tensor_file(path)
+    if any(k.startswith("pretrained.") for k in state):
+        return map_depth_anything_keys(state, path), path
+    return _map_transformers_keys(state, path), path
+
+
+def load_depth_weights(encoder: nn.Module, path: str | Path) -> str:
+    """Load Depth-Anything-V2 / DINOv2 encoder weights into a transformers Dinov2Model strictly; returns sha256."""
+    p = Path(path)
+    state, p = read_depth_state(p)
+    if p.is_dir():
+        h = hashlib.sha256()
+        for f in sorted(p.glob("*.safetensors")):
+            h.update(sha256_of(f).encode())
+        digest = h.hexdigest()
+    else:
+        digest = sha256_of(p)
+    load_strict(encoder, state, p, "DINOv2 depth encoder (Depth-Anything-V2 ViT)")
+    return digest
+
+
+def warn_random_init(what: str, flag: str) -> None:
+    warnings.warn(
+        f"{what}: no weight file given ({flag}); starting from random initialisation", UserWarning, stacklevel=2
+    )
+
+
+def describe(path: str | Path, digest: str) -> str:
+    return json.dumps({"file": str(path), "sha256": digest})
