@@ -183,12 +183,6 @@ def _trajectories(source, cfg, ctx, backend: str):
     n = int(source.params.get("trajectories", cfg.get("per_scene", 20)))
     seed = int(cfg.get("seed", 0))
     sseed = _scene_seed(seed, source.key)
-    purpose = cfg["purpose"]
-    spacing = cfg["spacing_m"]
-    quality = int(cfg.get("jpeg_quality", 90))
-    depth_kind = cfg.get("depth", {}).get("store", "float16")
-    speed = float(cfg.get("speed_mps", 0.5))
-    batch = int(cfg.get("render", {}).get("batch", 64))
     made, failures = 0, []
     areas = np.array([g.free_area_m2 for g in ctx.grids])
     for k in range(n):
@@ -196,68 +190,80 @@ def _trajectories(source, cfg, ctx, backend: str):
         camera = _camera_for(rng, cfg)
         grid = ctx.grids[int(rng.choice(len(ctx.grids), p=areas / areas.sum()))]
         try:
-            ep = plan_episode(grid, rng, spacing, tries=int(cfg.get("plan_tries", 10)))
+            ep = plan_episode(grid, rng, cfg["spacing_m"], tries=int(cfg.get("plan_tries", 10)))
         except PathError as e:
             failures.append(str(e))
             continue
-        poses = np.c_[ep.position, ep.yaw]
-        images, depths = [], []
-        for i in range(0, len(poses), batch):
-            rgb, dep = ctx.renderer.render_batch(poses[i : i + batch], camera, floor_z=ep.floor_z[i : i + batch])
-            images.extend(encode_jpeg(im, quality) for im in rgb)
-            depths.append(dep)
-        depth = np.concatenate(depths)
-        extras = {}
-        d = encode_depth(depth, depth_kind)
-        if d is not None:
-            extras["depth"] = d
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ep.position, axis=0), axis=1))])
-        attrs = {
-            "scene": ctx.spec,
-            "purpose": purpose,
-            "backend": backend,
-            "spacing_m": spacing,
-            "depth_convention": DEPTH_CONVENTION,
-            "depth_encoding": depth_kind,
-            "floor_z": float(ep.level_z),
-            "geodesic_m": round(float(ep.geodesic_m), 6),
-            "path_length_m": round(float(arc[-1]), 6),
-            "start": [float(ep.position[0, 0]), float(ep.position[0, 1]), float(ep.yaw[0])],
-            "goal": [float(ep.goal[0]), float(ep.goal[1])],
-        }
-        if purpose == "benchmark":
-            attrs["episode"] = {
-                "scene": ctx.spec,
-                "start": attrs["start"],
-                "goal": [float(ep.position[-1, 0]), float(ep.position[-1, 1]), float(ep.yaw[-1])],
-                "floor_z": float(ep.level_z),
-                "camera": camera.to_dict(),
-                "robot_radius_m": float(grid.cfg["robot_radius_m"]),
-                "nav": grid.cfg,
-                "topomap_spacing_m": spacing,
-                "geodesic_m": attrs["geodesic_m"],
-                "path_length_m": attrs["path_length_m"],
-                "backend": backend,
-            }
         made += 1
-        yield Trajectory(
-            traj_id=f"{_safe(source.key)}_{k:03d}",
-            dataset=cfg.get("dataset", "sim"),
-            source=source.key,
-            images=images,
-            position=ep.position,
-            yaw=ep.yaw,
-            time=arc / speed,
-            camera=camera.to_dict(),
-            robot=ROBOT,
-            environment="sim",
-            rate_hz=speed / spacing,
-            extras=extras,
-            attrs=attrs,
-        )
+        yield _trajectory_record(source, cfg, k, camera, ep, ctx.renderer, ctx.spec, backend=backend,
+                                 grid_cfg=grid.cfg)
     if made == 0:
         raise SourceError(source.path or source.key, f"no trajectory could be planned ({n} tried; "
                                                       f"last reason: {failures[-1] if failures else 'none'})")
+
+
+def _trajectory_record(source, cfg, k, camera, ep, renderer, spec, *, backend, grid_cfg,
+                       depth_convention=DEPTH_CONVENTION) -> Trajectory:
+    """Render one planned episode and wrap it as a Trajectory (frames, depth, camera, scene and episode attrs)."""
+    purpose = cfg["purpose"]
+    spacing = cfg["spacing_m"]
+    quality = int(cfg.get("jpeg_quality", 90))
+    depth_kind = cfg.get("depth", {}).get("store", "float16")
+    speed = float(cfg.get("speed_mps", 0.5))
+    batch = int(cfg.get("render", {}).get("batch", 64))
+    poses = np.c_[ep.position, ep.yaw]
+    images, depths = [], []
+    for i in range(0, len(poses), batch):
+        rgb, dep = renderer.render_batch(poses[i : i + batch], camera, floor_z=ep.floor_z[i : i + batch])
+        images.extend(encode_jpeg(im, quality) for im in rgb)
+        depths.append(dep)
+    extras = {}
+    d = encode_depth(np.concatenate(depths), depth_kind)
+    if d is not None:
+        extras["depth"] = d
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ep.position, axis=0), axis=1))])
+    attrs = {
+        "scene": spec,
+        "purpose": purpose,
+        "backend": backend,
+        "spacing_m": spacing,
+        "depth_convention": depth_convention,
+        "depth_encoding": depth_kind,
+        "floor_z": float(ep.level_z),
+        "geodesic_m": round(float(ep.geodesic_m), 6),
+        "path_length_m": round(float(arc[-1]), 6),
+        "start": [float(ep.position[0, 0]), float(ep.position[0, 1]), float(ep.yaw[0])],
+        "goal": [float(ep.position[-1, 0]), float(ep.position[-1, 1]), float(ep.yaw[-1])],
+    }
+    if purpose == "benchmark":
+        attrs["episode"] = {
+            "scene": spec,
+            "start": attrs["start"],
+            "goal": attrs["goal"],
+            "floor_z": float(ep.level_z),
+            "camera": camera.to_dict(),
+            "robot_radius_m": float(grid_cfg.get("robot_radius_m", 0.17)),
+            "nav": grid_cfg,
+            "topomap_spacing_m": spacing,
+            "geodesic_m": attrs["geodesic_m"],
+            "path_length_m": attrs["path_length_m"],
+            "backend": backend,
+        }
+    return Trajectory(
+        traj_id=f"{_safe(source.key)}_{k:03d}",
+        dataset=cfg.get("dataset", "sim"),
+        source=source.key,
+        images=images,
+        position=ep.position,
+        yaw=ep.yaw,
+        time=arc / speed,
+        camera=camera.to_dict(),
+        robot=ROBOT,
+        environment="sim",
+        rate_hz=speed / spacing,
+        extras=extras,
+        attrs=attrs,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- entry point
