@@ -118,16 +118,18 @@ def dataset_report(root: str | Path, out: str | Path, samples: int = 6, seed: in
         uv = _project_ground(tp.camera, wp)
         if uv is not None and len(uv):
             row[0].plot(uv[:, 0], uv[:, 1], "o-", color="yellow", ms=3)
+            row[0].set_xlim(0, img.shape[1] - 1)
+            row[0].set_ylim(img.shape[0] - 1, 0)
         row[0].set_title(f"{seg['traj_id']} t={seg['t']} s={seg['stride']}", fontsize=8)
         row[0].axis("off")
         full = np.vstack([[0, 0], wp])
         row[1].plot(-full[:, 1], full[:, 0], "o-")
         row[1].set_title(f"metric (m), phi={seg['phi_gt']:.3f}", fontsize=8)
-        row[1].set_aspect("equal")
+        row[1].set_aspect("equal", adjustable="datalim")
         n = full / seg["phi_gt"]
         row[2].plot(-n[:, 1], n[:, 0], "o-", color="tab:green")
         row[2].set_title("normalised A/phi (mean step 1)", fontsize=8)
-        row[2].set_aspect("equal")
+        row[2].set_aspect("equal", adjustable="datalim")
     reader.close()
     page.figure(fig, "samples", "Random segments: the current frame (with the waypoints projected on the floor when the "
                                 "camera model is known), the 8 future waypoints in metres (robot frame, x up = forward, "
