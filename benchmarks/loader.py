@@ -9,8 +9,9 @@ GNM layout (one JPEG file per frame plus traj_data.pkl), then times, for MetricN
   in full, crops to 4:3 and resizes with PIL (bicubic), converts to a tensor and normalises; trajectory poses
   come from traj_data.pkl (read once per trajectory per worker, as their trajectory cache does).
 
-Both go through a torch DataLoader (batch 32) with 0 and 2 workers. Prints samples/s, the ratio, and the peak
-RSS (VmHWM) and private memory of the loader workers. It prints numbers; it asserts nothing.
+Both go through a torch DataLoader (batch 32) with 0 and 2 workers, in interleaved repeats (best kept). Prints
+samples/s and CPU time per sample (main process + workers: robust to other load on a shared machine), their
+ratios, and the peak RSS (VmHWM) and private memory of the loader workers. It prints numbers; asserts nothing.
 
     python benchmarks/loader.py [--trajectories 8 --frames 250 --samples 512 --workdir DIR --keep]
 """
@@ -145,20 +146,40 @@ def _memory(pid: int) -> tuple[float, float]:
     return hwm, priv
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (all its threads), seconds."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return 0.0
+
+
 def measure(ds, indices, workers: int) -> dict:
+    """samples/s (wall), CPU ms per sample (main process + workers) and memory of one DataLoader pass."""
     loader = DataLoader(Subset(ds, indices), batch_size=BATCH, num_workers=workers, shuffle=False)
     it = iter(loader)
     n_batches = len(loader)
     next(it)  # warm-up batch (worker start, file opens) is not timed
+    pids = [w.pid for w in getattr(it, "_workers", [])] if workers else []
+    cpu0 = time.process_time() + sum(_cpu_seconds(p) for p in pids)
     t0 = time.perf_counter()
     n = 0
     for b in range(n_batches - 1):
         batch = next(it)
         n += len(next(iter(batch.values())))
     dt = time.perf_counter() - t0
-    mem = [_memory(w.pid) for w in getattr(it, "_workers", [])] if workers else [_memory(os.getpid())]
+    # workers prefetch up to 2 batches each beyond the last one received: count their CPU as well
+    cpu = time.process_time() + sum(_cpu_seconds(p) for p in pids) - cpu0
+    mem = [_memory(p) for p in pids] if workers else [_memory(os.getpid())]
     del it
-    return {"rate": n / dt, "hwm": max(m[0] for m in mem), "private": max(m[1] for m in mem)}
+    return {"rate": n / dt, "cpu_ms": 1e3 * cpu / n, "hwm": max(m[0] for m in mem), "private": max(m[1] for m in mem)}
+
+
+def best(runs: list[dict]) -> dict:
+    """Best of repeated runs: the least disturbed by other load on the machine."""
+    return {"rate": max(r["rate"] for r in runs), "cpu_ms": min(r["cpu_ms"] for r in runs),
+            "hwm": max(r["hwm"] for r in runs), "private": max(r["private"] for r in runs)}
 
 
 def plans_for(ours, kind: str, indices) -> list[dict]:
@@ -193,7 +214,10 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=250)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--samples", type=int, default=512, help="samples timed per configuration")
+    ap.add_argument("--quality", type=int, default=90, help="JPEG quality of the generated frames")
+    ap.add_argument("--noise", type=float, default=8.0, help="grain of the generated frames (detail, JPEG size)")
+    ap.add_argument("--samples", type=int, default=384, help="samples timed per run")
+    ap.add_argument("--repeats", type=int, default=2, help="interleaved repeats; the best is reported")
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--kinds", nargs="+", default=["metricnet", "policy"])
     ap.add_argument("--workdir", type=Path, default=None, help="where to build (default: a temporary folder)")
@@ -208,7 +232,7 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     if not (root / "manifest.json").exists():
         make_dataset(root, n_traj=args.trajectories, frames=args.frames, image_size=(args.width, args.height),
-                     name="recon_like", strides=(1, 2, 3, 4, 5), sources_per_shard=2, noise=8.0, jpeg_quality=90,
+                     name="recon_like", strides=(1, 2, 3, 4, 5), sources_per_shard=2, noise=args.noise, jpeg_quality=args.quality,
                      workers=min(2, os.cpu_count() or 1))
     if not gnm.exists():
         how = export(root, gnm)
@@ -232,17 +256,28 @@ def main(argv=None) -> None:
         wdiff, idiff = check_same(Subset(ours, indices), naive)
         print(f"\n{kind}: {len(ours)} segments, image {size}x{size}; same samples: waypoints differ by <= {wdiff:.1e}, "
               f"images by {idiff:.3f} (mean |diff|, normalised units: interpolation, reduced decode)")
+        per = ours.memory_bytes() / len(ours)
+        print(f"  index + poses held: {ours.memory_bytes() / 2**20:.2f} MiB ({per:.0f} B per segment, shared with "
+              f"forked workers; 1.5 M segments would hold {per * 1.5e6 / 2**20:.0f} MiB)")
         for w in args.workers:
-            a = measure(ours, indices, w)
-            b = measure(naive, list(range(len(indices))), w)
+            ra, rb = [], []
+            for _ in range(args.repeats):  # interleaved, so a burst of other load hits both loaders
+                ra.append(measure(ours, indices, w))
+                rb.append(measure(naive, list(range(len(indices))), w))
+            a, b = best(ra), best(rb)
             rows.append((kind, w, a, b))
-            print(f"  workers={w}: ours {a['rate']:7.1f} samples/s | naive GNM {b['rate']:7.1f} samples/s | "
-                  f"ratio {a['rate'] / b['rate']:4.1f}x | peak RSS per {'worker' if w else 'process'}: ours "
-                  f"{a['hwm']:.0f} MiB (private {a['private']:.0f}), naive {b['hwm']:.0f} MiB (private {b['private']:.0f})")
+            print(f"  workers={w}: ours {a['rate']:6.1f} samples/s, {a['cpu_ms']:5.2f} CPU ms/sample | naive GNM "
+                  f"{b['rate']:6.1f} samples/s, {b['cpu_ms']:5.2f} CPU ms/sample | ratio {a['rate'] / b['rate']:.1f}x "
+                  f"(CPU {b['cpu_ms'] / a['cpu_ms']:.1f}x)")
+            print(f"             peak RSS per {'worker' if w else 'process'}: ours {a['hwm']:.0f} MiB (private "
+                  f"{a['private']:.0f}), naive {b['hwm']:.0f} MiB (private {b['private']:.0f})")
     print("\nsummary (target: ratio >= 3x for both kinds; loader worker peak memory < 500 MB)")
+    print(f"  load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+          "(wall-clock ratios suffer from other load; CPU time per sample much less)")
     for kind, w, a, b in rows:
-        print(f"  {kind:9s} workers={w}: {a['rate'] / b['rate']:.1f}x  ({a['rate']:.0f} vs {b['rate']:.0f} samples/s), "
-              f"worker peak RSS {a['hwm']:.0f} MiB")
+        print(f"  {kind:9s} workers={w}: {a['rate'] / b['rate']:.1f}x samples/s ({a['rate']:.0f} vs {b['rate']:.0f}), "
+              f"{b['cpu_ms'] / a['cpu_ms']:.1f}x CPU per sample ({a['cpu_ms']:.2f} vs {b['cpu_ms']:.2f} ms), "
+              f"peak RSS {a['hwm']:.0f} MiB per {'worker' if w else 'process'}")
     if not args.keep and args.workdir is None:
         shutil.rmtree(work, ignore_errors=True)
 

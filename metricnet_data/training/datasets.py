@@ -9,10 +9,21 @@ the smallest DCT-reduced resolution that still covers the output size (see ``pre
 Every sample is a pure function of (index, seed, epoch): random goal draws of :class:`PolicyDataset` use a
 generator seeded with ``(seed, epoch, index)``; call ``set_epoch`` before each epoch (it reaches DataLoader
 workers when they are started per epoch, i.e. ``persistent_workers=False``).
+
+Typical training use::
+
+    ds = PolicyDataset(["data/recon", "data/sacson"], weights=[1.0, 2.0])
+    sampler = make_weighted_sampler(ds, seed=0)          # each dataset drawn with its weight
+    loader = DataLoader(ds, batch_size=256, sampler=sampler, num_workers=8)
+    for epoch in range(epochs):
+        ds.set_epoch(epoch); sampler.set_epoch(epoch)
+        for batch in loader: ...
+    checkpoint["action_stats"] = ds.action_stats.to_dict(); checkpoint["labels"] = ds.label_config
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,11 +159,12 @@ class _SegmentDataset(Dataset):
                 missing = sorted(set(segs["traj_id"][k.isna()]))[:5]
                 raise DatasetError(f"{root}: segments name trajectories absent from their shards ({missing}); "
                                    f"run `metricnet-data verify {root}`")
-            seg_traj.append(k.to_numpy(np.int64))
-            seg_t.append(segs["t"].to_numpy(np.int64))
-            seg_stride.append(segs["stride"].to_numpy(np.int64))
+            # compact columns (22 bytes per segment): shared copy-on-write by forked workers, never copied
+            seg_traj.append(k.to_numpy(np.int32))
+            seg_t.append(segs["t"].to_numpy(np.int32))
+            seg_stride.append(segs["stride"].to_numpy(np.int32))
             seg_phi.append(segs["phi_gt"].to_numpy(np.float64))
-            seg_root.append(np.full(len(segs), r, dtype=np.int64))
+            seg_root.append(np.full(len(segs), r, dtype=np.int16))
         self._traj_ids = np.array(traj_ids, dtype=object)
         self._traj_len = np.asarray(traj_len, dtype=np.int64)
         self._traj_root = np.asarray(traj_root, dtype=np.int64)
@@ -169,8 +181,8 @@ class _SegmentDataset(Dataset):
         if len(self._seg_t) == 0:
             raise DatasetError(f"no {self.split} segments in {', '.join(self.roots)}")
         n = self._traj_len[self._seg_traj]
-        lo = self._seg_t - (self.context - 1) * self._seg_stride
-        hi = self._seg_t + self.horizon * self._seg_stride
+        lo = self._seg_t.astype(np.int64) - (self.context - 1) * self._seg_stride
+        hi = self._seg_t.astype(np.int64) + self.horizon * self._seg_stride
         bad = (lo < 0) | (hi >= n) | (self._seg_phi <= 0) | ~np.isfinite(self._seg_phi)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
@@ -179,11 +191,18 @@ class _SegmentDataset(Dataset):
                                f"stride {self._seg_stride[i]} points outside its trajectory or has phi_gt "
                                f"{self._seg_phi[i]}; run `metricnet-data verify {root}`")
 
+    def memory_bytes(self) -> int:
+        """Bytes held by the index and poses (what a worker shares with the main process)."""
+        return int(sum(a.nbytes for a in (self._seg_traj, self._seg_t, self._seg_stride, self._seg_phi,
+                                          self._seg_root, self._pos, self._yaw, self._traj_len, self._traj_root,
+                                          self._traj_shard, self._traj_start)))
+
     @property
     def label_config(self) -> dict:
         """The labelling definitions the samples follow (for checkpoints): common fields plus each dataset's."""
         first = self.manifests[0].get("labels", {})
         return {
+            "image_size": getattr(self, "image_size", None),
             "horizon": self.horizon,
             "context": self.context,
             "phi_definition": first.get("phi_definition", ""),
@@ -192,7 +211,7 @@ class _SegmentDataset(Dataset):
             "split": self.split,
             "datasets": [{"root": root, "name": m.get("name", ""), "labels": m.get("labels", {}),
                           "segments": int(c)} for root, m, c in zip(self.roots, self.manifests, self.root_counts)],
-            "preprocess": PREPROCESS_CONFIG,
+            "preprocess": copy.deepcopy(PREPROCESS_CONFIG),
         }
 
     def __len__(self) -> int:
@@ -257,8 +276,9 @@ class MetricNetDataset(_SegmentDataset):
         self.image_size = int(image_size)
 
     def __getitem__(self, i: int) -> dict:
-        k, t, s, phi = self.segment(int(i))
-        wp = self.metric_waypoints(int(i)) / phi
+        i = int(i)
+        k, t, s, phi = self.segment(i)
+        wp = self.metric_waypoints(i) / phi
         rgb = decode_jpeg(self.jpegs(k, [t])[0], self.image_size)
         return {
             "image": normalise(crop_resize(rgb, self.image_size)),
@@ -289,8 +309,9 @@ class PolicyDataset(_SegmentDataset):
                  min_action_dist: int = 4, max_action_dist: int = 19, negative_prob: float = 0.05, seed: int = 0,
                  action_stats: MinMax | dict | None = None):
         super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed)
-        if not 0 <= min_goal_dist <= max_goal_dist:
-            raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist (got {min_goal_dist}, {max_goal_dist})")
+        if not 0 <= min_goal_dist <= min(max_goal_dist, horizon):
+            raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist and <= horizon (the distance every segment "
+                             f"guarantees); got {min_goal_dist}, {max_goal_dist}, {horizon}")
         if not 0.0 <= negative_prob <= 1.0:
             raise ValueError(f"negative_prob must be in [0, 1] (got {negative_prob})")
         self.image_size = int(image_size)
