@@ -37,9 +37,10 @@ def report(path: Path = typer.Argument(..., help="A dataset, a training run fold
 
         page = run_report(path, out)
     elif kind == "eval":
-        from ..evaluation.report import eval_report
+        from ..evaluation.report import combine_reports
 
-        page = eval_report(path, out)
+        combine_reports([path], out)
+        page = Path(out) / "index.html"
     else:
         fail(f"{path}: neither a dataset (manifest.json), a training run (metrics.jsonl) nor an evaluation (results.csv)")
     console.print(f"report: {page}")
