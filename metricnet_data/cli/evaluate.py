@@ -56,6 +56,8 @@ def sim(
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
     render_size: int = typer.Option(96, "--render-size", help="Observation size in pixels (square; 0 = camera's)."),
     samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
+    policy_samples: int = typer.Option(1, "--policy-samples",
+                                       help="Samples per step without guidance (the first is executed)."),
     v_max: float = typer.Option(0.2, "--v-max", help="m/s"),
     w_max: float = typer.Option(0.4, "--w-max", help="rad/s"),
     rate: float = typer.Option(4.0, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
@@ -91,6 +93,7 @@ def sim(
     size = None if render_size <= 0 else (render_size, render_size)
     base = LoopConfig(
         max_steps=max_steps,
+        num_samples=policy_samples,
         control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max),
         metricnav=MetricNavConfig(num_samples=samples),
         depth_source=depth_source,

@@ -85,7 +85,9 @@ class LoopConfig:
     goal_offset: int = 3
     robot_radius: float = ROBOT_RADIUS
     mode: str = "navigation"  # or "exploration"
-    num_samples: int = 8  # plain policies: NoMaD samples 8 and executes the first
+    # plain policies: NoMaD's deployment samples 8 and executes the first; the first of K i.i.d. samples has the
+    # same distribution as a single sample, so 1 by default (8x less denoising work); set 8 to copy NoMaD exactly
+    num_samples: int = 1
     window: int = 12  # localisation window: nodes progress-window..progress+window can be reached
     control: ControlConfig = field(default_factory=ControlConfig)
     metricnav: MetricNavConfig = field(default_factory=MetricNavConfig)
@@ -113,6 +115,7 @@ class EpisodeResult:
     collision_step: int | None
     path: np.ndarray | None = None  # (M, 3) poses, for plots
     seconds: float = 0.0
+    timings: dict = field(default_factory=dict)  # seconds spent in render / plan / control
 
     def row(self) -> dict:
         d = {
@@ -155,13 +158,15 @@ class Localiser:
         """Points (M, 2) the robot passed through, in order."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         n = len(self.nodes)
-        for p in pts:
+        while True:  # the window follows the progress made along this motion
             lo = max(0, self.progress - self.window)
             hi = min(n, self.progress + self.window + 1)
-            d = np.linalg.norm(self.nodes[lo:hi] - p, axis=1)
-            near = np.flatnonzero(d <= self.radius)
-            if near.size:
-                self.progress = max(self.progress, int(lo + near.max()))
+            d = np.linalg.norm(self.nodes[None, lo:hi] - pts[:, None], axis=2)
+            near = np.flatnonzero((d <= self.radius).any(axis=0))
+            new = int(lo + near.max()) if near.size else self.progress
+            if new <= self.progress:
+                break
+            self.progress = new
         # closest reached node to the final point
         p = pts[-1]
         lo = max(0, self.progress - self.window)
@@ -339,6 +344,19 @@ def _replace(cfg, **kw):
     return replace(cfg, **kw)
 
 
+def _collider(world):
+    """The world's collision test, with its vectorised form attached when it has one (``collides_many``)."""
+    many = getattr(world, "collides_many", None)
+    if many is None:
+        return world.collides
+
+    def collides(x: float, y: float) -> bool:
+        return world.collides(x, y)
+
+    collides.batch = many
+    return collides
+
+
 def run_episode(
     episode,
     world: World,
@@ -369,11 +387,16 @@ def run_episode(
     poses = [pose.copy()]
     distance, collided, collision_step, steps = 0.0, False, None, 0
     nav = cfg.mode == "navigation"
-    collides = world.collides
+    collides = _collider(world)
+    clock = time.perf_counter
+    tm = {"render": 0.0, "plan": 0.0, "control": 0.0}
     for step in range(cfg.max_steps):
         if nav and loc.done:
             break
+        t_a = clock()
         rgb, depth = world.render(float(pose[0]), float(pose[1]), float(pose[2]))
+        t_b = clock()
+        tm["render"] += t_b - t_a
         if not context:
             for _ in range(3):
                 context.append(rgb)
@@ -387,7 +410,10 @@ def run_episode(
         metric = plan_step(
             policy, scale, ctx_frames, goal, depth, camera, cond, cfg, sctx, gen, depth_model, seed=rng_seed % 100003
         )
+        t_c = clock()
+        tm["plan"] += t_c - t_b
         motion = execute(cond.control, pose, metric, cfg.control, collides)
+        tm["control"] += clock() - t_c
         steps = step + 1
         distance += motion.distance
         if cfg.record_path:
@@ -413,4 +439,5 @@ def run_episode(
         collision_step=collision_step,
         path=np.asarray(poses) if cfg.record_path else None,
         seconds=time.perf_counter() - t0,
+        timings=tm,
     )

@@ -19,7 +19,22 @@ from ..core.geometry import to_world, wrap_angle
 from ..core.labels import phi_from_waypoints
 
 CollisionFn = Callable[[float, float], bool]
-"""``collides(x, y) -> bool``: whether the robot's footprint centred at world (x, y) hits an obstacle."""
+"""``collides(x, y) -> bool``: whether the robot's footprint centred at world (x, y) hits an obstacle.
+
+A collision function may also carry a vectorised form as its attribute ``batch``: ``(N, 2) points -> (N,) bool``;
+the controllers then check all substeps of a motion in one call (same answer, fewer Python calls)."""
+
+
+def first_hit(collides: CollisionFn, points: np.ndarray) -> int:
+    """Index of the first colliding point of (N, 2) points, or -1."""
+    batch = getattr(collides, "batch", None)
+    if batch is not None:
+        hits = np.flatnonzero(np.asarray(batch(points), dtype=bool))
+        return int(hits[0]) if hits.size else -1
+    for i, p in enumerate(points):
+        if collides(float(p[0]), float(p[1])):
+            return i
+    return -1
 
 
 @dataclass(frozen=True)
@@ -95,15 +110,15 @@ def execute_velocity(
     n = max(1, int(math.ceil(max(length / cfg.check_step, turn / cfg.check_angle))))
     h = cfg.dt / n
     path = [pose.copy()]
-    cur = pose
-    for _ in range(n):
-        nxt = unicycle_step(cur, v, w, h)
-        if collides(float(nxt[0]), float(nxt[1])):
-            return Motion(np.stack(path), v * h * (len(path) - 1), True, (float(nxt[0]), float(nxt[1])))
-        path.append(nxt)
-        cur = nxt
-    cur[2] = float(wrap_angle(cur[2]))
-    return Motion(np.stack(path), length, False)
+    for k in range(1, n + 1):
+        path.append(unicycle_step(pose, v, w, h * k))  # exact arc, evaluated at each substep from the start
+    path = np.stack(path)
+    hit = first_hit(collides, path[1:, :2])
+    if hit >= 0:
+        p = path[1 + hit]
+        return Motion(path[: 1 + hit], v * h * hit, True, (float(p[0]), float(p[1])))
+    path[-1, 2] = float(wrap_angle(path[-1, 2]))
+    return Motion(path, length, False)
 
 
 def _translate(pose: np.ndarray, goal_xy: np.ndarray, cfg: ControlConfig, collides: CollisionFn, path: list):
@@ -112,15 +127,17 @@ def _translate(pose: np.ndarray, goal_xy: np.ndarray, cfg: ControlConfig, collid
     d = goal_xy - start
     length = float(np.hypot(d[0], d[1]))
     n = max(1, int(math.ceil(length / cfg.check_step)))
-    done = 0.0
-    for i in range(1, n + 1):
-        p = start + d * (i / n)
-        if collides(float(p[0]), float(p[1])):
-            return pose, done, (float(p[0]), float(p[1]))
-        pose = np.array([p[0], p[1], pose[2]])
-        path.append(pose)
-        done = length * i / n
-    return pose, done, None
+    t = np.arange(1, n + 1) / n
+    pts = start[None] + t[:, None] * d[None]
+    hit = first_hit(collides, pts)
+    ok = n if hit < 0 else hit
+    for i in range(ok):
+        path.append(np.array([pts[i, 0], pts[i, 1], pose[2]]))
+    if ok:
+        pose = path[-1]
+    if hit >= 0:
+        return pose, length * ok / n, (float(pts[hit, 0]), float(pts[hit, 1]))
+    return pose, length, None
 
 
 def execute_position(

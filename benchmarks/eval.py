@@ -1,0 +1,92 @@
+"""Closed-loop throughput of ``eval sim``: steps per second per worker, and where the time goes.
+
+Builds a small procedural benchmark with ``synth --purpose benchmark`` (96x96 double-sphere frames), writes
+randomly initialised run folders from the CPU recipes (``train/*-cpu.yaml``: the "small policies"), and runs,
+on the same episodes and seeds:
+
+- the harness alone: oracle policy + oracle scale, position and velocity control;
+- a small NoMaD (8 samples, executes the first) + constant scale, velocity control;
+- a small NoMaD + small MetricNet, position control;
+- MetricNav (K = 40 samples twice, sim depth, cost map, guidance) with the small NoMaD + MetricNet;
+- the NoMaD condition again with 2 worker processes (aggregate steps/s).
+
+Prints steps/s (one core per worker: torch threads = 1) and the share of rendering, planning (policy, scale,
+MetricNav) and control (kinematics + collision checks). It prints numbers; it asserts nothing.
+
+    python benchmarks/eval.py [--episodes 3 --steps 60 --workdir DIR --keep]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=60, help="max steps per episode")
+    ap.add_argument("--size", type=int, default=96)
+    ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--keep", action="store_true")
+    a = ap.parse_args()
+
+    import torch
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.runner import run_benchmark
+    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+
+    torch.set_num_threads(1)
+    work = a.workdir or Path(tempfile.mkdtemp(prefix="eval-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    bench = work / "bench"
+    if not (bench / "manifest.json").exists():
+        r = CliRunner().invoke(app, ["synth", "--scenes", "procedural", "--purpose", "benchmark", "--trajectories",
+                                     str(a.episodes), "--per-scene", "1", "--image-size", f"{a.size}x{a.size}",
+                                     "--out", str(bench)])
+        assert r.exit_code == 0, r.output
+    nomad = work / "nomad"
+    scalenet = work / "scalenet"
+    if not (nomad / "last").exists():
+        make_untrained_run("nomad", nomad)
+    if not (scalenet / "last").exists():
+        make_untrained_run("scalenet", scalenet)
+    ids = [e.episode_id for e in load_episodes(bench)]
+    size = (a.size, a.size)
+    print(f"benchmark: {len(ids)} episodes, {a.size}x{a.size} frames, max {a.steps} steps, 1 seed")
+    cases = [
+        ("harness: oracle/oracle/position", [Condition("oracle", "oracle", "position")], 1, {}),
+        ("harness: oracle/constant/velocity", [Condition("oracle", "constant", "velocity")], 1, {}),
+        ("small NoMaD/constant/velocity", [Condition(str(nomad), "constant", "velocity")], 1, {}),
+        ("small NoMaD/MetricNet/position", [Condition(str(nomad), f"scalenet:{scalenet}", "position")], 1, {}),
+        ("MetricNav K=40 (sim depth)", [Condition(str(nomad), f"scalenet:{scalenet}", "position", "metricnav")],
+         1, {}),
+        ("small NoMaD/constant/velocity, 2 workers", [Condition(str(nomad), "constant", "velocity")], 2, {}),
+    ]
+    print(f"{'condition':44s} {'steps':>6s} {'wall s':>7s} {'steps/s':>8s} {'per worker':>10s}  render/plan/control")
+    for name, conds, workers, kw in cases:
+        cfg = LoopConfig(max_steps=a.steps, **kw)
+        t = time.perf_counter()
+        res = run_benchmark(bench, ids, [0], conds, cfg, workers=workers, render_size=size)
+        wall = time.perf_counter() - t
+        steps = sum(r.steps for r in res)
+        busy = sum(r.seconds for r in res)
+        tm = {k: sum(r.timings.get(k, 0.0) for r in res) for k in ("render", "plan", "control")}
+        tot = max(sum(tm.values()), 1e-9)
+        share = "/".join(f"{100 * v / tot:.0f}%" for v in tm.values())
+        print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {steps / max(busy, 1e-9):10.1f}  {share}")
+    print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
+          "the time spent inside the loop")
+    if not a.keep and a.workdir is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""Run folders holding randomly initialised models (the CPU recipes), for smoke tests and throughput figures.
+
+They load through ``models.load_policy`` / ``models.load_scalenet`` exactly like trained runs, so the closed loop
+and its benchmark exercise the real inference path (preprocessing, encoders, denoising with guidance) without a
+training run. Scores obtained with them mean nothing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = None, seed: int = 0) -> Path:
+    """Write ``out`` as a run folder of ``kind`` (nomad, flownav, scalenet) from ``recipe`` (default: the CPU one)."""
+    import torch
+
+    from ..config import TRAIN_DIR
+    from ..training import checkpoint as ckpt
+    from ..training import loop
+
+    out = Path(out)
+    recipe = recipe or (Path(TRAIN_DIR) / f"{kind}-cpu.yaml")
+    cfg = loop.resolve_config(kind, recipe)
+    torch.manual_seed(seed)
+    model = loop.build_model(kind, cfg, None)
+    meta = {
+        "format": 1,
+        "kind": kind,
+        "model": model.cfg.to_dict(),
+        "recipe": cfg,
+        "preprocessing": loop._preprocessing(kind, model.cfg),
+        "weights": {"note": "random initialisation (evaluation.untrained_runs)"},
+        "step": 0,
+        "epoch": 0,
+    }
+    if kind != "scalenet":
+        meta["action_normalisation"] = {"delta_min": [-2.5, -4.0], "delta_max": [5.0, 4.0]}
+    state = model.state_dict()
+    ckpt.save_checkpoint(out, 0, state, meta, {}, ema_weights=state if kind != "scalenet" else None, keep=1)
+    return out
