@@ -18,7 +18,7 @@ from metricnet_data.store.layout import DatasetError
 from metricnet_data.store.shard_reader import ShardReader
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset, make_weighted_sampler
 from metricnet_data.training.preprocess import (IMAGENET_MEAN, IMAGENET_STD, PREPROCESS_CONFIG, crop_box,
-                                                crop_resize, decode_jpeg, denormalise, jpeg_size, normalise,
+                                                crop_resize, decode_jpeg, denormalise, jpeg_size, load_frame, normalise,
                                                 preprocess_metricnet, preprocess_policy, reduction_factor)
 
 SEED_A, SEED_B = 0, 1
@@ -100,6 +100,9 @@ def test_normalisation_values_and_round_trip():
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
     assert np.array_equal(denormalise(normalise(img)), img)
+    assert torch.equal(normalise(img[:, :, ::-1], bgr=True), normalise(img))
+    data = _jpeg(cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (0, 0), 2))
+    assert torch.equal(load_frame(data, 96), preprocess_policy(decode_jpeg(data, 96)))
     assert preprocess_policy(img).shape == (3, 96, 96)
     assert PREPROCESS_CONFIG["normalise"]["mean"] == list(IMAGENET_MEAN)
 

@@ -40,7 +40,7 @@ from ..core.labels import deltas
 from ..core.normalization import MinMax, to_unit_range
 from ..store.layout import DatasetError, DatasetLayout
 from ..store.shard_reader import ShardReader, read_poses
-from .preprocess import PREPROCESS_CONFIG, decode_jpeg, crop_resize, normalise
+from .preprocess import PREPROCESS_CONFIG, load_frame
 
 SPLITS = ("train", "test", "all")
 
@@ -279,9 +279,8 @@ class MetricNetDataset(_SegmentDataset):
         i = int(i)
         k, t, s, phi = self.segment(i)
         wp = self.metric_waypoints(i) / phi
-        rgb = decode_jpeg(self.jpegs(k, [t])[0], self.image_size)
         return {
-            "image": normalise(crop_resize(rgb, self.image_size)),
+            "image": load_frame(self.jpegs(k, [t])[0], self.image_size),
             "waypoints": torch.from_numpy(wp.astype(np.float32)),
             "phi": torch.tensor(phi, dtype=torch.float32),
             "stride": torch.tensor(s, dtype=torch.int64),
@@ -390,9 +389,9 @@ class PolicyDataset(_SegmentDataset):
         frames = list(p.context_frames)
         if not p.negative and p.goal_frame not in frames:
             frames.append(p.goal_frame)  # read with the context frames; d = 0 reuses the current frame
-        decoded = {f: normalise(crop_resize(decode_jpeg(b, size), size)) for f, b in zip(frames, self.jpegs(p.traj, frames))}
+        decoded = {f: load_frame(b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
         if p.negative:
-            goal = normalise(crop_resize(decode_jpeg(self.jpegs(p.goal_traj, [p.goal_frame])[0], size), size))
+            goal = load_frame(self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
         else:
             goal = decoded[p.goal_frame]
         wp = self.metric_waypoints(i) / self._seg_phi[i]

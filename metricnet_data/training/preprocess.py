@@ -98,12 +98,13 @@ def reduction_factor(width: int, height: int, target_size, aspect: tuple[int, in
     return 1
 
 
-def decode_jpeg(data: bytes, target_size=None, aspect: tuple[int, int] | None = CROP_ASPECT) -> np.ndarray:
+def decode_jpeg(data: bytes, target_size=None, aspect: tuple[int, int] | None = CROP_ASPECT, rgb: bool = True) -> np.ndarray:
     """Decode a JPEG to RGB uint8 (H, W, 3), at reduced resolution when that still covers ``target_size``.
 
     ``target_size`` is the output size the caller will resize to: an int (square) or (width, height); None
     decodes at full size. With ``aspect`` the size check applies to the centre crop of that aspect ratio
-    (what the preprocessors take), with None to the whole image.
+    (what the preprocessors take), with None to the whole image. ``rgb=False`` returns OpenCV's BGR (the
+    loaders flip channels inside :func:`normalise` instead of converting).
     """
     buf = np.frombuffer(data, dtype=np.uint8)
     flag = cv2.IMREAD_COLOR
@@ -115,7 +116,7 @@ def decode_jpeg(data: bytes, target_size=None, aspect: tuple[int, int] | None = 
     img = cv2.imdecode(buf, flag)
     if img is None:
         raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img
 
 
 def crop_resize(rgb: np.ndarray, size: int, aspect: tuple[int, int] = CROP_ASPECT) -> np.ndarray:
@@ -135,9 +136,10 @@ _SCALE = (1.0 / (255.0 * np.asarray(IMAGENET_STD))).astype(np.float32)[:, None, 
 _OFFSET = (-np.asarray(IMAGENET_MEAN) / np.asarray(IMAGENET_STD)).astype(np.float32)[:, None, None]
 
 
-def normalise(rgb_uint8: np.ndarray) -> torch.Tensor:
-    """uint8 HxWx3 RGB -> float32 CHW tensor, ImageNet normalised: (x / 255 - mean) / std."""
-    x = np.ascontiguousarray(rgb_uint8.transpose(2, 0, 1)).astype(np.float32)  # transpose bytes, not floats
+def normalise(rgb_uint8: np.ndarray, bgr: bool = False) -> torch.Tensor:
+    """uint8 HxWx3 RGB (or BGR with ``bgr``) -> float32 CHW RGB tensor, ImageNet normalised: (x/255 - mean)/std."""
+    chw = rgb_uint8.transpose(2, 0, 1)
+    x = np.ascontiguousarray(chw[::-1] if bgr else chw).astype(np.float32)  # transpose bytes, not floats
     x *= _SCALE
     x += _OFFSET
     return torch.from_numpy(x)
@@ -161,5 +163,7 @@ def preprocess_policy(rgb_uint8: np.ndarray, size: int = POLICY_SIZE) -> torch.T
 
 
 def load_frame(data: bytes, size: int) -> torch.Tensor:
-    """JPEG bytes -> preprocessed (3, size, size) tensor, decoding at the smallest sufficient resolution."""
-    return normalise(crop_resize(decode_jpeg(data, size), size))
+    """JPEG bytes -> preprocessed (3, size, size) tensor, decoding at the smallest sufficient resolution.
+
+    Equal to ``preprocess_metricnet(decode_jpeg(data, size), size)`` (channel order handled in one pass)."""
+    return normalise(crop_resize(decode_jpeg(data, size, rgb=False), size), bgr=True)
