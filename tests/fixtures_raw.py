@@ -227,13 +227,16 @@ def _store(ros2: bool):
     return store
 
 
-def write_ros1_bag(path: Path, spec: BagSpec) -> BagSpec:
+def write_ros1_bag(path: Path, spec: BagSpec, compression: str | None = None) -> BagSpec:
     from rosbags.rosbag1 import Writer
 
     path.parent.mkdir(parents=True, exist_ok=True)
     store = _store(False)
     msgs = _messages(store, spec, ros2=False)
-    with Writer(path) as w:
+    w = Writer(path)
+    if compression:
+        w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
+    with w:
         conns = {}
         for topic, _, msg in msgs:
             if topic not in conns:

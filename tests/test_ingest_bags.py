@@ -63,6 +63,14 @@ def test_scand_ros1_spot_and_jackal(tmp_path):
         _check_phi(d["segments"], tid, len(idx), SPEED * 0.25, (1, 2))
 
 
+@pytest.mark.parametrize("compression", ["lz4", "bz2"])
+def test_compressed_ros1_chunks(tmp_path, compression):
+    spec = BagSpec(duration_s=4.0)
+    write_ros1_bag(tmp_path / "raw" / "c.bag", spec, compression=compression)
+    assert ingest("scand", tmp_path / "raw", tmp_path / "ds").exit_code == 0
+    _check_clean(read_dataset(tmp_path / "ds")["trajs"]["c"], spec, 4.0)
+
+
 def test_first_candidate_with_messages_wins(tmp_path):
     """A Spot topic that exists but is empty is skipped for the Jackal topic that has messages."""
     from rosbags.rosbag1 import Writer

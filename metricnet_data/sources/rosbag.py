@@ -2,13 +2,14 @@
 
 Two streaming passes over each bag, so memory stays flat in bag length:
 
-1. *Index pass*: the image and odometry topics only. Image messages are not deserialised: their header stamp is
-   read from the first bytes of the raw message (ROS1 and CDR both put ``header.stamp`` at bytes 4..12).
-   Odometry is deserialised (it is small and every sample is needed for interpolation). From the image stamps
-   the reader chooses which frames to keep (nearest image to each tick of the pipeline's rate) and interpolates
-   odometry at each kept image's stamp (position linearly, yaw linearly on the unwrapped angle).
-2. *Frame pass* (lazy, driven by the store as it writes): the image topic again; only the kept messages are
-   deserialised. JPEGs are copied; raw images are encoded once.
+1. *Index pass*: odometry is read and deserialised in full (small, and every sample is needed to interpolate).
+   Image frames are chosen from the message index alone: the image nearest to each tick of the pipeline's rate
+   on the receive clock (ROS1: the index rosbags parsed, no image data read; ROS2: one pass over the raw
+   messages). Only for the kept frames is ``header.stamp`` read, from the first bytes of the raw record (ROS1
+   and CDR both put it at bytes 4..12), and odometry is interpolated at that stamp (position linearly, yaw
+   linearly on the unwrapped angle).
+2. *Frame pass* (lazy, driven by the store as it writes): only the kept messages are read and deserialised.
+   JPEGs are copied; raw images are encoded once.
 """
 
 from __future__ import annotations
@@ -155,6 +156,149 @@ class Bag:
         except Exception as e:
             raise SourceError(self.key, f"bag data is corrupt ({type(e).__name__}: {e}); the file may be truncated")
 
+    # -- the message index: receive times without reading data (ROS1), random access to chosen messages
+
+    def _direct(self):
+        """Random access into a ROS1 bag through the index rosbags already parsed; None for ROS2."""
+        if self.ros2:
+            return None
+        if not hasattr(self, "_ros1"):
+            try:
+                self._ros1 = Ros1Direct(self.reader)
+            except (AttributeError, ImportError, KeyError):  # another rosbags layout: use the generic path
+                self._ros1 = None
+        return self._ros1
+
+    def index(self, conns: list) -> "MessageIndex":
+        """Receive times of every message on ``conns`` in message order. ROS1: read from the bag's index only;
+        ROS2: one pass over the raw messages, keeping the header stamps read from their first bytes."""
+        d = self._direct()
+        if d is not None:
+            entries = d.entries(conns)
+            return MessageIndex(np.fromiter((e.time for e in entries), dtype=np.int64, count=len(entries)), entries, None)
+        recv, stamps = array("q"), array("q")
+        for _, t, raw in self.messages(conns):
+            recv.append(t)
+            try:
+                stamps.append(header_stamp_ns(raw, True))
+            except ValueError:
+                raise SourceError(self.key, f"message {len(recv) - 1} on {conns[0].topic} is truncated")
+        return MessageIndex(np.frombuffer(recv, np.int64).copy(), None, np.frombuffer(stamps, np.int64).copy())
+
+    def read(self, index: "MessageIndex", conns: list, ks) -> Iterator[tuple[int, object, int, bytes]]:
+        """(k, connection, receive time, raw) for the messages at positions ``ks`` (ascending) of ``index``."""
+        ks = [int(k) for k in ks]
+        if not ks:
+            return
+        d = self._direct()
+        if d is not None:
+            for k in ks:
+                try:
+                    conn, raw = d.read(index.entries[k])
+                except SourceError:
+                    raise
+                except Exception as e:
+                    raise SourceError(self.key, f"bag data is corrupt at message {k} of {conns[0].topic} "
+                                                f"({type(e).__name__}: {e}); the file may be truncated")
+                yield k, conn, index.entries[k].time, raw
+            return
+        k = bisect.bisect_left(index.recv.tolist(), int(index.recv[ks[0]]))
+        want = iter(ks)
+        nxt = next(want)
+        for conn, t, raw in self.messages(conns, start=int(index.recv[ks[0]]), stop=int(index.recv[ks[-1]]) + 1):
+            if k == nxt:
+                yield k, conn, t, raw
+                nxt = next(want, None)
+                if nxt is None:
+                    return
+            k += 1
+        raise SourceError(self.key, f"{conns[0].topic}: message {nxt} is missing; the bag changed while reading")
+
+    def stamps(self, index: "MessageIndex", conns: list, ks) -> np.ndarray:
+        """Header stamps of the messages at positions ``ks``: from the first bytes of each record only."""
+        if index.stamps is not None:
+            return index.stamps[np.asarray(ks, dtype=np.int64)]
+        d = self._direct()
+        out = np.empty(len(ks), dtype=np.int64)
+        for j, k in enumerate(ks):
+            try:
+                head = d.read(index.entries[int(k)], limit=12)[1]
+                out[j] = header_stamp_ns(head, False)
+            except ValueError:
+                raise SourceError(self.key, f"message {int(k)} on {conns[0].topic} is truncated")
+            except SourceError:
+                raise
+            except Exception as e:
+                raise SourceError(self.key, f"bag data is corrupt at message {int(k)} of {conns[0].topic} "
+                                            f"({type(e).__name__}: {e}); the file may be truncated")
+        return out
+
+    def all_raw(self, conns: list) -> Iterator[tuple[object, int, bytes]]:
+        """Every message on ``conns`` (ROS1: straight to each record, skipping other topics' data)."""
+        d = self._direct()
+        if d is None:
+            yield from self.messages(conns)
+            return
+        index = self.index(conns)
+        for _, conn, t, raw in self.read(index, conns, range(len(index.recv))):
+            yield conn, t, raw
+
+
+@dataclass
+class MessageIndex:
+    recv: np.ndarray  # receive (bag) time of each message, ns, in message order
+    entries: list | None  # ROS1: rosbags' index entries (time, chunk position, offset)
+    stamps: np.ndarray | None  # ROS2: header stamps of every message (read in the index pass)
+
+
+class Ros1Direct:
+    """Reads single ROS1 message records at index entries. Uncompressed chunks are read record by record (only
+    the bytes asked for); compressed chunks are decompressed once each (the last one is cached)."""
+
+    def __init__(self, reader):
+        from rosbags.rosbag1 import reader as r1
+
+        self.reader = reader
+        self.r1 = r1
+        self.identity = r1.decompressors["none"]
+        self.conns = {c.id: c for c in reader.connections}
+        self._chunk: tuple[int | None, object] = (None, None)
+        _ = reader.indexes, reader.chunks, reader.bio  # fail early (AttributeError) on another layout
+
+    def entries(self, conns: list) -> list:
+        import heapq
+
+        return list(heapq.merge(*(self.reader.indexes[c.id] for c in conns)))
+
+    def read(self, entry, limit: int | None = None) -> tuple[object, bytes]:
+        import io
+
+        r1 = self.r1
+        chunk = self.reader.chunks[entry.chunk_pos]
+        if chunk.decompressor is self.identity:
+            src = self.reader.bio
+            src.seek(chunk.datapos + entry.offset)
+        else:
+            if self._chunk[0] != entry.chunk_pos:
+                self.reader.bio.seek(chunk.datapos)
+                data = chunk.decompressor(r1.read_bytes(self.reader.bio, chunk.datasize))
+                self._chunk = (entry.chunk_pos, io.BytesIO(data))
+            src = self._chunk[1]
+            src.seek(entry.offset)
+        while True:
+            header = r1.Header.read(src)
+            op = header.get_uint8("op")
+            if op != r1.RecordType.CONNECTION:
+                break
+            src.seek(r1.read_uint32(src), io.SEEK_CUR)
+        if op != r1.RecordType.MSGDATA:
+            raise ValueError("expected a message record at an index entry")
+        size = r1.read_uint32(src)
+        if header.get_time("time") != entry.time:
+            raise ValueError("index entry and message record disagree on the time")
+        raw = r1.read_bytes(src, size if limit is None else min(size, limit))
+        return self.conns[header.get_uint32("conn")], raw
+
 
 def header_stamp_ns(raw: bytes, ros2: bool) -> int:
     """``header.stamp`` of a raw message whose first field is a std_msgs/Header, without deserialising it."""
@@ -233,9 +377,9 @@ def resample(stamps: np.ndarray, rate: float) -> np.ndarray:
 class Plan:
     topic: str
     msgtype: str
-    keep: np.ndarray  # indices (in message order on the image topic) of the kept frames
+    keep: np.ndarray  # positions (in message order on the image topic) of the kept frames
     recv: np.ndarray  # receive time (ns) of every image message, in message order
-    stamps_ns: np.ndarray  # stamp (ns) of every image message
+    stamps_ns: np.ndarray  # stamp (ns) of each kept frame (header stamp, or receive time as a fallback)
     time: np.ndarray  # seconds, kept frames
     position: np.ndarray
     yaw: np.ndarray
@@ -257,92 +401,83 @@ def _odometry_runs(t: np.ndarray, x: np.ndarray, y: np.ndarray, bc: BagConfig) -
     return [(a, b) for a, b in split_ranges(n, bad, cut) if b - a >= 2]
 
 
+def read_odometry(bag: Bag, oconns: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Every odometry sample: (header stamp ns, receive ns, x, y, yaw); undecodable samples are counted."""
+    ot, orecv = array("q"), array("q")
+    vals = array("d")  # x, y, qx, qy, qz, qw per sample
+    bad = 0
+    for conn, t, raw in bag.all_raw(oconns):
+        try:
+            m = bag.deserialize(raw, conn)
+            q = m.pose.pose.orientation
+            p = m.pose.pose.position
+            st = m.header.stamp
+            row = (float(p.x), float(p.y), float(q.x), float(q.y), float(q.z), float(q.w))
+            stamp = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+        except Exception:
+            bad += 1
+            continue
+        ot.append(stamp)
+        orecv.append(t)
+        vals.extend(row)
+    v = np.frombuffer(vals, dtype=np.float64).reshape(-1, 6).copy()
+    yaw = yaw_from_quaternion(v[:, 2], v[:, 3], v[:, 4], v[:, 5])
+    return (np.frombuffer(ot, np.int64).copy(), np.frombuffer(orecv, np.int64).copy(), v[:, 0].copy(), v[:, 1].copy(),
+            yaw, bad)
+
+
 def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
+    """Index pass: odometry read in full, image frames chosen from the message index, stamps of the kept only."""
     topic, msgtype, iconns = bag.choose(bc.image_topics, "image", IMAGE_TYPES)
     otopic, _, oconns = bag.choose(bc.odom_topics, "odometry", (ODOMETRY,))
-    image_ids = {c.id for c in iconns}
-    recv, istamp = array("q"), array("q")
-    ot, orecv, ox, oy, oyaw = array("q"), array("q"), array("d"), array("d"), array("d")
-    first_image = None
-    bad_odom = 0
-    for conn, t, raw in bag.messages(iconns + oconns):
-        if conn.id in image_ids:
-            try:
-                stamp = header_stamp_ns(raw, bag.ros2)
-            except ValueError:
-                raise SourceError(bag.key, f"image message {len(recv)} on {topic} is truncated")
-            recv.append(t)
-            istamp.append(stamp)
-            if first_image is None:
-                first_image = (bytes(raw), conn)
-        else:
-            try:
-                m = bag.deserialize(raw, conn)
-                q = m.pose.pose.orientation
-                p = m.pose.pose.position
-                st = m.header.stamp
-                ot.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))
-                orecv.append(t)
-                ox.append(float(p.x))
-                oy.append(float(p.y))
-                oyaw.append(float(yaw_from_quaternion(q.x, q.y, q.z, q.w)))
-            except Exception:
-                bad_odom += 1
-    notes: dict = {"image_topic": topic, "odometry_topic": otopic, "image_messages": len(recv),
-                   "odometry_messages": len(ot)}
+    otime, orecv, oxa, oya, oyaw, bad_odom = read_odometry(bag, oconns)
+    index = bag.index(iconns)
+    recv = index.recv
+    notes: dict = {"image_topic": topic, "odometry_topic": otopic, "image_messages": int(len(recv)),
+                   "odometry_messages": int(len(otime))}
     if bad_odom:
         notes["odometry_undecodable"] = bad_odom
     if not len(recv):
         raise SourceError(bag.key, f"{topic} has no readable messages")
-    if len(ot) < 2:
-        raise SourceError(bag.key, f"{otopic} has {len(ot)} readable odometry messages; at least 2 are needed")
-    recv_a = np.frombuffer(recv, dtype=np.int64).copy()
-    stamps = np.frombuffer(istamp, dtype=np.int64).copy()
-    otime = np.frombuffer(ot, dtype=np.int64).copy()
+    if len(otime) < 2:
+        raise SourceError(bag.key, f"{otopic} has {len(otime)} readable odometry messages; at least 2 are needed")
+    # frames kept: the image nearest to each tick of the pipeline's rate, on the index's receive clock
+    rate = float(cfg.get("rate_hz") or 0.0)
+    keep = resample((recv - recv[0]).astype(np.float64) * 1e-9, rate)
+    stamps = bag.stamps(index, iconns, keep)
     use_receive = bc.time_source == "receive"
     if not use_receive and (not stamps.any() or not otime.any()):
         use_receive = True
         notes["time_source"] = "receive (header stamps are zero)"
         log.warning("%s: header stamps are zero; pairing by receive time", bag.key)
     if use_receive:
-        stamps = recv_a.copy()
-        otime = np.frombuffer(orecv, dtype=np.int64).copy()
+        stamps = recv[keep].copy()
+        otime = orecv
     notes.setdefault("time_source", "receive" if use_receive else "header")
     # interpolate on times relative to the bag's first stamp: epoch seconds in float64 only resolve ~0.2 us
     origin = int(min(stamps.min(), otime.min()))
     ti = (stamps - origin).astype(np.float64) * 1e-9
     to = (otime - origin).astype(np.float64) * 1e-9
-    oxa, oya = np.asarray(ox), np.asarray(oy)
-    oyawa = np.asarray(oyaw) + bc.yaw_offset
+    oyawa = oyaw + bc.yaw_offset
     runs = _odometry_runs(to, oxa, oya, bc)
     notes["odometry_runs"] = len(runs)
     if not runs:
         raise SourceError(bag.key, f"{otopic}: no run of valid odometry (non-finite values, jumps or stamps "
                                    f"that do not increase)")
-    # image pieces: split where the image stamps do not increase; resample each piece to the pipeline's rate
-    rate = float(cfg.get("rate_hz") or 0.0)
-    ipieces = split_ranges(len(ti), None, np.diff(ti) <= 0)
-    notes["image_stamp_resets"] = len(ipieces) - 1
-    keep_parts, piece_of = [], []
-    for k, (a, b) in enumerate(ipieces):
-        sel = a + resample(ti[a:b], rate)
-        keep_parts.append(sel)
-        piece_of.append(np.full(len(sel), k))
-    keep = np.concatenate(keep_parts)
-    piece = np.concatenate(piece_of)
+    # an image stamp that does not increase (a camera clock reset) starts a new piece
+    piece = np.concatenate([[0], np.cumsum(np.diff(ti) <= 0)]) if len(ti) else np.zeros(0, dtype=int)
+    notes["image_stamp_resets"] = int(piece[-1]) if len(piece) else 0
     # pair each kept image with the one odometry run that covers its stamp
     run_of = np.full(len(keep), -1)
     covered = np.zeros(len(keep), dtype=int)
     for r, (a, b) in enumerate(runs):
-        inside = (ti[keep] >= to[a]) & (ti[keep] <= to[b - 1])
+        inside = (ti >= to[a]) & (ti <= to[b - 1])
         run_of[inside] = r
         covered += inside
     ok = covered == 1
     notes["frames_without_odometry"] = int((covered == 0).sum())
     notes["frames_ambiguous_odometry"] = int((covered > 1).sum())
-    keep, piece, run_of = keep[ok], piece[ok], run_of[ok]
-    t_k = ti[keep]
-    t_abs = (stamps[keep] // 1_000_000_000).astype(np.float64) + (stamps[keep] % 1_000_000_000).astype(np.float64) * 1e-9
+    keep, piece, run_of, ti, stamps = keep[ok], piece[ok], run_of[ok], ti[ok], stamps[ok]
     pos = np.empty((len(keep), 2))
     yaw = np.empty(len(keep))
     for r, (a, b) in enumerate(runs):
@@ -350,24 +485,25 @@ def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
         if not m.any():
             continue
         tr = to[a:b]
-        pos[m, 0] = np.interp(t_k[m], tr, oxa[a:b])
-        pos[m, 1] = np.interp(t_k[m], tr, oya[a:b])
-        yaw[m] = wrap_angle(np.interp(t_k[m], tr, np.unwrap(oyawa[a:b])))
+        pos[m, 0] = np.interp(ti[m], tr, oxa[a:b])
+        pos[m, 1] = np.interp(ti[m], tr, oya[a:b])
+        yaw[m] = wrap_angle(np.interp(ti[m], tr, np.unwrap(oyawa[a:b])))
     breaks = (np.diff(run_of) != 0) | (np.diff(piece) != 0) if len(keep) > 1 else np.zeros(0, dtype=bool)
-    size = None
-    if first_image is not None:
-        size = _image_size(bag, *first_image)
-    return Plan(topic, msgtype, keep, recv_a, stamps, t_abs, pos, yaw, breaks, use_receive, size, notes)
+    t_abs = (stamps // 1_000_000_000).astype(np.float64) + (stamps % 1_000_000_000).astype(np.float64) * 1e-9
+    size = _image_size(bag, index, iconns, keep[:1]) if len(keep) else None
+    return Plan(topic, msgtype, keep, recv, stamps, t_abs, pos, yaw, breaks, use_receive, size, notes)
 
 
-def _image_size(bag: Bag, raw: bytes, conn) -> tuple[int, int] | None:
-    try:
-        m = bag.deserialize(raw, conn)
-    except Exception:
-        return None
-    if conn.msgtype == RAW:
-        return int(m.width), int(m.height)
-    return jpeg_size(m.data.tobytes())
+def _image_size(bag: Bag, index: MessageIndex, conns: list, ks) -> tuple[int, int] | None:
+    for _, conn, _, raw in bag.read(index, conns, ks):
+        try:
+            m = bag.deserialize(raw, conn)
+        except Exception:
+            return None
+        if conn.msgtype == RAW:
+            return int(m.width), int(m.height)
+        return jpeg_size(m.data.tobytes())
+    return None
 
 
 # ---------------------------------------------------------------------------------------------------- frames
@@ -412,33 +548,29 @@ def to_jpeg(msg, msgtype: str, policy, where: str, key: str) -> bytes:
     return policy.encode(img)
 
 
-def _frames(path: str, key: str, cfg: dict, topic: str, msgtype: str, indices: np.ndarray, recv: np.ndarray,
-            stamps: np.ndarray, by_receive: bool) -> Iterator[bytes]:
-    """Frame pass: reopen the bag, walk the image topic from the first kept message, deserialise only kept ones."""
+def _frames(path: str, key: str, cfg: dict, topic: str, msgtype: str, ks: np.ndarray, stamps: np.ndarray,
+            recv: np.ndarray, by_receive: bool) -> Iterator[bytes]:
+    """Frame pass: reopen the bag and read only the kept messages (ROS1: straight to each record; ROS2: from the
+    first kept one on), deserialise each and turn it into JPEG bytes."""
     policy = frame_policy(cfg)
-    if not len(indices):
+    if not len(ks):
         return
     with Bag(path, key) as bag:
         conns = [c for c in bag.topics[topic].connections if c.msgtype == msgtype]
-        k = bisect.bisect_left(recv.tolist(), int(recv[indices[0]]))
-        want = iter(indices.tolist())
-        nxt = next(want)
-        for conn, t, raw in bag.messages(conns, start=int(recv[indices[0]]), stop=int(recv[indices[-1]]) + 1):
-            if k == nxt:
-                where = f"{topic} message {k}"
+        index = bag.index(conns) if bag._direct() is not None else MessageIndex(recv, None, None)
+        for j, (k, conn, t, raw) in enumerate(bag.read(index, conns, ks)):
+            where = f"{topic} message {k}"
+            try:
                 got = t if by_receive else header_stamp_ns(raw, bag.ros2)
-                if got != int(stamps[k]):
-                    raise SourceError(key, f"{where}: the bag changed between the index pass and the frame pass")
-                try:
-                    msg = bag.deserialize(raw, conn)
-                except Exception as e:
-                    raise SourceError(key, f"{where} does not deserialise ({type(e).__name__}: {e})")
-                yield to_jpeg(msg, msgtype, policy, where, key)
-                nxt = next(want, None)
-                if nxt is None:
-                    return
-            k += 1
-    raise SourceError(key, f"{topic}: the frame pass ended before message {nxt}; the bag changed while reading")
+            except ValueError:
+                raise SourceError(key, f"{where} is truncated")
+            if got != int(stamps[j]):
+                raise SourceError(key, f"{where}: the bag changed between the index pass and the frame pass")
+            try:
+                msg = bag.deserialize(raw, conn)
+            except Exception as e:
+                raise SourceError(key, f"{where} does not deserialise ({type(e).__name__}: {e})")
+            yield to_jpeg(msg, msgtype, policy, where, key)
 
 
 def read_bag(source: Source, cfg: dict) -> Iterator[Trajectory]:
@@ -465,8 +597,8 @@ def read_bag(source: Source, cfg: dict) -> Iterator[Trajectory]:
             traj_id=base + traj_suffix(i, len(cleaned.pieces)),
             dataset=dataset_name(cfg),
             source=source.key,
-            images=_frames(source.path, source.key, cfg, plan.topic, plan.msgtype, plan.keep[a:b], plan.recv,
-                           plan.stamps_ns, plan.by_receive),
+            images=_frames(source.path, source.key, cfg, plan.topic, plan.msgtype, plan.keep[a:b],
+                           plan.stamps_ns[a:b], plan.recv, plan.by_receive),
             position=plan.position[a:b],
             yaw=plan.yaw[a:b],
             time=plan.time[a:b],

@@ -106,11 +106,16 @@ def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root
     records, summaries = [], []
     t0 = time.perf_counter()
     check_jpeg = bool(cfg.get("store", {}).get("check_jpeg", True))
-    with ShardWriter(tmp) as w:
+    # content hashes computed in a background thread while the sources convert (hashlib releases the GIL)
+    from concurrent.futures import ThreadPoolExecutor
+
+    hasher = ThreadPoolExecutor(max_workers=1)
+    digests = {src.key: hasher.submit(file_digest, src.path) for src in sources if src.path}
+    with ShardWriter(tmp) as w, hasher:
         for src in sources:
             rec = {"key": src.key, **_source_stamp(src), "status": "ok", "reason": "", "trajectories": 0, "frames": 0}
             if src.path:
-                rec["sha256"] = file_digest(src.path)[1]
+                rec["sha256"] = digests[src.key]  # a future, resolved below
             else:
                 rec["sha256"] = rec.pop("params")
             written: list[str] = []
@@ -133,6 +138,8 @@ def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root
                     w.remove(tid)
                 summaries = [s for s in summaries if s["traj_id"] not in written]
                 rec.update(status="rejected", reason=f"{type(e).__name__}: {e}", trajectories=0, frames=0)
+            if src.path:
+                rec["sha256"] = rec["sha256"].result()[1]
             records.append(rec)
         n_traj = w.count
     shard = None

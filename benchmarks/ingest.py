@@ -1,0 +1,291 @@
+"""Ingest throughput: our readers (copy JPEGs, stream bags, deserialise only kept messages) against the naive way.
+
+The naive way is what the community's scripts do: load everything, decode every kept frame and re-encode it at
+JPEG quality 75, write one JPEG file per frame plus a pickle, one process; for bags also buffer the whole bag in
+memory, deserialise every message, and pair images with odometry by sample-and-hold on receive time.
+
+Inputs are generated on the fly in the real formats (RECON-layout HDF5, ROS1 bags written with rosbags' writer)
+with 640x480 JPEG frames. Prints frames/s, MB/s, speed-ups and peak memory; asserts nothing.
+
+    python benchmarks/ingest.py                 # full run (a few minutes on 2 cores)
+    python benchmarks/ingest.py --quick         # smaller inputs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+W, H = 640, 480
+NS = 1_000_000_000
+T0 = 1_700_000_000 * NS
+
+
+# ------------------------------------------------------------------------------------------------ inputs
+
+
+def natural_frames(k: int = 8, seed: int = 0) -> list[bytes]:
+    """k distinct 640x480 JPEGs with image-like statistics (smooth structure + texture), quality 92."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(k):
+        base = rng.integers(0, 256, size=(H // 16, W // 16, 3), dtype=np.uint8)
+        img = cv2.resize(base, (W, H), interpolation=cv2.INTER_CUBIC)
+        img = cv2.add(img, rng.integers(0, 10, size=(H, W, 3), dtype=np.uint8))  # sensor-like noise
+        out.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes())
+    return out
+
+
+def make_recon(folder: Path, files: int, frames: int) -> int:
+    pool = natural_frames()
+    folder.mkdir(parents=True, exist_ok=True)
+    total = 0
+    for f in range(files):
+        jp = [pool[(i + f) % len(pool)] for i in range(frames)]
+        width = max(len(b) for b in jp) + 64
+        k = np.arange(frames)
+        pos = np.stack([0.25 * k * np.cos(0.2 * f), 0.25 * k * np.sin(0.2 * f), np.zeros(frames)], 1)
+        with h5py.File(folder / f"jackal_2019-12-19-14-24-{f:02d}_0_r00.hdf5", "w") as h:
+            h.create_dataset("images/rgb_left", data=np.array(jp, dtype=f"S{width}"))
+            h.create_dataset("jackal/position", data=pos)
+            h.create_dataset("jackal/yaw", data=np.full(frames, 0.2 * f))
+            h.create_dataset("collision/any", data=np.zeros(frames, bool))
+            h.create_dataset("jackal/linear_velocity", data=np.full(frames, 1.0))
+        total += frames
+    return total
+
+
+def make_bag(path: Path, seconds: float, image_hz: float = 20.0, odom_hz: float = 50.0, seed: int = 0) -> int:
+    """A SCAND-like ROS1 bag: CompressedImage on /image_raw/compressed, Odometry on /odom, /cmd on the side."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    st = get_typestore(Stores.ROS1_NOETIC)
+    T = st.types
+    pool = [np.frombuffer(b, np.uint8) for b in natural_frames(seed=seed)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def stamp(ns):
+        return T["builtin_interfaces/msg/Time"](sec=ns // NS, nanosec=ns % NS)
+
+    def hdr(ns, frame):
+        return T["std_msgs/msg/Header"](seq=0, stamp=stamp(ns), frame_id=frame)
+
+    n_img = int(seconds * image_hz)
+    n_odo = int(seconds * odom_hz)
+    events = [(int(T0 + i / image_hz * NS), 0, i) for i in range(n_img)]
+    events += [(int(T0 + j / odom_hz * NS) + 3000, 1, j) for j in range(n_odo)]
+    events += [(int(T0 + k * 0.1 * NS) + 7000, 2, k) for k in range(int(seconds * 10))]
+    events.sort()
+    v3 = T["geometry_msgs/msg/Vector3"]
+    with Writer(path) as w:
+        ci = w.add_connection("/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=st)
+        co = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=st)
+        cc = w.add_connection("/cmd", "geometry_msgs/msg/Twist", typestore=st)
+        for t, kind, i in events:
+            if kind == 0:
+                m = T["sensor_msgs/msg/CompressedImage"](header=hdr(t - 20_000_000, "cam"), format="jpeg",
+                                                         data=pool[i % len(pool)])
+                w.write(ci, t, st.serialize_ros1(m, m.__msgtype__))
+            elif kind == 1:
+                s = (t - T0) / NS
+                pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.6 * s, y=0.1 * s, z=0.0),
+                                                   orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+                m = T["nav_msgs/msg/Odometry"](
+                    header=hdr(t - 3000, "odom"), child_frame_id="base",
+                    pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                    twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                        twist=T["geometry_msgs/msg/Twist"](linear=v3(x=0.6, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)),
+                        covariance=np.zeros(36)))
+                w.write(co, t, st.serialize_ros1(m, m.__msgtype__))
+            else:
+                m = T["geometry_msgs/msg/Twist"](linear=v3(x=0.6, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0))
+                w.write(cc, t, st.serialize_ros1(m, m.__msgtype__))
+    return n_img
+
+
+def folder_bytes(p: Path) -> int:
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+# ------------------------------------------------------------------------------------------------ the naive way
+
+
+def naive_recon(src: Path, out: Path) -> int:
+    frames = 0
+    for f in sorted(src.rglob("*.hdf5")):
+        with h5py.File(f, "r") as h:
+            imgs = h["images/rgb_left"][()]  # everything in memory
+            pos = h["jackal/position"][()][:, :2]
+            yaw = h["jackal/yaw"][()]
+        d = out / f.stem
+        d.mkdir(parents=True, exist_ok=True)
+        for i, b in enumerate(imgs):
+            img = cv2.imdecode(np.frombuffer(bytes(b), np.uint8), cv2.IMREAD_COLOR)
+            cv2.imwrite(str(d / f"{i}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+            frames += 1
+        with open(d / "traj_data.pkl", "wb") as fh:
+            pickle.dump({"position": pos, "yaw": yaw}, fh)
+    return frames
+
+
+def naive_bag(src: Path, out: Path, rate: float = 4.0) -> int:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    frames = 0
+    for bag in sorted(src.rglob("*.bag")):
+        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS1_NOETIC)) as r:
+            msgs = [(c.topic, t, r.deserialize(raw, c.msgtype)) for c, t, raw in r.messages()]  # whole bag, all types
+        d = out / bag.stem
+        d.mkdir(parents=True, exist_ok=True)
+        last_img = last_odom = None
+        next_t = None
+        pos, yaw = [], []
+        for topic, t, m in msgs:  # sample and hold on receive time
+            if topic == "/image_raw/compressed":
+                last_img = m
+            elif topic == "/odom":
+                last_odom = m
+            if last_img is None or last_odom is None:
+                continue
+            if next_t is None or t >= next_t:
+                next_t = t + int(NS / rate)
+                img = cv2.imdecode(last_img.data, cv2.IMREAD_COLOR)
+                cv2.imwrite(str(d / f"{frames}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+                p = last_odom.pose.pose
+                pos.append((p.position.x, p.position.y))
+                q = p.orientation
+                yaw.append(np.arctan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z)))
+                frames += 1
+        with open(d / "traj_data.pkl", "wb") as fh:
+            pickle.dump({"position": np.array(pos), "yaw": np.array(yaw)}, fh)
+    return frames
+
+
+# ------------------------------------------------------------------------------------------------ ours
+
+
+def ours(kind: str, src: Path, out: Path, workers: int) -> int:
+    from metricnet_data.sources.ingest import ingest
+
+    res = ingest(kind, src, out, workers=workers, force=True)
+    assert res.exit_code == 0, res.build.rejected
+    return int(res.build.manifest["totals"]["frames"])
+
+
+def timed(fn, *a) -> tuple[float, int]:
+    t0 = time.perf_counter()
+    n = fn(*a)
+    return time.perf_counter() - t0, n
+
+
+def child(mode: str, src: str, out: str) -> None:
+    """Run one conversion in this (fresh) process and print its peak RSS."""
+    if mode == "ours":
+        ours("scand", Path(src), Path(out), 1)
+    else:
+        naive_bag(Path(src), Path(out))
+    # VmHWM is this process's own peak (ru_maxrss would carry the parent's peak across exec)
+    hwm = next(line for line in Path("/proc/self/status").read_text().splitlines() if line.startswith("VmHWM"))
+    print(json.dumps({"maxrss_mb": int(hwm.split()[1]) / 1024}))
+
+
+def peak_rss(mode: str, src: Path, out: Path) -> float:
+    shutil.rmtree(out, ignore_errors=True)
+    p = subprocess.run([sys.executable, __file__, "--child", mode, str(src), str(out)], capture_output=True, text=True,
+                       check=True)
+    return json.loads(p.stdout.strip().splitlines()[-1])["maxrss_mb"]
+
+
+# ------------------------------------------------------------------------------------------------ main
+
+
+def report(title: str, in_bytes: int, rows: list[tuple[str, float, int]]) -> dict:
+    print(f"\n{title}  (input {in_bytes / 1e6:.1f} MB)")
+    base = rows[0][1] and rows[0][2] / rows[0][1]
+    out = {}
+    for name, sec, frames in rows:
+        fps = frames / sec
+        print(f"  {name:<28} {sec:7.2f} s  {frames:6d} frames  {fps:8.1f} frames/s  {in_bytes / 1e6 / sec:7.1f} MB/s"
+              f"  x{fps / base:5.1f} vs naive")
+        out[name] = {"seconds": round(sec, 3), "frames": frames, "frames_per_s": round(fps, 1),
+                     "mb_per_s": round(in_bytes / 1e6 / sec, 1), "speedup_vs_naive": round(fps / base, 2)}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temporary one)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--child", nargs=3, metavar=("MODE", "SRC", "OUT"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        child(*a.child)
+        return
+    work = a.work or Path(tempfile.mkdtemp(prefix="ingest-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    q = a.quick
+    results = {"cpu_count": os.cpu_count()}
+    try:
+        # RECON format
+        rsrc = work / "recon_in"
+        make_recon(rsrc, files=4 if q else 8, frames=60 if q else 150)
+        rb = folder_bytes(rsrc)
+        rows = [("naive (decode+q75, 1 proc)",) + timed(naive_recon, rsrc, work / "recon_naive")]
+        rows.append(("ours --workers 1",) + timed(ours, "recon", rsrc, work / "recon_ours1", 1))
+        rows.append(("ours --workers 2",) + timed(ours, "recon", rsrc, work / "recon_ours2", 2))
+        results["recon"] = report("RECON format, 640x480 JPEG frames", rb, rows)
+        r = results["recon"]
+        print(f"  workers 2 / workers 1: x{r['ours --workers 2']['frames_per_s'] / r['ours --workers 1']['frames_per_s']:.2f}")
+
+        # bags
+        bsrc = work / "bags_in"
+        secs = 15 if q else 40
+        for i in range(4):
+            make_bag(bsrc / f"run_{i}.bag", secs, seed=i)
+        bb = folder_bytes(bsrc)
+        rows = [("naive (buffer, deser all, q75)",) + timed(naive_bag, bsrc, work / "bags_naive")]
+        rows.append(("ours --workers 1",) + timed(ours, "scand", bsrc, work / "bags_ours1", 1))
+        rows.append(("ours --workers 2",) + timed(ours, "scand", bsrc, work / "bags_ours2", 2))
+        results["bags"] = report(f"ROS1 bags, 20 Hz CompressedImage 640x480 + 50 Hz odometry, kept at 4 Hz", bb, rows)
+        r = results["bags"]
+        print(f"  workers 2 / workers 1: x{r['ours --workers 2']['frames_per_s'] / r['ours --workers 1']['frames_per_s']:.2f}")
+
+        # memory: one bag 1x vs 10x as long, each converted in a fresh child process
+        m1, m10 = work / "mem1", work / "mem10"
+        base_s = 10 if q else 20
+        make_bag(m1 / "short.bag", base_s)
+        make_bag(m10 / "long.bag", base_s * 10)
+        mem = {}
+        for mode in ("ours", "naive"):
+            a1 = peak_rss(mode, m1, work / f"mem_out1_{mode}")
+            a10 = peak_rss(mode, m10, work / f"mem_out10_{mode}")
+            mem[mode] = {"1x_mb": round(a1, 1), "10x_mb": round(a10, 1), "ratio": round(a10 / a1, 3)}
+        results["memory"] = mem
+        print(f"\nPeak RSS, one bag of {base_s} s vs {base_s * 10} s ({folder_bytes(m1) / 1e6:.0f} MB vs "
+              f"{folder_bytes(m10) / 1e6:.0f} MB), fresh process each:")
+        for mode, v in mem.items():
+            print(f"  {mode:<6} 1x {v['1x_mb']:7.1f} MB   10x {v['10x_mb']:7.1f} MB   ratio {v['ratio']:.2f}")
+        if a.json:
+            a.json.write_text(json.dumps(results, indent=2))
+    finally:
+        if a.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
