@@ -117,6 +117,7 @@ class NavGrid:
     components: np.ndarray  # (nx, ny) int, 0 = not navigable
     cell_clearance: np.ndarray  # (nx, ny) clearance at cell centres (m)
     obstacle_points: np.ndarray  # (K, 2)
+    occupied: np.ndarray | None = None  # (nx, ny) bool: cells holding an obstacle (clearance 0 inside)
     cfg: dict = field(default_factory=dict)
     _tree: object = None
 
@@ -144,13 +145,15 @@ class NavGrid:
         return self._tree
 
     def clearance(self, x, y) -> np.ndarray | float:
-        """Distance (m) from (x, y) to the nearest obstacle of this floor; 0 off the floor. Vectorised."""
+        """Distance (m) from (x, y) to the nearest obstacle of this floor; 0 off the floor or inside an obstacle."""
         xy = np.stack(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)), -1)
         d, _ = self.tree().query(xy.reshape(-1, 2))
         ij = self.to_cell(xy.reshape(-1, 2))
         inside = self._inside(ij)
         on_floor = np.zeros(len(ij), bool)
         on_floor[inside] = np.isfinite(self.floor[ij[inside, 0], ij[inside, 1]])
+        if self.occupied is not None:
+            on_floor[inside] &= ~self.occupied[ij[inside, 0], ij[inside, 1]]
         d = np.where(on_floor, d, 0.0).reshape(xy.shape[:-1])
         return float(d) if d.ndim == 0 else d
 
@@ -331,7 +334,7 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
         pts = np.concatenate([sec_pts, origin + np.argwhere(edge) * res])
         g = NavGrid(origin=origin, cell=res, level_z=float(L), floor=floor, free=np.zeros((nx, ny), bool),
                     components=np.zeros((nx, ny), np.int32), cell_clearance=np.zeros((nx, ny)),
-                    obstacle_points=pts, cfg=c)
+                    obstacle_points=pts, occupied=occupied, cfg=c)
         cand = ~occupied
         clear = np.zeros((nx, ny))
         if cand.any():

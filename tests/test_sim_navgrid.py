@@ -1,0 +1,92 @@
+import math
+
+import numpy as np
+import pytest
+
+from metricnet_data.sim.navgrid import PathError, build_navgrids, mesh_sections, plan_episode, resample_path
+from metricnet_data.sim.render import Renderer
+from metricnet_data.sim.scenes import Scene, _Builder, generate_scene
+from sim_fixtures import box_room
+
+RADIUS = 0.17
+
+
+def true_clearance(renderer, x, y, floor_z=0.0, heights=(0.1, 0.3, 0.6, 1.0), n_dirs=180):
+    """Independent check: horizontal rays against the real mesh, nearest hit over directions and heights."""
+    a = np.arange(n_dirs) * (2 * math.pi / n_dirs)
+    d = np.stack([np.cos(a), np.sin(a), np.zeros(n_dirs)], 1)
+    best = np.inf
+    for h in heights:
+        o = np.tile([x, y, floor_z + h], (n_dirs, 1))
+        _, dist = renderer.cast(o, d)
+        best = min(best, float(dist.min()))
+    return best
+
+
+def test_box_room_grid_and_clearance():
+    scene = box_room(3.0, 2.0, 2.5)
+    grids = build_navgrids(scene)
+    assert len(grids) == 1
+    g = grids[0]
+    assert g.level_z == pytest.approx(0.0, abs=1e-6)
+    assert g.clearance(0.0, 0.0) == pytest.approx(2.0, abs=0.01)
+    assert g.clearance(2.5, 1.0) == pytest.approx(0.5, abs=0.01)
+    assert g.collides(2.9, 0.0, RADIUS) and not g.collides(2.5, 0.0, RADIUS)
+    assert g.collides(10.0, 0.0)  # off the floor
+    xy = g.to_world(np.argwhere(g.free))
+    lim = RADIUS + g.cfg["margin_m"]
+    assert (np.abs(xy[:, 0]) < 3.0 - lim + 1e-9).all() and (np.abs(xy[:, 1]) < 2.0 - lim + 1e-9).all()
+    assert g.free_area_m2 == pytest.approx((6 - 2 * lim) * (4 - 2 * lim), rel=0.08)
+
+
+def _room_with_things() -> Scene:
+    b = _Builder()
+    room = box_room(4.0, 3.0, 2.5)
+    b.add(room.vertices, room.faces, room.face_colors)
+    b.box((1.0, 1.0, 0.0), (2.0, 2.0, 0.8), (90, 60, 30))  # a cabinet
+    b.box((-2.0, -2.0, 0.7), (-1.0, -1.0, 0.74), (90, 90, 30))  # a table top without legs: blocks from above
+    b.box((-2.0, 1.0, 0.0), (-1.0, 2.0, 0.01), (150, 30, 30))  # a rug: walkable
+    v, f, c = b.build()
+    return Scene(v, f, c)
+
+
+def test_obstacles_from_sections_columns_and_rugs():
+    g = build_navgrids(_room_with_things())[0]
+    assert not g.is_free(1.5, 1.5) and g.collides(1.5, 1.5)
+    assert g.clearance(1.5, 0.5) == pytest.approx(0.5, abs=0.02)  # to the cabinet side
+    assert not g.is_free(-1.5, -1.5)  # under the table top
+    assert g.is_free(-1.5, 1.5)  # on the rug
+    segs = mesh_sections(box_room(4.0, 3.0, 2.5), 0.5)
+    assert len(segs) == 8  # two triangles per wall
+
+
+def test_planned_poses_are_collision_free_against_the_mesh():
+    scene = generate_scene(7)
+    r = Renderer(scene, threads=1)
+    g = build_navgrids(scene, renderer=r)[0]
+    rng = np.random.default_rng(0)
+    for spacing in (0.25, 0.10):
+        ep = plan_episode(g, rng, spacing)
+        assert ep.geodesic_m >= 7.5
+        steps = np.linalg.norm(np.diff(ep.position, axis=0), axis=1)
+        assert steps.max() <= spacing + 1e-9 and np.median(steps) > 0.9 * spacing
+        heading = np.arctan2(np.diff(ep.position[:, 1]), np.diff(ep.position[:, 0]))
+        dyaw = np.angle(np.exp(1j * (ep.yaw[:-1] - heading)))
+        assert np.abs(dyaw).max() < 0.6
+        assert (g.clearance(ep.position[:, 0], ep.position[:, 1]) > RADIUS).all()
+        for x, y in ep.position[:: max(1, len(ep.position) // 25)]:
+            assert true_clearance(r, x, y) > RADIUS
+
+
+def test_sample_pair_refuses_impossible_distances():
+    g = build_navgrids(box_room(2.0, 2.0, 2.5))[0]
+    with pytest.raises(PathError, match="at least"):
+        g.sample_pair(np.random.default_rng(0), min_geodesic=7.5, tries=3)
+
+
+def test_resample_path_spacing():
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    pts = resample_path(path, 0.25)
+    assert len(pts) == 9
+    np.testing.assert_allclose(pts[4], [1.0, 0.0])
+    np.testing.assert_allclose(pts[-1], [1.0, 1.0])

@@ -1,0 +1,134 @@
+import hashlib
+import json
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from metricnet_data.cli.main import app
+from metricnet_data.sim.camera import Camera
+from metricnet_data.sim.scenes import export_glb, generate_scene
+from metricnet_data.sim.synth import encode_depth, synthesize
+
+SMALL = dict(image_size=(32, 24), per_scene=1)
+
+
+def _digests(root):
+    out = {}
+    for p in sorted((root / "shards").glob("*.h5")):
+        out[p.name] = hashlib.sha256(p.read_bytes()).hexdigest()
+    out["segments"] = hashlib.sha256((root / "segments.parquet").read_bytes()).hexdigest()
+    return out
+
+
+def _groups(root):
+    for p in sorted((root / "shards").glob("*.h5")):
+        with h5py.File(p, "r") as f:
+            for tid in f["trajectories"]:
+                g = f["trajectories"][tid]
+                yield tid, {k: g[k][()] for k in g if k != "images"}, dict(g.attrs), len(g["images"])
+
+
+@pytest.fixture(scope="module")
+def policy_set(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "policy"
+    res = synthesize(root, trajectories=2, purpose="policy", seed=5, **SMALL)
+    assert res.exit_code == 0 and res.complete
+    return root
+
+
+def test_synth_passes_verification(policy_set):
+    from metricnet_data.store.verify import verify_dataset
+
+    rep = verify_dataset(policy_set)
+    assert rep.ok, rep.problems
+    manifest = json.loads((policy_set / "manifest.json").read_text())
+    assert manifest["totals"]["trajectories"] == 2 and manifest["totals"]["segments"] > 0
+    for tid, arrays, attrs, n in _groups(policy_set):
+        assert attrs["environment"] == "sim"
+        cam = Camera.from_dict(json.loads(attrs["camera"]))
+        assert cam.model == "double_sphere" and 0.25 <= cam.height_m <= 1.0 and (cam.width, cam.height) == (32, 24)
+        assert arrays["depth"].dtype == np.float16 and arrays["depth"].shape == (n, 24, 32)
+        assert np.isfinite(arrays["depth"]).all() and arrays["depth"].max() > 0.5
+        assert json.loads(attrs["scene"])["kind"] == "procedural"
+        assert attrs["depth_convention"] == "range" and attrs["spacing_m"] == 0.25
+        steps = np.linalg.norm(np.diff(arrays["position"], axis=0), axis=1)
+        assert steps.max() <= 0.25 + 1e-9
+
+
+def test_same_seed_same_bytes_any_worker_count(policy_set, tmp_path):
+    again = tmp_path / "again"
+    res = synthesize(again, trajectories=2, purpose="policy", seed=5, workers=2, **SMALL)
+    assert res.exit_code == 0
+    assert _digests(again) == _digests(policy_set)
+    other = tmp_path / "other"
+    synthesize(other, trajectories=2, purpose="policy", seed=6, **SMALL)
+    assert _digests(other)["part-00000.h5"] != _digests(policy_set)["part-00000.h5"]
+
+
+def test_every_pose_collision_free(policy_set):
+    from metricnet_data.sim.navgrid import build_navgrids
+    from metricnet_data.sim.render import Renderer
+    from metricnet_data.sim.scenes import load_scene
+    from test_sim_navgrid import true_clearance
+
+    for tid, arrays, attrs, n in _groups(policy_set):
+        scene = load_scene(json.loads(attrs["scene"]))
+        r = Renderer(scene, threads=1)
+        grid = build_navgrids(scene, renderer=r)[0]
+        pos = arrays["position"]
+        assert (grid.clearance(pos[:, 0], pos[:, 1]) > 0.17).all()
+        for x, y in pos[:: max(1, len(pos) // 10)]:
+            assert true_clearance(r, x, y, n_dirs=90) > 0.17
+
+
+def test_benchmark_episodes(tmp_path):
+    from metricnet_data.sim.world import World
+
+    root = tmp_path / "bench"
+    res = synthesize(root, trajectories=1, purpose="benchmark", seed=2, **SMALL)
+    assert res.exit_code == 0
+    (tid, arrays, attrs, n), = list(_groups(root))
+    ep = json.loads(attrs["episode"])
+    for key in ("scene", "start", "goal", "floor_z", "camera", "robot_radius_m", "nav", "topomap_spacing_m"):
+        assert key in ep
+    assert ep["geodesic_m"] >= 7.5 and ep["topomap_spacing_m"] == 0.25
+    np.testing.assert_allclose(ep["start"], [*arrays["position"][0], arrays["yaw"][0]])
+    np.testing.assert_allclose(ep["goal"][:2], arrays["position"][-1])
+    assert n == len(arrays["position"]) >= 30
+    world = World.from_episode(ep, threads=1)
+    assert not world.collides(*ep["start"][:2])
+    rgb, depth = world.render(*ep["start"], Camera.from_dict(ep["camera"]))
+    np.testing.assert_allclose(depth, arrays["depth"][0].astype(np.float32), rtol=2e-3, atol=2e-3)
+
+
+def test_depth_encodings():
+    d = np.array([[0.0, 1.2345, 30.0]], np.float32)
+    assert encode_depth(d, "float16").dtype == np.float16
+    np.testing.assert_array_equal(encode_depth(d, "uint16_mm"), [[0, 1234, 30000]])
+    assert encode_depth(d, "none") is None
+    with pytest.raises(ValueError, match="depth.store"):
+        encode_depth(d, "png")
+
+
+def test_cli_mesh_scenes_rejects_bad_files_and_bad_usage(tmp_path):
+    scenes = tmp_path / "mp3d"
+    export_glb(generate_scene(11), scenes / "aaa" / "aaa.glb")
+    (scenes / "bbb").mkdir(parents=True)
+    (scenes / "bbb" / "bbb.glb").write_bytes(b"glTF but broken")
+    out = tmp_path / "mesh"
+    runner = CliRunner()
+    r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--scene-dir", str(scenes), "--out", str(out),
+                            "--per-scene", "1", "--image-size", "16x12", "--purpose", "policy"])
+    assert r.exit_code == 3, r.output
+    assert "REJECTED mp3d/bbb" in r.output and "bbb.glb" in r.output
+    with h5py.File(next((out / "shards").glob("*.h5")), "r") as f:
+        (tid,) = list(f["trajectories"])
+        assert json.loads(f["trajectories"][tid].attrs["scene"])["kind"] == "mesh"
+    r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--scene-dir" in r.output
+    r = runner.invoke(app, ["synth", "--scenes", "procedural", "--out", str(tmp_path / "x"), "--purpose", "fun"])
+    assert r.exit_code == 2 and "--purpose" in r.output
+    r = runner.invoke(app, ["synth", "--scenes", "procedural", "--out", str(out)])
+    assert r.exit_code == 2 and "--force" in r.output  # never overwrites another dataset
