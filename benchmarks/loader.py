@@ -6,7 +6,7 @@ GNM layout (one JPEG file per frame plus traj_data.pkl), then times, for MetricN
 
 - ours: ``MetricNetDataset`` / ``PolicyDataset`` (HDF5 shards, reduced-resolution JPEG decode);
 - naive: the way the community's NoMaD/ViNT code loads the GNM layout: PIL opens each frame's file, decodes it
-  in full, crops to 4:3 and resizes with PIL (bicubic), converts to a tensor and normalises; trajectory poses
+  in full, crops to 4:3 and resizes with PIL (bicubic), converts to a [0, 1] tensor; trajectory poses
   come from traj_data.pkl (read once per trajectory per worker, as their trajectory cache does).
 
 Both go through a torch DataLoader (batch 32) with 0 and 2 workers, in interleaved repeats (best kept). Prints
@@ -79,7 +79,8 @@ _STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 
 
 def naive_image(path: Path, size: int) -> torch.Tensor:
-    """PIL open + full decode, 4:3 centre crop, PIL resize (bicubic), to tensor, ImageNet normalisation."""
+    """PIL open + full decode, 4:3 centre crop, PIL resize (bicubic), to a [0, 1] tensor (ToTensor). Like NoMaD,
+    the ImageNet normalisation is left to the training step (on the GPU), which favours this loader."""
     img = Image.open(path)
     w, h = img.size
     if w * 3 > h * 4:
@@ -88,8 +89,7 @@ def naive_image(path: Path, size: int) -> torch.Tensor:
         cw, ch = w, int(w * 3 / 4)
     x0, y0 = (w - cw) // 2, (h - ch) // 2
     img = img.crop((x0, y0, x0 + cw, y0 + ch)).resize((size, size), Image.BICUBIC)
-    x = torch.from_numpy(np.asarray(img.convert("RGB"), dtype=np.uint8).copy()).permute(2, 0, 1).float() / 255.0
-    return (x - _MEAN) / _STD
+    return torch.from_numpy(np.array(img.convert("RGB"), dtype=np.uint8)).permute(2, 0, 1).contiguous().float() / 255.0
 
 
 class NaiveGNM(Dataset):
@@ -182,6 +182,25 @@ def best(runs: list[dict]) -> dict:
             "hwm": max(r["hwm"] for r in runs), "private": max(r["private"] for r in runs)}
 
 
+def per_frame(gnm: Path, n: int = 100, repeats: int = 3) -> dict:
+    """Per-frame preprocessing cost, ours vs naive, timed frame by frame in alternation (robust to other load)."""
+    from metricnet_data.training.preprocess import load_frame
+
+    paths = sorted((gnm).glob("*/*/*.jpg"))[:n]
+    acc: dict[str, float] = {}
+    for _ in range(repeats):
+        for p in paths:
+            for size in (224, 96):
+                t0 = time.perf_counter()
+                load_frame(p.read_bytes(), size)
+                t1 = time.perf_counter()
+                naive_image(p, size)
+                t2 = time.perf_counter()
+                acc[f"ours{size}"] = acc.get(f"ours{size}", 0.0) + t1 - t0
+                acc[f"naive{size}"] = acc.get(f"naive{size}", 0.0) + t2 - t1
+    return {k: 1e3 * v / (len(paths) * repeats) for k, v in acc.items()}
+
+
 def plans_for(ours, kind: str, indices) -> list[dict]:
     out = []
     for i in indices:
@@ -204,7 +223,8 @@ def check_same(ours, naive, n=8) -> tuple[float, float]:
         a, b = ours[j], naive[j]
         wmax = max(wmax, float((a["waypoints"] - b["waypoints"]).abs().max()))
         key = "image" if "image" in b else "obs"
-        imax = max(imax, float((a[key] - b[key]).abs().mean()))
+        nb = (b[key].view(-1, 3, *b[key].shape[-2:]) - _MEAN) / _STD  # the naive loader leaves this to the GPU
+        imax = max(imax, float((a[key] - nb.view_as(a[key])).abs().mean()))
     return wmax, imax
 
 
@@ -245,6 +265,10 @@ def main(argv=None) -> None:
           f"GNM export: {how}")
     print(f"cores: {os.cpu_count()}, torch threads {torch.get_num_threads()}, batch {BATCH}, "
           f"{args.samples} samples per run (random order, warm page cache for both)")
+    pf = per_frame(gnm)
+    print("per frame (file/shard bytes -> tensor, alternating frame by frame): "
+          + ", ".join(f"{s}x{s}: ours {pf[f'ours{s}']:.2f} ms, naive {pf[f'naive{s}']:.2f} ms "
+                      f"({pf[f'naive{s}'] / pf[f'ours{s}']:.1f}x)" for s in (224, 96)))
     rows = []
     for kind in args.kinds:
         ours = MetricNetDataset([str(root)]) if kind == "metricnet" else PolicyDataset([str(root)])
