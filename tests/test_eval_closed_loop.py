@@ -182,3 +182,42 @@ def test_cli_errors_name_the_problem(tmp_path):
     res = CliRunner().invoke(app, ["eval", "sim", "--episodes", str(tmp_path), "--scale", "bogus",
                                    "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "--scale" in res.output
+
+
+@pytest.fixture(scope="module")
+def small_runs(tmp_path_factory):
+    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+
+    d = tmp_path_factory.mktemp("runs")
+    return make_untrained_run("nomad", d / "nomad"), make_untrained_run("scalenet", d / "scalenet")
+
+
+def test_trained_run_folders_in_the_loop_with_metricnav(bench, small_runs, tmp_path):
+    """The real inference path: PolicyHandle (DDPM with the guidance callback) and ScaleHandle, via the CLI."""
+    import torch
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+    from metricnet_data.models import load_policy
+
+    nomad, scalenet = small_runs
+    # guidance really changes the samples of the real policy
+    pol = load_policy(nomad)
+    ctx = [np.full((32, 32, 3), 90, np.uint8)] * 4
+    shift = lambda wp, i, n: torch.full_like(wp, -0.5) if i == n - 1 else None  # noqa: E731
+    a = pol.sample(ctx, ctx[0], 3, None, torch.Generator().manual_seed(0))
+    b = pol.sample(ctx, ctx[0], 3, shift, torch.Generator().manual_seed(0))
+    assert not np.allclose(a, b)
+
+    out = tmp_path / "rep"
+    res = CliRunner().invoke(app, [
+        "eval", "sim", "--episodes", str(bench), "--policy", str(nomad), "--scale", f"scalenet:{scalenet}",
+        "--scale", "constant", "--control", "position", "--guidance", "none", "--guidance", "metricnav",
+        "--samples", "6", "--seeds", "1", "--max-steps", "2", "--limit", "1", "--render-size", "32",
+        "--trajectory-plots", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    import pandas as pd
+
+    df = pd.read_csv(out / "results.csv")
+    assert len(df) == 4 and set(df["guidance"]) == {"none", "metricnav"}
+    assert (df["steps"] >= 1).all()

@@ -113,3 +113,39 @@ def test_points_from_depth_flat_floor_pinhole_and_fisheye():
         assert len(pts) > 50
         assert np.allclose(pts[:, 2], 0.0, atol=1e-6)
         assert (pts[:, 0] > 0).all()
+
+
+def _tiny_depth_anything(folder):
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    b = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64, patch_size=14,
+                     image_size=56, out_features=["stage1", "stage2", "stage3", "stage4"], out_indices=[1, 2, 3, 4],
+                     reshape_hidden_states=False, apply_layernorm=True)
+    c = DepthAnythingConfig(backbone_config=b, fusion_hidden_size=16, neck_hidden_sizes=[8, 16, 32, 32],
+                            head_hidden_size=8, reassemble_hidden_size=32, depth_estimation_type="metric", max_depth=20)
+    torch.manual_seed(0)
+    DepthAnythingForDepthEstimation(c).save_pretrained(str(folder))
+    return folder
+
+
+def test_depth_model_from_local_folder_and_bad_files(tmp_path):
+    import pytest
+
+    from metricnet_data.evaluation.depth import DepthModel
+    from metricnet_data.models.weights import WeightsError
+    from metricnet_data.sim.camera import Camera
+
+    dm = DepthModel(_tiny_depth_anything(tmp_path / "da"), input_size=56)
+    cam = Camera.fisheye_180(24, 24, height_m=0.5)
+    d = dm.predict(np.full((24, 24, 3), 120, np.uint8), cam)
+    assert d.shape == (24, 24) and np.isfinite(d).all() and (d >= 0).all()
+    pts = points_from_depth(d, cam)
+    assert pts.shape[1] == 3
+    bad = tmp_path / "bad.safetensors"
+    from safetensors.torch import save_file
+
+    save_file({"x": torch.zeros(2)}, str(bad))
+    with pytest.raises(WeightsError, match="bad.safetensors"):
+        DepthModel(bad)
+    with pytest.raises(FileNotFoundError, match="nope"):
+        DepthModel(tmp_path / "nope")

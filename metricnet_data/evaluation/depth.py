@@ -37,7 +37,7 @@ def default_metric_config(max_depth: float = 20.0):
     )
     return DepthAnythingConfig(
         backbone_config=backbone, fusion_hidden_size=128, neck_hidden_sizes=[96, 192, 384, 768],
-        head_hidden_size=32, reassemble_hidden_size=768, depth_estimation_type="metric", max_depth=max_depth,
+        head_hidden_size=32, reassemble_hidden_size=768, depth_estimation_type="metric", max_depth=int(round(max_depth)),
     )
 
 
@@ -76,8 +76,14 @@ class DepthModel:
             files = sorted(p.glob("*.safetensors")) + sorted(p.glob("*.bin"))
             self.sha256 = sha256_of(files[0]) if files else ""
         else:
-            self.net = DepthAnythingForDepthEstimation(default_metric_config(max_depth))
             state = _read_state(p)
+            if not any(k.startswith("backbone.") for k in state) or not any(k.startswith("head.") for k in state):
+                raise WeightsError(
+                    f"{p}: not a transformers DepthAnythingForDepthEstimation state dict (no backbone.* / head.* "
+                    f"keys, e.g. {sorted(state)[:3]}); pass the transformers folder of the Depth-Anything-V2 metric "
+                    f"release (config.json + model.safetensors)"
+                )
+            self.net = DepthAnythingForDepthEstimation(default_metric_config(max_depth))
             missing, unexpected = self.net.load_state_dict(state, strict=False)
             if missing or unexpected:
                 raise WeightsError(
