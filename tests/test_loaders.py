@@ -315,3 +315,7 @@ def test_shard_reader_bounds_open_files(roots):
     b = reader.jpeg("part-00001.h5", "alpha_002", 3)
     assert reader.jpeg("part-00000.h5", "alpha_000", 3) == a != b
     assert len(reader._files) == 1
+    f = next(iter(reader._files.values()))
+    assert f.id.get_mdc_config().max_size == reader.cache_bytes  # the per-file metadata cache is capped
+    assert reader.jpegs("part-00000.h5", "alpha_000", [7, 2, 7]) == [reader.jpeg("part-00000.h5", "alpha_000", j)
+                                                                     for j in (7, 2, 7)]

@@ -70,12 +70,15 @@ class ShardReader:
     At most ``max_open`` shard files stay open (least recently used closed first), so a worker sampling a
     dataset of thousands of shards stays within the file-descriptor limit and flat in memory; the image
     dataset handles of recently used trajectories are kept too (a group lookup costs more than a frame read).
+    Each open file's HDF5 metadata cache (which also holds the heap collections of recently read JPEGs) is
+    capped at ``cache_bytes``: left at HDF5's default it costs ~8 MB per file in practice, for no speed gain.
     """
 
-    def __init__(self, root: Path, max_open: int = 64, max_trajectories: int = 256):
+    def __init__(self, root: Path, max_open: int = 64, max_trajectories: int = 256, cache_bytes: int = 1 << 20):
         self.root = Path(root)
         self.max_open = max(1, int(max_open))
         self.max_trajectories = max(1, int(max_trajectories))
+        self.cache_bytes = int(cache_bytes)
         self._files: OrderedDict[str, h5py.File] = OrderedDict()
         self._images: OrderedDict[tuple[str, str], h5py.Dataset] = OrderedDict()
         self._pid = None
@@ -96,10 +99,23 @@ class ShardReader:
                 except Exception:
                     pass
             f = h5py.File(self.root / "shards" / shard, "r")
+            if self.cache_bytes > 0:
+                self._cap_metadata_cache(f)
             self._files[shard] = f
         else:
             self._files.move_to_end(shard)
         return f
+
+    def _cap_metadata_cache(self, f: h5py.File) -> None:
+        try:
+            c = f.id.get_mdc_config()
+            c.set_initial_size = True
+            c.initial_size = self.cache_bytes // 2
+            c.min_size = min(self.cache_bytes // 2, 1 << 18)
+            c.max_size = self.cache_bytes
+            f.id.set_mdc_config(c)
+        except Exception:  # an HDF5 build without the call: keep its defaults
+            pass
 
     def group(self, shard: str, traj_id: str) -> h5py.Group:
         return self._file(shard)["trajectories"][traj_id]
@@ -150,7 +166,7 @@ class ShardReader:
 
     def __getstate__(self):
         return {"root": self.root, "max_open": self.max_open, "max_trajectories": self.max_trajectories,
-                "_files": OrderedDict(), "_images": OrderedDict(), "_pid": None}
+                "cache_bytes": self.cache_bytes, "_files": OrderedDict(), "_images": OrderedDict(), "_pid": None}
 
     def __del__(self):
         self.close()
