@@ -186,10 +186,30 @@ def ours(kind: str, src: Path, out: Path, workers: int) -> int:
     return int(res.build.manifest["totals"]["frames"])
 
 
-def timed(fn, *a) -> tuple[float, int]:
-    t0 = time.perf_counter()
-    n = fn(*a)
-    return time.perf_counter() - t0, n
+def ours_no_fsync(kind: str, src: Path, out: Path, workers: int) -> int:
+    """Ours with fsync turned into a no-op, i.e. as little durability as the naive way (which never fsyncs)."""
+    real = os.fsync
+    os.fsync = lambda fd: None
+    try:
+        return ours(kind, src, out, workers)
+    finally:
+        os.fsync = real
+
+
+def timed(fn, *a, repeat: int = 3) -> tuple[float, float, int]:
+    """Best wall time of ``repeat`` runs (the machine is shared), the CPU seconds of that run, and its frames."""
+    best = None
+    for _ in range(repeat):
+        c0 = os.times()
+        t0 = time.perf_counter()
+        n = fn(*a)
+        wall = time.perf_counter() - t0
+        c1 = os.times()
+        cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user - c0.children_user) + \
+              (c1.children_system - c0.children_system)
+        if best is None or wall < best[0]:
+            best = (wall, cpu, n)
+    return best
 
 
 def child(mode: str, src: str, out: str) -> None:
@@ -213,23 +233,46 @@ def peak_rss(mode: str, src: Path, out: Path) -> float:
 # ------------------------------------------------------------------------------------------------ main
 
 
-def report(title: str, in_bytes: int, rows: list[tuple[str, float, int]]) -> dict:
+def report(title: str, in_bytes: int, rows: list[tuple[str, float, float, int]]) -> dict:
     print(f"\n{title}  (input {in_bytes / 1e6:.1f} MB)")
-    base = rows[0][1] and rows[0][2] / rows[0][1]
+    print(f"  {'':<34} {'wall':>7}  {'frames':>6}  {'frames/s':>9}  {'MB/s':>7}  {'vs naive':>8}  "
+          f"{'CPU s':>6}  {'frames/CPU-s':>12}  {'vs naive':>8}")
+    base_fps = rows[0][3] / rows[0][1]
+    base_cpu = rows[0][3] / max(rows[0][2], 1e-9)
     out = {}
-    for name, sec, frames in rows:
+    for name, sec, cpu, frames in rows:
         fps = frames / sec
-        print(f"  {name:<28} {sec:7.2f} s  {frames:6d} frames  {fps:8.1f} frames/s  {in_bytes / 1e6 / sec:7.1f} MB/s"
-              f"  x{fps / base:5.1f} vs naive")
-        out[name] = {"seconds": round(sec, 3), "frames": frames, "frames_per_s": round(fps, 1),
-                     "mb_per_s": round(in_bytes / 1e6 / sec, 1), "speedup_vs_naive": round(fps / base, 2)}
+        fpc = frames / max(cpu, 1e-9)
+        print(f"  {name:<34} {sec:6.2f}s  {frames:6d}  {fps:9.1f}  {in_bytes / 1e6 / sec:7.1f}  x{fps / base_fps:7.1f}  "
+              f"{cpu:6.2f}  {fpc:12.1f}  x{fpc / base_cpu:7.1f}")
+        out[name] = {"seconds": round(sec, 3), "cpu_seconds": round(cpu, 3), "frames": frames,
+                     "frames_per_s": round(fps, 1), "mb_per_s": round(in_bytes / 1e6 / sec, 1),
+                     "speedup_vs_naive": round(fps / base_fps, 2), "frames_per_cpu_s": round(fpc, 1),
+                     "cpu_speedup_vs_naive": round(fpc / base_cpu, 2)}
     return out
+
+
+def compare(kind: str, src: Path, work: Path, naive_fn, repeat: int) -> list:
+    rows = [("naive (1 process, no fsync)",) + timed(naive_fn, src, work / f"{kind}_naive", repeat=repeat)]
+    for w in (1, 2):
+        rows.append((f"ours --workers {w}",) + timed(ours, kind, src, work / f"{kind}_ours{w}", w, repeat=repeat))
+    for w in (1, 2):
+        rows.append((f"ours --workers {w}, fsync off",) + timed(ours_no_fsync, kind, src, work / f"{kind}_nf{w}", w,
+                                                              repeat=repeat))
+    return rows
+
+
+def scaling(r: dict) -> None:
+    for tag in ("", ", fsync off"):
+        a, b = r[f"ours --workers 1{tag}"], r[f"ours --workers 2{tag}"]
+        print(f"  workers 2 / workers 1{tag}: x{b['frames_per_s'] / a['frames_per_s']:.2f} wall")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temporary one)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per measurement; the best wall time is kept")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "SRC", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -245,12 +288,9 @@ def main() -> None:
         rsrc = work / "recon_in"
         make_recon(rsrc, files=4 if q else 8, frames=60 if q else 150)
         rb = folder_bytes(rsrc)
-        rows = [("naive (decode+q75, 1 proc)",) + timed(naive_recon, rsrc, work / "recon_naive")]
-        rows.append(("ours --workers 1",) + timed(ours, "recon", rsrc, work / "recon_ours1", 1))
-        rows.append(("ours --workers 2",) + timed(ours, "recon", rsrc, work / "recon_ours2", 2))
-        results["recon"] = report("RECON format, 640x480 JPEG frames", rb, rows)
-        r = results["recon"]
-        print(f"  workers 2 / workers 1: x{r['ours --workers 2']['frames_per_s'] / r['ours --workers 1']['frames_per_s']:.2f}")
+        results["recon"] = report("RECON format, 640x480 JPEG frames (naive: decode + re-encode q75, file per frame)",
+                                  rb, compare("recon", rsrc, work, naive_recon, a.repeat))
+        scaling(results["recon"])
 
         # bags
         bsrc = work / "bags_in"
@@ -258,12 +298,10 @@ def main() -> None:
         for i in range(4):
             make_bag(bsrc / f"run_{i}.bag", secs, seed=i)
         bb = folder_bytes(bsrc)
-        rows = [("naive (buffer, deser all, q75)",) + timed(naive_bag, bsrc, work / "bags_naive")]
-        rows.append(("ours --workers 1",) + timed(ours, "scand", bsrc, work / "bags_ours1", 1))
-        rows.append(("ours --workers 2",) + timed(ours, "scand", bsrc, work / "bags_ours2", 2))
-        results["bags"] = report(f"ROS1 bags, 20 Hz CompressedImage 640x480 + 50 Hz odometry, kept at 4 Hz", bb, rows)
-        r = results["bags"]
-        print(f"  workers 2 / workers 1: x{r['ours --workers 2']['frames_per_s'] / r['ours --workers 1']['frames_per_s']:.2f}")
+        results["bags"] = report("ROS1 bags, 20 Hz CompressedImage 640x480 + 50 Hz odometry, kept at 4 Hz "
+                                 "(naive: whole bag in memory, every message deserialised, q75)",
+                                 bb, compare("scand", bsrc, work, naive_bag, a.repeat))
+        scaling(results["bags"])
 
         # memory: one bag 1x vs 10x as long, each converted in a fresh child process
         m1, m10 = work / "mem1", work / "mem10"

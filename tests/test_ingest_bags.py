@@ -245,6 +245,19 @@ def test_receive_time_fallback_and_crop(tmp_path):
     assert all(jpeg_size(b) == (32, 24) for b in t["images"])
 
 
+@pytest.mark.parametrize("ros2", [False, True])
+def test_odometry_fields_match_rosbags(ros2):
+    from fixtures_raw import _odom_msg, _store
+
+    st = _store(ros2)
+    for frame in ("", "o", "odom", "odom_frame_x"):
+        m = _odom_msg(st, 1_700_000_000_123_456_789, np.array([1.5, -2.25]), 0.7, ros2)
+        m.header.frame_id, m.child_frame_id = frame, "b" * (7 - len(frame) % 7)
+        raw = bytes(st.serialize_cdr(m, m.__msgtype__) if ros2 else st.serialize_ros1(m, m.__msgtype__))
+        assert rosbag.odometry_fields(raw, ros2) == rosbag._odometry_decoded(
+            st.deserialize_cdr(raw, m.__msgtype__) if ros2 else st.deserialize_ros1(raw, m.__msgtype__))
+
+
 def test_resample_nearest_tick():
     s = np.arange(0, 3.0, 0.05)
     np.testing.assert_array_equal(resample(s, 4.0), np.arange(0, 60, 5))

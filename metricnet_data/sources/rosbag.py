@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import os
 import re
 import struct
 from array import array
@@ -234,7 +235,7 @@ class Bag:
         return out
 
     def all_raw(self, conns: list) -> Iterator[tuple[object, int, bytes]]:
-        """Every message on ``conns`` (ROS1: straight to each record, skipping other topics' data)."""
+        """Every message on ``conns`` (ROS1: one small read per record, other topics' data never read)."""
         d = self._direct()
         if d is None:
             yield from self.messages(conns)
@@ -252,8 +253,11 @@ class MessageIndex:
 
 
 class Ros1Direct:
-    """Reads single ROS1 message records at index entries. Uncompressed chunks are read record by record (only
-    the bytes asked for); compressed chunks are decompressed once each (the last one is cached)."""
+    """Reads single ROS1 message records at index entries (rosbags parsed the index). Uncompressed chunks are read
+    with one ``pread`` per record, only the bytes asked for; compressed chunks are decompressed once each (the
+    last one is cached)."""
+
+    _MSGDATA, _CONNECTION = 0x02, 0x07
 
     def __init__(self, reader):
         from rosbags.rosbag1 import reader as r1
@@ -262,42 +266,73 @@ class Ros1Direct:
         self.r1 = r1
         self.identity = r1.decompressors["none"]
         self.conns = {c.id: c for c in reader.connections}
-        self._chunk: tuple[int | None, object] = (None, None)
-        _ = reader.indexes, reader.chunks, reader.bio  # fail early (AttributeError) on another layout
+        self._chunk: tuple[int | None, bytes] = (None, b"")
+        _ = reader.indexes, reader.chunks  # fail early (AttributeError) on another layout
+        self.fd = reader.bio.fileno()
 
     def entries(self, conns: list) -> list:
         import heapq
 
         return list(heapq.merge(*(self.reader.indexes[c.id] for c in conns)))
 
-    def read(self, entry, limit: int | None = None) -> tuple[object, bytes]:
-        import io
+    @staticmethod
+    def _fields(buf: bytes, start: int, end: int) -> dict:
+        out = {}
+        pos = start
+        while pos < end:
+            (n,) = struct.unpack_from("<I", buf, pos)
+            pos += 4
+            name, sep, value = buf[pos : pos + n].partition(b"=")
+            if not sep or pos + n > end:
+                raise ValueError("damaged record header")
+            out[name] = value
+            pos += n
+        return out
 
-        r1 = self.r1
+    def read(self, entry, limit: int | None = None) -> tuple[object, bytes]:
         chunk = self.reader.chunks[entry.chunk_pos]
         if chunk.decompressor is self.identity:
-            src = self.reader.bio
-            src.seek(chunk.datapos + entry.offset)
+            fd, base = self.fd, chunk.datapos
+
+            def get(pos: int, n: int) -> bytes:
+                return os.pread(fd, n, base + pos)
         else:
             if self._chunk[0] != entry.chunk_pos:
                 self.reader.bio.seek(chunk.datapos)
-                data = chunk.decompressor(r1.read_bytes(self.reader.bio, chunk.datasize))
-                self._chunk = (entry.chunk_pos, io.BytesIO(data))
-            src = self._chunk[1]
-            src.seek(entry.offset)
+                self._chunk = (entry.chunk_pos, chunk.decompressor(self.r1.read_bytes(self.reader.bio, chunk.datasize)))
+            data = self._chunk[1]
+
+            def get(pos: int, n: int) -> bytes:
+                return data[pos : pos + n]
+        pos = entry.offset
+        window = 256 + (1024 if limit is None else limit)  # header + small messages in one read
         while True:
-            header = r1.Header.read(src)
-            op = header.get_uint8("op")
-            if op != r1.RecordType.CONNECTION:
+            buf = get(pos, window)
+            if len(buf) < 4:
+                raise ValueError("record runs past the end of its chunk")
+            (hlen,) = struct.unpack_from("<I", buf, 0)
+            if len(buf) < 8 + hlen:
+                buf = get(pos, 8 + hlen + (0 if limit is None else limit))
+                if len(buf) < 8 + hlen:
+                    raise ValueError("record runs past the end of its chunk")
+            fields = self._fields(buf, 4, 4 + hlen)
+            (dlen,) = struct.unpack_from("<I", buf, 4 + hlen)
+            op = fields.get(b"op", b"\0")[0]
+            if op != self._CONNECTION:
                 break
-            src.seek(r1.read_uint32(src), io.SEEK_CUR)
-        if op != r1.RecordType.MSGDATA:
+            pos += 8 + hlen + dlen
+        if op != self._MSGDATA:
             raise ValueError("expected a message record at an index entry")
-        size = r1.read_uint32(src)
-        if header.get_time("time") != entry.time:
+        sec, nsec = struct.unpack("<II", fields[b"time"])
+        if sec * 1_000_000_000 + nsec != entry.time:
             raise ValueError("index entry and message record disagree on the time")
-        raw = r1.read_bytes(src, size if limit is None else min(size, limit))
-        return self.conns[header.get_uint32("conn")], raw
+        (conn,) = struct.unpack("<I", fields[b"conn"])
+        n = dlen if limit is None else min(dlen, limit)
+        start = 8 + hlen
+        raw = buf[start : start + n] if start + n <= len(buf) else get(pos + start, n)
+        if len(raw) < n:
+            raise ValueError("message runs past the end of its chunk")
+        return self.conns[conn], raw
 
 
 def header_stamp_ns(raw: bytes, ros2: bool) -> int:
@@ -401,25 +436,63 @@ def _odometry_runs(t: np.ndarray, x: np.ndarray, y: np.ndarray, bc: BagConfig) -
     return [(a, b) for a, b in split_ranges(n, bad, cut) if b - a >= 2]
 
 
+def odometry_fields(raw: bytes, ros2: bool) -> tuple[int, float, float, float, float, float, float]:
+    """(stamp ns, x, y, qx, qy, qz, qw) read straight from a serialised nav_msgs/Odometry (standard layout)."""
+    if ros2:
+        e = "<" if raw[1] in (1, 3) else ">"
+        sec, nsec = struct.unpack_from(e + "iI", raw, 4)
+        pos = 4 + 8  # body offsets count from byte 4 (after the encapsulation header)
+        for _ in range(2):  # header.frame_id, child_frame_id
+            pos = 4 + ((pos - 4 + 3) & ~3)
+            (n,) = struct.unpack_from(e + "I", raw, pos)
+            pos += 4 + n
+        pos = 4 + ((pos - 4 + 7) & ~7)
+        x, y, _, qx, qy, qz, qw = struct.unpack_from(e + "7d", raw, pos)
+    else:
+        _, sec, nsec = struct.unpack_from("<3I", raw, 0)
+        pos = 12
+        for _ in range(2):
+            (n,) = struct.unpack_from("<I", raw, pos)
+            pos += 4 + n
+        x, y, _, qx, qy, qz, qw = struct.unpack_from("<7d", raw, pos)
+    return int(sec) * 1_000_000_000 + int(nsec), x, y, qx, qy, qz, qw
+
+
+def _odometry_decoded(m) -> tuple[int, float, float, float, float, float, float]:
+    q, p, st = m.pose.pose.orientation, m.pose.pose.position, m.header.stamp
+    return (int(st.sec) * 1_000_000_000 + int(st.nanosec), float(p.x), float(p.y), float(q.x), float(q.y),
+            float(q.z), float(q.w))
+
+
 def read_odometry(bag: Bag, oconns: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-    """Every odometry sample: (header stamp ns, receive ns, x, y, yaw); undecodable samples are counted."""
+    """Every odometry sample: (header stamp ns, receive ns, x, y, yaw); undecodable samples are counted.
+
+    The fields are read straight from the serialised message; the first message of each connection is also
+    deserialised with rosbags and must agree, otherwise that connection is deserialised message by message."""
     ot, orecv = array("q"), array("q")
     vals = array("d")  # x, y, qx, qy, qz, qw per sample
+    fast: dict[int, bool] = {}
     bad = 0
     for conn, t, raw in bag.all_raw(oconns):
         try:
-            m = bag.deserialize(raw, conn)
-            q = m.pose.pose.orientation
-            p = m.pose.pose.position
-            st = m.header.stamp
-            row = (float(p.x), float(p.y), float(q.x), float(q.y), float(q.z), float(q.w))
-            stamp = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+            if conn.id not in fast:
+                ref = _odometry_decoded(bag.deserialize(raw, conn))
+                try:
+                    got = odometry_fields(raw, bag.ros2)
+                    fast[conn.id] = all(a == b or (a != a and b != b) for a, b in zip(got, ref))  # NaN-aware
+                except struct.error:
+                    fast[conn.id] = False
+                row = ref
+            elif fast[conn.id]:
+                row = odometry_fields(raw, bag.ros2)
+            else:
+                row = _odometry_decoded(bag.deserialize(raw, conn))
         except Exception:
             bad += 1
             continue
-        ot.append(stamp)
+        ot.append(row[0])
         orecv.append(t)
-        vals.extend(row)
+        vals.extend(row[1:])
     v = np.frombuffer(vals, dtype=np.float64).reshape(-1, 6).copy()
     yaw = yaw_from_quaternion(v[:, 2], v[:, 3], v[:, 4], v[:, 5])
     return (np.frombuffer(ot, np.int64).copy(), np.frombuffer(orecv, np.int64).copy(), v[:, 0].copy(), v[:, 1].copy(),
