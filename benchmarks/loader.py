@@ -252,7 +252,7 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     if not (root / "manifest.json").exists():
         make_dataset(root, n_traj=args.trajectories, frames=args.frames, image_size=(args.width, args.height),
-                     name="recon_like", strides=(1, 2, 3, 4, 5), sources_per_shard=2, noise=args.noise, jpeg_quality=args.quality,
+                     name="recon_like", strides=(1, 2, 3, 4, 5), sources_per_shard=1, noise=args.noise, jpeg_quality=args.quality,
                      workers=min(2, os.cpu_count() or 1))
     if not gnm.exists():
         how = export(root, gnm)

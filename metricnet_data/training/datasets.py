@@ -248,8 +248,9 @@ class _SegmentDataset(Dataset):
         return self.metric_waypoints(i) / self.segment(i)[3]
 
     def _reader(self, r: int) -> ShardReader:
-        if self._readers is None:
-            self._readers = [ShardReader(Path(root)) for root in self.roots]
+        if self._readers is None:  # at most ~48 shard files open per process across all datasets
+            per_root = max(8, 48 // len(self.roots))
+            self._readers = [ShardReader(Path(root), max_open=per_root) for root in self.roots]
         return self._readers[r]
 
     def jpegs(self, k: int, frames: Sequence[int]) -> list[bytes]:
