@@ -112,12 +112,12 @@ class _SegmentDataset(Dataset):
         if int(labels.get("horizon", -1)) != self.horizon:
             raise DatasetError(
                 f"{root}: its segments were labelled with horizon {labels.get('horizon')}, the loader asks for "
-                f"{self.horizon}; rebuild the index (`metricnet-data index {root}` with horizon {self.horizon}) or "
+                f"{self.horizon}; rebuild the index (`metricnet-data index {root} --horizon {self.horizon}`) or "
                 f"pass horizon={labels.get('horizon')}")
         if int(labels.get("context", 1)) < self.context:
             raise DatasetError(
                 f"{root}: its segments guarantee {labels.get('context')} context frames, the loader needs "
-                f"{self.context}; rebuild the index with context {self.context} (`metricnet-data index {root}`)")
+                f"{self.context}; rebuild the index (`metricnet-data index {root} --context {self.context}`)")
         if not layout.segments.is_file():
             raise DatasetError(f"{layout.segments}: missing although the manifest exists; run `metricnet-data "
                                f"index {root}` to rebuild it")
