@@ -40,9 +40,9 @@ def test_dataset_layouts(tmp_path):
     (tmp_path / "mp3d" / "empty").mkdir()
     export_glb(s, tmp_path / "hm3d" / "00800-TEEsavR23oF" / "TEEsavR23oF.basis.glb")
     mp = find_scene_files("mp3d", tmp_path / "mp3d")
-    assert [k for k, _ in mp] == ["mp3d/17DRP5sb8fy", "mp3d/zsNo4HB9uLZ"]
+    assert [k for k, _ in mp] == ["17DRP5sb8fy/17DRP5sb8fy.glb", "zsNo4HB9uLZ/zsNo4HB9uLZ.glb"]
     hm = find_scene_files("hm3d", tmp_path / "hm3d")
-    assert hm[0][0] == "hm3d/00800-TEEsavR23oF" and hm[0][1].name == "TEEsavR23oF.basis.glb"
+    assert hm[0][0] == "00800-TEEsavR23oF/TEEsavR23oF.basis.glb" and hm[0][1].name == "TEEsavR23oF.basis.glb"
     with pytest.raises(FileNotFoundError, match="layout"):
         find_scene_files("hm3d", tmp_path / "mp3d" / "empty")
     with pytest.raises(FileNotFoundError, match="scene directory"):

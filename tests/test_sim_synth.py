@@ -122,9 +122,10 @@ def test_cli_mesh_scenes_rejects_bad_files_and_bad_usage(tmp_path):
     r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--scene-dir", str(scenes), "--out", str(out),
                             "--per-scene", "1", "--image-size", "16x12", "--purpose", "policy"])
     assert r.exit_code == 3, r.output
-    assert "REJECTED mp3d/bbb" in r.output and "bbb.glb" in r.output
+    assert "REJECTED bbb/bbb.glb" in r.output
     with h5py.File(next((out / "shards").glob("*.h5")), "r") as f:
         (tid,) = list(f["trajectories"])
+        assert tid == "mp3d_aaa_000" and f["trajectories"][tid].attrs["source"] == "aaa/aaa.glb"
         assert json.loads(f["trajectories"][tid].attrs["scene"])["kind"] == "mesh"
     r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "--scene-dir" in r.output

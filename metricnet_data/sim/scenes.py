@@ -521,7 +521,7 @@ def load_scene(path_or_spec, up: str = "y") -> Scene:
 
 
 def find_scene_files(kind: str, scene_dir: str | Path) -> list[tuple[str, Path]]:
-    """(key, path) of every scene under ``scene_dir`` in the dataset's layout, sorted.
+    """(key, path) of every scene under ``scene_dir`` in the dataset's layout, sorted; key = path relative to it.
 
     mp3d: ``<scene>/<scene>.glb``; hm3d: ``<id>-<scene>/<scene>.basis.glb`` (also accepts ``<scene>.glb`` there).
     """
@@ -539,7 +539,7 @@ def find_scene_files(kind: str, scene_dir: str | Path) -> list[tuple[str, Path]]
             raise ValueError(f"unknown scene dataset {kind!r} (mp3d or hm3d)")
         for c in cand:
             if c.is_file():
-                out.append((f"{kind}/{sub.name}", c))
+                out.append((c.relative_to(root).as_posix(), c))
                 break
     if not out:
         layout = "<scene>/<scene>.glb" if kind == "mp3d" else "<id>-<scene>/<scene>.basis.glb"

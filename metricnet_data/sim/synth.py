@@ -43,6 +43,14 @@ def _safe(key: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in key)
 
 
+def _traj_prefix(source) -> str:
+    """procedural/scene-0007 -> procedural_scene-0007; mesh files -> <kind>_<scene folder>."""
+    if source.path:
+        kind = source.params.get("kind", "mesh")
+        return _safe(f"{kind}_{Path(source.key).parent.name or Path(source.key).stem}")
+    return _safe(source.key)
+
+
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
     import cv2
 
@@ -122,7 +130,7 @@ def mesh_sources(kind: str, scene_dir: str | Path, trajectories: int | None, per
         count = min(per_scene, total - i * per_scene)
         if count < 1:
             break
-        out.append(Source(key=key, path=str(path), params={"trajectories": count, "index": i}))
+        out.append(Source(key=key, path=str(path), params={"trajectories": count, "index": i, "kind": kind}))
     return out
 
 
@@ -250,7 +258,7 @@ def _trajectory_record(source, cfg, k, camera, ep, renderer, spec, *, backend, g
             "backend": backend,
         }
     return Trajectory(
-        traj_id=f"{_safe(source.key)}_{k:03d}",
+        traj_id=f"{_traj_prefix(source)}_{k:03d}",
         dataset=cfg.get("dataset", "sim"),
         source=source.key,
         images=images,

@@ -1,0 +1,136 @@
+"""Throughput of the synthetic-data path: bare rendering and the whole ``synth`` pipeline.
+
+Bare rendering: frames/s of ``Renderer.render_batch`` on a procedural scene at poses along planned paths (what
+synth renders), 224x224 and 96x96, a 90-degree pinhole and a 180-degree double-sphere fisheye, one thread and
+all cores, anti-aliasing off and on. Wall-clock frames/s; the machine may be shared, so the CPU-time rate
+(frames per CPU-second of this process) is printed too.
+
+Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled cameras, JPEG, depth, HDF5 shards,
+segments, manifest) of a few trajectories in one scene, as trajectories/minute and frames/s, and its ratio to
+bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores).
+
+    python benchmarks/synth.py [--frames 200] [--trajectories 6] [--size 224] [--workdir DIR]
+
+It prints numbers; it asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _poses(grid, n, seed=0):
+    from metricnet_data.sim.navgrid import plan_episode
+
+    rng = np.random.default_rng(seed)
+    out = []
+    while sum(len(p) for p in out) < n:
+        ep = plan_episode(grid, rng, 0.1)
+        out.append(np.c_[ep.position, ep.yaw])
+    return np.concatenate(out)[:n]
+
+
+def _rate(renderer, poses, camera, repeat=1):
+    renderer.render_batch(poses[:8], camera)  # warm the ray cache
+    best_wall, best_cpu = 0.0, 0.0
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        renderer.render_batch(poses, camera)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        best_wall = max(best_wall, len(poses) / wall)
+        best_cpu = max(best_cpu, len(poses) / max(cpu, 1e-9))
+    return best_wall, best_cpu
+
+
+def bare_render(frames: int, sizes, cores: int, seed: int = 3):
+    from metricnet_data.sim.camera import Camera
+    from metricnet_data.sim.navgrid import build_navgrids
+    from metricnet_data.sim.render import Renderer
+    from metricnet_data.sim.scenes import generate_scene
+
+    scene = generate_scene(seed)
+    grid = build_navgrids(scene)[0]
+    print(f"scene procedural seed {seed}: {scene.num_faces} triangles, {grid.free_area_m2:.0f} m2 navigable; "
+          f"{cores} cores")
+    results = {}
+    print(f"{'size':>7} {'camera':>10} {'aa':>3} {'threads':>7} {'frames/s':>9} {'per CPU-s':>9}")
+    for size in sizes:
+        n = frames if size >= 160 else frames * 5
+        poses = _poses(grid, n)
+        cams = {"pinhole90": Camera.pinhole_fov(size, size, 90.0, height_m=0.5),
+                "fisheye180": Camera.fisheye_180(size, size, height_m=0.5)}
+        for aa in (False, True):
+            for threads in sorted({1, cores}):
+                r = Renderer(scene, threads=threads, antialias=aa)
+                for name, cam in cams.items():
+                    wall, cpu = _rate(r, poses, cam, repeat=2)
+                    results[(size, name, aa, threads)] = wall
+                    print(f"{size:>3}x{size:<3} {name:>10} {'on' if aa else 'off':>3} {threads:>7} {wall:9.1f} {cpu:9.1f}")
+                r.close()
+    return results, scene, grid
+
+
+def sampled_camera_render(scene, grid, size, frames, cores):
+    """Bare rendering with the pipeline's settings: sampled double-sphere cameras, anti-aliasing on."""
+    from metricnet_data.sim.camera import sample_camera
+    from metricnet_data.sim.render import Renderer
+
+    poses = _poses(grid, frames, seed=1)
+    r = Renderer(scene, threads=cores, antialias=True)
+    rng = np.random.default_rng(0)
+    rates = [_rate(r, poses, sample_camera(rng, None, size, size))[0] for _ in range(3)]
+    r.close()
+    return float(np.median(rates))
+
+
+def pipeline(workdir: Path, trajectories: int, size: int, workers: int):
+    from metricnet_data.sim.synth import synthesize
+
+    out = workdir / "synth-bench"
+    t0 = time.perf_counter()
+    res = synthesize(out, trajectories=trajectories, per_scene=trajectories, image_size=(size, size),
+                     purpose="scalenet", workers=workers, force=True, seed=3)
+    wall = time.perf_counter() - t0
+    frames = res.manifest["totals"]["frames"] if res.manifest else 0
+    return wall, frames, res.exit_code
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=200, help="frames per measurement at 224 (x5 at 96)")
+    ap.add_argument("--trajectories", type=int, default=6, help="trajectories in the pipeline run")
+    ap.add_argument("--size", type=int, default=224, help="image size of the pipeline run")
+    ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--keep", action="store_true")
+    args = ap.parse_args()
+    cores = os.cpu_count() or 1
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="synth-bench-"))
+    try:
+        results, scene, grid = bare_render(args.frames, (224, 96), cores)
+        print()
+        for size in (224, 96):
+            f, p = results[(size, "fisheye180", False, cores)], results[(size, "pinhole90", False, cores)]
+            print(f"{size}x{size} all cores, no AA: fisheye {f:.0f} frames/s, pinhole {p:.0f} frames/s, "
+                  f"fisheye/pinhole time ratio {p / f:.2f}")
+        ref = sampled_camera_render(scene, grid, args.size, args.frames, cores)
+        wall, frames, code = pipeline(work, args.trajectories, args.size, 1)
+        fps = frames / wall
+        print(f"\npipeline ({args.trajectories} trajectories, {frames} frames at {args.size}x{args.size}, "
+              f"0.10 m spacing, sampled double-sphere cameras, AA on, exit {code}): {wall:.1f} s, "
+              f"{args.trajectories / wall * 60:.1f} trajectories/min, {fps:.1f} frames/s")
+        print(f"bare rendering with the same settings: {ref:.1f} frames/s -> pipeline at {100 * fps / ref:.0f}% "
+              f"of bare rendering (includes scene generation, navigable grid, planning, JPEG, depth, shards, index)")
+    finally:
+        if not args.keep and args.workdir is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
