@@ -69,3 +69,12 @@ def test_unreadable_scene_names_the_file(tmp_path):
         load_scene(p)
     with pytest.raises(FileNotFoundError, match="missing.glb"):
         load_scene(tmp_path / "missing.glb")
+
+
+def test_export_procedural_layouts(tmp_path):
+    from metricnet_data.sim.scenes import export_procedural
+
+    paths = export_procedural(tmp_path / "hm", 2, seed=1, layout="hm3d")
+    found = find_scene_files("hm3d", tmp_path / "hm")
+    assert [p for _, p in found] == paths
+    assert load_scene(paths[1]).digest() == generate_scene(100001).digest()

@@ -53,8 +53,8 @@ class PathError(Exception):
 def _multi_hits(renderer, xs, ys, ztop, max_layers=24):
     """Downward rays at (xs, ys) from ztop: lists of hit z and face index per layer, (L, N) arrays (nan/-1 padded)."""
     n = len(xs)
-    zs = np.full((max_layers, n), np.nan)
-    faces = np.full((max_layers, n), -1, np.int64)
+    zs = np.full((max_layers, n), np.nan, np.float32)  # float32 / int32: large scans have millions of cells
+    faces = np.full((max_layers, n), -1, np.int32)
     z0 = np.full(n, ztop, dtype=np.float64)
     active = np.arange(n)
     down = np.zeros((n, 3), np.float32)
@@ -71,7 +71,8 @@ def _multi_hits(renderer, xs, ys, ztop, max_layers=24):
         faces[layer, a] = prim[hit]
         z0[a] = zh - 1e-4
         active = a
-    return zs, faces
+    used = int(np.isfinite(zs).any(axis=1).sum())
+    return zs[:used], faces[:used]
 
 
 def mesh_sections(scene: Scene, height: float) -> np.ndarray:

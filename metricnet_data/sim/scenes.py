@@ -424,6 +424,28 @@ def export_glb(scene: Scene, path: str | Path | None = None) -> bytes:
     return data
 
 
+def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: dict | None = None,
+                      layout: str = "mp3d") -> list[Path]:
+    """Write ``count`` procedural scenes as .glb files in a dataset layout (for ``--scenes mp3d`` / habitat).
+
+    mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (no basis
+    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i``.
+    """
+    out = Path(out_dir)
+    paths = []
+    for i in range(int(count)):
+        s = generate_scene(int(seed) * 100000 + i, params)
+        if layout == "mp3d":
+            p = out / f"proc-{i:04d}" / f"proc-{i:04d}.glb"
+        elif layout == "hm3d":
+            p = out / f"{i:05d}-proc{i:04d}" / f"proc{i:04d}.basis.glb"
+        else:
+            raise ValueError(f"layout must be mp3d or hm3d, got {layout!r}")
+        export_glb(s, p)
+        paths.append(p)
+    return paths
+
+
 def _face_colors_of(mesh, path: str) -> np.ndarray:
     """One RGB colour per face from whatever visual the mesh carries; untextured grey with a warning otherwise."""
     n = len(mesh.faces)
