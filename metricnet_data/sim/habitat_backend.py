@@ -115,7 +115,7 @@ class HabitatRenderer:
         rgbs, depths = [], []
         rays, valid = camera.rays()
         for (x, y, yaw), z in zip(poses, fz):
-            st = hs.AgentState()
+            st = hs.agent.AgentState()
             st.position = to_habitat(np.array([x, y, z])).astype(np.float32)
             st.rotation = quat_from_angle_axis(yaw - math.pi / 2.0, np.array([0.0, 1.0, 0.0]))
             agent.set_state(st)
