@@ -13,6 +13,9 @@ bag:
   yaw_offset: 0.0           # radians (or "pi/2") added to the odometry yaw
   max_odom_gap_s: 0.5       # images with no odometry within this on both sides are dropped
   max_speed_mps: 5.0        # faster odometry between two samples is a jump: the trajectory is split
+  robot_by_topic:           # the robot is told by the image topic the bag uses
+    /image_raw/compressed: spot
+    /camera/rgb/image_raw/compressed: clearpath_jackal
 images:
   crop: null                # the common processing uses crop "4:3" and resize [160, 120]: set both to match it
   resize: null

@@ -59,6 +59,7 @@ def test_scand_ros1_spot_and_jackal(tmp_path):
         idx = _check_clean(t, spec, 4.0)
         assert t["attrs"]["image_topic"] == spec.image_topic and t["attrs"]["odometry_topic"] == spec.odom_topic
         assert t["attrs"]["rate_hz"] == 4.0
+        assert t["attrs"]["robot"] == ("spot" if "Spot" in tid else "clearpath_jackal")
         assert t["attrs"]["measured_spacing_m"] == pytest.approx(SPEED * 0.25, abs=1e-9)
         _check_phi(d["segments"], tid, len(idx), SPEED * 0.25, (1, 2))
 
@@ -134,6 +135,7 @@ def test_wrong_yaw_offset_warns_and_split_policy_rejects_loudly(tmp_path):
     assert res.exit_code == 0
     t = read_dataset(tmp_path / "ds")["trajs"]["run"]
     assert "go backwards" in t["attrs"]["warning"] and "yaw_offset" in t["attrs"]["warning"]
+    assert res.warnings and res.warnings[0][0] == "run.bag"
     r = runner.invoke(app, ["ingest", "tartandrive", str(tmp_path / "raw"), "--out", str(tmp_path / "ds2"),
                             "--set", "bag.yaw_offset=-pi/2", "--set", "motion.reversals=split"])
     assert r.exit_code == 3

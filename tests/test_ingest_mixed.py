@@ -78,11 +78,13 @@ def test_gnm_mixed(tmp_path):
     write_gnm_traj(src / "missing_frame", n=20, missing_frame=11)
     write_gnm_traj(src / "truncated_pkl", n=20)
     truncate(src / "truncated_pkl" / "traj_data.pkl", 0.5)
+    write_gnm_traj(src / "no_pkl", n=12)
+    (src / "no_pkl" / "traj_data.pkl").unlink()
     out = tmp_path / "ds"
     r = runner.invoke(app, ["ingest", "gnm", str(src), "--out", str(out), "--name", "seattle"])
     assert r.exit_code == 3, r.output
     rej, d = _rejected(out)
-    assert set(rej) == {"evil", "corrupt_jpg", "missing_frame", "truncated_pkl"}
+    assert set(rej) == {"evil", "corrupt_jpg", "missing_frame", "truncated_pkl", "no_pkl"}
     assert "not plain data" in rej["evil"] and not marker.exists()
     assert "4.jpg" in rej["corrupt_jpg"] and "11.jpg" in rej["missing_frame"]
     assert sorted(d["trajs"]) == ["good"]
@@ -98,3 +100,13 @@ def test_bad_usage_exit_2(tmp_path):
     r = runner.invoke(app, ["ingest", "gnm", str(tmp_path / "empty"), "--out", str(tmp_path / "ds"), "--name", "x",
                             "--splits", str(tmp_path / "missing")])
     assert r.exit_code == 2
+
+
+def test_ray_executor_without_ray_is_a_usage_error(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is not None:
+        return  # ray installed: the executor itself is the store's (tested there)
+    write_recon(tmp_path / "raw" / "a.hdf5", n=14)
+    r = runner.invoke(app, ["ingest", "recon", str(tmp_path / "raw"), "--out", str(tmp_path / "ds"), "--executor", "ray"])
+    assert r.exit_code == 2 and "ray" in r.output

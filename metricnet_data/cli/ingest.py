@@ -34,7 +34,9 @@ def _run(kind: str, src: Path, out: Path, workers: int, pipeline: Optional[str],
 
     print_summary(res.build)
     if res.build.complete:
-        console.print(res.spacing_line(), highlight=False)
+        for source, warning in res.warnings:
+            console.print(f"WARNING {source}: {warning}", style="yellow", highlight=False, markup=False)
+        console.print(res.spacing_line(), highlight=False, markup=False)
     raise typer.Exit(res.exit_code)
 
 

@@ -96,7 +96,8 @@ def load_plain_pickle(path: str | Path, key: str) -> object:
 
 
 def is_gnm_folder(path: Path) -> bool:
-    return (path / TRAJ_DATA).is_file()
+    """A trajectory folder: it holds traj_data.pkl, or frames (0.jpg) without one (then rejected, not skipped)."""
+    return (path / TRAJ_DATA).is_file() or (path / "0.jpg").is_file()
 
 
 def discover_gnm(src: str | Path, cfg: dict | None = None) -> tuple[Path, list[Source]]:
@@ -172,6 +173,8 @@ def read_gnm(source: Source, cfg: dict) -> Iterator[Trajectory]:
     check_refused(source)
     folder = Path(source.path)
     root = Path(source.params.get("root") or folder.parent).resolve()
+    if not (folder / TRAJ_DATA).is_file():
+        raise SourceError(source.key, f"frames but no {TRAJ_DATA} (positions and yaw); the folder is incomplete")
     obj = load_plain_pickle(folder / TRAJ_DATA, source.key)
     if not isinstance(obj, dict):
         raise SourceError(source.key, f"{TRAJ_DATA} holds a {type(obj).__name__}; expected a dict with position, yaw")

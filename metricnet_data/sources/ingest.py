@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
@@ -51,6 +51,7 @@ class IngestResult:
     measured_spacing_m: float | None
     hand_spacing_m: float | None
     steps: int
+    warnings: list = field(default_factory=list)  # (source, warning) recorded on the written trajectories
 
     @property
     def exit_code(self) -> int:
@@ -62,6 +63,20 @@ class IngestResult:
         hand = "not recorded" if self.hand_spacing_m is None else f"{self.hand_spacing_m:g} m"
         return (f"measured spacing {self.measured_spacing_m:.4f} m between kept frames (mean of {self.steps} steps); "
                 f"community's hand-typed metric_waypoint_spacing: {hand}")
+
+
+def recorded_warnings(root: str | Path, manifest: dict | None) -> list[tuple[str, str]]:
+    """Warnings the readers recorded on trajectories (e.g. most steps backwards), one per source."""
+    from ..store.shard_reader import read_poses
+
+    out: dict[str, str] = {}
+    layout = DatasetLayout(Path(root))
+    for shard in (manifest or {}).get("shards", []):
+        for tp in read_poses(layout.shards_dir / shard["file"], shard["file"]):
+            w = tp.attrs.get("warning")
+            if w:
+                out.setdefault(str(tp.attrs.get("source", tp.traj_id)), str(w))
+    return sorted(out.items())
 
 
 def measured_spacing(root: str | Path) -> tuple[float | None, int]:
@@ -99,4 +114,5 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
                            num_shards=num_shards, shard_index=shard_index, executor=executor, input_root=str(root))
     spacing, steps = measured_spacing(out) if result.complete else (None, 0)
     hand = cfg.get("card", {}).get("metric_waypoint_spacing")
-    return IngestResult(result, spacing, None if hand is None else float(hand), steps)
+    warnings = recorded_warnings(out, result.manifest) if result.complete else []
+    return IngestResult(result, spacing, None if hand is None else float(hand), steps, warnings)

@@ -375,6 +375,7 @@ class BagConfig:
     time_source: str = "header"  # header | receive
     max_odom_gap_s: float = 0.5  # an image farther than this from odometry on either side is dropped
     max_speed_mps: float = 10.0  # odometry faster than this between two samples is a jump: split
+    robot_by_topic: dict | None = None  # image topic -> robot name (SCAND: Spot or Jackal, told by the topic)
 
     @classmethod
     def from_cfg(cls, cfg: dict) -> "BagConfig":
@@ -384,7 +385,7 @@ class BagConfig:
         off = parse_angle(b.get("yaw_offset", 0.0))
         c = cls(image_topics=list(b["image_topics"]), odom_topics=list(b["odom_topics"]), yaw_offset=float(off),
                 time_source=str(b.get("time_source", "header")), max_odom_gap_s=float(b.get("max_odom_gap_s", 0.5)),
-                max_speed_mps=float(b.get("max_speed_mps", 10.0)))
+                max_speed_mps=float(b.get("max_speed_mps", 10.0)), robot_by_topic=dict(b.get("robot_by_topic") or {}))
         if c.time_source not in ("header", "receive"):
             raise ValueError(f"bag.time_source must be header or receive (got {c.time_source!r})")
         return c
@@ -676,7 +677,7 @@ def read_bag(source: Source, cfg: dict) -> Iterator[Trajectory]:
             yaw=plan.yaw[a:b],
             time=plan.time[a:b],
             camera=camera,
-            robot=str(c.get("robot", "")),
+            robot=str((bc.robot_by_topic or {}).get(plan.topic) or c.get("robot", "")),
             environment=str(c.get("environment", "")),
             rate_hz=rate,
             attrs=trajectory_attrs(cfg, plan.position[a:b], cleaned, extra),
