@@ -149,3 +149,20 @@ def test_depth_model_from_local_folder_and_bad_files(tmp_path):
         DepthModel(bad)
     with pytest.raises(FileNotFoundError, match="nope"):
         DepthModel(tmp_path / "nope")
+
+
+def test_guidance_is_the_metric_gradient_step_in_normalised_units():
+    obst = np.stack(np.meshgrid(np.arange(2.0, 2.6, 0.04), np.arange(-0.3, 0.3, 0.04)), -1).reshape(-1, 2)
+    cmap = cost_map_from_obstacles(obst, CFG)
+    phi = 0.3
+    wp = torch.tensor(np.stack([np.arange(1, 9) * 1.0, np.linspace(0, 1, 8)], 1)[None], dtype=torch.float32)
+    goal = np.array([0.6, 0.8])
+    corr = make_guidance(cmap, goal, phi, CFG)(wp, 9, 10)
+    a = (wp * phi).clone().requires_grad_(True)
+    from metricnet_data.evaluation.metricnav import goal_cost
+
+    f = CFG.alpha * goal_cost(a, torch.tensor(goal, dtype=torch.float32), CFG).sum() + CFG.beta * collision_cost(
+        a, cmap, CFG).sum()
+    (g,) = torch.autograd.grad(f, a)
+    # the metric waypoints move by exactly -mu * grad_A F
+    assert torch.allclose(corr * phi, CFG.mu * g, atol=1e-7)

@@ -1,4 +1,24 @@
-"""``metricnet-data eval sim`` and ``metricnet-data eval combine``: the closed-loop simulation benchmark."""
+"""``metricnet-data eval sim`` and ``metricnet-data eval combine``: the closed-loop simulation benchmark.
+
+One invocation runs the grid policy x guidance x scale x controller on the same episodes and seeds::
+
+    metricnet-data synth --scenes procedural --purpose benchmark --trajectories 20 --per-scene 1 --out bench
+    # validate the harness: the oracle policy with the true scale should reach (almost) every goal
+    metricnet-data eval sim --episodes bench --policy oracle --scale oracle --scale constant \
+        --control position --control velocity --workers 2 --out eval/oracle
+    # the paper's table: NoMaD / FlowNav with the constant v_max/f scale and MetricNet, both controllers
+    metricnet-data eval sim --episodes bench --policy runs/nomad --policy runs/flownav \
+        --scale constant --scale scalenet:runs/scalenet --control velocity --control position --out eval/policies
+    # MetricNav (guided NoMaD + MetricNet) and the NaviDiffusor-style variant (collision guidance only)
+    metricnet-data eval sim --episodes bench --policy runs/nomad --scale scalenet:runs/scalenet \
+        --guidance metricnav --guidance navidiffusor --control position --control velocity \
+        --depth-source model --weights-depth Depth-Anything-V2-Metric-Indoor-Base-hf --out eval/metricnav
+    # one table from several runs (or from slices run on different machines with --limit / separate datasets)
+    metricnet-data eval combine eval/oracle eval/policies eval/metricnav --out eval/all
+
+``--metricnav`` is short for ``--guidance metricnav``. ``--mode exploration`` masks the goal and scores the
+distance travelled before the first collision. Report files: see ``evaluation/report.py``.
+"""
 
 from __future__ import annotations
 

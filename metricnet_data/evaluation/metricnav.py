@@ -290,24 +290,25 @@ def make_guidance(
 ) -> Callable[[torch.Tensor, int, int], torch.Tensor | None]:
     """The ``guidance(waypoints (K, 8, 2) normalised, step_index, num_steps)`` callback of a policy.
 
-    Returns ``mu * grad(alpha F_goal + beta F_coll)`` with respect to the normalised waypoints in the last
-    ``cfg.guided_steps`` steps, None before; the policy applies ``A <- A - returned`` (``models.nomad``'s
-    convention). Costs are computed on metric waypoints ``phi * A``.
+    In the last ``cfg.guided_steps`` steps (None before) it takes the gradient step of the paper on the metric
+    (unnormalised) waypoints ``A = phi * A~``: ``A <- A - mu * grad_A(alpha F_goal + beta F_coll)``, and returns
+    it in the policy's normalised units, ``mu * grad_A / phi``, which the policy subtracts from its clean estimate
+    (``models.handles`` convention: the returned tensor is subtracted).
     """
     g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
     use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0
+    phi = max(float(phi), 1e-6)
 
     def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
         if step_index < num_steps - cfg.guided_steps:
             return None
         with torch.enable_grad():
-            a = wp.detach().to(torch.float32).clone().requires_grad_(True)
-            metric = a * float(phi)
+            metric = (wp.detach().to(torch.float32) * phi).clone().requires_grad_(True)
             total = cfg.beta * collision_cost(metric, cmap, cfg).sum()
             if use_goal:
                 total = total + cfg.alpha * goal_cost(metric, g, cfg).sum()
-            (grad,) = torch.autograd.grad(total, a)
-        return (cfg.mu * grad).to(wp.dtype)
+            (grad,) = torch.autograd.grad(total, metric)
+        return (cfg.mu * grad / phi).to(wp.dtype)
 
     return guidance
 

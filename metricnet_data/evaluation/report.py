@@ -146,10 +146,11 @@ def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:
 
 
 def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray], title: str, path: Path) -> None:
-    """Top-down view: occupancy grid (obstacles dark), topomap nodes, one line per condition, x at collisions.
+    """Top-down view: clearance map (obstacles black, the robot radius contour red), topomap nodes, one line per
+    condition, x at collisions.
 
-    ``occupancy``: None or ``(blocked bool (H, W), origin (x0, y0), resolution)`` with rows along y, columns
-    along x (image layout, origin at cell (0, 0)).
+    ``occupancy``: None or ``(clearance (H, W) metres or blocked bool, origin (x0, y0), resolution)`` with rows
+    along y, columns along x (image layout, origin at cell (0, 0)).
     """
     import matplotlib
 
@@ -158,10 +159,17 @@ def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray]
 
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     if occupancy is not None:
-        blocked, (x0, y0), res = occupancy
-        h, w = blocked.shape
-        ax.imshow(~np.asarray(blocked), cmap="gray", origin="lower", vmin=0, vmax=1.5,
-                  extent=(x0, x0 + w * res, y0, y0 + h * res), interpolation="nearest")
+        grid, (x0, y0), res = occupancy
+        grid = np.asarray(grid)
+        clear = (~grid).astype(float) if grid.dtype == bool else np.clip(grid, 0.0, 0.6) / 0.6
+        h, w = clear.shape
+        ext = (x0, x0 + w * res, y0, y0 + h * res)
+        ax.imshow(clear, cmap="gray", origin="lower", vmin=0, vmax=1.0, extent=ext, interpolation="nearest")
+        if grid.dtype != bool:
+            from .closed_loop import ROBOT_RADIUS
+
+            ax.contour(np.asarray(grid), levels=[ROBOT_RADIUS], colors="tab:red", linewidths=0.4, origin="lower",
+                       extent=ext)
     tm = np.asarray(topomap)
     ax.plot(tm[:, 0], tm[:, 1], ".", color="tab:green", ms=3, label="topomap")
     ax.plot(tm[0, 0], tm[0, 1], "o", color="tab:green", ms=7)
@@ -235,18 +243,30 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
 
 def combine_reports(reports: list[Path], out: Path) -> dict:
     """Merge the raw results of several report folders into one report (tables and box plots, no new runs)."""
+    import shutil
+
     rows: list[dict] = []
-    settings = {"combined_from": [str(r) for r in reports]}
+    settings: dict = {"combined_from": [str(r) for r in reports], "settings": {}}
     seen = set()
+    figs: list[str] = []
+    out = Path(out)
     for r in reports:
         p = Path(r) / "results.json"
         if not p.exists():
             raise FileNotFoundError(f"{p}: not an evaluation report (no results.json); pass folders `eval sim --out` wrote")
         data = json.loads(p.read_text())
+        settings["settings"][str(r)] = data.get("settings", {})
+        src = Path(r) / "trajectories"
+        if src.is_dir() and src.resolve() != (out / "trajectories").resolve():
+            for f in sorted(src.glob("*.png")):
+                name = f"trajectories/{Path(r).name}-{f.name}"
+                (out / "trajectories").mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(f, out / name)
+                figs.append(name)
         for row in data.get("results", []):
             k = tuple(row.get(c) for c in KEY)
             if k in seen:
                 continue
             seen.add(k)
             rows.append(row)
-    return write_report(Path(out), rows, settings)
+    return write_report(out, rows, settings, figs)

@@ -86,7 +86,9 @@ class SimWorld:
         return np.asarray(self.grid.collides(xy[:, 0], xy[:, 1], self.robot_radius), dtype=bool).reshape(-1)
 
     def occupancy(self):
-        """(blocked (H=ny, W=nx) image rows along y, (x0, y0) lower-left corner, cell size) for top-down plots."""
+        """(clearance (H=ny, W=nx) metres, rows along y; (x0, y0) lower-left corner; cell size) for top-down plots.
+
+        0 where the robot centre cannot be (obstacle cells, off the floor)."""
         g = self.grid
-        blocked = (g.cell_clearance <= 1e-9) | ~np.isfinite(g.floor)
-        return blocked.T, (float(g.origin[0] - g.cell / 2), float(g.origin[1] - g.cell / 2)), float(g.cell)
+        clear = np.where(np.isfinite(g.floor), g.cell_clearance, 0.0)
+        return clear.T, (float(g.origin[0] - g.cell / 2), float(g.origin[1] - g.cell / 2)), float(g.cell)
