@@ -115,9 +115,8 @@ class Renderer:
         n = len(poses)
         fz = np.broadcast_to(np.asarray(floor_z, dtype=np.float64), (n,))
         H, W = camera.height, camera.width
-        rgb = np.zeros((n, H * W, 3), np.uint8)
-        rgb[:] = BACKGROUND
-        depth = np.zeros((n, H * W), np.float32)
+        rgb = np.empty((n, H * W, 3), np.uint8)  # every pixel is written (misses and invalid rays: background, 0)
+        depth = np.empty((n, H * W), np.float32)
         if n == 0:
             return rgb.reshape(n, H, W, 3), depth.reshape(n, H, W)
         dirs, idx = self._camera_rays(camera)
@@ -148,19 +147,18 @@ class Renderer:
         res = self._embree.run(o_all.reshape(-1, 3), d_all.reshape(-1, 3), output=1)
         prim = np.asarray(res["primID"]).reshape(k, P)
         tfar = np.asarray(res["tfar"], dtype=np.float32).reshape(k, P)
-        full = P == rgb.shape[1]
-        if full:
-            rgb[f0:f1] = self.lut[prim]
-            depth[f0:f1] = np.where(prim >= 0, tfar, np.float32(0.0))
-        else:
-            rgb[f0:f1, idx] = self.lut[prim]
-            depth[f0:f1, idx] = np.where(prim >= 0, tfar, np.float32(0.0))
+        if P == rgb.shape[1]:
+            pf = prim
+            depth[f0:f1] = tfar
+        else:  # scatter the 4-byte face ids once, then gather colours for whole frames (cheaper than RGB scatter)
+            pf = np.full((k, rgb.shape[1]), -1, np.int32)
+            pf[:, idx] = prim
+            depth[f0:f1, idx] = tfar
+        for j in range(k):
+            np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
+        np.copyto(depth[f0:f1], np.float32(0.0), where=pf < 0)
         if self.antialias:
-            if full:
-                lum = self.lum[prim]
-            else:
-                lum = np.zeros((k, rgb.shape[1]), np.int16)
-                lum[:, idx] = self.lum[prim]
+            lum = self.lum[pf]
             self._antialias(f0, f1, rt, org, camera, rgb, lum)
 
     def _sub_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
