@@ -235,16 +235,20 @@ class Camera:
         return float(math.degrees(math.acos(np.clip(np.dot(d[0], d[1]), -1.0, 1.0))))
 
 
-def sample_camera(rng: np.random.Generator, cfg: dict | None = None, width: int = 224, height: int = 224) -> Camera:
+def sample_camera(rng: np.random.Generator, cfg: dict | None = None, width: int | None = None,
+                  height: int | None = None) -> Camera:
     """Draw one camera from the pipeline's ``camera`` distributions (the paper's defaults).
 
     cfg keys (all optional): ``model`` (double_sphere | equidistant | pinhole), ``xi`` [lo, hi] uniform,
     ``alpha`` (fixed), ``focal_mean`` / ``focal_std`` (px at ``reference_size``, scaled to the output size,
     i.e. the images are rendered as if a 640x480 frame were resized), ``height_m`` [lo, hi] uniform,
-    ``pitch_deg`` [lo, hi] uniform, ``max_fov_deg``. Pinhole and equidistant use the same focal draw.
+    ``pitch_deg`` [lo, hi] uniform, ``max_fov_deg``, ``image_size`` [w, h] (used when width/height are not given). Pinhole and equidistant use the same focal draw.
     The draw order is fixed so the same generator state always gives the same camera.
     """
     cfg = dict(cfg or {})
+    size = cfg.get("image_size", [224, 224])
+    width = int(size[0] if width is None else width)
+    height = int(size[1] if height is None else height)
     model = cfg.get("model", "double_sphere")
     ref_w, ref_h = cfg.get("reference_size", REFERENCE_SIZE)
     xi_lo, xi_hi = cfg.get("xi", [0.0, 1.0])
