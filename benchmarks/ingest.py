@@ -123,7 +123,20 @@ def folder_bytes(p: Path) -> int:
 # ------------------------------------------------------------------------------------------------ the naive way
 
 
-def naive_recon(src: Path, out: Path) -> int:
+def _reencode(jpeg: bytes, path: Path, lib: str) -> None:
+    """Decode a frame and write it again at quality 75: OpenCV (fast, libjpeg-turbo) or PIL (the scripts' way)."""
+    if lib == "pil":
+        import io
+
+        from PIL import Image
+
+        Image.open(io.BytesIO(jpeg)).save(path, format="JPEG", quality=75)
+    else:
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+
+
+def naive_recon(src: Path, out: Path, lib: str = "cv2") -> int:
     frames = 0
     for f in sorted(src.rglob("*.hdf5")):
         with h5py.File(f, "r") as h:
@@ -133,15 +146,14 @@ def naive_recon(src: Path, out: Path) -> int:
         d = out / f.stem
         d.mkdir(parents=True, exist_ok=True)
         for i, b in enumerate(imgs):
-            img = cv2.imdecode(np.frombuffer(bytes(b), np.uint8), cv2.IMREAD_COLOR)
-            cv2.imwrite(str(d / f"{i}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+            _reencode(bytes(b), d / f"{i}.jpg", lib)
             frames += 1
         with open(d / "traj_data.pkl", "wb") as fh:
             pickle.dump({"position": pos, "yaw": yaw}, fh)
     return frames
 
 
-def naive_bag(src: Path, out: Path, rate: float = 4.0) -> int:
+def naive_bag(src: Path, out: Path, lib: str = "cv2", rate: float = 4.0) -> int:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -163,8 +175,7 @@ def naive_bag(src: Path, out: Path, rate: float = 4.0) -> int:
                 continue
             if next_t is None or t >= next_t:
                 next_t = t + int(NS / rate)
-                img = cv2.imdecode(last_img.data, cv2.IMREAD_COLOR)
-                cv2.imwrite(str(d / f"{frames}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+                _reencode(last_img.data.tobytes(), d / f"{frames}.jpg", lib)
                 p = last_odom.pose.pose
                 pos.append((p.position.x, p.position.y))
                 q = p.orientation
@@ -194,6 +205,19 @@ def ours_no_fsync(kind: str, src: Path, out: Path, workers: int) -> int:
         return ours(kind, src, out, workers)
     finally:
         os.fsync = real
+
+
+def ours_compute_only(kind: str, src: Path, out: Path, workers: int) -> int:
+    """Diagnostic: ours without the store's integrity work (no fsync, no sha256 of sources and shards)."""
+    from metricnet_data.store import builder
+
+    real_digest, real_fsync = builder.file_digest, os.fsync
+    builder.file_digest = lambda path, chunk=0: (os.path.getsize(path) if os.path.isfile(path) else 0, "0" * 64)
+    os.fsync = lambda fd: None
+    try:
+        return ours(kind, src, out, workers)
+    finally:
+        builder.file_digest, os.fsync = real_digest, real_fsync
 
 
 def timed(fn, *a, repeat: int = 3) -> tuple[float, float, int]:
@@ -253,16 +277,24 @@ def report(title: str, in_bytes: int, rows: list[tuple[str, float, float, int]])
 
 
 def compare(kind: str, src: Path, work: Path, naive_fn, repeat: int) -> list:
-    rows = [("naive (1 process, no fsync)",) + timed(naive_fn, src, work / f"{kind}_naive", repeat=repeat)]
+    rows = [("naive, OpenCV (1 process, no fsync)",) + timed(naive_fn, src, work / f"{kind}_naive", "cv2", repeat=repeat)]
+    rows.append(("naive, PIL like the scripts",) + timed(naive_fn, src, work / f"{kind}_naive_pil", "pil", repeat=repeat))
     for w in (1, 2):
         rows.append((f"ours --workers {w}",) + timed(ours, kind, src, work / f"{kind}_ours{w}", w, repeat=repeat))
     for w in (1, 2):
         rows.append((f"ours --workers {w}, fsync off",) + timed(ours_no_fsync, kind, src, work / f"{kind}_nf{w}", w,
                                                               repeat=repeat))
+    rows.append(("ours --workers 1, no fsync/sha256",) + timed(ours_compute_only, kind, src, work / f"{kind}_co", 1,
+                                                             repeat=repeat))
     return rows
 
 
 def scaling(r: dict) -> None:
+    pil = r["naive, PIL like the scripts"]
+    for w in (1, 2):
+        o = r[f"ours --workers {w}"]
+        print(f"  ours --workers {w} vs naive PIL: x{o['frames_per_s'] / pil['frames_per_s']:.1f} wall, "
+              f"x{o['frames_per_cpu_s'] / pil['frames_per_cpu_s']:.1f} CPU")
     for tag in ("", ", fsync off"):
         a, b = r[f"ours --workers 1{tag}"], r[f"ours --workers 2{tag}"]
         print(f"  workers 2 / workers 1{tag}: x{b['frames_per_s'] / a['frames_per_s']:.2f} wall")
@@ -284,6 +316,14 @@ def main() -> None:
     q = a.quick
     results = {"cpu_count": os.cpu_count()}
     try:
+        # warm-up (imports, typestores, first parquet write) so no measured run pays for them
+        make_recon(work / "warm_recon", files=2, frames=16)
+        make_bag(work / "warm_bag" / "w.bag", 3.0)
+        ours("recon", work / "warm_recon", work / "warm_out1", 1)
+        ours("scand", work / "warm_bag", work / "warm_out2", 1)
+        naive_recon(work / "warm_recon", work / "warm_out3", "pil")
+        naive_bag(work / "warm_bag", work / "warm_out4", "pil")
+
         # RECON format
         rsrc = work / "recon_in"
         make_recon(rsrc, files=4 if q else 8, frames=60 if q else 150)
