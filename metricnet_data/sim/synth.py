@@ -313,7 +313,14 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
     threads = render.pop("threads", None) or max(1, (os.cpu_count() or 1) // max(1, min(workers, len(sources))))
     cfg["render"] = render
     cfg.setdefault("execution", {})["render_threads"] = int(threads)
-    os.environ["METRICNET_RENDER_THREADS"] = str(int(threads))
-    return build_dataset(out, cfg["dataset"], sources, read_scene, cfg, workers=workers, force=force,
-                         num_shards=num_shards, shard_index=shard_index, executor=executor,
-                         input_root=input_root)
+    previous = os.environ.get("METRICNET_RENDER_THREADS")
+    os.environ["METRICNET_RENDER_THREADS"] = str(int(threads))  # read by read_scene in (forked) workers
+    try:
+        return build_dataset(out, cfg["dataset"], sources, read_scene, cfg, workers=workers, force=force,
+                             num_shards=num_shards, shard_index=shard_index, executor=executor,
+                             input_root=input_root)
+    finally:
+        if previous is None:
+            os.environ.pop("METRICNET_RENDER_THREADS", None)
+        else:
+            os.environ["METRICNET_RENDER_THREADS"] = previous
