@@ -20,7 +20,10 @@ CROP_ASPECT = (4, 3)  # width : height
 METRICNET_SIZE = 224
 POLICY_SIZE = 96
 
-_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+# EXIF orientation is ignored (as PIL, hence the NoMaD/GNM code, does); skipping it also saves the EXIF parse
+_NO_EXIF = cv2.IMREAD_IGNORE_ORIENTATION
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8 | _NO_EXIF), (4, cv2.IMREAD_REDUCED_COLOR_4 | _NO_EXIF),
+            (2, cv2.IMREAD_REDUCED_COLOR_2 | _NO_EXIF))
 
 PREPROCESS_CONFIG = {
     "version": 1,
@@ -33,7 +36,8 @@ PREPROCESS_CONFIG = {
     "output": "torch.float32 CHW, channels R,G,B",
     "sizes": {"metricnet": METRICNET_SIZE, "policy": POLICY_SIZE},
     "jpeg_decode": "cv2.imdecode with IMREAD_REDUCED_COLOR_8/4/2: the largest factor f such that the 4:3 centre "
-                   "crop of the (floor(W/f), floor(H/f)) image is still >= size in both axes; else full decode",
+                   "crop of the (floor(W/f), floor(H/f)) image is still >= size in both axes; else full decode; "
+                   "EXIF orientation ignored",
 }
 
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame (not DHT, JPG, DAC)
@@ -107,12 +111,12 @@ def decode_jpeg(data: bytes, target_size=None, aspect: tuple[int, int] | None = 
     loaders flip channels inside :func:`normalise` instead of converting).
     """
     buf = np.frombuffer(data, dtype=np.uint8)
-    flag = cv2.IMREAD_COLOR
+    flag = cv2.IMREAD_COLOR | _NO_EXIF
     if target_size is not None:
         size = jpeg_size(data)
         if size is not None:
             f = reduction_factor(size[0], size[1], target_size, aspect)
-            flag = dict(_REDUCED).get(f, cv2.IMREAD_COLOR)
+            flag = dict(_REDUCED).get(f, flag)
     img = cv2.imdecode(buf, flag)
     if img is None:
         raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
