@@ -158,6 +158,16 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
         assert (out / f).exists(), f
     assert len(list((out / "trajectories").glob("*.png"))) == 1
     assert (out / "boxplot_navigation.png").read_bytes()[:4] == b"\x89PNG"
+    # 2 worker processes give the same numbers as one process
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.runner import run_benchmark
+
+    eps = sorted(df["episode"].unique())
+    one = run_benchmark(bench, eps, [0, 1], [Condition("oracle", "constant", "velocity")], LoopConfig(max_steps=40),
+                        workers=1, render_size=(32, 32))
+    sub = df[df["condition"] == "oracle/constant/velocity"].sort_values(["episode", "seed"])
+    assert [r.steps for r in one] == sub["steps"].tolist()
+    assert np.allclose([r.distance for r in one], sub["distance"].to_numpy())
     # one report from two runs
     out2 = tmp_path / "report2"
     res = CliRunner().invoke(app, [

@@ -390,8 +390,10 @@ def run_episode(
     collides = _collider(world)
     clock = time.perf_counter
     tm = {"render": 0.0, "plan": 0.0, "control": 0.0}
+    # the oracle knows only the topomap's path: in exploration mode its episode ends where that path ends
+    stop_at_end = nav or getattr(policy, "privileged", False)
     for step in range(cfg.max_steps):
-        if nav and loc.done:
+        if stop_at_end and loc.done:
             break
         t_a = clock()
         rgb, depth = world.render(float(pose[0]), float(pose[1]), float(pose[2]))
