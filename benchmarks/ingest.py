@@ -5,7 +5,11 @@ JPEG quality 75, write one JPEG file per frame plus a pickle, one process; for b
 memory, deserialise every message, and pair images with odometry by sample-and-hold on receive time.
 
 Inputs are generated on the fly in the real formats (RECON-layout HDF5, ROS1 bags written with rosbags' writer)
-with 640x480 JPEG frames. Prints frames/s, MB/s, speed-ups and peak memory; asserts nothing.
+with 640x480 JPEG frames (~83 kB each). Prints, for each way, the best wall time of N runs, frames/s, MB/s of
+input, CPU seconds (process + workers + threads) and frames per CPU second, the speed-ups against the naive way
+(OpenCV, a generous baseline; and PIL, as the community's scripts do it), worker scaling, and the peak RSS
+(VmHWM) of a fresh process converting one bag 1x and 10x as long. Two diagnostic rows show where our time goes:
+fsync off, and fsync plus the store's sha256 of every source and shard off. Asserts nothing.
 
     python benchmarks/ingest.py                 # full run (a few minutes on 2 cores)
     python benchmarks/ingest.py --quick         # smaller inputs
@@ -314,7 +318,9 @@ def main() -> None:
     work = a.work or Path(tempfile.mkdtemp(prefix="ingest-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     q = a.quick
-    results = {"cpu_count": os.cpu_count()}
+    results = {"cpu_count": os.cpu_count(), "load_average_start": os.getloadavg()}
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start (a shared machine makes wall "
+          f"times and worker scaling noisy; CPU seconds are steadier)")
     try:
         # warm-up (imports, typestores, first parquet write) so no measured run pays for them
         make_recon(work / "warm_recon", files=2, frames=16)
@@ -358,6 +364,8 @@ def main() -> None:
               f"{folder_bytes(m10) / 1e6:.0f} MB), fresh process each:")
         for mode, v in mem.items():
             print(f"  {mode:<6} 1x {v['1x_mb']:7.1f} MB   10x {v['10x_mb']:7.1f} MB   ratio {v['ratio']:.2f}")
+        results["load_average_end"] = os.getloadavg()
+        print(f"load average {os.getloadavg()[0]:.1f} at the end")
         if a.json:
             a.json.write_text(json.dumps(results, indent=2))
     finally:

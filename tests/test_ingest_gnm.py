@@ -14,7 +14,7 @@ from metricnet_data.sources.gnm import load_plain_pickle
 from metricnet_data.sources.ingest import ingest
 from metricnet_data.store.verify import verify_dataset
 
-from fixtures_raw import read_dataset, write_gnm_traj, write_malicious_gnm_traj, write_splits
+from fixtures_raw import jpeg, read_dataset, write_gnm_traj, write_malicious_gnm_traj, write_splits
 
 runner = CliRunner()
 
@@ -76,3 +76,19 @@ def test_malicious_pickle_refused_unexecuted(tmp_path):
     p.write_bytes(pickle.dumps({"position": np.array([object()], dtype=object)}))
     with pytest.raises(SourceError):
         load_plain_pickle(p, "obj")
+
+
+def test_gnm_folder_sources_resume_and_notice_changes(tmp_path):
+    src = tmp_path / "gnm"
+    for i in range(3):
+        write_gnm_traj(src / f"t{i}", n=14)
+    sets = {"store": {"sources_per_shard": 1}}
+    first = ingest("gnm", src, tmp_path / "ds", name="seattle", overrides=sets)
+    assert first.build.units_run == 3
+    again = ingest("gnm", src, tmp_path / "ds", name="seattle", overrides=sets)
+    assert again.build.units_run == 0 and again.build.complete
+    # a changed frame inside one trajectory folder: only that folder's unit is converted again
+    (src / "t1" / "5.jpg").write_bytes(jpeg(99) + b"\x00\x00")
+    changed = ingest("gnm", src, tmp_path / "ds", name="seattle", overrides=sets)
+    assert changed.build.units_run == 1 and changed.exit_code == 3  # the padded JPEG no longer ends with FFD9
+    assert verify_dataset(tmp_path / "ds").ok
