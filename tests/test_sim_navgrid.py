@@ -90,3 +90,14 @@ def test_resample_path_spacing():
     assert len(pts) == 9
     np.testing.assert_allclose(pts[4], [1.0, 0.0])
     np.testing.assert_allclose(pts[-1], [1.0, 1.0])
+
+
+def test_paths_over_a_step_are_rejected():
+    g = build_navgrids(box_room(3.0, 2.0, 2.5))[0]
+    g.cfg = {**g.cfg, "min_geodesic_m": 5.0}  # every such pair crosses x = 0
+    ok = plan_episode(g, np.random.default_rng(0), 0.25, tries=2)
+    assert np.ptp(ok.floor_z) <= 0.05
+    xs = g.to_world(np.argwhere(np.ones(g.shape, bool)))[:, 0].reshape(g.shape)
+    g.floor = np.where(xs > 0, g.floor + 0.1, g.floor)  # a 10 cm step halfway
+    with pytest.raises(PathError, match="height range"):
+        plan_episode(g, np.random.default_rng(0), 0.25, tries=3)
