@@ -139,6 +139,7 @@ def test_metricnet_sample_shapes_and_exact_labels(roots):
         assert int(x["dataset_index"]) == (0 if ds.traj_id(ds.segment(i)[0]).startswith("alpha") else 1)
         phis.append(phi)
     assert np.std(phis) > 0.05 * np.mean(phis)  # the fixture's speed varies
+    assert ds.phis.shape == (len(ds),) and ds.phis[7] == pytest.approx(float(ds[7]["phi"]), rel=1e-6)
 
 
 def test_metricnet_image_is_the_current_frame(roots):

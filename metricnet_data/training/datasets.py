@@ -217,6 +217,13 @@ class _SegmentDataset(Dataset):
     def __len__(self) -> int:
         return len(self._seg_t)
 
+    @property
+    def phis(self) -> np.ndarray:
+        """phi_gt (m) of every sample, in sample order, without touching images (a read-only view)."""
+        v = self._seg_phi.view()
+        v.flags.writeable = False
+        return v
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
