@@ -13,7 +13,7 @@ One invocation runs the grid policy x guidance x scale x controller on the same 
     metricnet-data eval sim --episodes bench --policy runs/nomad --scale scalenet:runs/scalenet \
         --guidance metricnav --guidance navidiffusor --control position --control velocity \
         --depth-source model --weights-depth Depth-Anything-V2-Metric-Indoor-Base-hf --out eval/metricnav
-    # one table from several runs (or from slices run on different machines with --limit / separate datasets)
+    # one table from several runs, or from slices run on different machines (--num-shards K --shard-index I)
     metricnet-data eval combine eval/oracle eval/policies eval/metricnav --out eval/all
 
 ``--metricnav`` is short for ``--guidance metricnav``. ``--mode exploration`` masks the goal and scores the
@@ -74,6 +74,8 @@ def sim(
     workers: int = typer.Option(1, "--workers", help="Worker processes over (episode, seed)."),
     mode: List[str] = typer.Option(["navigation"], "--mode", help="navigation | exploration (repeatable)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
+    num_shards: int = typer.Option(1, "--num-shards", help="Split the episodes into K slices (for a cluster) ..."),
+    shard_index: int = typer.Option(0, "--shard-index", help="... and run slice I; merge with `eval combine`."),
     render_size: int = typer.Option(96, "--render-size", help="Observation size in pixels (square; 0 = camera's)."),
     samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
     policy_samples: int = typer.Option(1, "--policy-samples",
@@ -108,7 +110,11 @@ def sim(
     if seeds < 1 or max_steps < 1 or workers < 1:
         fail("--seeds, --max-steps and --workers must be at least 1")
     conds = _conditions(policy, scale, control, g)
-    eps = load_episodes(episodes, limit=limit)
+    if num_shards < 1 or not (0 <= shard_index < num_shards):
+        fail(f"--shard-index must be in [0, {num_shards}) (got {shard_index})")
+    eps = load_episodes(episodes, limit=limit)[shard_index::num_shards]
+    if not eps:
+        fail(f"{episodes}: slice {shard_index} of {num_shards} holds no episode")
     ids = [e.episode_id for e in eps]
     size = None if render_size <= 0 else (render_size, render_size)
     base = LoopConfig(

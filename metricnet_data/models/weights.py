@@ -80,8 +80,9 @@ def load_strict(module: nn.Module, state: dict[str, torch.Tensor], path: Path, w
         if wrong:
             parts.append(f"{len(wrong)} shape mismatches [{'; '.join(wrong[:6])}{' ...' if len(wrong) > 6 else ''}]")
         raise WeightsError(
-            f"{path}: does not fit the {what}: " + "; ".join(parts) + f". Pass the {what} weight file this model "
-            "expects (see docs of --weights-effnet / --weights-depth) or change the model settings to match it."
+            f"{path}: does not fit the {what}: " + "; ".join(parts) + ". Fix: pass the weight file of the encoder "
+            "this model builds (--weights-effnet: ImageNet EfficientNet-B0; --weights-depth: Depth-Anything-V2 ViT-S, depth_anything_v2_vits.pth), "
+            "or change the model settings in the recipe to match the file."
         )
     module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True)
 

@@ -153,7 +153,10 @@ def make_loader(ds, batches: list[list[int]], workers: int, seed: int, epoch: in
 
 def build_datasets(kind: str, roots: list[str], cfg: dict):
     """(train, test) datasets over the format-v1 folders ``roots`` (metricnet_data.training.datasets)."""
-    from . import datasets as dsmod
+    try:
+        from . import datasets as dsmod
+    except ModuleNotFoundError as e:  # pragma: no cover - until the loaders land
+        raise ValueError(f"the dataset loaders (metricnet_data.training.datasets) are not available: {e}") from e
 
     data = dict(cfg.get("data") or {})
     weights = data.pop("weights", None)

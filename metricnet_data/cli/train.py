@@ -1,0 +1,99 @@
+"""``metricnet-data train scalenet | nomad | flownav``.
+
+Multi-GPU: ``torchrun --nproc_per_node 4 -m metricnet_data.cli.main train scalenet --data D --out RUN
+--device cuda`` (the WORLD_SIZE/RANK/LOCAL_RANK variables torchrun sets switch on DistributedDataParallel;
+``train.batch_size`` is the global batch; rank 0 writes the run folder).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .common import fail, parse_sets, user_errors
+
+train_app = typer.Typer(
+    help="Train MetricNet (scalenet), NoMaD or FlowNav on format-v1 datasets.", no_args_is_help=True
+)
+
+_DATA = typer.Option(..., "--data", help="Dataset folder (format v1); repeat for several.")
+_OUT = typer.Option(..., "--out", help="Run folder: config, TensorBoard logs, checkpoints, metrics.jsonl.")
+_CONFIG = typer.Option(None, "--config", help="Recipe YAML or name in train/ (default: the paper recipe).")
+_SET = typer.Option(None, "--set", help="Override a recipe key, e.g. --set train.epochs=3 (repeatable).")
+_RESUME = typer.Option(False, "--resume", help="Continue the run in --out exactly where its last checkpoint ended.")
+_EFF = typer.Option(None, "--weights-effnet", help="ImageNet EfficientNet-B0 state dict (efficientnet-pytorch names).")
+_DEPTH = typer.Option(
+    None, "--weights-depth", help="depth_anything_v2_vits.pth (original keys) or a transformers folder (safetensors)."
+)
+_WORKERS = typer.Option(None, "--workers", help="Data-loader worker processes (default: the recipe's).")
+_DEVICE = typer.Option("cpu", "--device", help="cpu or cuda.")
+
+
+def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, workers, device):
+    import warnings
+
+    from ..models.weights import WeightsError
+    from ..progress import console
+    from ..training.checkpoint import CheckpointError
+    from ..training.loop import resolve_config, train
+
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        fail(f"--device must be cpu or cuda, got {device!r}")
+    for d in data:
+        if not Path(d).is_dir():
+            fail(f"{d}: no such dataset folder (--data)")
+    overrides = parse_sets(sets)
+    if workers is not None:
+        overrides.setdefault("train", {})["workers"] = int(workers)
+    cfg = resolve_config(kind, config, overrides)
+
+    def say(msg: str) -> None:
+        console.print(msg, highlight=False)
+
+    def show_warning(message, category, filename, lineno, file=None, line=None):
+        console.print(f"[yellow]warning:[/yellow] {message}", highlight=False)
+
+    old = warnings.showwarning
+    warnings.showwarning = show_warning
+    try:
+        res = train(kind, [str(d) for d in data], out, cfg, resume=resume, weights_effnet=weights_effnet,
+                    weights_depth=weights_depth, device=device, say=say)
+    except (WeightsError, CheckpointError) as e:
+        fail(str(e))
+    finally:
+        warnings.showwarning = old
+    if res.checkpoint is not None:
+        say(f"done: {res.step} steps; last checkpoint {res.checkpoint}")
+
+
+def _command(kind: str, doc: str):
+    @user_errors
+    def cmd(
+        data: List[Path] = _DATA,
+        out: Path = _OUT,
+        config: Optional[str] = _CONFIG,
+        sets: Optional[List[str]] = _SET,
+        resume: bool = _RESUME,
+        weights_effnet: Optional[Path] = _EFF,
+        weights_depth: Optional[Path] = _DEPTH,
+        workers: Optional[int] = _WORKERS,
+        device: str = _DEVICE,
+    ):
+        _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, workers, device)
+
+    cmd.__doc__ = doc
+    cmd.__name__ = kind
+    return cmd
+
+
+train_app.command("scalenet")(
+    _command("scalenet", "MetricNet: the metric scale phi of normalised trajectories (train/scalenet.yaml).")
+)
+train_app.command("nomad")(_command("nomad", "NoMaD: goal-masked diffusion policy (train/nomad.yaml)."))
+train_app.command("flownav")(_command("flownav", "FlowNav: flow-matching policy with a depth token (train/flownav.yaml)."))
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(train_app, name="train")

@@ -1,0 +1,141 @@
+"""NoMaD / FlowNav building blocks and the sampling API (load_policy / load_scalenet)."""
+
+import numpy as np
+import pytest
+import torch
+
+from metricnet_data.models import load_policy, load_scalenet
+from metricnet_data.models.nomad import DeltaNormaliser, NoMaD, PolicyConfig
+from metricnet_data.models.flownav import FlowNav
+from metricnet_data.models.unet1d import ConditionalUnet1D
+from metricnet_data.training.loop import resolve_config, train
+from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+
+TINY_POLICY = {
+    "image_size": 32, "encoding": 32, "num_layers": 1, "num_heads": 2, "ff_mult": 2, "down_dims": [16, 32, 64],
+    "time_embed_dim": 32, "unet_groups": 4, "depth_image_size": 32,
+    "effnet": {"width_coefficient": 0.25, "depth_coefficient": 0.25},
+    "depth": {"hidden_size": 16, "num_hidden_layers": 1, "num_attention_heads": 2, "patch_size": 16,
+              "pretrain_image_size": 32, "mlp_ratio": 2},
+}
+TINY_TRAIN = {"epochs": 1, "batch_size": 16, "eval_batch_size": 16, "workers": 0}
+
+
+def test_unet_shapes_and_conditioning():
+    net = ConditionalUnet1D(input_dim=2, cond_dim=256, down_dims=(64, 128, 256))
+    x = torch.randn(3, 8, 2)
+    c = torch.randn(3, 256)
+    y = net(x, torch.tensor([0, 4, 9]), c)
+    assert y.shape == (3, 8, 2)
+    assert not torch.allclose(y, net(x, torch.tensor([0, 4, 9]), torch.randn(3, 256)))  # FiLM uses the context
+    assert not torch.allclose(y, net(x, torch.tensor([5, 5, 5]), c))  # and the step
+
+
+def test_paper_policy_config():
+    cfg = PolicyConfig()
+    assert (cfg.context, cfg.encoding, cfg.num_layers, cfg.num_heads, cfg.num_steps) == (4, 256, 4, 4, 10)
+    assert cfg.down_dims == (64, 128, 256) and cfg.alpha == 1e-4 and cfg.goal_mask_prob == 0.5
+
+
+def test_nomad_scheduler_and_groupnorm():
+    m = NoMaD(TINY_POLICY)
+    s = m.scheduler.config
+    assert (s.num_train_timesteps, s.beta_schedule, s.prediction_type, s.clip_sample) == (
+        10, "squaredcos_cap_v2", "epsilon", True)
+    assert not any(isinstance(x, torch.nn.BatchNorm2d) for x in m.encoder.modules())
+    assert m.encoder.goal_encoder._conv_stem.in_channels == 6
+
+
+def test_delta_normaliser_round_trip():
+    n = DeltaNormaliser((-1.0, -2.0), (3.0, 2.0))
+    wp = torch.cumsum(torch.rand(5, 8, 2), dim=1)
+    assert torch.allclose(n.actions_to_waypoints(n.waypoints_to_actions(wp)), wp, atol=1e-5)
+
+
+@pytest.mark.parametrize("cls", [NoMaD, FlowNav])
+def test_losses_and_goal_masking(cls):
+    torch.manual_seed(0)
+    m = cls(TINY_POLICY)
+    ds = ToyPolicyDataset(8, 32)
+    batch = {k: torch.stack([ds[i][k] for i in range(8)]) for k in ds[0]}
+    out = m.losses(batch, gen=torch.Generator().manual_seed(0))
+    assert out["loss"].ndim == 0 and torch.isfinite(out["loss"])
+    out["loss"].backward()
+    batch["action_mask"] = torch.zeros(8)
+    assert float(m.losses(batch, gen=torch.Generator().manual_seed(0))["action_loss"]) == 0.0
+    # masking the goal removes it from the context
+    ctx = m.context(batch["obs"], batch["goal"], torch.ones(8))
+    ctx2 = m.context(batch["obs"], torch.randn_like(batch["goal"]), torch.ones(8))
+    assert torch.allclose(ctx, ctx2, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for kind in ("nomad", "flownav"):
+        cfg = resolve_config(kind, f"{kind}-cpu", {"model": TINY_POLICY, "train": TINY_TRAIN})
+        train(kind, [], root / kind, cfg, datasets=(ToyPolicyDataset(32, 32), ToyPolicyDataset(16, 32, seed=1)),
+              say=lambda m: None)
+        out[kind] = root / kind
+    cfg = resolve_config("scalenet", "scalenet-cpu", {"model": {"image_size": 32, "depth": {"pretrain_image_size": 32}},
+                                                      "train": TINY_TRAIN})
+    train("scalenet", [], root / "scalenet", cfg, datasets=(ToyScaleDataset(32, 32), ToyScaleDataset(16, 32, seed=1)),
+          say=lambda m: None)
+    out["scalenet"] = root / "scalenet"
+    return out
+
+
+def _frames(n=4, h=120, w=160, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(n)]
+
+
+@pytest.mark.parametrize("kind", ["nomad", "flownav"])
+def test_policy_sampling_api(runs, kind):
+    pol = load_policy(runs[kind])
+    assert pol.kind == kind and pol.num_steps == 10
+    ctx, goal = _frames(), _frames(1, seed=1)[0]
+    a = pol.sample(ctx, goal, 5, generator=torch.Generator().manual_seed(3))
+    b = pol.sample(ctx, goal, 5, generator=torch.Generator().manual_seed(3))
+    assert a.shape == (5, 8, 2) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, b)  # seeded
+    assert pol.sample(ctx, None, 2).shape == (2, 8, 2)  # exploration: goal masked
+    assert isinstance(pol.predict_distance(ctx, goal), float)
+    with pytest.raises(ValueError, match="context frames"):
+        pol.sample(ctx[:2], goal, 1)
+
+    # a correction that moves only one normalised delta (waypoints j.. shifted together), away from the clip
+    acts = pol.model.normaliser.waypoints_to_actions(torch.from_numpy(a)).numpy()
+    corr = torch.zeros(5, 8, 2)
+    for k in range(5):
+        j, ax = np.argwhere(np.abs(acts[k]) < 0.9)[0]
+        corr[k, j:, ax] = 0.01
+    calls = []
+
+    def guidance(wp, i, n):
+        assert wp.shape == (5, 8, 2) and wp.dtype == torch.float32
+        wp.requires_grad_(True)  # the callback may differentiate a cost
+        cost = (wp[:, -1, 1] ** 2).sum()
+        (grad,) = torch.autograd.grad(cost, wp)
+        assert grad.shape == wp.shape
+        calls.append(i)
+        return corr if i == n - 1 else None
+
+    g = pol.sample(ctx, goal, 5, guidance=guidance, generator=torch.Generator().manual_seed(3))
+    assert calls == list(range(10))
+    # a correction at the last step moves the result by exactly -correction
+    np.testing.assert_allclose(g, a - corr.numpy(), atol=2e-4)
+
+
+def test_scalenet_handle(runs):
+    sc = load_scalenet(runs["scalenet"])
+    frame = _frames(1)[0]
+    wp = np.cumsum(np.random.default_rng(0).uniform(0.2, 1.0, (3, 8, 2)), axis=1)
+    phi = sc.predict(frame, wp)
+    assert phi.shape == (3,) and phi.dtype == np.float32
+    np.testing.assert_allclose(sc.predict(frame, wp * 4.0), phi, rtol=1e-5)  # renormalised internally
+    metric = sc.metric_waypoints(frame, wp)
+    assert metric.shape == (3, 8, 2)
+    with pytest.raises(ValueError, match="expected a .*scalenet|expected nomad or flownav"):
+        load_policy(runs["scalenet"])

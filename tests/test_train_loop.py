@@ -1,0 +1,134 @@
+"""The training loop: learning on small data, the run folder, exact resume, weight files."""
+
+import json
+
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+
+from metricnet_data.models.weights import WeightsError
+from metricnet_data.training import checkpoint as ckpt
+from metricnet_data.training.loop import epoch_batches, Dist, lr_lambda_factory, resolve_config, train
+from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+
+QUIET = dict(say=lambda m: None)
+SCALE_MODEL = {"image_size": 32, "depth": {"pretrain_image_size": 32}}
+POLICY_MODEL = {"num_layers": 1, "encoding": 32, "depth_image_size": 32}
+
+
+def test_scalenet_learns_phi_and_beats_the_baselines(tmp_path):
+    cfg = resolve_config("scalenet", "scalenet-cpu",
+                         {"model": SCALE_MODEL, "train": {"epochs": 4, "batch_size": 16, "lr": 3e-3}})
+    data = (ToyScaleDataset(192, 32, seed=0), ToyScaleDataset(64, 32, seed=1))
+    res = train("scalenet", [], tmp_path / "run", cfg, datasets=data, **QUIET)
+    last = res.metrics[-1]
+    assert last["test_samples"] == 64
+    assert last["mae_m"] < 0.6 * last["baseline_mean_mae_m"]  # clearly below the mean-phi baseline
+    assert last["mae_m"] < last["baseline_constant_mae_m"]
+    assert abs(last["baseline_train_mean_phi"] - data[0].phis.mean()) < 1e-9
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("kind", ["nomad", "flownav"])
+def test_policy_losses_fall(tmp_path, kind):
+    cfg = resolve_config(kind, f"{kind}-cpu", {"model": POLICY_MODEL, "train": {"epochs": 3, "batch_size": 16}})
+    data = (ToyPolicyDataset(96, 32, seed=0), ToyPolicyDataset(32, 32, seed=1))
+    res = train(kind, [], tmp_path / "run", cfg, datasets=data, **QUIET)
+    m = res.metrics
+    assert m[-1]["train_loss"] < m[0]["train_loss"]
+    assert m[-1]["test_action_loss"] < m[0]["test_action_loss"]
+    assert 0.0 <= m[-1]["test_dist_accuracy"] <= 1.0
+
+
+def test_run_folder_layout_and_checkpoint_contents(tmp_path):
+    cfg = resolve_config("nomad", "nomad-cpu", {"model": POLICY_MODEL, "train": {"epochs": 1, "batch_size": 16}})
+    run = tmp_path / "run"
+    train("nomad", ["/data/x"], run, cfg, datasets=(ToyPolicyDataset(32, 32), ToyPolicyDataset(16, 32, seed=1)),
+          **QUIET)
+    assert yaml.safe_load((run / "config.yaml").read_text())["model"]["encoding"] == 32
+    assert any((run / "tb").iterdir())
+    folder = ckpt.latest_checkpoint(run)
+    assert (run / "last").read_text().strip() == f"checkpoints/{folder.name}"
+    assert {p.name for p in folder.iterdir()} == {"model.safetensors", "ema.safetensors", "state.pt", "meta.json"}
+    state = torch.load(folder / "state.pt", weights_only=True)
+    assert {"optimizer", "scheduler", "rng", "step", "epoch", "data_seed"} <= set(state)
+    meta = ckpt.read_meta(folder)
+    assert meta["kind"] == "nomad" and meta["preprocessing"]["image_size"] == 32
+    assert meta["action_normalisation"]["delta_min"] == pytest.approx(list(ToyPolicyDataset(32, 32).action_stats.min))
+    assert "phi_definition" in meta["labels"]
+    assert "normaliser.dmin" in load_file(str(folder / "ema.safetensors"))
+    with pytest.raises(ValueError, match="--resume"):
+        train("nomad", [], run, cfg, datasets=(ToyPolicyDataset(32, 32), None), **QUIET)
+
+
+def _weights(run):
+    return load_file(str(ckpt.latest_checkpoint(run) / "model.safetensors"))
+
+
+@pytest.mark.parametrize("kind", ["nomad", "scalenet"])
+def test_resume_after_interrupt_gives_identical_weights(tmp_path, kind):
+    over = {"epochs": 2, "batch_size": 8, "checkpoint_every_steps": 2, "deterministic": True, "keep_checkpoints": 5}
+    if kind == "scalenet":
+        cfg = resolve_config(kind, "scalenet-cpu", {"model": dict(SCALE_MODEL, dropout=0.1), "train": over})
+        data = lambda: (ToyScaleDataset(40, 32), ToyScaleDataset(8, 32, seed=1))  # noqa: E731
+    else:
+        cfg = resolve_config(kind, "nomad-cpu", {"model": POLICY_MODEL, "train": over})
+        data = lambda: (ToyPolicyDataset(40, 32), ToyPolicyDataset(8, 32, seed=1))  # noqa: E731
+    full = train(kind, [], tmp_path / "full", cfg, datasets=data(), **QUIET)
+    assert full.step == 10
+
+    def interrupt(step):
+        if step == 7:  # after the step-6 checkpoint, mid second epoch
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(kind, [], tmp_path / "cut", cfg, datasets=data(), on_step=interrupt, **QUIET)
+    assert ckpt.latest_checkpoint(tmp_path / "cut").name == "step-00000006"
+    resumed = train(kind, [], tmp_path / "cut", cfg, resume=True, datasets=data(), **QUIET)
+    assert resumed.step == 10
+    a, b = _weights(tmp_path / "full"), _weights(tmp_path / "cut")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    if kind == "nomad":
+        ea = load_file(str(ckpt.latest_checkpoint(tmp_path / "full") / "ema.safetensors"))
+        eb = load_file(str(ckpt.latest_checkpoint(tmp_path / "cut") / "ema.safetensors"))
+        assert all(torch.equal(ea[k], eb[k]) for k in ea)
+    la = (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
+    lb = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    assert len(la) == len(lb) == 2
+
+
+def test_wrong_weight_files_are_refused(tmp_path):
+    cfg = resolve_config("scalenet", "scalenet-cpu", {"model": SCALE_MODEL, "train": {"epochs": 1}})
+    bad = tmp_path / "efficientnet-b0.pth"
+    torch.save({"features.0.weight": torch.zeros(1)}, bad)
+    with pytest.raises(WeightsError, match=str(bad)):
+        train("scalenet", [], tmp_path / "r1", cfg, weights_effnet=str(bad),
+              datasets=(ToyScaleDataset(16, 32), None), **QUIET)
+    with pytest.raises(WeightsError, match="depth_anything_v2_vits"):
+        train("scalenet", [], tmp_path / "r2", cfg, weights_depth=str(bad),
+              datasets=(ToyScaleDataset(16, 32), None), **QUIET)
+    with pytest.raises(FileNotFoundError, match="no-such.pth"):
+        train("scalenet", [], tmp_path / "r3", cfg, weights_effnet=str(tmp_path / "no-such.pth"),
+              datasets=(ToyScaleDataset(16, 32), None), **QUIET)
+    pcfg = resolve_config("nomad", "nomad-cpu", {"model": POLICY_MODEL})
+    with pytest.raises(ValueError, match="no depth encoder"):
+        train("nomad", [], tmp_path / "r4", pcfg, weights_depth=str(bad),
+              datasets=(ToyPolicyDataset(16, 32), None), **QUIET)
+
+
+def test_schedule_and_data_order():
+    f = lr_lambda_factory(total=100, warmup=10, min_ratio=0.0)
+    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0) and f(10) == pytest.approx(1.0)
+    assert f(55) == pytest.approx(0.5) and f(100) == pytest.approx(0.0, abs=1e-12)
+    a = epoch_batches(50, 8, seed=3, epoch=1, dist=Dist())
+    assert a == epoch_batches(50, 8, seed=3, epoch=1, dist=Dist())
+    assert a != epoch_batches(50, 8, seed=3, epoch=2, dist=Dist())
+    assert len(a) == 6 and all(len(b) == 8 for b in a)
+    r0 = epoch_batches(50, 8, 3, 1, Dist(2, 0, 0))
+    r1 = epoch_batches(50, 8, 3, 1, Dist(2, 1, 1))
+    assert not set(sum(r0, [])) & set(sum(r1, [])) - set(sum(r0, []))  # ranks split the permutation
+    assert all(len(b) == 4 for b in r0 + r1)
