@@ -18,7 +18,7 @@ demo: env
 	$(BIN)/metricnet-data demo --out $(DEMO_OUT)
 
 test: env
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest
 
 clean-demo:
 	rm -rf $(DEMO_OUT)

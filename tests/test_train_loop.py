@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+import pandas as pd
 import pytest
 import torch
 import yaml
@@ -29,6 +31,9 @@ def test_scalenet_learns_phi_and_beats_the_baselines(tmp_path):
     assert abs(last["baseline_train_mean_phi"] - data[0].phis.mean()) < 1e-9
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == [1, 2, 3, 4]
+    pred = pd.read_csv(tmp_path / "run" / "predictions.csv")  # the last epoch's test predictions (run report)
+    assert len(pred) == 64 and list(pred.columns[:2]) == ["phi_true", "phi_pred"]
+    assert np.abs(pred.phi_true - pred.phi_pred).mean() == pytest.approx(last["mae_m"], abs=1e-5)
 
 
 @pytest.mark.parametrize("kind", ["nomad", "flownav"])

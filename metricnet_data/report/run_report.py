@@ -53,7 +53,8 @@ def run_report(run: str | Path, out: str | Path) -> Path:
     x = "epoch" if "epoch" in m.columns else ("step" if "step" in m.columns else None)
     numeric = [c for c in m.columns if c not in ("epoch", "step", "time", "split", "kind") and pd.api.types.is_numeric_dtype(m[c])]
     loss_cols = [c for c in numeric if "loss" in c]
-    err_cols = [c for c in numeric if c not in loss_cols and not c.endswith("lr") and c != "lr"]
+    skip = {"test_samples", "epoch_seconds", "baseline_train_mean_phi", "baseline_constant_phi"}
+    err_cols = [c for c in numeric if c not in loss_cols and c not in skip and not c.endswith("lr") and c != "lr"]
     page.h2("Curves")
     for name, cols, ylabel in (("losses", loss_cols, "loss"), ("errors", err_cols, "value")):
         if not cols:

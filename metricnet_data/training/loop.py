@@ -23,6 +23,7 @@ import os
 import random
 import time
 import warnings
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -34,6 +35,7 @@ import yaml
 from ..config import deep_merge, load_recipe
 from ..core.labels import PHI_DEFINITION
 from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
+from ..progress import bar as progress_bar
 from . import checkpoint as ckpt
 
 log = logging.getLogger("metricnet_data.training")
@@ -336,19 +338,28 @@ def _to(batch: dict, device) -> dict:
 
 
 @torch.no_grad()
-def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx) -> dict:
+def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx,
+                      predictions: Path | None = None) -> dict:
     model.eval()
-    preds, gts = [], []
+    preds, gts, strides = [], [], []
     for batch in loader:
         batch = _to(batch, device)
         with amp_ctx():
             mm = model(batch["image"], batch["waypoints"])
         preds.append(mm.float().cpu() / 1000.0)
         gts.append(batch["phi"].float().cpu())
+        if "stride" in batch:
+            strides.append(batch["stride"].cpu())
     model.train()
     if not preds:
         return {}
     p, g = torch.cat(preds).double(), torch.cat(gts).double()
+    if predictions is not None:  # the test split's predictions, for the run report's scatter plot
+        st = torch.cat(strides).tolist() if strides else [""] * len(g)
+        rows = "".join(f"{a:.6f},{b:.6f},{c}\n" for a, b, c in zip(g.tolist(), p.tolist(), st))
+        tmp = predictions.with_suffix(".tmp")
+        tmp.write_text("phi_true,phi_pred,stride\n" + rows)
+        os.replace(tmp, predictions)
     rel = lambda x: float(((x - g).abs() / g.clamp_min(1e-9)).mean())  # noqa: E731
     mae = lambda x: float((x - g).abs().mean())  # noqa: E731
     mean_b, const_b = torch.full_like(g, train_mean_phi), torch.full_like(g, constant_phi)
@@ -576,42 +587,46 @@ def train(
         batches = epoch_batches(len(train_ds), int(tc["batch_size"]), seed, epoch, dist)[batch_in_epoch:]
         loader = make_loader(train_ds, batches, workers, seed, epoch, on_cuda)
         run_loss, run_n = 0.0, 0
-        for batch in loader:
-            batch = _to(batch, dev)
-            with amp_ctx():
-                if kind == "scalenet":
-                    pred = fwd(batch["image"], batch["waypoints"])
-                    loss = model.loss(pred, batch["phi"])
-                    parts = {}
-                else:
-                    outd = fwd(batch, gen=gen, train=True)
-                    loss = outd["loss"]
-                    parts = {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if tc["grad_clip"]:
-                torch.nn.utils.clip_grad_norm_(params, float(tc["grad_clip"]))
-            opt.step()
-            sched.step()
-            if ema is not None:
-                ema.update(model)
-            step += 1
-            batch_in_epoch += 1
-            if kind == "scalenet" and train_mean_phi is None and epoch == 0:
-                mean_acc[0] += float(batch["phi"].double().sum())
-                mean_acc[1] += int(batch["phi"].numel())
-            lv = float(loss.detach())
-            run_loss += lv
-            run_n += 1
-            if writer is not None and (step % max(1, int(tc["log_every_steps"])) == 0 or step == 1):
-                writer.add_scalar("train/loss", lv, step)
-                writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
-                for k, v in parts.items():
-                    writer.add_scalar(f"train/{k}", v, step)
-            if every and step % every == 0 and batch_in_epoch < steps_per_epoch:
-                save(epoch, batch_in_epoch)
-            if on_step is not None:
-                on_step(step)
+        with (progress_bar(f"{kind} epoch {epoch + 1}/{epochs}", len(batches)) if dist.main
+              else nullcontext(None)) as pbar:
+            for batch in loader:
+                batch = _to(batch, dev)
+                with amp_ctx():
+                    if kind == "scalenet":
+                        pred = fwd(batch["image"], batch["waypoints"])
+                        loss = model.loss(pred, batch["phi"])
+                        parts = {}
+                    else:
+                        outd = fwd(batch, gen=gen, train=True)
+                        loss = outd["loss"]
+                        parts = {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if tc["grad_clip"]:
+                    torch.nn.utils.clip_grad_norm_(params, float(tc["grad_clip"]))
+                opt.step()
+                sched.step()
+                if ema is not None:
+                    ema.update(model)
+                step += 1
+                batch_in_epoch += 1
+                if kind == "scalenet" and train_mean_phi is None and epoch == 0:
+                    mean_acc[0] += float(batch["phi"].double().sum())
+                    mean_acc[1] += int(batch["phi"].numel())
+                lv = float(loss.detach())
+                run_loss += lv
+                run_n += 1
+                if writer is not None and (step % max(1, int(tc["log_every_steps"])) == 0 or step == 1):
+                    writer.add_scalar("train/loss", lv, step)
+                    writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
+                    for k, v in parts.items():
+                        writer.add_scalar(f"train/{k}", v, step)
+                if every and step % every == 0 and batch_in_epoch < steps_per_epoch:
+                    save(epoch, batch_in_epoch)
+                if pbar is not None:
+                    pbar.advance()
+                if on_step is not None:
+                    on_step(step)
         # -- end of epoch: test metrics, then checkpoint
         if kind == "scalenet" and train_mean_phi is None and mean_acc[1]:
             train_mean_phi = mean_acc[0] / mean_acc[1]
@@ -624,7 +639,8 @@ def train(
                 tb = tb[: int(tc["eval_max_batches"])]
             tl = make_loader(test_ds, tb, workers, seed, 10_000 + epoch, on_cuda)
             if kind == "scalenet":
-                m.update(evaluate_scalenet(model, tl, dev, train_mean_phi or 0.0, constant_phi, amp_ctx))
+                m.update(evaluate_scalenet(model, tl, dev, train_mean_phi or 0.0, constant_phi, amp_ctx,
+                                            predictions=run / "predictions.csv"))
             else:
                 m.update(evaluate_policy(ema.model, tl, dev, seed + 99, amp_ctx))
         if dist.main:
