@@ -4,7 +4,8 @@ Builds a RECON-like dataset (640x480 JPEG frames, strides 1-5) with the test fix
 GNM layout (one JPEG file per frame plus traj_data.pkl), then times, for MetricNet samples and policy samples
 (4 context frames + goal), the same sample indices (a seeded random permutation, as training draws them):
 
-- ours: ``MetricNetDataset`` / ``PolicyDataset`` (HDF5 shards, reduced-resolution JPEG decode);
+- ours: ``MetricNetDataset`` / ``PolicyDataset`` (HDF5 shards, reduced-resolution JPEG decode), returning uint8
+  images that ``train`` normalises on the device (``--float-images``: normalised float32 on the CPU instead);
 - naive: the way the community's NoMaD/ViNT code loads the GNM layout: PIL opens each frame's file, decodes it
   in full, crops to 4:3 and resizes with PIL (bicubic), converts to a [0, 1] tensor; trajectory poses
   come from traj_data.pkl (read once per trajectory per worker, as their trajectory cache does).
@@ -41,7 +42,7 @@ from metricnet_data.core.geometry import to_local  # noqa: E402
 from metricnet_data.core.labels import deltas  # noqa: E402
 from metricnet_data.core.normalization import to_unit_range  # noqa: E402
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset  # noqa: E402
-from metricnet_data.training.preprocess import IMAGENET_MEAN, IMAGENET_STD  # noqa: E402
+from metricnet_data.training.preprocess import IMAGENET_MEAN, IMAGENET_STD, normalise_on_device  # noqa: E402
 
 BATCH = 32
 
@@ -223,6 +224,8 @@ def check_same(ours, naive, n=8) -> tuple[float, float]:
         a, b = ours[j], naive[j]
         wmax = max(wmax, float((a["waypoints"] - b["waypoints"]).abs().max()))
         key = "image" if "image" in b else "obs"
+        if a[key].dtype == torch.uint8:  # uint8_images: the trainer normalises on the device
+            a = dict(a, **{key: normalise_on_device(a[key][None])[0]})
         nb = (b[key].view(-1, 3, *b[key].shape[-2:]) - _MEAN) / _STD  # the naive loader leaves this to the GPU
         imax = max(imax, float((a[key] - nb.view_as(a[key])).abs().mean()))
     return wmax, imax
@@ -242,6 +245,9 @@ def main(argv=None) -> None:
     ap.add_argument("--kinds", nargs="+", default=["metricnet", "policy"])
     ap.add_argument("--workdir", type=Path, default=None, help="where to build (default: a temporary folder)")
     ap.add_argument("--keep", action="store_true", help="keep the built data (reused by the next run)")
+    ap.add_argument("--float-images", action="store_true",
+                    help="our loaders normalise on the CPU (float32 images) instead of returning uint8 images that "
+                         "the trainer normalises on the device (what `train` uses)")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="intra-op threads of the main process (DataLoader workers always use 1); with more, a "
                          "busy machine makes torch's batch collation spin and slows every loader alike")
@@ -271,7 +277,8 @@ def main(argv=None) -> None:
                       f"({pf[f'naive{s}'] / pf[f'ours{s}']:.1f}x)" for s in (224, 96)))
     rows = []
     for kind in args.kinds:
-        ours = MetricNetDataset([str(root)]) if kind == "metricnet" else PolicyDataset([str(root)])
+        cls = MetricNetDataset if kind == "metricnet" else PolicyDataset
+        ours = cls([str(root)], uint8_images=not args.float_images)
         size = ours.image_size
         rng = np.random.default_rng(0)
         indices = rng.permutation(len(ours))[: args.samples + BATCH].tolist()

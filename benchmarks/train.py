@@ -40,13 +40,11 @@ sys.path.insert(0, str(ROOT / "tests"))
 from dataset_factory import make_dataset  # noqa: E402
 
 from metricnet_data.training.loop import (  # noqa: E402
-    action_stats_of, build_datasets, build_model, make_loader, resolve_config)
+    action_stats_of, build_datasets, build_model, make_loader, resolve_config, to_device)
 
 ALL = "scalenet-cpu,nomad-cpu,flownav-cpu,scalenet,nomad,flownav"
 
 
-def _to(batch: dict, dev) -> dict:
-    return {k: (v.to(dev, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
 
 
 def _step_fn(kind: str, model, opt, gen, amp):
@@ -101,7 +99,7 @@ def bench_recipe(name: str, root: Path, a) -> dict:
     loader_sps = (nb - 1) * batch / (time.perf_counter() - t0)
 
     # the step alone, on one batch held on the device
-    b = _to(first, dev)
+    b = to_device(first, dev)
     step(b)  # warm-up
     if on_cuda:
         torch.cuda.synchronize()
@@ -116,7 +114,7 @@ def bench_recipe(name: str, root: Path, a) -> dict:
     busy = 0.0
     t0 = None
     for i, bb in enumerate(make_loader(train_ds, batches, a.workers, 0, 1, on_cuda)):
-        bb = _to(bb, dev)
+        bb = to_device(bb, dev)
         if i == 0:
             step(bb)
             if on_cuda:
@@ -157,7 +155,7 @@ def main() -> None:
     root = work / "data"
     if not (root / "manifest.json").exists():
         make_dataset(root, n_traj=a.trajectories, frames=a.frames, image_size=(w, h), strides=(1, 2, 3, 4, 5),
-                     sources_per_shard=1)
+                     sources_per_shard=1, test_fraction=0.2)
     print(f"dataset {root}: {a.trajectories} trajectories x {a.frames} frames at {w}x{h}; device {a.device}; "
           f"loader workers {a.workers}; torch threads {torch.get_num_threads()}; cores {os.cpu_count()}")
     hdr = (f"{'recipe':<14}{'batch':>6}{'img':>5}{'Mparams':>9}{'step/s':>10}{'loader/s':>10}{'pipe/s':>9}"

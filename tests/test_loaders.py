@@ -320,3 +320,20 @@ def test_shard_reader_bounds_open_files(roots):
     assert f.id.get_mdc_config().max_size == reader.cache_bytes  # the per-file metadata cache is capped
     assert reader.jpegs("part-00000.h5", "alpha_000", [7, 2, 7]) == [reader.jpeg("part-00000.h5", "alpha_000", j)
                                                                      for j in (7, 2, 7)]
+
+
+def test_uint8_images_normalised_on_device_equal_the_float_samples(roots):
+    """What `train` uses: uint8 images from the workers, normalised after the device transfer."""
+    from metricnet_data.training.preprocess import normalise_batch
+
+    for cls, keys in ((MetricNetDataset, ("image",)), (PolicyDataset, ("obs", "goal"))):
+        f, u = cls(roots), cls(roots, uint8_images=True)
+        batch_f = next(iter(DataLoader(Subset(f, range(6)), batch_size=6)))
+        batch_u = next(iter(DataLoader(Subset(u, range(6)), batch_size=6)))
+        for k in keys:
+            assert batch_u[k].dtype == torch.uint8 and batch_u[k].shape == batch_f[k].shape
+        normalise_batch(batch_u)
+        for k in keys:
+            assert batch_u[k].dtype == torch.float32
+            assert torch.allclose(batch_u[k], batch_f[k], atol=1e-5)
+        assert torch.equal(batch_u["waypoints"], batch_f["waypoints"])

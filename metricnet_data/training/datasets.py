@@ -40,7 +40,7 @@ from ..core.labels import deltas
 from ..core.normalization import MinMax, to_unit_range
 from ..store.layout import DatasetError, DatasetLayout
 from ..store.shard_reader import ShardReader, read_poses
-from .preprocess import PREPROCESS_CONFIG, load_frame
+from .preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
 
 SPLITS = ("train", "test", "all")
 
@@ -273,22 +273,25 @@ class _SegmentDataset(Dataset):
 class MetricNetDataset(_SegmentDataset):
     """MetricNet samples: the current frame and the normalised future trajectory, with phi_gt as the target.
 
-    Sample: ``image`` float32 (3, S, S) ImageNet-normalised RGB (4:3 centre crop), ``waypoints`` float32 (H, 2)
+    Sample: ``image`` float32 (3, S, S) ImageNet-normalised RGB (4:3 centre crop; with ``uint8_images`` uint8 RGB,
+    normalised on the device by ``preprocess.normalise_batch``), ``waypoints`` float32 (H, 2)
     = A / phi_gt in the current frame, ``phi`` float32 () metres, ``stride`` int64, ``dataset_index`` int64
     (position of its dataset in ``roots``).
     """
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 224,
-                 horizon: int = 8, seed: int = 0):
+                 horizon: int = 8, seed: int = 0, uint8_images: bool = False):
         super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed)
         self.image_size = int(image_size)
+        self.uint8_images = bool(uint8_images)
+        self._frame = load_frame_uint8 if uint8_images else load_frame
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
         k, t, s, phi = self.segment(i)
         wp = self.metric_waypoints(i) / phi
         return {
-            "image": load_frame(self.jpegs(k, [t])[0], self.image_size),
+            "image": self._frame(self.jpegs(k, [t])[0], self.image_size),
             "waypoints": torch.from_numpy(wp.astype(np.float32)),
             "phi": torch.tensor(phi, dtype=torch.float32),
             "stride": torch.tensor(s, dtype=torch.int64),
@@ -305,7 +308,8 @@ class PolicyDataset(_SegmentDataset):
     for positives with ``min_action_dist <= d <= max_action_dist`` (NoMaD: 3 < d < 20, i.e. 4..19).
     NoMaD itself never draws d = 0 as a positive (offset 0 means "negative"); set ``min_goal_dist=1`` for that.
 
-    Sample: ``obs`` float32 (3*context, S, S) frames t-(context-1)*stride .. t, oldest first, stacked on
+    Sample (images uint8 RGB with ``uint8_images``, as MetricNetDataset):
+    ``obs`` float32 (3*context, S, S) frames t-(context-1)*stride .. t, oldest first, stacked on
     channels; ``goal`` float32 (3, S, S); ``actions`` float32 (H, 2) deltas of A / phi_gt mapped to [-1, 1] with
     ``action_stats`` (not clipped); ``waypoints`` float32 (H, 2) = A / phi_gt; ``distance`` int64;
     ``action_mask`` float32; ``phi`` float32; ``goal_is_negative`` bool; ``stride``, ``dataset_index`` int64.
@@ -314,8 +318,10 @@ class PolicyDataset(_SegmentDataset):
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 96,
                  context: int = 4, horizon: int = 8, max_goal_dist: int = 20, min_goal_dist: int = 0,
                  min_action_dist: int = 4, max_action_dist: int = 19, negative_prob: float = 0.05, seed: int = 0,
-                 action_stats: MinMax | dict | None = None):
+                 action_stats: MinMax | dict | None = None, uint8_images: bool = False):
         super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed)
+        self.uint8_images = bool(uint8_images)
+        self._frame = load_frame_uint8 if uint8_images else load_frame
         if not 0 <= min_goal_dist <= min(max_goal_dist, horizon):
             raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist and <= horizon (the distance every segment "
                              f"guarantees); got {min_goal_dist}, {max_goal_dist}, {horizon}")
@@ -397,9 +403,9 @@ class PolicyDataset(_SegmentDataset):
         frames = list(p.context_frames)
         if not p.negative and p.goal_frame not in frames:
             frames.append(p.goal_frame)  # read with the context frames; d = 0 reuses the current frame
-        decoded = {f: load_frame(b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
+        decoded = {f: self._frame(b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
         if p.negative:
-            goal = load_frame(self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
+            goal = self._frame(self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
         else:
             goal = decoded[p.goal_frame]
         wp = self.metric_waypoints(i) / self._seg_phi[i]

@@ -35,6 +35,7 @@ import yaml
 from ..config import deep_merge, load_recipe
 from ..core.labels import PHI_DEFINITION
 from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
+from ..store.layout import DatasetError
 from ..progress import bar as progress_bar
 from . import checkpoint as ckpt
 
@@ -164,17 +165,22 @@ def build_datasets(kind: str, roots: list[str], cfg: dict):
     weights = data.pop("weights", None)
     extra = data.pop("loader", {}) or {}
     if kind == "scalenet":
-        size = int(cfg["model"].get("image_size", 224))
-        train = dsmod.MetricNetDataset(roots, "train", weights, image_size=size, **extra)
-        test = dsmod.MetricNetDataset(roots, "test", None, image_size=size, **extra)
+        cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
     else:
         m = cfg["model"]
-        kw = dict(image_size=int(m.get("image_size", 96)), context=int(m.get("context", 4)),
-                  max_goal_dist=int(m.get("max_goal_dist", 20)))
-        kw.update(extra)
-        train = dsmod.PolicyDataset(roots, "train", weights, **kw)
-        test_kw = dict(kw)
-        test = dsmod.PolicyDataset(roots, "test", None, **test_kw)
+        cls, kw = dsmod.PolicyDataset, dict(image_size=int(m.get("image_size", 96)), context=int(m.get("context", 4)),
+                                            max_goal_dist=int(m.get("max_goal_dist", 20)))
+    kw["uint8_images"] = True  # images cross the worker queues as uint8 and are normalised on the device
+    kw.update(extra)
+    train = cls(roots, "train", weights, **kw)
+    try:
+        test = cls(roots, "test", None, **kw)
+    except DatasetError as e:
+        if "no test segments" not in str(e):
+            raise
+        warnings.warn(f"{e}: training without test metrics (re-split with `metricnet-data index DATASET "
+                      "--test-fraction F`)", UserWarning)
+        test = None
     return train, test
 
 
@@ -333,8 +339,11 @@ def seed_everything(seed: int) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- evaluation
-def _to(batch: dict, device) -> dict:
-    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+def to_device(batch: dict, device) -> dict:
+    """The batch on ``device``, uint8 images (``uint8_images`` loaders) converted and ImageNet-normalised there."""
+    from .preprocess import normalise_batch
+
+    return normalise_batch({k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()})
 
 
 @torch.no_grad()
@@ -343,7 +352,7 @@ def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi
     model.eval()
     preds, gts, strides = [], [], []
     for batch in loader:
-        batch = _to(batch, device)
+        batch = to_device(batch, device)
         with amp_ctx():
             mm = model(batch["image"], batch["waypoints"])
         preds.append(mm.float().cpu() / 1000.0)
@@ -384,7 +393,7 @@ def evaluate_policy(model, loader, device, seed: int, amp_ctx) -> dict:
     sums = {"loss": 0.0, "dist_loss": 0.0, "action_loss": 0.0}
     correct, count = 0.0, 0.0
     for batch in loader:
-        batch = _to(batch, device)
+        batch = to_device(batch, device)
         with amp_ctx():
             out = model.losses(batch, gen=gen, train=False)
         b = batch["obs"].shape[0]
@@ -590,7 +599,7 @@ def train(
         with (progress_bar(f"{kind} epoch {epoch + 1}/{epochs}", len(batches)) if dist.main
               else nullcontext(None)) as pbar:
             for batch in loader:
-                batch = _to(batch, dev)
+                batch = to_device(batch, dev)
                 with amp_ctx():
                     if kind == "scalenet":
                         pred = fwd(batch["image"], batch["waypoints"])

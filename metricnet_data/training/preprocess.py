@@ -171,3 +171,41 @@ def load_frame(data: bytes, size: int) -> torch.Tensor:
 
     Equal to ``preprocess_metricnet(decode_jpeg(data, size), size)`` (channel order handled in one pass)."""
     return normalise(crop_resize(decode_jpeg(data, size, rgb=False), size), bgr=True)
+
+
+def load_frame_uint8(data: bytes, size: int) -> torch.Tensor:
+    """JPEG bytes -> uint8 (3, size, size) RGB tensor: :func:`load_frame` without the normalisation.
+
+    The loaders return these with ``uint8_images=True``: a quarter of the bytes through the worker queues and
+    pinned memory, and the float conversion and ImageNet normalisation run on the training device
+    (:func:`normalise_on_device`), as NoMaD does. ``normalise_on_device(load_frame_uint8(b, s)[None])[0]`` equals
+    ``load_frame(b, s)`` up to float rounding."""
+    bgr = crop_resize(decode_jpeg(data, size, rgb=False), size)
+    return torch.from_numpy(np.ascontiguousarray(bgr.transpose(2, 0, 1)[::-1]))
+
+
+_SCALE_T = torch.from_numpy(_SCALE.reshape(1, 3, 1, 1).copy())
+_OFFSET_T = torch.from_numpy(_OFFSET.reshape(1, 3, 1, 1).copy())
+
+
+def normalise_on_device(x: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, 3k, S, S) RGB frames (k frames stacked on channels) -> float32 ImageNet-normalised, on x's device."""
+    b, c, h, w = x.shape
+    if c % 3:
+        raise ValueError(f"expected 3*k channels, got {c}")
+    y = x.reshape(b, c // 3, 3, h, w).float()
+    y = y * _SCALE_T.to(x.device).unsqueeze(1) + _OFFSET_T.to(x.device).unsqueeze(1)
+    return y.reshape(b, c, h, w)
+
+
+IMAGE_KEYS = ("image", "obs", "goal")
+
+
+def normalise_batch(batch: dict) -> dict:
+    """Normalise the uint8 image entries of a collated batch in place (float entries are left as they are)."""
+    for k in IMAGE_KEYS:
+        v = batch.get(k)
+        if torch.is_tensor(v) and v.dtype == torch.uint8:
+            batch[k] = normalise_on_device(v)
+    return batch
+
