@@ -30,6 +30,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -150,6 +151,8 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true")
     a = ap.parse_args()
+    warnings.filterwarnings("ignore", message=".*no test segments.*")
+    warnings.filterwarnings("ignore", message=".*no weight file given.*")
     w, h = (int(x) for x in a.image_size.lower().split("x"))
     work = a.workdir or Path(tempfile.mkdtemp(prefix="train-bench-"))
     root = work / "data"
