@@ -9,7 +9,7 @@ Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled camer
 segments, manifest) of a few trajectories in one scene, as trajectories/minute and frames/s, and its ratio to
 bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores).
 
-    python benchmarks/synth.py [--frames 200] [--trajectories 6] [--size 224] [--workdir DIR]
+    python benchmarks/synth.py [--frames 200] [--trajectories 20] [--size 224] [--workdir DIR]
 
 It prints numbers; it asserts nothing.
 """
@@ -105,7 +105,7 @@ def pipeline(workdir: Path, trajectories: int, size: int, workers: int):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200, help="frames per measurement at 224 (x5 at 96)")
-    ap.add_argument("--trajectories", type=int, default=6, help="trajectories in the pipeline run")
+    ap.add_argument("--trajectories", type=int, default=20, help="trajectories in the pipeline run (one scene)")
     ap.add_argument("--size", type=int, default=224, help="image size of the pipeline run")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true")
