@@ -30,7 +30,13 @@ PROFILE = {
     "seeds": 2,
     "max_steps": 120,
     "metricnav_samples": 8,
+    "nomad_epochs": 12,
+    "scalenet_epochs": 6,
 }
+# A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
+QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
+             bench_trajectories=2, bench_per_scene=1, seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
+             scalenet_epochs=1)
 
 
 @dataclass
@@ -47,8 +53,8 @@ def _cli(*args) -> list[str]:
     return [sys.executable, "-m", "metricnet_data.cli.main", *map(str, args)]
 
 
-def plan(out: Path, workers: int, scale: float = 1.0) -> list[Stage]:
-    p = dict(PROFILE)
+def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False) -> list[Stage]:
+    p = dict(QUICK if quick else PROFILE)
     n = lambda k: max(2, int(round(p[k] * scale)))  # noqa: E731
     d, r, e, rep = out / "data", out / "runs", out / "eval", out / "reports"
     synth = ["synth", "--scenes", "procedural", "--image-size", p["image_size"], "--workers", workers]
@@ -64,18 +70,19 @@ def plan(out: Path, workers: int, scale: float = 1.0) -> list[Stage]:
                        "--seed", 2, "--out", d / "sim-bench"], d / "sim-bench" / "manifest.json"),
         Stage("verify the datasets", ["verify", d / "sim-scalenet"], None),
         Stage("train MetricNet (CPU recipe)",
-              ["train", "scalenet", "--config", "scalenet-cpu", "--data", d / "sim-scalenet", "--out", r / "scalenet"],
+              ["train", "scalenet", "--config", "scalenet-cpu", "--set", f"train.epochs={p['scalenet_epochs']}", "--data", d / "sim-scalenet", "--out", r / "scalenet"],
               r / "scalenet" / "DONE"),
         Stage("train NoMaD (CPU recipe)",
-              ["train", "nomad", "--config", "nomad-cpu", "--data", d / "sim-policy", "--out", r / "nomad"],
+              ["train", "nomad", "--config", "nomad-cpu", "--set", f"train.epochs={p['nomad_epochs']}",
+               "--data", d / "sim-policy", "--out", r / "nomad"],
               r / "nomad" / "DONE"),
         Stage("eval: oracle policy and scale (validates the harness)",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
                "--control", "position", "--control", "velocity", "--seeds", p["seeds"], "--max-steps", p["max_steps"],
                "--workers", workers, "--out", e / "oracle"], e / "oracle" / "results.csv"),
-        Stage("eval: NoMaD, constant vs MetricNet scale, velocity vs position control",
+        Stage("eval: NoMaD, constant vs MetricNet vs oracle scale, velocity vs position control",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", "constant",
-               "--scale", f"scalenet:{r / 'scalenet'}", "--control", "velocity", "--control", "position",
+               "--scale", f"scalenet:{r / 'scalenet'}", "--scale", "oracle", "--control", "velocity", "--control", "position",
                "--seeds", p["seeds"], "--max-steps", p["max_steps"], "--workers", workers, "--out", e / "nomad"],
               e / "nomad" / "results.csv"),
         Stage("eval: MetricNav (NoMaD + MetricNet + guidance, simulator depth)",
@@ -92,12 +99,13 @@ def plan(out: Path, workers: int, scale: float = 1.0) -> list[Stage]:
     ]
 
 
-def run_demo(out: str | Path = "demo-out", workers: int = 2, fresh: bool = False, scale: float = 1.0) -> int:
+def run_demo(out: str | Path = "demo-out", workers: int = 2, fresh: bool = False, scale: float = 1.0,
+             quick: bool = False) -> int:
     out = Path(out)
     if fresh and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    stages = plan(out, workers, scale)
+    stages = plan(out, workers, scale, quick)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env.setdefault("METRICNET_PROGRESS", "1")
     t_all = time.perf_counter()

@@ -10,11 +10,12 @@ import typer
 def demo(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder for data, runs, evaluation and reports."),
          workers: int = typer.Option(2, "--workers", help="Processes for synth and eval."),
          fresh: bool = typer.Option(False, "--fresh", help="Delete OUT first instead of resuming."),
-         scale: float = typer.Option(1.0, "--scale", help="Multiply the amount of synthetic data.")):
+         scale: float = typer.Option(1.0, "--scale", help="Multiply the amount of synthetic data."),
+         quick: bool = typer.Option(False, "--quick", help="Tiny sizes (about a minute): check the stages work.")):
     """procedural scenes -> synth -> train scalenet + nomad (CPU recipes) -> eval sim -> reports."""
     from ..demo import run_demo
 
-    raise typer.Exit(run_demo(out, workers=workers, fresh=fresh, scale=scale))
+    raise typer.Exit(run_demo(out, workers=workers, fresh=fresh, scale=scale, quick=quick))
 
 
 def register(app: typer.Typer) -> None:

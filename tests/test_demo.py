@@ -1,0 +1,27 @@
+"""The README's first command, at tiny sizes: every stage runs as the CLI command a user would type."""
+
+import json
+
+from metricnet_data.demo import run_demo
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
+    out = tmp_path / "demo"
+    assert run_demo(out, workers=1, quick=True) == 0
+    stages = json.loads((out / "demo.json").read_text())
+    assert stages and all(s["status"].startswith("ok") for s in stages), stages
+    assert (out / "index.html").exists()
+    table = (out / "eval" / "all" / "table.md").read_text()
+    for column in ("oracle (oracle)", "nomad (constant)", "nomad (MetricNet)", "nomad + MetricNav (MetricNet)"):
+        assert column in table
+    for rep in ("dataset-scalenet", "dataset-bench", "run-scalenet", "run-nomad"):
+        figs = list((out / "reports" / rep / "figures").glob("*.png"))
+        assert figs, rep
+        assert all(f.read_bytes().startswith(PNG) for f in figs)
+    assert (out / "reports" / "run-scalenet" / "figures" / "phi_scatter.png").exists()
+    # a second run reuses every stage that has an output marker
+    assert run_demo(out, workers=1, quick=True) == 0
+    again = json.loads((out / "demo.json").read_text())
+    assert {s["stage"] for s in again if s["status"] == "reused"} >= {s["stage"] for s in stages[:3]}
