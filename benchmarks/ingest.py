@@ -332,7 +332,7 @@ def main() -> None:
 
         # RECON format
         rsrc = work / "recon_in"
-        make_recon(rsrc, files=4 if q else 8, frames=60 if q else 150)
+        make_recon(rsrc, files=4 if q else 32, frames=60 if q else 150)
         rb = folder_bytes(rsrc)
         results["recon"] = report("RECON format, 640x480 JPEG frames (naive: decode + re-encode q75, file per frame)",
                                   rb, compare("recon", rsrc, work, naive_recon, a.repeat))

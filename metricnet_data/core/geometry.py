@@ -16,8 +16,10 @@ def rotation(yaw: float | np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
-def to_local(points: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    """Express world points (..., 2) in the frame of the pose (origin, yaw): x forward, y left."""
+def to_local(points: np.ndarray, origin: np.ndarray, yaw: float | np.ndarray) -> np.ndarray:
+    """Express world points (..., 2) in the frame of the pose (origin, yaw): x forward, y left.
+
+    ``origin`` (..., 2) and ``yaw`` (...) broadcast against the points, so many frames go in one call."""
     d = np.asarray(points, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
     c, s = np.cos(yaw), np.sin(yaw)
     x = c * d[..., 0] + s * d[..., 1]

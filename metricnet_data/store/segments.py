@@ -126,10 +126,9 @@ def segment_waypoints(tp: TrajectoryPoses, t: np.ndarray, stride: np.ndarray, ho
     t = np.asarray(t, dtype=np.int64)
     stride = np.asarray(stride, dtype=np.int64)
     idx = t[:, None] + stride[:, None] * np.arange(1, horizon + 1)[None, :]
-    out = np.empty((len(t), horizon, 2))
-    for i in range(len(t)):
-        out[i] = to_local(tp.position[idx[i]], tp.position[t[i]], float(tp.yaw[t[i]]))
-    return out
+    pos = np.asarray(tp.position, dtype=np.float64)
+    yaw = np.asarray(tp.yaw, dtype=np.float64)
+    return to_local(pos[idx], pos[t][:, None, :], yaw[t][:, None]).reshape(len(t), horizon, 2)
 
 
 def label_statistics(df: pd.DataFrame, poses: list[TrajectoryPoses], cfg: LabelConfig) -> dict:
