@@ -216,7 +216,7 @@ def ours_compute_only(kind: str, src: Path, out: Path, workers: int) -> int:
     from metricnet_data.store import builder
 
     real_digest, real_fsync = builder.file_digest, os.fsync
-    builder.file_digest = lambda path, chunk=0: (os.path.getsize(path) if os.path.isfile(path) else 0, "0" * 64)
+    builder.file_digest = lambda path, chunk=0, algo="": (os.path.getsize(path) if os.path.isfile(path) else 0, "0" * 64)
     os.fsync = lambda fd: None
     try:
         return ours(kind, src, out, workers)

@@ -50,16 +50,29 @@ def tree_files(path: str | Path) -> list[Path]:
     return sorted(out, key=lambda f: f.relative_to(root).as_posix())
 
 
-def file_digest(path: str | Path, chunk: int = 1 << 22) -> tuple[int, str]:
-    if os.path.isdir(path):  # a folder source: hash of (relative name, size, content hash) of every file
-        h = hashlib.sha256()
+def _hasher(algo: str):
+    if algo == "blake3":
+        from blake3 import blake3
+
+        return blake3(max_threads=1)  # the same digest for any thread count; workers already use the cores
+    return hashlib.new(algo)
+
+
+def file_digest(path: str | Path, chunk: int = 1 << 22, algo: str = "sha256") -> tuple[int, str]:
+    """(size, hex digest) of a file, or of a folder: the hash of (relative name, size, digest) of every file.
+
+    Shards use sha256 (what the manifest promises and ``verify`` re-checks); sources use BLAKE3
+    (:data:`SOURCE_HASH`), about 4x faster on one core, because a source is hashed in full even where the
+    reader only needs part of it (a bag whose kept images are a fifth of its messages)."""
+    if os.path.isdir(path):
+        h = _hasher(algo)
         size = 0
         for f in tree_files(path):
-            n, d = file_digest(f, chunk)
+            n, d = file_digest(f, chunk, algo)
             size += n
             h.update(f"{f.relative_to(path).as_posix()}\0{n}\0{d}\n".encode())
         return size, h.hexdigest()
-    h = hashlib.sha256()
+    h = _hasher(algo)
     size = 0
     with open(path, "rb") as f:
         while True:
@@ -69,6 +82,9 @@ def file_digest(path: str | Path, chunk: int = 1 << 22) -> tuple[int, str]:
             size += len(b)
             h.update(b)
     return size, h.hexdigest()
+
+
+SOURCE_HASH = "blake3"  # the content hash recorded for every source file (key "blake3" in its record)
 
 
 def config_hash(cfg: dict) -> str:
@@ -85,7 +101,7 @@ def _source_stamp(src: Source) -> dict:
     if src.path:
         st = os.stat(src.path)
         return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
-    return {"params": hashlib.sha256(json.dumps(src.params, sort_keys=True).encode()).hexdigest()}
+    return {"params_sha256": hashlib.sha256(json.dumps(src.params, sort_keys=True).encode()).hexdigest()}
 
 
 def plan_units(sources: list[Source], per_unit: int) -> list[list[Source]]:
@@ -99,6 +115,12 @@ def plan_units(sources: list[Source], per_unit: int) -> list[list[Source]]:
 
 def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
     """Convert one unit into one shard and its record. Runs in a worker process; never raises for bad data."""
+    return commit_unit(convert_unit(index, sources, read_fn, cfg, root, chash))
+
+
+def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
+    """The CPU part of a unit: read its sources and write the shard under a temporary name (not yet durable).
+    :func:`commit_unit` then makes it durable and writes the record that marks the unit done."""
     layout = DatasetLayout(Path(root))
     final = layout.shard(index)
     tmp = tmp_path_for(final)
@@ -110,14 +132,12 @@ def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root
     from concurrent.futures import ThreadPoolExecutor
 
     hasher = ThreadPoolExecutor(max_workers=1)
-    digests = {src.key: hasher.submit(file_digest, src.path) for src in sources if src.path}
+    digests = {src.key: hasher.submit(file_digest, src.path, algo=SOURCE_HASH) for src in sources if src.path}
     with ShardWriter(tmp) as w, hasher:
         for src in sources:
             rec = {"key": src.key, **_source_stamp(src), "status": "ok", "reason": "", "trajectories": 0, "frames": 0}
             if src.path:
-                rec["sha256"] = digests[src.key]  # a future, resolved below
-            else:
-                rec["sha256"] = rec.pop("params")
+                rec[SOURCE_HASH] = digests[src.key]  # a future, resolved below
             written: list[str] = []
             try:
                 for traj in read_fn(src, cfg):
@@ -139,9 +159,18 @@ def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root
                 summaries = [s for s in summaries if s["traj_id"] not in written]
                 rec.update(status="rejected", reason=f"{type(e).__name__}: {e}", trajectories=0, frames=0)
             if src.path:
-                rec["sha256"] = rec["sha256"].result()[1]
+                rec[SOURCE_HASH] = rec[SOURCE_HASH].result()[1]
             records.append(rec)
         n_traj = w.count
+    return {"index": index, "root": root, "chash": chash, "tmp": str(tmp), "final": str(final), "n_traj": n_traj,
+            "records": records, "summaries": summaries}
+
+
+def commit_unit(c: dict) -> dict:
+    """fsync and rename the shard, hash it, then write the unit's record atomically (the order resume relies on:
+    a record exists only for a durable shard)."""
+    layout = DatasetLayout(Path(c["root"]))
+    tmp, final, n_traj, summaries, index = Path(c["tmp"]), Path(c["final"]), c["n_traj"], c["summaries"], c["index"]
     shard = None
     if n_traj:
         commit_file(tmp, final)
@@ -154,8 +183,8 @@ def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root
             os.unlink(final)
     record = {
         "unit": index,
-        "config_hash": chash,
-        "sources": records,
+        "config_hash": c["chash"],
+        "sources": c["records"],
         "shard": shard,
         "trajectories": summaries,
     }
@@ -178,7 +207,7 @@ def _record_current(layout: DatasetLayout, index: int, unit: list[Source], chash
         if "size" in stamp and (r.get("size") != stamp["size"] or r.get("mtime_ns") != stamp["mtime_ns"]
                                 or r.get("files") != stamp.get("files")):
             return False
-        if "params" in stamp and r.get("sha256") != stamp["params"]:
+        if "params_sha256" in stamp and r.get("params_sha256") != stamp["params_sha256"]:
             return False
     if rec.get("shard"):
         sp = layout.shards_dir / rec["shard"]["file"]
@@ -302,8 +331,18 @@ def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> Non
         elif executor != "local":
             raise DatasetError(f"unknown executor {executor!r} (local or ray)")
         elif workers <= 1 or len(todo) == 1:
-            for i in todo:
-                run_unit(i, units[i], read_fn, cfg, root, chash)
+            # one process: unit i commits (fsync, shard hash, record) in a thread while unit i + 1 converts
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=1) as committer:
+                pending = None
+                for i in todo:
+                    converted = convert_unit(i, units[i], read_fn, cfg, root, chash)
+                    if pending is not None:
+                        pending.result()
+                        b.advance()
+                    pending = committer.submit(commit_unit, converted)
+                pending.result()
                 b.advance()
         else:
             import multiprocessing as mp
