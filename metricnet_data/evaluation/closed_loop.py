@@ -372,9 +372,9 @@ def run_episode(
     """One episode, one seed, one condition. Deterministic for the same (episode, seed, condition)."""
     from .episodes import episode_seed
 
-    t0 = time.perf_counter()
-    policy = policy if policy is not None else make_policy(cond.policy)
+    policy = policy if policy is not None else make_policy(cond.policy)  # loaded once per process (cached)
     scale = scale if scale is not None else make_scale(cond.scale, cfg)
+    t0 = time.perf_counter()  # the episode's time: model loading is set-up, not closed-loop work
     rng_seed = episode_seed(episode.episode_id, seed)
     gen = _as_generator(rng_seed)
     nodes = episode.positions
