@@ -81,7 +81,8 @@ def load_strict(module: nn.Module, state: dict[str, torch.Tensor], path: Path, w
             parts.append(f"{len(wrong)} shape mismatches [{'; '.join(wrong[:6])}{' ...' if len(wrong) > 6 else ''}]")
         raise WeightsError(
             f"{path}: does not fit the {what}: " + "; ".join(parts) + ". Fix: pass the weight file of the encoder "
-            "this model builds (--weights-effnet: ImageNet EfficientNet-B0; --weights-depth: Depth-Anything-V2 ViT-S, depth_anything_v2_vits.pth), "
+            "this model builds (--weights-effnet: ImageNet EfficientNet-B0; --weights-depth: Depth-Anything-V2 "
+            "ViT-S, depth_anything_v2_vits.pth), "
             "or change the model settings in the recipe to match the file."
         )
     module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True)

@@ -35,8 +35,8 @@ import yaml
 from ..config import deep_merge, load_recipe
 from ..core.labels import PHI_DEFINITION
 from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
-from ..store.layout import DatasetError
 from ..progress import bar as progress_bar
+from ..store.layout import DatasetError, atomic_write_bytes
 from . import checkpoint as ckpt
 
 log = logging.getLogger("metricnet_data.training")
@@ -156,10 +156,7 @@ def make_loader(ds, batches: list[list[int]], workers: int, seed: int, epoch: in
 
 def build_datasets(kind: str, roots: list[str], cfg: dict):
     """(train, test) datasets over the format-v1 folders ``roots`` (metricnet_data.training.datasets)."""
-    try:
-        from . import datasets as dsmod
-    except ModuleNotFoundError as e:  # pragma: no cover - until the loaders land
-        raise ValueError(f"the dataset loaders (metricnet_data.training.datasets) are not available: {e}") from e
+    from . import datasets as dsmod
 
     data = dict(cfg.get("data") or {})
     weights = data.pop("weights", None)
@@ -366,9 +363,7 @@ def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi
     if predictions is not None:  # the test split's predictions, for the run report's scatter plot
         st = torch.cat(strides).tolist() if strides else [""] * len(g)
         rows = "".join(f"{a:.6f},{b:.6f},{c}\n" for a, b, c in zip(g.tolist(), p.tolist(), st))
-        tmp = predictions.with_suffix(".tmp")
-        tmp.write_text("phi_true,phi_pred,stride\n" + rows)
-        os.replace(tmp, predictions)
+        atomic_write_bytes(predictions, ("phi_true,phi_pred,stride\n" + rows).encode())
     rel = lambda x: float(((x - g).abs() / g.clamp_min(1e-9)).mean())  # noqa: E731
     mae = lambda x: float((x - g).abs().mean())  # noqa: E731
     mean_b, const_b = torch.full_like(g, train_mean_phi), torch.full_like(g, constant_phi)
