@@ -18,7 +18,8 @@ train_app = typer.Typer(
     help="Train MetricNet (scalenet), NoMaD or FlowNav on format-v1 datasets.", no_args_is_help=True
 )
 
-_DATA = typer.Option(..., "--data", help="Dataset folder (format v1); repeat for several.")
+_DATA = typer.Option(None, "--data", help="Dataset folder (format v1); repeat for several. With --resume: "
+                                          "default the run's own datasets.")
 _OUT = typer.Option(..., "--out", help="Run folder: config, TensorBoard logs, checkpoints, metrics.jsonl.")
 _CONFIG = typer.Option(None, "--config", help="Recipe YAML or name in train/ (default: the paper recipe).")
 _SET = typer.Option(None, "--set", help="Override a recipe key, e.g. --set train.epochs=3 (repeatable).")
@@ -41,6 +42,17 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
 
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
         fail(f"--device must be cpu or cuda, got {device!r}")
+    if not data:
+        recorded = Path(out) / "config.yaml"
+        if not resume:
+            fail("--data is required: pass the dataset folder(s) to train on")
+        if not recorded.is_file():
+            fail(f"{out}: no config.yaml, so nothing to resume; start a run with --data")
+        import yaml
+
+        data = [Path(d) for d in (yaml.safe_load(recorded.read_text()) or {}).get("data_roots") or []]
+        if not data:
+            fail(f"{recorded}: records no datasets; pass --data")
     for d in data:
         if not Path(d).is_dir():
             fail(f"{d}: no such dataset folder (--data)")
@@ -71,7 +83,7 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
 def _command(kind: str, doc: str):
     @user_errors
     def cmd(
-        data: List[Path] = _DATA,
+        data: Optional[List[Path]] = _DATA,
         out: Path = _OUT,
         config: Optional[str] = _CONFIG,
         sets: Optional[List[str]] = _SET,
