@@ -14,7 +14,8 @@ def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
     assert stages and all(s["status"].startswith("ok") for s in stages), stages
     assert (out / "index.html").exists()
     table = (out / "eval" / "all" / "table.md").read_text()
-    for column in ("oracle (oracle)", "nomad (constant)", "nomad (MetricNet)", "nomad + MetricNav (MetricNet)"):
+    for column in ("oracle (oracle)", "oracle (MetricNet)", "nomad (constant)", "nomad (MetricNet)",
+                   "nomad + MetricNav (MetricNet)"):
         assert column in table
     for rep in ("dataset-scalenet", "dataset-bench", "run-scalenet", "run-nomad"):
         figs = list((out / "reports" / rep / "figures").glob("*.png"))
