@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -116,6 +117,29 @@ def plan_units(sources: list[Source], per_unit: int) -> list[list[Source]]:
 def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
     """Convert one unit into one shard and its record. Runs in a worker process; never raises for bad data."""
     return commit_unit(convert_unit(index, sources, read_fn, cfg, root, chash))
+
+
+def run_units(todo: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, root: str, chash: str,
+              done: Callable[[], None] | None = None) -> list[dict]:
+    """Units one after another, unit i committing (fsync, shard hash, record) in a thread while unit i + 1
+    converts, so the disk's latency hides behind the next unit's reading and writing."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    records: list[dict] = []
+    with ThreadPoolExecutor(max_workers=1) as committer:
+        pending = None
+        for i, sources in todo:
+            converted = convert_unit(i, sources, read_fn, cfg, root, chash)
+            if pending is not None:
+                records.append(pending.result())
+                if done is not None:
+                    done()
+            pending = committer.submit(commit_unit, converted)
+        if pending is not None:
+            records.append(pending.result())
+            if done is not None:
+                done()
+    return records
 
 
 def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
@@ -331,29 +355,22 @@ def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> Non
         elif executor != "local":
             raise DatasetError(f"unknown executor {executor!r} (local or ray)")
         elif workers <= 1 or len(todo) == 1:
-            # one process: unit i commits (fsync, shard hash, record) in a thread while unit i + 1 converts
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(max_workers=1) as committer:
-                pending = None
-                for i in todo:
-                    converted = convert_unit(i, units[i], read_fn, cfg, root, chash)
-                    if pending is not None:
-                        pending.result()
-                        b.advance()
-                    pending = committer.submit(commit_unit, converted)
-                pending.result()
-                b.advance()
+            run_units([(i, units[i]) for i in todo], read_fn, cfg, root, chash, done=lambda: b.advance())
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
+            # each task is a short run of units, pipelined like the one-process path (a worker never waits on
+            # fsync); a few tasks per worker keep the load balanced and the progress bar moving
+            per = max(1, math.ceil(len(todo) / (4 * workers)))
+            tasks = [todo[k : k + per] for k in range(0, len(todo), per)]
             ctx = mp.get_context("forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork")
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
-                futs = [pool.submit(run_unit, i, units[i], read_fn, cfg, root, chash) for i in todo]
+            with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
+                futs = {pool.submit(run_units, [(i, units[i]) for i in t], read_fn, cfg, root, chash): len(t)
+                        for t in tasks}
                 for f in as_completed(futs):
                     f.result()
-                    b.advance()
+                    b.advance(futs[f])
 
 
 def summarise(result: BuildResult) -> list[str]:
