@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import html
 import json
+import re
 import os
 import shlex
 import shutil
@@ -154,9 +155,12 @@ def _write_index(out: Path, stages: list[Stage], total: float) -> Path:
         f"<tr><td>{html.escape(s.name)}</td><td>{html.escape(s.status)}</td><td>{s.seconds:.0f} s</td></tr>" for s in stages
     )
     table = ""
-    tpath = out / "eval" / "all" / "table.md"
-    if tpath.exists():
-        table = f"<h2>Closed-loop results</h2><pre>{html.escape(tpath.read_text())}</pre>"
+    tpath = out / "eval" / "all" / "table.html"
+    if tpath.exists():  # the evaluation's own tables, and its box plot, on the summary page
+        tables = re.findall(r"<table.*?</table>", tpath.read_text(), flags=re.S)
+        box = out / "eval" / "all" / "boxplot_navigation.png"
+        table = ("<h2>Closed-loop results (fraction of the topomap reached)</h2>" + "".join(tables)
+                 + (f"<p><img src='eval/all/{box.name}' style='max-width:100%'></p>" if box.exists() else ""))
     links = []
     for rel in ["eval/all/index.html", "reports/dataset-scalenet/index.html", "reports/dataset-bench/index.html",
                 "reports/run-scalenet/index.html", "reports/run-nomad/index.html"]:
