@@ -59,7 +59,7 @@ def main() -> None:
     if not (scalenet / "last").exists():
         make_untrained_run("scalenet", scalenet)
     ids = [e.episode_id for e in load_episodes(bench)]
-    size = (a.size, a.size)
+    size = a.size  # shorter side; the episode camera is square here
     print(f"benchmark: {len(ids)} episodes, {a.size}x{a.size} frames, max {a.steps} steps, 1 seed")
     cases = [
         ("harness: oracle/oracle/position", [Condition("oracle", "oracle", "position")], 1, {}),

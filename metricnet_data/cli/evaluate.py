@@ -76,7 +76,9 @@ def sim(
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
     num_shards: int = typer.Option(1, "--num-shards", help="Split the episodes into K slices (for a cluster) ..."),
     shard_index: int = typer.Option(0, "--shard-index", help="... and run slice I; merge with `eval combine`."),
-    render_size: int = typer.Option(96, "--render-size", help="Observation size in pixels (square; 0 = camera's)."),
+    render_size: int = typer.Option(96, "--render-size",
+                                    help="Shorter side of the observation in pixels, the episode camera's aspect kept "
+                                         "(0 = the camera's own size)."),
     samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
     policy_samples: int = typer.Option(1, "--policy-samples",
                                        help="Samples per step without guidance (the first is executed)."),
@@ -116,7 +118,7 @@ def sim(
     if not eps:
         fail(f"{episodes}: slice {shard_index} of {num_shards} holds no episode")
     ids = [e.episode_id for e in eps]
-    size = None if render_size <= 0 else (render_size, render_size)
+    size = None if render_size <= 0 else int(render_size)
     base = LoopConfig(
         max_steps=max_steps,
         num_samples=policy_samples,

@@ -23,6 +23,20 @@ def resize_camera(camera, width: int, height: int):
     )
 
 
+def observation_size(camera, render_size) -> tuple[int, int] | None:
+    """The rendered observation's (width, height).
+
+    An int S keeps the episode camera's aspect ratio with the shorter side S (a uniformly scaled camera), so the
+    policies and MetricNet see what their training frames showed after the same 4:3 crop; a (width, height)
+    tuple is taken as given (intrinsics scaled per axis); None or 0 renders at the camera's own size."""
+    if not render_size:
+        return None
+    if isinstance(render_size, (tuple, list)):
+        return int(render_size[0]), int(render_size[1])
+    f = float(render_size) / min(camera.width, camera.height)
+    return max(1, int(round(camera.width * f))), max(1, int(round(camera.height * f)))
+
+
 def _nav_cfg(attrs: dict) -> dict | None:
     """The navigation settings the episode was planned with (``synth`` records them under ``episode.nav``)."""
     ep = attrs.get("episode")
@@ -42,7 +56,7 @@ class SimWorld:
     cross-sections (walls, furniture between the floor clearance and the robot's height) or off the floor.
     """
 
-    def __init__(self, episode, render_size: tuple[int, int] | None = (96, 96), robot_radius: float = 0.17):
+    def __init__(self, episode, render_size: int | tuple[int, int] | None = (96, 96), robot_radius: float = 0.17):
         from ..sim.camera import Camera
         from ..sim.navgrid import build_navgrids
         from ..sim.render import Renderer
@@ -60,7 +74,8 @@ class SimWorld:
         self.grid = self._grid_for(grids, episode)
         cam = Camera.from_dict(episode.camera) if episode.camera else Camera()
         self.native_camera = cam
-        self.camera = resize_camera(cam, *render_size) if render_size else cam
+        size = observation_size(cam, render_size)
+        self.camera = resize_camera(cam, *size) if size else cam
         self.robot_radius = float(robot_radius)
 
     @staticmethod
