@@ -231,3 +231,23 @@ def test_trained_run_folders_in_the_loop_with_metricnav(bench, small_runs, tmp_p
     df = pd.read_csv(out / "results.csv")
     assert len(df) == 4 and set(df["guidance"]) == {"none", "metricnav"}
     assert (df["steps"] >= 1).all()
+
+
+def test_flownav_run_folder_in_the_loop_with_metricnav(bench, tmp_path):
+    """FlowNav (Euler sampling with the guidance callback) through the same CLI path as NoMaD."""
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+
+    flownav = make_untrained_run("flownav", tmp_path / "flownav")
+    out = tmp_path / "rep"
+    res = CliRunner().invoke(app, [
+        "eval", "sim", "--episodes", str(bench), "--policy", str(flownav), "--scale", "constant",
+        "--control", "velocity", "--guidance", "metricnav", "--depth-source", "sim", "--samples", "4",
+        "--seeds", "1", "--max-steps", "2", "--limit", "1", "--render-size", "32", "--trajectory-plots", "0",
+        "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(out / "results.csv")
+    assert len(df) == 1 and df["guidance"].iloc[0] == "metricnav" and df["steps"].iloc[0] >= 1
