@@ -12,12 +12,10 @@ import hashlib
 import json
 import math
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable
 
-from .. import FORMAT_VERSION, __version__
 from ..core.trajectory import SourceError, Trajectory
 from ..progress import bar, console
 from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, commit_file, tmp_path_for
@@ -126,19 +124,21 @@ def run_units(todo: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, 
     from concurrent.futures import ThreadPoolExecutor
 
     records: list[dict] = []
+
+    def finish(pending) -> None:
+        records.append(pending.result())
+        if done is not None:
+            done()
+
     with ThreadPoolExecutor(max_workers=1) as committer:
         pending = None
         for i, sources in todo:
             converted = convert_unit(i, sources, read_fn, cfg, root, chash)
             if pending is not None:
-                records.append(pending.result())
-                if done is not None:
-                    done()
+                finish(pending)
             pending = committer.submit(commit_unit, converted)
         if pending is not None:
-            records.append(pending.result())
-            if done is not None:
-                done()
+            finish(pending)
     return records
 
 
@@ -150,7 +150,6 @@ def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, 
     tmp = tmp_path_for(final)
     layout.shards_dir.mkdir(parents=True, exist_ok=True)
     records, summaries = [], []
-    t0 = time.perf_counter()
     check_jpeg = bool(cfg.get("store", {}).get("check_jpeg", True))
     # content hashes computed in a background thread while the sources convert (hashlib releases the GIL)
     from concurrent.futures import ThreadPoolExecutor

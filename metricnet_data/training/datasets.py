@@ -67,7 +67,7 @@ class _SegmentDataset(Dataset):
     """Segments and poses of several datasets, and per-process image access. Not used directly."""
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, horizon: int = 8,
-                 context: int = 1, seed: int = 0):
+                 context: int = 1, seed: int = 0, uint8_images: bool = False):
         if isinstance(roots, (str, Path)):
             roots = [roots]
         self.roots = [str(r) for r in roots]
@@ -87,6 +87,8 @@ class _SegmentDataset(Dataset):
         self.context = int(context)
         self.seed = int(seed)
         self.epoch = 0
+        self.uint8_images = bool(uint8_images)  # images uint8 (normalised later on the device) or float32
+        self._frame = load_frame_uint8 if uint8_images else load_frame
         self.manifests: list[dict] = []
         self._load()
         self._readers: list[ShardReader] | None = None
@@ -281,10 +283,8 @@ class MetricNetDataset(_SegmentDataset):
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 224,
                  horizon: int = 8, seed: int = 0, uint8_images: bool = False):
-        super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed)
+        super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed, uint8_images=uint8_images)
         self.image_size = int(image_size)
-        self.uint8_images = bool(uint8_images)
-        self._frame = load_frame_uint8 if uint8_images else load_frame
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
@@ -319,9 +319,8 @@ class PolicyDataset(_SegmentDataset):
                  context: int = 4, horizon: int = 8, max_goal_dist: int = 20, min_goal_dist: int = 0,
                  min_action_dist: int = 4, max_action_dist: int = 19, negative_prob: float = 0.05, seed: int = 0,
                  action_stats: MinMax | dict | None = None, uint8_images: bool = False):
-        super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed)
-        self.uint8_images = bool(uint8_images)
-        self._frame = load_frame_uint8 if uint8_images else load_frame
+        super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed,
+                         uint8_images=uint8_images)
         if not 0 <= min_goal_dist <= min(max_goal_dist, horizon):
             raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist and <= horizon (the distance every segment "
                              f"guarantees); got {min_goal_dist}, {max_goal_dist}, {horizon}")
