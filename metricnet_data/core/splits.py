@@ -1,20 +1,45 @@
-"""Seeded train/test split by trajectory id.
+"""Seeded train/test split by *group*: a synthetic scene, or a real recording (all pieces of one source file).
 
-Each trajectory's split depends only on (seed, dataset, traj_id): adding or removing other trajectories never
-moves it, and anyone with the same seed reproduces it exactly.
+No group is ever on both sides, so a test figure is always measured on scenes / recordings the model never saw.
+A group's split depends only on (seed, dataset, group): adding or removing other groups never moves it, and
+anyone with the same seed reproduces it exactly. One exception keeps small datasets usable: when a dataset has
+at least two groups, a positive test fraction and no group falls under it, its lowest-scoring group is put in
+test (so a test split is never silently empty; a dataset of one group has none, and the loaders say so).
 """
 
 from __future__ import annotations
 
 import hashlib
+from typing import Iterable, Mapping
 
-SPLIT_RULE = "test iff sha256(f'{seed}:{dataset}:{traj_id}') / 2**64 < test_fraction"
+SPLIT_RULE = ("per group (a scene or a recording: the trajectory attribute 'group', else its 'source'): test iff "
+              "sha256(f'{seed}:{dataset}:{group}') / 2**64 < test_fraction; a dataset with >= 2 groups and none "
+              "under test_fraction puts its lowest-scoring group in test")
 
 
-def split_score(traj_id: str, dataset: str, seed: int) -> float:
-    h = hashlib.sha256(f"{seed}:{dataset}:{traj_id}".encode()).digest()
+def split_score(group: str, dataset: str, seed: int) -> float:
+    h = hashlib.sha256(f"{seed}:{dataset}:{group}".encode()).digest()
     return int.from_bytes(h[:8], "big") / 2.0**64
 
 
-def assign_split(traj_id: str, dataset: str, seed: int, test_fraction: float) -> str:
-    return "test" if split_score(traj_id, dataset, seed) < test_fraction else "train"
+def assign_split(group: str, dataset: str, seed: int, test_fraction: float) -> str:
+    """The split of one group, by its score alone (see :func:`assign_group_splits` for the small-data rule)."""
+    return "test" if split_score(group, dataset, seed) < test_fraction else "train"
+
+
+def assign_group_splits(groups: Iterable[tuple[str, str]], seed: int, test_fraction: float,
+                        fixed: Mapping[tuple[str, str], str] | None = None) -> dict[tuple[str, str], str]:
+    """{(dataset, group): 'train' | 'test'} for every (dataset, group); ``fixed`` splits (from the source) win."""
+    fixed = dict(fixed or {})
+    by_ds: dict[str, list[str]] = {}
+    for ds, g in sorted(set(groups)):
+        by_ds.setdefault(ds, []).append(g)
+    out: dict[tuple[str, str], str] = {}
+    for ds, gs in by_ds.items():
+        free = [g for g in gs if (ds, g) not in fixed]
+        for g in gs:
+            out[(ds, g)] = fixed.get((ds, g)) or assign_split(g, ds, seed, test_fraction)
+        if (test_fraction > 0 and len(free) >= 2 and not fixed
+                and not any(out[(ds, g)] == "test" for g in free)):
+            out[(ds, min(free, key=lambda g: (split_score(g, ds, seed), g)))] = "test"
+    return out

@@ -15,6 +15,7 @@ import numpy as np
 from ..progress import bar
 from .layout import DatasetError, DatasetLayout, atomic_write_bytes
 from .segments import LabelConfig, trajectory_split
+import pandas as pd
 from .shard_reader import read_poses
 
 
@@ -28,6 +29,11 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
         raise DatasetError(f"{dest} is not empty; pass --force to write into it")
     labels = LabelConfig.from_dict(manifest.get("labels"))
     splits: dict[str, dict[str, list[str]]] = {}
+    split_of = None  # the dataset's own per-group split (trajectories.parquet), so the export keeps it exactly
+    if layout.trajectories.is_file():
+        table = pd.read_parquet(layout.trajectories)
+        if "split" in table.columns:
+            split_of = dict(zip(table["traj_id"].astype(str), table["split"].astype(str)))
     n_traj = n_frames = 0
     with bar("export gnm", total=manifest["totals"]["trajectories"]) as b:
         for sh in manifest["shards"]:
@@ -43,7 +49,8 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
                         (tdir / f"{i}.jpg").write_bytes(images[i].tobytes())
                     data = {"position": tp.position.astype(np.float64), "yaw": tp.yaw.astype(np.float64)}
                     atomic_write_bytes(tdir / "traj_data.pkl", pickle.dumps(data, protocol=4))
-                    splits.setdefault(ds, {"train": [], "test": []})[trajectory_split(tp, labels)].append(tid)
+                    splits.setdefault(ds, {"train": [], "test": []})[
+                        split_of[tid] if split_of and tid in split_of else trajectory_split(tp, labels)].append(tid)
                     n_traj += 1
                     n_frames += tp.num_frames
                     b.advance()

@@ -12,7 +12,7 @@ import pandas as pd
 
 from .. import FORMAT_VERSION, __version__
 from .layout import DatasetError, DatasetLayout, atomic_write_bytes, atomic_write_json
-from .segments import LabelConfig, build_segments, label_statistics, trajectory_split
+from .segments import LabelConfig, build_segments, group_of, label_statistics, split_map
 from .shard_reader import read_poses
 
 
@@ -58,8 +58,9 @@ def write_index(layout: DatasetLayout, poses, labels: LabelConfig):
 def write_trajectory_table(layout: DatasetLayout, records: list[dict], poses, labels: LabelConfig) -> None:
     trajs = pd.DataFrame([t for r in records for t in r["trajectories"]])
     if len(trajs):
-        split_of = {tp.traj_id: trajectory_split(tp, labels) for tp in poses}
+        split_of = split_map(poses, labels)
         trajs["split"] = trajs["traj_id"].map(split_of)
+        trajs["group"] = trajs["traj_id"].map({tp.traj_id: group_of(tp) for tp in poses})
         trajs = trajs.sort_values(["dataset", "traj_id"], kind="stable").reset_index(drop=True)
     atomic_write_bytes(layout.trajectories, parquet_bytes(trajs))
 
@@ -110,8 +111,19 @@ def make_manifest(layout, name, cfg, records, segs, sstats, poses, labels, input
         },
         "label_stats": label_statistics(segs, poses, labels),
         "split": {"rule": labels.to_dict()["split_rule"], "seed": labels.seed, "test_fraction": labels.test_fraction,
-                  "fixed_by_source": any(tp.attrs.get("split") in ("train", "test") for tp in poses)},
+                  "fixed_by_source": any(tp.attrs.get("split") in ("train", "test") for tp in poses),
+                  "groups": _split_groups(segs)},
     }
+
+
+def _split_groups(segs: pd.DataFrame) -> dict:
+    """{dataset: {"train": [groups], "test": [groups]}}: which scenes / recordings each side holds."""
+    out: dict = {}
+    if not len(segs):
+        return out
+    for (ds, split), part in segs.groupby(["dataset", "split"], sort=True):
+        out.setdefault(str(ds), {"train": [], "test": []})[str(split)] = sorted(map(str, part["group"].unique()))
+    return out
 
 
 def reindex(root: str | Path, labels: dict) -> dict:

@@ -10,10 +10,10 @@ import pandas as pd
 from ..core.labels import PHI_DEFINITION, deltas, segment_phis
 from ..core.geometry import to_local
 from ..core.normalization import MinMax
-from ..core.splits import SPLIT_RULE, assign_split
+from ..core.splits import SPLIT_RULE, assign_group_splits
 from .shard_reader import TrajectoryPoses
 
-SEGMENT_COLUMNS = ["traj_id", "shard", "t", "stride", "phi_gt", "split", "dataset"]
+SEGMENT_COLUMNS = ["traj_id", "shard", "t", "stride", "phi_gt", "split", "dataset", "group"]
 
 
 @dataclass(frozen=True)
@@ -58,16 +58,30 @@ class SegmentStats:
     per_dataset: dict = field(default_factory=dict)
 
 
-def trajectory_split(tp: TrajectoryPoses, cfg: LabelConfig) -> str:
-    fixed = tp.attrs.get("split", "")
-    if fixed in ("train", "test"):
-        return fixed
-    return assign_split(tp.traj_id, tp.attrs.get("dataset", ""), cfg.seed, cfg.test_fraction)
+def group_of(tp: TrajectoryPoses) -> str:
+    """The split group of a trajectory: its scene or recording (attribute ``group``, else ``source``)."""
+    return str(tp.attrs.get("group") or tp.attrs.get("source") or tp.traj_id)
 
 
-def segments_for(tp: TrajectoryPoses, cfg: LabelConfig, stats: SegmentStats) -> pd.DataFrame:
+def split_map(poses: list[TrajectoryPoses], cfg: LabelConfig) -> dict[str, str]:
+    """{traj_id: split}: drawn per group (``core.splits``), so no scene or recording is on both sides."""
+    keys = {tp.traj_id: (str(tp.attrs.get("dataset", "")), group_of(tp)) for tp in poses}
+    fixed = {keys[tp.traj_id]: tp.attrs.get("split") for tp in poses if tp.attrs.get("split") in ("train", "test")}
+    by_group = assign_group_splits(keys.values(), cfg.seed, cfg.test_fraction, fixed)
+    return {tid: by_group[k] for tid, k in keys.items()}
+
+
+def trajectory_split(tp: TrajectoryPoses, cfg: LabelConfig, splits: dict[str, str] | None = None) -> str:
+    """One trajectory's split; pass ``splits`` (:func:`split_map` over the whole dataset) for the exact rule."""
+    if splits is not None:
+        return splits[tp.traj_id]
+    return split_map([tp], cfg)[tp.traj_id]
+
+
+def segments_for(tp: TrajectoryPoses, cfg: LabelConfig, stats: SegmentStats,
+                 splits: dict[str, str] | None = None) -> pd.DataFrame:
     n = tp.num_frames
-    split = trajectory_split(tp, cfg)
+    split = trajectory_split(tp, cfg, splits)
     dataset = tp.attrs.get("dataset", "")
     rows_t, rows_s, rows_phi = [], [], []
     if tp.target_ok is not None:
@@ -101,19 +115,21 @@ def segments_for(tp: TrajectoryPoses, cfg: LabelConfig, stats: SegmentStats) -> 
             "phi_gt": np.concatenate(rows_phi),
             "split": split,
             "dataset": dataset,
+            "group": group_of(tp),
         }
     )
 
 
 def build_segments(poses: list[TrajectoryPoses], cfg: LabelConfig) -> tuple[pd.DataFrame, SegmentStats]:
     stats = SegmentStats()
-    frames = [segments_for(tp, cfg, stats) for tp in poses]
+    splits = split_map(poses, cfg)
+    frames = [segments_for(tp, cfg, stats, splits) for tp in poses]
     frames = [f for f in frames if len(f)]
     if frames:
         df = pd.concat(frames, ignore_index=True)
     else:
         df = pd.DataFrame({c: pd.Series(dtype=t) for c, t in
-                           zip(SEGMENT_COLUMNS, ["str", "str", "int32", "int32", "float64", "str", "str"])})
+                           zip(SEGMENT_COLUMNS, ["str", "str", "int32", "int32", "float64", "str", "str", "str"])})
     df = df.sort_values(["dataset", "traj_id", "stride", "t"], kind="stable").reset_index(drop=True)
     df["t"] = df["t"].astype(np.int32)
     df["stride"] = df["stride"].astype(np.int32)
