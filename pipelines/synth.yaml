@@ -1,7 +1,7 @@
 # Synthetic trajectories (metricnet-data synth). Paper: 20 trajectories per scene, double-sphere fisheye,
 # camera height U(0.25, 1.0) m, 0.10 m spacing for MetricNet data, 0.25 m for policy data, no stairs.
 dataset: null               # default: sim-<scenes>
-image_size: [224, 224]      # width, height; --image-size WxH
+image_size: [160, 120]      # width, height; --image-size WxH (4:3 like the 640x480 reference: no crop later)
 jpeg_quality: 90            # frames are encoded once with OpenCV at this quality
 speed_mps: 0.5              # time stamps: arc length / speed (rate_hz = speed / spacing)
 scene_up: y                 # up axis of .glb scenes (glTF and Habitat scenes are y-up)
@@ -9,7 +9,7 @@ camera:                     # drawn per trajectory, recorded in the camera attri
   model: double_sphere      # double_sphere | equidistant | pinhole
   xi: [0.0, 1.0]            # uniform
   alpha: 0.0
-  focal_mean: 364.8         # px at reference_size, scaled to image_size (as if a 640x480 frame were resized)
+  focal_mean: 364.8         # px at reference_size, scaled by image width / reference width (square pixels)
   focal_std: 20.0
   reference_size: [640, 480]
   height_m: [0.25, 1.0]     # optical centre above the floor, uniform

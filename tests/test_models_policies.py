@@ -74,11 +74,11 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     out = {}
     for kind in ("nomad", "flownav"):
-        cfg = resolve_config(kind, f"{kind}-cpu", {"model": TINY_POLICY, "train": TINY_TRAIN})
+        cfg = resolve_config(kind, f"{kind}-tiny", {"model": TINY_POLICY, "train": TINY_TRAIN})
         train(kind, [], root / kind, cfg, datasets=(ToyPolicyDataset(32, 32), ToyPolicyDataset(16, 32, seed=1)),
               say=lambda m: None)
         out[kind] = root / kind
-    cfg = resolve_config("scalenet", "scalenet-cpu", {"model": {"image_size": 32, "depth": {"pretrain_image_size": 32}},
+    cfg = resolve_config("scalenet", "scalenet-tiny", {"model": {"image_size": 32, "depth": {"pretrain_image_size": 32}},
                                                       "train": TINY_TRAIN})
     train("scalenet", [], root / "scalenet", cfg, datasets=(ToyScaleDataset(32, 32), ToyScaleDataset(16, 32, seed=1)),
           say=lambda m: None)

@@ -90,7 +90,8 @@ def test_sample_camera_distributions():
     assert 75 < min(fov) and max(fov) < 180
     small = sample_camera(np.random.default_rng(1), None, 224, 224)
     ref = sample_camera(np.random.default_rng(1), None, 640, 480)
-    assert small.fx == pytest.approx(ref.fx * 224 / 640) and small.fy == pytest.approx(ref.fy * 224 / 480)
+    # square pixels: scaled uniformly by width, so a square image is not a squashed 4:3 view
+    assert small.fx == pytest.approx(ref.fx * 224 / 640) and small.fy == pytest.approx(small.fx)
     pin = sample_camera(np.random.default_rng(1), {"model": "pinhole"}, 96, 96)
     assert pin.model == "pinhole"
     with pytest.raises(ValueError, match="camera.model"):

@@ -15,12 +15,12 @@ from metricnet_data.training.loop import epoch_batches, Dist, lr_lambda_factory,
 from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
 
 QUIET = dict(say=lambda m: None)
-SCALE_MODEL = {"image_size": 32, "depth": {"pretrain_image_size": 32}}
+SCALE_MODEL = {"image_size": 32, "use_depth": True, "depth": {"pretrain_image_size": 32, "allow_random_frozen": True}}
 POLICY_MODEL = {"num_layers": 1, "encoding": 32, "depth_image_size": 32}
 
 
 def test_scalenet_learns_phi_and_beats_the_baselines(tmp_path):
-    cfg = resolve_config("scalenet", "scalenet-cpu",
+    cfg = resolve_config("scalenet", "scalenet-tiny",
                          {"model": SCALE_MODEL, "train": {"epochs": 4, "batch_size": 16, "lr": 3e-3}})
     data = (ToyScaleDataset(192, 32, seed=0), ToyScaleDataset(64, 32, seed=1))
     res = train("scalenet", [], tmp_path / "run", cfg, datasets=data, **QUIET)
@@ -38,7 +38,7 @@ def test_scalenet_learns_phi_and_beats_the_baselines(tmp_path):
 
 @pytest.mark.parametrize("kind", ["nomad", "flownav"])
 def test_policy_losses_fall(tmp_path, kind):
-    cfg = resolve_config(kind, f"{kind}-cpu", {"model": POLICY_MODEL, "train": {"epochs": 3, "batch_size": 16}})
+    cfg = resolve_config(kind, f"{kind}-tiny", {"model": POLICY_MODEL, "train": {"epochs": 3, "batch_size": 16}})
     data = (ToyPolicyDataset(96, 32, seed=0), ToyPolicyDataset(32, 32, seed=1))
     res = train(kind, [], tmp_path / "run", cfg, datasets=data, **QUIET)
     m = res.metrics
@@ -48,7 +48,7 @@ def test_policy_losses_fall(tmp_path, kind):
 
 
 def test_run_folder_layout_and_checkpoint_contents(tmp_path):
-    cfg = resolve_config("nomad", "nomad-cpu", {"model": POLICY_MODEL, "train": {"epochs": 1, "batch_size": 16}})
+    cfg = resolve_config("nomad", "nomad-tiny", {"model": POLICY_MODEL, "train": {"epochs": 1, "batch_size": 16}})
     run = tmp_path / "run"
     train("nomad", ["/data/x"], run, cfg, datasets=(ToyPolicyDataset(32, 32), ToyPolicyDataset(16, 32, seed=1)),
           **QUIET)
@@ -76,10 +76,10 @@ def _weights(run):
 def test_resume_after_interrupt_gives_identical_weights(tmp_path, kind):
     over = {"epochs": 2, "batch_size": 8, "checkpoint_every_steps": 2, "deterministic": True, "keep_checkpoints": 5}
     if kind == "scalenet":
-        cfg = resolve_config(kind, "scalenet-cpu", {"model": dict(SCALE_MODEL, dropout=0.1), "train": over})
+        cfg = resolve_config(kind, "scalenet-tiny", {"model": dict(SCALE_MODEL, dropout=0.1), "train": over})
         data = lambda: (ToyScaleDataset(40, 32), ToyScaleDataset(8, 32, seed=1))  # noqa: E731
     else:
-        cfg = resolve_config(kind, "nomad-cpu", {"model": POLICY_MODEL, "train": over})
+        cfg = resolve_config(kind, "nomad-tiny", {"model": POLICY_MODEL, "train": over})
         data = lambda: (ToyPolicyDataset(40, 32), ToyPolicyDataset(8, 32, seed=1))  # noqa: E731
     full = train(kind, [], tmp_path / "full", cfg, datasets=data(), **QUIET)
     assert full.step == 10
@@ -107,7 +107,7 @@ def test_resume_after_interrupt_gives_identical_weights(tmp_path, kind):
 
 
 def test_wrong_weight_files_are_refused(tmp_path):
-    cfg = resolve_config("scalenet", "scalenet-cpu", {"model": SCALE_MODEL, "train": {"epochs": 1}})
+    cfg = resolve_config("scalenet", "scalenet-tiny", {"model": SCALE_MODEL, "train": {"epochs": 1}})
     bad = tmp_path / "efficientnet-b0.pth"
     torch.save({"features.0.weight": torch.zeros(1)}, bad)
     with pytest.raises(WeightsError, match=str(bad)):
@@ -119,7 +119,7 @@ def test_wrong_weight_files_are_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match="no-such.pth"):
         train("scalenet", [], tmp_path / "r3", cfg, weights_effnet=str(tmp_path / "no-such.pth"),
               datasets=(ToyScaleDataset(16, 32), None), **QUIET)
-    pcfg = resolve_config("nomad", "nomad-cpu", {"model": POLICY_MODEL})
+    pcfg = resolve_config("nomad", "nomad-tiny", {"model": POLICY_MODEL})
     with pytest.raises(ValueError, match="no depth encoder"):
         train("nomad", [], tmp_path / "r4", pcfg, weights_depth=str(bad),
               datasets=(ToyPolicyDataset(16, 32), None), **QUIET)

@@ -1,31 +1,35 @@
-# A tiny flownav for CPU tests and the demo: the same structure with small encoders and 32 x 32 frames.
+# FlowNav for CPUs (the demo, tests): the paper's structure on cached, frozen ImageNet EfficientNet-Lite0 features
+# (installed with the package). Deviations from train/nomad.yaml: Lite0's trunk frozen and cached instead of a
+# B0 trained from scratch, the goal fused late (current and goal feature maps side by side) instead of at
+# pixel level, no depth token (none installs with the package), a smaller transformer and U-Net; flow
+# matching with 10 Euler steps as the paper. See docs/cpu-recipes.md and models/feature_policy.py.
 kind: flownav
 model:
-  image_size: 32
+  image_size: 128              # unused with features
   context: 4
-  encoding: 32
-  num_layers: 1
-  num_heads: 2
+  encoding: 128
+  num_layers: 2
+  num_heads: 4
   ff_mult: 2
-  down_dims: [16, 32, 64]
-  time_embed_dim: 32
-  unet_groups: 4
+  dropout: 0.1
+  down_dims: [32, 64, 128]
+  time_embed_dim: 64
+  unet_groups: 8
   num_steps: 10
-  effnet: {name: efficientnet-b0, width_coefficient: 0.25, depth_coefficient: 0.25}
-  depth_image_size: 32
-  depth: {hidden_size: 32, num_hidden_layers: 1, num_attention_heads: 2, patch_size: 16, pretrain_image_size: 32,
-          mlp_ratio: 2, frozen: true}
+  use_depth: false            # no depth token without depth weights (pass --weights-depth and set true)
+  features: {encoder: lite0, input_size: [128, 96], obs_channels: 32, goal_channels: 64}
 data:
   weights: null
   loader: {}
 train:
-  epochs: 4
-  batch_size: 32
-  lr: 1.0e-3
+  epochs: 10
+  batch_size: 64
+  lr: 5.0e-4
   weight_decay: 0.01
   warmup_epochs: 1
+  min_lr_ratio: 0.05
   seed: 0
   checkpoint_every_steps: 0
   keep_checkpoints: 2
-  eval_batch_size: 64
+  eval_batch_size: 256
   workers: 0

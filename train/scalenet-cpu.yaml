@@ -1,29 +1,34 @@
-# A tiny MetricNet for CPU tests and the demo: same structure, small encoders, 64 x 64 images.
+# MetricNet for CPUs (the demo, tests): the paper's structure on cached, frozen ImageNet EfficientNet-Lite0
+# features (installed with the package; no download). Deviations from the paper recipe (train/scalenet.yaml):
+# Lite0 instead of B0 (its trunk frozen and cached, its 1x1 head trained from the pretrained values), the frame
+# at its own 4:3 size (128x96 -> 4 x 3 tokens) instead of a 224 square, no depth tokens (no depth weights
+# install with the package; pass --weights-depth with a B0 recipe for them), a smaller transformer, and a
+# log-phi loss (errors relative to the scale). See docs/cpu-recipes.md.
 kind: scalenet
 model:
-  image_size: 64
-  d_model: 64
+  image_size: 128              # unused with features (the feature input size is below)
+  d_model: 128
   num_layers: 2
-  num_heads: 2
-  ff_dim: 128
-  dropout: 0.0
-  loss_lambda: 1.0e-3
-  use_depth: true
-  effnet: {name: efficientnet-b0, width_coefficient: 0.25, depth_coefficient: 0.25}   # 2 x 2 x 320 tokens
-  depth: {hidden_size: 32, num_hidden_layers: 1, num_attention_heads: 2, patch_size: 16, pretrain_image_size: 64,
-          mlp_ratio: 2, frozen: true}                                                     # 4 x 4 tokens
+  num_heads: 4
+  ff_dim: 256
+  dropout: 0.1
+  loss: log_mse
+  use_depth: false
+  features: {encoder: lite0, input_size: [128, 96]}
 data:
   weights: null
   loader: {}
 baselines:
   constant_phi: 0.05
 train:
-  epochs: 6
-  batch_size: 32
-  lr: 2.0e-3
-  weight_decay: 0.01
+  epochs: 12
+  batch_size: 64
+  lr: 5.0e-4
+  weight_decay: 0.05
+  warmup_epochs: 0.5
+  min_lr_ratio: 0.05
   seed: 0
   checkpoint_every_steps: 0
   keep_checkpoints: 2
-  eval_batch_size: 64
+  eval_batch_size: 256
   workers: 0

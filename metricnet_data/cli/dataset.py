@@ -94,6 +94,23 @@ def index(dataset: Path = typer.Argument(...),
 
 
 @user_errors
+def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (format v1)."),
+             encoder: str = typer.Option("lite0", "--encoder", help="Frozen encoder: lite0 (installed with the package)."),
+             input_size: str = typer.Option("128x96", "--input-size", help="WxH the 4:3 frame is resized to.")):
+    """Encode every frame once with a frozen encoder and cache the features beside the shards (resumable)."""
+    from ..training.features import FrameEncoder, build_cache
+
+    try:
+        w, h = (int(v) for v in input_size.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"--input-size {input_size!r}: expected WxH, e.g. 128x96")
+    enc = FrameEncoder(encoder, (w, h))
+    for d in dataset:
+        out = build_cache(d, enc, say=console.print)
+        console.print(f"{d}: {encoder} features {enc.spec.key} in {out}")
+
+
+@user_errors
 def merge(out: Path = typer.Argument(..., help="Dataset folder to complete."),
           parts: Optional[List[Path]] = typer.Argument(None, help="Slice folders written elsewhere (omit if slices share OUT).")):
     """Combine slices (--num-shards/--shard-index runs) into one complete dataset and write its manifest."""
@@ -118,6 +135,7 @@ def register(app: typer.Typer) -> None:
     app.command("inspect")(inspect)
     app.command("stats")(stats)
     app.command("verify")(verify)
+    app.command("features")(features)
     app.command("index")(index)
     app.command("merge")(merge)
     app.add_typer(export_app, name="export")

@@ -76,9 +76,10 @@ def sim(
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
     num_shards: int = typer.Option(1, "--num-shards", help="Split the episodes into K slices (for a cluster) ..."),
     shard_index: int = typer.Option(0, "--shard-index", help="... and run slice I; merge with `eval combine`."),
-    render_size: int = typer.Option(96, "--render-size",
+    render_size: int = typer.Option(-1, "--render-size",
                                     help="Shorter side of the observation in pixels, the episode camera's aspect kept "
-                                         "(0 = the camera's own size)."),
+                                         "(0 = the camera's own size). Default: the size, anti-aliasing and JPEG "
+                                         "quality of the checkpoints' training frames (a warning when overridden)."),
     samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
     policy_samples: int = typer.Option(1, "--policy-samples",
                                        help="Samples per step without guidance (the first is executed)."),
@@ -118,7 +119,30 @@ def sim(
     if not eps:
         fail(f"{episodes}: slice {shard_index} of {num_shards} holds no episode")
     ids = [e.episode_id for e in eps]
-    size = None if render_size <= 0 else int(render_size)
+    from ..evaluation.sim_world import ObservationSpec, training_observations
+
+    runs = sorted({c.policy for c in conds if c.policy != "oracle"}
+                  | {c.scale.split(":", 1)[1] for c in conds if c.scale.startswith("scalenet:")})
+    trained, notes = training_observations(runs)
+    for n in notes:
+        console.print(f"[yellow]warning:[/yellow] {n}", highlight=False)
+    if render_size < 0:
+        size = trained or ObservationSpec(size=None, antialias=True, jpeg_quality=90)
+    else:
+        size = ObservationSpec(size=None if render_size == 0 else None, antialias=True,
+                               jpeg_quality=trained.jpeg_quality if trained else 90)
+        if render_size > 0:
+            from ..sim.camera import Camera
+
+            cam = Camera.from_dict(eps[0].camera) if eps[0].camera else Camera()
+            f = float(render_size) / min(cam.width, cam.height)
+            size = ObservationSpec((max(1, round(cam.width * f)), max(1, round(cam.height * f))), True,
+                                   size.jpeg_quality)
+        if trained is not None and size != trained:
+            console.print(f"[yellow]warning:[/yellow] --render-size {render_size}: observations {size.describe()}, "
+                          f"but the checkpoints trained on {trained.describe()}; results are not comparable "
+                          "(leave --render-size out for parity)", highlight=False)
+    console.print(f"observations: {size.describe()}", highlight=False)
     base = LoopConfig(
         max_steps=max_steps,
         num_samples=policy_samples,
@@ -140,7 +164,9 @@ def sim(
     figs = _trajectory_figures(out, episodes, eps[: max(0, plots)], results_all, size, base)
     settings = {
         "episodes": str(episodes), "episode_ids": ids, "seeds": seeds, "conditions": [c.__dict__ for c in conds],
-        "modes": list(mode), "loop": base.to_dict(), "render_size": size, "steps_per_second_per_worker": rates,
+        "modes": list(mode), "loop": base.to_dict(),
+        "observations": {"size": list(size.size) if size.size else None, "antialias": size.antialias,
+                         "jpeg_quality": size.jpeg_quality}, "steps_per_second_per_worker": rates,
         "weights_depth": str(weights_depth) if weights_depth else None,
     }
     tables = write_report(out, rows, settings, figs)

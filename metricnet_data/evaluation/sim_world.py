@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..store.layout import DatasetError
@@ -23,12 +25,56 @@ def resize_camera(camera, width: int, height: int):
     )
 
 
+@dataclass(frozen=True)
+class ObservationSpec:
+    """How closed-loop observations are made, to match the frames a checkpoint trained on (train/eval parity).
+
+    ``size`` (width, height) or None (the episode camera's own size); ``antialias`` the renderer's edge
+    supersampling; ``jpeg_quality`` a JPEG round trip at that quality (0: none), as ``synth`` stores frames."""
+
+    size: tuple[int, int] | None = None
+    antialias: bool = True
+    jpeg_quality: int = 90
+
+    def describe(self) -> str:
+        s = f"{self.size[0]}x{self.size[1]}" if self.size else "the episode camera's size"
+        return f"{s}, anti-aliasing {'on' if self.antialias else 'off'}, JPEG q{self.jpeg_quality or 'none'}"
+
+
+def training_observations(run_dirs) -> tuple[ObservationSpec | None, list[str]]:
+    """The ObservationSpec the checkpoints in ``run_dirs`` trained on (meta ``observations``), and notes.
+
+    None when no checkpoint records synthetic frames (the oracle, or models trained on real data only)."""
+    from ..training import checkpoint as ckpt
+
+    specs, notes = [], []
+    for run in run_dirs:
+        try:
+            meta = ckpt.read_meta(ckpt.latest_checkpoint(run))
+        except Exception:  # an unreadable run folder fails later with its own message
+            continue
+        o = meta.get("observations") or {}
+        if o.get("synthetic"):
+            specs.append((str(run), ObservationSpec(tuple(int(v) for v in o["image_size"]), bool(o["antialias"]),
+                                                    int(o["jpeg_quality"]))))
+    if not specs:
+        return None, notes
+    first = specs[0][1]
+    for run, sp in specs[1:]:
+        if sp != first:
+            notes.append(f"{run} trained on {sp.describe()}, {specs[0][0]} on {first.describe()}; rendering the "
+                         "latter's")
+    return first, notes
+
+
 def observation_size(camera, render_size) -> tuple[int, int] | None:
     """The rendered observation's (width, height).
 
     An int S keeps the episode camera's aspect ratio with the shorter side S (a uniformly scaled camera), so the
     policies and MetricNet see what their training frames showed after the same 4:3 crop; a (width, height)
     tuple is taken as given (intrinsics scaled per axis); None or 0 renders at the camera's own size."""
+    if isinstance(render_size, ObservationSpec):
+        render_size = render_size.size
     if not render_size:
         return None
     if isinstance(render_size, (tuple, list)):
@@ -67,7 +113,10 @@ class SimWorld:
             self.scene = load_scene(episode.scene)
         except (FileNotFoundError, ValueError) as e:
             raise DatasetError(f"episode {episode.episode_id}: cannot rebuild its scene ({e})") from e
-        self.renderer = Renderer(self.scene, threads=1)
+        obs = render_size if isinstance(render_size, ObservationSpec) else ObservationSpec(
+            size=None, antialias=False, jpeg_quality=0)
+        self.observation = obs
+        self.renderer = Renderer(self.scene, threads=1, antialias=obs.antialias)
         grids = build_navgrids(self.scene, _nav_cfg(episode.attrs), renderer=self.renderer)
         if not grids:
             raise DatasetError(f"episode {episode.episode_id}: the scene has no navigable floor")
@@ -91,7 +140,14 @@ class SimWorld:
         return float(self.grid.floor_height(x, y))
 
     def render(self, x: float, y: float, yaw: float):
-        return self.renderer.render(x, y, yaw, self.camera, floor_z=self.floor_z(x, y))
+        rgb, depth = self.renderer.render(x, y, yaw, self.camera, floor_z=self.floor_z(x, y))
+        q = int(self.observation.jpeg_quality)
+        if q:  # the JPEG round trip every synthetic training frame went through
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [int(cv2.IMWRITE_JPEG_QUALITY), q])
+            rgb = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+        return rgb, depth
 
     def collides(self, x: float, y: float) -> bool:
         return bool(self.grid.collides(x, y, self.robot_radius))

@@ -97,6 +97,7 @@ class DepthEncoderConfig:
     pretrain_image_size: int = 518  # sets the stored position-embedding grid (37 x 37 for the real weights)
     mlp_ratio: int = 4
     frozen: bool = True
+    allow_random_frozen: bool = False  # training refuses a frozen encoder without weights unless this is set
     extra: dict = field(default_factory=dict)
 
     @classmethod

@@ -25,6 +25,10 @@ class FlowNav(NoMaD):
     def __init__(self, cfg=None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
         super().__init__(cfg, delta_min, delta_max)
         c = self.cfg
+        if not c.use_depth:  # no depth token (no depth weights): NoMaD's encoder with flow matching
+            self.depth_encoder = None
+            self.depth_proj = None
+            return
         if c.depth_image_size % c.depth.patch_size:
             raise ValueError(
                 f"depth_image_size {c.depth_image_size} is not a multiple of the depth patch size {c.depth.patch_size}"
@@ -40,7 +44,7 @@ class FlowNav(NoMaD):
         return self
 
     def _extra_tokens(self) -> int:
-        return 1
+        return 1 if self.cfg.use_depth else 0
 
     def _time_scale(self) -> float:
         return 100.0  # t in [0, 1] spread over the sinusoidal embedding's range
@@ -48,7 +52,9 @@ class FlowNav(NoMaD):
     def _build_sampler(self) -> None:
         self.scheduler = None
 
-    def extra_tokens(self, obs: torch.Tensor) -> torch.Tensor:
+    def extra_tokens(self, obs: torch.Tensor) -> torch.Tensor | None:
+        if self.depth_encoder is None:
+            return None
         current = obs[:, -3:]
         s = self.cfg.depth_image_size
         if current.shape[-1] != s:

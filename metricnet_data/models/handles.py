@@ -42,6 +42,49 @@ def _preprocessors():
     return preprocess_metricnet, preprocess_policy
 
 
+_ENCODERS: dict = {}
+
+
+class _FeatureFrames:
+    """Frames -> cached-encoder features for a checkpoint trained on a feature cache (one per process and spec).
+
+    The closed loop passes the same frame in 4 consecutive contexts; each distinct frame is encoded once."""
+
+    def __init__(self, spec: dict, what: str):
+        from ..training.features import FeatureSpec, FrameEncoder
+
+        want = FeatureSpec.from_dict(spec)
+        self.encoder = FrameEncoder(want.encoder, want.input_size)
+        if self.encoder.spec.key != want.key:
+            raise ValueError(
+                f"{what}: trained on {want.encoder} features {want.key} (weights sha256 {want.weights_sha256[:12]}...), "
+                f"but the installed encoder gives {self.encoder.spec.key} (weights sha256 "
+                f"{self.encoder.spec.weights_sha256[:12]}...); install the weights it was trained with")
+        self._memo: dict = {}
+
+    def __call__(self, frame: np.ndarray) -> torch.Tensor:
+        import hashlib
+
+        key = hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest() + bytes(
+            str(frame.shape), "ascii")
+        f = self._memo.get(key)
+        if f is None:
+            if len(self._memo) > 16:
+                self._memo.clear()
+            f = self._memo[key] = self.encoder.encode_rgb(frame)
+        return f
+
+
+def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
+    spec = meta.get("features")
+    if not spec:
+        return None
+    k = spec.get("key") or str(sorted(spec.items()))
+    if k not in _ENCODERS:
+        _ENCODERS[k] = _FeatureFrames(spec, what)
+    return _ENCODERS[k]
+
+
 def _check_frame(frame, what: str) -> np.ndarray:
     a = np.asarray(frame)
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
@@ -78,6 +121,14 @@ class PolicyHandle:
         if len(context) != self.context_size:
             raise ValueError(f"expected {self.context_size} context frames (oldest first, current last), "
                              f"got {len(context)}")
+        enc = _feature_frames(self.meta, str(self.checkpoint))
+        if enc is not None:  # a cached-feature policy: the frozen encoder runs here, frame by frame
+            obs = torch.stack([enc(_check_frame(f, f"context frame {i}")) for i, f in enumerate(context)])[None]
+            if goal is None:
+                g, mask = torch.zeros_like(obs[:, -1]), torch.ones(1)
+            else:
+                g, mask = enc(_check_frame(goal, "goal image"))[None], torch.zeros(1)
+            return obs.float().to(self.device), g.float().to(self.device), mask.to(self.device)
         frames = [prep(_check_frame(f, f"context frame {i}"), size) for i, f in enumerate(context)]
         obs = torch.cat(frames, dim=0)[None].to(self.device)
         if goal is None:
@@ -127,7 +178,11 @@ class ScaleHandle:
 
         prep, _ = _preprocessors()
         size = int(self.meta["preprocessing"]["image_size"])
-        img = prep(_check_frame(frame, "frame"), size)[None].to(self.device)
+        enc = _feature_frames(self.meta, str(self.checkpoint))
+        if enc is not None:
+            img = enc(_check_frame(frame, "frame"))[None].float().to(self.device)
+        else:
+            img = prep(_check_frame(frame, "frame"), size)[None].to(self.device)
         wp = torch.as_tensor(np.asarray(waypoints_norm, dtype=np.float32))
         if wp.ndim == 2:
             wp = wp[None]

@@ -46,12 +46,17 @@ class MetricNetConfig:
     dropout: float = 0.1
     loss_lambda: float = 1e-3
     use_depth: bool = True
+    loss: str = "mse_mm"  # the paper's lambda * MSE in mm, or "log_mse": MSE of log phi (scale-relative errors)
+    # frozen cached features instead of images (training/features.py): {encoder: lite0, input_size: [w, h]}
+    features: dict | None = None
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "MetricNetConfig":
         d = dict(d or {})
+        if d.get("loss", "mse_mm") not in ("mse_mm", "log_mse"):
+            raise ValueError(f"MetricNet loss must be mse_mm or log_mse, got {d.get('loss')!r}")
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
@@ -67,10 +72,15 @@ class MetricNetConfig:
 
     @property
     def image_tokens(self) -> int:
+        if self.features:
+            w, h = self.features.get("input_size", (128, 96))
+            return ((int(h) + 31) // 32) * ((int(w) + 31) // 32)
         return efficientnet_feature_grid(self.image_size) ** 2
 
     @property
     def depth_tokens(self) -> int:
+        if self.features and self.use_depth:
+            raise ValueError("a cached-feature MetricNet has no depth tokens: set use_depth: false")
         return (self.image_size // self.depth.patch_size) ** 2 if self.use_depth else 0
 
     @property
@@ -137,8 +147,17 @@ class MetricNet(nn.Module):
         cfg = cfg if isinstance(cfg, MetricNetConfig) else MetricNetConfig.from_dict(cfg)
         self.cfg = cfg
         D = cfg.d_model
-        self.image_encoder = build_efficientnet(cfg.effnet, cfg.image_size)
-        self.image_proj = ResidualProjection(efficientnet_feature_dim(self.image_encoder), D)
+        if cfg.features:
+            from .lite0 import HEAD_CHANNELS, Lite0Head
+
+            # the encoder's trunk is frozen and cached; its 1x1 head (pretrained init, see load_pretrained) trains
+            self.image_encoder = None
+            self.feature_head = Lite0Head()
+            self.image_proj = ResidualProjection(HEAD_CHANNELS, D)
+        else:
+            self.feature_head = None
+            self.image_encoder = build_efficientnet(cfg.effnet, cfg.image_size)
+            self.image_proj = ResidualProjection(efficientnet_feature_dim(self.image_encoder), D)
         if cfg.use_depth:
             if cfg.image_size % cfg.depth.patch_size:
                 raise ValueError(
@@ -177,10 +196,14 @@ class MetricNet(nn.Module):
     def set_output_bias_mm(self, value_mm: float) -> None:
         """Start the head at a given scale (the training-set mean phi): only an initialisation."""
         with torch.no_grad():
-            self.head[-1].bias.fill_(float(value_mm))
+            v = math.log(max(float(value_mm), 1e-3)) if self.cfg.loss == "log_mse" else float(value_mm)
+            self.head[-1].bias.fill_(v)
 
     def frame_tokens(self, images: torch.Tensor) -> torch.Tensor:
-        """Image (+ depth) tokens (B, T, D) of preprocessed frames, before positions."""
+        """Image (+ depth) tokens (B, T, D) of preprocessed frames (or cached trunk features), before positions."""
+        if self.feature_head is not None:
+            feats = self.feature_head(images.float())  # cached (B, 320, h, w) -> (B, 1280, h, w)
+            return self.image_proj(feats.flatten(2).transpose(1, 2))
         feats = self.image_encoder.extract_features(images)  # (B, F, h, w)
         parts = [self.image_proj(feats.flatten(2).transpose(1, 2))]
         if self.depth_encoder is not None:
@@ -209,7 +232,9 @@ class MetricNet(nn.Module):
 
     def forward_tokens(self, frame_tokens: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
         out = self.transformer(self.tokens(frame_tokens, waypoints))
-        return self.head(out[:, 0]).squeeze(-1)
+        y = self.head(out[:, 0]).squeeze(-1)
+        # log_mse: the head predicts log(phi in mm); the output stays in mm either way
+        return torch.exp(y.float().clamp(-10.0, 12.0)) if self.cfg.loss == "log_mse" else y
 
     def forward(self, images: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
         """phi in millimetres, shape (B,). ``images`` ImageNet-normalised (B, 3, S, S) or one frame (1, 3, S, S)
@@ -217,6 +242,8 @@ class MetricNet(nn.Module):
         return self.forward_tokens(self.frame_tokens(images), waypoints)
 
     def loss(self, phi_pred_mm: torch.Tensor, phi_gt_m: torch.Tensor) -> torch.Tensor:
+        if self.cfg.loss == "log_mse":
+            return torch.mean((torch.log(phi_pred_mm.float()) - torch.log(phi_gt_m.float() * MM_PER_M)) ** 2)
         return self.cfg.loss_lambda * torch.mean((phi_pred_mm.float() - phi_gt_m.float() * MM_PER_M) ** 2)
 
 

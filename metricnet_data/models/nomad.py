@@ -60,6 +60,9 @@ class PolicyConfig:
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)  # FlowNav only
     depth_image_size: int = 224  # FlowNav only: the current frame is resized to this for the DINOv2 token
+    use_depth: bool = True  # FlowNav only: false drops the depth token (no depth weights: the CPU recipes)
+    # frozen cached features instead of images (models/feature_policy.py): {encoder: lite0, input_size: [w, h]}
+    features: dict | None = None
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "PolicyConfig":
@@ -225,7 +228,10 @@ class NoMaD(nn.Module):
 
     def losses(self, batch: dict, gen: torch.Generator | None = None, train: bool = True) -> dict:
         """The training objective on one batch; goal masking drawn from ``gen`` (probability goal_mask_prob)."""
-        obs, goal = batch["obs"], batch["goal"]
+        if "obs_feat" in batch:  # cached-feature policies (models/feature_policy.py)
+            obs, goal = batch["obs_feat"], batch["goal_feat"]
+        else:
+            obs, goal = batch["obs"], batch["goal"]
         B = obs.shape[0]
         if train:
             u = torch.rand(B, generator=gen, device=obs.device)
@@ -307,6 +313,11 @@ class NoMaD(nn.Module):
 
 
 def build_policy(kind: str, cfg: dict | PolicyConfig, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)) -> NoMaD:
+    features = (cfg.features if isinstance(cfg, PolicyConfig) else (cfg or {}).get("features"))
+    if features and kind in ("nomad", "flownav"):
+        from .feature_policy import FeatureFlowNav, FeatureNoMaD
+
+        return (FeatureNoMaD if kind == "nomad" else FeatureFlowNav)(cfg, delta_min, delta_max)
     if kind == "nomad":
         return NoMaD(cfg, delta_min, delta_max)
     if kind == "flownav":

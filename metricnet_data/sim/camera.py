@@ -264,7 +264,9 @@ def sample_camera(rng: np.random.Generator, cfg: dict | None = None, width: int 
     f_ref = max(f_ref, 1e-3)
     common = dict(width=width, height=height, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, height_m=h, pitch=pitch,
                   max_fov_deg=float(cfg.get("max_fov_deg", 180.0)))
-    fx, fy = f_ref * width / ref_w, f_ref * height / ref_h
+    # square pixels: the reference camera scaled uniformly (by width), so an image of another aspect than the
+    # reference's shows more or less of the scene instead of a squashed view (no squash-then-crop downstream)
+    fx = fy = f_ref * width / ref_w
     if model in ("pinhole", "equidistant"):
         return Camera(model=model, fx=fx, fy=fy, **common)
     if model != "double_sphere":

@@ -128,7 +128,7 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
             rep.add(f"{layout.segments}: unreadable ({e})")
             segs = None
         if segs is not None:
-            miss = [c for c in SEGMENT_COLUMNS if c not in segs.columns]
+            miss = [c for c in SEGMENT_COLUMNS if c not in segs.columns and c != "group"]  # group: since 0.2
             if miss:
                 rep.add(f"{layout.segments}: missing columns {miss}")
             else:
@@ -154,6 +154,10 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
                         rep.add(f"{layout.segments}: split values other than train/test")
                 if len(segs) != manifest.get("totals", {}).get("segments"):
                     rep.add(f"{layout.segments}: {len(segs)} rows, the manifest says {manifest.get('totals', {}).get('segments')}")
+    from ..training.features import verify_caches  # frozen-encoder feature caches beside the shards
+
+    for problem in verify_caches(layout.root):
+        rep.add(problem)
     rep.checked = {"shards": len(manifest.get("shards", [])), "trajectories": len(lengths), "frames": frames,
                    "images_decoded": images_checked}
     return rep

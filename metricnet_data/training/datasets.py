@@ -67,7 +67,7 @@ class _SegmentDataset(Dataset):
     """Segments and poses of several datasets, and per-process image access. Not used directly."""
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, horizon: int = 8,
-                 context: int = 1, seed: int = 0, uint8_images: bool = False):
+                 context: int = 1, seed: int = 0, uint8_images: bool = False, features=None):
         if isinstance(roots, (str, Path)):
             roots = [roots]
         self.roots = [str(r) for r in roots]
@@ -92,6 +92,18 @@ class _SegmentDataset(Dataset):
         self.manifests: list[dict] = []
         self._load()
         self._readers: list[ShardReader] | None = None
+        # frozen-encoder features instead of images (training.features): one read-only store per dataset
+        self.features = features
+        self._stores = None
+        if features is not None:
+            from .features import FeatureStore
+
+            self._stores = [FeatureStore(root, features) for root in self.roots]
+
+    def feats(self, k: int, frames: Sequence[int]) -> torch.Tensor:
+        """Cached float16 features (n, C, h, w) of frames of trajectory number k."""
+        arr = self._stores[int(self._traj_root[k])].frames(self.traj_id(k), frames)
+        return torch.from_numpy(np.ascontiguousarray(arr))
 
     # ---- index ----------------------------------------------------------------------------------------
     def _open_manifest(self, root: str) -> dict:
@@ -282,16 +294,21 @@ class MetricNetDataset(_SegmentDataset):
     """
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 224,
-                 horizon: int = 8, seed: int = 0, uint8_images: bool = False):
-        super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed, uint8_images=uint8_images)
+                 horizon: int = 8, seed: int = 0, uint8_images: bool = False, features=None):
+        super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed, uint8_images=uint8_images,
+                         features=features)
         self.image_size = int(image_size)
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
         k, t, s, phi = self.segment(i)
         wp = self.metric_waypoints(i) / phi
+        if self.features is not None:
+            image = {"feat": self.feats(k, [t])[0]}
+        else:
+            image = {"image": self._frame(self.jpegs(k, [t])[0], self.image_size)}
         return {
-            "image": self._frame(self.jpegs(k, [t])[0], self.image_size),
+            **image,
             "waypoints": torch.from_numpy(wp.astype(np.float32)),
             "phi": torch.tensor(phi, dtype=torch.float32),
             "stride": torch.tensor(s, dtype=torch.int64),
@@ -318,9 +335,9 @@ class PolicyDataset(_SegmentDataset):
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 96,
                  context: int = 4, horizon: int = 8, max_goal_dist: int = 20, min_goal_dist: int = 0,
                  min_action_dist: int = 4, max_action_dist: int = 19, negative_prob: float = 0.05, seed: int = 0,
-                 action_stats: MinMax | dict | None = None, uint8_images: bool = False):
+                 action_stats: MinMax | dict | None = None, uint8_images: bool = False, features=None):
         super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed,
-                         uint8_images=uint8_images)
+                         uint8_images=uint8_images, features=features)
         if not 0 <= min_goal_dist <= min(max_goal_dist, horizon):
             raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist and <= horizon (the distance every segment "
                              f"guarantees); got {min_goal_dist}, {max_goal_dist}, {horizon}")
@@ -402,16 +419,22 @@ class PolicyDataset(_SegmentDataset):
         frames = list(p.context_frames)
         if not p.negative and p.goal_frame not in frames:
             frames.append(p.goal_frame)  # read with the context frames; d = 0 reuses the current frame
-        decoded = {f: self._frame(b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
-        if p.negative:
-            goal = self._frame(self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
+        if self.features is not None:
+            fe = self.feats(p.traj, frames)
+            decoded = dict(zip(frames, fe))
+            goal = self.feats(p.goal_traj, [p.goal_frame])[0] if p.negative else decoded[p.goal_frame]
+            images = {"obs_feat": torch.stack([decoded[f] for f in p.context_frames]), "goal_feat": goal}
         else:
-            goal = decoded[p.goal_frame]
+            decoded = {f: self._frame(b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
+            if p.negative:
+                goal = self._frame(self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
+            else:
+                goal = decoded[p.goal_frame]
+            images = {"obs": torch.cat([decoded[f] for f in p.context_frames], dim=0), "goal": goal}
         wp = self.metric_waypoints(i) / self._seg_phi[i]
         actions = to_unit_range(deltas(wp), self.action_stats)
         return {
-            "obs": torch.cat([decoded[f] for f in p.context_frames], dim=0),
-            "goal": goal,
+            **images,
             "actions": torch.from_numpy(actions.astype(np.float32)),
             "waypoints": torch.from_numpy(wp.astype(np.float32)),
             "distance": torch.tensor(p.distance, dtype=torch.int64),

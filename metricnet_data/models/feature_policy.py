@@ -1,0 +1,85 @@
+"""NoMaD and FlowNav over cached frozen-encoder features (the CPU recipes' policies).
+
+The paper's NoMaD encodes each context frame with its own EfficientNet and fuses the goal at pixel level (the
+current frame and the goal stacked to 6 channels). With a frozen, cached encoder (training/features.py) the
+pixels are gone, so the CPU recipes fuse late, at the feature-map level; this is a documented deviation:
+
+* a shared stem: Lite0's 1x1 head (320 -> 1280, BN, ReLU6; pretrained init, trained) on each cached map;
+* observation tokens: per context frame, a 1x1 convolution (1280 -> ``obs_channels``) keeps the spatial layout
+  (where the obstacles are), flattened and projected to ``encoding``;
+* goal token: the current and goal maps concatenated on channels (the pixel-level fusion moved to the feature
+  map: cell (i, j) of both frames side by side), a 1x1 convolution, GELU, flattened and projected;
+* the rest is NoMaD's: transformer with goal masking, the distance head, the 1-D U-Net and DDPM (NoMaD) or flow
+  matching (FlowNav, with no depth token unless depth weights are given).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .flownav import FlowNav
+from .lite0 import HEAD_CHANNELS, Lite0Head
+from .metricnet import sinusoidal_table
+from .nomad import NoMaD, PolicyConfig
+
+
+def feature_grid(cfg: PolicyConfig) -> tuple[int, int]:
+    w, h = (cfg.features or {}).get("input_size", (128, 96))
+    return (int(h) + 31) // 32, (int(w) + 31) // 32
+
+
+class FeatureGoalEncoder(nn.Module):
+    """(B, C, 320, h, w) context features + (B, 320, h, w) goal features -> (B, encoding), goal masking."""
+
+    def __init__(self, cfg: PolicyConfig, extra_tokens: int = 0):
+        super().__init__()
+        self.cfg = cfg
+        E = cfg.encoding
+        f = dict(cfg.features or {})
+        gh, gw = feature_grid(cfg)
+        oc, gc = int(f.get("obs_channels", 32)), int(f.get("goal_channels", 64))
+        self.stem = Lite0Head()
+        self.obs_reduce = nn.Sequential(nn.Conv2d(HEAD_CHANNELS, oc, 1), nn.GELU())
+        self.obs_proj = nn.Linear(oc * gh * gw, E)
+        self.goal_reduce = nn.Sequential(nn.Conv2d(2 * HEAD_CHANNELS, gc, 1), nn.GELU())
+        self.goal_proj = nn.Linear(gc * gh * gw, E)
+        self.num_tokens = cfg.context + 1 + extra_tokens
+        self.register_buffer("positions", sinusoidal_table(self.num_tokens, E)[None], persistent=False)
+        layer = nn.TransformerEncoderLayer(E, cfg.num_heads, cfg.ff_mult * E, cfg.dropout, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.transformer = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor, goal_mask: torch.Tensor,
+                extra: torch.Tensor | None = None) -> torch.Tensor:
+        B, C = obs.shape[:2]
+        maps = self.stem(obs.float().flatten(0, 1))  # (B*C, 1280, h, w)
+        obs_tok = self.obs_proj(self.obs_reduce(maps).flatten(1)).reshape(B, C, -1)
+        current = maps.reshape(B, C, *maps.shape[1:])[:, -1]
+        g = self.stem(goal.float())
+        goal_tok = self.goal_proj(self.goal_reduce(torch.cat([current, g], dim=1)).flatten(1))[:, None]
+        parts = [obs_tok, goal_tok] + ([extra] if extra is not None else [])
+        seq = torch.cat(parts, dim=1) + self.positions.to(obs_tok.dtype)
+        pad = torch.zeros(B, seq.shape[1], dtype=torch.bool, device=seq.device)
+        pad[:, C] = goal_mask.bool()
+        out = self.transformer(seq, src_key_padding_mask=pad)
+        keep = (~pad).to(out.dtype)[..., None]
+        return (out * keep).sum(1) / keep.sum(1)
+
+
+class _FeatureEncoderMixin:
+    """Swaps the image encoder of NoMaD / FlowNav for :class:`FeatureGoalEncoder`."""
+
+    def __init__(self, cfg=None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
+        super().__init__(cfg, delta_min, delta_max)
+        self.encoder = FeatureGoalEncoder(self.cfg, extra_tokens=self._extra_tokens())
+
+    uses_features = True
+
+
+class FeatureNoMaD(_FeatureEncoderMixin, NoMaD):
+    kind = "nomad"
+
+
+class FeatureFlowNav(_FeatureEncoderMixin, FlowNav):
+    kind = "flownav"

@@ -1,0 +1,125 @@
+"""The pretrained Lite0 encoder, the frozen-feature cache, the random-depth refusal and the weighted training mix."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dataset_factory import make_dataset
+from metricnet_data.models.lite0 import build_lite0, lite0_weights_path, load_lite0
+from metricnet_data.models.weights import WeightsError, sha256_of
+from metricnet_data.store.verify import verify_dataset
+from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset
+from metricnet_data.training.features import FeatureStore, FrameEncoder, build_cache, cache_dir
+from metricnet_data.training.loop import Dist, epoch_batches, resolve_config, train
+
+SIZE = (128, 96)
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return FrameEncoder("lite0", SIZE)
+
+
+@pytest.fixture(scope="module")
+def cached(tmp_path_factory, encoder):
+    root = make_dataset(tmp_path_factory.mktemp("feat") / "ds", n_traj=4, frames=24, image_size=(80, 60),
+                        test_fraction=0.5)
+    build_cache(root, encoder)
+    return root
+
+
+def test_lite0_weights_load_strictly_from_the_wheel():
+    net, digest = load_lite0()
+    assert digest == sha256_of(lite0_weights_path())
+    assert sum(p.numel() for p in net.parameters()) == 4_652_008
+    assert not any(p.requires_grad for p in net.parameters())
+    x = torch.zeros(1, 3, 224, 224)
+    assert net.extract_features(x).shape == (1, 1280, 7, 7)
+    # a state dict with one tensor missing is refused, naming it
+    state = torch.load(lite0_weights_path(), weights_only=True)
+    state.pop("_conv_head.weight")
+    bad = lite0_weights_path().parent / "does-not-exist.pth"
+    torch.save(state, "/tmp/lite0-missing.pth")
+    with pytest.raises(WeightsError, match="_conv_head.weight"):
+        load_lite0("/tmp/lite0-missing.pth")
+    assert not bad.exists()
+
+
+def test_cached_features_are_bit_identical_to_on_the_fly(cached, encoder):
+    from metricnet_data.store.shard_reader import ShardReader
+
+    ds = MetricNetDataset([cached], "all", features=encoder.spec)
+    reader = ShardReader(cached)
+    k, t, _s, _phi = ds.segment(5)
+    jpeg = ds.jpegs(k, [t])[0]
+    live = encoder.encode_jpeg(jpeg)
+    assert live.dtype == torch.float16 and live.shape == (320, 3, 4)
+    assert torch.equal(ds[5]["feat"], live)
+    # the closed loop's path (an RGB frame) gives the same bytes
+    import cv2
+
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert torch.equal(encoder.encode_rgb(rgb), live)
+    del reader
+    pol = PolicyDataset([cached], "all", features=encoder.spec, context=4, horizon=8)
+    s = pol[3]
+    assert s["obs_feat"].shape == (4, 320, 3, 4) and s["goal_feat"].shape == (320, 3, 4)
+
+
+def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
+    d = cache_dir(cached, encoder.spec)
+    spec = json.loads((d / "spec.json").read_text())
+    assert spec["key"] == d.name and spec["weights_sha256"] == encoder.spec.weights_sha256
+    other = FrameEncoder("lite0", (160, 128))
+    assert other.spec.key != encoder.spec.key  # another input size is another cache
+    records = sorted(d.glob("part-*.json"))
+    mtimes = [r.stat().st_mtime_ns for r in records]
+    records[0].unlink()  # as if killed before this shard's record
+    build_cache(cached, encoder)
+    assert [r.stat().st_mtime_ns for r in sorted(d.glob("part-*.json"))][1:] == mtimes[1:]
+    assert verify_dataset(cached, decode_images=False).ok
+    arr = sorted(d.glob("part-*.npy"))[0]
+    raw = bytearray(arr.read_bytes())
+    raw[-3] ^= 0xFF
+    arr.write_bytes(bytes(raw))
+    rep = verify_dataset(cached, decode_images=False)
+    assert not rep.ok and any("sha256" in p and arr.name in p for p in rep.problems)
+    arr.unlink()
+    (d / records[0].name).unlink()
+    build_cache(cached, encoder)  # repaired by a rerun
+    assert verify_dataset(cached, decode_images=False).ok
+    with pytest.raises(Exception, match="feature cache"):
+        FeatureStore(cached, other.spec)
+
+
+def test_frozen_random_depth_encoder_is_refused(tmp_path):
+    from metricnet_data.training.toy import ToyScaleDataset
+
+    cfg = resolve_config("scalenet", "scalenet-tiny", {"model": {"image_size": 32, "use_depth": True,
+                                                                 "depth": {"pretrain_image_size": 32}},
+                                                       "train": {"epochs": 1, "batch_size": 8}})
+    data = (ToyScaleDataset(16, 32), None)
+    with pytest.raises(ValueError, match="--weights-depth"):
+        train("scalenet", [], tmp_path / "run", cfg, datasets=data, say=lambda m: None)
+    cfg["model"]["depth"]["allow_random_frozen"] = True  # the explicit override
+    train("scalenet", [], tmp_path / "run2", cfg, datasets=data, say=lambda m: None)
+    cfg["model"]["use_depth"] = False  # the documented ablation
+    train("scalenet", [], tmp_path / "run3", cfg, datasets=data, say=lambda m: None)
+
+
+def test_training_batches_follow_the_dataset_weights(tmp_path):
+    a = make_dataset(tmp_path / "a", n_traj=2, frames=40, image_size=(32, 24), name="a")
+    b = make_dataset(tmp_path / "b", n_traj=2, frames=40, image_size=(32, 24), name="b", seed=1)
+    ds = MetricNetDataset([a, b], "train", weights=[3.0, 1.0], image_size=32)
+    n = len(ds)
+    drawn = np.array([i for e in range(20) for bt in epoch_batches(n, 16, 0, e, Dist(), dataset=ds) for i in bt])
+    share_a = float(np.mean(ds._seg_root[drawn] == 0))
+    assert abs(share_a - 0.75) < 0.03, share_a
+    assert abs(ds.root_counts[0] / n - 0.5) < 0.1  # the plain permutation would give about 0.5
+    again = [i for bt in epoch_batches(n, 16, 0, 3, Dist(), dataset=ds) for i in bt]
+    assert again == [i for bt in epoch_batches(n, 16, 0, 3, Dist(), dataset=ds) for i in bt]
+    plain = MetricNetDataset([a, b], "train", image_size=32)
+    assert sorted(i for bt in epoch_batches(n, 16, 0, 0, Dist(), dataset=plain) for i in bt) == sorted(
+        set(i for bt in epoch_batches(n, 16, 0, 0, Dist(), dataset=plain) for i in bt))
