@@ -3,11 +3,14 @@
 * EfficientNet-B0 from ``efficientnet-pytorch`` (``EfficientNet.from_name``). The paper recipes use the exact
   B0; the CPU recipes shrink it with the library's own ``width_coefficient`` / ``depth_coefficient`` knobs.
 * The DINOv2 ViT-S/14 encoder of Depth-Anything-V2 as transformers' ``Dinov2Model`` (built from a
-  ``Dinov2Config``). The CPU recipes use a tiny ViT (fewer layers, smaller width and patch).
+  ``Dinov2Config``). The CPU recipes use a tiny ViT (fewer layers, smaller width and patch). Its position
+  embeddings are resized the way Depth-Anything-V2's own DINOv2 does (:func:`use_depth_anything_positions`), so
+  the frozen tokens equal the original's at every input size, not only at 518 x 518.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -121,7 +124,72 @@ def build_dinov2(cfg: DepthEncoderConfig) -> nn.Module:
         layerscale_value=1.0,
         **cfg.extra,
     )
-    return Dinov2Model(conf)
+    return use_depth_anything_positions(Dinov2Model(conf))
+
+
+# Depth-Anything-V2's DINOv2 resizes its stored position-embedding grid (37 x 37 at 518 px) with
+# ``scale_factor = (n + 0.1) / 37`` (its ``interpolate_offset``), bicubic, no antialias, in float32; transformers
+# asks for ``size = n`` instead, which samples the grid at slightly different places. We swap the embeddings'
+# class for a subclass with the original rule (same parameters and state-dict keys).
+DAV2_INTERPOLATE_OFFSET = 0.1
+_DAV2_EMBEDDINGS = None
+
+
+def _dav2_embeddings_class():
+    global _DAV2_EMBEDDINGS
+    if _DAV2_EMBEDDINGS is None:
+        from transformers.models.dinov2.modeling_dinov2 import Dinov2Embeddings
+
+        def interpolate_pos_encoding(self, embeddings: torch.Tensor, height: int, width: int) -> torch.Tensor:
+            return dav2_position_embeddings(self.position_embeddings, height, width, _patch_hw(self))
+
+        cls = type("DepthAnythingV2Embeddings", (Dinov2Embeddings,),
+                   {"interpolate_pos_encoding": interpolate_pos_encoding, "__module__": __name__,
+                    "__doc__": "Dinov2Embeddings with Depth-Anything-V2's position-embedding interpolation."})
+        _DAV2_EMBEDDINGS = cls
+    return _DAV2_EMBEDDINGS
+
+
+def __getattr__(name):  # lets pickle find the lazily made class (transformers is imported only when needed)
+    if name == "DepthAnythingV2Embeddings":
+        return _dav2_embeddings_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _patch_hw(emb) -> tuple[int, int]:
+    p = emb.patch_embeddings.patch_size
+    return (int(p[0]), int(p[1])) if isinstance(p, (tuple, list)) else (int(p), int(p))
+
+
+def dav2_position_embeddings(pos: torch.Tensor, height: int, width: int, patch: tuple[int, int],
+                             offset: float = DAV2_INTERPOLATE_OFFSET) -> torch.Tensor:
+    """(1, 1 + N, C) stored embeddings -> (1, 1 + h*w, C) for an input of height x width pixels, as DA-V2 does."""
+    n = pos.shape[1] - 1
+    rows, cols = int(height) // patch[0], int(width) // patch[1]
+    if rows * cols == n and int(height) == int(width):  # the original skips only square inputs of the stored grid
+        return pos
+    side = int(round(math.sqrt(n)))
+    if side * side != n:
+        raise ValueError(f"position embeddings of {n} patches are not a square grid")
+    dim = pos.shape[-1]
+    grid = pos[:, 1:].float().reshape(1, side, side, dim).permute(0, 3, 1, 2)
+    out = torch.nn.functional.interpolate(grid, scale_factor=((rows + offset) / side, (cols + offset) / side),
+                                          mode="bicubic", align_corners=False, antialias=False)
+    if tuple(out.shape[-2:]) != (rows, cols):
+        raise ValueError(f"position-embedding interpolation gave {tuple(out.shape[-2:])}, expected {(rows, cols)}")
+    out = out.permute(0, 2, 3, 1).reshape(1, rows * cols, dim).to(pos.dtype)
+    return torch.cat([pos[:, :1], out], dim=1)
+
+
+def use_depth_anything_positions(model: nn.Module) -> nn.Module:
+    """Give every ``Dinov2Embeddings`` inside ``model`` DA-V2's interpolation (in place; returns the model)."""
+    from transformers.models.dinov2.modeling_dinov2 import Dinov2Embeddings
+
+    cls = _dav2_embeddings_class()
+    for m in model.modules():
+        if isinstance(m, Dinov2Embeddings) and not isinstance(m, cls):
+            m.__class__ = cls
+    return model
 
 
 def dinov2_patch_tokens(model: nn.Module, images: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,8 @@
 * ``--weights-depth FILE``: either the original ``depth_anything_v2_vits.pth`` (keys ``pretrained.*`` for the
   DINOv2 encoder, ``depth_head.*`` for the DPT head, which is not used), a ``.safetensors`` file, or a transformers
   folder (``Dinov2Model`` or ``DepthAnythingForDepthEstimation`` saved with safetensors). Keys are mapped onto
-  transformers' ``Dinov2Model`` names by :func:`map_depth_anything_keys`.
+  transformers' ``Dinov2Model`` names by :func:`map_depth_anything_keys`, in whichever attention naming the installed
+  transformers uses (4.x ``attention.attention.query``, 5.x ``attention.q_proj``; read from the model itself).
 
 Every mismatch (missing, unexpected, wrong shape) is an error naming the file and the keys.
 """
@@ -123,8 +124,25 @@ _DAV2_TOP = {
     "pretrained.norm.weight": "layernorm.weight",
     "pretrained.norm.bias": "layernorm.bias",
 }
-# Older transformers releases named the attention projections differently.
-_HF_LEGACY = [
+# The DPT decoder of the original files (``depth_head.*``) -> DepthAnythingForDepthEstimation's neck and head.
+# The fusion blocks run in reverse order: refinenet4 is transformers' fusion layer 0.
+_DAV2_HEAD = [
+    (re.compile(r"^depth_head\.projects\.(\d)\.(weight|bias)$"), "neck.reassemble_stage.layers.{0}.projection.{1}"),
+    (re.compile(r"^depth_head\.resize_layers\.([013])\.(weight|bias)$"), "neck.reassemble_stage.layers.{0}.resize.{1}"),
+    (re.compile(r"^depth_head\.scratch\.layer([1-4])_rn\.weight$"), "neck.convs.{0-1}.weight"),
+    (re.compile(r"^depth_head\.scratch\.refinenet([1-4])\.out_conv\.(weight|bias)$"),
+     "neck.fusion_stage.layers.{4-0}.projection.{1}"),
+    (re.compile(r"^depth_head\.scratch\.refinenet([1-4])\.resConfUnit([12])\.conv([12])\.(weight|bias)$"),
+     "neck.fusion_stage.layers.{4-0}.residual_layer{1}.convolution{2}.{3}"),
+    (re.compile(r"^depth_head\.scratch\.output_conv1\.(weight|bias)$"), "head.conv1.{0}"),
+    (re.compile(r"^depth_head\.scratch\.output_conv2\.0\.(weight|bias)$"), "head.conv2.{0}"),
+    (re.compile(r"^depth_head\.scratch\.output_conv2\.2\.(weight|bias)$"), "head.conv3.{0}"),
+]
+
+# transformers names a DINOv2 block's attention projections in two ways: 4.x ``attention.attention.query`` ...
+# ``attention.output.dense``, 5.x ``attention.q_proj`` ... ``attention.o_proj``. We map files to 5.x names and then
+# to whatever scheme the model we load into uses (read from its own state_dict), so both generations load.
+_ATTN_LEGACY_TO_CURRENT = [
     (".attention.attention.query.", ".attention.q_proj."),
     (".attention.attention.key.", ".attention.k_proj."),
     (".attention.attention.value.", ".attention.v_proj."),
@@ -132,24 +150,60 @@ _HF_LEGACY = [
 ]
 
 
-def map_depth_anything_keys(state: dict[str, torch.Tensor], path: Path) -> dict[str, torch.Tensor]:
-    """Original Depth-Anything-V2 keys (``pretrained.*``) -> transformers ``Dinov2Model`` keys.
+def uses_legacy_attention_names(keys) -> bool:
+    """True when a state dict (its keys) names attention the transformers 4.x way."""
+    return any(".attention.attention.query." in k for k in keys)
 
-    ``pretrained.blocks.i.attn.qkv.{weight,bias}`` (3C, C) is split into ``q_proj``/``k_proj``/``v_proj``;
-    ``depth_head.*`` (the DPT decoder) is dropped; any other key is reported as unexpected.
+
+def to_naming_of(state: dict[str, torch.Tensor], target_keys) -> dict[str, torch.Tensor]:
+    """Rename the attention keys of ``state`` (either scheme) into the scheme ``target_keys`` use."""
+    legacy = uses_legacy_attention_names(target_keys)
+    out = {}
+    for k, v in state.items():
+        for old, new in _ATTN_LEGACY_TO_CURRENT:
+            k = k.replace(new, old) if legacy else k.replace(old, new)
+        out[k] = v
+    return out
+
+
+def _head_key(k: str) -> str | None:
+    for pattern, template in _DAV2_HEAD:
+        m = pattern.match(k)
+        if m:
+            g = m.groups()
+            return (template.replace("{0-1}", str(int(g[0]) - 1)).replace("{4-0}", str(4 - int(g[0])))
+                    .format(*g))
+    return None
+
+
+def map_depth_anything_keys(state: dict[str, torch.Tensor], path: Path, with_head: bool = False
+                            ) -> dict[str, torch.Tensor]:
+    """Original Depth-Anything-V2 keys (``pretrained.*``, ``depth_head.*``) -> transformers keys (5.x names).
+
+    ``pretrained.blocks.i.attn.qkv.{weight,bias}`` (3C, C) is split into ``q_proj``/``k_proj``/``v_proj``.
+    ``with_head=False``: the ``Dinov2Model`` encoder only (``depth_head.*`` dropped). ``with_head=True``: a whole
+    ``DepthAnythingForDepthEstimation`` (encoder under ``backbone.``, the DPT decoder as ``neck.*`` / ``head.*``).
+    Any other key is reported as unexpected.
     """
     out: dict[str, torch.Tensor] = {}
     unknown = []
+    pre = "backbone." if with_head else ""
     for k, v in state.items():
         if k.startswith("depth_head."):
+            if with_head:
+                hk = _head_key(k)
+                if hk is None:
+                    unknown.append(k)
+                else:
+                    out[hk] = v
             continue
         if k in _DAV2_TOP:
-            out[_DAV2_TOP[k]] = v
+            out[pre + _DAV2_TOP[k]] = v
             continue
         m = _DAV2_BLOCK.match(k)
         if m:
             i, rest = m.group(1), m.group(2)
-            base = f"encoder.layer.{i}."
+            base = f"{pre}encoder.layer.{i}."
             if rest in ("attn.qkv.weight", "attn.qkv.bias"):
                 kind = rest.rsplit(".", 1)[1]
                 q, kk, vv = torch.chunk(v, 3, dim=0)
@@ -164,15 +218,17 @@ def map_depth_anything_keys(state: dict[str, torch.Tensor], path: Path) -> dict[
     if unknown:
         raise WeightsError(
             f"{path}: keys that are not part of a Depth-Anything-V2 ViT checkpoint: [{_summarise(unknown)}]; "
-            "pass depth_anything_v2_vits.pth (original key names) or a transformers Dinov2/DepthAnything folder"
+            "pass an original Depth-Anything-V2 .pth (depth_anything_v2_vits.pth, "
+            "depth_anything_v2_metric_hypersim_vitb.pth) or a transformers Dinov2/DepthAnything folder"
         )
-    if "embeddings.mask_token" in out and out["embeddings.mask_token"].ndim == 3:
-        out["embeddings.mask_token"] = out["embeddings.mask_token"].reshape(1, -1)
+    mk = pre + "embeddings.mask_token"
+    if mk in out and out[mk].ndim == 3:
+        out[mk] = out[mk].reshape(1, -1)
     return out
 
 
 def _map_transformers_keys(state: dict[str, torch.Tensor], path: Path) -> dict[str, torch.Tensor]:
-    """A transformers Dinov2Model / DepthAnythingForDepthEstimation state dict -> Dinov2Model keys."""
+    """A transformers Dinov2Model / DepthAnythingForDepthEstimation state dict -> Dinov2Model keys (5.x names)."""
     has_backbone = any(k.startswith("backbone.") for k in state)
     out = {}
     for k, v in state.items():
@@ -180,10 +236,8 @@ def _map_transformers_keys(state: dict[str, torch.Tensor], path: Path) -> dict[s
             if not k.startswith("backbone."):
                 continue  # the DPT neck / head of DepthAnythingForDepthEstimation
             k = k[len("backbone."):]
-        for old, new in _HF_LEGACY:
-            k = k.replace(old, new)
         out[k] = v
-    return out
+    return to_naming_of(out, ())
 
 
 def read_depth_state(path: str | Path) -> tuple[dict[str, torch.Tensor], Path]:
@@ -215,6 +269,7 @@ def load_depth_weights(encoder: nn.Module, path: str | Path) -> str:
         digest = h.hexdigest()
     else:
         digest = sha256_of(p)
+    state = to_naming_of(state, encoder.state_dict().keys())
     load_strict(encoder, state, p, "DINOv2 depth encoder (Depth-Anything-V2 ViT)")
     return digest
 
