@@ -62,8 +62,10 @@ def _summarise(keys, limit: int = 8) -> str:
     return ", ".join(keys[:limit]) + more
 
 
-def load_strict(module: nn.Module, state: dict[str, torch.Tensor], path: Path, what: str) -> None:
-    """Copy ``state`` into ``module`` only if keys and shapes match exactly; else a WeightsError naming them."""
+def load_strict(module: nn.Module, state: dict[str, torch.Tensor], path: Path, what: str, assign: bool = False) -> None:
+    """Copy ``state`` into ``module`` only if keys and shapes match exactly; else a WeightsError naming them.
+
+    ``assign=True`` takes the file's tensors as the parameters (for a model built on the meta device, no init)."""
     own = module.state_dict()
     missing = set(own) - set(state)
     unexpected = set(state) - set(own)
@@ -86,7 +88,7 @@ def load_strict(module: nn.Module, state: dict[str, torch.Tensor], path: Path, w
             "ViT-S, depth_anything_v2_vits.pth), "
             "or change the model settings in the recipe to match the file."
         )
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True)
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True, assign=assign)
 
 
 def load_effnet_weights(net: nn.Module, path: str | Path) -> str:
@@ -171,8 +173,11 @@ def _head_key(k: str) -> str | None:
         m = pattern.match(k)
         if m:
             g = m.groups()
-            return (template.replace("{0-1}", str(int(g[0]) - 1)).replace("{4-0}", str(4 - int(g[0])))
-                    .format(*g))
+            if "{0-1}" in template:
+                template = template.replace("{0-1}", str(int(g[0]) - 1))
+            if "{4-0}" in template:
+                template = template.replace("{4-0}", str(4 - int(g[0])))
+            return template.format(*g)
     return None
 
 
