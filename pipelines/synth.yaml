@@ -30,6 +30,10 @@ nav:
   min_geodesic_m: 7.5
   max_geodesic_m: 30.0
   max_height_range_m: 0.05  # stairs excluded
+  # training paths: clearance (default) = prefer room to the walls: a cell within cost_clearance_m of the
+  # clearance limit costs up to 1 + cost_weight times its length; geodesic = plain shortest paths (hug walls).
+  # Why clearance by default: docs/benchmark.md. Benchmark episodes always use BENCHMARK_NAV (below).
+  path_cost: clearance
   cost_clearance_m: 0.6
   cost_weight: 3.0
   smoothing_m: 0.4
@@ -38,7 +42,9 @@ procedural: {}              # overrides of the generator's parameters (sim/scene
 purposes:
   scalenet: {spacing_m: 0.10}
   policy: {spacing_m: 0.25}
-  benchmark: {spacing_m: 0.25}
+  # the paper's benchmark: plain geodesic shortest paths for a 0.17 m robot (no margin, no smoothing),
+  # "shortest paths that force the robot to navigate near walls" (sim/navgrid.py BENCHMARK_NAV)
+  benchmark: {spacing_m: 0.25, nav: {path_cost: geodesic, margin_m: 0.0, smoothing_m: 0.0}}
 labels:
   horizon: 8
   context: 4

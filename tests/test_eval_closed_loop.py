@@ -172,7 +172,8 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
     out2 = tmp_path / "report2"
     res = CliRunner().invoke(app, [
         "eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--scale", "oracle", "--control", "position",
-        "--metricnav", "--samples", "6", "--seeds", "1", "--max-steps", "3", "--limit", "1", "--render-size", "32",
+        "--metricnav", "--depth-source", "sim", "--samples", "6", "--seeds", "1", "--max-steps", "3", "--limit", "1",
+        "--render-size", "32",
         "--trajectory-plots", "0", "--out", str(out2)])
     assert res.exit_code == 0, res.output
     comb = tmp_path / "combined"
@@ -223,7 +224,7 @@ def test_trained_run_folders_in_the_loop_with_metricnav(bench, small_runs, tmp_p
     res = CliRunner().invoke(app, [
         "eval", "sim", "--episodes", str(bench), "--policy", str(nomad), "--scale", f"scalenet:{scalenet}",
         "--scale", "constant", "--control", "position", "--guidance", "none", "--guidance", "metricnav",
-        "--samples", "6", "--seeds", "1", "--max-steps", "2", "--limit", "1", "--render-size", "32",
+        "--depth-source", "sim", "--samples", "6", "--seeds", "1", "--max-steps", "2", "--limit", "1", "--render-size", "32",
         "--trajectory-plots", "1", "--out", str(out)])
     assert res.exit_code == 0, res.output
     import pandas as pd

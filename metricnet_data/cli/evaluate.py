@@ -6,18 +6,23 @@ One invocation runs the grid policy x guidance x scale x controller on the same 
     # validate the harness: the oracle policy with the true scale should reach (almost) every goal
     metricnet-data eval sim --episodes bench --policy oracle --scale oracle --scale constant \
         --control position --control velocity --workers 2 --out eval/oracle
-    # the paper's table: NoMaD / FlowNav with the constant v_max/f scale and MetricNet, both controllers
+    # NoMaD / FlowNav with the constant v_max/f scale and MetricNet, both controllers, both modes (the box plots)
     metricnet-data eval sim --episodes bench --policy runs/nomad --policy runs/flownav \
-        --scale constant --scale scalenet:runs/scalenet --control velocity --control position --out eval/policies
-    # MetricNav (guided NoMaD + MetricNet) and the NaviDiffusor-style variant (collision guidance only)
+        --scale constant --scale scalenet:runs/scalenet --control velocity --control position \
+        --mode navigation --mode exploration --out eval/policies
+    # NaviDiffusor (NoMaD + its collision guidance) and MetricNav (NoMaD + MetricNet + guidance; T_W = 1 under
+    # velocity control, as the paper runs it), depth from Depth-Anything-V2 metric
     metricnet-data eval sim --episodes bench --policy runs/nomad --scale scalenet:runs/scalenet \
-        --guidance metricnav --guidance navidiffusor --control position --control velocity \
-        --depth-source model --weights-depth Depth-Anything-V2-Metric-Indoor-Base-hf --out eval/metricnav
+        --guidance navidiffusor --guidance metricnav --control velocity --control position \
+        --weights-depth Depth-Anything-V2-Metric-Indoor-Base-hf --out eval/guided
     # one table from several runs, or from slices run on different machines (--num-shards K --shard-index I)
-    metricnet-data eval combine eval/oracle eval/policies eval/metricnav --out eval/all
+    metricnet-data eval combine eval/oracle eval/policies eval/guided --out eval/all
 
-``--metricnav`` is short for ``--guidance metricnav``. ``--mode exploration`` masks the goal and scores the
-distance travelled before the first collision. Report files: see ``evaluation/report.py``.
+``--metricnav`` is short for ``--guidance metricnav``; ``metricnav-no-goal`` is MetricNav without its goal terms
+(an ablation). ``--depth-source sim`` replaces Depth-Anything-V2 by the renderer's depth (an ablation: every label
+says "sim depth"). ``--mode exploration`` masks the goal and scores the distance travelled before the first
+collision. The budget is simulated time by default (``--budget time``); ``--budget steps`` is the literal 500
+steps. Report files: see ``evaluation/report.py``; the protocol's choices: ``docs/benchmark.md``.
 """
 
 from __future__ import annotations
@@ -35,23 +40,29 @@ eval_app = typer.Typer(help="Closed-loop evaluation in simulation (navigation / 
                        no_args_is_help=True)
 
 
-def _conditions(policies, scales, controls, guidance):
-    from ..evaluation.closed_loop import Condition
+def _conditions(policies, scales, controls, guidance, depth="model", target_index=3, metricnav_velocity_tw=1):
+    from ..evaluation.closed_loop import GUIDANCE, Condition, paper_target_index
 
     out = []
+    for t in (target_index, metricnav_velocity_tw):
+        if not 0 <= int(t) <= 7:
+            fail(f"--target-index / --metricnav-velocity-target-index must be a waypoint index 0..7, got {t}")
     for p, g, s, c in itertools.product(policies, guidance, scales, controls):
         if c not in ("position", "velocity"):
             fail(f"--control must be position or velocity, got {c!r}")
-        if g not in ("none", "metricnav", "navidiffusor"):
-            fail(f"--guidance must be none, metricnav or navidiffusor, got {g!r}")
-        if not (s in ("constant", "oracle") or s.startswith("constant:") or s.startswith("scalenet:")):
-            fail(f"--scale must be constant, constant:PHI, oracle or scalenet:RUN, got {s!r}")
+        if g not in GUIDANCE:
+            fail(f"--guidance must be one of {', '.join(GUIDANCE)}, got {g!r}")
+        if not (s in ("constant", "constant-renorm", "oracle") or s.startswith("constant:")
+                or s.startswith("constant-renorm:") or s.startswith("scalenet:")):
+            fail(f"--scale must be constant, constant:PHI, constant-renorm[:PHI], oracle or scalenet:RUN, got {s!r}")
         if s.startswith("scalenet:") and not Path(s.split(":", 1)[1]).exists():
             fail(f"--scale {s}: no such MetricNet run folder {s.split(':', 1)[1]!r} (train one with "
                  f"`metricnet-data train scalenet --out RUN`)")
         if p != "oracle" and not Path(p).exists():
             fail(f"--policy {p}: no such run folder (a `metricnet-data train nomad|flownav --out RUN` folder, or oracle)")
-        out.append(Condition(policy=p, scale=s, control=c, guidance=g))
+        tw = paper_target_index(g, c, target_index, metricnav_velocity_tw)
+        out.append(Condition(policy=p, scale=s, control=c, guidance=g, target_index=tw,
+                             depth="" if g == "none" else depth))
     return out
 
 
@@ -65,12 +76,27 @@ def sim(
     control: List[str] = typer.Option(["position"], "--control", help="position | velocity (repeatable)."),
     metricnav: bool = typer.Option(False, "--metricnav", help="Run with MetricNav guidance (same as --guidance metricnav)."),
     guidance: List[str] = typer.Option([], "--guidance",
-                                       help="none | metricnav | navidiffusor (repeatable; default none)."),
-    depth_source: str = typer.Option("sim", "--depth-source", help="MetricNav depth: sim (renderer) or model."),
+                                       help="none | metricnav | navidiffusor | metricnav-no-goal (repeatable; "
+                                            "default none)."),
+    depth_source: str = typer.Option("model", "--depth-source",
+                                     help="Depth for MetricNav / NaviDiffusor: model (Depth-Anything-V2 metric, the "
+                                          "paper's; needs --weights-depth) or sim (the renderer's: an ablation, "
+                                          "labelled 'sim depth')."),
     weights_depth: Optional[Path] = typer.Option(None, "--weights-depth",
-                                                 help="Depth-Anything-V2 metric weights (folder or file)."),
+                                                 help="Depth-Anything-V2 metric weights: a transformers folder, e.g. "
+                                                      "Depth-Anything-V2-Metric-Indoor-Base-hf, or a state-dict file."),
+    target_index: int = typer.Option(3, "--target-index", help="T_W: the last executed waypoint (0-based; the paper: 3)."),
+    metricnav_velocity_tw: int = typer.Option(1, "--metricnav-velocity-target-index",
+                                              help="T_W of MetricNav under velocity control (the paper: 1)."),
+    goal_waypoint: int = typer.Option(5, "--goal-waypoint",
+                                      help="MetricNav: 0-based index of waypoint N for the goal direction (5)."),
+    budget: str = typer.Option("time", "--budget",
+                               help="time: --budget-factor x path length / v_max of simulated time (both controllers "
+                                    "could finish); steps: --max-steps (500) steps."),
+    budget_factor: float = typer.Option(2.0, "--budget-factor", help="Time budget in units of path length / v_max."),
     seeds: int = typer.Option(5, "--seeds", help="Seeds per episode (0..N-1)."),
-    max_steps: int = typer.Option(500, "--max-steps"),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps",
+                                            help="Step cap (default: 500 with --budget steps, none with time)."),
     workers: int = typer.Option(1, "--workers", help="Worker processes over (episode, seed)."),
     mode: List[str] = typer.Option(["navigation"], "--mode", help="navigation | exploration (repeatable)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N episodes."),
@@ -102,16 +128,26 @@ def sim(
     g = list(guidance) or (["metricnav"] if metricnav else ["none"])
     if metricnav and "metricnav" not in g:
         g.append("metricnav")
-    if depth_source not in ("sim", "model"):
-        fail(f"--depth-source must be sim or model, got {depth_source!r}")
-    if depth_source == "model" and weights_depth is None and any(x != "none" for x in g):
-        fail("--depth-source model needs --weights-depth FILE (a local Depth-Anything-V2 metric checkpoint)")
+    from ..evaluation.closed_loop import BUDGETS, DEPTH_SOURCES
+    from ..evaluation.depth import NO_WEIGHTS
+
+    if depth_source not in DEPTH_SOURCES:
+        fail(f"--depth-source must be model or sim, got {depth_source!r}")
+    if depth_source == "model" and any(x != "none" for x in g):
+        if weights_depth is None:
+            fail(NO_WEIGHTS)
+        if not weights_depth.exists():
+            fail(f"--weights-depth {weights_depth}: no such file or folder. {NO_WEIGHTS}")
     for m in mode:
         if m not in ("navigation", "exploration"):
             fail(f"--mode must be navigation or exploration, got {m!r}")
-    if seeds < 1 or max_steps < 1 or workers < 1:
-        fail("--seeds, --max-steps and --workers must be at least 1")
-    conds = _conditions(policy, scale, control, g)
+    if budget not in BUDGETS:
+        fail(f"--budget must be {' or '.join(BUDGETS)}, got {budget!r}")
+    if seeds < 1 or (max_steps is not None and max_steps < 1) or workers < 1 or budget_factor <= 0:
+        fail("--seeds, --max-steps and --workers must be at least 1, --budget-factor positive")
+    if not 0 <= goal_waypoint <= 7:
+        fail(f"--goal-waypoint must be a waypoint index 0..7, got {goal_waypoint}")
+    conds = _conditions(policy, scale, control, g, depth_source, target_index, metricnav_velocity_tw)
     if num_shards < 1 or not (0 <= shard_index < num_shards):
         fail(f"--shard-index must be in [0, {num_shards}) (got {shard_index})")
     eps = load_episodes(episodes, limit=limit)[shard_index::num_shards]
@@ -120,14 +156,16 @@ def sim(
     ids = [e.episode_id for e in eps]
     size = None if render_size <= 0 else int(render_size)
     base = LoopConfig(
+        budget=budget,
+        budget_factor=budget_factor,
         max_steps=max_steps,
         num_samples=policy_samples,
-        control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max),
-        metricnav=MetricNavConfig(num_samples=samples),
+        control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max, target_index=target_index),
+        metricnav=MetricNavConfig(num_samples=samples, goal_waypoint=goal_waypoint),
         depth_source=depth_source,
     )
     console.print(f"{len(eps)} episodes x {seeds} seeds x {len(conds)} conditions x {len(mode)} mode(s), "
-                  f"{workers} worker(s)")
+                  f"{workers} worker(s); {base.describe_budget()}")
     rows, results_all, rates = [], [], {}
     for m in mode:
         cfg = replace(base, mode=m)
@@ -141,7 +179,7 @@ def sim(
     settings = {
         "episodes": str(episodes), "episode_ids": ids, "seeds": seeds, "conditions": [c.__dict__ for c in conds],
         "modes": list(mode), "loop": base.to_dict(), "render_size": size, "steps_per_second_per_worker": rates,
-        "weights_depth": str(weights_depth) if weights_depth else None,
+        "weights_depth": str(weights_depth) if weights_depth else None, "budget": base.describe_budget(),
     }
     tables = write_report(out, rows, settings, figs)
     for m, t in tables.items():

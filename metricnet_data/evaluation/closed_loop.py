@@ -7,12 +7,19 @@ One episode = one topomap, one seed, one condition (policy x scale x controller 
   (oldest first; the first frame repeated at the start);
 * localisation uses the true pose: a node counts as reached within 0.5 m; the goal image is the node 3 ahead of
   the closest reached node (exploration mode passes no goal);
-* the policy's normalised waypoints are renormalised to mean step 1 and multiplied by the scale, then executed by
-  the controller, which checks the disc footprint (radius 0.17 m) along the motion;
-* the score freezes at the first collision; at most 500 steps.
+* the policy's normalised waypoints are made metric by the scale (MetricNet and the oracle: renormalised to mean
+  step 1, then times phi; the constant scale: the raw output times v_max / f, the paper's tuned-scale equation),
+  then executed by the controller up to waypoint T_W, checking the disc footprint (radius 0.17 m) along the motion;
+* the score freezes at the first collision;
+* the budget (``LoopConfig.budget``): by default simulated *time*, ``budget_factor`` x the episode's path length
+  / v_max, with each position-control step taking its rotate-translate time (turn at w_max, drive at v_max) and
+  each velocity step one control period, so both controllers could finish every episode; ``"steps"`` is the
+  literal 500-step budget, under which velocity control (at most v_max / f = 0.05 m a step, 25 m in 500 steps)
+  cannot finish long episodes at all. See ``docs/benchmark.md``.
 
-Metrics: navigation = fraction of the topomap reached before the first collision (highest reached node index over
-the last index, so 0 at the spawn and 1 at the goal); exploration = metres travelled before the first collision.
+Metrics: navigation = fraction of the topomap reached before the first collision, counted from the spawn: (highest
+reached node - nodes already reached at the spawn) / (last node - nodes reached at the spawn), so a robot that
+never moves scores 0 and one at the goal 1; exploration = metres travelled before the first collision.
 """
 
 from __future__ import annotations
@@ -32,12 +39,21 @@ from .controllers import (
     NetworkScale,
     OracleScale,
     ScaleContext,
+    apply_scale,
     execute,
-    metric_waypoints,
 )
-from .metricnav import MetricNavConfig
+from .metricnav import MetricNavConfig, NaviDiffusorConfig
 
 ROBOT_RADIUS = 0.17  # TurtleBot 4
+GUIDANCE = ("none", "metricnav", "navidiffusor", "metricnav-no-goal")
+DEPTH_SOURCES = ("model", "sim")
+BUDGETS = ("time", "steps")
+METRICNAV_VELOCITY_TW = 1  # the paper benchmarks MetricNav under velocity control with T_W = 1
+
+
+def paper_target_index(guidance: str, control: str, default: int = 3, metricnav_velocity: int = METRICNAV_VELOCITY_TW):
+    """T_W of a condition as the paper runs it: 3 everywhere, except MetricNav under velocity control (1)."""
+    return int(metricnav_velocity) if (guidance == "metricnav" and control == "velocity") else int(default)
 
 
 class World(Protocol):
@@ -59,16 +75,22 @@ class Condition:
     """One column/row cell of the results table."""
 
     policy: str = "oracle"  # "oracle" or a training run folder
-    scale: str = "oracle"  # "constant", "oracle" or "scalenet:RUN"
+    scale: str = "oracle"  # "constant", "constant-renorm", "oracle" or "scalenet:RUN"
     control: str = "position"  # "position" or "velocity"
-    guidance: str = "none"  # "none", "metricnav" or "navidiffusor"
+    guidance: str = "none"  # "none", "metricnav", "navidiffusor" or "metricnav-no-goal"
+    target_index: int | None = None  # T_W; None: LoopConfig.control.target_index (3)
+    depth: str = ""  # guided conditions: "model" (Depth-Anything-V2) or "sim"; "": LoopConfig.depth_source
 
     @property
     def label(self) -> str:
         pol = "oracle" if self.policy == "oracle" else _short(self.policy)
         sc = "scalenet" if self.scale.startswith("scalenet") else self.scale
         g = "" if self.guidance == "none" else f"+{self.guidance}"
-        return f"{pol}{g}/{sc}/{self.control}"
+        if self.guidance != "none" and self.depth == "sim":
+            g += "(sim depth)"
+        paper = paper_target_index(self.guidance, self.control)
+        tw = "" if self.target_index is None or self.target_index == paper else f"/T_W={self.target_index}"
+        return f"{pol}{g}/{sc}/{self.control}{tw}"
 
 
 def _short(path: str) -> str:
@@ -80,7 +102,10 @@ def _short(path: str) -> str:
 
 @dataclass
 class LoopConfig:
-    max_steps: int = 500
+    # the budget: "time" (default) = budget_factor x path length / v_max of simulated time; "steps" = max_steps
+    budget: str = "time"
+    budget_factor: float = 2.0
+    max_steps: int | None = None  # a cap on steps (both budgets); None: 500 with the "steps" budget, none with time
     reach_radius: float = 0.5
     goal_offset: int = 3
     robot_radius: float = ROBOT_RADIUS
@@ -91,12 +116,45 @@ class LoopConfig:
     window: int = 12  # localisation window: nodes progress-window..progress+window can be reached
     control: ControlConfig = field(default_factory=ControlConfig)
     metricnav: MetricNavConfig = field(default_factory=MetricNavConfig)
+    navidiffusor: NaviDiffusorConfig = field(default_factory=NaviDiffusorConfig)
     constant_phi: float | None = None  # default: control.v_max / control.rate_hz
-    depth_source: str = "sim"  # MetricNav depth: "sim" (the renderer's) or "model" (Depth-Anything-V2)
+    # guided conditions' depth unless the condition names one: "model" (Depth-Anything-V2 metric, the paper's) or
+    # "sim" (the renderer's ground truth: the ablation, labelled "sim depth" everywhere)
+    depth_source: str = "model"
     record_path: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def step_cap(self) -> int | None:
+        if self.max_steps is not None:
+            return int(self.max_steps)
+        return 500 if self.budget == "steps" else None
+
+    def time_limit(self, path_length: float) -> float:
+        """Simulated seconds an episode of ``path_length`` metres may take (inf with the step budget)."""
+        if self.budget == "steps":
+            return math.inf
+        if self.budget != "time":
+            raise ValueError(f"unknown budget {self.budget!r}: use {' or '.join(BUDGETS)}")
+        return float(self.budget_factor) * float(path_length) / float(self.control.v_max)
+
+    def budget_key(self) -> str:
+        """Short form for result rows: ``time:2x`` (``,cap:N`` when capped) or ``steps:N``."""
+        cap = self.step_cap()
+        if self.budget == "steps":
+            return f"steps:{cap}"
+        return f"time:{self.budget_factor:g}x" + (f",cap:{cap}" if cap is not None else "")
+
+    def describe_budget(self) -> str:
+        cap = self.step_cap()
+        capped = f", capped at {cap} steps" if cap is not None and self.budget == "time" else ""
+        if self.budget == "steps":
+            return f"step budget: {cap} steps per episode (one plan and one control period or motion per step)"
+        return (f"time budget: {self.budget_factor:g} x the episode's path length / v_max ({self.control.v_max:g} m/s) "
+                f"of simulated time; a position-control step takes its rotate-translate time, a velocity step one "
+                f"control period (1/{self.control.rate_hz:g} s), so both controllers could finish every "
+                f"episode{capped}")
 
 
 @dataclass
@@ -116,18 +174,33 @@ class EpisodeResult:
     path: np.ndarray | None = None  # (M, 3) poses, for plots
     seconds: float = 0.0
     timings: dict = field(default_factory=dict)  # seconds spent in render / plan / control
+    start_index: int = 0  # nodes already reached at the spawn (within the reach radius)
+    target_index: int = 3  # T_W used
+    depth: str = "none"  # depth behind the guidance: "model", "sim" or "none" (no guidance)
+    policy_kind: str = ""  # "nomad", "flownav", "oracle", ... (from the run folder)
+    sim_time: float = 0.0  # simulated seconds the episode took
+    time_limit: float = math.inf  # the time budget (inf with the step budget)
+    budget: str = ""  # LoopConfig.budget_key()
 
     def row(self) -> dict:
         d = {
             "episode": self.episode_id,
             "seed": self.seed,
             "policy": self.condition.policy,
+            "policy_kind": self.policy_kind,
             "scale": self.condition.scale,
             "control": self.condition.control,
             "guidance": self.condition.guidance,
+            "target_index": self.target_index,
+            "depth": self.depth,
             "condition": self.condition.label,
             "mode": self.mode,
             "steps": self.steps,
+            "sim_time": self.sim_time,
+            "time_limit": self.time_limit if math.isfinite(self.time_limit) else -1.0,
+            "budget": self.budget,
+            "protocol": 2,
+            "start_index": self.start_index,
             "reached_index": self.reached_index,
             "num_nodes": self.num_nodes,
             "fraction": self.fraction,
@@ -269,10 +342,15 @@ def make_policy(spec: str):
 
 
 def make_scale(spec: str, cfg: LoopConfig):
+    default_phi = cfg.constant_phi if cfg.constant_phi is not None else cfg.control.constant_phi
     if spec == "constant":
-        return ConstantScale(cfg.constant_phi if cfg.constant_phi is not None else cfg.control.constant_phi)
+        return ConstantScale(default_phi)
     if spec.startswith("constant:"):
         return ConstantScale(float(spec.split(":", 1)[1]))
+    if spec == "constant-renorm":
+        return ConstantScale(default_phi, name="constant-renorm", renormalise=True)
+    if spec.startswith("constant-renorm:"):
+        return ConstantScale(float(spec.split(":", 1)[1]), name="constant-renorm", renormalise=True)
     if spec == "oracle":
         return OracleScale()
     if spec.startswith("scalenet:"):
@@ -283,7 +361,7 @@ def make_scale(spec: str, cfg: LoopConfig):
 
             _CACHE[key] = load_scalenet(run)
         return NetworkScale(_CACHE[key])
-    raise ValueError(f"unknown scale {spec!r}: use constant, constant:PHI, oracle or scalenet:RUN")
+    raise ValueError(f"unknown scale {spec!r}: use constant, constant:PHI, constant-renorm[:PHI], oracle or scalenet:RUN")
 
 
 def _as_generator(seed: int):
@@ -315,25 +393,33 @@ def plan_step(
     """Metric waypoints (8, 2) to execute for this step."""
     if cond.guidance == "none":
         wp = np.asarray(policy.sample(context, goal, cfg.num_samples, None, generator), dtype=np.float64)
-        wp = wp[:1]
-        phi = scale(wp, sctx)
-        return metric_waypoints(wp, phi)[0]
+        return apply_scale(scale, wp[:1], sctx)[0]
+    if cond.guidance not in GUIDANCE:
+        raise ValueError(f"unknown guidance {cond.guidance!r}: use {', '.join(GUIDANCE)}")
     from . import metricnav as mn
 
-    mcfg = cfg.metricnav if cond.guidance == "metricnav" else _replace(cfg.metricnav, variant="navidiffusor")
+    depth = frame_depth
+    if (cond.depth or cfg.depth_source) == "model":
+        if depth_model is None:
+            raise ValueError("depth source 'model' needs the Depth-Anything-V2 model (--weights-depth)")
+        depth = depth_model.predict(context[-1], camera)
+    if cond.guidance == "navidiffusor":
+        ncfg = cfg.navidiffusor
+        pts = mn.points_from_depth(depth, camera, max_depth=ncfg.max_depth)
+        guidance = mn.make_navidiffusor_guidance(mn.navidiffusor_cost_map(pts, ncfg, seed=seed), ncfg)
+        wp = np.asarray(policy.sample(context, goal, ncfg.num_samples, guidance, generator), dtype=np.float64)
+        return apply_scale(scale, wp[:1], sctx)[0]
+    mcfg = cfg.metricnav if cond.guidance == "metricnav" else _replace(cfg.metricnav, variant="metricnav-no-goal")
     k = mcfg.num_samples
     first = np.asarray(policy.sample(context, goal, k, None, generator), dtype=np.float64)
     phi_first = np.asarray(scale(first, sctx), dtype=np.float64)
     phi = float(np.median(phi_first))
     goal_dir = mn.goal_direction(first, mcfg, seed=seed) if mcfg.variant == "metricnav" else None
-    depth = frame_depth
-    if cfg.depth_source == "model":
-        depth = depth_model.predict(context[-1], camera)
     pts = mn.points_from_depth(depth, camera, max_depth=mcfg.max_depth)
     cmap = mn.cost_map_from_points(pts, mcfg, seed=seed)
     guidance = mn.make_guidance(cmap, goal_dir, phi, mcfg)
     guided = np.asarray(policy.sample(context, goal, k, guidance, generator), dtype=np.float64)
-    metric = metric_waypoints(guided, np.asarray(scale(guided, sctx), dtype=np.float64))
+    metric = apply_scale(scale, guided, sctx)
     best, _ = mn.select(metric, cmap, goal_dir, mcfg)
     return metric[best]
 
@@ -382,17 +468,28 @@ def run_episode(
     pose = np.asarray(episode.start, dtype=np.float64).copy()
     loc.update(pose[None, :2])
     loc.progress = max(loc.progress, 0)
+    start_index = loc.progress  # nodes within the reach radius of the spawn: not progress the robot made
     spacing = episode.spacing
     context: deque = deque(maxlen=4)
     poses = [pose.copy()]
     distance, collided, collision_step, steps = 0.0, False, None, 0
     nav = cfg.mode == "navigation"
+    tw = cfg.control.target_index if cond.target_index is None else int(cond.target_index)
+    ctl = cfg.control if tw == cfg.control.target_index else _replace(cfg.control, target_index=tw)
+    depth_used = "none" if cond.guidance == "none" else (cond.depth or cfg.depth_source)
+    time_limit = cfg.time_limit(episode.length)
+    cap = cfg.step_cap()
+    sim_time = 0.0
     collides = _collider(world)
     clock = time.perf_counter
     tm = {"render": 0.0, "plan": 0.0, "control": 0.0}
     # the oracle knows only the topomap's path: in exploration mode its episode ends where that path ends
     stop_at_end = nav or getattr(policy, "privileged", False)
-    for step in range(cfg.max_steps):
+    step = -1
+    while True:
+        step += 1
+        if (cap is not None and step >= cap) or sim_time >= time_limit:
+            break
         if stop_at_end and loc.done:
             break
         t_a = clock()
@@ -414,9 +511,10 @@ def run_episode(
         )
         t_c = clock()
         tm["plan"] += t_c - t_b
-        motion = execute(cond.control, pose, metric, cfg.control, collides)
+        motion = execute(cond.control, pose, metric, ctl, collides)
         tm["control"] += clock() - t_c
         steps = step + 1
+        sim_time += motion.duration
         distance += motion.distance
         if cfg.record_path:
             poses.extend(motion.path[1:])
@@ -434,7 +532,7 @@ def run_episode(
         steps=steps,
         reached_index=loc.progress,
         num_nodes=n,
-        fraction=loc.progress / max(n - 1, 1),
+        fraction=(loc.progress - start_index) / max(n - 1 - start_index, 1),
         distance=float(distance),
         collided=collided,
         success=bool(loc.done),
@@ -442,4 +540,11 @@ def run_episode(
         path=np.asarray(poses) if cfg.record_path else None,
         seconds=time.perf_counter() - t0,
         timings=tm,
+        start_index=start_index,
+        target_index=tw,
+        depth=depth_used,
+        policy_kind=str(getattr(policy, "kind", "oracle" if getattr(policy, "privileged", False) else "policy")),
+        sim_time=float(sim_time),
+        time_limit=float(time_limit),
+        budget=cfg.budget_key(),
     )

@@ -66,6 +66,7 @@ class Motion:
     distance: float  # metres travelled without collision
     collided: bool = False
     collision_point: tuple[float, float] | None = None
+    duration: float = 0.0  # simulated seconds the motion took (at least one control period)
 
     @property
     def final(self) -> np.ndarray:
@@ -116,9 +117,9 @@ def execute_velocity(
     hit = first_hit(collides, path[1:, :2])
     if hit >= 0:
         p = path[1 + hit]
-        return Motion(path[: 1 + hit], v * h * hit, True, (float(p[0]), float(p[1])))
+        return Motion(path[: 1 + hit], v * h * hit, True, (float(p[0]), float(p[1])), duration=h * hit)
     path[-1, 2] = float(wrap_angle(path[-1, 2]))
-    return Motion(path, length, False)
+    return Motion(path, length, False, duration=cfg.dt)
 
 
 def _translate(pose: np.ndarray, goal_xy: np.ndarray, cfg: ControlConfig, collides: CollisionFn, path: list):
@@ -147,22 +148,27 @@ def execute_position(
 
     Waypoints are in the frame of ``pose`` (the pose at planning time). The footprint is a disc, so an in-place
     rotation cannot collide; the position is still checked once per rotation in case the start is in contact.
+    The motion's duration is the paper's rotate-translate timing (turn at w_max, drive at v_max), and at least
+    one control period (a plan is made once per period).
     """
     pose = np.asarray(pose, dtype=np.float64).copy()
     world = to_world(np.asarray(waypoints, dtype=np.float64)[: cfg.target_index + 1], pose[:2], float(pose[2]))
     path = [pose.copy()]
-    distance = 0.0
+    distance, seconds = 0.0, 0.0
     for target in world:
         d = target - pose[:2]
         if float(np.hypot(d[0], d[1])) < 1e-9:
             continue
-        pose = np.array([pose[0], pose[1], float(wrap_angle(math.atan2(d[1], d[0])))])
+        heading = float(wrap_angle(math.atan2(d[1], d[0])))
+        seconds += abs(float(wrap_angle(heading - pose[2]))) / cfg.w_max
+        pose = np.array([pose[0], pose[1], heading])
         path.append(pose)
         pose, done, hit = _translate(pose, target, cfg, collides, path)
         distance += done
+        seconds += done / cfg.v_max
         if hit is not None:
-            return Motion(np.stack(path), distance, True, hit)
-    return Motion(np.stack(path), distance, False)
+            return Motion(np.stack(path), distance, True, hit, duration=max(seconds, cfg.dt))
+    return Motion(np.stack(path), distance, False, duration=max(seconds, cfg.dt))
 
 
 def execute(
@@ -196,10 +202,15 @@ class Scale(Protocol):
 
 @dataclass
 class ConstantScale:
-    """The hand-tuned v_max / f (0.05 m for NoMaD at 0.2 m/s and 4 Hz)."""
+    """The hand-tuned v_max / f (0.05 m for NoMaD at 0.2 m/s and 4 Hz).
+
+    The paper's tuned-scale equation ``A = phi_tuned * A~`` multiplies the policy's raw output
+    (``renormalise=False``, the default, ``--scale constant``). ``--scale constant-renorm`` first rescales the
+    output to mean step 1, as MetricNet's scale is applied, so the two scales differ only in phi."""
 
     phi: float = 0.05
     name: str = "constant"
+    renormalise: bool = False
 
     def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:
         return np.full(len(waypoints_norm), float(self.phi))
@@ -211,6 +222,7 @@ class OracleScale:
 
     name: str = "oracle"
     fallback: float = 0.25
+    renormalise: bool = True  # phi is the true path's mean step: applied to the output at mean step 1
 
     def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:
         if ctx.true_path_ahead is None:
@@ -226,17 +238,30 @@ class NetworkScale:
     handle: object
     name: str = "scalenet"
     min_phi: float = 1e-3
+    renormalise: bool = True  # MetricNet predicts the mean step of the trajectory renormalised to mean step 1
 
     def __call__(self, waypoints_norm: np.ndarray, ctx: ScaleContext) -> np.ndarray:
         phi = np.asarray(self.handle.predict(ctx.frame, np.asarray(waypoints_norm, dtype=np.float32)), dtype=np.float64)
         return np.maximum(phi.reshape(-1), self.min_phi)
 
 
-def metric_waypoints(waypoints_norm: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """Renormalise to mean step 1 (what MetricNet was trained on), then multiply by phi: (K, H, 2) metres."""
+def metric_waypoints(waypoints_norm: np.ndarray, phi: np.ndarray, renormalise: bool = True) -> np.ndarray:
+    """(K, H, 2) metres: ``phi * waypoints``, after renormalising each trajectory to mean step 1 when
+    ``renormalise`` (what MetricNet was trained on; the oracle's phi is defined the same way). Without it the raw
+    output is multiplied, the paper's ``A = phi_tuned * A~`` for the constant scale."""
     wp = np.asarray(waypoints_norm, dtype=np.float64)
+    phi = np.asarray(phi, dtype=np.float64)[..., None, None]
+    if not renormalise:
+        return wp * phi
     own = np.maximum(phi_from_waypoints(wp), 1e-9)
-    return wp / own[..., None, None] * np.asarray(phi, dtype=np.float64)[..., None, None]
+    return wp / own[..., None, None] * phi
+
+
+def apply_scale(scale, waypoints_norm: np.ndarray, ctx: "ScaleContext") -> np.ndarray:
+    """The scale's metric waypoints (K, H, 2) for normalised ones (K, H, 2), honouring ``scale.renormalise``."""
+    wp = np.asarray(waypoints_norm, dtype=np.float64)
+    phi = np.asarray(scale(wp, ctx), dtype=np.float64)
+    return metric_waypoints(wp, phi, bool(getattr(scale, "renormalise", True)))
 
 
 @dataclass

@@ -22,6 +22,16 @@ import torch
 
 from ..models.weights import WeightsError, sha256_of
 
+SUGGESTED_WEIGHTS = "Depth-Anything-V2-Metric-Indoor-Base-hf"  # the paper's ViT-B with the metric indoor head
+
+NO_WEIGHTS = (
+    "MetricNav and NaviDiffusor take their metric depth from Depth-Anything-V2 (the paper's method, the default "
+    "--depth-source model), which needs --weights-depth PATH: a local transformers folder such as "
+    f"{SUGGESTED_WEIGHTS}/ (config.json + model.safetensors) or a state-dict file of it; no model hub is "
+    "contacted. Or pass --depth-source sim for the ablation with the simulator's true depth (its columns say "
+    "'sim depth')."
+)
+
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
@@ -59,10 +69,7 @@ class DepthModel:
 
     def __init__(self, weights: str | Path | None, input_size: int = 518, max_depth: float = 20.0):
         if not weights:
-            raise FileNotFoundError(
-                "--depth-source model needs --weights-depth: a local Depth-Anything-V2 metric checkpoint "
-                "(transformers folder or state-dict file); or use --depth-source sim"
-            )
+            raise FileNotFoundError(NO_WEIGHTS)
         from transformers import DepthAnythingForDepthEstimation
 
         p = Path(weights)

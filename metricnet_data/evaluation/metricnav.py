@@ -7,6 +7,12 @@ free space, negative inside obstacles) -> differentiable collision cost (bilinea
 waypoint and its left/right boundary points, plus a goal cost 1 - cos(waypoint N, goal direction). The goal
 direction comes from K samples by spherical k-means; guidance runs in the last denoising steps through the
 policy's ``guidance`` callback; the final sample maximises gamma * goal score + (1 - gamma) * collision score.
+``variant="metricnav-no-goal"`` drops the goal terms (an ablation; it is *not* NaviDiffusor).
+
+NaviDiffusor (Zeng et al., ICRA 2025), the paper's third baseline, is at the end of this module
+(``NaviDiffusorConfig``, ``navidiffusor_cost_map``, ``make_navidiffusor_guidance``): an unmodified NoMaD sampled
+once, guided away from obstacles from denoising timestep k <= 6 on, with its own obstacle-only cost map and a
+fixed scale of 0.4 inside the cost (not MetricNet). See ``docs/benchmark.md``.
 
 Every function below works on robot-frame coordinates: x forward, y left, z up (metres, z = 0 on the floor).
 """
@@ -27,7 +33,7 @@ from scipy import ndimage
 class MetricNavConfig:
     num_samples: int = 40  # K
     clusters: int = 3  # spherical k-means k
-    goal_waypoint: int = 4  # 0-based index of the waypoint whose direction defines a sample's heading (5th)
+    goal_waypoint: int = 5  # 0-based index of waypoint N (the spec's and the released code's 5; --goal-waypoint)
     alpha: float = 0.5  # goal cost weight
     beta: float = 0.01  # collision cost weight
     mu: float = 0.1  # guidance step size
@@ -43,7 +49,7 @@ class MetricNavConfig:
     truncation: float = 1.0  # metres: the SDF saturates beyond this distance from an obstacle
     smoothing: float = 1.5  # Gaussian sigma in cells
     max_depth: float = 20.0
-    variant: str = "metricnav"  # or "navidiffusor": collision guidance only, choice by collision score
+    variant: str = "metricnav"  # or "metricnav-no-goal": collision guidance only, choice by collision score
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -296,7 +302,7 @@ def make_guidance(
     (``models.handles`` convention: the returned tensor is subtracted).
     """
     g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
-    use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0
+    use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0  # "metricnav-no-goal": no goal term
     phi = max(float(phi), 1e-6)
 
     def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
@@ -361,3 +367,94 @@ def points_from_depth(
     pc = np.asarray(camera.unproject(pix[ok], dd[ok], kind=kind), dtype=np.float64)
     pc = pc[np.isfinite(pc).all(axis=1)]
     return np.asarray(camera.camera_to_robot(pc), dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# NaviDiffusor (the baseline as its authors released it, adapted to this project's guidance callback)
+
+
+@dataclass(frozen=True)
+class NaviDiffusorConfig:
+    """NaviDiffusor's deployment settings (its released navigation script and cost-map configuration)."""
+
+    num_samples: int = 1  # one trajectory, no selection
+    from_timestep: int = 6  # guidance on every denoising step whose timestep k <= 6 (k counts down to 0)
+    scale: float = 0.4  # fixed metres per normalised unit inside the cost (not MetricNet)
+    weight: float = 0.003  # collision-cost weight (the gradient is taken on weight * summed cost)
+    robot_width: float = 0.6  # left/right points at +-robot_width / 2 along the path normal
+    resolution: float = 0.04
+    x_range: tuple[float, float] = (0.0, 8.0)
+    y_range: tuple[float, float] = (-3.0, 3.0)
+    sigma_expand: float = 3.0  # cells: obstacle dilation (Gaussian) before thresholding
+    obstacle_threshold: float = 0.01
+    sigma_smooth: float = 3.0  # cells: smoothing of the final cost
+    ransac_threshold: float = 0.2
+    ransac_iterations: int = 100
+    max_obstacle_height: float = 3.0
+    max_depth: float = 20.0
+
+    def guided(self, step_index: int, num_steps: int) -> bool:
+        """Whether denoising step ``step_index`` (0 = noisiest) of ``num_steps`` is guided: timestep k <= 6."""
+        return (num_steps - 1 - int(step_index)) <= self.from_timestep
+
+
+def navidiffusor_cost_map(points_robot: np.ndarray, cfg: NaviDiffusorConfig, seed: int = 0) -> CostMap:
+    """NaviDiffusor's obstacle-only cost on the MetricNav grid (``CostMap.sdf`` holds the *cost* here).
+
+    Cells near obstacle points (Gaussian dilation, then a threshold) are obstacles; the cost is 0 in free space and ``log(d + e)`` inside obstacles, d the distance in cells to the nearest free cell,
+    then Gaussian-smoothed: unlike MetricNav's signed field it has no gradient in open free space, only near and
+    inside obstacles (the difference the paper points out).
+    """
+    pts = np.asarray(points_robot, dtype=np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1)] if len(pts) else np.zeros((0, 3))
+    res = cfg.resolution
+    x0, x1 = cfg.x_range
+    y0, y1 = cfg.y_range
+    nx = int(round((x1 - x0) / res)) + 1
+    ny = int(round((y1 - y0) / res)) + 1
+
+    def raster(xy: np.ndarray) -> np.ndarray:
+        grid = np.zeros((nx, ny), dtype=np.float64)
+        if len(xy):
+            i = np.round((xy[:, 0] - x0) / res).astype(np.int64)
+            j = np.round((xy[:, 1] - y0) / res).astype(np.int64)
+            ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+            grid[i[ok], j[ok]] = 1.0
+        return grid
+
+    obstacles = obstacle_points(pts, cfg, seed) if len(pts) else np.zeros((0, 2))
+    blocked = ndimage.gaussian_filter(raster(obstacles), cfg.sigma_expand) > cfg.obstacle_threshold
+    d = ndimage.distance_transform_edt(blocked)
+    cost = np.where(d > 0, np.log(d + math.e), 0.0)
+    cost = ndimage.gaussian_filter(cost, cfg.sigma_smooth)
+    return CostMap(cost.astype(np.float32), x0, y0, res)
+
+
+def navidiffusor_cost(wp_metric: torch.Tensor, cmap: CostMap, cfg: NaviDiffusorConfig) -> torch.Tensor:
+    """(K,) weight * summed cost over every waypoint and its left/right points (+-robot_width / 2)."""
+    left, right = boundary_points(wp_metric, cfg.robot_width / 2.0)
+    pts = torch.stack([left, wp_metric, right], dim=1)
+    return cfg.weight * cmap.sample(pts).sum(dim=(1, 2))
+
+
+def make_navidiffusor_guidance(cmap: CostMap, cfg: NaviDiffusorConfig):
+    """NaviDiffusor's ``guidance(waypoints, step_index, num_steps)`` callback.
+
+    On the steps with timestep k <= ``from_timestep`` it returns the gradient of ``navidiffusor_cost`` on the
+    waypoints at the fixed scale, ``d cost(scale * A~) / d A~``, ramped along the horizon by linspace(0, 1, H) as
+    the released code does (the first waypoint is not moved, the last the most). The released code subtracts it
+    from the noisy action deltas; our policies take the correction on the clean waypoint estimate
+    (``models.handles``), the one adaptation.
+    """
+
+    def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
+        if not cfg.guided(step_index, num_steps):
+            return None
+        with torch.enable_grad():
+            x = wp.detach().to(torch.float32).clone().requires_grad_(True)
+            total = navidiffusor_cost(x * cfg.scale, cmap, cfg).sum()
+            (grad,) = torch.autograd.grad(total, x)
+        ramp = torch.linspace(0.0, 1.0, grad.shape[1], dtype=grad.dtype)[None, :, None]
+        return (ramp * grad).to(wp.dtype)
+
+    return guidance

@@ -4,7 +4,10 @@ A report folder holds::
 
     results.csv          one row per (condition, episode, seed)
     results.json         the same rows plus the run's settings
-    table.md / table.html  mean score per condition: rows = controller, columns = policy [+ guidance] / scale
+    table.md / table.html  the paper's table (rows Vel. / Pos. control, columns NoMaD, FlowNav, NaviDiffusor,
+                         MetricNav, all with the MetricNet scale; "-" where a run is missing), then every condition
+                         (columns policy [+ guidance] (scale)), counts, and the budget used
+    boxplots.png         navigation and exploration side by side (the paper's figure); also per mode:
     boxplot_navigation.png, boxplot_exploration.png   one box per condition, grouped by controller
     trajectories/*.png   top-down paths over the occupancy grid for a few episodes
     index.html           everything above on one page
@@ -25,15 +28,159 @@ import pandas as pd
 
 from ..store.layout import atomic_write_bytes, atomic_write_json
 
-KEY = ["policy", "guidance", "scale", "control", "mode", "episode", "seed"]
+KEY = ["policy", "guidance", "scale", "control", "target_index", "depth", "mode", "episode", "seed"]
+PROTOCOL = 2  # rows written since the benchmark follows the paper (issue 11); older rows are read compatibly
+PAPER_COLUMNS = ("NoMaD", "FlowNav", "NaviDiffusor", "MetricNav")
+PAPER_ROWS = (("velocity", "Vel. control"), ("position", "Pos. control"))
+KIND_NAMES = {"nomad": "NoMaD", "flownav": "FlowNav", "oracle": "oracle"}
+
+
+def _kind_of(policy: str) -> str:
+    name = Path(str(policy)).name.lower()
+    if str(policy) == "oracle":
+        return "oracle"
+    return "flownav" if "flownav" in name else ("nomad" if "nomad" in name else "")
+
+
+def normalise_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """Fill the columns older reports lack, so old and new rows merge into one table.
+
+    Before protocol 2, ``guidance == "navidiffusor"`` was MetricNav without its goal terms (renamed
+    ``metricnav-no-goal``), the only depth was the simulator's, and T_W was 3 everywhere."""
+    if df.empty:
+        return df
+    df = df.copy()
+    old = df["protocol"].isna() if "protocol" in df else pd.Series(True, index=df.index)
+    df["protocol"] = df.get("protocol", pd.Series(np.nan, index=df.index)).fillna(1).astype(int)
+    df.loc[old & (df["guidance"] == "navidiffusor"), "guidance"] = "metricnav-no-goal"
+    if "depth" not in df:
+        df["depth"] = np.nan
+    df["depth"] = df["depth"].where(df["depth"].notna(), np.where(df["guidance"] == "none", "none", "sim"))
+    if "target_index" not in df:
+        df["target_index"] = 3
+    df["target_index"] = df["target_index"].fillna(3).astype(int)
+    if "policy_kind" not in df:
+        df["policy_kind"] = ""
+    kinds = df["policy_kind"].fillna("").astype(str)
+    df["policy_kind"] = np.where(kinds.isin(["", "policy"]), df["policy"].map(_kind_of), kinds)
+    df.loc[df["policy_kind"] == "", "policy_kind"] = "policy"
+    if "budget" not in df:
+        df["budget"] = "steps:500"
+    return df
+
+
+def _policy_name(row) -> str:
+    kind = str(row.get("policy_kind", "") or _kind_of(row["policy"]))
+    if row["policy"] == "oracle":
+        return "oracle"
+    return KIND_NAMES.get(kind, Path(str(row["policy"])).name)
+
+
+def scale_label(scale: str) -> str:
+    s = str(scale)
+    if s.startswith("scalenet"):
+        return "MetricNet"
+    if s.startswith("constant-renorm"):
+        return "v_max/f, renormalised" if s == "constant-renorm" else f"{s.split(':', 1)[1]} m, renormalised"
+    if s.startswith("constant"):
+        return "v_max/f" if s == "constant" else f"constant {s.split(':', 1)[1]} m"
+    return "oracle scale" if s == "oracle" else s
+
+
+def method_label(row) -> str:
+    """The method's name: NoMaD, FlowNav, NaviDiffusor (NoMaD + its guidance), MetricNav (NoMaD + ours), ...
+
+    Guided methods on the simulator's depth say "sim depth"; a T_W other than the paper's for that cell says so."""
+    from .closed_loop import paper_target_index
+
+    pol = _policy_name(row)
+    g = row["guidance"]
+    if g == "none":
+        name = pol
+    elif g == "navidiffusor":
+        name = "NaviDiffusor" if pol == "NoMaD" else f"{pol} + NaviDiffusor guidance"
+    elif g == "metricnav":
+        name = "MetricNav" if pol == "NoMaD" else f"{pol} + MetricNav"
+    elif g == "metricnav-no-goal":
+        name = f"{pol} + MetricNav w/o goal"
+    else:
+        name = f"{pol} + {g}"
+    if g != "none" and str(row.get("depth", "")) == "sim":
+        name += " (sim depth)"
+    tw = int(row.get("target_index", 3))
+    if tw != paper_target_index(g, row["control"]):
+        name += f" T_W={tw}"
+    return name
 
 
 def column_label(row) -> str:
-    pol = "oracle" if row["policy"] == "oracle" else Path(str(row["policy"])).name
-    g = {"metricnav": "MetricNav", "navidiffusor": "NaviDiffusor"}.get(row["guidance"], "")
-    name = f"{pol} + {g}" if g else pol
-    sc = "MetricNet" if str(row["scale"]).startswith("scalenet") else str(row["scale"])
-    return f"{name} ({sc})"
+    return f"{method_label(row)} ({scale_label(row['scale'])})"
+
+
+def paper_cell(row) -> str | None:
+    """Which column of the paper's table a row fills (MetricNet scale, the paper's T_W), or None."""
+    from .closed_loop import paper_target_index
+
+    if not str(row["scale"]).startswith("scalenet"):
+        return None
+    if int(row.get("target_index", 3)) != paper_target_index(row["guidance"], row["control"]):
+        return None
+    kind, g = str(row.get("policy_kind", "")), row["guidance"]
+    if g == "none":
+        return {"nomad": "NoMaD", "flownav": "FlowNav"}.get(kind)
+    if kind == "nomad" and g in ("navidiffusor", "metricnav"):
+        return {"navidiffusor": "NaviDiffusor", "metricnav": "MetricNav"}[g]
+    return None
+
+
+def paper_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
+    """The paper's layout: rows Vel. / Pos. control, columns NoMaD, FlowNav, NaviDiffusor, MetricNav (NaN where no
+    run filled the cell). A guided column uses Depth-Anything-V2 rows when there are any, else simulator-depth rows,
+    and is then named "... (sim depth)"."""
+    d = df[df["mode"] == mode].copy()
+    cells = {r: {} for _, r in PAPER_ROWS}
+    names = {c: c for c in PAPER_COLUMNS}
+    if not d.empty:
+        d["cell"] = d.apply(paper_cell, axis=1)
+        d = d[d["cell"].notna()]
+        for col in PAPER_COLUMNS:
+            part = d[d["cell"] == col]
+            if col in ("NaviDiffusor", "MetricNav") and not part.empty:
+                model = part[part["depth"] == "model"]
+                if model.empty:
+                    names[col] = f"{col} (sim depth)"
+                part = model if not model.empty else part
+            for ctl, rname in PAPER_ROWS:
+                v = part[part["control"] == ctl][score_column(mode)]
+                cells[rname][col] = float(v.mean()) if len(v) else np.nan
+    t = pd.DataFrame.from_dict(cells, orient="index")[list(PAPER_COLUMNS)]
+    t.columns = [names[c] for c in PAPER_COLUMNS]
+    return t
+
+
+def budgets_used(df: pd.DataFrame) -> list[str]:
+    return sorted(set(df["budget"].astype(str))) if not df.empty and "budget" in df else []
+
+
+PAPER_NOTE = (
+    "NoMaD and FlowNav: the policies alone. NaviDiffusor: NoMaD sampled once with NaviDiffusor's collision guidance "
+    "(timesteps k <= 6, fixed scale 0.4 inside its cost). MetricNav: NoMaD + MetricNet + goal and collision guidance "
+    "(K = 40, waypoint 5 for the goal direction). Every cell executes MetricNet-scaled waypoints; '(sim depth)': the "
+    "guidance saw the simulator's true depth instead of Depth-Anything-V2 (an ablation); '-': not run. "
+    "Navigation counts progress from the spawn (a robot that never moves scores 0)."
+)
+
+def budget_text(key: str) -> str:
+    """``time:2x[,cap:N]`` / ``steps:N`` (the ``budget`` column) in words."""
+    parts = dict(p.split(":", 1) for p in str(key).split(",") if ":" in p)
+    if "time" in parts:
+        cap = f", capped at {parts['cap']} steps" if "cap" in parts else ""
+        return (f"simulated time, {parts['time'].rstrip('x')} x path length / v_max (position-control steps take "
+                f"their rotate-translate time, velocity steps one control period: both controllers could finish "
+                f"every episode){cap}")
+    if "steps" in parts:
+        return f"{parts['steps']} steps per episode (velocity control covers at most v_max / f per step)"
+    return str(key)
 
 
 def score_column(mode: str) -> str:
@@ -54,7 +201,7 @@ def summary_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
     return t.loc[order]
 
 
-def _counts(df: pd.DataFrame, mode: str) -> pd.DataFrame:
+def _counts(df: pd.DataFrame, mode: str) -> pd.DataFrame:  # noqa: D103
     d = df[df["mode"] == mode].copy()
     d["column"] = d.apply(column_label, axis=1)
     return d.groupby(["control", "column"]).agg(
@@ -62,12 +209,12 @@ def _counts(df: pd.DataFrame, mode: str) -> pd.DataFrame:
     )
 
 
-def table_markdown(t: pd.DataFrame, mode: str) -> str:
+def table_markdown(t: pd.DataFrame, mode: str, title: str | None = None) -> str:
     if t.empty:
         return ""
     what = "Goal reached (fraction of the topomap)" if mode == "navigation" else "Distance before collision (m)"
     cols = list(t.columns)
-    lines = [f"**{what}, mean over episodes and seeds**", "", "| Method | " + " | ".join(cols) + " |",
+    lines = [f"**{title or what + ', mean over episodes and seeds'}**", "", "| Method | " + " | ".join(cols) + " |",
              "|---|" + "---|" * len(cols)]
     for r, vals in t.iterrows():
         best = np.nanmax(vals.values) if np.isfinite(vals.values).any() else np.nan
@@ -79,10 +226,12 @@ def table_markdown(t: pd.DataFrame, mode: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def table_html(t: pd.DataFrame, mode: str) -> str:
+def table_html(t: pd.DataFrame, mode: str, title: str | None = None) -> str:
     if t.empty:
         return ""
     what = "Goal reached &uarr;" if mode == "navigation" else "Distance before collision (m) &uarr;"
+    if title:
+        what = html.escape(title)
     cols = list(t.columns)
     head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
     rows = []
@@ -100,11 +249,7 @@ def table_html(t: pd.DataFrame, mode: str) -> str:
     )
 
 
-def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:
-    """One box per condition (score per episode and seed), velocity and position control side by side."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _draw_boxes(ax, df: pd.DataFrame, mode: str) -> bool:
     import matplotlib.pyplot as plt
 
     d = df[df["mode"] == mode].copy()
@@ -113,7 +258,6 @@ def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:
     d["column"] = d.apply(column_label, axis=1)
     cols = sorted(d["column"].unique())
     controls = [c for c in ("velocity", "position") if c in set(d["control"])]
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(cols) * len(controls)), 3.6))
     colours = plt.get_cmap("tab10")
     width = 0.8 / max(len(controls), 1)
     for ci, ctl in enumerate(controls):
@@ -131,13 +275,55 @@ def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:
             b.set_alpha(0.6)
         ax.plot([], [], color=colours(ci), lw=8, alpha=0.6, label=f"{ctl} control")
     ax.set_xticks(range(len(cols)))
-    ax.set_xticklabels(cols, rotation=15, ha="right", fontsize=8)
+    ax.set_xticklabels(cols, rotation=20, ha="right", fontsize=7)
     ax.set_ylabel("fraction of topomap reached" if mode == "navigation" else "distance before collision (m)")
     ax.set_title("Navigation" if mode == "navigation" else "Exploration")
     if mode == "navigation":
         ax.set_ylim(-0.05, 1.05)
     ax.legend(fontsize=8, loc="best")
     ax.grid(axis="y", alpha=0.3)
+    return True
+
+
+def _n_boxes(df: pd.DataFrame, mode: str) -> int:
+    d = df[df["mode"] == mode]
+    return max(1, len(d.apply(column_label, axis=1).unique()) * max(1, d["control"].nunique())) if len(d) else 1
+
+
+def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:
+    """One box per condition (score per episode and seed), velocity and position control side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if df.empty or not (df["mode"] == mode).any():
+        return False
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * _n_boxes(df, mode)), 3.8))
+    _draw_boxes(ax, df, mode)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def boxplots(df: pd.DataFrame, path: Path) -> bool:
+    """The paper's figure: navigation and exploration panels side by side, boxes per method and scale, coloured by
+    controller."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = [m for m in ("navigation", "exploration") if not df.empty and (df["mode"] == m).any()]
+    if not modes:
+        return False
+    widths = [max(4.0, 0.9 * _n_boxes(df, m)) for m in modes]
+    fig, axes = plt.subplots(1, len(modes), figsize=(sum(widths), 4.0), squeeze=False,
+                             gridspec_kw={"width_ratios": widths})
+    for ax, m in zip(axes[0], modes):
+        _draw_boxes(ax, df, m)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -201,30 +387,46 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
     """Write results.csv/json, tables, box plots and index.html; returns {mode: table as nested dict}."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    df = pd.DataFrame(rows)
+    df = normalise_rows(pd.DataFrame(rows))
     if not df.empty:
         df = df.sort_values(KEY, kind="stable").reset_index(drop=True)
     atomic_write_bytes(out / "results.csv", df.to_csv(index=False).encode())
     atomic_write_json(out / "results.json", {"settings": settings, "results": df.to_dict(orient="records")})
     tables: dict = {}
     md_parts, html_parts, figs = ["# Closed-loop simulation benchmark\n"], [], []
+    budgets = budgets_used(df)
+    if budgets:
+        line = "Budget: " + "; ".join(budget_text(b) for b in budgets) + "."
+        md_parts.append(line + "\n")
+        html_parts.append(f"<p>{html.escape(line)}</p>")
     for mode in ("navigation", "exploration"):
         if df.empty or not (df["mode"] == mode).any():
             continue
+        pt = paper_table(df, mode)
+        tables[f"{mode} (paper layout)"] = {r: {c: (None if not np.isfinite(v) else float(v)) for c, v in vals.items()}
+                                            for r, vals in pt.to_dict(orient="index").items()}
+        what = "Goal reached (fraction of the topomap)" if mode == "navigation" else "Distance before collision (m)"
+        title = f"{what}, the paper's layout: MetricNet scale, T_W = 3 (MetricNav under velocity control: T_W = 1)"
+        md_parts.append(f"## {mode.capitalize()}\n\n" + table_markdown(pt, mode, title) + "\n" + PAPER_NOTE + "\n")
+        html_parts.append(f"<h2>{mode.capitalize()}</h2>" + table_html(pt, mode, title)
+                          + f"<p><small>{html.escape(PAPER_NOTE)}</small></p>")
         t = summary_table(df, mode)
         tables[mode] = {r: {c: (None if not np.isfinite(v) else float(v)) for c, v in vals.items()}
                         for r, vals in t.to_dict(orient="index").items()}
-        md_parts.append(f"## {mode.capitalize()}\n\n" + table_markdown(t, mode))
+        md_parts.append(f"### Every condition ({mode})\n\n" + table_markdown(t, mode))
         cnt = _counts(df, mode)
         md_parts.append("\n| control | condition | runs | success | collided | mean steps |\n|---|---|---|---|---|---|\n" +
                         "".join(f"| {c} | {col} | {int(r.runs)} | {r.success:.2f} | {r.collided:.2f} | {r.steps:.1f} |\n"
                                 for (c, col), r in cnt.iterrows()))
-        html_parts.append(f"<h2>{mode.capitalize()}</h2>" + table_html(t, mode))
+        html_parts.append(f"<h3>Every condition ({mode})</h3>" + table_html(t, mode))
         png = out / f"boxplot_{mode}.png"
         if boxplot(df, mode, png):
             figs.append(png.name)
             md_parts.append(f"\n![{mode}]({png.name})\n")
             html_parts.append(f"<p><img src='{png.name}'></p>")
+    if boxplots(df, out / "boxplots.png"):
+        md_parts.append("\n![navigation and exploration](boxplots.png)\n")
+        html_parts.append("<h2>Navigation and exploration</h2><p><img src='boxplots.png'></p>")
     for f in trajectory_figs or []:
         md_parts.append(f"\n![trajectory]({f})\n")
         html_parts.append(f"<p><img src='{html.escape(f)}'></p>")

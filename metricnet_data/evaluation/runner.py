@@ -62,7 +62,7 @@ def run_unit(unit: Unit, conditions: list[Condition], cfg: LoopConfig, render_si
     torch.set_num_threads(1)
     ep, world, topomap = _episode_and_world(unit.root, unit.episode_id, cfg, render_size)
     dm = None
-    if cfg.depth_source == "model" and any(c.guidance != "none" for c in conditions):
+    if any(c.guidance != "none" and (c.depth or cfg.depth_source) == "model" for c in conditions):
         dm = _depth_model(depth_weights)
     out = []
     for cond in conditions:

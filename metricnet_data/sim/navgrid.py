@@ -11,9 +11,18 @@ How a grid is built (one per floor level):
    centimetre, so exact to ~5 mm) and the boundary of the cells without floor or with a column obstacle. A cell is
    navigable for the robot centre when its clearance exceeds ``robot_radius_m + margin_m``.
 4. Connected components (8-connected) of navigable cells; start/goal pairs are drawn inside one component at
-   least ``min_geodesic_m`` apart (geodesic distance on the grid), paths are minimum-cost paths that prefer
-   clearance (cost grows near obstacles), smoothed, resampled every ``spacing`` metres, and checked: every
-   resampled pose keeps at least the robot radius of clearance, or the path is rejected.
+   least ``min_geodesic_m`` apart (geodesic distance on the grid). Paths are minimum-cost paths over the navigable
+   cells, smoothed over ``smoothing_m`` (0: not smoothed), resampled every ``spacing`` metres, and checked: every
+   resampled pose keeps more than the robot radius of clearance, or the path is rejected.
+
+Path cost (``path_cost``, see ``docs/benchmark.md``):
+
+* ``"clearance"`` (the default, training data): a cell within ``cost_clearance_m`` of the clearance limit costs up
+  to ``1 + cost_weight`` times its length, so paths keep away from walls where they can;
+* ``"geodesic"``: every navigable cell costs its length: plain geodesic shortest paths, which hug walls and cut
+  corners as closely as the robot radius (plus ``margin_m``) allows. ``synth --purpose benchmark`` uses these
+  with ``margin_m`` 0 and no smoothing (``BENCHMARK_NAV``): the paper's "shortest paths that force the robot to
+  navigate near walls" for a robot of radius 0.17 m.
 
 Coordinates are the scene's (z-up, metres); grids index cells as [ix, iy].
 """
@@ -37,13 +46,21 @@ DEFAULT_NAV = {
     "min_level_area_m2": 4.0,
     "level_window_m": 0.4,  # floor heights within this of a level belong to it
     "section_heights": 6,
-    "cost_clearance_m": 0.6,  # paths pay extra within this distance of obstacles
+    "path_cost": "clearance",  # "clearance" (prefer room to the walls) or "geodesic" (plain shortest paths)
+    "cost_clearance_m": 0.6,  # clearance paths pay extra within this distance of obstacles
     "cost_weight": 3.0,
     "smoothing_m": 0.4,
     "min_geodesic_m": 7.5,
     "max_geodesic_m": 30.0,
     "max_height_range_m": 0.05,
 }
+
+
+BENCHMARK_NAV = {"path_cost": "geodesic", "margin_m": 0.0, "smoothing_m": 0.0}
+"""What ``synth --purpose benchmark`` plans with (on top of the pipeline's nav): plain geodesic shortest paths
+for the bare robot radius, not smoothed."""
+
+PATH_COSTS = ("clearance", "geodesic")
 
 
 class PathError(Exception):
@@ -189,6 +206,11 @@ class NavGrid:
     # ------------------------------------------------------------------ paths
     def _cost(self) -> np.ndarray:
         c = self.cfg
+        kind = c.get("path_cost", "clearance")
+        if kind not in PATH_COSTS:
+            raise ValueError(f"nav.path_cost must be one of {', '.join(PATH_COSTS)}, got {kind!r}")
+        if kind == "geodesic":
+            return np.where(self.free, 1.0, np.inf)
         pref = c["cost_clearance_m"]
         extra = np.clip((pref - (self.cell_clearance - c["robot_radius_m"])) / pref, 0.0, 1.0)
         cost = 1.0 + c["cost_weight"] * extra
@@ -203,7 +225,7 @@ class NavGrid:
         return cum * self.cell
 
     def shortest_path(self, start_xy, goal_xy) -> np.ndarray:
-        """A clearance-preferring shortest path (M, 2) in world coordinates between two navigable points."""
+        """The minimum-cost path (M, 2) in world coordinates between two navigable points (cost: ``path_cost``)."""
         from skimage.graph import MCP_Geometric
 
         s, g = self.to_cell(start_xy), self.to_cell(goal_xy)

@@ -5,8 +5,10 @@
 module-level reader it runs in worker processes.
 
 Purposes: ``scalenet`` (frames every 0.10 m, MetricNet data), ``policy`` (every 0.25 m) and ``benchmark``
-(evaluation episodes: topomap images every 0.25 m along shortest paths of at least 7.5 m; attribute ``episode``
-holds the scene spec, start pose, goal, camera and navigation settings needed to re-create it).
+(evaluation episodes: topomap images every 0.25 m along plain geodesic shortest paths of at least 7.5 m for the
+bare robot radius, ``navgrid.BENCHMARK_NAV``; attribute ``episode`` holds the scene spec, start pose, goal, camera
+and navigation settings needed to re-create it). Training data keep the pipeline's ``nav.path_cost``
+(``clearance`` by default: paths prefer room to the walls; see ``docs/benchmark.md``).
 
 Randomness: trajectory k of scene s draws from ``default_rng([seed, scene_seed, k])`` only, so results depend on
 neither the worker count nor on which other trajectories failed.
@@ -27,7 +29,7 @@ import numpy as np
 from ..config import load_pipeline
 from ..core.trajectory import SourceError, Trajectory
 from .camera import DEPTH_CONVENTION, Camera, sample_camera
-from .navgrid import PathError, build_navgrids, plan_episode
+from .navgrid import BENCHMARK_NAV, PATH_COSTS, PathError, build_navgrids, plan_episode
 
 PURPOSES = ("scalenet", "policy", "benchmark")
 SCENE_KINDS = ("procedural", "mp3d", "hm3d")
@@ -95,7 +97,12 @@ def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = 
         raise ValueError(f"image size must be at least 8x8, got {w}x{h}")
     cfg["image_size"] = [int(w), int(h)]
     nav = dict(cfg.get("nav", {}))
+    if purpose == "benchmark":  # plain geodesic shortest paths for the bare robot radius (docs/benchmark.md)
+        nav.update(BENCHMARK_NAV)
     nav.update(pur.get("nav", {}))
+    if nav.get("path_cost", "clearance") not in PATH_COSTS:
+        raise ValueError(f"nav.path_cost must be one of {', '.join(PATH_COSTS)}, got {nav.get('path_cost')!r} "
+                         f"(--set nav.path_cost=geodesic or clearance)")
     cfg["nav"] = nav
     return cfg
 
