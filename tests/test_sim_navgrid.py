@@ -101,3 +101,41 @@ def test_paths_over_a_step_are_rejected():
     g.floor = np.where(xs > 0, g.floor + 0.1, g.floor)  # a 10 cm step halfway
     with pytest.raises(PathError, match="height range"):
         plan_episode(g, np.random.default_rng(0), 0.25, tries=3)
+
+
+def test_geodesic_paths_hug_the_clearance_limit_clearance_paths_keep_room():
+    """Benchmark episodes: plain geodesic shortest paths for the bare 0.17 m radius (issue 11); training paths
+    keep their clearance preference, an explicit option (nav.path_cost)."""
+    from metricnet_data.sim.navgrid import BENCHMARK_NAV, NavGrid
+
+    scene = _room_with_things()
+    geo = build_navgrids(scene, dict(BENCHMARK_NAV))[0]
+    pref = build_navgrids(scene, {"path_cost": "clearance"})[0]
+    start, goal = (0.5, -1.0), (2.5, 2.5)  # around the cabinet at [1, 2] x [1, 2]
+    p_geo = geo.shortest_path(start, goal)
+    p_pref = pref.smooth_path(pref.shortest_path(start, goal))
+    length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())  # noqa: E731
+    c_geo = geo.clearance(p_geo[:, 0], p_geo[:, 1])
+    c_pref = pref.clearance(p_pref[:, 0], p_pref[:, 1])
+    # the shortest path touches the clearance limit: within one cell (0.05 m) of the robot radius, never below it
+    assert RADIUS < c_geo.min() <= RADIUS + 0.05
+    assert c_pref.min() > c_geo.min() + 0.05 and length(p_geo) < length(p_pref)
+    # the benchmark grid admits every cell with more than the bare radius of clearance, the training grid 0.22 m
+    assert geo.free.sum() > pref.free.sum()
+    assert isinstance(geo, NavGrid) and geo.cfg["path_cost"] == "geodesic" and geo.cfg["margin_m"] == 0.0
+    with pytest.raises(ValueError, match="path_cost"):
+        build_navgrids(scene, {"path_cost": "bogus"})[0].shortest_path(start, goal)
+
+
+def test_benchmark_purpose_plans_geodesic_paths_training_keeps_the_option():
+    from metricnet_data.sim.synth import resolve_config
+
+    bench = resolve_config(purpose="benchmark")["nav"]
+    assert bench["path_cost"] == "geodesic" and bench["margin_m"] == 0.0 and bench["smoothing_m"] == 0.0
+    assert bench["robot_radius_m"] == RADIUS
+    train = resolve_config(purpose="policy")["nav"]
+    assert train["path_cost"] == "clearance" and train["margin_m"] == 0.05
+    assert resolve_config(purpose="policy", overrides={"nav": {"path_cost": "geodesic"}})["nav"]["path_cost"] == \
+        "geodesic"
+    with pytest.raises(ValueError, match="path_cost"):
+        resolve_config(purpose="policy", overrides={"nav": {"path_cost": "shortest"}})
