@@ -14,9 +14,10 @@ def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
     assert stages and all(s["status"].startswith("ok") for s in stages), stages
     assert (out / "index.html").exists()
     table = (out / "eval" / "all" / "table.md").read_text()
-    for column in ("oracle (oracle)", "oracle (MetricNet)", "nomad (constant)", "nomad (MetricNet)",
-                   "nomad + MetricNav (MetricNet)"):
+    for column in ("oracle (oracle scale)", "oracle (MetricNet)", "NoMaD (v_max/f)", "NoMaD (MetricNet)",
+                   "MetricNav (sim depth) (MetricNet)"):
         assert column in table
+    assert "| Method | NoMaD | FlowNav | NaviDiffusor | MetricNav (sim depth) |" in table  # the paper's layout
     for rep in ("dataset-scalenet", "dataset-bench", "run-scalenet", "run-nomad"):
         figs = list((out / "reports" / rep / "figures").glob("*.png"))
         assert figs, rep
