@@ -66,7 +66,8 @@ def main() -> None:
         ("harness: oracle/constant/velocity", [Condition("oracle", "constant", "velocity")], 1, {}),
         ("small NoMaD/constant/velocity", [Condition(str(nomad), "constant", "velocity")], 1, {}),
         ("small NoMaD/MetricNet/position", [Condition(str(nomad), f"scalenet:{scalenet}", "position")], 1, {}),
-        ("MetricNav K=40 (sim depth)", [Condition(str(nomad), f"scalenet:{scalenet}", "position", "metricnav")],
+        ("MetricNav K=40 (sim depth)", [Condition(str(nomad), f"scalenet:{scalenet}", "position", "metricnav",
+                                                   depth="sim")],
          1, {}),
         ("small NoMaD/constant/velocity, 2 workers", [Condition(str(nomad), "constant", "velocity")], 2, {}),
     ]
