@@ -33,6 +33,16 @@ import torch
 
 from ..models.weights import WeightsError, load_strict, map_depth_anything_keys, sha256_of, to_naming_of
 
+SUGGESTED_WEIGHTS = "depth_anything_v2_metric_hypersim_vitb.pth"  # the paper's ViT-B with the metric indoor head
+
+NO_WEIGHTS = (
+    "MetricNav and NaviDiffusor take their metric depth from Depth-Anything-V2 (the paper's method, the default "
+    "--depth-source model), which needs --weights-depth PATH: the original checkpoint "
+    f"{SUGGESTED_WEIGHTS} or a transformers folder such as Depth-Anything-V2-Metric-Indoor-Base-hf/; no model hub is "
+    "contacted. Or pass --depth-source sim for the ablation with the simulator's true depth (its columns say "
+    "'sim depth')."
+)
+
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float64)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float64)
 
@@ -180,10 +190,7 @@ class DepthModel:
 
     def __init__(self, weights: str | Path | None, input_size: int = 518, max_depth: float | None = None):
         if not weights:
-            raise FileNotFoundError(
-                "--depth-source model needs --weights-depth: a local Depth-Anything-V2 metric checkpoint "
-                "(depth_anything_v2_metric_hypersim_vitb.pth or a transformers folder); or use --depth-source sim"
-            )
+            raise FileNotFoundError(NO_WEIGHTS)
         from transformers import DepthAnythingForDepthEstimation
 
         from ..models.backbones import use_depth_anything_positions
