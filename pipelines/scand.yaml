@@ -21,7 +21,7 @@ images:
   resize: null
   quality: 95
 motion:
-  reversals: keep
+  reversals: split          # split (the original processing cuts at backward motion) | keep
   stops: keep
   max_gap_s: 2.0            # a gap between kept frames longer than this splits
   min_frames: 2

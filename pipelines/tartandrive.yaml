@@ -16,7 +16,7 @@ images:
   resize: null
   quality: 95               # raw frames are encoded once with this quality
 motion:
-  reversals: keep
+  reversals: split          # split (the original processing cuts at backward motion) | keep
   stops: keep
   max_gap_s: 2.0
   min_frames: 2

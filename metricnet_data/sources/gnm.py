@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 import pickle
+import re
 from pathlib import Path
 from typing import Iterator
 
@@ -45,47 +47,129 @@ class UnsafePickle(Exception):
     pass
 
 
+class TooLarge(Exception):
+    """The pickle declares more data than its size can hold (a memory or work bomb)."""
+
+
+def _array_budget(file_size: int) -> int:
+    """Elements any one array may declare: its data must be in the file (8x slack for small dtypes), plus 4096."""
+    return 8 * int(file_size) + 4096
+
+
+def _guarded(fn, budget: int):
+    """An allowed NumPy constructor that first checks the shape it is asked for against ``budget`` elements."""
+
+    def call(*args, **kw):
+        args = tuple(np.ndarray if isinstance(a, type) and issubclass(a, _GuardedNdarray) else a for a in args)
+        for a in list(args) + list(kw.values()):
+            shape = a if isinstance(a, tuple) else (a,) if isinstance(a, int) and not isinstance(a, bool) else None
+            if shape and all(isinstance(x, int) and not isinstance(x, bool) for x in shape):
+                n = 1
+                for x in shape:
+                    if x < 0:
+                        raise TooLarge(f"an array with a negative dimension {shape}")
+                    n *= x
+                    if n > budget:
+                        raise TooLarge(f"an array of shape {shape}, more elements than a file of this size holds")
+        return fn(*args, **kw)
+
+    return call
+
+
 class PlainDataUnpickler(pickle.Unpickler):
-    """Resolves only the NumPy array reconstruction globals; every other global is refused."""
+    """Resolves only the NumPy array reconstruction globals; every other global is refused. The array
+    constructors are guarded: an array may not declare more elements than the file could hold."""
+
+    def __init__(self, file, budget: int = 1 << 40):
+        super().__init__(file)
+        self.budget = int(budget)
 
     def find_class(self, module: str, name: str):
         if (module, name) in _ALLOWED:
-            return super().find_class(module, name)
+            obj = super().find_class(module, name)
+            if name in ("_reconstruct", "_frombuffer"):
+                return _guarded(obj, self.budget)
+            if name == "ndarray":
+                return _GuardedNdarray.make(self.budget)
+            return obj
         raise UnsafePickle(f"{module}.{name}")
 
     def persistent_load(self, pid):
         raise UnsafePickle(f"persistent id {pid!r}")
 
 
-def _check_plain(obj, depth: int = 0) -> None:
-    if depth > 20:
-        raise UnsafePickle("nesting deeper than 20 levels")
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            _check_plain(k, depth + 1)
-            _check_plain(v, depth + 1)
-    elif isinstance(obj, (list, tuple)):
-        for v in obj:
-            _check_plain(v, depth + 1)
-    elif isinstance(obj, np.ndarray):
-        if obj.dtype.hasobject:
-            raise UnsafePickle("a NumPy array of Python objects")
-    elif obj is None or isinstance(obj, (bool, int, float, complex, str, bytes, np.generic)):
-        return
-    else:
-        raise UnsafePickle(type(obj).__name__)
+class _GuardedNdarray(np.ndarray):
+    """``numpy.ndarray`` as a pickle sees it: calling it (an uninitialised array of any declared shape) is checked
+    against the budget; used as the class argument of ``_reconstruct`` it builds plain arrays."""
+
+    _budget = 1 << 40
+
+    @classmethod
+    def make(cls, budget: int):
+        return type("ndarray", (cls,), {"_budget": int(budget)})
+
+    def __new__(cls, shape=(), *a, **kw):
+        _guarded(lambda *x, **y: None, cls._budget)(shape if isinstance(shape, tuple) else (shape,))
+        return np.ndarray.__new__(np.ndarray, shape, *a, **kw)
+
+
+def _check_plain(obj, budget: int = 1 << 30) -> None:
+    """Plain data only, at most ``budget`` nodes *as expanded* (a list shared 40 times counts 40 times: that is
+    what ``np.asarray`` would walk). Each distinct object is visited once, so a small pickle of nested shared
+    lists is refused in linear time instead of being walked for ever."""
+    size: dict[int, int] = {}
+
+    def walk(o, depth: int) -> int:
+        if depth > 20:
+            raise UnsafePickle("nesting deeper than 20 levels")
+        if isinstance(o, (dict, list, tuple)):
+            k = id(o)
+            if k in size:
+                return size[k]
+            size[k] = budget + 1  # a cycle: counted as too large
+            items = [x for kv in o.items() for x in kv] if isinstance(o, dict) else o
+            n = 1
+            for v in items:
+                n += walk(v, depth + 1)
+                if n > budget:
+                    raise TooLarge(f"more than {budget} nested values for a file of this size")
+            size[k] = n
+            return n
+        if isinstance(o, np.ndarray):
+            if o.dtype.hasobject:
+                raise UnsafePickle("a NumPy array of Python objects")
+            if type(o) is not np.ndarray:
+                raise UnsafePickle(f"a NumPy array subclass {type(o).__name__}")
+            return 1
+        if o is None or isinstance(o, (bool, int, float, complex, str, bytes, np.generic)):
+            return 1
+        raise UnsafePickle(type(o).__name__)
+
+    if walk(obj, 0) > budget:
+        raise TooLarge(f"more than {budget} nested values for a file of this size")
 
 
 def load_plain_pickle(path: str | Path, key: str) -> object:
     """Unpickle a file that must hold plain data; SourceError naming the file otherwise."""
+    from ..store.builder import open_regular
+
     p = Path(path)
-    size = p.stat().st_size
-    if size > MAX_PICKLE_BYTES:
-        raise SourceError(key, f"{p.name} is {size} bytes; refusing pickles over {MAX_PICKLE_BYTES} bytes")
-    data = p.read_bytes()
     try:
-        obj = PlainDataUnpickler(io.BytesIO(data)).load()
-        _check_plain(obj)
+        with open_regular(p) as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size > MAX_PICKLE_BYTES:
+                raise SourceError(key, f"{p.name} is {size} bytes; refusing pickles over {MAX_PICKLE_BYTES} bytes")
+            data = fh.read()
+    except OSError as e:
+        raise SourceError(key, f"{p.name} cannot be read ({e.strerror or e})")
+    try:
+        obj = PlainDataUnpickler(io.BytesIO(data), budget=_array_budget(len(data))).load()
+        _check_plain(obj, budget=4 * len(data) + 64)
+    except TooLarge as e:
+        raise SourceError(key, f"{p.name} declares {e}: the file is corrupt or crafted (a memory bomb); refused "
+                               f"without allocating it")
+    except MemoryError:
+        raise SourceError(key, f"{p.name} declares more memory than is available: corrupt or crafted; refused")
     except UnsafePickle as e:
         raise SourceError(key, f"{p.name} refers to {e}, which is not plain data (only dicts, lists, numbers and "
                                f"NumPy arrays are accepted). It was refused without running it: the file may be "
@@ -100,9 +184,9 @@ def is_gnm_folder(path: Path) -> bool:
     return (path / TRAJ_DATA).is_file() or (path / "0.jpg").is_file()
 
 
-def discover_gnm(src: str | Path, cfg: dict | None = None) -> tuple[Path, list[Source]]:
+def discover_gnm(src: str | Path, cfg: dict | None = None, exclude=None) -> tuple[Path, list[Source]]:
     """Every trajectory folder (holding ``traj_data.pkl``) under SRC; splits from ``cfg['splits']`` as params."""
-    root, sources = discover(src, lambda p: False, is_gnm_folder)
+    root, sources = discover(src, lambda p: False, is_gnm_folder, exclude=exclude)
     return root, sources
 
 
@@ -145,14 +229,17 @@ def _array(obj: dict, key: str, source: str) -> np.ndarray:
 
 
 def _frame(folder: Path, root: Path, i: int, key: str) -> bytes:
+    from ..store.builder import open_regular
+
     f = folder / f"{i}.jpg"
     if f.is_symlink():
         try:
             f.resolve().relative_to(root)
-        except ValueError:
-            raise SourceError(key, f"{f.name} is a symbolic link outside the input root; not followed")
+        except (ValueError, RuntimeError, OSError):
+            raise SourceError(key, f"{f.name} is a symbolic link outside the input root (or a loop); not followed")
     try:
-        b = f.read_bytes()
+        with open_regular(f) as fh:
+            b = fh.read()
     except OSError as e:
         raise SourceError(key, f"frame {f.name} cannot be read ({e.strerror or e})")
     if not is_complete(b):
@@ -160,13 +247,27 @@ def _frame(folder: Path, root: Path, i: int, key: str) -> bytes:
     return b
 
 
-def _frames(folder: str, root: str, key: str, a: int, b: int, cfg: dict) -> Iterator[bytes]:
+def _frames(folder: str, root: str, key: str, a: int, b: int, cfg: dict, size=None,
+            attrs: dict | None = None) -> Iterator[bytes]:
+    """Frames a..b-1. A frame whose size differs from frame 0's is kept, counted and recorded in ``attrs``
+    (written after the frames): a warning on the trajectory, printed at the end of the ingest."""
     policy = frame_policy(cfg)
+    odd = []
     for i in range(a, b):
-        out = policy.from_jpeg(_frame(Path(folder), Path(root), i, key))
+        raw = _frame(Path(folder), Path(root), i, key)
+        if size is not None and jpeg_size(raw) != size:
+            odd.append(i)
+        out = policy.from_jpeg(raw)
         if out is None:
-            raise SourceError(key, f"frame {i}.jpg does not decode")
+            raise SourceError(key, f"frame {i}.jpg does not decode as an image (corrupt)")
         yield out
+    if odd and attrs is not None:
+        attrs["mixed_frame_sizes"] = len(odd)
+        _warn(attrs, f"{len(odd)} frames differ in size from frame 0 ({size[0]}x{size[1]}; first: {odd[0]}.jpg)")
+
+
+def _warn(attrs: dict, text: str) -> None:
+    attrs["warning"] = f"{attrs['warning']}; {text}" if attrs.get("warning") else text
 
 
 def read_gnm(source: Source, cfg: dict) -> Iterator[Trajectory]:
@@ -190,7 +291,16 @@ def read_gnm(source: Source, cfg: dict) -> Iterator[Trajectory]:
     if n == 0:
         raise SourceError(source.key, f"{TRAJ_DATA} has no poses")
     position = np.ascontiguousarray(pos[:, :2])
-    missing = [i for i in range(n) if not (folder / f"{i}.jpg").exists()]
+    try:
+        names = set(os.listdir(folder))
+    except OSError as e:
+        raise SourceError(source.key, f"the folder cannot be listed ({e.strerror or e})")
+    numbered = [int(m.group(1)) for m in map(re.compile(r"^(\d+)\.jpg$").match, names) if m]
+    if n > len(numbered):  # cheap before any per-frame work: the pickle may declare many more poses than frames
+        raise SourceError(source.key, f"{TRAJ_DATA} has {n} poses but the folder holds only {len(numbered)} "
+                                      f"numbered frames; the layout needs 0.jpg .. {n - 1}.jpg")
+    extra_images = sum(1 for k in numbered if k >= n)
+    missing = [i for i in range(n) if f"{i}.jpg" not in names]
     if missing:
         raise SourceError(source.key, f"{len(missing)} of {n} frames missing (first: {missing[0]}.jpg); "
                                       f"the layout needs 0.jpg .. {n - 1}.jpg")
@@ -207,11 +317,16 @@ def read_gnm(source: Source, cfg: dict) -> Iterator[Trajectory]:
     rate = float(cfg.get("rate_hz") or 0.0)
     base = safe_id(source.key)
     for i, (a, b) in enumerate(cleaned.pieces):
+        attrs = trajectory_attrs(cfg, position[a:b], cleaned, {"frames_in_source": n, "first_frame": a})
+        if extra_images:
+            attrs["images_without_pose"] = extra_images
+            _warn(attrs, f"{extra_images} more images than poses in {TRAJ_DATA}: frames {n}.jpg and later have "
+                         f"no pose and were not used")
         yield Trajectory(
             traj_id=base + traj_suffix(i, len(cleaned.pieces)),
             dataset=dataset_name(cfg),
             source=source.key,
-            images=_frames(str(folder), str(root), source.key, a, b, cfg),
+            images=_frames(str(folder), str(root), source.key, a, b, cfg, size, attrs),
             position=position[a:b],
             yaw=yaw[a:b],
             time=(a + np.arange(b - a)) / rate if rate > 0 else None,
@@ -220,5 +335,5 @@ def read_gnm(source: Source, cfg: dict) -> Iterator[Trajectory]:
             environment=str(c.get("environment", "")),
             rate_hz=rate,
             split=split,
-            attrs=trajectory_attrs(cfg, position[a:b], cleaned, {"frames_in_source": n, "first_frame": a}),
+            attrs=attrs,
         )

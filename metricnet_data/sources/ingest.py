@@ -97,8 +97,19 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
     discover, read, _ = REGISTRY.get(kind, (None, None, None))
     if discover is None:
         raise ValueError(f"unknown source kind {kind!r} (known: {', '.join(sorted(REGISTRY))})")
+    from .validate import OPTIONAL_KEYS, check_name, unknown_keys, validate_ingest_config
+
+    if name is not None:
+        check_name(name, "--name")
+    if overrides:
+        unknown_keys(overrides, load_pipeline(pipeline or REGISTRY[kind][2]), OPTIONAL_KEYS, "pipeline")
     cfg = ingest_config(kind, pipeline, overrides, name)
-    root, sources = discover(src, cfg)
+    validate_ingest_config(cfg)  # before any source is read: a bad value is a usage error, nothing written
+    out_p, src_p = Path(out).resolve(), Path(src).resolve()
+    if force and (out_p == src_p or src_p in out_p.parents or out_p in src_p.parents):
+        raise ValueError(f"--out {out} lies inside the source {src} (or holds it): --force would delete data the "
+                         f"next run reads as sources. Write the dataset outside SRC")
+    root, sources = discover(src, cfg, exclude=[out_p])
     if read is REGISTRY["gnm"][1]:
         split_of: dict[str, str] = {}
         if splits is not None:

@@ -25,9 +25,22 @@ def is_recon_file(path: Path) -> bool:
     return path.suffix.lower() in (".hdf5", ".h5")
 
 
-def discover_recon(src: str | Path, cfg: dict | None = None) -> tuple[Path, list[Source]]:
-    """Every ``*.hdf5`` under SRC (with or without a ``recon_release/`` folder)."""
-    return discover(src, is_recon_file)
+RELEASE_FOLDER = "recon_release"
+
+
+def discover_recon(src: str | Path, cfg: dict | None = None, exclude=None) -> tuple[Path, list[Source]]:
+    """Every ``*.hdf5`` under SRC (with or without a ``recon_release/`` folder).
+
+    Passing the parent of ``recon_release/`` or the folder itself gives the same source keys (and so the same
+    trajectory names and splits): a leading ``recon_release/`` is dropped from the keys."""
+    import dataclasses
+
+    root, sources = discover(src, is_recon_file, exclude=exclude)
+    prefix = RELEASE_FOLDER + "/"
+    if sources and all(s.key.startswith(prefix) for s in sources):
+        root = root / RELEASE_FOLDER
+        sources = [dataclasses.replace(s, key=s.key[len(prefix):]) for s in sources]
+    return root, sources
 
 
 def _frame_bytes(row, index: int, key: str, source: str) -> bytes:

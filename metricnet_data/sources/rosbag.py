@@ -54,9 +54,9 @@ def is_ros2_folder(path: Path) -> bool:
     return (path / "metadata.yaml").is_file()
 
 
-def discover_bags(src: str | Path, cfg: dict | None = None) -> tuple[Path, list[Source]]:
+def discover_bags(src: str | Path, cfg: dict | None = None, exclude=None) -> tuple[Path, list[Source]]:
     """ROS1 ``*.bag`` files, ROS2 bag folders (with ``metadata.yaml``) and bare ``*.mcap`` / ``*.db3`` files."""
-    return discover(src, is_bag_file, is_ros2_folder)
+    return discover(src, is_bag_file, is_ros2_folder, exclude=exclude)
 
 
 # ---------------------------------------------------------------------------------------------------- bag access

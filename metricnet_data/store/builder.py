@@ -44,9 +44,34 @@ def tree_files(path: str | Path) -> list[Path]:
         dirnames.sort()
         for name in sorted(filenames):
             f = Path(dirpath) / name
-            if not f.is_symlink():
+            if is_regular(f):  # no links, FIFOs, sockets or devices (reading a FIFO blocks forever)
                 out.append(f)
     return sorted(out, key=lambda f: f.relative_to(root).as_posix())
+
+
+def is_regular(path: str | Path) -> bool:
+    """A regular file itself (not followed through a link; not a FIFO, socket or device)."""
+    import stat
+
+    try:
+        return stat.S_ISREG(os.lstat(path).st_mode)
+    except OSError:
+        return False
+
+
+def open_regular(path: str | Path):
+    """Open a file for reading only if it is a regular file (a FIFO would block the reader forever)."""
+    import stat
+
+    fd = os.open(str(path), os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(f"{path}: not a regular file (a FIFO, socket or device); refusing to read it")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 def _hasher(algo: str):
@@ -73,7 +98,7 @@ def file_digest(path: str | Path, chunk: int = 1 << 22, algo: str = "sha256") ->
         return size, h.hexdigest()
     h = _hasher(algo)
     size = 0
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         while True:
             b = f.read(chunk)
             if not b:
@@ -180,13 +205,45 @@ def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, 
                 for tid in written:
                     w.remove(tid)
                 summaries = [s for s in summaries if s["traj_id"] not in written]
-                rec.update(status="rejected", reason=f"{type(e).__name__}: {e}", trajectories=0, frames=0)
+                rec.update(status="rejected", reason=unexpected_reason(e), trajectories=0, frames=0)
             if src.path:
-                rec[SOURCE_HASH] = rec[SOURCE_HASH].result()[1]
+                try:
+                    rec[SOURCE_HASH] = rec[SOURCE_HASH].result()[1]
+                except OSError as e:
+                    rec[SOURCE_HASH] = ""
+                    if rec["status"] == "ok":
+                        for tid in written:
+                            w.remove(tid)
+                        summaries = [s for s in summaries if s["traj_id"] not in written]
+                    rec.update(status="rejected", reason=f"cannot be hashed ({e.strerror or e})",
+                               trajectories=0, frames=0)
             records.append(rec)
         n_traj = w.count
     return {"index": index, "root": root, "chash": chash, "tmp": str(tmp), "final": str(final), "n_traj": n_traj,
             "records": records, "summaries": summaries}
+
+
+def unexpected_reason(e: BaseException) -> str:
+    """A rejection reason for an error no reader anticipated: what kind of problem, in words, then the detail."""
+    text = " ".join(str(e).split())[:300] or type(e).__name__
+    if isinstance(e, MemoryError):
+        return "needs more memory than is available (its declared sizes are implausible or the file is corrupt)"
+    if isinstance(e, (OSError, RuntimeError, KeyError)):
+        return f"the file's structure is damaged or unsupported ({text}); check or download it again"
+    if isinstance(e, (ValueError, TypeError, IndexError)):
+        return f"holds values of an unexpected type or shape ({text}); the file is corrupt or of another layout"
+    return f"could not be read ({type(e).__name__}: {text}); please report this with the file"
+
+
+FAILED = "failed"  # a unit whose worker process died: recorded, never counted as done, retried by a rerun
+
+
+def failed_record(layout: DatasetLayout, index: int, sources: list[Source], chash: str, why: str) -> dict:
+    record = {"unit": index, "config_hash": chash, "status": FAILED, "shard": None, "trajectories": [],
+              "sources": [{"key": s.key, "status": "rejected", "reason": why, "trajectories": 0, "frames": 0}
+                          for s in sources]}
+    atomic_write_json(layout.shard_record(index), record)
+    return record
 
 
 def commit_unit(c: dict) -> dict:
@@ -222,6 +279,8 @@ def _record_current(layout: DatasetLayout, index: int, unit: list[Source], chash
     try:
         rec = json.loads(p.read_text())
     except (OSError, json.JSONDecodeError):
+        return False
+    if not isinstance(rec, dict) or rec.get("status") == FAILED:
         return False
     if rec.get("config_hash") != chash or [s["key"] for s in rec["sources"]] != [s.key for s in unit]:
         return False
@@ -279,8 +338,14 @@ def build_dataset(
 ) -> BuildResult:
     """Convert ``sources`` with ``read_fn`` into the dataset ``out`` (resumable, deterministic)."""
     layout = DatasetLayout(Path(out))
-    if num_shards < 1 or not (0 <= shard_index < num_shards):
-        raise DatasetError(f"--shard-index must be in [0, {num_shards}) (got {shard_index})")
+    if num_shards < 1:
+        raise DatasetError(f"--num-shards must be at least 1 (got {num_shards}): it is the number of slices the "
+                           f"work is cut into; 1 converts everything in this process")
+    if not (0 <= shard_index < num_shards):
+        raise DatasetError(f"--shard-index must be in 0..{num_shards - 1} for --num-shards {num_shards} "
+                           f"(got {shard_index})")
+    if layout.root.exists() and not layout.root.is_dir():
+        raise DatasetError(f"--out {layout.root} is an existing file, not a folder; choose a folder path")
     if not sources:
         raise DatasetError(f"{input_root or out}: no sources found to convert")
     chash = config_hash(cfg)
@@ -304,6 +369,7 @@ def build_dataset(
             raise DatasetError(f"{layout.root} already holds data; pass --force to overwrite it")
         atomic_write_json(layout.plan, plan)
         mine = [i for i in range(len(units)) if i % num_shards == shard_index]
+        _remove_leftovers(layout, mine)
         todo = [i for i in mine if not _record_current(layout, i, units[i], chash)]
         if todo and layout.manifest.exists():
             layout.manifest.unlink()  # the dataset is about to change: it is incomplete until finalized
@@ -317,8 +383,21 @@ def build_dataset(
         with FolderLock(layout.lock()) if num_shards > 1 else _nullctx():
             manifest = finalize_dataset(layout, name=name, cfg=cfg, input_root=input_root)
     records = [json.loads(layout.shard_record(i).read_text()) for i in range(len(units)) if layout.shard_record(i).exists()]
+    records = [r for r in records if isinstance(r, dict)]
     rejected = [s for r in records for s in r["sources"] if s["status"] != "ok"]
     return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest)
+
+
+def _remove_leftovers(layout: DatasetLayout, mine: list[int]) -> None:
+    """Temporary shards of this slice's units left by a killed run (we hold the lock: nobody writes them now)."""
+    if not layout.shards_dir.is_dir():
+        return
+    for i in mine:
+        for p in layout.shards_dir.glob(f".{layout.shard(i).name}.*.tmp"):
+            try:
+                p.unlink()
+            except OSError:
+                pass
 
 
 def _same_plan(a: dict, b: dict) -> bool:
@@ -356,20 +435,90 @@ def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> Non
         elif workers <= 1 or len(todo) == 1:
             run_units([(i, units[i]) for i in todo], read_fn, cfg, root, chash, done=lambda: b.advance())
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            _run_pool(todo, units, read_fn, cfg, layout, chash, workers, b)
 
-            # each task is a short run of units, pipelined like the one-process path (a worker never waits on
-            # fsync); a few tasks per worker keep the load balanced and the progress bar moving
-            per = max(1, math.ceil(len(todo) / (4 * workers)))
-            tasks = [todo[k : k + per] for k in range(0, len(todo), per)]
-            ctx = mp.get_context("forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork")
-            with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
-                futs = {pool.submit(run_units, [(i, units[i]) for i in t], read_fn, cfg, root, chash): len(t)
-                        for t in tasks}
-                for f in as_completed(futs):
-                    f.result()
-                    b.advance(futs[f])
+
+def _die_with_parent(parent: int) -> None:
+    """Pool-worker initializer: the worker ends when the process that started it ends, even by kill -9.
+
+    Linux: the kernel sends SIGKILL on the parent's death (prctl PR_SET_PDEATHSIG); elsewhere, and as a
+    second guard, a daemon thread exits as soon as the parent pid changes (the worker was re-parented)."""
+    import signal
+    import threading
+    import time
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def _run_one_isolated(parent, i, units, read_fn, cfg, root, chash) -> None:  # pragma: no cover - in a child
+    _die_with_parent(parent)
+    run_unit(i, units[i], read_fn, cfg, root, chash)
+
+
+def _run_pool(todo, units, read_fn, cfg, layout, chash, workers, b) -> None:
+    """``todo`` over a process pool. A worker killed from outside (the OOM killer, kill -9) breaks the pool:
+    the units still to do are then run one process each, so the one that dies is known; it is recorded as
+    failed (reason named, retried by a rerun) and every other unit still completes."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    root = str(layout.root)
+    # each task is a short run of units, pipelined like the one-process path (a worker never waits on
+    # fsync); a few tasks per worker keep the load balanced and the progress bar moving
+    per = max(1, math.ceil(len(todo) / (4 * workers)))
+    tasks = [todo[k : k + per] for k in range(0, len(todo), per)]
+    ctx = mp.get_context("forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork")
+    broken = False
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
+        futs = {pool.submit(run_units, [(i, units[i]) for i in t], read_fn, cfg, root, chash): len(t) for t in tasks}
+        for f in as_completed(futs):
+            try:
+                f.result()
+            except BrokenProcessPool:
+                broken = True
+                continue
+            b.advance(futs[f])
+    if not broken:
+        return
+    left = [i for i in todo if not _record_current(layout, i, units[i], chash)]
+    running: dict[int, object] = {}
+    pending = list(left)
+    while pending or running:
+        while pending and len(running) < workers:
+            i = pending.pop(0)
+            proc = ctx.Process(target=_run_one_isolated, args=(os.getpid(), i, units, read_fn, cfg, root, chash), daemon=True)
+            proc.start()
+            running[i] = proc
+        for i, proc in list(running.items()):
+            proc.join(timeout=0.05)
+            if proc.exitcode is None:
+                continue
+            del running[i]
+            if not _record_current(layout, i, units[i], chash):
+                code = proc.exitcode
+                why = (f"the worker converting it was killed by signal {-code} (SIGKILL usually means the out-of-memory "
+                       f"killer); the other units completed; rerun the command to retry it" if code < 0 else
+                       f"the worker converting it exited with status {code}; rerun the command to retry it")
+                failed_record(layout, i, units[i], chash, why)
+            b.advance()
 
 
 def summarise(result: BuildResult) -> list[str]:

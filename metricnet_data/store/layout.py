@@ -99,54 +99,86 @@ def commit_file(tmp: Path, final: Path) -> None:
 
 
 class FolderLock:
-    """An exclusive lock file; a stale lock of a dead process on this host is taken over."""
+    """An exclusive lock on a folder: a ``flock`` on the lock file, which also names its owner (host and pid).
+
+    The kernel releases a ``flock`` only when every process holding the open file is gone, and forked workers
+    inherit it: a main process killed with -9 leaves the lock held for as long as one of its workers still runs,
+    so a rerun never writes beside them. A lock file without a live ``flock`` is stale and taken over, except
+    when it names a live process on this host (a writer of an older version, which used the pid alone).
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
         self.held = False
+        self._fd: int | None = None
+
+    def _refuse(self) -> DatasetError:
+        try:
+            owner = self.path.read_text(errors="replace").strip() or "?"
+        except OSError:
+            owner = "?"
+        return DatasetError(
+            f"{self.path.parent}: another writer holds the lock {self.path.name} ({owner}); "
+            f"wait for it to finish, or delete {self.path} if that process and its workers are gone"
+        )
 
     def acquire(self) -> "FolderLock":
+        import fcntl
+
+        if self.path.parent.exists() and not self.path.parent.is_dir():
+            raise DatasetError(f"{self.path.parent} is a file, not a folder; choose another --out")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         me = f"{socket.gethostname()} {os.getpid()}"
-        for _ in range(2):
+        for _ in range(20):
+            fd = os.open(str(self.path), os.O_CREAT | os.O_RDWR, 0o644)
             try:
-                fd = os.open(str(self.path), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                if self._stale():
-                    os.unlink(self.path)
-                    continue
-                owner = self.path.read_text(errors="replace").strip() if self.path.exists() else "?"
-                raise DatasetError(
-                    f"{self.path.parent}: another writer holds the lock {self.path.name} ({owner}); "
-                    f"wait for it to finish, or delete {self.path} if that process is gone"
-                )
-            with os.fdopen(fd, "w") as f:
-                f.write(me)
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                raise self._refuse()
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:  # the holder released (and unlinked) it between our open and our flock: try again
+                os.close(fd)
+                continue
+            if self._owner_alive(fd):
+                os.close(fd)
+                raise self._refuse()
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, me.encode(), 0)
+            self._fd = fd
             self.held = True
             return self
         raise DatasetError(f"{self.path}: could not take the lock")
 
-    def _stale(self) -> bool:
+    def _owner_alive(self, fd: int) -> bool:
+        """The file names a live process on this host (not us): a writer that locks by pid only."""
         try:
-            host, pid = self.path.read_text().split()
+            host, pid = os.pread(fd, 256, 0).decode(errors="replace").split()
+            pid = int(pid)
         except (OSError, ValueError):
             return False
-        if host != socket.gethostname():
+        if host != socket.gethostname() or pid == os.getpid():
             return False
         try:
-            os.kill(int(pid), 0)
+            os.kill(pid, 0)
         except ProcessLookupError:
-            return True
-        except PermissionError:
             return False
-        return False
+        except PermissionError:
+            return True
+        return True
 
     def release(self) -> None:
         if self.held:
             try:
-                os.unlink(self.path)
+                os.unlink(self.path)  # while still holding the flock (see the inode check in acquire)
             except FileNotFoundError:
                 pass
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
             self.held = False
 
     def __enter__(self):
