@@ -83,6 +83,49 @@ def _open(source: Source) -> h5py.File:
         raise SourceError(source.key, f"not a readable HDF5 file ({e}); the file may be truncated: download it again")
 
 
+def _check_links(f: h5py.File, source: str) -> None:
+    """Only hard links inside the file, and no dataset stored outside it (external raw storage, virtual sources):
+    either would let a crafted file copy any local file into the shard."""
+    bad: list[str] = []
+
+    def link(name, lk):
+        if isinstance(lk, h5py.ExternalLink):
+            bad.append(f"{name} is an external link to {lk.filename}:{lk.path}")
+        elif isinstance(lk, h5py.SoftLink):
+            bad.append(f"{name} is a soft link to {lk.path}")
+        elif not isinstance(lk, h5py.HardLink):
+            bad.append(f"{name} is a user-defined link")
+
+    f.visititems_links(link)
+
+    def obj(name, o):
+        if isinstance(o, h5py.Dataset):
+            if o.external:
+                bad.append(f"{name} keeps its data in external files ({', '.join(str(e[0]) for e in o.external)})")
+            elif o.is_virtual:
+                bad.append(f"{name} is a virtual dataset (its data comes from other files)")
+
+    f.visititems(obj)
+    if bad:
+        raise SourceError(source, f"refused: {bad[0]}" + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else "")
+                                  + "; RECON files hold all their data inside the file, so this one is crafted or "
+                                    "damaged and nothing from it was read")
+
+
+def _check_declared(ds: h5py.Dataset, name: str, n: int | None, file_size: int, source: str) -> None:
+    """The shape a dataset declares must fit the image count and the file before anything is read from it."""
+    if n is not None and ds.shape[:1] != (n,):
+        raise SourceError(source, f"{name} declares {ds.shape[0] if ds.shape else 0} rows for {n} images; "
+                                  f"the arrays of one trajectory must have one row per frame")
+    declared = int(np.prod(ds.shape, dtype=np.float64)) * ds.dtype.itemsize if ds.shape else ds.dtype.itemsize
+    stored = ds.id.get_storage_size()
+    compressed = bool(ds.compression) or bool(ds._filters)
+    limit = stored * 1000 + 4096 if compressed else stored + 4096
+    if declared > limit or declared > 1000 * file_size + (1 << 20):
+        raise SourceError(source, f"{name} declares {ds.shape} ({declared} bytes) but the file stores only {stored} "
+                                  f"bytes of it ({file_size}-byte file): unwritten or crafted; refused before reading")
+
+
 def _need(f: h5py.File, key: str, source: str) -> h5py.Dataset:
     if key not in f or not isinstance(f[key], h5py.Dataset):
         have = sorted(f.keys())
@@ -97,14 +140,23 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
     policy = frame_policy(cfg)
     motion = motion_config(cfg)
     rate = float(cfg.get("rate_hz") or 0.0)
+    import os
+
+    file_size = os.path.getsize(source.path)
     with _open(source) as f:
         try:
+            _check_links(f, source.key)
             img = _need(f, keys["image"], source.key)
+            if img.ndim != 1:
+                raise SourceError(source.key, f"{keys['image']} has shape {img.shape}; expected one JPEG per row")
+            n = len(img)
+            _check_declared(img, keys["image"], None, file_size, source.key)
+            for k in (keys["position"], keys["yaw"]):
+                _check_declared(_need(f, k, source.key), k, n, file_size, source.key)
             pos = np.asarray(_need(f, keys["position"], source.key)[()], dtype=np.float64)
             yaw = np.asarray(_need(f, keys["yaw"], source.key)[()], dtype=np.float64).reshape(-1)
-        except (OSError, KeyError) as e:
+        except (OSError, KeyError, RuntimeError) as e:
             raise SourceError(source.key, f"cannot read the arrays ({e}); the file may be truncated")
-        n = len(img)
         if pos.ndim != 2 or pos.shape[1] < 2:
             raise SourceError(source.key, f"{keys['position']} has shape {pos.shape}; expected (T, 2) or (T, 3)")
         if len(pos) != n or len(yaw) != n:
@@ -115,6 +167,9 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
         collision = np.zeros(n, dtype=bool)
         coll_keys = [k for k in (cfg.get("collision_keys") or DEFAULT_COLLISION) if k in f]
         for k in coll_keys:
+            if not isinstance(f[k], h5py.Dataset):
+                raise SourceError(source.key, f"{k} is not an array")
+            _check_declared(f[k], k, n, file_size, source.key)
             c = np.asarray(f[k][()]).reshape(n, -1).any(axis=1)
             collision |= c
         target_ok = None
@@ -126,6 +181,7 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
         extras = {}
         for k in cfg.get("extras") or []:
             if k in f and isinstance(f[k], h5py.Dataset) and f[k].shape[:1] == (n,) and f[k].dtype.kind in "biuf":
+                _check_declared(f[k], k, n, file_size, source.key)
                 extras[k.replace("/", "_")] = np.asarray(f[k][()])
         first_jpeg = _frame_bytes(_read_rows(img, 0, 1)[0], 0, keys["image"], source.key)
     size = jpeg_size(first_jpeg)

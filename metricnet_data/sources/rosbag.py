@@ -597,7 +597,9 @@ def to_jpeg(msg, msgtype: str, policy, where: str, key: str) -> bytes:
             if out is None:
                 raise SourceError(key, f"{where}: JPEG does not decode")
             return out
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        from .jpeg import decode
+
+        img = decode(data)
         if img is None:
             raise SourceError(key, f"{where}: compressed image ({msg.format!r}) does not decode")
         return policy.encode(img)

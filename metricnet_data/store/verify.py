@@ -42,14 +42,72 @@ def _sha256(path: Path) -> str:
 def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: int = 200) -> VerifyReport:
     layout = DatasetLayout(Path(root))
     rep = VerifyReport(layout.root)
+    if not layout.root.exists():
+        rep.add(f"{layout.root}: no such folder (check the path)")
+        return rep
+    if not layout.root.is_dir():
+        rep.add(f"{layout.root}: a file, not a dataset folder")
+        return rep
     if not layout.manifest.exists():
         rep.add(f"{layout.manifest}: missing (the dataset is incomplete; rerun the command that writes it)")
         return rep
-    try:
-        manifest = json.loads(layout.manifest.read_text())
-    except json.JSONDecodeError as e:
-        rep.add(f"{layout.manifest}: not valid JSON ({e})")
+    manifest = read_manifest(layout, rep)
+    if manifest is None:
         return rep
+    try:
+        _verify(layout, manifest, rep, decode_images, max_problems)
+    except _Stop:
+        pass
+    except Exception as e:  # noqa: BLE001 - a malformed manifest or index: reported, never a traceback
+        rep.add(f"{layout.root}: could not be checked further ({type(e).__name__}: {' '.join(str(e).split())[:200]})")
+    return rep
+
+
+class _Stop(Exception):
+    pass
+
+
+def read_manifest(layout: DatasetLayout, rep: VerifyReport | None = None) -> dict | None:
+    """The manifest if its structure is usable; else None, with the problems added to ``rep``."""
+    problems = []
+    manifest = None
+    try:
+        manifest = json.loads(layout.manifest.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        problems.append(f"{layout.manifest}: not UTF-8 text ({e.reason} at byte {e.start}); hand-edited or corrupt")
+    except json.JSONDecodeError as e:
+        problems.append(f"{layout.manifest}: not valid JSON ({e})")
+    except OSError as e:
+        problems.append(f"{layout.manifest}: unreadable ({e.strerror or e})")
+    if manifest is not None and not isinstance(manifest, dict):
+        problems.append(f"{layout.manifest}: holds a JSON {type(manifest).__name__}, expected an object")
+        manifest = None
+    if manifest is not None:
+        shards = manifest.get("shards", [])
+        if not isinstance(shards, list):
+            problems.append(f"{layout.manifest}: 'shards' is not a list")
+        else:
+            for i, sh in enumerate(shards):
+                if not isinstance(sh, dict) or not isinstance(sh.get("file"), str):
+                    problems.append(f"{layout.manifest}: shard entry {i} has no 'file' name")
+                elif Path(sh["file"]).name != sh["file"] or sh["file"] in (".", ".."):
+                    problems.append(f"{layout.manifest}: shard entry {i} names {sh['file']!r}, not a file in shards/")
+                else:
+                    for k, t in (("sha256", str), ("bytes", int), ("trajectories", int)):
+                        if not isinstance(sh.get(k), t):
+                            problems.append(f"{layout.manifest}: shard {sh['file']} has no valid {k!r}")
+        for k in ("index", "totals", "labels"):
+            if k in manifest and not isinstance(manifest[k], dict):
+                problems.append(f"{layout.manifest}: {k!r} is not an object")
+    if problems:
+        for p in problems:
+            if rep is not None:
+                rep.add(p)
+        return None
+    return manifest
+
+
+def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_images: bool, max_problems: int) -> None:
     if manifest.get("format_version") != 1:
         rep.add(f"{layout.manifest}: format_version {manifest.get('format_version')!r}, expected 1")
     # index files
@@ -60,12 +118,38 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
         elif want and _sha256(path) != want:
             rep.add(f"{path}: sha256 differs from the manifest (modified after writing)")
     lengths: dict[tuple[str, str], int] = {}
-    images_checked = frames = 0
+    counts = {"images": 0, "frames": 0}
+    listed = {sh["file"] for sh in manifest.get("shards", [])}
+    if layout.shards_dir.is_dir():
+        for extra in sorted(x.name for x in layout.shards_dir.glob("part-*.h5")):
+            if extra not in listed:
+                rep.add(f"{layout.shards_dir / extra}: a shard the manifest does not list (left from another run, or "
+                        f"added by hand); remove it or rebuild the dataset")
     for sh in manifest.get("shards", []):
+        try:
+            _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
+        except _Stop:
+            raise
+        except Exception as e:  # noqa: BLE001 - corrupt HDF5 metadata raises anything; each is a problem
+            rep.add(f"{layout.shards_dir / sh['file']}: damaged HDF5 structure ({type(e).__name__}: "
+                    f"{' '.join(str(e).split())[:200]})")
+    images_checked, frames = counts["images"], counts["frames"]
+    try:
+        _verify_segments(layout, manifest, rep, lengths)
+    except Exception as e:  # noqa: BLE001
+        rep.add(f"{layout.segments}: could not be checked ({type(e).__name__}: {' '.join(str(e).split())[:200]})")
+    rep.checked = {"shards": len(manifest.get("shards", [])), "trajectories": len(lengths), "frames": frames,
+                   "images_decoded": images_checked}
+
+
+def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts) -> None:
+    from ..sources.jpeg import decodes
+
+    if True:
         p = layout.shards_dir / sh["file"]
         if not p.exists():
             rep.add(f"{p}: missing (listed in the manifest)")
-            continue
+            return
         if p.stat().st_size != sh["bytes"]:
             rep.add(f"{p}: {p.stat().st_size} bytes, the manifest says {sh['bytes']} (truncated or modified)")
         if _sha256(p) != sh["sha256"]:
@@ -74,11 +158,11 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
             f = h5py.File(p, "r")
         except OSError as e:
             rep.add(f"{p}: cannot be opened as HDF5 ({e})")
-            continue
+            return
         with f:
-            if "trajectories" not in f:
+            if "trajectories" not in f or not isinstance(f["trajectories"], h5py.Group):
                 rep.add(f"{p}: no 'trajectories' group")
-                continue
+                return
             n_traj = 0
             for tid, g in f["trajectories"].items():
                 n_traj += 1
@@ -91,7 +175,7 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
                     pos, yaw, tim = g["position"][()], g["yaw"][()], g["time"][()]
                     n = len(pos)
                     lengths[(sh["file"], tid)] = n
-                    frames += n
+                    counts["frames"] += n
                     if pos.shape != (n, 2) or yaw.shape != (n,) or tim.shape != (n,) or g["images"].shape != (n,):
                         rep.add(f"{where}: inconsistent shapes position {pos.shape} yaw {yaw.shape} time {tim.shape} images {g['images'].shape}")
                     if not (np.isfinite(pos).all() and np.isfinite(yaw).all() and np.isfinite(tim).all()):
@@ -104,22 +188,23 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
                     except (TypeError, json.JSONDecodeError):
                         rep.add(f"{where}: camera attribute is not JSON")
                     if decode_images:
-                        import cv2
-
                         imgs = g["images"]
                         for i in range(n):
-                            buf = imgs[i]
-                            if buf.size == 0 or cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8) is None:
+                            buf = np.asarray(imgs[i])
+                            if buf.size == 0 or not decodes(buf.tobytes()):
                                 rep.add(f"{where}: frame {i} does not decode as an image")
                                 break
-                            images_checked += 1
-                except (OSError, KeyError, ValueError) as e:
-                    rep.add(f"{where}: unreadable ({e})")
+                            counts["images"] += 1
+                except Exception as e:  # noqa: BLE001 - corrupt metadata: TypeError, RuntimeError, KeyError, ...
+                    rep.add(f"{where}: unreadable ({type(e).__name__}: {' '.join(str(e).split())[:200]})")
                 if len(rep.problems) >= max_problems:
                     rep.add("too many problems; stopping")
-                    return rep
+                    raise _Stop
             if n_traj != sh.get("trajectories"):
                 rep.add(f"{p}: {n_traj} trajectories, the manifest says {sh.get('trajectories')}")
+
+
+def _verify_segments(layout, manifest, rep, lengths) -> None:
     # segments point inside their trajectories
     if layout.segments.exists():
         try:
@@ -154,6 +239,3 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
                         rep.add(f"{layout.segments}: split values other than train/test")
                 if len(segs) != manifest.get("totals", {}).get("segments"):
                     rep.add(f"{layout.segments}: {len(segs)} rows, the manifest says {manifest.get('totals', {}).get('segments')}")
-    rep.checked = {"shards": len(manifest.get("shards", [])), "trajectories": len(lengths), "frames": frames,
-                   "images_decoded": images_checked}
-    return rep
