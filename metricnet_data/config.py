@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import yaml
@@ -37,10 +38,19 @@ def load_yaml(path: str | Path) -> dict:
 
 
 def _resolve(name_or_path: str | Path, folder: Path, kind: str) -> Path:
+    """A bare name (no '/', no .yaml suffix) is a built-in file of ``folder`` first, so a folder ``./recon`` in the
+    current directory never hides the built-in ``recon``; anything path-like (``./x.yaml``, ``dir/x``) is a file."""
     p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml") or p.exists():
-        return p
+    text = str(name_or_path)
+    bare = "/" not in text and os.sep not in text and p.suffix not in (".yaml", ".yml")
     cand = folder / f"{name_or_path}.yaml"
+    if bare and cand.is_file():
+        return cand
+    if p.suffix in (".yaml", ".yml") or p.is_file():
+        return p
+    if p.exists():
+        raise FileNotFoundError(f"{p}: a folder, not a {kind} file (built-in {kind}s: "
+                                f"{', '.join(sorted(x.stem for x in folder.glob('*.yaml')))})")
     if cand.is_file():
         return cand
     known = ", ".join(sorted(x.stem for x in folder.glob("*.yaml"))) if folder.is_dir() else "none"

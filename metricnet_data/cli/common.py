@@ -27,9 +27,20 @@ def user_errors(fn):
         try:
             return fn(*a, **kw)
         except (DatasetError, SourceError, FileNotFoundError, ValueError) as e:
-            fail(str(e))
+            fail(clean_message(str(e)))
+        except (IsADirectoryError, NotADirectoryError, FileExistsError, PermissionError) as e:
+            fail(f"{e.filename or ''}: {e.strerror or e}" if getattr(e, "filename", None) else str(e))
 
     return wrapper
+
+
+def clean_message(text: str) -> str:
+    """An error re-raised from a DataLoader worker carries the worker's traceback in its text: keep the message."""
+    marker = "Original Traceback (most recent call last):"
+    if marker not in text:
+        return text
+    last = [ln for ln in text.split(marker, 1)[1].strip().splitlines() if ln.strip()][-1]
+    return last.split(": ", 1)[1] if ": " in last and not last.startswith(" ") else last
 
 
 def parse_sets(sets: list[str] | None) -> dict:

@@ -111,7 +111,12 @@ def export_gnm_cmd(dataset: Path = typer.Argument(...), dest: Path = typer.Argum
     from ..store.export_gnm import export_gnm
 
     r = export_gnm(dataset, dest, force=force)
-    console.print(f"{dest}: {r['trajectories']} trajectories, {r['frames']} frames; splits in {dest / 'splits'}")
+    console.print(f"{dest}: {r['trajectories']} trajectories, {r['frames']} frames; splits in {dest / 'splits'}; "
+                  f"{r['cut_at_collision']} trajectories cut at their first collision"
+                  + (f"; {r['stale_removed']} stale trajectory folders removed" if r["stale_removed"] else ""),
+                  highlight=False)
+    console.print(f"data_config.yaml entry (also written to {dest / 'data_config.yaml'}):\n{r['data_config']}",
+                  highlight=False, markup=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -56,10 +56,17 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
     for d in data:
         if not Path(d).is_dir():
             fail(f"{d}: no such dataset folder (--data)")
+    if Path(out).exists() and not Path(out).is_dir():
+        fail(f"--out {out} is an existing file, not a run folder; choose a folder path")
     overrides = parse_sets(sets)
     if workers is not None:
+        if workers < 0:
+            fail(f"--workers must be 0 (load in the main process) or more, got {workers}")
         overrides.setdefault("train", {})["workers"] = int(workers)
+    if overrides:
+        check_recipe_keys(kind, config, overrides)
     cfg = resolve_config(kind, config, overrides)
+    check_train_values(cfg)
 
     def say(msg: str) -> None:
         console.print(msg, highlight=False)
@@ -78,6 +85,41 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
         warnings.showwarning = old
     if res.checkpoint is not None:
         say(f"done: {res.step} steps; last checkpoint {res.checkpoint}")
+
+
+def check_recipe_keys(kind: str, config, overrides: dict) -> None:
+    """``--set`` keys must exist in the recipe (or in the training defaults); a typo is an error with a did-you-mean."""
+    from ..config import TRAIN_DIR, load_yaml
+    from ..sources.validate import unknown_keys
+    from ..training.loop import resolve_config
+
+    base = resolve_config(kind, config, {})
+    for f in sorted(TRAIN_DIR.glob(f"{kind}*.yaml")):  # keys any recipe of this model sets are known too
+        try:
+            other = load_yaml(f)
+        except (OSError, ValueError):
+            continue
+        for sec in ("model", "data", "train"):
+            if isinstance(other.get(sec), dict):
+                base.setdefault(sec, {})
+                for k, v in other[sec].items():
+                    base[sec].setdefault(k, v)
+    unknown_keys(overrides, base, {"model.*"} if not base.get("model") else set(), f"{kind} recipe")
+
+
+def check_train_values(cfg: dict) -> None:
+    tc = cfg.get("train") or {}
+    for k in ("epochs", "batch_size"):
+        v = tc.get(k)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            fail(f"train.{k} must be a whole number of at least 1 (got {v!r})")
+    v = tc.get("eval_batch_size")
+    if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
+        fail(f"train.eval_batch_size must be null or at least 1 (got {v!r})")
+    for k in ("lr", "weight_decay"):
+        v = tc.get(k)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+            fail(f"train.{k} must be a number >= 0 (got {v!r})")
 
 
 def _command(kind: str, doc: str):

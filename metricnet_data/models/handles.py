@@ -145,6 +145,29 @@ class ScaleHandle:
         return (wp1 * self.predict(frame, waypoints_norm)[:, None, None]).astype(np.float32)
 
 
+def _check_sizes(model: torch.nn.Module, shapes: dict, f: Path) -> None:
+    """The model ``meta.json`` describes must match the weights file tensor for tensor (both from metadata)."""
+    want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    if want != shapes:
+        diff = sorted(k for k in set(want) | set(shapes) if want.get(k) != shapes.get(k))
+        k = diff[0]
+        raise ckpt.CheckpointError(
+            f"{f.parent / 'meta.json'}: the model it describes does not match {f.name} ({len(diff)} tensors differ, "
+            f"e.g. {k}: meta.json gives {want.get(k)}, the file holds {shapes.get(k)}); the checkpoint is damaged "
+            f"or hand-edited")
+
+
+def _build(kind: str, meta: dict):
+    if kind == "scalenet":
+        from .metricnet import MetricNet
+
+        return MetricNet(meta["model"])
+    from .nomad import build_policy
+
+    st = meta.get("action_normalisation") or {}
+    return build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
+
+
 def _load(run_dir, device, kinds: tuple[str, ...]):
     folder = ckpt.latest_checkpoint(run_dir)
     meta = ckpt.read_meta(folder)
@@ -152,17 +175,19 @@ def _load(run_dir, device, kinds: tuple[str, ...]):
     if kind not in kinds:
         raise ValueError(f"{folder}: a {kind!r} checkpoint, expected {' or '.join(kinds)}")
     dev = torch.device(device)
-    if kind == "scalenet":
-        from .metricnet import MetricNet
-
-        model = MetricNet(meta["model"])
-        state = ckpt.read_weights(folder)
-    else:
-        from .nomad import build_policy
-
-        st = meta.get("action_normalisation") or {}
-        model = build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
-        state = ckpt.read_weights(folder, ema=True)
+    f = ckpt.weights_file(folder, ema=kind != "scalenet")
+    shapes = ckpt.tensor_shapes(f)
+    try:  # first on the meta device: sizes are checked against the file before anything is allocated
+        with torch.device("meta"):
+            probe = _build(kind, meta)
+    except Exception as e:  # noqa: BLE001 - any bad value in meta.json's model section
+        raise ckpt.CheckpointError(f"{folder / 'meta.json'}: its model section cannot build a {kind} model "
+                                   f"({type(e).__name__}: {' '.join(str(e).split())[:200]}); the checkpoint is "
+                                   f"damaged") from None
+    _check_sizes(probe, shapes, f)
+    del probe
+    model = _build(kind, meta)
+    state = ckpt.read_weights(folder, ema=kind != "scalenet")
     model.load_state_dict(state, strict=True)
     model.to(dev).eval()
     return model, meta, dev, folder

@@ -18,37 +18,116 @@ from .segments import LabelConfig, trajectory_split
 from .shard_reader import read_poses
 
 
+def _safe_component(name: str, what: str) -> str:
+    from ..sources.validate import check_name
+
+    try:
+        return check_name(name, what)
+    except ValueError as e:
+        raise DatasetError(f"{e}; refusing to write outside DEST") from None
+
+
+def _inside(path: Path, dest: Path) -> Path:
+    rp = path.resolve()
+    if rp != dest and dest not in rp.parents:
+        raise DatasetError(f"{path}: would be written outside DEST {dest}; refused")
+    return path
+
+
+def _cut(tp) -> int:
+    """Frames kept: up to (not including) the first frame that may not be a target (RECON: the first collision)."""
+    if tp.target_ok is None or tp.target_ok.all():
+        return tp.num_frames
+    return int(np.flatnonzero(~tp.target_ok)[0])
+
+
+def _is_traj_folder(p: Path) -> bool:
+    return p.is_dir() and not p.is_symlink() and all(
+        c.is_file() and (c.name == "traj_data.pkl" or (c.suffix == ".jpg" and c.stem.isdigit())) for c in p.iterdir())
+
+
 def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
+    """Export a dataset in the GNM layout. Each trajectory is cut at its first collision (frames from the first
+    frame that may not be a segment target on are left out: peer loaders have no collision flag). With ``force``,
+    files of an earlier export that this one does not rewrite (extra frames, trajectories, split lists) are removed.
+    Writes ``DEST/data_config.yaml`` with each dataset's measured ``metric_waypoint_spacing``."""
+    import shutil
+
+    from .verify import read_manifest
+
     layout = DatasetLayout(Path(root))
     dest = Path(dest)
     if not layout.manifest.exists():
         raise DatasetError(f"{layout.manifest}: missing; only complete datasets can be exported")
-    manifest = json.loads(layout.manifest.read_text())
+    rep_problems: list = []
+
+    class _R:
+        def add(self, m):
+            rep_problems.append(m)
+
+    manifest = read_manifest(layout, _R())
+    if manifest is None:
+        raise DatasetError("; ".join(rep_problems))
+    if dest.exists() and not dest.is_dir():
+        raise DatasetError(f"{dest} is an existing file, not a folder; choose a folder for DEST")
     if dest.exists() and any(dest.iterdir()) and not force:
         raise DatasetError(f"{dest} is not empty; pass --force to write into it")
+    dest.mkdir(parents=True, exist_ok=True)
+    dest = dest.resolve()
     labels = LabelConfig.from_dict(manifest.get("labels"))
     splits: dict[str, dict[str, list[str]]] = {}
-    n_traj = n_frames = 0
+    steps: dict[str, list[float]] = {}
+    n_traj = n_frames = n_cut = 0
     with bar("export gnm", total=manifest["totals"]["trajectories"]) as b:
         for sh in manifest["shards"]:
             path = layout.shards_dir / sh["file"]
             poses = {tp.traj_id: tp for tp in read_poses(path, sh["file"])}
             with h5py.File(path, "r") as f:
                 for tid, tp in poses.items():
-                    ds = tp.attrs.get("dataset", manifest["name"])
-                    tdir = dest / ds / tid
+                    ds = _safe_component(str(tp.attrs.get("dataset", manifest["name"])), "dataset name")
+                    _safe_component(tid, "trajectory name")
+                    tdir = _inside(dest / ds / tid, dest)
+                    if tdir.is_symlink():
+                        raise DatasetError(f"{tdir}: a symbolic link inside DEST; refused")
+                    keep = _cut(tp)
+                    if keep < 2:
+                        n_cut += 1
+                        b.advance()
+                        continue  # a collision at once: nothing a peer loader could use
+                    n_cut += keep < tp.num_frames
                     tdir.mkdir(parents=True, exist_ok=True)
                     images = f["trajectories"][tid]["images"]
-                    for i in range(tp.num_frames):
-                        (tdir / f"{i}.jpg").write_bytes(images[i].tobytes())
-                    data = {"position": tp.position.astype(np.float64), "yaw": tp.yaw.astype(np.float64)}
+                    for i in range(keep):
+                        fp = tdir / f"{i}.jpg"
+                        if fp.is_symlink():  # never write through a link left in DEST
+                            fp.unlink()
+                        fp.write_bytes(images[i].tobytes())
+                    if force:  # frames of an earlier, longer export
+                        for old in tdir.glob("*.jpg"):
+                            if old.stem.isdigit() and int(old.stem) >= keep:
+                                old.unlink()
+                    data = {"position": tp.position[:keep].astype(np.float64), "yaw": tp.yaw[:keep].astype(np.float64)}
                     atomic_write_bytes(tdir / "traj_data.pkl", pickle.dumps(data, protocol=4))
                     splits.setdefault(ds, {"train": [], "test": []})[trajectory_split(tp, labels)].append(tid)
+                    steps.setdefault(ds, []).extend(np.linalg.norm(np.diff(tp.position[:keep], axis=0), axis=1))
                     n_traj += 1
-                    n_frames += tp.num_frames
+                    n_frames += keep
                     b.advance()
+    stale = 0
+    if force:  # trajectories of an earlier export of the same datasets
+        for ds, parts in splits.items():
+            mine = {t for names in parts.values() for t in names}
+            for p in sorted((dest / ds).iterdir()):
+                if p.name not in mine and _is_traj_folder(p):
+                    shutil.rmtree(p)
+                    stale += 1
     for ds, parts in splits.items():
         for split, names in parts.items():
-            p = dest / "splits" / ds / split / "traj_names.txt"
+            p = _inside(dest / "splits" / ds / split / "traj_names.txt", dest)
             atomic_write_bytes(p, ("".join(f"{n}\n" for n in sorted(names))).encode())
-    return {"trajectories": n_traj, "frames": n_frames, "datasets": sorted(splits)}
+    spacing = {ds: round(float(np.mean(v)), 6) for ds, v in sorted(steps.items()) if len(v)}
+    entry = "".join(f"{ds}:\n  metric_waypoint_spacing: {sp}\n" for ds, sp in spacing.items())
+    atomic_write_bytes(dest / "data_config.yaml", ("# measured mean step between exported frames (m); merge into the "
+                                                   "peer code's data/data_config.yaml\n" + entry).encode())
+    return {"trajectories": n_traj, "frames": n_frames, "datasets": sorted(splits), "cut_at_collision": n_cut,
+            "stale_removed": stale, "metric_waypoint_spacing": spacing, "data_config": entry}

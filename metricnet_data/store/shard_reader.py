@@ -134,11 +134,42 @@ class ShardReader:
             self._images.move_to_end(key)
         return ds
 
+    def _damaged(self, shard: str, traj_id: str, frames, e: BaseException):
+        from .layout import DatasetError
+
+        what = f"frame {frames}" if isinstance(frames, int) else f"frames {list(frames)}"
+        return DatasetError(
+            f"dataset {self.root}, shard {shard}, trajectory {traj_id}, {what}: cannot be read "
+            f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); the shard is truncated or corrupt: run "
+            f"`metricnet-data verify {self.root}`, then convert the dataset again")
+
+    def _checked(self, shard: str, traj_id: str, indices, frames: list[bytes]) -> list[bytes]:
+        from .layout import DatasetError
+
+        for i, b in zip(indices, frames):
+            if not (len(b) > 4 and b[:2] == b"\xff\xd8" and b[-2:] == b"\xff\xd9"):
+                raise DatasetError(f"dataset {self.root}, shard {shard}, trajectory {traj_id}, frame {int(i)}: not a "
+                                   f"complete JPEG ({len(b)} bytes); the shard is corrupt: run `metricnet-data "
+                                   f"verify {self.root}`")
+        return frames
+
     def jpeg(self, shard: str, traj_id: str, index: int) -> bytes:
-        return self.images(shard, traj_id)[int(index)].tobytes()
+        return self.jpegs(shard, traj_id, [index])[0]
 
     def jpegs(self, shard: str, traj_id: str, indices) -> list[bytes]:
-        """Several frames in one HDF5 read (an element selection keeps the order given)."""
+        """Several frames in one HDF5 read (an element selection keeps the order given). A damaged shard raises
+        DatasetError naming the dataset, the shard, the trajectory and the frames."""
+        from .layout import DatasetError
+
+        try:
+            return self._checked(shard, traj_id, np.asarray(indices).reshape(-1),
+                                 self._jpegs(shard, traj_id, indices))
+        except (DatasetError, IndexError):
+            raise
+        except Exception as e:  # noqa: BLE001 - h5py raises OSError, KeyError, RuntimeError, ... on damage
+            raise self._damaged(shard, traj_id, np.asarray(indices).reshape(-1).tolist(), e) from None
+
+    def _jpegs(self, shard: str, traj_id: str, indices) -> list[bytes]:
         ds = self.images(shard, traj_id)
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size == 0:

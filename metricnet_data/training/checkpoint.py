@@ -98,23 +98,79 @@ def latest_checkpoint(run: str | Path) -> Path:
             f"{run}: no checkpoint (missing {ptr}); pass a run folder written by `metricnet-data train`, "
             "or train first"
         )
-    folder = (run / ptr.read_text().strip()).resolve()
+    try:
+        target = ptr.read_bytes().decode("utf-8").strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{ptr}: unreadable ({e}); the run is damaged") from None
+    base = (run / CHECKPOINTS).resolve()
+    try:
+        folder = (run / target).resolve()
+    except (OSError, RuntimeError) as e:
+        raise CheckpointError(f"{ptr} points at {target!r}, which cannot be resolved ({e})") from None
+    if Path(target).is_absolute() or base not in folder.parents:
+        raise CheckpointError(f"{ptr} points at {target!r}, outside {run / CHECKPOINTS}; refused (a run's `last` "
+                              f"names one of its own checkpoints, e.g. checkpoints/step-00000120)")
     if not (folder / "model.safetensors").is_file():
         raise CheckpointError(f"{ptr} points at {folder}, which has no model.safetensors; the run is damaged")
     return folder
 
 
 def read_meta(folder: Path) -> dict:
-    return json.loads((Path(folder) / "meta.json").read_text())
+    p = Path(folder) / "meta.json"
+    try:
+        meta = json.loads(p.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise CheckpointError(f"{p}: missing; not a checkpoint written by `metricnet-data train`") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{p}: not valid JSON ({e}); the checkpoint is damaged") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{p}: holds a JSON {type(meta).__name__}, expected an object; the checkpoint is damaged")
+    return meta
 
 
-def read_weights(folder: Path, ema: bool = False) -> dict[str, torch.Tensor]:
+def tensor_shapes(f: Path) -> dict[str, tuple[int, ...]]:
+    """Names and shapes in a safetensors file, from its header only (nothing is loaded)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(f), framework="pt") as h:
+            return {k: tuple(h.get_slice(k).get_shape()) for k in h.keys()}
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types for a damaged header
+        raise CheckpointError(f"{f}: not a valid safetensors file ({' '.join(str(e).split())[:200]}); the "
+                              f"checkpoint is damaged or was not written by `metricnet-data train`") from None
+
+
+def weights_file(folder: Path, ema: bool = False) -> Path:
     folder = Path(folder)
     f = folder / ("ema.safetensors" if ema else "model.safetensors")
     if ema and not f.is_file():
         f = folder / "model.safetensors"
-    return load_file(str(f))
+    return f
+
+
+def read_weights(folder: Path, ema: bool = False) -> dict[str, torch.Tensor]:
+    f = weights_file(folder, ema)
+    tensor_shapes(f)  # a clear error for a damaged header
+    try:
+        return load_file(str(f))
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{f}: cannot be read ({' '.join(str(e).split())[:200]}); the checkpoint is "
+                              f"damaged") from None
 
 
 def read_state(folder: Path) -> dict:
-    return torch.load(str(Path(folder) / "state.pt"), map_location="cpu", weights_only=True)
+    import pickle
+
+    p = Path(folder) / "state.pt"
+    if not p.is_file():
+        raise CheckpointError(f"{p}: missing; the checkpoint is incomplete")
+    try:
+        state = torch.load(str(p), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError, TypeError, AttributeError, KeyError,
+            OSError, ImportError) as e:
+        raise CheckpointError(f"{p}: not a valid checkpoint state (empty, truncated, or holding objects other than "
+                              f"tensors and plain values; it was not run). Resume from another checkpoint or train "
+                              f"again") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{p}: not a valid checkpoint state (a {type(state).__name__}, expected a mapping)")
+    return state

@@ -107,6 +107,9 @@ class _SegmentDataset(Dataset):
             manifest = json.loads(layout.manifest.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise DatasetError(f"{layout.manifest}: unreadable ({e}); run `metricnet-data verify {root}`") from e
+        if not isinstance(manifest, dict):
+            raise DatasetError(f"{layout.manifest}: not a manifest (a JSON {type(manifest).__name__}); run "
+                               f"`metricnet-data verify {root}`")
         if manifest.get("format_version") != FORMAT_VERSION:
             raise DatasetError(f"{layout.manifest}: format version {manifest.get('format_version')!r}, this tool "
                                f"reads {FORMAT_VERSION}; convert it again with this version")
@@ -123,6 +126,14 @@ class _SegmentDataset(Dataset):
         if not layout.segments.is_file():
             raise DatasetError(f"{layout.segments}: missing although the manifest exists; run `metricnet-data "
                                f"index {root}` to rebuild it")
+        import hashlib
+
+        for key, path in (("segments", layout.segments), ("trajectories", layout.trajectories)):
+            want = ((manifest.get("index") or {}).get(key) or {}).get("sha256")
+            if want and path.is_file() and hashlib.sha256(path.read_bytes()).hexdigest() != want:
+                raise DatasetError(f"{path}: its sha256 differs from the one in the manifest (changed after the "
+                                   f"dataset was written); rebuild it with `metricnet-data index {root}` or convert "
+                                   f"the dataset again, then `metricnet-data verify {root}`")
         return manifest
 
     def _load(self) -> None:

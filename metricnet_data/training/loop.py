@@ -407,7 +407,18 @@ def evaluate_policy(model, loader, device, seed: int, amp_ctx) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------- the loop
-def train(
+def train(kind: str, data: list[str], out: str | Path, cfg: dict, *args, **kw) -> RunResult:
+    """Train ``kind`` on the datasets ``data`` into the run folder ``out`` (see :func:`_train`), holding the run
+    folder's lock (the ingest lock, :class:`FolderLock`): a second training into the same ``--out`` is refused."""
+    from ..store.layout import FolderLock
+
+    if int(os.environ.get("RANK", "0") or 0) != 0:  # ranks > 0 never write the run folder
+        return _train(kind, data, out, cfg, *args, **kw)
+    with FolderLock(Path(out) / ".lock"):
+        return _train(kind, data, out, cfg, *args, **kw)
+
+
+def _train(
     kind: str,
     data: list[str],
     out: str | Path,
