@@ -121,9 +121,18 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
                    for s in sources]
     elif splits is not None:
         raise ValueError("--splits applies to GNM-layout sources only")
+    notes: list[tuple[str, str]] = []
+    if splits is not None:
+        folders = {s.key.rsplit("/", 1)[-1] for s in sources}
+        unmatched = sorted(set(split_of) - folders)
+        if unmatched:
+            cfg["splits"]["unmatched"] = len(unmatched)
+            notes.append(("--splits", f"{len(unmatched)} of {len(split_of)} names in traj_names.txt match no "
+                                      f"trajectory folder under {src} (e.g. {', '.join(unmatched[:5])}); check that "
+                                      f"--splits and SRC belong to the same dataset"))
     result = build_dataset(out, str(cfg.get("dataset") or kind), sources, read, cfg, workers=workers, force=force,
                            num_shards=num_shards, shard_index=shard_index, executor=executor, input_root=str(root))
     spacing, steps = measured_spacing(out) if result.complete else (None, 0)
     hand = cfg.get("card", {}).get("metric_waypoint_spacing")
-    warnings = recorded_warnings(out, result.manifest) if result.complete else []
+    warnings = notes + (recorded_warnings(out, result.manifest) if result.complete else [])
     return IngestResult(result, spacing, None if hand is None else float(hand), steps, warnings)

@@ -1,0 +1,528 @@
+"""Hostile and careless input (issue 12): every case an adversarial run found, each failing on the old code."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from metricnet_data.cli.main import app
+from metricnet_data.core.trajectory import SourceError
+from metricnet_data.sources.gnm import load_plain_pickle
+from metricnet_data.sources.ingest import ingest
+from metricnet_data.store.builder import Source, build_dataset
+from metricnet_data.store.export_gnm import export_gnm
+from metricnet_data.store.layout import DatasetError, FolderLock
+from metricnet_data.store.verify import verify_dataset
+from metricnet_data.training import checkpoint as ckpt
+
+from fixtures_raw import jpeg, write_gnm_traj, write_recon
+from store_fixtures import TOY_CFG, toy_read, toy_sources
+
+runner = CliRunner()
+TESTS = Path(__file__).parent
+
+
+def _rejected(out: Path) -> dict:
+    recs = [json.loads(p.read_text()) for p in sorted((out / "shards").glob("part-*.json"))]
+    return {s["key"]: s["reason"] for r in recs for s in r["sources"] if s["status"] != "ok"}
+
+
+# ------------------------------------------------------------------------------------------ security, data loss
+
+
+def test_hdf5_external_storage_and_links_are_refused(tmp_path):
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(np.arange(30, dtype=np.float64).tobytes())
+    src = tmp_path / "raw"
+    write_recon(src / "ext.hdf5", n=30)
+    with h5py.File(src / "ext.hdf5", "a") as f:  # an extras key whose bytes come from another file
+        del f["jackal/linear_velocity"]
+        f.create_dataset("jackal/linear_velocity", shape=(30,), dtype="f8", external=[(str(secret), 0, 240)])
+    write_recon(src / "soft.hdf5", n=30)
+    with h5py.File(src / "soft.hdf5", "a") as f:
+        f["alias"] = h5py.SoftLink("/jackal/yaw")
+    write_recon(src / "extlink.hdf5", n=30)
+    with h5py.File(src / "extlink.hdf5", "a") as f:
+        f["other"] = h5py.ExternalLink(str(secret), "/x")
+    write_recon(src / "good.hdf5", n=30)
+    out = tmp_path / "ds"
+    r = ingest("recon", src, out)
+    assert r.exit_code == 3
+    rej = _rejected(out)
+    assert set(rej) == {"ext.hdf5", "soft.hdf5", "extlink.hdf5"}
+    assert "external files" in rej["ext.hdf5"] and "soft link" in rej["soft.hdf5"]
+    assert "external link" in rej["extlink.hdf5"]
+
+
+def test_export_names_never_leave_dest(tmp_path):
+    with pytest.raises(ValueError, match="not allowed"):
+        ingest("gnm", tmp_path, tmp_path / "x", name="../evil")
+    src = tmp_path / "g"
+    write_gnm_traj(src / "t0", n=15)
+    out = tmp_path / "ds"
+    assert ingest("gnm", src, out, name="good").exit_code == 0
+    shard = next((out / "shards").glob("*.h5"))
+    os.chmod(shard, 0o644)
+    with h5py.File(shard, "a") as f:  # a downloaded dataset whose attributes name an absolute path
+        for g in f["trajectories"].values():
+            g.attrs["dataset"] = str(tmp_path / "outside")
+    dest = tmp_path / "dest"
+    r = runner.invoke(app, ["export", "gnm", str(out), str(dest)])
+    assert r.exit_code == 2 and "not allowed" in r.output
+    assert not (tmp_path / "outside").exists()
+
+
+def test_pickle_bombs_are_refused_fast(tmp_path):
+    a: list = []
+    for _ in range(18):
+        a = [a] * 40  # 40^18 nodes through shared references, 1.5 KB on disk
+    p = tmp_path / "nest.pkl"
+    p.write_bytes(pickle.dumps({"position": a, "yaw": []}, protocol=4))
+    with pytest.raises(SourceError, match="memory bomb"):
+        load_plain_pickle(p, "k")
+
+    class Alloc:
+        def __reduce__(self):
+            return (np.ndarray, ((20_000_000, 2),))
+
+    p2 = tmp_path / "alloc.pkl"
+    p2.write_bytes(pickle.dumps({"position": Alloc(), "yaw": Alloc()}, protocol=4))
+    assert p2.stat().st_size < 200
+    with pytest.raises(SourceError, match="memory bomb"):
+        load_plain_pickle(p2, "k")
+    ok = tmp_path / "ok.pkl"
+    ok.write_bytes(pickle.dumps({"position": np.ones((40, 2)), "yaw": np.zeros(40, np.float32)}, protocol=5))
+    assert type(load_plain_pickle(ok, "k")["position"]) is np.ndarray
+
+
+def test_gnm_more_poses_than_frames_is_cheap(tmp_path):
+    src = tmp_path / "g"
+    write_gnm_traj(src / "t0", n=12, data={"position": np.zeros((200_000, 2)), "yaw": np.zeros(200_000)})
+    out = tmp_path / "ds"
+    assert ingest("gnm", src, out, name="g").exit_code == 3
+    assert "only 12 numbered frames" in _rejected(out)["t0"]
+
+
+def test_hdf5_declared_shape_bomb(tmp_path):
+    src = tmp_path / "raw"
+    src.mkdir()
+    with h5py.File(src / "bomb.hdf5", "w") as f:  # chunked, never written: tiny file, 10^9 declared rows
+        f.create_dataset("images/rgb_left", shape=(10**9,), dtype="S16", chunks=(1024,))
+        f.create_dataset("jackal/position", shape=(10**9, 3), dtype="f8", chunks=(1024, 3))
+        f.create_dataset("jackal/yaw", shape=(10**9,), dtype="f8", chunks=(1024,))
+    write_recon(src / "good.hdf5", n=20)
+    out = tmp_path / "ds"
+    r = ingest("recon", src, out)
+    assert r.exit_code == 3 and "refused before reading" in _rejected(out)["bomb.hdf5"]
+
+
+def test_fifo_source_and_fifo_frame_are_skipped_and_named(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "good.hdf5", n=20)
+    os.mkfifo(src / "pipe.hdf5")
+    out = tmp_path / "ds"
+    r = ingest("recon", src, out)
+    assert r.exit_code == 3 and "FIFO" in _rejected(out)["pipe.hdf5"]
+    g = tmp_path / "g"
+    write_gnm_traj(g / "t0", n=12)
+    (g / "t0" / "3.jpg").unlink()
+    os.mkfifo(g / "t0" / "3.jpg")
+    out2 = tmp_path / "ds2"
+    assert ingest("gnm", g, out2, name="g").exit_code == 3
+    assert "3.jpg" in _rejected(out2)["t0"]
+
+
+_HOLDER = """
+import os, sys, time
+from metricnet_data.store.layout import FolderLock
+lock = FolderLock(sys.argv[1]).acquire()
+if os.fork() == 0:
+    time.sleep(60)  # a worker that outlives its killed parent
+    os._exit(0)
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+def test_lock_covers_workers_of_a_killed_writer(tmp_path):
+    lock = tmp_path / "ds" / ".lock"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent), os.environ.get("PYTHONPATH", "")])}
+    p = subprocess.Popen([sys.executable, "-c", _HOLDER, str(lock)], stdout=subprocess.PIPE, env=env,
+                         start_new_session=True)
+    try:
+        assert p.stdout.readline().strip() == b"ready"
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        with pytest.raises(DatasetError, match="another writer"):  # the orphaned child still holds it
+            FolderLock(lock).acquire()
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+    deadline = time.time() + 30
+    while True:
+        try:
+            FolderLock(lock).acquire().release()
+            break
+        except DatasetError:
+            assert time.time() < deadline
+            time.sleep(0.05)
+
+
+def _pid_read(src: Source, cfg: dict):
+    Path(src.params["pids"]).joinpath(str(os.getpid())).touch()
+    time.sleep(float(src.params.get("sleep", 0)))
+    if src.params.get("die"):
+        os.kill(os.getpid(), signal.SIGKILL)  # what the OOM killer does
+    yield from toy_read(src, cfg)
+
+
+def test_killed_worker_fails_its_unit_only_and_rerun_retries(tmp_path):
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    srcs = [Source(key=f"src/{i:03d}", params={"i": i, "n": 30, "pids": str(pids), "die": i == 2}) for i in range(4)]
+    cfg = {**TOY_CFG, "store": {"sources_per_shard": 1}}
+    out = tmp_path / "ds"
+    r = build_dataset(out, "toy", srcs, _pid_read, cfg, workers=2)
+    assert r.exit_code == 3 and not r.complete and r.units_done == 3
+    assert "signal 9" in r.rejected[0]["reason"] and r.rejected[0]["key"] == "src/002"
+    ok = [Source(key=s.key, params={**s.params, "die": False}) for s in srcs]
+    r = build_dataset(out, "toy", ok, _pid_read, cfg, workers=2)
+    assert r.complete and r.exit_code == 0 and r.units_run == 1
+
+
+_KILLED_MAIN = """
+import sys
+sys.path.insert(0, sys.argv[3])
+from pathlib import Path
+from metricnet_data.store.builder import Source, build_dataset
+from store_fixtures import TOY_CFG
+from test_hostile import _pid_read
+srcs = [Source(key=f"s/{i}", params={"i": i, "n": 30, "pids": sys.argv[2], "sleep": 30}) for i in range(4)]
+build_dataset(sys.argv[1], "toy", srcs, _pid_read, {**TOY_CFG, "store": {"sources_per_shard": 1}}, workers=2)
+"""
+
+
+def test_workers_die_with_their_parent(tmp_path):
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS.parent), os.environ.get("PYTHONPATH", "")])}
+    p = subprocess.Popen([sys.executable, "-c", _KILLED_MAIN, str(tmp_path / "ds"), str(pids), str(TESTS)], env=env)
+    deadline = time.time() + 60
+    while len(list(pids.iterdir())) < 2:
+        assert time.time() < deadline, "workers never started"
+        time.sleep(0.05)
+    workers = [int(x.name) for x in pids.iterdir()]
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        # a zombie not yet reaped counts as gone
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.time() + 20
+    while any(alive(w) for w in workers):
+        if time.time() > deadline:
+            for w in workers:
+                try:
+                    os.kill(w, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            pytest.fail("pool workers outlived their killed parent")
+        time.sleep(0.05)
+
+
+def test_train_refuses_a_second_writer(tmp_path):
+    from metricnet_data.training.loop import train
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".lock").write_text(f"{os.uname().nodename} {os.getppid()}")  # a live writer holds it
+    with pytest.raises(DatasetError, match="another writer"):
+        train("scalenet", [str(tmp_path / "nodata")], run, {"train": {}})
+
+
+def test_out_inside_src(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    out = src / "ds"
+    assert ingest("recon", src, out).exit_code == 0
+    r = ingest("recon", src, out)  # its own shards are not sources
+    assert r.exit_code == 0 and r.build.units_run == 0
+    with pytest.raises(ValueError, match="inside the source"):
+        ingest("recon", src, out, force=True)
+    assert verify_dataset(out).ok
+
+
+def test_undecodable_frame_is_rejected_at_ingest(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    with h5py.File(src / "a.hdf5", "a") as f:
+        rows = f["images/rgb_left"][()]
+        b = bytearray(rows[5].rstrip(b"\0"))
+        b[len(b) // 2: -4] = b"\x55" * (len(b) // 2 - 4)  # markers intact, body garbage
+        rows[5] = bytes(b)
+        del f["images/rgb_left"]
+        f.create_dataset("images/rgb_left", data=rows)
+    out = tmp_path / "ds"
+    r = ingest("recon", src, out)
+    assert r.exit_code == 3 and "frame 5" in _rejected(out)["a.hdf5"]
+
+
+def test_train_checks_index_hashes(tmp_path):
+    from dataset_factory import make_dataset
+    from metricnet_data.training.datasets import MetricNetDataset
+
+    ds = make_dataset(tmp_path / "ds", n_traj=2, frames=30)
+    segs = pd.read_parquet(ds / "segments.parquet")
+    segs["phi_gt"] *= 10
+    segs.to_parquet(ds / "segments.parquet", index=False)
+    with pytest.raises(DatasetError, match="sha256 differs"):
+        MetricNetDataset([str(ds)])
+
+
+# ----------------------------------------------------------------------------------------- errors, not tracebacks
+
+
+def test_symlink_loop_is_skipped_and_named(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    os.symlink(src / "loop.hdf5", src / "loop.hdf5")
+    out = tmp_path / "ds"
+    r = ingest("recon", src, out)
+    assert r.exit_code == 3 and "loop" in _rejected(out)["loop.hdf5"]
+
+
+def test_builtin_pipeline_wins_over_a_folder_of_that_name(tmp_path, monkeypatch):
+    from metricnet_data.config import load_pipeline
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "recon").mkdir()
+    assert load_pipeline("recon")["dataset"] == "recon"
+
+
+def test_verify_lists_damaged_metadata(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    out = tmp_path / "ds"
+    ingest("recon", src, out)
+    shard = next((out / "shards").glob("*.h5"))
+    data = bytearray(shard.read_bytes())
+    raised = 0
+    for k, pos in enumerate(range(0, 4096, 47)):  # bit flips over the metadata at the start of the file
+        flipped = bytearray(data)
+        flipped[pos] ^= 1 << (k % 8)
+        os.chmod(shard, 0o644)
+        shard.write_bytes(bytes(flipped))
+        rep = verify_dataset(out, decode_images=False)  # must never raise
+        raised += not rep.ok
+    shard.write_bytes(bytes(data))
+    assert raised > 0
+    assert "no such folder" in verify_dataset(tmp_path / "nope").problems[0]
+    (out / "shards" / "part-00099.h5").write_bytes(b"x")
+    assert any("does not list" in p for p in verify_dataset(out, decode_images=False).problems)
+
+
+@pytest.mark.parametrize("text", [b"[]", b'{"format_version": 1, "shards": [{"sha256": "x"}]}', b"\xff\xfe{}"])
+def test_hand_edited_manifest(tmp_path, text):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    out = tmp_path / "ds"
+    ingest("recon", src, out)
+    (out / "manifest.json").write_bytes(text)
+    r = runner.invoke(app, ["verify", str(out)])
+    assert r.exit_code == 1 and "manifest.json" in r.output and r.exception is None or isinstance(r.exception,
+                                                                                                  SystemExit)
+
+
+def test_out_is_a_file_and_bad_values_are_usage_errors(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(f)])
+    assert r.exit_code == 2 and "existing file" in r.output
+    for bad in ("rate_hz=fast", "images.crop=banana", "motion.max_step_m=-1", "labels.horizon=0"):
+        out = tmp_path / bad.split("=")[0]
+        r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(out), "--set", bad])
+        assert r.exit_code == 2, (bad, r.output)
+        assert bad.split("=")[0] in r.output and not out.exists()
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o"), "--set", "motion.max_stpe_m=1"])
+    assert r.exit_code == 2 and "did you mean 'motion.max_step_m'" in r.output
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o"), "--num-shards", "0"])
+    assert r.exit_code == 2 and "--num-shards must be at least 1" in r.output
+
+
+def test_train_bad_keys_and_values(tmp_path):
+    from dataset_factory import make_dataset
+
+    ds = make_dataset(tmp_path / "ds", n_traj=2, frames=30)
+    base = ["train", "scalenet", "--config", "scalenet-cpu", "--data", str(ds), "--out", str(tmp_path / "r")]
+    r = runner.invoke(app, base + ["--set", "train.epochz=1"])
+    assert r.exit_code == 2 and "did you mean 'train.epochs'" in r.output
+    for bad in ("train.batch_size=0", "train.epochs=0"):
+        r = runner.invoke(app, base + ["--set", bad])
+        assert r.exit_code == 2 and "at least 1" in r.output, r.output
+
+
+def _fake_checkpoint(run: Path) -> Path:
+    from safetensors.torch import save_file
+
+    folder = run / "checkpoints" / "step-00000001"
+    folder.mkdir(parents=True)
+    save_file({"w": torch.zeros(2)}, str(folder / "model.safetensors"))
+    (folder / "meta.json").write_text(json.dumps({"kind": "scalenet", "model": {"n": 2}}))
+    (run / "last").write_text("checkpoints/step-00000001\n")
+    return folder
+
+
+def test_crafted_checkpoints(tmp_path, monkeypatch):
+    from metricnet_data.models import handles
+
+    run = tmp_path / "run"
+    folder = _fake_checkpoint(run)
+    (folder / "state.pt").write_bytes(b"")
+    with pytest.raises(ckpt.CheckpointError, match="not a valid checkpoint"):
+        ckpt.read_state(folder)
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("true",))
+
+    (folder / "state.pt").write_bytes(pickle.dumps({"x": Evil()}))
+    with pytest.raises(ckpt.CheckpointError, match="not a valid checkpoint") as e:
+        ckpt.read_state(folder)
+    assert "weights_only" not in str(e.value)
+    (run / "last").write_text(str(tmp_path / "elsewhere") + "\n")
+    with pytest.raises(ckpt.CheckpointError, match="outside"):
+        ckpt.latest_checkpoint(run)
+    (run / "last").write_text("checkpoints/step-00000001\n")
+    # meta.json claims a huge model: refused from the file's header before anything is allocated
+    monkeypatch.setattr(handles, "_build", lambda kind, meta: torch.nn.Linear(meta["model"]["n"], 1, bias=False))
+    (folder / "meta.json").write_text(json.dumps({"kind": "scalenet", "model": {"n": 10**12}}))
+    with pytest.raises(ckpt.CheckpointError, match="does not match"):
+        handles.load_scalenet(run)
+    (folder / "model.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00garbage!")
+    with pytest.raises(ckpt.CheckpointError, match="not a valid safetensors"):
+        handles.load_scalenet(run)
+
+
+def test_dataloader_worker_traceback_is_cut():
+    from metricnet_data.cli.common import clean_message
+
+    text = ("Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
+            '  File "x.py", line 1, in f\n    g()\nmetricnet_data.store.layout.DatasetError: shard part-00000.h5 bad')
+    assert clean_message(text) == "shard part-00000.h5 bad"
+
+
+def test_damaged_shard_read_names_everything(tmp_path):
+    from dataset_factory import make_dataset
+    from metricnet_data.store.shard_reader import ShardReader
+
+    ds = make_dataset(tmp_path / "ds", n_traj=2, frames=30)
+    shard = sorted((ds / "shards").glob("*.h5"))[0]
+    os.chmod(shard, 0o644)
+    with h5py.File(shard, "a") as f:
+        tid = sorted(f["trajectories"])[0]
+        f["trajectories"][tid]["images"][3] = np.frombuffer(b"\xff\xd8broken", np.uint8)
+    with pytest.raises(DatasetError) as e:
+        ShardReader(ds).jpegs(shard.name, tid, [2, 3])
+    assert shard.name in str(e.value) and tid in str(e.value) and "frame 3" in str(e.value)
+
+
+def test_leftover_tmp_shards_are_removed(tmp_path):
+    out = tmp_path / "ds"
+    build_dataset(out, "toy", toy_sources(2), toy_read, TOY_CFG)
+    junk = out / "shards" / ".part-00000.h5.99999999.tmp"
+    junk.write_bytes(b"half")
+    build_dataset(out, "toy", toy_sources(2), toy_read, TOY_CFG, force=True)
+    assert not junk.exists()
+
+
+def test_raw_exception_text_is_not_the_reason(tmp_path):
+    def bad_read(src, cfg):
+        raise KeyError("Unable to synchronously open object (component not found)")
+        yield
+
+    r = build_dataset(tmp_path / "ds", "toy", toy_sources(1), bad_read, TOY_CFG)
+    reason = r.rejected[0]["reason"]
+    assert not reason.startswith("KeyError") and "damaged or unsupported" in reason
+
+
+def test_gnm_mixed_sizes_extra_images_and_unmatched_splits(tmp_path):
+    import cv2
+
+    src = tmp_path / "g"
+    write_gnm_traj(src / "t0", n=15)
+    (src / "t0" / "4.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((30, 40, 3), np.uint8))[1].tobytes())
+    (src / "t0" / "15.jpg").write_bytes(jpeg(15))
+    (src / "t0" / "16.jpg").write_bytes(jpeg(16))
+    splits = tmp_path / "splits" / "g"
+    for s, names in (("train", ["t0"]), ("test", ["nosuch"])):
+        (splits / s).mkdir(parents=True)
+        (splits / s / "traj_names.txt").write_text("\n".join(names) + "\n")
+    out = tmp_path / "ds"
+    r = runner.invoke(app, ["ingest", "gnm", str(src), "--out", str(out), "--name", "g", "--splits",
+                            str(tmp_path / "splits")])
+    assert r.exit_code == 0, r.output
+    assert "differ in size" in r.output and "2 more images than poses" in r.output
+    assert "nosuch" in r.output
+
+
+# ------------------------------------------------------------------------------------------ export semantics
+
+
+def test_export_cuts_at_collision_force_cleans_and_writes_data_config(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=30, collision_at=20)
+    write_recon(src / "b.hdf5", n=25)
+    out = tmp_path / "ds"
+    assert ingest("recon", src, out).exit_code == 0
+    dest = tmp_path / "dest"
+    r = export_gnm(out, dest)
+    assert len(list((dest / "recon" / "a").glob("*.jpg"))) == 20
+    assert "metric_waypoint_spacing: 0.25" in (dest / "data_config.yaml").read_text()
+    assert r["cut_at_collision"] == 1
+    # an earlier, longer export of another trajectory set: --force leaves nothing stale
+    (dest / "recon" / "a" / "25.jpg").write_bytes(b"old")
+    (dest / "recon" / "old_traj").mkdir()
+    (dest / "recon" / "old_traj" / "0.jpg").write_bytes(b"old")
+    (dest / "recon" / "old_traj" / "traj_data.pkl").write_bytes(b"old")
+    export_gnm(out, dest, force=True)
+    assert not (dest / "recon" / "a" / "25.jpg").exists() and not (dest / "recon" / "old_traj").exists()
+
+
+def test_recon_names_do_not_depend_on_the_folder_passed(tmp_path):
+    rel = tmp_path / "parent" / "recon_release"
+    write_recon(rel / "jackal_1.hdf5", n=20)
+    a, b = tmp_path / "a", tmp_path / "b"
+    ingest("recon", tmp_path / "parent", a)
+    ingest("recon", rel, b)
+    ta = pd.read_parquet(a / "trajectories.parquet")
+    tb = pd.read_parquet(b / "trajectories.parquet")
+    assert list(ta["traj_id"]) == list(tb["traj_id"]) and list(ta["split"]) == list(tb["split"])
+
+
+def test_bag_pipelines_split_reversals_by_default():
+    from metricnet_data.config import load_pipeline
+
+    for name in ("scand", "tartandrive", "sacson"):
+        assert load_pipeline(name)["motion"]["reversals"] == "split"
