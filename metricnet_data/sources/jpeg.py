@@ -128,6 +128,8 @@ class FramePolicy:
         size = cfg.get("resize")
         self.size = (int(size[0]), int(size[1])) if size else None  # (width, height)
         self.quality = int(cfg.get("quality", 95))
+        # byte-copied frames are decode-checked too (at 1/8 scale), so a frame `verify` would fail never gets in
+        self.decode_check = bool(cfg.get("decode_check", True))
         if not 1 <= self.quality <= 100:
             raise ValueError(f"images.quality must be in 1..100 (got {self.quality})")
 
@@ -158,7 +160,7 @@ class FramePolicy:
         """A JPEG frame after the policy: the same bytes when copying (after checking they decode, as ``verify``
         will); None when it does not decode."""
         if self.copies:
-            return b if decodes(b) else None
+            return b if not self.decode_check or decodes(b) else None
         img = decode(b)
         if img is None:
             return None

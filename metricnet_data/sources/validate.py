@@ -10,7 +10,7 @@ import re
 OPTIONAL_KEYS = {
     "dataset", "name", "card", "card.*", "rate_hz", "source_kind", "splits", "splits.*", "execution", "execution.*",
     "keys", "keys.image", "keys.position", "keys.yaw", "collision_keys", "extras",
-    "images", "images.crop", "images.resize", "images.quality",
+    "images", "images.crop", "images.resize", "images.quality", "images.decode_check",
     "motion", "motion.reversals", "motion.stops", "motion.stop_eps_m", "motion.max_step_m", "motion.max_speed_mps",
     "motion.max_gap_s", "motion.min_frames", "motion.backward_warn_fraction",
     "labels", "labels.horizon", "labels.context", "labels.strides", "labels.min_phi", "labels.seed",
@@ -109,6 +109,8 @@ def validate_ingest_config(cfg: dict) -> None:
                                  and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size)):
         raise ValueError(f"images.resize must be null or [width, height] in positive pixels (got {size!r})")
     _number(cfg, "images.quality", 1, integer=True)
+    if not isinstance(images.get("decode_check", True), bool):
+        raise ValueError(f"images.decode_check must be true or false (got {images['decode_check']!r})")
     FramePolicy(images)  # quality range
     motion = cfg.get("motion") or {}
     if not isinstance(motion, dict):
