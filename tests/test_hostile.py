@@ -113,7 +113,7 @@ def test_gnm_more_poses_than_frames_is_cheap(tmp_path):
     write_gnm_traj(src / "t0", n=12, data={"position": np.zeros((200_000, 2)), "yaw": np.zeros(200_000)})
     out = tmp_path / "ds"
     assert ingest("gnm", src, out, name="g").exit_code == 3
-    assert "only 12 numbered frames" in _rejected(out)["t0"]
+    assert "199988 of 200000 frames missing" in _rejected(out)["t0"]
 
 
 def test_hdf5_declared_shape_bomb(tmp_path):

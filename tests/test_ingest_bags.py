@@ -131,7 +131,8 @@ def test_wrong_yaw_offset_warns_and_split_policy_rejects_loudly(tmp_path):
     spec = BagSpec(image_topic="/multisense/left/image_rect_color", image_type="sensor_msgs/msg/Image",
                    odom_topic="/odometry/filtered_odom", yaw_offset_in_bag=np.pi / 2, extra_topics=False)
     write_ros1_bag(tmp_path / "raw" / "run.bag", spec)
-    res = ingest("tartandrive", tmp_path / "raw", tmp_path / "ds", overrides={"bag": {"yaw_offset": "-pi/2"}})
+    res = ingest("tartandrive", tmp_path / "raw", tmp_path / "ds",
+                 overrides={"bag": {"yaw_offset": "-pi/2"}, "motion": {"reversals": "keep"}})
     assert res.exit_code == 0
     t = read_dataset(tmp_path / "ds")["trajs"]["run"]
     assert "go backwards" in t["attrs"]["warning"] and "yaw_offset" in t["attrs"]["warning"]
@@ -207,14 +208,16 @@ def test_stop_kept_reversal_split_keeps_last_frame(tmp_path):
     assert first["images"][-1] == jpeg(60) and abs(first["time"][-1] - 1_700_000_000 - ist[60]) < 1e-6
     assert second["images"][0] == jpeg(100)
     assert len(first["images"]) == 13 and len(second["images"]) == len(range(100, len(ist), 5))
-    ingest("scand", tmp_path / "b", tmp_path / "ds3")  # keep (default): one trajectory
+    ingest("scand", tmp_path / "b", tmp_path / "ds3", overrides={"motion": {"reversals": "keep"}})  # one trajectory
     assert sorted(read_dataset(tmp_path / "ds3")["trajs"]) == ["rev"]
+    ingest("scand", tmp_path / "b", tmp_path / "ds4")  # split is the bag pipelines' default
+    assert sorted(read_dataset(tmp_path / "ds4")["trajs"]) == ["rev_p000", "rev_p001"]
 
 
 def test_yaw_interpolated_through_pi(tmp_path):
     spec = BagSpec(yaw_rate=1.3, duration_s=5.0)
-    write_ros1_bag(tmp_path / "raw" / "turn.bag", spec)
-    ingest("scand", tmp_path / "raw", tmp_path / "ds")
+    write_ros1_bag(tmp_path / "raw" / "turn.bag", spec)  # the fixture turns on the spot: keep its "reversals"
+    ingest("scand", tmp_path / "raw", tmp_path / "ds", overrides={"motion": {"reversals": "keep"}})
     t = read_dataset(tmp_path / "ds")["trajs"]["turn"]
     _check_clean(t, spec, 4.0)
     assert np.ptp(t["yaw"]) > 5.0  # it wrapped across +-pi

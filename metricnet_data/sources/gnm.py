@@ -295,14 +295,14 @@ def read_gnm(source: Source, cfg: dict) -> Iterator[Trajectory]:
         names = set(os.listdir(folder))
     except OSError as e:
         raise SourceError(source.key, f"the folder cannot be listed ({e.strerror or e})")
-    numbered = [int(m.group(1)) for m in map(re.compile(r"^(\d+)\.jpg$").match, names) if m]
-    if n > len(numbered):  # cheap before any per-frame work: the pickle may declare many more poses than frames
-        raise SourceError(source.key, f"{TRAJ_DATA} has {n} poses but the folder holds only {len(numbered)} "
-                                      f"numbered frames; the layout needs 0.jpg .. {n - 1}.jpg")
+    numbered = {int(m.group(1)) for m in map(re.compile(r"^(\d+)\.jpg$").match, names) if m}
     extra_images = sum(1 for k in numbered if k >= n)
-    missing = [i for i in range(n) if f"{i}.jpg" not in names]
-    if missing:
-        raise SourceError(source.key, f"{len(missing)} of {n} frames missing (first: {missing[0]}.jpg); "
+    present = len(numbered) - extra_images
+    if present < n:  # found without looping over n: the pickle may declare far more poses than there are frames
+        first = 0
+        while first in numbered:
+            first += 1
+        raise SourceError(source.key, f"{n - present} of {n} frames missing (first: {first}.jpg); "
                                       f"the layout needs 0.jpg .. {n - 1}.jpg")
     size = jpeg_size(_frame(folder, root, 0, source.key))
     if size is None:
