@@ -453,8 +453,8 @@ def test_leftover_tmp_shards_are_removed(tmp_path):
     build_dataset(out, "toy", toy_sources(2), toy_read, TOY_CFG)
     junk = out / "shards" / ".part-00000.h5.99999999.tmp"
     junk.write_bytes(b"half")
-    build_dataset(out, "toy", toy_sources(2), toy_read, TOY_CFG, force=True)
-    assert not junk.exists()
+    r = build_dataset(out, "toy", toy_sources(2), toy_read, TOY_CFG)  # a resume, not --force
+    assert r.complete and not junk.exists()
 
 
 def test_raw_exception_text_is_not_the_reason(tmp_path):
