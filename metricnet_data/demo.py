@@ -20,24 +20,31 @@ from pathlib import Path
 
 from .progress import console
 
-# Sizes chosen so the demo finishes in about 15 minutes on 2 cores; `--scale` multiplies the data sizes.
+# Sizes chosen so the demo finishes in about 15 minutes on 2 cores; `--scale` multiplies the data sizes. Synthetic
+# data is cheap (about 100 frames/s), so the models see many distinct scenes: generalisation to unseen scenes is
+# what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.
 PROFILE = {
     "image_size": "128x96",
-    "scalenet_trajectories": 24,
-    "policy_trajectories": 24,
-    "per_scene": 4,
-    "bench_trajectories": 4,
-    "bench_per_scene": 2,
-    "seeds": 2,
-    "max_steps": 120,
+    "scalenet_trajectories": 120,
+    "policy_trajectories": 120,
+    "per_scene": 2,
+    "bench_trajectories": 8,
+    "bench_per_scene": 1,
+    "bench_max_geodesic_m": 12.0,
+    "seeds": 3,
+    "max_steps": None,
     "metricnav_samples": 8,
-    "nomad_epochs": 12,
-    "scalenet_epochs": 6,
+    "nomad_epochs": 8,
+    "scalenet_epochs": 10,
 }
+# `metricnet-data demo --profile full`: about an hour on 2 cores; the README's measured table.
+FULL = dict(PROFILE, scalenet_trajectories=480, policy_trajectories=480, per_scene=2, bench_trajectories=16,
+            bench_max_geodesic_m=20.0, seeds=5, metricnav_samples=16, nomad_epochs=12, scalenet_epochs=12)
 # A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
 QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
              bench_trajectories=2, bench_per_scene=1, seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
              scalenet_epochs=1)
+PROFILES = {"default": PROFILE, "full": FULL, "quick": QUICK}
 
 
 @dataclass
@@ -54,11 +61,15 @@ def _cli(*args) -> list[str]:
     return [sys.executable, "-m", "metricnet_data.cli.main", *map(str, args)]
 
 
-def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False) -> list[Stage]:
-    p = dict(QUICK if quick else PROFILE)
+def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profile: str = "default") -> list[Stage]:
+    p = dict(PROFILES["quick" if quick else profile])
     n = lambda k: max(2, int(round(p[k] * scale)))  # noqa: E731
     d, r, e, rep = out / "data", out / "runs", out / "eval", out / "reports"
     synth = ["synth", "--scenes", "procedural", "--image-size", p["image_size"], "--workers", workers]
+    steps = ["--max-steps", p["max_steps"]] if p["max_steps"] else []
+    ev = ["--seeds", p["seeds"], *steps, "--workers", workers]
+    sc = f"scalenet:{r / 'scalenet'}"
+    train = lambda kind, epochs: ["train", kind, "--config", f"{kind}-cpu", "--set", f"train.epochs={epochs}"]  # noqa: E731
     return [
         Stage("synth MetricNet data (0.10 m spacing)",
               synth + ["--purpose", "scalenet", "--trajectories", n("scalenet_trajectories"), "--per-scene", p["per_scene"],
@@ -66,49 +77,53 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False) -> li
         Stage("synth policy data (0.25 m spacing)",
               synth + ["--purpose", "policy", "--trajectories", n("policy_trajectories"), "--per-scene", p["per_scene"],
                        "--seed", 1, "--out", d / "sim-policy"], d / "sim-policy" / "manifest.json"),
-        Stage("synth benchmark episodes",
+        Stage("synth benchmark episodes (unseen scenes: another seed)",
               synth + ["--purpose", "benchmark", "--trajectories", n("bench_trajectories"), "--per-scene", p["bench_per_scene"],
+                       "--set", f"nav.max_geodesic_m={p['bench_max_geodesic_m']}",
                        "--seed", 2, "--out", d / "sim-bench"], d / "sim-bench" / "manifest.json"),
         Stage("verify the datasets", ["verify", d / "sim-scalenet"], None),
-        Stage("train MetricNet (CPU recipe)",
-              ["train", "scalenet", "--config", "scalenet-cpu", "--set", f"train.epochs={p['scalenet_epochs']}",
-               "--data", d / "sim-scalenet", "--out", r / "scalenet"],
+        Stage("cache frozen EfficientNet-Lite0 features (each frame encoded once)",
+              ["features", d / "sim-scalenet", d / "sim-policy"], None),
+        Stage("train MetricNet (CPU recipe, Lite0 features)",
+              train("scalenet", p["scalenet_epochs"]) + ["--data", d / "sim-scalenet", "--out", r / "scalenet"],
               r / "scalenet" / "DONE"),
-        Stage("train NoMaD (CPU recipe)",
-              ["train", "nomad", "--config", "nomad-cpu", "--set", f"train.epochs={p['nomad_epochs']}",
-               "--data", d / "sim-policy", "--out", r / "nomad"],
-              r / "nomad" / "DONE"),
+        Stage("train NoMaD (CPU recipe, Lite0 features)",
+              train("nomad", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "nomad"], r / "nomad" / "DONE"),
+        Stage("train FlowNav (CPU recipe, Lite0 features)",
+              train("flownav", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "flownav"],
+              r / "flownav" / "DONE"),
         Stage("eval: oracle policy with oracle / constant / MetricNet scale (the harness, and the scale alone)",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
-               "--scale", "constant", "--scale", f"scalenet:{r / 'scalenet'}",
-               "--control", "position", "--control", "velocity", "--seeds", p["seeds"], "--max-steps", p["max_steps"],
-               "--workers", workers, "--out", e / "oracle"], e / "oracle" / "results.csv"),
-        Stage("eval: NoMaD, constant vs MetricNet vs oracle scale, velocity vs position control",
-              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", "constant",
-               "--scale", f"scalenet:{r / 'scalenet'}", "--scale", "oracle", "--control", "velocity", "--control", "position",
-               "--seeds", p["seeds"], "--max-steps", p["max_steps"], "--workers", workers, "--out", e / "nomad"],
-              e / "nomad" / "results.csv"),
-        Stage("eval: MetricNav (NoMaD + MetricNet + guidance, simulator depth)",
-              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", f"scalenet:{r / 'scalenet'}",
-               "--control", "position", "--guidance", "metricnav", "--depth-source", "sim", "--samples", p["metricnav_samples"],
-               "--seeds", p["seeds"], "--max-steps", p["max_steps"], "--workers", workers, "--out", e / "metricnav"],
-              e / "metricnav" / "results.csv"),
+               "--scale", "constant", "--scale", sc, "--control", "position", "--control", "velocity", *ev,
+               "--out", e / "oracle"], e / "oracle" / "results.csv"),
+        Stage("eval: NoMaD and FlowNav, constant vs MetricNet vs oracle scale, velocity vs position control",
+              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--policy", r / "flownav",
+               "--scale", "constant", "--scale", sc, "--scale", "oracle", "--control", "velocity", "--control", "position",
+               *ev, "--out", e / "policies"], e / "policies" / "results.csv"),
+        Stage("eval: NaviDiffusor and MetricNav (NoMaD + guidance; simulator depth, no depth weights here)",
+              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", sc,
+               "--guidance", "navidiffusor", "--guidance", "metricnav", "--control", "velocity", "--control", "position",
+               "--depth-source", "sim", "--samples", p["metricnav_samples"], *ev, "--out", e / "guided"],
+              e / "guided" / "results.csv"),
         Stage("combine the evaluations into the paper's table",
-              ["eval", "combine", e / "oracle", e / "nomad", e / "metricnav", "--out", e / "all"], None),
+              ["eval", "combine", e / "oracle", e / "policies", e / "guided", "--out", e / "all"], None),
         Stage("report: MetricNet dataset", ["report", d / "sim-scalenet", "--out", rep / "dataset-scalenet"], None),
         Stage("report: benchmark episodes", ["report", d / "sim-bench", "--out", rep / "dataset-bench"], None),
         Stage("report: MetricNet run", ["report", r / "scalenet", "--out", rep / "run-scalenet"], None),
         Stage("report: NoMaD run", ["report", r / "nomad", "--out", rep / "run-nomad"], None),
+        Stage("report: FlowNav run", ["report", r / "flownav", "--out", rep / "run-flownav"], None),
     ]
 
 
 def run_demo(out: str | Path = "demo-out", workers: int = 2, fresh: bool = False, scale: float = 1.0,
-             quick: bool = False) -> int:
+             quick: bool = False, profile: str = "default") -> int:
+    if profile not in PROFILES:
+        raise ValueError(f"unknown demo profile {profile!r}; choose one of {', '.join(PROFILES)}")
     out = Path(out)
     if fresh and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    stages = plan(out, workers, scale, quick)
+    stages = plan(out, workers, scale, quick, profile)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env.setdefault("METRICNET_PROGRESS", "1")
     t_all = time.perf_counter()
@@ -163,7 +178,7 @@ def _write_index(out: Path, stages: list[Stage], total: float) -> Path:
                  + (f"<p><img src='eval/all/{box.name}' style='max-width:100%'></p>" if box.exists() else ""))
     links = []
     for rel in ["eval/all/index.html", "reports/dataset-scalenet/index.html", "reports/dataset-bench/index.html",
-                "reports/run-scalenet/index.html", "reports/run-nomad/index.html"]:
+                "reports/run-scalenet/index.html", "reports/run-nomad/index.html", "reports/run-flownav/index.html"]:
         if (out / rel).exists():
             links.append(f'<li><a href="{rel}">{rel}</a></li>')
     page = out / "index.html"

@@ -11,11 +11,15 @@ def demo(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder for da
          workers: int = typer.Option(2, "--workers", help="Processes for synth and eval."),
          fresh: bool = typer.Option(False, "--fresh", help="Delete OUT first instead of resuming."),
          scale: float = typer.Option(1.0, "--scale", help="Multiply the amount of synthetic data."),
-         quick: bool = typer.Option(False, "--quick", help="Tiny sizes (about a minute): check the stages work.")):
+         quick: bool = typer.Option(False, "--quick", help="Tiny sizes (about a minute): check the stages work."),
+         profile: str = typer.Option("default", "--profile",
+                                     help="default (about 15 min on 2 cores) | full (about an hour) | quick.")):
     """procedural scenes -> synth -> train scalenet + nomad (CPU recipes) -> eval sim -> reports."""
     from ..demo import run_demo
 
-    raise typer.Exit(run_demo(out, workers=workers, fresh=fresh, scale=scale, quick=quick))
+    if profile not in ("default", "full", "quick"):
+        raise typer.BadParameter(f"--profile {profile!r}: choose default, full or quick")
+    raise typer.Exit(run_demo(out, workers=workers, fresh=fresh, scale=scale, quick=quick, profile=profile))
 
 
 def register(app: typer.Typer) -> None:

@@ -4,8 +4,10 @@ The paper's NoMaD encodes each context frame with its own EfficientNet and fuses
 current frame and the goal stacked to 6 channels). With a frozen, cached encoder (training/features.py) the
 pixels are gone, so the CPU recipes fuse late, at the feature-map level; this is a documented deviation:
 
-* a shared stem: Lite0's 1x1 head (320 -> 1280, BN, ReLU6; pretrained init, trained) on each cached map;
-* observation tokens: per context frame, a 1x1 convolution (1280 -> ``obs_channels``) keeps the spatial layout
+* an optional shared stem (``features.head``): ``none`` (default) works on the cached 320-channel trunk maps
+  directly; ``train`` puts Lite0's 1x1 head (320 -> 1280, BN, ReLU6; pretrained init) on each map and trains it
+  (about 10x the compute of the rest of the model on CPU: 5 maps per sample);
+* observation tokens: per context frame, a 1x1 convolution (to ``obs_channels``) keeps the spatial layout
   (where the obstacles are), flattened and projected to ``encoding``;
 * goal token: the current and goal maps concatenated on channels (the pixel-level fusion moved to the feature
   map: cell (i, j) of both frames side by side), a 1x1 convolution, GELU, flattened and projected;
@@ -19,7 +21,7 @@ import torch
 from torch import nn
 
 from .flownav import FlowNav
-from .lite0 import HEAD_CHANNELS, Lite0Head
+from .lite0 import HEAD_CHANNELS, TRUNK_CHANNELS, Lite0Head
 from .metricnet import sinusoidal_table
 from .nomad import NoMaD, PolicyConfig
 
@@ -39,10 +41,14 @@ class FeatureGoalEncoder(nn.Module):
         f = dict(cfg.features or {})
         gh, gw = feature_grid(cfg)
         oc, gc = int(f.get("obs_channels", 32)), int(f.get("goal_channels", 64))
-        self.stem = Lite0Head()
-        self.obs_reduce = nn.Sequential(nn.Conv2d(HEAD_CHANNELS, oc, 1), nn.GELU())
+        head = f.get("head", "none")
+        if head not in ("none", "train"):
+            raise ValueError(f"features.head must be none or train, got {head!r}")
+        self.stem = Lite0Head() if head == "train" else nn.Identity()
+        ch = HEAD_CHANNELS if head == "train" else TRUNK_CHANNELS
+        self.obs_reduce = nn.Sequential(nn.Conv2d(ch, oc, 1), nn.GELU())
         self.obs_proj = nn.Linear(oc * gh * gw, E)
-        self.goal_reduce = nn.Sequential(nn.Conv2d(2 * HEAD_CHANNELS, gc, 1), nn.GELU())
+        self.goal_reduce = nn.Sequential(nn.Conv2d(2 * ch, gc, 1), nn.GELU())
         self.goal_proj = nn.Linear(gc * gh * gw, E)
         self.num_tokens = cfg.context + 1 + extra_tokens
         self.register_buffer("positions", sinusoidal_table(self.num_tokens, E)[None], persistent=False)

@@ -311,7 +311,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
             digest = load_effnet_weights(enc, weights_effnet)
         prov["effnet"] = {"file": str(weights_effnet), "sha256": digest}
         say(f"EfficientNet weights {weights_effnet} sha256 {digest}")
-    elif kind == "scalenet":
+    elif kind == "scalenet" and not feats:
         warn_random_init("MetricNet image encoder (EfficientNet-B0)", "--weights-effnet")
     if weights_depth:
         if depth is None:
