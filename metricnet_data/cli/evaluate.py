@@ -87,6 +87,8 @@ def sim(
     rate: float = typer.Option(4.0, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
     plots: int = typer.Option(3, "--trajectory-plots", help="Top-down trajectory plots for the first N episodes."),
     out: Path = typer.Option(..., "--out", help="Report folder."),
+    executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "
+                                 "episode x seed on the Ray runtime RAY_ADDRESS names, or a local one)."),
 ):
     """Run every policy x guidance x scale x controller on the same episodes and seeds; write one report."""
     from dataclasses import replace
@@ -109,6 +111,8 @@ def sim(
     for m in mode:
         if m not in ("navigation", "exploration"):
             fail(f"--mode must be navigation or exploration, got {m!r}")
+    if executor not in ("local", "ray"):
+        fail(f"--executor must be local or ray, got {executor!r}")
     if seeds < 1 or max_steps < 1 or workers < 1:
         fail("--seeds, --max-steps and --workers must be at least 1")
     conds = _conditions(policy, scale, control, g)
@@ -127,13 +131,21 @@ def sim(
         depth_source=depth_source,
     )
     console.print(f"{len(eps)} episodes x {seeds} seeds x {len(conds)} conditions x {len(mode)} mode(s), "
-                  f"{workers} worker(s)")
-    rows, results_all, rates = [], [], {}
+                  + ("Ray tasks" if executor == "ray" else f"{workers} worker(s)"))
+    rows, results_all, rates, failed = [], [], {}, []
     for m in mode:
         cfg = replace(base, mode=m)
+        dw = str(weights_depth) if weights_depth else None
         with bar(f"eval {m}", len(ids) * seeds) as b:
-            res = run_benchmark(episodes, ids, list(range(seeds)), conds, cfg, workers=workers, render_size=size,
-                                depth_weights=str(weights_depth) if weights_depth else None, progress=b.advance)
+            if executor == "ray":
+                from ..evaluation.ray_runner import run_benchmark_ray
+
+                res, bad = run_benchmark_ray(episodes, ids, list(range(seeds)), conds, cfg, render_size=size,
+                                             depth_weights=dw, progress=b.advance)
+                failed.extend(dict(f, mode=m) for f in bad)
+            else:
+                res = run_benchmark(episodes, ids, list(range(seeds)), conds, cfg, workers=workers,
+                                    render_size=size, depth_weights=dw, progress=b.advance)
         results_all.extend(res)
         rows.extend(r.row() for r in res)
         rates[m] = steps_per_second(res)
@@ -149,6 +161,16 @@ def sim(
         console.print(json.dumps(t, indent=1))
     console.print(f"closed-loop steps/s per worker: {json.dumps({k: round(v, 1) for k, v in rates.items()})}")
     console.print(f"report: {out}/index.html")
+    if failed:  # the table holds the units that ran; a rerun with the same options repeats the whole grid
+        from ..store.layout import atomic_write_json
+
+        atomic_write_json(Path(out) / "failed.json", failed)
+        for f in failed:
+            console.print(f"FAILED {f['mode']} episode {f['episode_id']} seed {f['seed']}: {f['reason']}",
+                          style="red", highlight=False)
+        console.print(f"{len(failed)} unit(s) failed (listed in {out}/failed.json); the report covers the rest",
+                      style="red", highlight=False)
+        raise typer.Exit(3)
 
 
 def _trajectory_figures(out: Path, root: Path, eps, results, size, cfg) -> list[str]:

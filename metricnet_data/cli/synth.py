@@ -23,7 +23,7 @@ def _size(text: Optional[str]):
 
 
 def _run(scenes, scene_dir, out, purpose, trajectories, per_scene, spacing, backend, seed, workers, image_size,
-         pipeline, sets, force, name):
+         pipeline, sets, force, name, executor="local"):
     from ..sim.synth import synthesize
     from ..store.builder import print_summary
 
@@ -32,10 +32,12 @@ def _run(scenes, scene_dir, out, purpose, trajectories, per_scene, spacing, back
         fail("--trajectories must be at least 1")
     if per_scene < 1:
         fail("--per-scene must be at least 1")
+    if executor not in ("local", "ray"):
+        fail(f"--executor must be local or ray, got {executor!r}")
     res = synthesize(out, scenes=scenes, scene_dir=scene_dir, purpose=purpose, trajectories=trajectories,
                      per_scene=per_scene, spacing=spacing, backend=backend, seed=seed, workers=workers,
                      image_size=_size(image_size), pipeline=pipeline, overrides=parse_sets(sets), force=force,
-                     name=name)
+                     name=name, executor=executor)
     print_summary(res)
     raise typer.Exit(res.exit_code)
 
@@ -57,10 +59,12 @@ def synth(
     sets: Optional[List[str]] = typer.Option(None, "--set", help="override a pipeline key: key.sub=value"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing dataset"),
     name: Optional[str] = typer.Option(None, "--name", help="dataset name (default sim-<scenes>)"),
+    executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "
+                                 "scene on the Ray runtime RAY_ADDRESS names, or a local one)"),
 ) -> None:
     """Render synthetic trajectories (format v1, environment sim) with depth, or evaluation episodes."""
     user_errors(_run)(scenes, scene_dir, out, purpose, trajectories, per_scene, spacing, backend, seed, workers,
-                      image_size, pipeline, sets, force, name)
+                      image_size, pipeline, sets, force, name, executor)
 
 
 def register(app: typer.Typer) -> None:

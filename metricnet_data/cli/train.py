@@ -76,8 +76,17 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
         fail(str(e))
     finally:
         warnings.showwarning = old
+        _end_process_group()
     if res.checkpoint is not None:
         say(f"done: {res.step} steps; last checkpoint {res.checkpoint}")
+
+
+def _end_process_group() -> None:
+    """Under torchrun: leave the process group cleanly (no 'destroy_process_group() was not called' warning)."""
+    import torch.distributed as tdist
+
+    if tdist.is_available() and tdist.is_initialized():
+        tdist.destroy_process_group()
 
 
 def _command(kind: str, doc: str):

@@ -56,15 +56,16 @@ class SimWorld:
     cross-sections (walls, furniture between the floor clearance and the robot's height) or off the floor.
     """
 
-    def __init__(self, episode, render_size: int | tuple[int, int] | None = (96, 96), robot_radius: float = 0.17):
+    def __init__(self, episode, render_size: int | tuple[int, int] | None = (96, 96), robot_radius: float = 0.17,
+                 scene=None):
         from ..sim.camera import Camera
         from ..sim.navgrid import build_navgrids
         from ..sim.render import Renderer
         from ..sim.scenes import load_scene
 
         self.episode = episode
-        try:
-            self.scene = load_scene(episode.scene)
+        try:  # ``scene``: the episode's scene already built (the Ray executor sends it through the object store)
+            self.scene = scene if scene is not None else load_scene(episode.scene)
         except (FileNotFoundError, ValueError) as e:
             raise DatasetError(f"episode {episode.episode_id}: cannot rebuild its scene ({e})") from e
         self.renderer = Renderer(self.scene, threads=1)

@@ -248,10 +248,11 @@ class BuildResult:
     units_run: int
     rejected: list[dict]
     manifest: dict | None
+    failed: list[dict] = field(default_factory=list)  # units whose task failed (not data): a rerun retries them
 
     @property
     def exit_code(self) -> int:
-        return EXIT_REJECTED if self.rejected else EXIT_OK
+        return EXIT_REJECTED if self.rejected or self.failed else EXIT_OK
 
 
 def _clear_dataset(layout: DatasetLayout) -> None:
@@ -307,7 +308,7 @@ def build_dataset(
         todo = [i for i in mine if not _record_current(layout, i, units[i], chash)]
         if todo and layout.manifest.exists():
             layout.manifest.unlink()  # the dataset is about to change: it is incomplete until finalized
-        _execute(todo, units, read_fn, cfg, layout, chash, workers, executor)
+        failed = _execute(todo, units, read_fn, cfg, layout, chash, workers, executor)
     # finalize when every unit is done (any slice may; the main lock serialises it)
     from .finalize import finalize_dataset
 
@@ -318,7 +319,7 @@ def build_dataset(
             manifest = finalize_dataset(layout, name=name, cfg=cfg, input_root=input_root)
     records = [json.loads(layout.shard_record(i).read_text()) for i in range(len(units)) if layout.shard_record(i).exists()]
     rejected = [s for r in records for s in r["sources"] if s["status"] != "ok"]
-    return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest)
+    return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest, failed)
 
 
 def _same_plan(a: dict, b: dict) -> bool:
@@ -333,26 +334,18 @@ class _nullctx:
         return False
 
 
-def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> None:
+def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> list[dict]:
+    """Run the units ``todo``; returns the units whose task failed (Ray), never retried silently."""
+    if executor not in ("local", "ray"):
+        raise DatasetError(f"unknown executor {executor!r} (local or ray)")
     if not todo:
-        return
+        return []
     root = str(layout.root)
     with bar(f"{layout.root.name}: units", total=len(todo)) as b:
-        if executor == "ray":
-            try:
-                import ray
-            except ImportError as e:  # pragma: no cover - optional dependency
-                raise DatasetError("--executor ray needs the optional dependency: pip install 'metricnet-data[ray]'") from e
-            if not ray.is_initialized():
-                ray.init(address=os.environ.get("RAY_ADDRESS") or None, ignore_reinit_error=True)
-            remote = ray.remote(run_unit)
-            pending = [remote.remote(i, units[i], read_fn, cfg, root, chash) for i in todo]
-            while pending:
-                ready, pending = ray.wait(pending, num_returns=1)
-                ray.get(ready)
-                b.advance()
-        elif executor != "local":
-            raise DatasetError(f"unknown executor {executor!r} (local or ray)")
+        if executor == "ray":  # workers return shard bytes, this process commits them (store/ray_units.py)
+            from .ray_units import execute_ray
+
+            return execute_ray(todo, units, read_fn, cfg, layout, chash, advance=lambda: b.advance())
         elif workers <= 1 or len(todo) == 1:
             run_units([(i, units[i]) for i in todo], read_fn, cfg, root, chash, done=lambda: b.advance())
         else:
@@ -370,6 +363,7 @@ def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> Non
                 for f in as_completed(futs):
                     f.result()
                     b.advance(futs[f])
+    return []
 
 
 def summarise(result: BuildResult) -> list[str]:
@@ -384,9 +378,11 @@ def summarise(result: BuildResult) -> list[str]:
         lines.append(f"{result.root}: {result.units_done}/{result.units_total} units done; the manifest is written when all are")
     for r in result.rejected:
         lines.append(f"REJECTED {r['key']}: {r['reason']}")
+    for f in result.failed:
+        lines.append(f"FAILED unit {f['unit']} ({', '.join(f['sources'])}): {f['reason']} (rerun the command to retry it)")
     return lines
 
 
 def print_summary(result: BuildResult) -> None:
     for line in summarise(result):
-        console.print(line, style="red" if line.startswith("REJECTED") else None, highlight=False)
+        console.print(line, style="red" if line.startswith(("REJECTED", "FAILED")) else None, highlight=False)

@@ -434,14 +434,14 @@ def train(
     on_cuda = dev.type == "cuda"
 
     # -- the run folder
+    if resume:  # every rank resumes exactly the recorded recipe (not only the rank that writes the run)
+        ckpt.latest_checkpoint(run)  # fail early with a clear message
+        old = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else None
+        if old is not None:
+            cfg = old
+            tc = cfg["train"]
     if dist.main:
-        if resume:
-            ckpt.latest_checkpoint(run)  # fail early with a clear message
-            old = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else None
-            if old is not None:
-                cfg = old  # resume exactly the recorded recipe
-                tc = cfg["train"]
-        elif (run / ckpt.LAST).exists():
+        if not resume and (run / ckpt.LAST).exists():
             raise ValueError(f"{run}: already holds a run (found {run / ckpt.LAST}); pass --resume to continue it "
                              "or choose another --out")
         run.mkdir(parents=True, exist_ok=True)
@@ -507,7 +507,14 @@ def train(
             train_mean_phi = float(state["train_mean_phi"])
         metrics_lines = int(state["metrics_lines"])
         prov = meta.get("weights", {})
-        set_rng_state(state["rng"], gen)
+        ranks = state.get("rng_ranks")
+        if dist.world > 1 and ranks is not None and len(ranks) == dist.world:
+            set_rng_state(ranks[dist.rank], gen)  # each rank continues its own random streams
+        else:
+            if dist.world > 1 or ranks is not None:
+                warnings.warn(f"{folder}: written by {len(ranks or [0])} rank(s), resumed on {dist.world}: "
+                              "training goes on, but not bit-for-bit as an uninterrupted run", UserWarning)
+            set_rng_state(state["rng"], gen)
         if int(state["data_seed"]) != seed or int(state["steps_per_epoch"]) != steps_per_epoch:
             raise ValueError(f"{folder}: the data changed since this checkpoint (steps per epoch "
                              f"{state['steps_per_epoch']} -> {steps_per_epoch}); resume needs the same datasets")
@@ -526,11 +533,26 @@ def train(
         else:
             model.encoder.compile()
             model.noise_net.compile()
+
+    def batch_loss(net, batch):
+        """(loss, logged parts) of one device batch through ``net`` (the model, or its DDP wrapper)."""
+        with amp_ctx():
+            if kind == "scalenet":
+                return model.loss(net(batch["image"], batch["waypoints"]), batch["phi"]), {}
+            outd = net(batch, gen=gen, train=True)
+            return outd["loss"], {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
+
     fwd = model
     if dist.world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
+        from .distributed import wrap_model
 
-        fwd = DDP(model, device_ids=[dev.index] if on_cuda else None)
+        def probe():
+            first = epoch_batches(len(train_ds), int(tc["batch_size"]), seed, 0, dist)[:1]  # a rank's batch
+            return batch_loss(model, to_device(next(iter(make_loader(train_ds, first, 0, seed, epoch, False))),
+                                               dev))[0]
+
+        fwd = wrap_model(model, dev, probe=probe, generators=[gen], find_unused=tc.get("ddp_find_unused", "auto"),
+                         sync_bn=bool(tc.get("sync_batchnorm", True)), say=say)
 
     writer = None
     if dist.main:
@@ -562,6 +584,11 @@ def train(
 
     def save(epoch_next: int, batch_next: int, epoch_metrics: dict | None = None):
         nonlocal last_folder
+        rng_ranks = None
+        if dist.world > 1:
+            from .distributed import gather_objects
+
+            rng_ranks = gather_objects(rng_state(gen))  # every rank takes part; rank 0 alone writes
         if not dist.main:
             return
         meta = dict(meta_base, step=step, epoch=epoch_next, train_mean_phi=train_mean_phi,
@@ -581,6 +608,8 @@ def train(
             "metrics_lines": metrics_lines,
             "ema_steps": ema.steps if ema is not None else 0,
         }
+        if rng_ranks is not None:
+            state["rng_ranks"] = rng_ranks
         last_folder = ckpt.save_checkpoint(
             run, step, model.state_dict(), meta, state,
             ema_weights=ema.model.state_dict() if ema is not None else None, keep=int(tc["keep_checkpoints"]))
@@ -595,15 +624,7 @@ def train(
               else nullcontext(None)) as pbar:
             for batch in loader:
                 batch = to_device(batch, dev)
-                with amp_ctx():
-                    if kind == "scalenet":
-                        pred = fwd(batch["image"], batch["waypoints"])
-                        loss = model.loss(pred, batch["phi"])
-                        parts = {}
-                    else:
-                        outd = fwd(batch, gen=gen, train=True)
-                        loss = outd["loss"]
-                        parts = {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
+                loss, parts = batch_loss(fwd, batch)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if tc["grad_clip"]:
@@ -615,8 +636,9 @@ def train(
                 step += 1
                 batch_in_epoch += 1
                 if kind == "scalenet" and train_mean_phi is None and epoch == 0:
-                    mean_acc[0] += float(batch["phi"].double().sum())
-                    mean_acc[1] += int(batch["phi"].numel())
+                    s_phi, n_phi = _reduce(dist, [float(batch["phi"].double().sum()), batch["phi"].numel()], dev)
+                    mean_acc[0] += s_phi
+                    mean_acc[1] += int(n_phi)
                 lv = float(loss.detach())
                 run_loss += lv
                 run_n += 1
@@ -635,6 +657,7 @@ def train(
         if kind == "scalenet" and train_mean_phi is None and mean_acc[1]:
             train_mean_phi = mean_acc[0] / mean_acc[1]
         dt = time.time() - t_epoch
+        run_loss, run_n = _reduce(dist, [run_loss, run_n], dev)  # the mean over every rank's batches
         m = {"epoch": epoch + 1, "step": step, "train_loss": run_loss / max(1, run_n), "lr": sched.get_last_lr()[0],
              "epoch_seconds": dt}
         if dist.main and test_ds is not None and len(test_ds):
@@ -665,6 +688,15 @@ def train(
     if last_folder is None and dist.main:
         last_folder = ckpt.latest_checkpoint(run)
     return RunResult(run=run, checkpoint=last_folder, metrics=history, step=step)
+
+
+def _reduce(dist: Dist, values: list, device) -> list:
+    """Sums over the ranks (the values themselves in one process)."""
+    if dist.world <= 1:
+        return values
+    from .distributed import all_reduce_sum
+
+    return all_reduce_sum(values, device)
 
 
 def _truncate_lines(path: Path, keep: int) -> None:

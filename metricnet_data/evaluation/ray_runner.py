@@ -1,0 +1,117 @@
+"""``eval sim --executor ray``: the (episode, seed) units of ``runner.run_benchmark`` as Ray tasks.
+
+The driver reads every episode once (its Episode record, its scene rebuilt from the spec, its topomap images at
+the observation size) and loads every model once (policies, MetricNet runs, the depth model), and puts each into
+the object store a single time; tasks receive references. A Ray worker is a long-lived process: it builds an
+episode's world (renderer, navigable grid) the first time it meets the episode and keeps its last two, and it
+fetches a model the first time a task needs it. Each task runs every condition on its (episode, seed), exactly
+the code of the local runner, so ``results.csv`` is the same; results are sorted the same way.
+"""
+
+from __future__ import annotations
+
+from .closed_loop import Condition, EpisodeResult, LoopConfig, run_episode
+from .runner import Unit
+
+_WORLDS: dict = {}
+
+
+def _policy_keys(conditions: list[Condition]) -> list[tuple[str, str]]:
+    keys = []
+    for c in conditions:
+        if c.policy != "oracle":
+            keys.append(("policy", c.policy))
+        if c.scale.startswith("scalenet:"):
+            keys.append(("scale", c.scale.split(":", 1)[1]))
+    return sorted(set(keys))
+
+
+def _load_model(key: tuple[str, str]):
+    from ..models import load_policy, load_scalenet
+
+    return load_policy(key[1]) if key[0] == "policy" else load_scalenet(key[1])
+
+
+def _world(episode_box, render_size, robot_radius):
+    import ray
+
+    ref = episode_box[0]
+    key = (ref.hex(), render_size, robot_radius)
+    hit = _WORLDS.get(key)
+    if hit is None:
+        from .sim_world import SimWorld
+
+        ep, scene, topomap = ray.get(ref)
+        world = SimWorld(ep, render_size=render_size, robot_radius=robot_radius, scene=scene)
+        if len(_WORLDS) >= 2:
+            _WORLDS.clear()
+        hit = _WORLDS[key] = (ep, world, topomap)
+    return hit
+
+
+def run_unit_remote(unit: Unit, episode_box: list, conditions: list[Condition], cfg: LoopConfig, render_size,
+                    model_boxes: dict, depth_box: list | None) -> list[EpisodeResult]:
+    """One (episode, seed) on a Ray worker: the local runner's ``run_unit`` with the inputs from the object store."""
+    import ray
+    import torch
+
+    from . import closed_loop
+
+    torch.set_num_threads(1)
+    for key, box in model_boxes.items():
+        if key not in closed_loop._CACHE:
+            closed_loop._CACHE[key] = ray.get(box[0])
+    ep, world, topomap = _world(episode_box, render_size, cfg.robot_radius)
+    dm = ray.get(depth_box[0]) if depth_box else None
+    return [run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm)
+            for cond in conditions]
+
+
+def run_benchmark_ray(root, episode_ids: list[str], seeds: list[int], conditions: list[Condition], cfg: LoopConfig,
+                      render_size=(96, 96), depth_weights: str | None = None, progress=None
+                      ) -> tuple[list[EpisodeResult], list[dict]]:
+    """(results sorted as ``run_benchmark`` sorts them, failed units {episode_id, seed, reason})."""
+    from ..ray_executor import as_completed, cluster_cpus, connect, cpus_per_task, reason
+    from ..sim.camera import Camera
+    from ..sim.scenes import load_scene
+    from ..store.layout import DatasetError
+    from .episodes import load_episodes
+    from .sim_world import observation_size
+
+    ray = connect()
+    episodes = {e.episode_id: e for e in load_episodes(root, ids=list(episode_ids))}
+    boxes = {}
+    for eid in episode_ids:
+        ep = episodes[eid]
+        try:
+            scene = load_scene(ep.scene)
+        except (FileNotFoundError, ValueError) as e:
+            raise DatasetError(f"episode {eid}: cannot rebuild its scene ({e})") from e
+        cam = Camera.from_dict(ep.camera) if ep.camera else Camera()
+        size = observation_size(cam, render_size) or (cam.width, cam.height)
+        boxes[eid] = [ray.put((ep, scene, ep.images(size=size)))]  # once per episode, for all its seeds
+    models = {key: [ray.put(_load_model(key))] for key in _policy_keys(conditions)}  # once per model
+    depth_box = None
+    if cfg.depth_source == "model" and any(c.guidance != "none" for c in conditions):
+        from .depth import DepthModel
+
+        depth_box = [ray.put(DepthModel(depth_weights))]
+    cpus = cpus_per_task()
+    remote = ray.remote(num_cpus=cpus, max_retries=1)(run_unit_remote)  # a lost worker: retried once
+    cond_ref, cfg_ref = ray.put(conditions), ray.put(cfg)
+    units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
+    window = max(2, 4 * cluster_cpus(ray) // cpus)
+    results: list[EpisodeResult] = []
+    failed: list[dict] = []
+    for u, res, err in as_completed(ray, units, lambda u: remote.remote(u, boxes[u.episode_id], cond_ref, cfg_ref,
+                                                                         render_size, models, depth_box), window):
+        if err is not None:
+            failed.append({"episode_id": u.episode_id, "seed": u.seed, "reason": reason(err)})
+        else:
+            results.extend(res)
+        if progress:
+            progress(1)
+    order = {c: i for i, c in enumerate(conditions)}
+    results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
+    failed.sort(key=lambda f: (f["episode_id"], f["seed"]))
+    return results, failed

@@ -1,0 +1,66 @@
+"""The store's units as Ray tasks (``--executor ray`` for ingest and synth; see ``metricnet_data.ray_executor``).
+
+A worker runs :func:`builder.convert_unit` into a temporary folder of its own and returns the record it made
+and the shard's bytes; the driver writes the bytes under the dataset's temporary shard name and runs
+:func:`builder.commit_unit` (fsync, rename, sha256, then the record), in a committer thread so that receiving
+the next results overlaps the disk. HDF5 shards hold no path, so the bytes are those of the local executor.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from .builder import commit_unit, convert_unit
+from .layout import tmp_path_for
+
+
+def convert_elsewhere(index: int, sources: list, read_fn, cfg: dict, chash: str, threads: int) -> tuple[dict, bytes]:
+    """(the unit's conversion result, the shard file's bytes), made in a temporary folder of this worker."""
+    os.environ["METRICNET_RENDER_THREADS"] = str(int(threads))  # synth's renderer: the CPUs this task reserved
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    work = tempfile.mkdtemp(prefix=f"metricnet-unit-{index:05d}-")
+    try:
+        converted = convert_unit(index, sources, read_fn, cfg, work, chash)
+        data = Path(converted["tmp"]).read_bytes()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return converted, data
+
+
+def _commit_here(converted: dict, data: bytes, layout) -> dict:
+    final = layout.shard(converted["index"])
+    tmp = tmp_path_for(final)
+    layout.shards_dir.mkdir(parents=True, exist_ok=True)
+    with open(tmp, "wb") as f:
+        f.write(data)
+    return commit_unit(dict(converted, root=str(layout.root), tmp=str(tmp), final=str(final)))
+
+
+def execute_ray(todo: list[int], units: list, read_fn, cfg: dict, layout, chash: str, advance) -> list[dict]:
+    """Run the units ``todo`` on Ray; returns the failed ones ({unit, sources, reason}), the rest committed."""
+    from ..ray_executor import as_completed, cluster_cpus, connect, cpus_per_task, reason
+
+    ray = connect()
+    cpus = cpus_per_task()
+    remote = ray.remote(num_cpus=cpus, max_retries=1)(convert_elsewhere)  # a lost worker: retried once
+    cfg_ref = ray.put(cfg)  # once, not once per task
+    window = max(2, 2 * cluster_cpus(ray) // cpus)
+    failed: list[dict] = []
+    with ThreadPoolExecutor(max_workers=1) as committer:
+        commits = []
+        for i, result, err in as_completed(ray, todo, lambda i: remote.remote(i, units[i], read_fn, cfg_ref, chash,
+                                                                               cpus), window):
+            if err is not None:
+                failed.append({"unit": i, "sources": [s.key for s in units[i]], "reason": reason(err)})
+                advance()
+                continue
+            fut = committer.submit(_commit_here, result[0], result[1], layout)
+            fut.add_done_callback(lambda f: advance())
+            commits.append(fut)
+        for f in commits:
+            f.result()  # a driver-side disk error stops the run (as in the local executor)
+    return failed
