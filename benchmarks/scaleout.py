@@ -72,7 +72,10 @@ def eval_pair(work: Path, episodes: int, seeds: int, size: int):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--trajectories", type=int, default=8)
-    ap.add_argument("--size", type=int, default=96)
+    ap.add_argument("--size", type=int, default=224, help="synth image size (the paper's 224)")
+    ap.add_argument("--eval-size", type=int, default=96, help="eval sim --render-size (its default 96)")
+    ap.add_argument("--policy-steps-per-s", type=float, default=24.0,
+                    help="closed-loop steps/s per core of a network policy (benchmarks/eval.py) for the projection")
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--cores", type=int, default=32, help="cores per machine in the projection")
@@ -89,7 +92,7 @@ def main() -> None:
     t_start = time.perf_counter() - t0
     try:
         sp, sr, frames, s_same = synth_pair(work, a.trajectories, a.size)
-        ep, er, runs, steps, e_same = eval_pair(work, a.episodes, a.seeds, a.size)
+        ep, er, runs, steps, e_same = eval_pair(work, a.episodes, a.seeds, a.eval_size)
     finally:
         ray.shutdown()
         if a.workdir is None:
@@ -101,18 +104,21 @@ def main() -> None:
           f"same results: {e_same}")
     # per-unit costs in core-seconds (2 workers busy for the pool's wall time)
     frame_cost = 2 * sp / frames
-    run_cost = 2 * ep / runs
-    print(f"measured: {frame_cost * 1000:.1f} core-ms per frame at {a.size}x{a.size}; {run_cost:.2f} core-s per "
-          f"closed-loop run (oracle policy, {steps / runs:.0f} steps, 2 conditions)")
-    scale = (224 / a.size) ** 2  # rendering is per pixel
-    print(f"projection ({a.cores} cores per machine; synth at 224x224 = {scale:.1f}x the pixels per frame):")
-    print("| machines | synth 16k trajectories (2 M frames) | benchmark 2k runs per condition |")
-    print("|---|---|---|")
+    step_cost = 2 * ep / steps
+    print(f"measured: {frame_cost * 1000:.1f} core-ms per synthesised frame at {a.size}x{a.size} (planning, "
+          f"rendering, JPEG, depth, shards); {step_cost * 1000:.2f} core-ms per closed-loop step with the oracle "
+          f"policy at {a.eval_size} px ({steps / runs:.0f} steps per run)")
+    pol_cost = step_cost + 1.0 / a.policy_steps_per_s
+    print(f"projection, {a.cores} cores per machine; the benchmark at the 500-step cap (an upper bound), oracle "
+          f"policy / a network policy at {a.policy_steps_per_s:g} steps/s per core:")
+    print("| machines | synth 16 k trajectories (2 M frames) | 2 k runs, oracle | 2 k runs, network policy |")
+    print("|---|---|---|---|")
     for n in (1, 4, 16, 64):
-        ts = a.paper_frames * frame_cost * scale / (n * a.cores)
-        tb = a.paper_runs * run_cost / 2 / (n * a.cores)
-        print(f"| {n} | {ts / 3600:.1f} h | {tb / 60:.1f} min |")
-
+        cores = n * a.cores
+        ts = a.paper_frames * frame_cost / cores
+        to = a.paper_runs * 500 * step_cost / cores
+        tp = a.paper_runs * 500 * pol_cost / cores
+        print(f"| {n} | {ts / 3600:.2f} h | {to / 60:.1f} min | {tp / 60:.1f} min |")
 
 if __name__ == "__main__":
     main()

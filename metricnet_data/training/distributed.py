@@ -18,13 +18,10 @@
 
 from __future__ import annotations
 
-import logging
 from typing import Callable, Iterable
 
 import torch
 from torch import nn
-
-log = logging.getLogger("metricnet_data.training")
 
 
 def _dist():
