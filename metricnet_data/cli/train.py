@@ -83,6 +83,7 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
         fail(str(e))
     finally:
         warnings.showwarning = old
+        _end_process_group()
     if res.checkpoint is not None:
         say(f"done: {res.step} steps; last checkpoint {res.checkpoint}")
 
@@ -120,6 +121,14 @@ def check_train_values(cfg: dict) -> None:
         v = tc.get(k)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
             fail(f"train.{k} must be a number >= 0 (got {v!r})")
+
+
+def _end_process_group() -> None:
+    """Under torchrun: leave the process group cleanly (no 'destroy_process_group() was not called' warning)."""
+    import torch.distributed as tdist
+
+    if tdist.is_available() and tdist.is_initialized():
+        tdist.destroy_process_group()
 
 
 def _command(kind: str, doc: str):
