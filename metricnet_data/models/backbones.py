@@ -71,18 +71,23 @@ def _groups_for(channels: int, divisor: int = 16) -> int:
     return g
 
 
-def replace_batchnorm_with_groupnorm(module: nn.Module, divisor: int = 16) -> nn.Module:
-    """Swap every BatchNorm2d for a GroupNorm with the same affine parameters (in place; returns the module)."""
+def replace_batchnorm_with_groupnorm(module: nn.Module, divisor: int = 16, eps: float | None = None) -> nn.Module:
+    """Swap every BatchNorm2d for a GroupNorm with the same affine parameters (in place; returns the module).
+
+    ``eps`` None keeps the BatchNorm's eps (1e-3 in efficientnet-pytorch); NoMaD's own replacement builds its
+    GroupNorms with torch's default 1e-5.
+    """
     for name, child in list(module.named_children()):
         if isinstance(child, nn.BatchNorm2d):
-            gn = nn.GroupNorm(_groups_for(child.num_features, divisor), child.num_features, eps=child.eps)
+            gn = nn.GroupNorm(_groups_for(child.num_features, divisor), child.num_features,
+                              eps=child.eps if eps is None else float(eps))
             with torch.no_grad():
                 if child.affine:
                     gn.weight.copy_(child.weight)
                     gn.bias.copy_(child.bias)
             setattr(module, name, gn)
         else:
-            replace_batchnorm_with_groupnorm(child, divisor)
+            replace_batchnorm_with_groupnorm(child, divisor, eps)
     return module
 
 

@@ -153,9 +153,9 @@ def _load(run_dir, device, kinds: tuple[str, ...]):
         raise ValueError(f"{folder}: a {kind!r} checkpoint, expected {' or '.join(kinds)}")
     dev = torch.device(device)
     if kind == "scalenet":
-        from .metricnet import MetricNet
+        from .released import build_scalenet  # ours, or the released MetricNet architecture (`import scalenet`)
 
-        model = MetricNet(meta["model"])
+        model = build_scalenet(meta)
         state = ckpt.read_weights(folder)
     else:
         from .nomad import build_policy

@@ -45,14 +45,17 @@ class PolicyConfig:
     num_layers: int = 4
     num_heads: int = 4
     ff_mult: int = 4
-    dropout: float = 0.0
+    dropout: float = 0.0  # transformer dropout (official NoMaD: 0.1, torch's default it leaves in place)
     goal_mask_prob: float = 0.5
     max_goal_dist: int = 20
     alpha: float = 1e-4
     down_dims: tuple[int, ...] = (64, 128, 256)
     time_embed_dim: int = 256
-    unet_kernel: int = 5
+    unet_kernel: int = 5  # official NoMaD: 3 (diffusion_policy's default; NoMaD does not pass it)
     unet_groups: int = 8
+    cond_predict_scale: bool = True  # FiLM scale + shift; official NoMaD: False (shift only)
+    pool_dropout: float = 0.0  # dropout on the pooled EfficientNet features; official NoMaD: 0.2 (B0's _dropout)
+    groupnorm_eps: float | None = None  # eps of the GroupNorms replacing BatchNorm (None: BN's 1e-3); official 1e-5
     num_steps: int = 10  # DDPM steps / Euler steps
     beta_schedule: str = "squaredcos_cap_v2"
     ema_power: float = 0.75
@@ -115,8 +118,10 @@ class VisionGoalEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         E = cfg.encoding
-        self.obs_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 3))
-        self.goal_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 6))
+        eps = cfg.groupnorm_eps
+        self.obs_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 3), eps=eps)
+        self.goal_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 6), eps=eps)
+        self.pool_dropout = nn.Dropout(cfg.pool_dropout)
         self.obs_proj = nn.Linear(efficientnet_feature_dim(self.obs_encoder), E)
         self.goal_proj = nn.Linear(efficientnet_feature_dim(self.goal_encoder), E)
         self.num_tokens = cfg.context + 1 + extra_tokens
@@ -126,9 +131,8 @@ class VisionGoalEncoder(nn.Module):
         )
         self.transformer = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
 
-    @staticmethod
-    def _pool(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        return net.extract_features(x).mean(dim=(2, 3))
+    def _pool(self, net: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        return self.pool_dropout(net.extract_features(x).mean(dim=(2, 3)))
 
     def forward(
         self,
@@ -182,6 +186,7 @@ class NoMaD(nn.Module):
             kernel_size=cfg.unet_kernel,
             groups=cfg.unet_groups,
             time_scale=self._time_scale(),
+            cond_predict_scale=cfg.cond_predict_scale,
         )
         self.dist_head = distance_head(cfg.encoding)
         self.normaliser = DeltaNormaliser(delta_min, delta_max)

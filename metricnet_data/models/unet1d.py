@@ -2,8 +2,9 @@
 
 The conditioning vector is ``[time embedding, context]``: a sinusoidal embedding of the diffusion step (DDPM) or of
 the flow time (flow matching, scaled by ``time_scale``) through a small MLP, concatenated with the policy's
-context vector. Every residual block maps it to a per-channel scale and shift (FiLM) applied after its first
-convolution. Down path: one level per entry of ``down_dims`` (64/128/256 for NoMaD), two residual blocks each,
+context vector. Every residual block maps it to a per-channel shift (``cond_predict_scale=False``: the official
+NoMaD setting, diffusion_policy's default) or to a per-channel scale and shift (``cond_predict_scale=True``,
+``h * (1 + scale) + shift``: our earlier default) applied after its first convolution. Down path: one level per entry of ``down_dims`` (64/128/256 for NoMaD), two residual blocks each,
 stride-2 downsampling between levels; two middle blocks; a mirrored up path with skip connections.
 """
 
@@ -45,17 +46,21 @@ class ConvNormAct(nn.Module):
 
 
 class FiLMResBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int):
+    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int, predict_scale: bool = True):
         super().__init__()
+        self.predict_scale = bool(predict_scale)
         self.block1 = ConvNormAct(cin, cout, kernel, groups)
         self.block2 = ConvNormAct(cout, cout, kernel, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, (2 if self.predict_scale else 1) * cout))
         self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         h = self.block1(x)
-        scale, shift = self.film(cond).chunk(2, dim=-1)
-        h = h * (1 + scale[:, :, None]) + shift[:, :, None]
+        if self.predict_scale:
+            scale, shift = self.film(cond).chunk(2, dim=-1)
+            h = h * (1 + scale[:, :, None]) + shift[:, :, None]
+        else:
+            h = h + self.film(cond)[:, :, None]
         return self.block2(h) + self.skip(x)
 
 
@@ -69,8 +74,10 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: int = 5,
         groups: int = 8,
         time_scale: float = 1.0,
+        cond_predict_scale: bool = True,
     ):
         super().__init__()
+        ps = bool(cond_predict_scale)
         self.time_scale = float(time_scale)
         self.time_embed_dim = time_embed_dim
         self.time_mlp = nn.Sequential(
@@ -84,15 +91,15 @@ class ConditionalUnet1D(nn.Module):
             self.down.append(
                 nn.ModuleList(
                     [
-                        FiLMResBlock(cin, cout, total_cond, kernel_size, groups),
-                        FiLMResBlock(cout, cout, total_cond, kernel_size, groups),
+                        FiLMResBlock(cin, cout, total_cond, kernel_size, groups, ps),
+                        FiLMResBlock(cout, cout, total_cond, kernel_size, groups, ps),
                         nn.Conv1d(cout, cout, 3, stride=2, padding=1) if not last else nn.Identity(),
                     ]
                 )
             )
         mid = down_dims[-1]
         self.mid = nn.ModuleList(
-            [FiLMResBlock(mid, mid, total_cond, kernel_size, groups), FiLMResBlock(mid, mid, total_cond, kernel_size, groups)]
+            [FiLMResBlock(mid, mid, total_cond, kernel_size, groups, ps), FiLMResBlock(mid, mid, total_cond, kernel_size, groups, ps)]
         )
         self.up = nn.ModuleList()
         rev = list(reversed(down_dims))
@@ -100,8 +107,8 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(
                 nn.ModuleList(
                     [
-                        FiLMResBlock(cin * 2, cout, total_cond, kernel_size, groups),
-                        FiLMResBlock(cout, cout, total_cond, kernel_size, groups),
+                        FiLMResBlock(cin * 2, cout, total_cond, kernel_size, groups, ps),
+                        FiLMResBlock(cout, cout, total_cond, kernel_size, groups, ps),
                         nn.ConvTranspose1d(cout, cout, 4, stride=2, padding=1),
                     ]
                 )

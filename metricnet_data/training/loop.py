@@ -434,9 +434,18 @@ def train(
     on_cuda = dev.type == "cuda"
 
     # -- the run folder
+    init_folder = None
+    if not resume:
+        from .finetune import resolve_init
+
+        cfg, init_folder = resolve_init(kind, cfg)  # train.init_from: fine-tune from a run folder
+        tc = cfg["train"]
     if dist.main:
         if resume:
-            ckpt.latest_checkpoint(run)  # fail early with a clear message
+            if ckpt.read_meta(ckpt.latest_checkpoint(run)).get("imported"):  # fails early with a clear message
+                raise ValueError(f"{run}: an imported checkpoint has no training state to resume; fine-tune it "
+                                 f"instead: train {kind} --config {kind}-finetune --set train.init_from={run} "
+                                 "--data DATASET --out NEW_RUN")
             old = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else None
             if old is not None:
                 cfg = old  # resume exactly the recorded recipe
@@ -467,6 +476,11 @@ def train(
     torch.manual_seed(seed)  # the same initial weights on every rank
     model = build_model(kind, cfg, action_stats).to(dev)
     prov = {} if resume else load_pretrained(model, kind, weights_effnet, weights_depth, say=say)
+    if init_folder is not None:
+        from .finetune import load_init
+
+        prov = load_init(model, init_folder, prov)
+        say(f"starting from the weights of {init_folder}")
     phis = label_phis(train_ds) if kind == "scalenet" else None
     train_mean_phi = float(phis.mean()) if phis is not None and phis.size else None
     if kind == "scalenet" and train_mean_phi is not None and tc["init_head_bias_to_mean"] and not resume:

@@ -1,0 +1,589 @@
+"""The authors' released checkpoints as run folders: NoMaD's ``nomad.pth`` and MetricNet's ``latest.pth``.
+
+``import_checkpoint(kind, file, out)`` reads the file with ``torch.load(weights_only=True)`` (a file that needs
+more than tensors is refused), maps every tensor explicitly onto our module names, and writes a normal run folder
+(``checkpoints/step-00000000`` with safetensors weights and a ``meta.json`` carrying the original's action
+normalisation, label definition and preprocessing, the file's sha256 and the source repository). Strict: a
+tensor of the file that no rule maps, a mapped tensor our model lacks or holds in another shape, and a tensor of
+our model the file does not provide are all errors that name the tensor. The few tensors the original's own
+forward never reads are dropped by name, with the reason recorded in ``meta.json``.
+
+* NoMaD (robodhruv/visualnav-transformer): our ``NoMaD`` holds the same parameters under other names; the
+  import is a rename table (below). ``vision_encoder.positional_encoding.pos_enc`` is the fixed sinusoidal table
+  our encoder computes itself; it is compared with it and also gives the context size.
+  ``vision_encoder.sa_layer.*`` is the template layer handed to ``nn.TransformerEncoder`` (which deep-copies it);
+  the forward never calls it, so it carries no trained values and is dropped.
+* MetricNet (utn-air/metricnet): its architecture differs from our ``MetricNet`` (convolutional residual
+  projection of the image features, residual MLP blocks with BatchNorm on the depth tokens, tanh-GELU), so the
+  import builds :class:`ReleasedMetricNet`, the released architecture under the original's parameter names:
+  the key map strips torch.compile's ``_orig_mod.`` prefix and maps Depth-Anything-V2's DINOv2 names onto
+  transformers' ``Dinov2Model`` (qkv split into q/k/v, :func:`weights.map_depth_anything_keys`).
+* FlowNav (the MetricNet benchmark's NoMaD_ViNT with a depth encoder): its depth token (DINOv2 layer 11 on the
+  96 px frame padded to 98, 49 tokens adaptively pooled to 64, Linear(384*64 -> 256)), its token order
+  [obs, depth, goal] and its goal-masked average are not our FlowNav's, so ``import flownav`` refuses with the
+  tensors that differ instead of guessing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .backbones import DepthEncoderConfig, build_dinov2, dinov2_patch_tokens
+from .weights import WeightsError, map_depth_anything_keys, sha256_of
+
+RELEASED_METRICNET = "metricnet-release-v1"  # meta["architecture"] of an imported MetricNet
+
+NOMAD_SOURCE = {
+    "repository": "https://github.com/robodhruv/visualnav-transformer",
+    "commit": "dca79815b704e5aa9c6bdc3082351f9e3b2848c2",
+    "config": "train/config/nomad.yaml, train/vint_train/data/data_config.yaml",
+    "published": "nomad.pth in the README's 'Pre-Trained Models' Google Drive folder "
+                 "https://drive.google.com/drive/folders/1a9yWR2iooXFAqjQHetz263--4_2FFggg",
+}
+METRICNET_SOURCE = {
+    "repository": "https://github.com/utn-air/metricnet",
+    "commit": "6feb0a726964e89e1677af23539f668cc736d4b1",
+    "config": "metricnet/config/metricnet.yaml (embedding_size 384, n_conv_res_blocks 1, n_lin_res_blocks 3)",
+    "published": "latest.pth in https://github.com/utn-air/metricnet/releases (v1.0.0)",
+}
+
+# The released NoMaD's configuration (train/config/nomad.yaml and data_config.yaml at NOMAD_SOURCE's commit),
+# in the original's own key names; --original-config FILE replaces any of them.
+NOMAD_ORIGINAL_CONFIG = {
+    "context_size": 3,
+    "encoding_size": 256,
+    "mha_num_attention_heads": 4,
+    "mha_num_attention_layers": 4,
+    "mha_ff_dim_factor": 4,
+    "down_dims": [64, 128, 256],
+    "cond_predict_scale": False,
+    "num_diffusion_iters": 10,
+    "len_traj_pred": 8,
+    "image_size": [96, 96],
+    "goal_mask_prob": 0.5,
+    "alpha": 1e-4,
+    "distance": {"min_dist_cat": 0, "max_dist_cat": 20},
+    "action": {"min_dist_cat": 3, "max_dist_cat": 20},
+    "action_stats": {"min": [-2.5, -4.0], "max": [5.0, 4.0]},
+    "obs_encoder": "efficientnet-b0",
+}
+
+
+class ReleasedLayoutError(WeightsError):
+    """A checkpoint that does not have the released layout (names the file, the tensor and the fix)."""
+
+
+# ----------------------------------------------------------------------------------------------- reading
+def read_released(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
+    """(state dict, sha256) of a released ``.pth``, loaded with ``weights_only=True``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    digest = sha256_of(path)
+    try:
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle with objects beyond tensors, or not a torch file at all
+        raise ReleasedLayoutError(
+            f"{path}: refused: torch.load(weights_only=True) cannot read it ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''}). The released files are plain state dicts of tensors; "
+            "a file that needs arbitrary Python objects to load is not imported. Fix: pass the authors' "
+            "nomad.pth / latest.pth, or re-save your model with torch.save(model.state_dict(), FILE)"
+        ) from e
+    if not isinstance(obj, dict):
+        raise ReleasedLayoutError(f"{path}: holds a {type(obj).__name__}, not a state dict of tensors; pass the "
+                           "state-dict file (torch.save(model.state_dict(), FILE))")
+    bad = [k for k, v in obj.items() if not isinstance(v, torch.Tensor)]
+    if bad:
+        raise ReleasedLayoutError(f"{path}: not a plain state dict: entries {bad[:5]} are not tensors (a training "
+                           "checkpoint with optimizer state?); pass the weights-only file")
+    return dict(obj), digest
+
+
+# ----------------------------------------------------------------------------------------------- strict mapping
+def _apply_rules(key: str, rules: list[tuple[re.Pattern, str]]) -> str | None:
+    for pat, rep in rules:
+        if pat.match(key):
+            return pat.sub(rep, key)
+    return None
+
+
+def strict_fill(model: nn.Module, mapped: dict[str, torch.Tensor], path: Path, what: str,
+                provided_elsewhere: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
+    """Our state dict with every entry taken from ``mapped`` (names/shapes checked); errors name the tensors."""
+    own = model.state_dict()
+    problems = []
+    for ours, v in mapped.items():
+        if ours not in own:
+            problems.append(f"{ours} (no such tensor in our {what})")
+        elif tuple(v.shape) != tuple(own[ours].shape):
+            problems.append(f"{ours}: file {tuple(v.shape)} vs ours {tuple(own[ours].shape)}")
+        elif v.is_floating_point() != own[ours].is_floating_point():
+            problems.append(f"{ours}: file dtype {v.dtype} vs ours {own[ours].dtype}")
+    missing = [k for k in own if k not in mapped and not k.startswith(provided_elsewhere)]
+    if problems or missing:
+        parts = []
+        if problems:
+            parts.append("tensors that do not fit: " + "; ".join(problems[:8]) + (" ..." if len(problems) > 8 else ""))
+        if missing:
+            parts.append(f"{len(missing)} tensors the file does not provide: {', '.join(missing[:8])}"
+                         + (" ..." if len(missing) > 8 else ""))
+        raise ReleasedLayoutError(f"{path}: does not have the released {what} layout: " + "; ".join(parts)
+                           + ". Fix: pass the unmodified released file, or --original-config with the settings "
+                             "the file was trained with")
+    out = {}
+    for k, v in own.items():
+        out[k] = mapped[k].to(v.dtype).clone() if k in mapped else v.clone()
+    return out
+
+
+def _unmapped_error(path: Path, keys: list[str], what: str) -> ReleasedLayoutError:
+    return ReleasedLayoutError(
+        f"{path}: {len(keys)} tensors that are not part of the released {what} layout: {', '.join(sorted(keys)[:8])}"
+        + (" ..." if len(keys) > 8 else "")
+        + ". Every tensor must map onto the model (nothing is dropped silently). Fix: pass the authors' released "
+          f"{what} file, or a state dict saved from their {what} class without renamed or extra tensors"
+    )
+
+
+# ----------------------------------------------------------------------------------------------- NoMaD
+_RES_PARTS = [
+    (r"blocks\.0\.block\.0\.", "block1.conv."),
+    (r"blocks\.0\.block\.1\.", "block1.norm."),
+    (r"blocks\.1\.block\.0\.", "block2.conv."),
+    (r"blocks\.1\.block\.1\.", "block2.norm."),
+    (r"cond_encoder\.1\.", "film.1."),
+    (r"residual_conv\.", "skip."),
+]
+
+
+def _nomad_rules() -> list[tuple[re.Pattern, str]]:
+    r = [
+        (r"^vision_encoder\.(obs_encoder|goal_encoder)\.(.+)$", r"encoder.\1.\2"),
+        (r"^vision_encoder\.compress_obs_enc\.(weight|bias)$", r"encoder.obs_proj.\1"),
+        (r"^vision_encoder\.compress_goal_enc\.(weight|bias)$", r"encoder.goal_proj.\1"),
+        (r"^vision_encoder\.sa_encoder\.layers\.(\d+)\.(.+)$", r"encoder.transformer.layers.\1.\2"),
+        (r"^noise_pred_net\.diffusion_step_encoder\.1\.(weight|bias)$", r"noise_net.time_mlp.0.\1"),
+        (r"^noise_pred_net\.diffusion_step_encoder\.3\.(weight|bias)$", r"noise_net.time_mlp.2.\1"),
+        (r"^noise_pred_net\.(down|up)_modules\.(\d+)\.2\.conv\.(weight|bias)$", r"noise_net.\1.\2.2.\3"),
+        (r"^noise_pred_net\.final_conv\.0\.block\.0\.(weight|bias)$", r"noise_net.final.0.conv.\1"),
+        (r"^noise_pred_net\.final_conv\.0\.block\.1\.(weight|bias)$", r"noise_net.final.0.norm.\1"),
+        (r"^noise_pred_net\.final_conv\.1\.(weight|bias)$", r"noise_net.final.1.\1"),
+        (r"^dist_pred_net\.network\.(0|2|4)\.(weight|bias)$", r"dist_head.\1.\2"),
+    ]
+    for part, ours in _RES_PARTS:
+        r.append((rf"^noise_pred_net\.(down|up)_modules\.(\d+)\.([01])\.{part}(weight|bias)$",
+                  rf"noise_net.\1.\2.\3.{ours}\4"))
+        r.append((rf"^noise_pred_net\.mid_modules\.([01])\.{part}(weight|bias)$", rf"noise_net.mid.\1.{ours}\2"))
+    return [(re.compile(p), s) for p, s in r]
+
+
+NOMAD_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
+NOMAD_DROPPED = {
+    "vision_encoder.sa_layer.": "the template nn.TransformerEncoderLayer NoMaD_ViNT keeps registered after "
+                                "handing it to nn.TransformerEncoder (which deep-copies it); its forward never "
+                                "calls it, so it holds untrained initial values",
+}
+
+
+def nomad_policy_config(orig: dict) -> dict:
+    """Our PolicyConfig (as a dict) for a NoMaD trained with the original configuration ``orig``."""
+    size = orig["image_size"]
+    size = [size, size] if isinstance(size, int) else list(size)
+    if len(size) != 2 or int(size[0]) != int(size[1]):
+        raise ValueError(f"image_size {size}: our policies take square frames; the original resized to "
+                         "(width, height), pass a square size")
+    if str(orig.get("obs_encoder", "efficientnet-b0")) != "efficientnet-b0":
+        raise ValueError(f"obs_encoder {orig['obs_encoder']!r}: only efficientnet-b0 (the released NoMaD) imports")
+    return {
+        "image_size": int(size[0]),
+        "context": int(orig["context_size"]) + 1,
+        "horizon": int(orig["len_traj_pred"]),
+        "encoding": int(orig["encoding_size"]),
+        "num_layers": int(orig["mha_num_attention_layers"]),
+        "num_heads": int(orig["mha_num_attention_heads"]),
+        "ff_mult": int(orig["mha_ff_dim_factor"]),
+        "dropout": 0.1,  # NoMaD_ViNT leaves nn.TransformerEncoderLayer's default
+        "goal_mask_prob": float(orig["goal_mask_prob"]),
+        "max_goal_dist": int(orig["distance"]["max_dist_cat"]),
+        "alpha": float(orig["alpha"]),
+        "down_dims": [int(x) for x in orig["down_dims"]],
+        "time_embed_dim": 256,  # diffusion_step_embed_dim: diffusion_policy's default
+        "unet_kernel": 3,  # diffusion_policy's default kernel_size
+        "unet_groups": 8,
+        "cond_predict_scale": bool(orig["cond_predict_scale"]),
+        "pool_dropout": 0.2,  # efficientnet-b0's dropout_rate, applied with include_top
+        "groupnorm_eps": 1e-5,
+        "num_steps": int(orig["num_diffusion_iters"]),
+        "beta_schedule": "squaredcos_cap_v2",
+        "ema_power": 0.75,
+        "effnet": {"name": "efficientnet-b0"},
+    }
+
+
+def map_nomad(state: dict[str, torch.Tensor], model, path: Path) -> tuple[dict, dict]:
+    """(our state dict, report) for a visualnav-transformer NoMaD state dict; strict."""
+    from .metricnet import sinusoidal_table
+
+    if "cond_predict_scale" in model.cfg.__dataclass_fields__ and model.cfg.cond_predict_scale:
+        raise ReleasedLayoutError(f"{path}: a NoMaD with cond_predict_scale True (FiLM scale) is not imported: the "
+                           "original applies scale * h + bias, ours (1 + scale) * h + shift; the released model "
+                           "uses cond_predict_scale False")
+    rules = _nomad_rules()
+    mapped, unmapped, dropped = {}, [], []
+    pos = None
+    for k, v in state.items():
+        if k == NOMAD_POS_ENC:
+            pos = v
+            continue
+        if any(k.startswith(p) for p in NOMAD_DROPPED):
+            dropped.append(k)
+            continue
+        ours = _apply_rules(k, rules)
+        if ours is None:
+            unmapped.append(k)
+        else:
+            mapped[ours] = v
+    if unmapped:
+        raise _unmapped_error(path, unmapped, "NoMaD")
+    C, E = model.cfg.context, model.cfg.encoding
+    if pos is None:
+        raise ReleasedLayoutError(f"{path}: no {NOMAD_POS_ENC}: not a visualnav-transformer NoMaD state dict (pass nomad.pth)")
+    if tuple(pos.shape) != (1, C + 1, E):
+        raise ReleasedLayoutError(
+            f"{path}: {NOMAD_POS_ENC} has shape {tuple(pos.shape)}, the configuration expects (1, {C + 1}, {E}) "
+            f"(context_size {C - 1} + current frame + goal). Fix: pass --original-config with the file's "
+            f"context_size (here {pos.shape[1] - 2})"
+        )
+    table = sinusoidal_table(C + 1, E)[None]
+    if not torch.allclose(pos.float(), table, atol=1e-5):
+        raise ReleasedLayoutError(f"{path}: {NOMAD_POS_ENC} is not the fixed sinusoidal table NoMaD builds (max difference "
+                           f"{(pos.float() - table).abs().max():.3g}); the file was modified")
+    weights = strict_fill(model, mapped, path, "NoMaD", provided_elsewhere=("normaliser.",))
+    report = {
+        "mapped": len(mapped),
+        "checked": {NOMAD_POS_ENC: "equals the sinusoidal position table our encoder computes"},
+        "dropped": {p + "*": f"{sum(1 for d in dropped if d.startswith(p))} tensors: {why}"
+                    for p, why in NOMAD_DROPPED.items()},
+    }
+    return weights, report
+
+
+# ----------------------------------------------------------------------------------------------- MetricNet
+@dataclass
+class ReleasedMetricNetConfig:
+    """The released MetricNet (metricnet/config/metricnet.yaml); the names are its own where it has them."""
+
+    image_size: int = 224
+    horizon: int = 8
+    d_model: int = 384
+    n_conv_res_blocks: int = 1
+    n_lin_res_blocks: int = 3
+    num_layers: int = 3
+    num_heads: int = 6
+    dropout: float = 0.1
+    max_tokens: int = 307
+    loss_lambda: float = 1.0  # the original: plain MSE in mm^2
+    depth: DepthEncoderConfig = field(default_factory=lambda: DepthEncoderConfig(frozen=False))
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "ReleasedMetricNetConfig":
+        d = dict(d or {})
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown released-MetricNet settings {unknown}")
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k != "depth"}
+        return cls(**known, depth=DepthEncoderConfig.from_dict(d.get("depth") or {"frozen": False}))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _gelu() -> nn.Module:
+    return nn.GELU(approximate="tanh")
+
+
+class _TokenBN(nn.Module):
+    """BatchNorm1d over the channel axis of (B, T, C) tokens."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.bn = nn.BatchNorm1d(d)
+
+    def forward(self, x):
+        return self.bn(x.transpose(1, 2)).transpose(1, 2)
+
+
+class _ConvTokens(nn.Module):
+    """1x1 conv to D, depthwise k x k, squeeze-excite, 1x1 conv, residual; then tokens (B, h*w, D) with BN."""
+
+    def __init__(self, d_in: int, d: int, k: int = 5):
+        super().__init__()
+        self.in1, self.in1_bn = nn.Conv2d(d_in, d, 1, bias=False), nn.BatchNorm2d(d)
+        self.dw, self.dw_bn = nn.Conv2d(d, d, k, padding=k // 2, groups=d, bias=False), nn.BatchNorm2d(d)
+        self.act = _gelu()
+        hidden = max(4, d // 4)
+        self.se = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(d, hidden, 1), _gelu(), nn.Conv2d(hidden, d, 1),
+                                nn.Sigmoid())
+        self.out1, self.out1_bn = nn.Conv2d(d, d, 1, bias=False), nn.BatchNorm2d(d)
+        self.post_bn_tokens = _TokenBN(d)
+
+    def forward(self, x):
+        y = self.act(self.in1_bn(self.in1(x)))
+        h = self.act(self.dw_bn(self.dw(y)))
+        y = self.act(y + self.out1_bn(self.out1(h * self.se(h))))
+        return self.post_bn_tokens(y.flatten(2).transpose(1, 2))
+
+
+class _MLPTokens(nn.Module):
+    """x + drop(Linear-BN-GELU(Linear-BN-GELU(x))), then GELU; no biases before the BatchNorms."""
+
+    def __init__(self, d: int, expansion: int = 4, drop: float = 0.1):
+        super().__init__()
+        h = d * expansion
+        self.in1 = nn.Sequential(nn.Linear(d, h, bias=False), _TokenBN(h), _gelu())
+        self.in2 = nn.Sequential(nn.Linear(h, d, bias=False), _TokenBN(d), _gelu())
+        self.drop = nn.Dropout(drop)
+        self.act = _gelu()
+
+    def forward(self, x):
+        return self.act(x + self.drop(self.in2(self.in1(x))))
+
+
+class ReleasedMetricNet(nn.Module):
+    """MetricNet as utn-air/metricnet builds it, with the interface of our ``MetricNet`` (phi in millimetres).
+
+    Tokens [CLS, 7x7 EfficientNet-B0 tokens, 16x16 DINOv2 tokens, waypoint token] at 224 px, fixed sinusoidal
+    positions, a 3-layer post-norm transformer (6 heads, feed-forward 4D, dropout 0.1), LayerNorm-MLP head on CLS.
+    """
+
+    kind = "scalenet"
+
+    def __init__(self, cfg: ReleasedMetricNetConfig | dict | None = None):
+        super().__init__()
+        from efficientnet_pytorch import EfficientNet
+
+        from .metricnet import sinusoidal_table
+
+        cfg = cfg if isinstance(cfg, ReleasedMetricNetConfig) else ReleasedMetricNetConfig.from_dict(cfg)
+        self.cfg = cfg
+        D = cfg.d_model
+        self.depth_encoder = build_dinov2(cfg.depth)
+        self.depth_project = nn.Sequential(*[_MLPTokens(cfg.depth.hidden_size) for _ in range(cfg.n_lin_res_blocks)])
+        flat = 128 * math.ceil(math.ceil(cfg.horizon / 2) / 2)
+        self.waypoint_encoder = nn.Sequential(
+            nn.Conv1d(2, 64, 3, stride=2, padding=1), nn.BatchNorm1d(64), _gelu(),
+            nn.Conv1d(64, 128, 3, stride=2, padding=1), nn.BatchNorm1d(128), _gelu(),
+            nn.Flatten(), nn.Linear(flat, D), nn.BatchNorm1d(D), _gelu(),
+        )
+        self.image_encoder = EfficientNet.from_name("efficientnet-b0", in_channels=3, num_classes=D,
+                                                    image_size=cfg.image_size)
+        self.image_encoder.set_swish(memory_efficient=False)
+        self.img_proj = nn.Sequential(*[_ConvTokens(1280 if i == 0 else D, D) for i in range(cfg.n_conv_res_blocks)])
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, D))
+        layer = nn.TransformerEncoderLayer(D, cfg.num_heads, 4 * D, cfg.dropout, activation="gelu", batch_first=True)
+        self.transformer_encoder = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
+        self.positional_encoding = nn.Module()
+        self.positional_encoding.register_buffer("pos_enc", sinusoidal_table(cfg.max_tokens, D)[None])
+        self.scale_pred_net = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, 128), _gelu(), nn.Linear(128, 64), _gelu(),
+                                            nn.Linear(64, 1))
+
+    def frame_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        img = self.img_proj(self.image_encoder.extract_features(images))
+        depth = self.depth_project(dinov2_patch_tokens(self.depth_encoder, images))
+        return torch.cat([img, depth], dim=1)
+
+    def forward_tokens(self, frame_tokens: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
+        B = waypoints.shape[0]
+        if frame_tokens.shape[0] != B:
+            frame_tokens = frame_tokens.expand(B, -1, -1)
+        wp = self.waypoint_encoder(waypoints.transpose(1, 2))[:, None]
+        seq = torch.cat([self.cls_token.expand(B, -1, -1), frame_tokens, wp], dim=1)
+        if seq.shape[1] > self.positional_encoding.pos_enc.shape[1]:
+            raise ValueError(f"{seq.shape[1]} tokens, positions for {self.positional_encoding.pos_enc.shape[1]}: "
+                             f"frames must be {self.cfg.image_size} px")
+        seq = seq + self.positional_encoding.pos_enc[:, : seq.shape[1]].to(seq.dtype)
+        return self.scale_pred_net(self.transformer_encoder(seq)[:, 0]).squeeze(-1)
+
+    def forward(self, images: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
+        """phi in millimetres (B,); images ImageNet-normalised (B or 1, 3, 224, 224); waypoints (B, H, 2), mean step 1."""
+        return self.forward_tokens(self.frame_tokens(images), waypoints)
+
+    def loss(self, phi_pred_mm: torch.Tensor, phi_gt_m: torch.Tensor) -> torch.Tensor:
+        return self.cfg.loss_lambda * torch.mean((phi_pred_mm.float() - phi_gt_m.float() * 1000.0) ** 2)
+
+
+COMPILE_PREFIX = "_orig_mod."
+
+
+def map_metricnet(state: dict[str, torch.Tensor], model: ReleasedMetricNet, path: Path) -> tuple[dict, dict]:
+    prefixed = [k for k in state if k.startswith(COMPILE_PREFIX)]
+    if prefixed and len(prefixed) != len(state):
+        plain = [k for k in state if not k.startswith(COMPILE_PREFIX)]
+        raise _unmapped_error(path, plain, "MetricNet (every key carries _orig_mod.)")
+    state = {k[len(COMPILE_PREFIX):] if prefixed else k: v for k, v in state.items()}
+    depth = {"pretrained." + k[len("depth_encoder."):]: v for k, v in state.items() if k.startswith("depth_encoder.")}
+    rest = {k: v for k, v in state.items() if not k.startswith("depth_encoder.")}
+    try:
+        depth_mapped = map_depth_anything_keys(depth, path)
+    except WeightsError as e:
+        raise ReleasedLayoutError(str(e).replace("pretrained.", "depth_encoder.")) from e
+    mapped = {"depth_encoder." + k: v for k, v in depth_mapped.items()}
+    own = model.state_dict()
+    unknown = [k for k in rest if k not in own]
+    if unknown:
+        raise _unmapped_error(path, [(COMPILE_PREFIX if prefixed else "") + k for k in unknown], "MetricNet")
+    mapped.update(rest)
+    weights = strict_fill(model, mapped, path, "MetricNet")
+    report = {"mapped": len(mapped), "prefix": COMPILE_PREFIX if prefixed else "",
+              "depth_encoder": "Depth-Anything-V2 DINOv2 names -> transformers Dinov2Model (qkv split)"}
+    return weights, report
+
+
+# ----------------------------------------------------------------------------------------------- run folders
+def _original_config(path: str | Path | None) -> tuple[dict, str]:
+    cfg = json.loads(json.dumps(NOMAD_ORIGINAL_CONFIG))
+    if path is None:
+        return cfg, "built-in (the released train/config/nomad.yaml and data_config.yaml)"
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such original config file (--original-config)")
+    given = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(given, dict):
+        raise ValueError(f"{p}: not a YAML mapping")
+    if "model_type" in given and given["model_type"] != "nomad":
+        raise ValueError(f"{p}: model_type {given['model_type']!r}, expected nomad")
+    for k in cfg:
+        if k in given:
+            cfg[k] = given[k]
+    if "min" in given.get("action_stats", {}):  # a data_config.yaml passed as well / instead
+        cfg["action_stats"] = given["action_stats"]
+    return cfg, str(p)
+
+
+def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Path:
+    import yaml
+
+    from ..training import checkpoint as ckpt
+
+    out = Path(out)
+    if (out / ckpt.LAST).exists():
+        raise ValueError(f"{out}: already holds a run; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "imported": meta["weights"]["import"],
+                                                     "model": meta["model"]}, sort_keys=False))
+    return ckpt.save_checkpoint(out, 0, weights, meta, {"imported": True}, ema_weights=weights if ema else None,
+                                keep=1)
+
+
+def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
+    from ..training.loop import _preprocessing
+    from .nomad import NoMaD
+
+    path = Path(file)
+    state, digest = read_released(path)
+    if any(k.startswith("vision_encoder.depth_encoder.") or k.startswith("vision_encoder.compress_depth_enc.")
+           for k in state):
+        raise ReleasedLayoutError(f"{path}: has a depth encoder (vision_encoder.depth_encoder.*, compress_depth_enc): a "
+                           "FlowNav / NoMaD-with-depth checkpoint, not the released NoMaD; see `import flownav`")
+    orig, orig_src = _original_config(original_config)
+    mcfg = nomad_policy_config(orig)
+    st = orig["action_stats"]
+    model = NoMaD(mcfg, tuple(st["min"]), tuple(st["max"]))
+    weights, report = map_nomad(state, model, path)
+    amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
+    meta = {
+        "format": 1,
+        "kind": "nomad",
+        "imported": True,
+        "model": model.cfg.to_dict(),
+        "action_normalisation": {
+            "delta_min": [float(x) for x in st["min"]], "delta_max": [float(x) for x in st["max"]],
+            "source": "visualnav-transformer train/vint_train/data/data_config.yaml action_stats",
+            "mapping": "actions = (delta - min) / (max - min) * 2 - 1 per axis; waypoints = cumsum(delta)",
+        },
+        "labels": {
+            "horizon": int(orig["len_traj_pred"]),
+            "waypoints": "the next len_traj_pred positions in the current robot frame (x forward, y left) divided "
+                         "by the dataset's metric_waypoint_spacing x waypoint_spacing (normalize: True)",
+            "distance": f"temporal distance to the goal in frames, classes {orig['distance']['min_dist_cat']}.."
+                        f"{orig['distance']['max_dist_cat']}",
+            "action_mask": f"actions trained for goals {amin} < d < {amax} frames away (action.min/max_dist_cat)",
+            "goal_mask_prob": float(orig["goal_mask_prob"]),
+        },
+        "preprocessing": dict(_preprocessing("nomad", model.cfg),
+                              original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
+                                       "(vint_train.data.data_utils / deployment transform_images)"),
+        "weights": {"import": {"file": str(path.resolve()), "sha256": digest, "format": "visualnav-transformer "
+                               "NoMaD state dict", "source": NOMAD_SOURCE, "original_config": orig,
+                               "original_config_from": orig_src, **report}},
+        "step": 0,
+        "epoch": 0,
+    }
+    return _write_run(Path(out), "nomad", weights, meta, ema=True)
+
+
+def import_metricnet(file: str | Path, out: str | Path) -> Path:
+    from ..training.loop import _preprocessing
+
+    path = Path(file)
+    state, digest = read_released(path)
+    model = ReleasedMetricNet()
+    weights, report = map_metricnet(state, model, path)
+    meta = {
+        "format": 1,
+        "kind": "scalenet",
+        "architecture": RELEASED_METRICNET,
+        "imported": True,
+        "model": model.cfg.to_dict(),
+        "labels": {"horizon": model.cfg.horizon,
+                   "phi_definition": "mean distance between consecutive waypoints (origin included) in metres; "
+                                     "the model outputs millimetres (the loss compares with phi * 1000)",
+                   "waypoints": "len_traj_pred 8 positions in the current robot frame divided by phi (mean step 1)"},
+        "preprocessing": dict(_preprocessing("scalenet", model.cfg),
+                              original="4:3 centre crop, PIL resize to 224 x 224, ToTensor, ImageNet mean/std "
+                                       "(metricnet/data/utils.py resize_and_aspect_crop + train.py transform)"),
+        "weights": {"import": {"file": str(path.resolve()), "sha256": digest,
+                               "format": "utn-air/metricnet MetricNet state dict (torch.compile)",
+                               "source": METRICNET_SOURCE, **report}},
+        "step": 0,
+        "epoch": 0,
+    }
+    return _write_run(Path(out), "scalenet", weights, meta, ema=False)
+
+
+FLOWNAV_DIFFERENCES = (
+    "vision_encoder.compress_depth_enc.2.weight is Linear(384 * 64 -> 256) over DINOv2 layer-11 tokens adaptively "
+    "pooled to 64 (ours: Linear(384 -> 256) over the mean token); the depth token sits before the goal token "
+    "(ours: after it), and the goal-masked average divides by the NoMaD factor for 6 tokens over 7"
+)
+
+
+def import_flownav(file: str | Path, out: str | Path) -> Path:
+    path = Path(file)
+    state, _ = read_released(path)
+    if not any(k.startswith("vision_encoder.depth_encoder.") for k in state):
+        raise ReleasedLayoutError(f"{path}: no vision_encoder.depth_encoder.* tensors: not a FlowNav checkpoint (a NoMaD? "
+                           "use `import nomad`)")
+    raise ReleasedLayoutError(
+        f"{path}: a FlowNav checkpoint of the MetricNet benchmark, whose layout our FlowNav does not share: "
+        f"{FLOWNAV_DIFFERENCES}. Importing it would need its depth branch, token order and pooling rebuilt, which "
+        "this version does not do. Fix: evaluate the released NoMaD (`import nomad`) or train FlowNav here"
+    )
+
+
+def build_scalenet(meta: dict) -> nn.Module:
+    """The scale model a run folder's meta describes (ours, or the released architecture)."""
+    if meta.get("architecture") == RELEASED_METRICNET:
+        return ReleasedMetricNet(meta["model"])
+    from .metricnet import MetricNet
+
+    return MetricNet(meta["model"])

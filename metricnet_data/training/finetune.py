@@ -1,0 +1,56 @@
+"""Fine-tuning: start a policy run from another run folder's weights (``train.init_from: RUN``).
+
+The usual source is an imported NoMaD (``metricnet-data import nomad nomad.pth --out RUN``); any nomad/flownav run
+folder works. The new run takes the source's model configuration (the recipe's ``model:`` keys override single
+settings, e.g. ``dropout``) and, unless the recipe sets ``data.loader.action_stats``, the source's action
+normalisation, so the U-Net keeps predicting in the space it was trained in. The weights (the source's EMA weights
+where it has them) are loaded strictly into both the model and its EMA; optimizer, schedule and step start fresh.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..config import deep_merge
+from . import checkpoint as ckpt
+
+
+def resolve_init(kind: str, cfg: dict) -> tuple[dict, Path | None]:
+    """(recipe with the source's model config and action statistics, source checkpoint folder) or (cfg, None)."""
+    src = (cfg.get("train") or {}).get("init_from")
+    if not src:
+        return cfg, None
+    if str(src).startswith("<"):
+        raise ValueError(f"train.init_from is {src}: pass the run folder to start from, e.g. "
+                         "--set train.init_from=runs/nomad-released (made by `metricnet-data import nomad`)")
+    if kind == "scalenet":
+        raise ValueError("train.init_from: fine-tuning from a run folder is for the policies (nomad, flownav)")
+    folder = ckpt.latest_checkpoint(src)
+    meta = ckpt.read_meta(folder)
+    if meta.get("kind") != kind:
+        raise ValueError(f"train.init_from {src}: a {meta.get('kind')!r} run, this is a {kind} run; pass a {kind} run")
+    cfg = dict(cfg)
+    cfg["model"] = deep_merge(meta["model"], cfg.get("model") or {})
+    data = dict(cfg.get("data") or {})
+    loader = dict(data.get("loader") or {})
+    st = meta.get("action_normalisation") or {}
+    if "action_stats" not in loader and "delta_min" in st:
+        loader["action_stats"] = {"min": list(st["delta_min"]), "max": list(st["delta_max"])}
+    data["loader"] = loader
+    cfg["data"] = data
+    cfg["init"] = {"from": str(folder), "source_weights": meta.get("weights", {})}
+    return cfg, folder
+
+
+def load_init(model: torch.nn.Module, folder: Path, prov: dict) -> dict:
+    """Load the source weights strictly; returns the provenance with ``init_from`` added."""
+    state = ckpt.read_weights(folder, ema=True)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ValueError(f"train.init_from {folder}: its weights do not fit the model of this recipe "
+                         f"({str(e).splitlines()[0]}); drop the conflicting model: keys from the recipe") from e
+    meta = ckpt.read_meta(folder)
+    return dict(prov, init_from={"checkpoint": str(folder), "weights": meta.get("weights", {})})
