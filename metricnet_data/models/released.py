@@ -115,18 +115,24 @@ def _apply_rules(key: str, rules: list[tuple[re.Pattern, str]]) -> str | None:
 
 
 def strict_fill(model: nn.Module, mapped: dict[str, torch.Tensor], path: Path, what: str,
-                provided_elsewhere: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
-    """Our state dict with every entry taken from ``mapped`` (names/shapes checked); errors name the tensors."""
+                provided_elsewhere: tuple[str, ...] = (), origin: dict[str, str] | None = None) -> dict[str, torch.Tensor]:
+    """Our state dict with every entry taken from ``mapped`` (names/shapes checked); errors name the tensors.
+
+    ``origin`` maps our names back to the file's, so a message names the tensor as the file spells it.
+    """
     own = model.state_dict()
+    origin = origin or {}
     problems = []
     for ours, v in mapped.items():
+        name = f"{origin[ours]} (-> {ours})" if ours in origin and origin[ours] != ours else ours
         if ours not in own:
-            problems.append(f"{ours} (no such tensor in our {what})")
+            problems.append(f"{name}: no such tensor in our {what}")
         elif tuple(v.shape) != tuple(own[ours].shape):
-            problems.append(f"{ours}: file {tuple(v.shape)} vs ours {tuple(own[ours].shape)}")
+            problems.append(f"{name}: file shape {tuple(v.shape)}, the released layout has {tuple(own[ours].shape)}")
         elif v.is_floating_point() != own[ours].is_floating_point():
-            problems.append(f"{ours}: file dtype {v.dtype} vs ours {own[ours].dtype}")
-    missing = [k for k in own if k not in mapped and not k.startswith(provided_elsewhere)]
+            problems.append(f"{name}: file dtype {v.dtype}, the released layout has {own[ours].dtype}")
+    inverse_missing = [k for k in own if k not in mapped and not k.startswith(provided_elsewhere)]
+    missing = [origin.get(k, k) for k in inverse_missing]
     if problems or missing:
         parts = []
         if problems:
@@ -139,6 +145,9 @@ def strict_fill(model: nn.Module, mapped: dict[str, torch.Tensor], path: Path, w
                              "the file was trained with")
     out = {}
     for k, v in own.items():
+        if k not in mapped and v.is_meta:
+            raise ReleasedLayoutError(f"{path}: {k} has no value (internal: a model built on the meta device needs "
+                                      "every tensor from the file)")
         out[k] = mapped[k].to(v.dtype).clone() if k in mapped else v.clone()
     return out
 
@@ -184,6 +193,40 @@ def _nomad_rules() -> list[tuple[re.Pattern, str]]:
     return [(re.compile(p), s) for p, s in r]
 
 
+def _nomad_expected_names(model, rules) -> dict[str, str]:
+    """Our name -> the released file's name, for every tensor the rules can produce (to name missing ones)."""
+    from_manifest = {}
+    for ours in model.state_dict():
+        for theirs in _nomad_candidates(ours):
+            if _apply_rules(theirs, rules) == ours:
+                from_manifest[ours] = theirs
+                break
+    return from_manifest
+
+
+def _nomad_candidates(ours: str) -> list[str]:
+    """The released names that could map to ``ours`` (inverse of the rename table, by substitution)."""
+    s = ours
+    for a, b in (("encoder.obs_proj.", "vision_encoder.compress_obs_enc."),
+                 ("encoder.goal_proj.", "vision_encoder.compress_goal_enc."),
+                 ("encoder.transformer.", "vision_encoder.sa_encoder."), ("encoder.", "vision_encoder."),
+                 ("noise_net.time_mlp.0.", "noise_pred_net.diffusion_step_encoder.1."),
+                 ("noise_net.time_mlp.2.", "noise_pred_net.diffusion_step_encoder.3."),
+                 ("noise_net.final.0.conv.", "noise_pred_net.final_conv.0.block.0."),
+                 ("noise_net.final.0.norm.", "noise_pred_net.final_conv.0.block.1."),
+                 ("noise_net.final.1.", "noise_pred_net.final_conv.1."),
+                 ("noise_net.down.", "noise_pred_net.down_modules."), ("noise_net.up.", "noise_pred_net.up_modules."),
+                 ("noise_net.mid.", "noise_pred_net.mid_modules."), ("dist_head.", "dist_pred_net.network.")):
+        if s.startswith(a):
+            s = b + s[len(a):]
+            break
+    for pat, rep in ((".block1.conv.", ".blocks.0.block.0."), (".block1.norm.", ".blocks.0.block.1."),
+                     (".block2.conv.", ".blocks.1.block.0."), (".block2.norm.", ".blocks.1.block.1."),
+                     (".film.1.", ".cond_encoder.1."), (".skip.", ".residual_conv.")):
+        s = s.replace(pat, rep)
+    return [s, re.sub(r"_modules\.(\d+)\.2\.(weight|bias)$", r"_modules.\1.2.conv.\2", s)]
+
+
 NOMAD_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
 NOMAD_DROPPED = {
     "vision_encoder.sa_layer.": "the template nn.TransformerEncoderLayer NoMaD_ViNT keeps registered after "
@@ -227,8 +270,11 @@ def nomad_policy_config(orig: dict) -> dict:
     }
 
 
-def map_nomad(state: dict[str, torch.Tensor], model, path: Path) -> tuple[dict, dict]:
-    """(our state dict, report) for a visualnav-transformer NoMaD state dict; strict."""
+def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None) -> tuple[dict, dict]:
+    """(our state dict, report) for a visualnav-transformer NoMaD state dict; strict.
+
+    ``normaliser`` (delta min, delta max): the action statistics of the original config (not in the file).
+    """
     from .metricnet import sinusoidal_table
 
     if "cond_predict_scale" in model.cfg.__dataclass_fields__ and model.cfg.cond_predict_scale:
@@ -236,7 +282,7 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path) -> tuple[dict, 
                            "original applies scale * h + bias, ours (1 + scale) * h + shift; the released model "
                            "uses cond_predict_scale False")
     rules = _nomad_rules()
-    mapped, unmapped, dropped = {}, [], []
+    mapped, unmapped, dropped, origin = {}, [], [], {}
     pos = None
     for k, v in state.items():
         if k == NOMAD_POS_ENC:
@@ -250,6 +296,7 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path) -> tuple[dict, 
             unmapped.append(k)
         else:
             mapped[ours] = v
+            origin[ours] = k
     if unmapped:
         raise _unmapped_error(path, unmapped, "NoMaD")
     C, E = model.cfg.context, model.cfg.encoding
@@ -265,9 +312,14 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path) -> tuple[dict, 
     if not torch.allclose(pos.float(), table, atol=1e-5):
         raise ReleasedLayoutError(f"{path}: {NOMAD_POS_ENC} is not the fixed sinusoidal table NoMaD builds (max difference "
                            f"{(pos.float() - table).abs().max():.3g}); the file was modified")
-    weights = strict_fill(model, mapped, path, "NoMaD", provided_elsewhere=("normaliser.",))
+    n_file = len(mapped)
+    if normaliser is not None:
+        mapped["normaliser.dmin"] = torch.tensor([float(x) for x in normaliser[0]])
+        mapped["normaliser.dmax"] = torch.tensor([float(x) for x in normaliser[1]])
+    weights = strict_fill(model, mapped, path, "NoMaD", provided_elsewhere=("normaliser.",),
+                          origin=origin | _nomad_expected_names(model, rules))
     report = {
-        "mapped": len(mapped),
+        "mapped": n_file,
         "checked": {NOMAD_POS_ENC: "equals the sinusoidal position table our encoder computes"},
         "dropped": {p + "*": f"{sum(1 for d in dropped if d.startswith(p))} tensors: {why}"
                     for p, why in NOMAD_DROPPED.items()},
@@ -440,7 +492,9 @@ def map_metricnet(state: dict[str, torch.Tensor], model: ReleasedMetricNet, path
     if unknown:
         raise _unmapped_error(path, [(COMPILE_PREFIX if prefixed else "") + k for k in unknown], "MetricNet")
     mapped.update(rest)
-    weights = strict_fill(model, mapped, path, "MetricNet")
+    pre = COMPILE_PREFIX if prefixed else ""
+    origin = {k: pre + k for k in model.state_dict() if not k.startswith("depth_encoder.")}
+    weights = strict_fill(model, mapped, path, "MetricNet", origin=origin)
     report = {"mapped": len(mapped), "prefix": COMPILE_PREFIX if prefixed else "",
               "depth_encoder": "Depth-Anything-V2 DINOv2 names -> transformers Dinov2Model (qkv split)"}
     return weights, report
@@ -497,8 +551,9 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
     orig, orig_src = _original_config(original_config)
     mcfg = nomad_policy_config(orig)
     st = orig["action_stats"]
-    model = NoMaD(mcfg, tuple(st["min"]), tuple(st["max"]))
-    weights, report = map_nomad(state, model, path)
+    with torch.device("meta"):  # shapes and names only: every value comes from the file (or the config)
+        model = NoMaD(mcfg, tuple(st["min"]), tuple(st["max"]))
+    weights, report = map_nomad(state, model, path, normaliser=(st["min"], st["max"]))
     amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
     meta = {
         "format": 1,
@@ -536,7 +591,8 @@ def import_metricnet(file: str | Path, out: str | Path) -> Path:
 
     path = Path(file)
     state, digest = read_released(path)
-    model = ReleasedMetricNet()
+    with torch.device("meta"):  # shapes and names only: every value comes from the file
+        model = ReleasedMetricNet()
     weights, report = map_metricnet(state, model, path)
     meta = {
         "format": 1,
