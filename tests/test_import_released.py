@@ -243,11 +243,12 @@ def test_fine_tune_an_imported_nomad_on_our_data(nomad_files, tmp_path):
     from dataset_factory import make_dataset
     from metricnet_data.models import load_policy
 
-    data = make_dataset(tmp_path / "ds", n_traj=2, frames=30, test_fraction=0.0, splits=["train", "test"])
+    data = make_dataset(tmp_path / "ds", n_traj=2, frames=24, test_fraction=0.0, splits=["train", "test"])
     run = tmp_path / "ft"
     r = CliRunner().invoke(app, ["train", "nomad", "--config", "nomad-finetune", "--data", str(data), "--out",
                                  str(run), "--set", f"train.init_from={nomad_files[1]}", "--set", "train.epochs=1",
-                                 "--set", "train.batch_size=64", "--set", "train.warmup_epochs=0"])
+                                 "--set", "train.batch_size=64", "--set", "train.warmup_epochs=0",
+                                 "--set", "model.image_size=32", "--workers", "0"])  # the weights do not depend on the frame size
     assert r.exit_code == 0, r.output
     meta = json.loads((load_policy(run).checkpoint / "meta.json").read_text())
     assert meta["model"]["cond_predict_scale"] is False and meta["model"]["unet_kernel"] == 3
