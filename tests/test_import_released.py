@@ -260,3 +260,13 @@ def test_fine_tune_an_imported_nomad_on_our_data(nomad_files, tmp_path):
     r = CliRunner().invoke(app, ["train", "nomad", "--config", "nomad-finetune", "--data", str(data), "--out",
                                  str(tmp_path / "x")])
     assert r.exit_code == 2 and "train.init_from" in r.output
+
+
+def test_original_config_that_disagrees_with_the_file_is_refused(tmp_path):
+    cfg = tmp_path / "nomad.yaml"
+    cfg.write_text("model_type: nomad\ncontext_size: 5\n")
+    f = write_released("nomad", tmp_path / "nomad.pth")
+    r = CliRunner().invoke(app, ["import", "nomad", str(f), "--out", str(tmp_path / "run"), "--original-config",
+                                 str(cfg)])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and "vision_encoder.positional_encoding.pos_enc" in text and "context_size" in text
