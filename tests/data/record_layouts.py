@@ -236,5 +236,9 @@ if __name__ == "__main__":
     for name, fn in (("nomad", nomad_manifest), ("flownav", flownav_manifest), ("metricnet", metricnet_manifest)):
         m = fn()
         n = sum(1 for _ in m["tensors"])
-        (HERE / f"release_{name}.json").write_text(json.dumps(m, indent=1) + "\n")
+        head = {k: v for k, v in m.items() if k != "tensors"}
+        lines = [f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in m["tensors"].items()]
+        text = json.dumps(head, indent=1)[:-2] + ',\n "tensors": {\n' + ",\n".join(lines) + "\n }\n}\n"
+        json.loads(text)
+        (HERE / f"release_{name}.json").write_text(text)
         print(name, n, "tensors")
