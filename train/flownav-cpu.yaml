@@ -16,6 +16,7 @@ model:
   time_embed_dim: 64
   unet_groups: 8
   num_steps: 10
+  alpha: 2.0e-3               # distance-loss weight: 1e-4 (the paper) leaves the distance head at chance in a CPU run
   use_depth: false            # no depth token without depth weights (pass --weights-depth and set true)
   features: {encoder: lite0, input_size: [128, 96], obs_channels: 32, goal_channels: 64}
 data:

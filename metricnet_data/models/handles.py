@@ -214,9 +214,9 @@ def _check_sizes(model: torch.nn.Module, shapes: dict, f: Path) -> None:
 
 def _build(kind: str, meta: dict):
     if kind == "scalenet":
-        from .metricnet import MetricNet
+        from .released import build_scalenet  # ours, or the released MetricNet architecture (`import scalenet`)
 
-        return MetricNet(meta["model"])
+        return build_scalenet(meta)
     from .nomad import build_policy
 
     st = meta.get("action_normalisation") or {}
