@@ -56,5 +56,11 @@ def parse_sets(sets: list[str] | None) -> dict:
         parts = k.split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
-        node[parts[-1]] = yaml.safe_load(v)
+        value = yaml.safe_load(v)
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string: numbers are numbers here
+            try:
+                value = float(value) if any(c in value for c in ".eE") else int(value)
+            except ValueError:
+                pass
+        node[parts[-1]] = value
     return out

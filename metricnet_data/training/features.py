@@ -160,6 +160,18 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _record_current(out: Path, sh: dict) -> bool:
+    """Whether the shard ``sh`` (a manifest entry) has a cache record made from these very shard bytes."""
+    rec = out / (Path(sh["file"]).stem + ".json")
+    if not rec.is_file():
+        return False
+    try:
+        r = json.loads(rec.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(r, dict) and r.get("shard_sha256") == sh.get("sha256") and (out / str(r.get("file"))).is_file()
+
+
 def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: bool = True) -> Path:
     """Encode every frame of the dataset ``root`` not yet cached; returns the cache folder. Resumable."""
     root = Path(root)
@@ -168,7 +180,7 @@ def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: boo
     out = cache_dir(root, spec)
     out.mkdir(parents=True, exist_ok=True)
     layout = DatasetLayout(root)
-    todo = [sh for sh in manifest.get("shards", []) if not (out / (Path(sh["file"]).stem + ".json")).is_file()]
+    todo = [sh for sh in manifest.get("shards", []) if not _record_current(out, sh)]
     if not todo:
         return out
     threads = torch.get_num_threads()
@@ -195,7 +207,7 @@ def _build(root, encoder, out, layout, spec, todo, say):
             for sh in todo:
                 name = sh["file"]
                 record = out / (Path(name).stem + ".json")
-                if record.is_file():
+                if _record_current(out, sh):
                     continue
                 poses = read_poses(layout.shards_dir / name, name)
                 feats, index, row = [], {}, 0
@@ -221,7 +233,7 @@ def _build(root, encoder, out, layout, spec, todo, say):
                 fsync_dir(out)
                 atomic_write_json(record, {"file": final.name, "bytes": final.stat().st_size,
                                            "sha256": _sha256(final), "shape": list(arr.shape),
-                                           "trajectories": index})
+                                           "shard_sha256": sh.get("sha256"), "trajectories": index})
         reader.close() if hasattr(reader, "close") else None
     return out
 
@@ -238,15 +250,35 @@ class FeatureStore:
         if not (self.dir / "spec.json").is_file():
             raise DatasetError(f"{self.root}: no {spec.encoder} feature cache {spec.key} (build it with "
                                f"`metricnet-data features {self.root}`, or let `train` build it)")
-        for rec_path in sorted(self.dir.glob("part-*.json")):
-            rec = json.loads(rec_path.read_text())
-            for tid, (row, _count) in rec["trajectories"].items():
-                self._where[tid] = (rec["file"], int(row))
+        manifest = _manifest(self.root)
+        for sh in manifest.get("shards", []):
+            rec_path = self.dir / (Path(sh["file"]).stem + ".json")
+            if not _record_current(self.dir, sh):
+                raise DatasetError(f"{rec_path}: missing or made from other shard bytes than {sh['file']} has now "
+                                   f"(the dataset changed after caching); rebuild with `metricnet-data features "
+                                   f"{self.root}`")
+            try:
+                rec = json.loads(rec_path.read_text())
+                file = Path(str(rec["file"])).name  # a bare file name inside the cache folder, never a path
+                if file != rec["file"] or not file.endswith(".npy"):
+                    raise ValueError(f"bad file name {rec['file']!r}")
+                for tid, (row, count) in rec["trajectories"].items():
+                    self._where[str(tid)] = (file, int(row))
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise DatasetError(f"{rec_path}: not a valid feature-cache record ({e}); rebuild with "
+                                   f"`metricnet-data features {self.root}`") from None
 
     def _array(self, file: str) -> np.ndarray:
         a = self._arrays.get(file)
         if a is None:
-            a = np.load(self.dir / file, mmap_mode="r", allow_pickle=False)
+            try:
+                a = np.load(self.dir / file, mmap_mode="r", allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise DatasetError(f"{self.dir / file}: unreadable feature array ({e}); rebuild with "
+                                   f"`metricnet-data features {self.root}`") from None
+            if a.dtype != np.float16 or a.ndim != 4:
+                raise DatasetError(f"{self.dir / file}: {a.dtype} array of {a.ndim} dims, a feature cache holds "
+                                   "float16 (frames, C, h, w); rebuild it")
             self._arrays[file] = a
         return a
 
@@ -259,7 +291,11 @@ class FeatureStore:
                                f"features {self.root}`")
         file, row = self._where[traj_id]
         idx = np.asarray(list(frames), dtype=np.int64) + row
-        return np.asarray(self._array(file)[idx])
+        arr = self._array(file)
+        if idx.size and (idx.min() < 0 or idx.max() >= len(arr)):
+            raise DatasetError(f"{self.dir / file}: trajectory {traj_id} frames {idx.min() - row}..{idx.max() - row} "
+                               f"lie outside the cached array ({len(arr)} rows); rebuild the cache")
+        return np.asarray(arr[idx])
 
     def __getstate__(self):
         st = self.__dict__.copy()

@@ -1,0 +1,94 @@
+"""The frozen-encoder feature cache: encode throughput, and training samples/s with the cache against the naive way.
+
+Builds a dataset of 128x96 frames with the test fixture factory, then measures:
+
+- cache build: frames/s through ``build_cache`` (JPEG decode + Lite0 trunk, one frame at a time, one thread);
+- MetricNet samples/s with cached features (``MetricNetDataset(features=...)``: a memory-mapped read per sample)
+  against the naive way of using a frozen encoder: decode the sample's JPEG and run the encoder every time
+  (what training without a cache does at every epoch);
+- the same for policy samples (4 context frames + goal: 5 frames per sample).
+
+Prints numbers; asserts nothing.
+
+    python benchmarks/features.py [--trajectories 6 --frames 120 --samples 400 --workdir DIR --keep]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from dataset_factory import make_dataset  # noqa: E402
+
+from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset  # noqa: E402
+from metricnet_data.training.features import FrameEncoder, build_cache  # noqa: E402
+
+
+def _rate(fn, idx) -> float:
+    t = time.perf_counter()
+    for i in idx:
+        fn(int(i))
+    return len(idx) / (time.perf_counter() - t)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trajectories", type=int, default=6)
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--samples", type=int, default=400)
+    ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--keep", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    work = a.workdir or Path(tempfile.mkdtemp(prefix="mnd-feat-"))
+    try:
+        root = make_dataset(work / "ds", n_traj=a.trajectories, frames=a.frames, image_size=(128, 96),
+                            strides=(1, 2, 3))
+        enc = FrameEncoder("lite0", (128, 96))
+        n_frames = a.trajectories * a.frames
+        t = time.perf_counter()
+        build_cache(root, enc, progress=False)
+        dt = time.perf_counter() - t
+        print(f"cache build: {n_frames} frames in {dt:.1f} s = {n_frames / dt:.0f} frames/s (Lite0 trunk at 128x96, "
+              f"1 thread)")
+        rng = np.random.default_rng(0)
+        for name, cls, kw, per in (("MetricNet", MetricNetDataset, {}, 1),
+                                   ("policy", PolicyDataset, {"context": 4}, 5)):
+            cached = cls([root], "all", features=enc.spec, **kw)
+            plain = cls([root], "all", image_size=128, uint8_images=True, **kw)
+            idx = rng.permutation(len(cached))[: a.samples]
+            k_frames = {}
+
+            def naive(i, ds=plain, cached=cached):
+                # the frozen encoder without a cache: decode the sample's JPEGs and encode each one, every time
+                if isinstance(ds, PolicyDataset):
+                    p = ds.plan(i)
+                    frames = list(p.context_frames) + [p.goal_frame]
+                    jp = ds.jpegs(p.traj, frames)
+                else:
+                    k, t0, _s, _phi = ds.segment(i)
+                    jp = ds.jpegs(k, [t0])
+                return [enc.encode_jpeg(b) for b in jp]
+
+            r_cache = _rate(lambda i: cached[i], idx)
+            r_naive = _rate(naive, idx[: max(20, a.samples // 8)])
+            k_frames[name] = per
+            print(f"{name:9s} samples/s: cached {r_cache:8.0f}   decode+encode each sample {r_naive:6.1f}   "
+                  f"ratio {r_cache / r_naive:6.0f}x   ({per} frame(s) per sample)")
+    finally:
+        if not a.keep and a.workdir is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
