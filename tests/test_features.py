@@ -72,7 +72,7 @@ def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
     d = cache_dir(cached, encoder.spec)
     spec = json.loads((d / "spec.json").read_text())
     assert spec["key"] == d.name and spec["weights_sha256"] == encoder.spec.weights_sha256
-    other = FrameEncoder("lite0", (160, 128))
+    other = FrameEncoder("lite0", (256, 192))
     assert other.spec.key != encoder.spec.key  # another input size is another cache
     records = sorted(d.glob("part-*.json"))
     mtimes = [r.stat().st_mtime_ns for r in records]
@@ -123,3 +123,28 @@ def test_training_batches_follow_the_dataset_weights(tmp_path):
     plain = MetricNetDataset([a, b], "train", image_size=32)
     assert sorted(i for bt in epoch_batches(n, 16, 0, 0, Dist(), dataset=plain) for i in bt) == sorted(
         set(i for bt in epoch_batches(n, 16, 0, 0, Dist(), dataset=plain) for i in bt))
+
+
+def test_damaged_or_stale_cache_is_refused_naming_the_fix(cached, encoder):
+    import shutil
+
+    from metricnet_data.store.layout import DatasetError
+
+    d = cache_dir(cached, encoder.spec)
+    work = cached.parent / "copy"
+    shutil.copytree(cached, work)
+    dw = cache_dir(work, encoder.spec)
+    rec = sorted(dw.glob("part-*.json"))[0]
+    r = json.loads(rec.read_text())
+    r["file"] = "../../manifest.json"  # a record pointing outside the cache folder
+    rec.write_text(json.dumps(r))
+    with pytest.raises(DatasetError, match="rebuild"):
+        FeatureStore(work, encoder.spec)
+    assert any("record" in p for p in verify_dataset(work, decode_images=False).problems)
+    build_cache(work, encoder, force=True)  # the fix the messages name
+    store = FeatureStore(work, encoder.spec)
+    tid = next(iter(store._where))
+    count = store._where[tid][2]
+    with pytest.raises(DatasetError, match="not in its"):
+        store.frames(tid, [count])  # one past its end would be the next trajectory's first frame
+    assert d.is_dir()

@@ -18,7 +18,8 @@ model:
   effnet: {name: efficientnet-b0}
   depth_image_size: 224       # the current frame resized for the frozen DINOv2 ViT-S depth token
   depth: {hidden_size: 384, num_hidden_layers: 12, num_attention_heads: 6, patch_size: 14,
-          pretrain_image_size: 518, mlp_ratio: 4, frozen: true}
+          pretrain_image_size: 518, mlp_ratio: 4, frozen: true,
+          allow_random_frozen: false}   # training refuses frozen random tokens without --weights-depth
 data:
   weights: null
   loader: {}

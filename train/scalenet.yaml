@@ -19,6 +19,7 @@ model:
     pretrain_image_size: 518
     mlp_ratio: 4
     frozen: true              # the paper; the released code trains it
+    allow_random_frozen: false  # training refuses frozen random tokens without --weights-depth
 data:
   weights: null               # per-dataset sampling weights for several --data folders
   loader: {}                  # extra keyword arguments for MetricNetDataset

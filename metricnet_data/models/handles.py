@@ -79,7 +79,13 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     spec = meta.get("features")
     if not spec:
         return None
-    k = spec.get("key") or str(sorted(spec.items()))
+    from ..training.features import FeatureSpec
+
+    try:
+        k = FeatureSpec.from_dict(spec).key  # computed, never the recorded key: an edited spec is another encoder
+    except (TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f"{what}: meta.json's features entry is not a feature spec ({type(e).__name__}); the "
+                         "checkpoint is damaged") from None
     if k not in _ENCODERS:
         _ENCODERS[k] = _FeatureFrames(spec, what)
     return _ENCODERS[k]

@@ -76,6 +76,10 @@ class _SegmentDataset(Dataset):
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if weights is not None:
+            if not isinstance(weights, (list, tuple)) or not all(
+                    isinstance(w, (int, float)) and not isinstance(w, bool) for w in weights):
+                raise ValueError(f"sampling weights (data.weights) must be a list of numbers, one per dataset "
+                                 f"(got {weights!r}), e.g. --set 'data.weights=[1.0, 2.0]'")
             weights = [float(w) for w in weights]
             if len(weights) != len(self.roots):
                 raise ValueError(f"{len(weights)} sampling weights for {len(self.roots)} datasets")

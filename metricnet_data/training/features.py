@@ -92,9 +92,9 @@ class FrameEncoder:
             raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
                              "package) can be cached")
         w, h = (int(v) for v in input_size)
-        if w % 32 or h % 32 or w < 32 or h < 32:
-            raise ValueError(f"feature input size {w}x{h}: width and height must be multiples of 32 (Lite0's "
-                             "padding is fixed for them), e.g. 128x96 or 192x160")
+        if w % 32 or h % 32 or w < 32 or h < 32 or w * 3 != h * 4 or w > 1024:
+            raise ValueError(f"feature input size {w}x{h}: must be 4:3 (the frames' crop), at most 1024 wide, with "
+                             "both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
         from ..models.lite0 import load_lite0
 
         self.net, digest = load_lite0(weights)
@@ -169,17 +169,29 @@ def _record_current(out: Path, sh: dict) -> bool:
         r = json.loads(rec.read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(r, dict) and r.get("shard_sha256") == sh.get("sha256") and (out / str(r.get("file"))).is_file()
+    if not (isinstance(r, dict) and r.get("shard_sha256") == sh.get("sha256") and (out / "spec.json").is_file()):
+        return False
+    f = out / Path(str(r.get("file"))).name
+    try:
+        return f.name == r.get("file") and f.is_file() and f.stat().st_size == r.get("bytes") and isinstance(
+            r.get("trajectories"), dict)
+    except OSError:
+        return False
 
 
-def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: bool = True) -> Path:
-    """Encode every frame of the dataset ``root`` not yet cached; returns the cache folder. Resumable."""
+def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: bool = True, force: bool = False) -> Path:
+    """Encode every frame of the dataset ``root`` not yet cached; returns the cache folder. Resumable.
+
+    ``force`` re-encodes every shard (a damaged cache that ``verify`` reports)."""
     root = Path(root)
     manifest = _manifest(root)
     spec = encoder.spec
     out = cache_dir(root, spec)
     out.mkdir(parents=True, exist_ok=True)
     layout = DatasetLayout(root)
+    if force:
+        for sh in manifest.get("shards", []):
+            (out / (Path(sh["file"]).stem + ".json")).unlink(missing_ok=True)
     todo = [sh for sh in manifest.get("shards", []) if not _record_current(out, sh)]
     if not todo:
         return out
@@ -197,7 +209,21 @@ def _build(root, encoder, out, layout, spec, todo, say):
     from ..progress import bar
     from ..store.shard_reader import ShardReader, read_poses
 
-    with FolderLock(out / ".lock"):
+    import time
+
+    lock = FolderLock(out / ".lock")
+    for waited in range(7200):  # another process building the same cache (a second rank, a second user): wait
+        try:
+            lock.acquire()
+            break
+        except DatasetError:
+            if waited == 0 and say:
+                say(f"{out}: another process is building this cache; waiting for it")
+            time.sleep(0.5)
+    else:
+        raise DatasetError(f"{out}: the cache lock was held for an hour; delete {out / '.lock'} if its process is gone")
+    try:
+        todo = [sh for sh in todo if not _record_current(out, sh)]  # what the other process did not do
         atomic_write_json(out / "spec.json", dict(spec.to_dict(), key=spec.key))
         reader = ShardReader(root, max_open=2)
         total = sum(int(sh.get("frames", 0)) for sh in todo)
@@ -235,6 +261,8 @@ def _build(root, encoder, out, layout, spec, todo, say):
                                            "sha256": _sha256(final), "shape": list(arr.shape),
                                            "shard_sha256": sh.get("sha256"), "trajectories": index})
         reader.close() if hasattr(reader, "close") else None
+    finally:
+        lock.release()
     return out
 
 
@@ -263,7 +291,7 @@ class FeatureStore:
                 if file != rec["file"] or not file.endswith(".npy"):
                     raise ValueError(f"bad file name {rec['file']!r}")
                 for tid, (row, count) in rec["trajectories"].items():
-                    self._where[str(tid)] = (file, int(row))
+                    self._where[str(tid)] = (file, int(row), int(count))
             except (OSError, ValueError, KeyError, TypeError) as e:
                 raise DatasetError(f"{rec_path}: not a valid feature-cache record ({e}); rebuild with "
                                    f"`metricnet-data features {self.root}`") from None
@@ -276,9 +304,11 @@ class FeatureStore:
             except (OSError, ValueError) as e:
                 raise DatasetError(f"{self.dir / file}: unreadable feature array ({e}); rebuild with "
                                    f"`metricnet-data features {self.root}`") from None
-            if a.dtype != np.float16 or a.ndim != 4:
-                raise DatasetError(f"{self.dir / file}: {a.dtype} array of {a.ndim} dims, a feature cache holds "
-                                   "float16 (frames, C, h, w); rebuild it")
+            want = (320, *self.spec.grid())
+            if a.dtype != np.float16 or a.ndim != 4 or tuple(a.shape[1:]) != want:
+                raise DatasetError(f"{self.dir / file}: a {a.dtype} array of shape {a.shape}, this cache holds "
+                                   f"float16 (frames, {want[0]}, {want[1]}, {want[2]}); rebuild it with `metricnet-data "
+                                   f"features {self.root} --force`")
             self._arrays[file] = a
         return a
 
@@ -289,13 +319,14 @@ class FeatureStore:
         if traj_id not in self._where:
             raise DatasetError(f"{self.dir}: trajectory {traj_id} is not cached; rebuild with `metricnet-data "
                                f"features {self.root}`")
-        file, row = self._where[traj_id]
-        idx = np.asarray(list(frames), dtype=np.int64) + row
+        file, row, count = self._where[traj_id]
+        rel = np.asarray(list(frames), dtype=np.int64)
         arr = self._array(file)
-        if idx.size and (idx.min() < 0 or idx.max() >= len(arr)):
-            raise DatasetError(f"{self.dir / file}: trajectory {traj_id} frames {idx.min() - row}..{idx.max() - row} "
-                               f"lie outside the cached array ({len(arr)} rows); rebuild the cache")
-        return np.asarray(arr[idx])
+        if rel.size and (rel.min() < 0 or rel.max() >= count or row + count > len(arr)):
+            raise DatasetError(f"{self.dir / file}: frames {rel.min()}..{rel.max()} of trajectory {traj_id} are not "
+                               f"in its {count} cached rows (array of {len(arr)}); rebuild with `metricnet-data "
+                               f"features {self.root} --force`")
+        return np.asarray(arr[rel + row])
 
     def __getstate__(self):
         st = self.__dict__.copy()
@@ -318,12 +349,23 @@ def verify_caches(root: str | Path) -> list[str]:
             continue
         if spec.key != d.name:
             problems.append(f"{d}: the folder name does not match its spec's key {spec.key} (spec edited?)")
+        try:
+            shard_sha = {Path(sh["file"]).stem: sh.get("sha256") for sh in _manifest(Path(root)).get("shards", [])}
+        except DatasetError:
+            shard_sha = {}
         for rec_path in sorted(d.glob("part-*.json")):
             try:
                 rec = json.loads(rec_path.read_text())
-                f = d / rec["file"]
+                f = d / Path(str(rec["file"])).name
+                if f.name != rec["file"]:
+                    raise ValueError("a path, not a file name")
             except (OSError, ValueError, KeyError, TypeError) as e:
-                problems.append(f"{rec_path}: unreadable record ({type(e).__name__})")
+                problems.append(f"{rec_path}: unreadable record ({type(e).__name__}: {e}); rerun `metricnet-data "
+                                f"features {root} --force`")
+                continue
+            if rec.get("shard_sha256") != shard_sha.get(rec_path.stem):
+                problems.append(f"{rec_path}: made from other bytes than shard {rec_path.stem}.h5 holds now (stale); "
+                                f"rerun `metricnet-data features {root} --force`")
                 continue
             if not f.is_file():
                 problems.append(f"{f}: missing (listed in {rec_path.name})")

@@ -525,8 +525,15 @@ def _train(
 
     # -- data
     fspec = None
-    if datasets is None:
-        fspec = prepare_features([str(d) for d in data], cfg, say=say if dist.main else (lambda _m: None))
+    if datasets is None:  # rank 0 builds a missing feature cache, the other ranks wait for it, then all read it
+        if dist.main:
+            fspec = prepare_features([str(d) for d in data], cfg, say=say)
+        if dist.world > 1:
+            import torch.distributed as tdist
+
+            tdist.barrier()
+            if not dist.main:
+                fspec = prepare_features([str(d) for d in data], cfg, say=lambda _m: None)
     train_ds, test_ds = datasets if datasets is not None else build_datasets(kind, data, cfg, fspec)
     if fspec is None and datasets is not None:
         fspec = getattr(datasets[0], "features", None)
