@@ -50,7 +50,7 @@ def datasets(kind: str, n: int):
 
 def config(kind: str, **train):
     model = SCALE_MODEL if kind == "scalenet" else POLICY_MODEL
-    return loop.resolve_config(kind, f"{kind}-cpu", {"model": model, "train": dict(
+    return loop.resolve_config(kind, f"{kind}-tiny", {"model": model, "train": dict(
         {"batch_size": 2 * B, "epochs": 1, "deterministic": True, "workers": 0}, **train)})
 
 

@@ -300,7 +300,8 @@ def test_habitat_backend_z_up_file_is_loaded_bare(tmp_path, monkeypatch):
         episode = json.loads(g.attrs["episode"])
     assert np.allclose(pos[:, 0], 1.0, atol=1e-5) and np.ptp(pos[:, 1]) >= 7.5 - 1e-6  # file (1, t, 0) = ours
     assert episode["scene"]["up"] == "z"
-    assert episode["nav"]["habitat_navmesh_radius_m"] == pytest.approx(0.25)  # 0.22 rounded up to 0.05 m cells
+    # benchmark episodes plan for the bare 0.17 m robot (no margin, docs/benchmark.md): 0.20 after Recast's rounding
+    assert episode["nav"]["habitat_navmesh_radius_m"] == pytest.approx(0.20)
 
 
 def test_fisheye_cube_depth_becomes_range_and_pixels_outside_the_fov_are_masked(monkeypatch):
@@ -340,7 +341,10 @@ def test_pinhole_gets_square_pixels_and_z_depth_becomes_range(monkeypatch):
     from metricnet_data.sim.habitat_backend import HabitatRenderer, _make_sim, habitat_camera
 
     cam = sample_camera(np.random.default_rng(0), {"model": "pinhole"}, width=16, height=16)
-    assert cam.fx != cam.fy  # the sampler's 640x480 reference gives non-square pixels at 1:1
+    assert cam.fx == cam.fy  # the sampler has square pixels at every size; a camera given with fx != fy still maps
+    from dataclasses import replace
+
+    cam = replace(cam, fy=cam.fx * 0.75)
     hc = habitat_camera(cam)
     assert hc.fy == hc.fx == cam.fx and "square pixels" in hc.extra["habitat"]
     with pytest.raises(ValueError, match="principal point"):
