@@ -213,15 +213,15 @@ def ours_no_fsync(kind: str, src: Path, out: Path, workers: int) -> int:
 
 def ours_compute_only(kind: str, src: Path, out: Path, workers: int) -> int:
     """Diagnostic: ours without the store's integrity work (no fsync, no sha256 of sources and shards)."""
-    from metricnet_data.store import builder
+    from metricnet_data.store import units
 
-    real_digest, real_fsync = builder.file_digest, os.fsync
-    builder.file_digest = lambda path, chunk=0, algo="": (os.path.getsize(path) if os.path.isfile(path) else 0, "0" * 64)
+    real_digest, real_fsync = units.file_digest, os.fsync
+    units.file_digest = lambda path, chunk=0, algo="": (os.path.getsize(path) if os.path.isfile(path) else 0, "0" * 64)
     os.fsync = lambda fd: None
     try:
         return ours(kind, src, out, workers)
     finally:
-        builder.file_digest, os.fsync = real_digest, real_fsync
+        units.file_digest, os.fsync = real_digest, real_fsync
 
 
 def timed(fn, *a, repeat: int = 3) -> tuple[float, float, int]:

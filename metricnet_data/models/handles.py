@@ -217,7 +217,7 @@ def _build(kind: str, meta: dict):
         from .released import build_scalenet  # ours, or the released MetricNet architecture (`import scalenet`)
 
         return build_scalenet(meta)
-    from .nomad import build_policy
+    from .policies import build_policy
 
     st = meta.get("action_normalisation") or {}
     return build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))

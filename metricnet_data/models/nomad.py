@@ -316,17 +316,3 @@ class NoMaD(nn.Module):
             x = prev
         return x.clamp(-1.0, 1.0)
 
-
-def build_policy(kind: str, cfg: dict | PolicyConfig, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)) -> NoMaD:
-    features = (cfg.features if isinstance(cfg, PolicyConfig) else (cfg or {}).get("features"))
-    if features and kind in ("nomad", "flownav"):
-        from .feature_policy import FeatureFlowNav, FeatureNoMaD
-
-        return (FeatureNoMaD if kind == "nomad" else FeatureFlowNav)(cfg, delta_min, delta_max)
-    if kind == "nomad":
-        return NoMaD(cfg, delta_min, delta_max)
-    if kind == "flownav":
-        from .flownav import FlowNav
-
-        return FlowNav(cfg, delta_min, delta_max)
-    raise ValueError(f"unknown policy kind {kind!r} (nomad, flownav)")

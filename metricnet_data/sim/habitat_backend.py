@@ -216,7 +216,7 @@ class HabitatRenderer:
 def read_scene_habitat(source, cfg):
     """Like ``synth.read_scene`` but with habitat-sim for rendering and navigation."""
     from .navgrid import Episode, path_yaw, resample_path
-    from .synth import _camera_for, _scene_seed, _trajectory_record
+    from .recording import camera_for, scene_seed, trajectory_record
 
     hs = require_habitat()
     if not source.path:
@@ -227,7 +227,7 @@ def read_scene_habitat(source, cfg):
     nav["habitat_navmesh_radius_m"] = effective_navmesh_radius(radius)
     up = str(cfg.get("scene_up", "y"))
     seed = int(cfg.get("seed", 0))
-    sseed = _scene_seed(seed, source.key)
+    sseed = scene_seed(seed, source.key)
     n = int(source.params.get("trajectories", cfg.get("per_scene", 20)))
     spec = {"kind": "mesh", "path": str(Path(source.path).resolve()), "up": up}
     sim = None
@@ -242,7 +242,7 @@ def read_scene_habitat(source, cfg):
             for k in range(n):
                 rng = np.random.default_rng([seed, sseed, k])
                 try:
-                    camera = habitat_camera(_camera_for(rng, cfg))
+                    camera = habitat_camera(camera_for(rng, cfg))
                 except ValueError as e:
                     raise SourceError(source.path, str(e)) from e
                 if sim is not None:
@@ -279,7 +279,7 @@ def read_scene_habitat(source, cfg):
                     continue
                 rend = HabitatRenderer(sim, camera)
                 made += 1
-                yield _trajectory_record(source, cfg, k, camera, ep, rend, spec, backend="habitat", grid_cfg=nav,
+                yield trajectory_record(source, cfg, k, camera, ep, rend, spec, backend="habitat", grid_cfg=nav,
                                          depth_convention="range")
         finally:
             if sim is not None:

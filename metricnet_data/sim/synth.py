@@ -17,7 +17,6 @@ neither the worker count nor on which other trajectories failed.
 from __future__ import annotations
 
 import copy
-import hashlib
 import math
 import os
 import warnings
@@ -27,51 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from ..config import load_pipeline
-from ..core.trajectory import SourceError, Trajectory
-from .camera import DEPTH_CONVENTION, Camera, sample_camera
+from ..core.trajectory import SourceError
 from .navgrid import BENCHMARK_NAV, PATH_COSTS, PathError, build_navgrids, plan_episode
+from .recording import ROBOT, camera_for, encode_depth, encode_jpeg, scene_seed, trajectory_record  # noqa: F401 (re-exported)
 
 PURPOSES = ("scalenet", "policy", "benchmark")
 SCENE_KINDS = ("procedural", "mp3d", "hm3d")
 BACKENDS = ("embree", "habitat")
-ROBOT = "sim-disc-r0.17"
-
-
-def _scene_seed(seed: int, key: str) -> int:
-    return int.from_bytes(hashlib.sha256(f"{seed}:{key}".encode()).digest()[:4], "little")
-
-
-def _safe(key: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in key)
-
-
-def _traj_prefix(source) -> str:
-    """procedural/scene-0007 -> procedural_scene-0007; mesh files -> <kind>_<scene folder>."""
-    if source.path:
-        kind = source.params.get("kind", "mesh")
-        return _safe(f"{kind}_{Path(source.key).parent.name or Path(source.key).stem}")
-    return _safe(source.key)
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
-    if not ok:  # pragma: no cover - cv2 failure
-        raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes()
-
-
-def encode_depth(depth: np.ndarray, kind: str) -> np.ndarray | None:
-    if kind == "float16":
-        return np.minimum(depth, 65000.0).astype(np.float16)
-    if kind == "uint16_mm":
-        return np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
-    if kind in ("none", None, False):
-        return None
-    raise ValueError(f"depth.store must be float16, uint16_mm or none, got {kind!r}")
-
-
 # ---------------------------------------------------------------------------------------------- configuration
 def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = None, *, purpose: str = "scalenet",
                    spacing: float | None = None, image_size: tuple[int, int] | None = None,
@@ -118,7 +79,7 @@ def procedural_sources(trajectories: int, per_scene: int, seed: int, params: dic
     for i in range(n_scenes):
         key = f"procedural/scene-{i:04d}"
         count = min(per_scene, trajectories - i * per_scene)
-        spec = {"kind": "procedural", "seed": _scene_seed(seed, key), "params": dict(params or {})}
+        spec = {"kind": "procedural", "seed": scene_seed(seed, key), "params": dict(params or {})}
         out.append(Source(key=key, params={"scene": spec, "trajectories": count, "index": i}))
     return out
 
@@ -189,20 +150,15 @@ def read_scene(source, cfg: dict):
     yield from _trajectories(source, cfg, ctx, backend="embree")
 
 
-def _camera_for(rng, cfg) -> Camera:
-    w, h = cfg["image_size"]
-    return sample_camera(rng, cfg.get("camera"), width=w, height=h)
-
-
 def _trajectories(source, cfg, ctx, backend: str):
     n = int(source.params.get("trajectories", cfg.get("per_scene", 20)))
     seed = int(cfg.get("seed", 0))
-    sseed = _scene_seed(seed, source.key)
+    sseed = scene_seed(seed, source.key)
     made, failures = 0, []
     areas = np.array([g.free_area_m2 for g in ctx.grids])
     for k in range(n):
         rng = np.random.default_rng([seed, sseed, k])
-        camera = _camera_for(rng, cfg)
+        camera = camera_for(rng, cfg)
         grid = ctx.grids[int(rng.choice(len(ctx.grids), p=areas / areas.sum()))]
         try:
             ep = plan_episode(grid, rng, cfg["spacing_m"], tries=int(cfg.get("plan_tries", 10)))
@@ -210,75 +166,11 @@ def _trajectories(source, cfg, ctx, backend: str):
             failures.append(str(e))
             continue
         made += 1
-        yield _trajectory_record(source, cfg, k, camera, ep, ctx.renderer, ctx.spec, backend=backend,
+        yield trajectory_record(source, cfg, k, camera, ep, ctx.renderer, ctx.spec, backend=backend,
                                  grid_cfg=grid.cfg)
     if made == 0:
         raise SourceError(source.path or source.key, f"no trajectory could be planned ({n} tried; "
                                                       f"last reason: {failures[-1] if failures else 'none'})")
-
-
-def _trajectory_record(source, cfg, k, camera, ep, renderer, spec, *, backend, grid_cfg,
-                       depth_convention=DEPTH_CONVENTION) -> Trajectory:
-    """Render one planned episode and wrap it as a Trajectory (frames, depth, camera, scene and episode attrs)."""
-    purpose = cfg["purpose"]
-    spacing = cfg["spacing_m"]
-    quality = int(cfg.get("jpeg_quality", 90))
-    depth_kind = cfg.get("depth", {}).get("store", "float16")
-    speed = float(cfg.get("speed_mps", 0.5))
-    batch = int(cfg.get("render", {}).get("batch", 64))
-    poses = np.c_[ep.position, ep.yaw]
-    images, depths = [], []
-    for i in range(0, len(poses), batch):
-        rgb, dep = renderer.render_batch(poses[i : i + batch], camera, floor_z=ep.floor_z[i : i + batch])
-        images.extend(encode_jpeg(im, quality) for im in rgb)
-        depths.append(dep)
-    extras = {}
-    d = encode_depth(np.concatenate(depths), depth_kind)
-    if d is not None:
-        extras["depth"] = d
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ep.position, axis=0), axis=1))])
-    attrs = {
-        "scene": spec,
-        "purpose": purpose,
-        "backend": backend,
-        "spacing_m": spacing,
-        "depth_convention": depth_convention,
-        "depth_encoding": depth_kind,
-        "floor_z": float(ep.level_z),
-        "geodesic_m": round(float(ep.geodesic_m), 6),
-        "path_length_m": round(float(arc[-1]), 6),
-        "start": [float(ep.position[0, 0]), float(ep.position[0, 1]), float(ep.yaw[0])],
-        "goal": [float(ep.position[-1, 0]), float(ep.position[-1, 1]), float(ep.yaw[-1])],
-    }
-    if purpose == "benchmark":
-        attrs["episode"] = {
-            "scene": spec,
-            "start": attrs["start"],
-            "goal": attrs["goal"],
-            "floor_z": float(ep.level_z),
-            "camera": camera.to_dict(),
-            "robot_radius_m": float(grid_cfg.get("robot_radius_m", 0.17)),
-            "nav": grid_cfg,
-            "topomap_spacing_m": spacing,
-            "geodesic_m": attrs["geodesic_m"],
-            "path_length_m": attrs["path_length_m"],
-            "backend": backend,
-        }
-    return Trajectory(
-        traj_id=f"{_traj_prefix(source)}_{k:03d}",
-        dataset=cfg.get("dataset", "sim"),
-        source=source.key,
-        images=images,
-        position=ep.position,
-        yaw=ep.yaw,
-        time=arc / speed,
-        camera=camera.to_dict(),
-        robot=ROBOT,
-        environment="sim",
-        rate_hz=speed / spacing,
-        extras=extras,
-        attrs=attrs,
-    )
 
 
 # ---------------------------------------------------------------------------------------------- entry point

@@ -8,268 +8,24 @@ never on the number of workers or slices, so every way of running gives the same
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
-from ..core.trajectory import SourceError, Trajectory
 from ..progress import bar, console
-from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, commit_file, tmp_path_for
-from .shard_writer import ShardWriter
+from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json
+# what a source is and how it is hashed (source_files.py), and one unit's conversion (units.py); re-exported here,
+# where readers and tests import them from
+from .source_files import (  # noqa: F401
+    SOURCE_HASH, ReadFn, Source, config_hash, file_digest, is_regular, open_regular, source_stamp, tree_files,
+)
+from .units import (  # noqa: F401
+    FAILED, commit_unit, convert_unit, failed_record, plan_units, run_unit, run_units, unexpected_reason,
+)
 
 EXIT_OK, EXIT_USAGE, EXIT_REJECTED = 0, 2, 3
-
-
-@dataclass(frozen=True)
-class Source:
-    """One raw input: a file (hashed by content) or a virtual source such as a procedural scene (hashed by params)."""
-
-    key: str  # stable id, the path relative to the input root for files
-    path: str | None = None  # absolute path of a file, if any
-    params: dict = field(default_factory=dict, hash=False, compare=False)
-
-
-ReadFn = Callable[[Source, dict], Iterable[Trajectory]]
-
-
-def tree_files(path: str | Path) -> list[Path]:
-    """Regular files under a folder source (a ROS2 bag folder, a GNM trajectory folder), sorted; links not followed."""
-    root = Path(path)
-    out = []
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
-        dirnames.sort()
-        for name in sorted(filenames):
-            f = Path(dirpath) / name
-            if is_regular(f):  # no links, FIFOs, sockets or devices (reading a FIFO blocks forever)
-                out.append(f)
-    return sorted(out, key=lambda f: f.relative_to(root).as_posix())
-
-
-def is_regular(path: str | Path) -> bool:
-    """A regular file itself (not followed through a link; not a FIFO, socket or device)."""
-    import stat
-
-    try:
-        return stat.S_ISREG(os.lstat(path).st_mode)
-    except OSError:
-        return False
-
-
-def open_regular(path: str | Path):
-    """Open a file for reading only if it is a regular file (a FIFO would block the reader forever)."""
-    import stat
-
-    fd = os.open(str(path), os.O_RDONLY | os.O_NONBLOCK)
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise OSError(f"{path}: not a regular file (a FIFO, socket or device); refusing to read it")
-        os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
-    except BaseException:
-        os.close(fd)
-        raise
-
-
-def _hasher(algo: str):
-    if algo == "blake3":
-        from blake3 import blake3
-
-        return blake3(max_threads=1)  # the same digest for any thread count; workers already use the cores
-    return hashlib.new(algo)
-
-
-def file_digest(path: str | Path, chunk: int = 1 << 22, algo: str = "sha256") -> tuple[int, str]:
-    """(size, hex digest) of a file, or of a folder: the hash of (relative name, size, digest) of every file.
-
-    Shards use sha256 (what the manifest promises and ``verify`` re-checks); sources use BLAKE3
-    (:data:`SOURCE_HASH`), about 4x faster on one core, because a source is hashed in full even where the
-    reader only needs part of it (a bag whose kept images are a fifth of its messages)."""
-    if os.path.isdir(path):
-        h = _hasher(algo)
-        size = 0
-        for f in tree_files(path):
-            n, d = file_digest(f, chunk, algo)
-            size += n
-            h.update(f"{f.relative_to(path).as_posix()}\0{n}\0{d}\n".encode())
-        return size, h.hexdigest()
-    h = _hasher(algo)
-    size = 0
-    with open_regular(path) as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            size += len(b)
-            h.update(b)
-    return size, h.hexdigest()
-
-
-SOURCE_HASH = "blake3"  # the content hash recorded for every source file (key "blake3" in its record)
-
-
-def config_hash(cfg: dict) -> str:
-    reading = {k: v for k, v in cfg.items() if k not in ("labels", "execution")}
-    return hashlib.sha256(json.dumps(reading, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def _source_stamp(src: Source) -> dict:
-    if src.path and os.path.isdir(src.path):
-        files = tree_files(src.path)
-        stats = [f.stat() for f in files]
-        return {"size": sum(st.st_size for st in stats), "mtime_ns": max((st.st_mtime_ns for st in stats), default=0),
-                "files": len(files)}
-    if src.path:
-        st = os.stat(src.path)
-        return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
-    return {"params_sha256": hashlib.sha256(json.dumps(src.params, sort_keys=True).encode()).hexdigest()}
-
-
-def plan_units(sources: list[Source], per_unit: int) -> list[list[Source]]:
-    srcs = sorted(sources, key=lambda s: s.key)
-    keys = [s.key for s in srcs]
-    if len(set(keys)) != len(keys):
-        raise DatasetError("two sources share one key: " + ", ".join(sorted({k for k in keys if keys.count(k) > 1})))
-    per_unit = max(1, int(per_unit))
-    return [srcs[i : i + per_unit] for i in range(0, len(srcs), per_unit)]
-
-
-def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
-    """Convert one unit into one shard and its record. Runs in a worker process; never raises for bad data."""
-    return commit_unit(convert_unit(index, sources, read_fn, cfg, root, chash))
-
-
-def run_units(todo: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, root: str, chash: str,
-              done: Callable[[], None] | None = None) -> list[dict]:
-    """Units one after another, unit i committing (fsync, shard hash, record) in a thread while unit i + 1
-    converts, so the disk's latency hides behind the next unit's reading and writing."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    records: list[dict] = []
-
-    def finish(pending) -> None:
-        records.append(pending.result())
-        if done is not None:
-            done()
-
-    with ThreadPoolExecutor(max_workers=1) as committer:
-        pending = None
-        for i, sources in todo:
-            converted = convert_unit(i, sources, read_fn, cfg, root, chash)
-            if pending is not None:
-                finish(pending)
-            pending = committer.submit(commit_unit, converted)
-        if pending is not None:
-            finish(pending)
-    return records
-
-
-def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
-    """The CPU part of a unit: read its sources and write the shard under a temporary name (not yet durable).
-    :func:`commit_unit` then makes it durable and writes the record that marks the unit done."""
-    layout = DatasetLayout(Path(root))
-    final = layout.shard(index)
-    tmp = tmp_path_for(final)
-    layout.shards_dir.mkdir(parents=True, exist_ok=True)
-    records, summaries = [], []
-    check_jpeg = bool(cfg.get("store", {}).get("check_jpeg", True))
-    # content hashes computed in a background thread while the sources convert (hashlib releases the GIL)
-    from concurrent.futures import ThreadPoolExecutor
-
-    hasher = ThreadPoolExecutor(max_workers=1)
-    digests = {src.key: hasher.submit(file_digest, src.path, algo=SOURCE_HASH) for src in sources if src.path}
-    with ShardWriter(tmp) as w, hasher:
-        for src in sources:
-            rec = {"key": src.key, **_source_stamp(src), "status": "ok", "reason": "", "trajectories": 0, "frames": 0}
-            if src.path:
-                rec[SOURCE_HASH] = digests[src.key]  # a future, resolved below
-            written: list[str] = []
-            try:
-                for traj in read_fn(src, cfg):
-                    row = w.add(traj, check_jpeg=check_jpeg)
-                    written.append(traj.traj_id)
-                    summaries.append(row | {"shard": final.name})
-                    rec["trajectories"] += 1
-                    rec["frames"] += row["frames"]
-                if not written:
-                    raise SourceError(src.key, "no usable trajectory in this source")
-            except SourceError as e:
-                for tid in written:
-                    w.remove(tid)
-                summaries = [s for s in summaries if s["traj_id"] not in written]
-                rec.update(status="rejected", reason=e.reason, trajectories=0, frames=0)
-            except Exception as e:  # a reader bug or an unexpected format problem: still never silent
-                for tid in written:
-                    w.remove(tid)
-                summaries = [s for s in summaries if s["traj_id"] not in written]
-                rec.update(status="rejected", reason=unexpected_reason(e), trajectories=0, frames=0)
-            if src.path:
-                try:
-                    rec[SOURCE_HASH] = rec[SOURCE_HASH].result()[1]
-                except OSError as e:
-                    rec[SOURCE_HASH] = ""
-                    if rec["status"] == "ok":
-                        for tid in written:
-                            w.remove(tid)
-                        summaries = [s for s in summaries if s["traj_id"] not in written]
-                    rec.update(status="rejected", reason=f"cannot be hashed ({e.strerror or e})",
-                               trajectories=0, frames=0)
-            records.append(rec)
-        n_traj = w.count
-    return {"index": index, "root": root, "chash": chash, "tmp": str(tmp), "final": str(final), "n_traj": n_traj,
-            "records": records, "summaries": summaries}
-
-
-def unexpected_reason(e: BaseException) -> str:
-    """A rejection reason for an error no reader anticipated: what kind of problem, in words, then the detail."""
-    text = " ".join(str(e).split())[:300] or type(e).__name__
-    if isinstance(e, MemoryError):
-        return "needs more memory than is available (its declared sizes are implausible or the file is corrupt)"
-    if isinstance(e, (OSError, RuntimeError, KeyError)):
-        return f"the file's structure is damaged or unsupported ({text}); check or download it again"
-    if isinstance(e, (ValueError, TypeError, IndexError)):
-        return f"holds values of an unexpected type or shape ({text}); the file is corrupt or of another layout"
-    return f"could not be read ({type(e).__name__}: {text}); please report this with the file"
-
-
-FAILED = "failed"  # a unit whose worker process died: recorded, never counted as done, retried by a rerun
-
-
-def failed_record(layout: DatasetLayout, index: int, sources: list[Source], chash: str, why: str) -> dict:
-    record = {"unit": index, "config_hash": chash, "status": FAILED, "shard": None, "trajectories": [],
-              "sources": [{"key": s.key, "status": "rejected", "reason": why, "trajectories": 0, "frames": 0}
-                          for s in sources]}
-    atomic_write_json(layout.shard_record(index), record)
-    return record
-
-
-def commit_unit(c: dict) -> dict:
-    """fsync and rename the shard, hash it, then write the unit's record atomically (the order resume relies on:
-    a record exists only for a durable shard)."""
-    layout = DatasetLayout(Path(c["root"]))
-    tmp, final, n_traj, summaries, index = Path(c["tmp"]), Path(c["final"]), c["n_traj"], c["summaries"], c["index"]
-    shard = None
-    if n_traj:
-        commit_file(tmp, final)
-        size, digest = file_digest(final)
-        shard = {"file": final.name, "sha256": digest, "bytes": size, "trajectories": n_traj,
-                 "frames": sum(s["frames"] for s in summaries)}
-    else:
-        os.unlink(tmp)
-        if final.exists():
-            os.unlink(final)
-    record = {
-        "unit": index,
-        "config_hash": c["chash"],
-        "sources": c["records"],
-        "shard": shard,
-        "trajectories": summaries,
-    }
-    atomic_write_json(layout.shard_record(index), record)
-    return record
 
 
 def _record_current(layout: DatasetLayout, index: int, unit: list[Source], chash: str) -> bool:
@@ -285,7 +41,7 @@ def _record_current(layout: DatasetLayout, index: int, unit: list[Source], chash
     if rec.get("config_hash") != chash or [s["key"] for s in rec["sources"]] != [s.key for s in unit]:
         return False
     for r, src in zip(rec["sources"], unit):
-        stamp = _source_stamp(src)
+        stamp = source_stamp(src)
         if "size" in stamp and (r.get("size") != stamp["size"] or r.get("mtime_ns") != stamp["mtime_ns"]
                                 or r.get("files") != stamp.get("files")):
             return False

@@ -1,8 +1,8 @@
 """The store's units as Ray tasks (``--executor ray`` for ingest and synth; see ``metricnet_data.ray_executor``).
 
-A worker runs :func:`builder.convert_unit` into a temporary folder of its own and returns the record it made
+A worker runs :func:`units.convert_unit` into a temporary folder of its own and returns the record it made
 and the shard's bytes; the driver writes the bytes under the dataset's temporary shard name and runs
-:func:`builder.commit_unit` (fsync, rename, sha256, then the record), in a committer thread so that receiving
+:func:`units.commit_unit` (fsync, rename, sha256, then the record), in a committer thread so that receiving
 the next results overlaps the disk. HDF5 shards hold no path, so the bytes are those of the local executor.
 """
 
@@ -14,7 +14,7 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .builder import commit_unit, convert_unit
+from .units import commit_unit, convert_unit
 from .layout import tmp_path_for
 
 

@@ -268,7 +268,7 @@ def build_model(kind: str, cfg: dict, action_stats: dict | None = None):
         from ..models.metricnet import MetricNet
 
         return MetricNet(cfg["model"])
-    from ..models.nomad import build_policy
+    from ..models.policies import build_policy
 
     st = action_stats or {"delta_min": list(NOMAD_DELTA_MIN), "delta_max": list(NOMAD_DELTA_MAX)}
     return build_policy(kind, cfg["model"], st["delta_min"], st["delta_max"])
