@@ -22,7 +22,7 @@ _OUT = typer.Option(..., "--out", help="Run folder to write (must not hold a run
 
 
 def _done(folder: Path, kind: str) -> None:
-    from ..training import checkpoint as ckpt
+    from ..models import checkpoint as ckpt
 
     meta = ckpt.read_meta(folder)
     imp = meta["weights"]["import"]

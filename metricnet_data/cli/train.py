@@ -37,7 +37,7 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
 
     from ..models.weights import WeightsError
     from ..progress import console
-    from ..training.checkpoint import CheckpointError
+    from ..models.checkpoint import CheckpointError
     from ..training.loop import resolve_config, train
 
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):

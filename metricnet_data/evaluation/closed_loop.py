@@ -327,18 +327,19 @@ class OraclePolicy:
 # Building the pieces of a condition (inside worker processes)
 
 
-_CACHE: dict = {}
+MODEL_CACHE: dict = {}  # per worker process: model handles by run folder (ray_runner fills it from the object store)
+_CACHE = MODEL_CACHE  # its old name
 
 
 def make_policy(spec: str):
     if spec == "oracle":
         return OraclePolicy()
     key = ("policy", spec)
-    if key not in _CACHE:
+    if key not in MODEL_CACHE:
         from ..models import load_policy
 
-        _CACHE[key] = load_policy(spec)
-    return _CACHE[key]
+        MODEL_CACHE[key] = load_policy(spec)
+    return MODEL_CACHE[key]
 
 
 def make_scale(spec: str, cfg: LoopConfig):
@@ -356,11 +357,11 @@ def make_scale(spec: str, cfg: LoopConfig):
     if spec.startswith("scalenet:"):
         run = spec.split(":", 1)[1]
         key = ("scale", run)
-        if key not in _CACHE:
+        if key not in MODEL_CACHE:
             from ..models import load_scalenet
 
-            _CACHE[key] = load_scalenet(run)
-        return NetworkScale(_CACHE[key])
+            MODEL_CACHE[key] = load_scalenet(run)
+        return NetworkScale(MODEL_CACHE[key])
     raise ValueError(f"unknown scale {spec!r}: use constant, constant:PHI, constant-renorm[:PHI], oracle or scalenet:RUN")
 
 

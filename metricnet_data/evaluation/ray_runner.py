@@ -59,8 +59,8 @@ def run_unit_remote(unit: Unit, episode_box: list, conditions: list[Condition], 
 
     torch.set_num_threads(1)
     for key, box in model_boxes.items():
-        if key not in closed_loop._CACHE:
-            closed_loop._CACHE[key] = ray.get(box[0])
+        if key not in closed_loop.MODEL_CACHE:
+            closed_loop.MODEL_CACHE[key] = ray.get(box[0])
     ep, world, topomap = _world(episode_box, render_size, cfg.robot_radius)
     dm = ray.get(depth_box[0]) if depth_box else None
     return [run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm)

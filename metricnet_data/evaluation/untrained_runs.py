@@ -15,7 +15,8 @@ def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = N
     import torch
 
     from ..config import TRAIN_DIR
-    from ..training import checkpoint as ckpt
+    from ..models import checkpoint as ckpt
+    from ..models.preprocess import preprocessing_record
     from ..training import loop
 
     out = Path(out)
@@ -28,7 +29,7 @@ def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = N
         "kind": kind,
         "model": model.cfg.to_dict(),
         "recipe": cfg,
-        "preprocessing": loop._preprocessing(kind, model.cfg),
+        "preprocessing": preprocessing_record(kind, model.cfg),
         "weights": {"note": "random initialisation (evaluation.untrained_runs)"},
         "step": 0,
         "epoch": 0,

@@ -31,13 +31,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..training import checkpoint as ckpt
+from . import checkpoint as ckpt
 
 Guidance = Callable[[torch.Tensor, int, int], "torch.Tensor | None"]
 
 
 def _preprocessors():
-    from ..training.preprocess import preprocess_metricnet, preprocess_policy
+    from .preprocess import preprocess_metricnet, preprocess_policy
 
     return preprocess_metricnet, preprocess_policy
 
@@ -51,7 +51,8 @@ class _FeatureFrames:
     The closed loop passes the same frame in 4 consecutive contexts; each distinct frame is encoded once."""
 
     def __init__(self, spec: dict, what: str):
-        from ..training.features import FeatureSpec, FrameEncoder
+        from ..store.feature_cache import FeatureSpec
+        from .frame_encoder import FrameEncoder
 
         want = FeatureSpec.from_dict(spec)
         self.encoder = FrameEncoder(want.encoder, want.input_size)

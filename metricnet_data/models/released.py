@@ -526,7 +526,7 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
 def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Path:
     import yaml
 
-    from ..training import checkpoint as ckpt
+    from . import checkpoint as ckpt
 
     out = Path(out)
     if (out / ckpt.LAST).exists():
@@ -539,7 +539,7 @@ def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Pa
 
 
 def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
-    from ..training.loop import _preprocessing
+    from .preprocess import preprocessing_record
     from .nomad import NoMaD
 
     path = Path(file)
@@ -574,7 +574,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
             "action_mask": f"actions trained for goals {amin} < d < {amax} frames away (action.min/max_dist_cat)",
             "goal_mask_prob": float(orig["goal_mask_prob"]),
         },
-        "preprocessing": dict(_preprocessing("nomad", model.cfg),
+        "preprocessing": dict(preprocessing_record("nomad", model.cfg),
                               original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
                                        "(vint_train.data.data_utils / deployment transform_images)"),
         "weights": {"import": {"file": str(path.resolve()), "sha256": digest, "format": "visualnav-transformer "
@@ -587,7 +587,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
 
 
 def import_metricnet(file: str | Path, out: str | Path) -> Path:
-    from ..training.loop import _preprocessing
+    from .preprocess import preprocessing_record
 
     path = Path(file)
     state, digest = read_released(path)
@@ -604,7 +604,7 @@ def import_metricnet(file: str | Path, out: str | Path) -> Path:
                    "phi_definition": "mean distance between consecutive waypoints (origin included) in metres; "
                                      "the model outputs millimetres (the loss compares with phi * 1000)",
                    "waypoints": "len_traj_pred 8 positions in the current robot frame divided by phi (mean step 1)"},
-        "preprocessing": dict(_preprocessing("scalenet", model.cfg),
+        "preprocessing": dict(preprocessing_record("scalenet", model.cfg),
                               original="4:3 centre crop, PIL resize to 224 x 224, ToTensor, ImageNet mean/std "
                                        "(metricnet/data/utils.py resize_and_aspect_crop + train.py transform)"),
         "weights": {"import": {"file": str(path.resolve()), "sha256": digest,

@@ -4,7 +4,8 @@ written), never a rejection blamed on every source. Also: dataset names, and ``-
 from __future__ import annotations
 
 import difflib
-import re
+
+from ..store.layout import check_name  # noqa: F401 (re-exported: ingest imports it from here)
 
 # keys a reader understands beyond those its pipeline file lists (free-form maps end with "*")
 OPTIONAL_KEYS = {
@@ -18,17 +19,6 @@ OPTIONAL_KEYS = {
     "bag", "bag.image_topics", "bag.odom_topics", "bag.time_source", "bag.yaw_offset", "bag.max_odom_gap_s",
     "bag.max_speed_mps", "bag.robot_by_topic", "bag.robot_by_topic.*",
 }
-
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
-
-
-def check_name(name: str, what: str = "dataset name") -> str:
-    """A name that becomes one path component (``export gnm DEST/<name>/``): letters, digits, ``_ . -``."""
-    n = str(name)
-    if not _NAME.match(n) or n in (".", "..") or ".." in n:
-        raise ValueError(f"{what} {n!r} is not allowed: use 1-128 letters, digits, '_', '.' or '-', starting with a "
-                         f"letter or digit (no '/', no '..', not absolute), since it becomes a folder name")
-    return n
 
 
 def _paths(d: dict, prefix: str = "") -> list[str]:

@@ -20,7 +20,7 @@ from .shard_reader import read_poses
 
 
 def _safe_component(name: str, what: str) -> str:
-    from ..sources.validate import check_name
+    from .layout import check_name
 
     try:
         return check_name(name, what)

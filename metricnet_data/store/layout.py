@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import tempfile
 from dataclasses import dataclass
@@ -186,3 +187,16 @@ class FolderLock:
 
     def __exit__(self, *exc):
         self.release()
+
+
+# a name that becomes one folder of a dataset path (ingest --name, export gnm); sources.validate re-exports it
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
+def check_name(name: str, what: str = "dataset name") -> str:
+    """A name that becomes one path component (``export gnm DEST/<name>/``): letters, digits, ``_ . -``."""
+    n = str(name)
+    if not _NAME.match(n) or n in (".", "..") or ".." in n:
+        raise ValueError(f"{what} {n!r} is not allowed: use 1-128 letters, digits, '_', '.' or '-', starting with a "
+                         f"letter or digit (no '/', no '..', not absolute), since it becomes a folder name")
+    return n

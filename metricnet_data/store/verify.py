@@ -138,7 +138,7 @@ def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_ima
         _verify_segments(layout, manifest, rep, lengths)
     except Exception as e:  # noqa: BLE001
         rep.add(f"{layout.segments}: could not be checked ({type(e).__name__}: {' '.join(str(e).split())[:200]})")
-    from ..training.features import verify_caches  # frozen-encoder feature caches beside the shards
+    from .feature_cache import verify_caches  # frozen-encoder feature caches beside the shards
 
     for problem in verify_caches(layout.root):
         rep.add(problem)
@@ -147,7 +147,7 @@ def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_ima
 
 
 def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts) -> None:
-    from ..sources.jpeg import decodes
+    from ..core.jpeg import decodes
 
     if True:
         p = layout.shards_dir / sh["file"]

@@ -16,129 +16,29 @@ Frames are encoded one at a time on one intra-op thread: on CPU, oneDNN picks ot
 than for larger batches and for another thread count, and one frame at a time is what the closed loop does, so
 the cached features are bit-identical to features computed on the fly by :meth:`FrameEncoder.encode_rgb`
 (tested). It is also no slower (a single frame gains nothing from a second thread).
+
+Where the parts live: the cache's format, reader and check in ``store.feature_cache``, the encoder in
+``models.frame_encoder``; this module builds caches and re-exports both.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable
 
-import cv2
 import numpy as np
 import torch
 
+from ..models.frame_encoder import FrameEncoder
+from ..store.feature_cache import FEATURE_VERSION, FeatureSpec, FeatureStore, cache_dir, file_sha256, verify_caches  # noqa: F401
 from ..store.layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, fsync_dir
-from .preprocess import crop_box
-
-FEATURE_VERSION = 1
-
-
-@dataclass(frozen=True)
-class FeatureSpec:
-    """What a cached feature is a function of (besides the JPEG bytes)."""
-
-    encoder: str = "lite0"
-    weights_sha256: str = ""
-    input_size: tuple[int, int] = (128, 96)  # (width, height) the 4:3 centre crop is resized to
-    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32
-    dtype: str = "float16"
-    preprocessing: dict = field(default_factory=lambda: {
-        "decode": "cv2.imdecode full size, BGR -> RGB, EXIF orientation ignored",
-        "crop": "4:3 centre crop (preprocess.crop_box)",
-        "resize": "cv2 INTER_AREA when shrinking more than 2x, else INTER_LINEAR; none at equal size",
-        "normalise": "(x - 127) / 128 (TensorFlow Lite preprocessing)",
-        "batch": "one frame at a time",
-    })
-    version: int = FEATURE_VERSION
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["input_size"] = [int(v) for v in self.input_size]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FeatureSpec":
-        d = dict(d)
-        d.pop("key", None)
-        d["input_size"] = tuple(int(v) for v in d.get("input_size", (128, 96)))
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
-
-    @property
-    def key(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
-
-    def grid(self) -> tuple[int, int]:
-        """(h, w) of the feature map."""
-        w, h = self.input_size
-        return (h + 31) // 32, (w + 31) // 32
 
 
 def feature_config(model_cfg: dict) -> dict | None:
     """The ``features`` block of a recipe's model settings (None: the recipe encodes images itself)."""
     f = (model_cfg or {}).get("features")
     return dict(f) if f else None
-
-
-class FrameEncoder:
-    """The frozen encoder of a FeatureSpec: JPEG bytes or RGB frames -> float16 (C, h, w) features."""
-
-    def __init__(self, encoder: str = "lite0", input_size: tuple[int, int] = (128, 96), weights: str | None = None):
-        if encoder != "lite0":
-            raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
-                             "package) can be cached")
-        w, h = (int(v) for v in input_size)
-        if w % 32 or h % 32 or w < 32 or h < 32:
-            raise ValueError(f"feature input size {w}x{h}: width and height must be multiples of 32 (Lite0's "
-                             "padding is fixed for them), e.g. 128x96 or 192x160")
-        from ..models.lite0 import load_lite0
-
-        self.net, digest = load_lite0(weights)
-        self.weights_file = weights
-        self.spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size))
-
-    def _prepare(self, rgb: np.ndarray) -> torch.Tensor:
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"expected an RGB uint8 image HxWx3, got {rgb.dtype} {rgb.shape}")
-        x0, y0, w, h = crop_box(rgb.shape[1], rgb.shape[0])
-        crop = rgb[y0:y0 + h, x0:x0 + w]
-        tw, th = self.spec.input_size
-        if (w, h) != (tw, th):
-            interp = cv2.INTER_AREA if (w > 2 * tw or h > 2 * th) else cv2.INTER_LINEAR
-            crop = cv2.resize(crop, (tw, th), interpolation=interp)
-        from ..models.lite0 import normalise_lite0
-
-        return normalise_lite0(torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1)))[None])
-
-    @torch.no_grad()
-    def encode_rgb(self, rgb: np.ndarray) -> torch.Tensor:
-        """One RGB uint8 frame -> float16 (C, h, w) (what the closed loop calls)."""
-        from ..models.lite0 import lite0_trunk
-
-        x = self._prepare(rgb)
-        threads = torch.get_num_threads()
-        if threads == 1:
-            return lite0_trunk(self.net, x)[0].to(torch.float16)
-        # always on one intra-op thread: the kernels (and so the bits) depend on the thread count
-        torch.set_num_threads(1)
-        try:
-            return lite0_trunk(self.net, x)[0].to(torch.float16)
-        finally:
-            torch.set_num_threads(threads)
-
-    def encode_jpeg(self, data: bytes) -> torch.Tensor:
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
-        return self.encode_rgb(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-
-
-def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
-    return Path(root) / "features" / spec.key
 
 
 def _manifest(root: Path) -> dict:
@@ -150,14 +50,6 @@ def _manifest(root: Path) -> dict:
         return json.loads(layout.manifest.read_text())
     except (OSError, ValueError) as e:
         raise DatasetError(f"{layout.manifest}: unreadable ({e})") from e
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: bool = True) -> Path:
@@ -220,79 +112,9 @@ def _build(root, encoder, out, layout, spec, todo, say):
                 os.replace(tmp, final)
                 fsync_dir(out)
                 atomic_write_json(record, {"file": final.name, "bytes": final.stat().st_size,
-                                           "sha256": _sha256(final), "shape": list(arr.shape),
+                                           "sha256": file_sha256(final), "shape": list(arr.shape),
                                            "trajectories": index})
         reader.close() if hasattr(reader, "close") else None
     return out
 
 
-class FeatureStore:
-    """Read-only access to one dataset's cache: ``frames(traj_id, frame_indices) -> float16 (n, C, h, w)``."""
-
-    def __init__(self, root: str | Path, spec: FeatureSpec):
-        self.root = Path(root)
-        self.dir = cache_dir(root, spec)
-        self.spec = spec
-        self._arrays: dict[str, np.ndarray] = {}
-        self._where: dict[str, tuple[str, int]] = {}
-        if not (self.dir / "spec.json").is_file():
-            raise DatasetError(f"{self.root}: no {spec.encoder} feature cache {spec.key} (build it with "
-                               f"`metricnet-data features {self.root}`, or let `train` build it)")
-        for rec_path in sorted(self.dir.glob("part-*.json")):
-            rec = json.loads(rec_path.read_text())
-            for tid, (row, _count) in rec["trajectories"].items():
-                self._where[tid] = (rec["file"], int(row))
-
-    def _array(self, file: str) -> np.ndarray:
-        a = self._arrays.get(file)
-        if a is None:
-            a = np.load(self.dir / file, mmap_mode="r", allow_pickle=False)
-            self._arrays[file] = a
-        return a
-
-    def has(self, traj_id: str) -> bool:
-        return traj_id in self._where
-
-    def frames(self, traj_id: str, frames: Iterable[int]) -> np.ndarray:
-        if traj_id not in self._where:
-            raise DatasetError(f"{self.dir}: trajectory {traj_id} is not cached; rebuild with `metricnet-data "
-                               f"features {self.root}`")
-        file, row = self._where[traj_id]
-        idx = np.asarray(list(frames), dtype=np.int64) + row
-        return np.asarray(self._array(file)[idx])
-
-    def __getstate__(self):
-        st = self.__dict__.copy()
-        st["_arrays"] = {}  # every worker maps the files itself
-        return st
-
-
-def verify_caches(root: str | Path) -> list[str]:
-    """Problems of every feature cache of the dataset ``root`` (missing, truncated or modified files)."""
-    problems = []
-    base = Path(root) / "features"
-    if not base.is_dir():
-        return problems
-    for d in sorted(p for p in base.iterdir() if p.is_dir()):
-        spec_path = d / "spec.json"
-        try:
-            spec = FeatureSpec.from_dict(json.loads(spec_path.read_text()))
-        except (OSError, ValueError, TypeError) as e:
-            problems.append(f"{spec_path}: unreadable feature-cache spec ({type(e).__name__})")
-            continue
-        if spec.key != d.name:
-            problems.append(f"{d}: the folder name does not match its spec's key {spec.key} (spec edited?)")
-        for rec_path in sorted(d.glob("part-*.json")):
-            try:
-                rec = json.loads(rec_path.read_text())
-                f = d / rec["file"]
-            except (OSError, ValueError, KeyError, TypeError) as e:
-                problems.append(f"{rec_path}: unreadable record ({type(e).__name__})")
-                continue
-            if not f.is_file():
-                problems.append(f"{f}: missing (listed in {rec_path.name})")
-            elif f.stat().st_size != rec.get("bytes"):
-                problems.append(f"{f}: {f.stat().st_size} bytes, its record says {rec.get('bytes')}")
-            elif _sha256(f) != rec.get("sha256"):
-                problems.append(f"{f}: sha256 differs from its record (corrupted or modified)")
-    return problems

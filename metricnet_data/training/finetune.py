@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from ..config import deep_merge
-from . import checkpoint as ckpt
+from ..models import checkpoint as ckpt
 
 
 def resolve_init(kind: str, cfg: dict) -> tuple[dict, Path | None]:

@@ -1,0 +1,176 @@
+"""The run folder and its checkpoints.
+
+::
+
+    RUN/
+      config.yaml                 the resolved recipe (file + --set + command-line options)
+      metrics.jsonl               one JSON line per epoch: test-split metrics (and the train loss)
+      tb/                         TensorBoard event files
+      last                        text pointer to the newest complete checkpoint, e.g. "checkpoints/step-00000120"
+      checkpoints/step-NNNNNNNN/
+        model.safetensors         weights (the model being trained)
+        ema.safetensors           EMA weights (policies)
+        state.pt                  optimizer, scheduler, RNG states, epoch/step, data-order seed (torch.save;
+                                  read back with torch.load(weights_only=True))
+        meta.json                 kind, model config, normalisation stats, label definition, preprocessing,
+                                  weight-file provenance, progress
+
+A checkpoint folder is written under a temporary name and renamed, then ``last`` is replaced atomically: a crash
+leaves the previous checkpoint as ``last``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from ..store.layout import atomic_write_bytes, fsync_dir
+
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+
+
+class CheckpointError(ValueError):
+    """A run folder without a usable checkpoint (names the folder and the fix)."""
+
+
+def _contiguous_cpu(state: dict) -> dict:
+    return {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
+
+
+def save_checkpoint(
+    run: Path,
+    step: int,
+    weights: dict[str, torch.Tensor],
+    meta: dict,
+    state: dict,
+    ema_weights: dict[str, torch.Tensor] | None = None,
+    keep: int = 3,
+) -> Path:
+    run = Path(run)
+    root = run / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    name = f"step-{step:08d}"
+    final = root / name
+    tmp = root / f".{name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    meta_json = json.dumps(meta, sort_keys=True, default=str)
+    save_file(_contiguous_cpu(weights), str(tmp / "model.safetensors"), metadata={"meta": meta_json})
+    if ema_weights is not None:
+        save_file(_contiguous_cpu(ema_weights), str(tmp / "ema.safetensors"), metadata={"meta": meta_json})
+    torch.save(state, str(tmp / "state.pt"))
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+    for f in tmp.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    fsync_dir(root)
+    atomic_write_bytes(run / LAST, f"{CHECKPOINTS}/{name}\n".encode())
+    _prune(root, keep, final)
+    return final
+
+
+def _prune(root: Path, keep: int, newest: Path) -> None:
+    if keep <= 0:
+        return
+    done = sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith("step-"))
+    for p in done[:-keep]:
+        if p != newest:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def latest_checkpoint(run: str | Path) -> Path:
+    run = Path(run)
+    if (run / "model.safetensors").is_file() and (run / "meta.json").is_file():
+        return run  # a checkpoint folder itself
+    ptr = run / LAST
+    if not ptr.is_file():
+        raise CheckpointError(
+            f"{run}: no checkpoint (missing {ptr}); pass a run folder written by `metricnet-data train`, "
+            "or train first"
+        )
+    try:
+        target = ptr.read_bytes().decode("utf-8").strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{ptr}: unreadable ({e}); the run is damaged") from None
+    base = (run / CHECKPOINTS).resolve()
+    try:
+        folder = (run / target).resolve()
+    except (OSError, RuntimeError) as e:
+        raise CheckpointError(f"{ptr} points at {target!r}, which cannot be resolved ({e})") from None
+    if Path(target).is_absolute() or base not in folder.parents:
+        raise CheckpointError(f"{ptr} points at {target!r}, outside {run / CHECKPOINTS}; refused (a run's `last` "
+                              f"names one of its own checkpoints, e.g. checkpoints/step-00000120)")
+    if not (folder / "model.safetensors").is_file():
+        raise CheckpointError(f"{ptr} points at {folder}, which has no model.safetensors; the run is damaged")
+    return folder
+
+
+def read_meta(folder: Path) -> dict:
+    p = Path(folder) / "meta.json"
+    try:
+        meta = json.loads(p.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise CheckpointError(f"{p}: missing; not a checkpoint written by `metricnet-data train`") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{p}: not valid JSON ({e}); the checkpoint is damaged") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{p}: holds a JSON {type(meta).__name__}, expected an object; the checkpoint is damaged")
+    return meta
+
+
+def tensor_shapes(f: Path) -> dict[str, tuple[int, ...]]:
+    """Names and shapes in a safetensors file, from its header only (nothing is loaded)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(f), framework="pt") as h:
+            return {k: tuple(h.get_slice(k).get_shape()) for k in h.keys()}
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types for a damaged header
+        raise CheckpointError(f"{f}: not a valid safetensors file ({' '.join(str(e).split())[:200]}); the "
+                              f"checkpoint is damaged or was not written by `metricnet-data train`") from None
+
+
+def weights_file(folder: Path, ema: bool = False) -> Path:
+    folder = Path(folder)
+    f = folder / ("ema.safetensors" if ema else "model.safetensors")
+    if ema and not f.is_file():
+        f = folder / "model.safetensors"
+    return f
+
+
+def read_weights(folder: Path, ema: bool = False) -> dict[str, torch.Tensor]:
+    f = weights_file(folder, ema)
+    tensor_shapes(f)  # a clear error for a damaged header
+    try:
+        return load_file(str(f))
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{f}: cannot be read ({' '.join(str(e).split())[:200]}); the checkpoint is "
+                              f"damaged") from None
+
+
+def read_state(folder: Path) -> dict:
+    import pickle
+
+    p = Path(folder) / "state.pt"
+    if not p.is_file():
+        raise CheckpointError(f"{p}: missing; the checkpoint is incomplete")
+    try:
+        state = torch.load(str(p), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError, TypeError, AttributeError, KeyError,
+            OSError, ImportError) as e:
+        raise CheckpointError(f"{p}: not a valid checkpoint state (empty, truncated, or holding objects other than "
+                              f"tensors and plain values; it was not run). Resume from another checkpoint or train "
+                              f"again") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{p}: not a valid checkpoint state (a {type(state).__name__}, expected a mapping)")
+    return state

@@ -1,0 +1,64 @@
+"""The frozen frame encoder of a feature cache (``FrameEncoder``: JPEG bytes or RGB frames -> float16 trunk
+features), shared by the cache builder (``training.features``) and the inference handles (``models.handles``)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from ..store.feature_cache import FeatureSpec
+from .preprocess import crop_box
+
+
+class FrameEncoder:
+    """The frozen encoder of a FeatureSpec: JPEG bytes or RGB frames -> float16 (C, h, w) features."""
+
+    def __init__(self, encoder: str = "lite0", input_size: tuple[int, int] = (128, 96), weights: str | None = None):
+        if encoder != "lite0":
+            raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
+                             "package) can be cached")
+        w, h = (int(v) for v in input_size)
+        if w % 32 or h % 32 or w < 32 or h < 32:
+            raise ValueError(f"feature input size {w}x{h}: width and height must be multiples of 32 (Lite0's "
+                             "padding is fixed for them), e.g. 128x96 or 192x160")
+        from .lite0 import load_lite0
+
+        self.net, digest = load_lite0(weights)
+        self.weights_file = weights
+        self.spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size))
+
+    def _prepare(self, rgb: np.ndarray) -> torch.Tensor:
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected an RGB uint8 image HxWx3, got {rgb.dtype} {rgb.shape}")
+        x0, y0, w, h = crop_box(rgb.shape[1], rgb.shape[0])
+        crop = rgb[y0:y0 + h, x0:x0 + w]
+        tw, th = self.spec.input_size
+        if (w, h) != (tw, th):
+            interp = cv2.INTER_AREA if (w > 2 * tw or h > 2 * th) else cv2.INTER_LINEAR
+            crop = cv2.resize(crop, (tw, th), interpolation=interp)
+        from .lite0 import normalise_lite0
+
+        return normalise_lite0(torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1)))[None])
+
+    @torch.no_grad()
+    def encode_rgb(self, rgb: np.ndarray) -> torch.Tensor:
+        """One RGB uint8 frame -> float16 (C, h, w) (what the closed loop calls)."""
+        from .lite0 import lite0_trunk
+
+        x = self._prepare(rgb)
+        threads = torch.get_num_threads()
+        if threads == 1:
+            return lite0_trunk(self.net, x)[0].to(torch.float16)
+        # always on one intra-op thread: the kernels (and so the bits) depend on the thread count
+        torch.set_num_threads(1)
+        try:
+            return lite0_trunk(self.net, x)[0].to(torch.float16)
+        finally:
+            torch.set_num_threads(threads)
+
+    def encode_jpeg(self, data: bytes) -> torch.Tensor:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        if img is None:
+            raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
+        return self.encode_rgb(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
