@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+import os
+from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import torch
@@ -200,3 +202,29 @@ def wrap_model(model: nn.Module, device: torch.device, *, probe: Callable[[], to
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     return DDP(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=flag)
+
+
+# ------------------------------------------------------------------------ the process group of a torchrun launch
+@dataclass
+class Dist:
+    world: int = 1
+    rank: int = 0
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as tdist
+
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if not tdist.is_initialized():
+        tdist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    if device.startswith("cuda"):
+        torch.cuda.set_device(local)
+    return Dist(world, rank, local)
