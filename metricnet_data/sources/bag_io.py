@@ -1,0 +1,318 @@
+"""Reading ROS bags: ROS1 ``.bag`` files (the chunk and connection index parsed directly, ``Ros1Direct``),
+ROS2 bag folders and bare ``.mcap`` / ``.db3`` files (through ``rosbags``), one ``Bag`` interface over both, and
+``header.stamp`` read from the first bytes of a raw record. ``rosbag.py`` is the reader built on it."""
+
+from __future__ import annotations
+
+import bisect
+import os
+import struct
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..core.trajectory import SourceError
+
+_STORES: dict = {}
+
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+
+
+RAW = "sensor_msgs/msg/Image"
+
+
+ODOMETRY = "nav_msgs/msg/Odometry"
+
+
+IMAGE_TYPES = (COMPRESSED, RAW)
+
+
+RAW_ENCODINGS = {"bgr8": 3, "rgb8": 3, "mono8": 1, "bgra8": 4, "rgba8": 4}
+
+
+def _typestore(ros2: bool):
+    from rosbags.typesys import Stores, get_typestore
+
+    key = "ros2" if ros2 else "ros1"
+    if key not in _STORES:
+        _STORES[key] = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    return _STORES[key]
+
+
+class Bag:
+    """One bag opened with rosbags' own reader; deserialisers chosen per connection."""
+
+    def __init__(self, path: str, key: str):
+        self.path = Path(path)
+        self.key = key
+        self.ros2 = self.path.is_dir() or self.path.suffix.lower() in (".mcap", ".db3")
+        self.reader = None
+        self._stores: dict[int, object] = {}
+
+    def __enter__(self) -> "Bag":
+        try:
+            if self.ros2:
+                from rosbags.rosbag2 import Reader
+            else:
+                from rosbags.rosbag1 import Reader
+            self.reader = Reader(self.path)
+            self.reader.open()
+        except Exception as e:  # rosbags raises ReaderError, but a damaged file can raise anything
+            self.reader = None
+            raise SourceError(self.key, f"not a readable {'ROS2' if self.ros2 else 'ROS1'} bag "
+                                        f"({type(e).__name__}: {e}); the file may be truncated or still being copied")
+        return self
+
+    def __exit__(self, *exc):
+        if self.reader is not None:
+            try:
+                self.reader.close()
+            except Exception:
+                pass
+            self.reader = None
+        return False
+
+    @property
+    def topics(self) -> dict:
+        return self.reader.topics
+
+    def choose(self, candidates: list, role: str, allowed: tuple[str, ...]) -> tuple[str, str, list]:
+        """The first candidate topic with messages and an allowed type: (topic, msgtype, connections)."""
+        topics = self.topics
+        tried = []
+        for cand in candidates:
+            topic = cand["topic"] if isinstance(cand, dict) else str(cand)
+            want = cand.get("type") if isinstance(cand, dict) else None
+            info = topics.get(topic)
+            if info is None or not info.msgcount:
+                tried.append(f"{topic} (absent)" if info is None else f"{topic} (no messages)")
+                continue
+            conns = [c for c in info.connections if c.msgtype in allowed and (want is None or c.msgtype == want)]
+            if not conns:
+                have = sorted({c.msgtype for c in info.connections})
+                tried.append(f"{topic} (type {', '.join(have)}, expected {want or ' or '.join(allowed)})")
+                continue
+            return topic, conns[0].msgtype, conns
+        present = ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(topics.items())) or "none"
+        raise SourceError(self.key, f"no usable {role} topic: tried {'; '.join(tried) or 'nothing'}. "
+                                    f"Topics in the bag: {present}. Set the {role} topics in the pipeline file")
+
+    def _store_for(self, conn):
+        st = self._stores.get(conn.id)
+        if st is not None:
+            return st
+        st = _typestore(self.ros2)
+        if not self.ros2 and conn.digest and conn.msgtype in st.fielddefs:
+            if st.generate_msgdef(conn.msgtype)[1] != conn.digest and conn.msgdef.data:
+                from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+                st = get_typestore(Stores.EMPTY)  # the bag embeds a different definition: use the bag's own
+                st.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
+        self._stores[conn.id] = st
+        return st
+
+    def deserialize(self, raw: bytes, conn):
+        st = self._store_for(conn)
+        if self.ros2:
+            return st.deserialize_cdr(raw, conn.msgtype)
+        return st.deserialize_ros1(raw, conn.msgtype)
+
+    def messages(self, conns: list, start: int | None = None, stop: int | None = None):
+        try:
+            yield from self.reader.messages(connections=conns, start=start, stop=stop)
+        except SourceError:
+            raise
+        except Exception as e:
+            raise SourceError(self.key, f"bag data is corrupt ({type(e).__name__}: {e}); the file may be truncated")
+
+    # -- the message index: receive times without reading data (ROS1), random access to chosen messages
+
+    def _direct(self):
+        """Random access into a ROS1 bag through the index rosbags already parsed; None for ROS2."""
+        if self.ros2:
+            return None
+        if not hasattr(self, "_ros1"):
+            try:
+                self._ros1 = Ros1Direct(self.reader)
+            except (AttributeError, ImportError, KeyError):  # another rosbags layout: use the generic path
+                self._ros1 = None
+        return self._ros1
+
+    def index(self, conns: list) -> "MessageIndex":
+        """Receive times of every message on ``conns`` in message order. ROS1: read from the bag's index only;
+        ROS2: one pass over the raw messages, keeping the header stamps read from their first bytes."""
+        d = self._direct()
+        if d is not None:
+            entries = d.entries(conns)
+            return MessageIndex(np.fromiter((e.time for e in entries), dtype=np.int64, count=len(entries)), entries, None)
+        recv, stamps = array("q"), array("q")
+        for _, t, raw in self.messages(conns):
+            recv.append(t)
+            try:
+                stamps.append(header_stamp_ns(raw, True))
+            except ValueError:
+                raise SourceError(self.key, f"message {len(recv) - 1} on {conns[0].topic} is truncated")
+        return MessageIndex(np.frombuffer(recv, np.int64).copy(), None, np.frombuffer(stamps, np.int64).copy())
+
+    def read(self, index: "MessageIndex", conns: list, ks) -> Iterator[tuple[int, object, int, bytes]]:
+        """(k, connection, receive time, raw) for the messages at positions ``ks`` (ascending) of ``index``."""
+        ks = [int(k) for k in ks]
+        if not ks:
+            return
+        d = self._direct()
+        if d is not None:
+            for k in ks:
+                try:
+                    conn, raw = d.read(index.entries[k])
+                except SourceError:
+                    raise
+                except Exception as e:
+                    raise SourceError(self.key, f"bag data is corrupt at message {k} of {conns[0].topic} "
+                                                f"({type(e).__name__}: {e}); the file may be truncated")
+                yield k, conn, index.entries[k].time, raw
+            return
+        k = bisect.bisect_left(index.recv.tolist(), int(index.recv[ks[0]]))
+        want = iter(ks)
+        nxt = next(want)
+        for conn, t, raw in self.messages(conns, start=int(index.recv[ks[0]]), stop=int(index.recv[ks[-1]]) + 1):
+            if k == nxt:
+                yield k, conn, t, raw
+                nxt = next(want, None)
+                if nxt is None:
+                    return
+            k += 1
+        raise SourceError(self.key, f"{conns[0].topic}: message {nxt} is missing; the bag changed while reading")
+
+    def stamps(self, index: "MessageIndex", conns: list, ks) -> np.ndarray:
+        """Header stamps of the messages at positions ``ks``: from the first bytes of each record only."""
+        if index.stamps is not None:
+            return index.stamps[np.asarray(ks, dtype=np.int64)]
+        d = self._direct()
+        out = np.empty(len(ks), dtype=np.int64)
+        for j, k in enumerate(ks):
+            try:
+                head = d.read(index.entries[int(k)], limit=12)[1]
+                out[j] = header_stamp_ns(head, False)
+            except ValueError:
+                raise SourceError(self.key, f"message {int(k)} on {conns[0].topic} is truncated")
+            except SourceError:
+                raise
+            except Exception as e:
+                raise SourceError(self.key, f"bag data is corrupt at message {int(k)} of {conns[0].topic} "
+                                            f"({type(e).__name__}: {e}); the file may be truncated")
+        return out
+
+    def all_raw(self, conns: list) -> Iterator[tuple[object, int, bytes]]:
+        """Every message on ``conns`` (ROS1: one small read per record, other topics' data never read)."""
+        d = self._direct()
+        if d is None:
+            yield from self.messages(conns)
+            return
+        index = self.index(conns)
+        for _, conn, t, raw in self.read(index, conns, range(len(index.recv))):
+            yield conn, t, raw
+
+
+@dataclass
+class MessageIndex:
+    recv: np.ndarray  # receive (bag) time of each message, ns, in message order
+    entries: list | None  # ROS1: rosbags' index entries (time, chunk position, offset)
+    stamps: np.ndarray | None  # ROS2: header stamps of every message (read in the index pass)
+
+
+class Ros1Direct:
+    """Reads single ROS1 message records at index entries (rosbags parsed the index). Uncompressed chunks are read
+    with one ``pread`` per record, only the bytes asked for; compressed chunks are decompressed once each (the
+    last one is cached)."""
+
+    _MSGDATA, _CONNECTION = 0x02, 0x07
+
+    def __init__(self, reader):
+        from rosbags.rosbag1 import reader as r1
+
+        self.reader = reader
+        self.r1 = r1
+        self.identity = r1.decompressors["none"]
+        self.conns = {c.id: c for c in reader.connections}
+        self._chunk: tuple[int | None, bytes] = (None, b"")
+        _ = reader.indexes, reader.chunks  # fail early (AttributeError) on another layout
+        self.fd = reader.bio.fileno()
+
+    def entries(self, conns: list) -> list:
+        import heapq
+
+        return list(heapq.merge(*(self.reader.indexes[c.id] for c in conns)))
+
+    @staticmethod
+    def _fields(buf: bytes, start: int, end: int) -> dict:
+        out = {}
+        pos = start
+        while pos < end:
+            (n,) = struct.unpack_from("<I", buf, pos)
+            pos += 4
+            name, sep, value = buf[pos : pos + n].partition(b"=")
+            if not sep or pos + n > end:
+                raise ValueError("damaged record header")
+            out[name] = value
+            pos += n
+        return out
+
+    def read(self, entry, limit: int | None = None) -> tuple[object, bytes]:
+        chunk = self.reader.chunks[entry.chunk_pos]
+        if chunk.decompressor is self.identity:
+            fd, base = self.fd, chunk.datapos
+
+            def get(pos: int, n: int) -> bytes:
+                return os.pread(fd, n, base + pos)
+        else:
+            if self._chunk[0] != entry.chunk_pos:
+                self.reader.bio.seek(chunk.datapos)
+                self._chunk = (entry.chunk_pos, chunk.decompressor(self.r1.read_bytes(self.reader.bio, chunk.datasize)))
+            data = self._chunk[1]
+
+            def get(pos: int, n: int) -> bytes:
+                return data[pos : pos + n]
+        pos = entry.offset
+        window = 256 + (1024 if limit is None else limit)  # header + small messages in one read
+        while True:
+            buf = get(pos, window)
+            if len(buf) < 4:
+                raise ValueError("record runs past the end of its chunk")
+            (hlen,) = struct.unpack_from("<I", buf, 0)
+            if len(buf) < 8 + hlen:
+                buf = get(pos, 8 + hlen + (0 if limit is None else limit))
+                if len(buf) < 8 + hlen:
+                    raise ValueError("record runs past the end of its chunk")
+            fields = self._fields(buf, 4, 4 + hlen)
+            (dlen,) = struct.unpack_from("<I", buf, 4 + hlen)
+            op = fields.get(b"op", b"\0")[0]
+            if op != self._CONNECTION:
+                break
+            pos += 8 + hlen + dlen
+        if op != self._MSGDATA:
+            raise ValueError("expected a message record at an index entry")
+        sec, nsec = struct.unpack("<II", fields[b"time"])
+        if sec * 1_000_000_000 + nsec != entry.time:
+            raise ValueError("index entry and message record disagree on the time")
+        (conn,) = struct.unpack("<I", fields[b"conn"])
+        n = dlen if limit is None else min(dlen, limit)
+        start = 8 + hlen
+        raw = buf[start : start + n] if start + n <= len(buf) else get(pos + start, n)
+        if len(raw) < n:
+            raise ValueError("message runs past the end of its chunk")
+        return self.conns[conn], raw
+
+
+def header_stamp_ns(raw: bytes, ros2: bool) -> int:
+    """``header.stamp`` of a raw message whose first field is a std_msgs/Header, without deserialising it."""
+    if len(raw) < 12:
+        raise ValueError("message shorter than its header")
+    if ros2:
+        fmt = "<iI" if raw[1] in (1, 3) else ">iI"  # CDR encapsulation: 0x0001 / 0x0003 little endian
+        sec, nsec = struct.unpack_from(fmt, raw, 4)
+    else:
+        sec, nsec = struct.unpack_from("<II", raw, 4)
+    return int(sec) * 1_000_000_000 + int(nsec)
