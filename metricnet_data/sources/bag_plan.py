@@ -130,7 +130,7 @@ def odometry_fields(raw: bytes, ros2: bool) -> tuple[int, float, float, float, f
     return int(sec) * 1_000_000_000 + int(nsec), x, y, qx, qy, qz, qw
 
 
-def _odometry_decoded(m) -> tuple[int, float, float, float, float, float, float]:
+def odometry_decoded(m) -> tuple[int, float, float, float, float, float, float]:
     q, p, st = m.pose.pose.orientation, m.pose.pose.position, m.header.stamp
     return (int(st.sec) * 1_000_000_000 + int(st.nanosec), float(p.x), float(p.y), float(q.x), float(q.y),
             float(q.z), float(q.w))
@@ -148,7 +148,7 @@ def read_odometry(bag: Bag, oconns: list) -> tuple[np.ndarray, np.ndarray, np.nd
     for conn, t, raw in bag.all_raw(oconns):
         try:
             if conn.id not in fast:
-                ref = _odometry_decoded(bag.deserialize(raw, conn))
+                ref = odometry_decoded(bag.deserialize(raw, conn))
                 try:
                     got = odometry_fields(raw, bag.ros2)
                     fast[conn.id] = all(a == b or (a != a and b != b) for a, b in zip(got, ref))  # NaN-aware
@@ -158,7 +158,7 @@ def read_odometry(bag: Bag, oconns: list) -> tuple[np.ndarray, np.ndarray, np.nd
             elif fast[conn.id]:
                 row = odometry_fields(raw, bag.ros2)
             else:
-                row = _odometry_decoded(bag.deserialize(raw, conn))
+                row = odometry_decoded(bag.deserialize(raw, conn))
         except Exception:
             bad += 1
             continue

@@ -30,7 +30,11 @@ from .motion import MotionConfig, clean, traj_suffix
 from .bag_io import (  # noqa: F401
     COMPRESSED, IMAGE_TYPES, ODOMETRY, RAW, RAW_ENCODINGS, Bag, MessageIndex, Ros1Direct, header_stamp_ns,
 )
-from .bag_plan import BagConfig, Plan, odometry_fields, parse_angle, plan_bag, read_odometry, resample  # noqa: F401
+from .bag_plan import (  # noqa: F401
+    BagConfig, Plan, odometry_decoded, odometry_fields, parse_angle, plan_bag, read_odometry, resample,
+)
+
+_odometry_decoded = odometry_decoded  # its name before the split (tests compare with it)
 
 log = logging.getLogger("metricnet_data.sources")
 
