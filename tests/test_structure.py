@@ -1,0 +1,196 @@
+"""The package's import structure (docs/CONTRIBUTING.md, "Packages and layers").
+
+Walks the ast of every module under ``metricnet_data`` (no import is executed) and builds the module import
+graph, counting imports inside functions too: a lazy import still ties the two modules together. Fails on
+
+- any circle between modules,
+- any import from a package to one in a higher layer (``LAYERS`` below, the rule of CONTRIBUTING.md),
+- a package or top-level module that no layer names (place a new one explicitly),
+- a private name (``_x``) imported from, or read off, another module: shared helpers are public.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "metricnet_data"
+
+# lowest first; a module may import from its own layer or any lower one, never a higher one
+LAYERS = [
+    {"metricnet_data", "core", "config", "progress"},  # foundations: pure math, configuration, console
+    {"store", "ray_executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches), Ray plumbing
+    {"sources", "sim", "models"},  # dataset readers, the simulator and synthesis, networks and their loading
+    {"training"},  # datasets for training, the trainer, fine-tuning, feature-cache building
+    {"evaluation", "report"},  # closed-loop evaluation and benchmarks, dataset and run reports
+    {"cli", "demo"},  # the command line and the demo
+]
+LAYER_OF = {name: i for i, names in enumerate(LAYERS) for name in names}
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for p in sorted(PKG.rglob("*.py")):
+        parts = list(p.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        mods[".".join(parts)] = p
+    return mods
+
+
+MODULES = _modules()
+
+
+def _target(mod: str, path: Path, node: ast.ImportFrom) -> str | None:
+    if not node.level:
+        return node.module
+    base = mod.split(".")
+    if path.name != "__init__.py":
+        base = base[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _imports(mod: str, path: Path):
+    """(imported module, line, private names imported) for every import of a metricnet_data module in ``mod``."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "metricnet_data":
+                    yield a.name, node.lineno, []
+        elif isinstance(node, ast.ImportFrom):
+            t = _target(mod, path, node)
+            if not t or t.split(".")[0] != "metricnet_data":
+                continue
+            for a in node.names:
+                sub = f"{t}.{a.name}"
+                if sub in MODULES:  # from package import submodule
+                    yield sub, node.lineno, []
+                else:
+                    yield t, node.lineno, [a.name] if a.name.startswith("_") and not a.name.startswith("__") else []
+
+
+def _graph() -> dict[str, set[str]]:
+    return {m: {t for t, _, _ in _imports(m, p) if t in MODULES and t != m} for m, p in MODULES.items()}
+
+
+def _layer(mod: str) -> int | None:
+    parts = mod.split(".")
+    return LAYER_OF.get(parts[1] if len(parts) > 1 else parts[0])
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan, iterative)."""
+    index, low, on, stack, out, counter = {}, {}, set(), [], [], [0]
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = counter[0]
+                    counter[0] += 1
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+    return out
+
+
+def test_the_walk_sees_the_package():
+    # guards the test itself: a walk that found nothing would pass everything below
+    g = _graph()
+    assert len(MODULES) > 50
+    assert "metricnet_data.models.nomad" in g["metricnet_data.models.flownav"]
+    assert "metricnet_data.store.layout" in g["metricnet_data.store.builder"]
+    assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_every_package_has_a_layer():
+    unplaced = sorted(m for m in MODULES if _layer(m) is None)
+    assert not unplaced, (f"{unplaced}: not in any layer of tests/test_structure.py LAYERS; add the package to the "
+                          "layer it belongs to (and to the map in docs/CONTRIBUTING.md)")
+
+
+def test_no_import_circles():
+    circles = _circles(_graph())
+    assert not circles, ("modules that import each other (directly or round a loop, lazy imports included): "
+                         f"{circles}; move what both need into a module of its own that both import")
+
+
+def test_no_import_up_the_layers():
+    bad = []
+    for m, p in MODULES.items():
+        for t, line, _ in _imports(m, p):
+            lm, lt = _layer(m), _layer(t)
+            if lm is not None and lt is not None and lt > lm:
+                bad.append(f"{p.relative_to(ROOT)}:{line}: {m} (layer {lm}) imports {t} (layer {lt})")
+    assert not bad, "imports from a lower layer to a higher one:\n" + "\n".join(bad)
+
+
+def test_no_private_names_across_modules():
+    bad = []
+    for m, p in MODULES.items():
+        for t, line, private in _imports(m, p):
+            if private and t != m:
+                bad.append(f"{p.relative_to(ROOT)}:{line}: imports {private} from {t}")
+        tree = ast.parse(p.read_text())
+        aliases = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and (_target(m, p, node) or "").startswith("metricnet_data"):
+                t = _target(m, p, node)
+                aliases.update(a.asname or a.name for a in node.names if f"{t}.{a.name}" in MODULES)
+            elif isinstance(node, ast.Import):
+                aliases.update(a.asname for a in node.names if a.asname and a.name.startswith("metricnet_data"))
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+                bad.append(f"{p.relative_to(ROOT)}:{node.lineno}: reads {node.value.id}.{node.attr}")
+    assert not bad, "private names used outside their module (make them public where they live):\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("old, new, names", [
+    ("metricnet_data.training.checkpoint", "metricnet_data.models.checkpoint", ["save_checkpoint", "CheckpointError"]),
+    ("metricnet_data.training.preprocess", "metricnet_data.models.preprocess",
+     ["load_frame", "normalise_batch", "crop_box", "PREPROCESS_CONFIG", "IMAGENET_MEAN"]),
+    ("metricnet_data.training.features", "metricnet_data.store.feature_cache", ["FeatureSpec", "FeatureStore",
+                                                                                  "cache_dir", "verify_caches"]),
+    ("metricnet_data.training.features", "metricnet_data.models.frame_encoder", ["FrameEncoder"]),
+    ("metricnet_data.store.builder", "metricnet_data.store.units", ["convert_unit", "commit_unit", "run_unit"]),
+    ("metricnet_data.store.builder", "metricnet_data.store.source_files", ["Source", "file_digest", "open_regular"]),
+    ("metricnet_data.sources.jpeg", "metricnet_data.core.jpeg", ["decode", "decodes"]),
+    ("metricnet_data.sources.validate", "metricnet_data.store.layout", ["check_name"]),
+    ("metricnet_data.sim.synth", "metricnet_data.sim.recording", ["encode_depth", "encode_jpeg", "ROBOT"]),
+])
+def test_moved_names_are_still_importable_from_their_old_module(old, new, names):
+    import importlib
+
+    a, b = importlib.import_module(old), importlib.import_module(new)
+    for n in names:
+        assert getattr(a, n) is getattr(b, n), f"{old}.{n} is not {new}.{n}"
