@@ -75,10 +75,13 @@ class TinyDiffusionPolicy:
 
         self.steps = steps
         self.target = torch.stack([torch.arange(1, 9, dtype=torch.float32), torch.zeros(8)], 1)
-        self.calls = 0
+        self.calls = 0  # corrections the guidance returned
+        self.samples = 0  # sample() calls
 
     def sample(self, context, goal, num_samples, guidance=None, generator=None):
         import torch
+
+        self.samples += 1
 
         assert len(context) == 4 and context[-1].dtype == np.uint8
         x = torch.randn((num_samples, 8, 2), generator=generator) * 1.5 + self.target
@@ -108,15 +111,27 @@ def test_metricnav_runs_end_to_end_with_sim_depth(bench):
     ep = load_episodes(bench)[0]
     world = SimWorld(ep, render_size=(32, 32))
     topo = ep.images(size=(32, 32))
-    pol = TinyDiffusionPolicy()
     cfg = LoopConfig(max_steps=6, metricnav=MetricNavConfig(num_samples=12), depth_source="sim")
-    out = {}
+    out, calls = {}, {}
     for g in ("metricnav", "navidiffusor", "none"):
+        pol = TinyDiffusionPolicy()
         r = run_episode(ep, world, topo, Condition("tiny", "scalenet:x", "position", g), cfg, seed=1,
                         camera=world.camera, policy=pol, scale=NetworkScale(FixedScale()))
-        assert r.steps >= 1 and r.path is not None and 0.0 <= r.fraction <= 1.0
-        out[g] = r
-    assert pol.calls > 0  # guidance was applied in the last denoising steps
+        assert r.num_nodes == len(topo) and 0 <= r.start_index <= r.reached_index < r.num_nodes
+        reachable = max(r.num_nodes - 1 - r.start_index, 1)  # the nodes past those reached at the spawn
+        assert r.fraction == pytest.approx((r.reached_index - r.start_index) / reachable)
+        assert r.steps == cfg.max_steps or r.collided or r.success  # it stops early only for a reason
+        assert r.path is not None and len(r.path) > r.steps  # the spawn plus at least one pose per step
+        assert pol.samples >= r.steps  # at least one policy query per step
+        out[g], calls[g] = r, (pol.calls, pol.samples, r.steps)
+    # (corrections returned, sample() calls, steps). MetricNav samples twice a step (unguided, then guided in the
+    # last guided_steps of its 4 denoising steps); NaviDiffusor once, guided at every step from timestep 6 on (all
+    # 4 here); no guidance, no correction
+    k = MetricNavConfig().guided_steps
+    s = {g: r.steps for g, r in out.items()}
+    assert calls == {"metricnav": (s["metricnav"] * k, 2 * s["metricnav"], s["metricnav"]),
+                     "navidiffusor": (4 * s["navidiffusor"], s["navidiffusor"], s["navidiffusor"]),
+                     "none": (0, s["none"], s["none"])}
     r2 = run_episode(ep, world, topo, Condition("tiny", "scalenet:x", "position", "metricnav"), cfg, seed=1,
                      camera=world.camera, policy=TinyDiffusionPolicy(), scale=NetworkScale(FixedScale()))
     assert np.array_equal(r2.path, out["metricnav"].path)

@@ -1,5 +1,6 @@
 import hashlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -58,7 +59,15 @@ def test_build_writes_format_v1(toy):
         assert part.t.min() == 3 * s and part.t.max() == 30 - 1 - 8 * s
     row = segs[(segs.traj_id == "traj_001") & (segs.stride == 2) & (segs.t == 10)].iloc[0]
     pos, _ = toy_positions(1, 30)
-    assert row.phi_gt == pytest.approx(phi_gt(pos, 10, 2, 8), abs=1e-12)
+    # phi_gt written out from the toy's own curve (frame k at x = 0.25 k, y = 0.5 sin(x / 2 + 1)), not through
+    # core.labels: the mean chord between frames 10, 12, ..., 26 (t = 10, stride 2, horizon 8)
+    frames = [10 + 2 * j for j in range(9)]
+    xy = [(0.25 * k, 0.5 * math.sin(0.125 * k + 1)) for k in frames]
+    expected = sum(math.dist(a, b) for a, b in zip(xy, xy[1:])) / 8
+    assert 0.5 < expected < 0.5 * math.sqrt(1 + 0.25 ** 2)  # x advances 0.5 per chord, |dy/dx| <= 0.25
+    assert row.phi_gt == pytest.approx(expected, abs=1e-12)
+    one = segs[(segs.traj_id == "traj_001") & (segs.stride == 1) & (segs.t == 10)].iloc[0]
+    assert one.phi_gt == pytest.approx(phi_gt(pos, 10, 1, 8), abs=1e-12) and one.phi_gt < 0.6 * row.phi_gt
     # JPEG bytes kept as given; poses as given
     with h5py.File(root / "shards" / row.shard) as f:
         g = f["trajectories/traj_001"]

@@ -44,7 +44,35 @@ def test_policy_losses_fall(tmp_path, kind):
     m = res.metrics
     assert m[-1]["train_loss"] < m[0]["train_loss"]
     assert m[-1]["test_action_loss"] < m[0]["test_action_loss"]
-    assert 0.0 <= m[-1]["test_dist_accuracy"] <= 1.0
+    assert m[-1]["test_dist_loss"] < m[0]["test_dist_loss"]
+    # the accuracy is over the 32 test samples (no goal is masked at test time): a whole number of them
+    assert m[-1]["test_dist_accuracy"] * 32 == pytest.approx(round(m[-1]["test_dist_accuracy"] * 32), abs=1e-9)
+
+
+def test_distance_accuracy_counts_rounded_clamped_predictions():
+    from torch.utils.data import default_collate
+
+    from metricnet_data.training.loop import build_model
+    from metricnet_data.training.metrics import evaluate_policy
+
+    cfg = resolve_config("nomad", "nomad-tiny", {"model": POLICY_MODEL})
+    model = build_model("nomad", cfg)
+    ds = ToyPolicyDataset(6, 32, seed=0)
+    batch = default_collate([ds[i] for i in range(6)])
+    batch["distance"] = torch.tensor([0, 3, 5, 20, 7, 1])
+    # rounded, clamped to [0, max_goal_dist = 20]: 0 ok, 3 ok, 6 != 5, 20 ok, 7 ok, 2 (half to even) != 1
+    preds = torch.tensor([-2.0, 3.4, 5.6, 25.0, 7.0, 1.5])
+    model.predict_distance = lambda ctx: preds
+    out = model.losses(batch, train=False)
+    assert float(out["dist_correct"]) == 4 and float(out["dist_count"]) == 6
+    # over batches: correct / count summed, not a mean of per-batch ratios (5 of 8 here, not (4/6 + 1/2) / 2)
+    two = {k: v[:2] if torch.is_tensor(v) else v for k, v in batch.items()}
+    two["distance"] = torch.tensor([0, 4])
+    batches = [batch, two]
+    preds_of = iter([preds, torch.tensor([0.2, 9.0])])
+    model.predict_distance = lambda ctx: next(preds_of)
+    res = evaluate_policy(model, batches, torch.device("cpu"), 0, lambda: torch.autocast("cpu", enabled=False))
+    assert res["test_samples"] == 8 and res["test_dist_accuracy"] == pytest.approx(5 / 8)
 
 
 def test_run_folder_layout_and_checkpoint_contents(tmp_path):
