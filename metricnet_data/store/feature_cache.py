@@ -1,0 +1,213 @@
+"""The frozen-encoder feature cache on disk: its ``FeatureSpec`` (what a cached feature is a function of, and the
+key naming its folder ``DATASET/features/<key>/``), read-only access (``FeatureStore``) and ``verify_caches``
+(what ``metricnet-data verify`` checks). ``training.features`` builds the caches; see its docstring for the
+layout and the guarantees."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from .layout import DatasetError, DatasetLayout
+
+
+FEATURE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """What a cached feature is a function of (besides the JPEG bytes)."""
+
+    encoder: str = "lite0"
+    weights_sha256: str = ""
+    input_size: tuple[int, int] = (128, 96)  # (width, height) the 4:3 centre crop is resized to
+    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32
+    dtype: str = "float16"
+    preprocessing: dict = field(default_factory=lambda: {
+        "decode": "cv2.imdecode full size, BGR -> RGB, EXIF orientation ignored",
+        "crop": "4:3 centre crop (preprocess.crop_box)",
+        "resize": "cv2 INTER_AREA when shrinking more than 2x, else INTER_LINEAR; none at equal size",
+        "normalise": "(x - 127) / 128 (TensorFlow Lite preprocessing)",
+        "batch": "one frame at a time",
+    })
+    version: int = FEATURE_VERSION
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["input_size"] = [int(v) for v in self.input_size]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeatureSpec":
+        d = dict(d)
+        d.pop("key", None)
+        d["input_size"] = tuple(int(v) for v in d.get("input_size", (128, 96)))
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def grid(self) -> tuple[int, int]:
+        """(h, w) of the feature map."""
+        w, h = self.input_size
+        return (h + 31) // 32, (w + 31) // 32
+
+
+def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
+    return Path(root) / "features" / spec.key
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def dataset_manifest(root: Path) -> dict:
+    layout = DatasetLayout(root)
+    if not layout.manifest.is_file():
+        raise DatasetError(f"{root}: no manifest.json (an incomplete dataset cannot be cached; rerun the command "
+                           "that writes it)")
+    try:
+        return json.loads(layout.manifest.read_text())
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{layout.manifest}: unreadable ({e})") from e
+
+
+def record_current(out: Path, sh: dict) -> bool:
+    """Whether the shard ``sh`` (a manifest entry) has a cache record made from these very shard bytes."""
+    rec = out / (Path(sh["file"]).stem + ".json")
+    if not rec.is_file():
+        return False
+    try:
+        r = json.loads(rec.read_text())
+    except (OSError, ValueError):
+        return False
+    if not (isinstance(r, dict) and r.get("shard_sha256") == sh.get("sha256") and (out / "spec.json").is_file()):
+        return False
+    f = out / Path(str(r.get("file"))).name
+    try:
+        return f.name == r.get("file") and f.is_file() and f.stat().st_size == r.get("bytes") and isinstance(
+            r.get("trajectories"), dict)
+    except OSError:
+        return False
+
+
+
+class FeatureStore:
+    """Read-only access to one dataset's cache: ``frames(traj_id, frame_indices) -> float16 (n, C, h, w)``."""
+
+    def __init__(self, root: str | Path, spec: FeatureSpec):
+        self.root = Path(root)
+        self.dir = cache_dir(root, spec)
+        self.spec = spec
+        self._arrays: dict[str, np.ndarray] = {}
+        self._where: dict[str, tuple[str, int]] = {}
+        if not (self.dir / "spec.json").is_file():
+            raise DatasetError(f"{self.root}: no {spec.encoder} feature cache {spec.key} (build it with "
+                               f"`metricnet-data features {self.root}`, or let `train` build it)")
+        manifest = dataset_manifest(self.root)
+        for sh in manifest.get("shards", []):
+            rec_path = self.dir / (Path(sh["file"]).stem + ".json")
+            if not record_current(self.dir, sh):
+                raise DatasetError(f"{rec_path}: missing or made from other shard bytes than {sh['file']} has now "
+                                   f"(the dataset changed after caching); rebuild with `metricnet-data features "
+                                   f"{self.root}`")
+            try:
+                rec = json.loads(rec_path.read_text())
+                file = Path(str(rec["file"])).name  # a bare file name inside the cache folder, never a path
+                if file != rec["file"] or not file.endswith(".npy"):
+                    raise ValueError(f"bad file name {rec['file']!r}")
+                for tid, (row, count) in rec["trajectories"].items():
+                    self._where[str(tid)] = (file, int(row), int(count))
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise DatasetError(f"{rec_path}: not a valid feature-cache record ({e}); rebuild with "
+                                   f"`metricnet-data features {self.root}`") from None
+
+    def _array(self, file: str) -> np.ndarray:
+        a = self._arrays.get(file)
+        if a is None:
+            try:
+                a = np.load(self.dir / file, mmap_mode="r", allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise DatasetError(f"{self.dir / file}: unreadable feature array ({e}); rebuild with "
+                                   f"`metricnet-data features {self.root}`") from None
+            want = (320, *self.spec.grid())
+            if a.dtype != np.float16 or a.ndim != 4 or tuple(a.shape[1:]) != want:
+                raise DatasetError(f"{self.dir / file}: a {a.dtype} array of shape {a.shape}, this cache holds "
+                                   f"float16 (frames, {want[0]}, {want[1]}, {want[2]}); rebuild it with `metricnet-data "
+                                   f"features {self.root} --force`")
+            self._arrays[file] = a
+        return a
+
+    def has(self, traj_id: str) -> bool:
+        return traj_id in self._where
+
+    def frames(self, traj_id: str, frames: Iterable[int]) -> np.ndarray:
+        if traj_id not in self._where:
+            raise DatasetError(f"{self.dir}: trajectory {traj_id} is not cached; rebuild with `metricnet-data "
+                               f"features {self.root}`")
+        file, row, count = self._where[traj_id]
+        rel = np.asarray(list(frames), dtype=np.int64)
+        arr = self._array(file)
+        if rel.size and (rel.min() < 0 or rel.max() >= count or row + count > len(arr)):
+            raise DatasetError(f"{self.dir / file}: frames {rel.min()}..{rel.max()} of trajectory {traj_id} are not "
+                               f"in its {count} cached rows (array of {len(arr)}); rebuild with `metricnet-data "
+                               f"features {self.root} --force`")
+        return np.asarray(arr[rel + row])
+
+    def __getstate__(self):
+        st = self.__dict__.copy()
+        st["_arrays"] = {}  # every worker maps the files itself
+        return st
+
+
+def verify_caches(root: str | Path) -> list[str]:
+    """Problems of every feature cache of the dataset ``root`` (missing, truncated or modified files)."""
+    problems = []
+    base = Path(root) / "features"
+    if not base.is_dir():
+        return problems
+    for d in sorted(p for p in base.iterdir() if p.is_dir()):
+        spec_path = d / "spec.json"
+        try:
+            spec = FeatureSpec.from_dict(json.loads(spec_path.read_text()))
+        except (OSError, ValueError, TypeError) as e:
+            problems.append(f"{spec_path}: unreadable feature-cache spec ({type(e).__name__})")
+            continue
+        if spec.key != d.name:
+            problems.append(f"{d}: the folder name does not match its spec's key {spec.key} (spec edited?)")
+        try:
+            shard_sha = {Path(sh["file"]).stem: sh.get("sha256") for sh in dataset_manifest(Path(root)).get("shards", [])}
+        except DatasetError:
+            shard_sha = {}
+        for rec_path in sorted(d.glob("part-*.json")):
+            try:
+                rec = json.loads(rec_path.read_text())
+                f = d / Path(str(rec["file"])).name
+                if f.name != rec["file"]:
+                    raise ValueError("a path, not a file name")
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                problems.append(f"{rec_path}: unreadable record ({type(e).__name__}: {e}); rerun `metricnet-data "
+                                f"features {root} --force`")
+                continue
+            if rec.get("shard_sha256") != shard_sha.get(rec_path.stem):
+                problems.append(f"{rec_path}: made from other bytes than shard {rec_path.stem}.h5 holds now (stale); "
+                                f"rerun `metricnet-data features {root} --force`")
+                continue
+            if not f.is_file():
+                problems.append(f"{f}: missing (listed in {rec_path.name})")
+            elif f.stat().st_size != rec.get("bytes"):
+                problems.append(f"{f}: {f.stat().st_size} bytes, its record says {rec.get('bytes')}")
+            elif file_sha256(f) != rec.get("sha256"):
+                problems.append(f"{f}: sha256 differs from its record (corrupted or modified)")
+    return problems
