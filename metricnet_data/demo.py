@@ -30,16 +30,17 @@ PROFILE = {
     "per_scene": 2,
     "bench_trajectories": 8,
     "bench_per_scene": 1,
-    "bench_max_geodesic_m": 12.0,
-    "seeds": 3,
+    "bench_max_geodesic_m": 9.0,
+    "seeds": 2,
     "max_steps": None,
     "metricnav_samples": 8,
-    "nomad_epochs": 8,
-    "scalenet_epochs": 10,
+    "nomad_epochs": 12,
+    "scalenet_epochs": 4,
+    "scalenet_strides": "1-5",
 }
 # `metricnet-data demo --profile full`: about an hour on 2 cores; the README's measured table.
 FULL = dict(PROFILE, scalenet_trajectories=480, policy_trajectories=480, per_scene=2, bench_trajectories=16,
-            bench_max_geodesic_m=20.0, seeds=5, metricnav_samples=16, nomad_epochs=12, scalenet_epochs=12)
+            bench_max_geodesic_m=20.0, seeds=5, metricnav_samples=16, nomad_epochs=16, scalenet_epochs=6)
 # A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
 QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
              bench_trajectories=2, bench_per_scene=1, seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
@@ -73,6 +74,9 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     return [
         Stage("synth MetricNet data (0.10 m spacing)",
               synth + ["--purpose", "scalenet", "--trajectories", n("scalenet_trajectories"), "--per-scene", p["per_scene"],
+                       # strides 1-5 (phi 0.1-0.5 m): the range the benchmark runs at (0.25 m between waypoints);
+                       # with the paper's 1-10 the scale of ambiguous views regresses to ~0.5 m (docs/cpu-recipes.md)
+                       "--set", f"labels.strides={p['scalenet_strides']}",
                        "--seed", 0, "--out", d / "sim-scalenet"], d / "sim-scalenet" / "manifest.json"),
         Stage("synth policy data (0.25 m spacing)",
               synth + ["--purpose", "policy", "--trajectories", n("policy_trajectories"), "--per-scene", p["per_scene"],
@@ -96,9 +100,9 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
                "--scale", "constant", "--scale", sc, "--control", "position", "--control", "velocity", *ev,
                "--out", e / "oracle"], e / "oracle" / "results.csv"),
-        Stage("eval: NoMaD and FlowNav, constant vs MetricNet vs oracle scale, velocity vs position control",
+        Stage("eval: NoMaD and FlowNav, constant vs MetricNet scale, velocity vs position control",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--policy", r / "flownav",
-               "--scale", "constant", "--scale", sc, "--scale", "oracle", "--control", "velocity", "--control", "position",
+               "--scale", "constant", "--scale", sc, "--control", "velocity", "--control", "position",
                *ev, "--out", e / "policies"], e / "policies" / "results.csv"),
         Stage("eval: NaviDiffusor and MetricNav (NoMaD + guidance; simulator depth, no depth weights here)",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", sc,

@@ -42,16 +42,26 @@ class Logged(torch.utils.data.Dataset):
         return getattr(self.ds, name)
 
 
+FEATURES = (320, 3, 4)  # the cached Lite0 trunk maps of a 128x96 frame (the CPU recipes)
+
+
 def datasets(kind: str, n: int):
-    if kind == "scalenet":
-        return Logged(ToyScaleDataset(n, 32, seed=0)), None
-    return Logged(ToyPolicyDataset(n, 32, seed=0)), None
+    f = FEATURES if kind.endswith("-features") else None
+    if kind.startswith("scalenet"):
+        return Logged(ToyScaleDataset(n, 32, seed=0, features=f)), None
+    return Logged(ToyPolicyDataset(n, 32, seed=0, features=f)), None
+
+
+def model_kind(kind: str) -> str:
+    return kind.split("-")[0]
 
 
 def config(kind: str, **train):
+    base = {"batch_size": 2 * B, "epochs": 1, "deterministic": True, "workers": 0}
+    if kind.endswith("-features"):  # the CPU recipes: cached, frozen Lite0 features, trained 1x1 head / reductions
+        return loop.resolve_config(model_kind(kind), f"{model_kind(kind)}-cpu", {"train": dict(base, **train)})
     model = SCALE_MODEL if kind == "scalenet" else POLICY_MODEL
-    return loop.resolve_config(kind, f"{kind}-tiny", {"model": model, "train": dict(
-        {"batch_size": 2 * B, "epochs": 1, "deterministic": True, "workers": 0}, **train)})
+    return loop.resolve_config(kind, f"{kind}-tiny", {"model": model, "train": dict(base, **train)})
 
 
 def run(out: Path, tag: str, kind: str, n: int, resume: bool = False, stop_at: int | None = None, **train):
@@ -70,7 +80,7 @@ def run(out: Path, tag: str, kind: str, n: int, resume: bool = False, stop_at: i
             raise loop.Interrupted()
 
     try:
-        loop.train(kind, [], out / tag / "run", config(kind, **train), datasets=data, resume=resume,
+        loop.train(model_kind(kind), [], out / tag / "run", config(kind, **train), datasets=data, resume=resume,
                    on_step=on_step, say=lambda m: None)
     except loop.Interrupted:
         pass
@@ -91,7 +101,7 @@ def main(out: Path) -> None:
     # one step, global batch 2B = the whole training set: compared with one process, batch 2B
     run(out, "step-scalenet", "scalenet", 2 * B)
     # a few steps of every recipe: the ranks must stay identical
-    for kind in ("scalenet", "nomad", "flownav"):
+    for kind in ("scalenet", "nomad", "flownav", "scalenet-features", "nomad-features", "flownav-features"):
         run(out, f"few-{kind}", kind, 6 * B)
     # resume under torchrun: stopped after step 3 (checkpoint every step), resumed, vs not stopped
     run(out, "whole-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1)

@@ -148,3 +148,22 @@ def test_damaged_or_stale_cache_is_refused_naming_the_fix(cached, encoder):
     with pytest.raises(DatasetError, match="not in its"):
         store.frames(tid, [count])  # one past its end would be the next trajectory's first frame
     assert d.is_dir()
+
+
+def test_an_undecodable_frame_in_training_names_shard_trajectory_and_frame(tmp_path):
+    import h5py
+
+    from metricnet_data.store.layout import DatasetError
+
+    root = make_dataset(tmp_path / "ds", n_traj=1, frames=30, image_size=(32, 24))
+    ds = MetricNetDataset([root], "all", image_size=32)
+    k, t, _s, _phi = ds.segment(0)
+    shard = next((root / "shards").glob("*.h5"))
+    with h5py.File(shard, "r+") as f:
+        img = f["trajectories"][ds.traj_id(k)]["images"]
+        raw = img[t].copy()
+        raw[len(raw) // 2:] = 0  # markers intact, body garbage
+        raw[-2:] = [0xFF, 0xD9]
+        img[t] = raw
+    with pytest.raises(DatasetError, match=rf"trajectory {ds.traj_id(k)}, frame {t}"):
+        ds[0]

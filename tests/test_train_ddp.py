@@ -35,7 +35,8 @@ def _load(out, tag):
     return [torch.load(out / f"{tag}-rank{r}.pt", weights_only=True) for r in (0, 1)]
 
 
-@pytest.mark.parametrize("kind", ["scalenet", "nomad", "flownav"])
+@pytest.mark.parametrize("kind", ["scalenet", "nomad", "flownav", "scalenet-features", "nomad-features",
+                                  "flownav-features"])
 def test_ranks_stay_identical_and_read_their_own_share(job, kind):
     r0, r1 = _load(job, f"few-{kind}")
     assert r0["world"] == r1["world"] == 2
@@ -46,7 +47,8 @@ def test_ranks_stay_identical_and_read_their_own_share(job, kind):
         assert torch.equal(v, r1["state"][k]), k
     # and they did train: the weights moved away from the initial ones
     torch.manual_seed(0)
-    init = loop.build_model(kind, config(kind), None if kind == "scalenet" else
+    mk = kind.split("-")[0]
+    init = loop.build_model(mk, config(kind), None if mk == "scalenet" else
                             loop.action_stats_of(datasets(kind, 6 * B)[0])).state_dict()
     assert any(not torch.equal(init[k], v) for k, v in r0["state"].items() if v.is_floating_point())
 

@@ -21,9 +21,9 @@ data:
   weights: null
   loader: {}
 train:
-  epochs: 10
+  epochs: 12
   batch_size: 64
-  lr: 5.0e-4
+  lr: 1.0e-3
   weight_decay: 0.01
   warmup_epochs: 1
   min_lr_ratio: 0.05

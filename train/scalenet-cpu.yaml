@@ -21,7 +21,7 @@ data:
 baselines:
   constant_phi: 0.05
 train:
-  epochs: 12
+  epochs: 5
   batch_size: 64
   lr: 5.0e-4
   weight_decay: 0.05

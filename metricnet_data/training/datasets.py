@@ -104,6 +104,15 @@ class _SegmentDataset(Dataset):
 
             self._stores = [FeatureStore(root, features) for root in self.roots]
 
+    def decode(self, k: int, frame: int, data: bytes, size: int) -> torch.Tensor:
+        """One preprocessed frame; an undecodable JPEG names the dataset, shard, trajectory and frame."""
+        try:
+            return self._frame(data, size)
+        except ValueError as e:
+            root = self.roots[int(self._traj_root[k])]
+            raise DatasetError(f"{root}: shard {self._shards[self._traj_shard[k]]}, trajectory {self.traj_id(k)}, "
+                               f"frame {frame}: {e}; run `metricnet-data verify {root}`") from None
+
     def feats(self, k: int, frames: Sequence[int]) -> torch.Tensor:
         """Cached float16 features (n, C, h, w) of frames of trajectory number k."""
         arr = self._stores[int(self._traj_root[k])].frames(self.traj_id(k), frames)
@@ -321,7 +330,7 @@ class MetricNetDataset(_SegmentDataset):
         if self.features is not None:
             image = {"feat": self.feats(k, [t])[0]}
         else:
-            image = {"image": self._frame(self.jpegs(k, [t])[0], self.image_size)}
+            image = {"image": self.decode(k, t, self.jpegs(k, [t])[0], self.image_size)}
         return {
             **image,
             "waypoints": torch.from_numpy(wp.astype(np.float32)),
@@ -440,9 +449,9 @@ class PolicyDataset(_SegmentDataset):
             goal = self.feats(p.goal_traj, [p.goal_frame])[0] if p.negative else decoded[p.goal_frame]
             images = {"obs_feat": torch.stack([decoded[f] for f in p.context_frames]), "goal_feat": goal}
         else:
-            decoded = {f: self._frame(b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
+            decoded = {f: self.decode(p.traj, f, b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
             if p.negative:
-                goal = self._frame(self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
+                goal = self.decode(p.goal_traj, p.goal_frame, self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
             else:
                 goal = decoded[p.goal_frame]
             images = {"obs": torch.cat([decoded[f] for f in p.context_frames], dim=0), "goal": goal}

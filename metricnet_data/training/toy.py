@@ -26,9 +26,10 @@ def _curve(curv: float, speed_var: float, horizon: int) -> np.ndarray:
 
 class ToyScaleDataset(torch.utils.data.Dataset):
     def __init__(self, n: int = 256, image_size: int = 64, seed: int = 0, horizon: int = 8,
-                 phi_range=(0.05, 0.5), noise: float = 0.3):
+                 phi_range=(0.05, 0.5), noise: float = 0.3, features: tuple[int, int, int] | None = None):
         rng = np.random.default_rng(seed)
         self.n, self.size, self.horizon, self.seed, self.noise = n, image_size, horizon, seed, noise
+        self.feature_shape = features  # (C, h, w): cached-feature samples ("feat") instead of images
         self.phis = rng.uniform(*phi_range, size=n)
         self.lo, self.hi = phi_range
         self.curv = rng.uniform(-0.4, 0.4, size=n)
@@ -40,9 +41,14 @@ class ToyScaleDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         rng = np.random.default_rng([self.seed, i])
         level = (self.phis[i] - self.lo) / (self.hi - self.lo) * 3.0 - 1.5  # brightness <-> phi
-        img = level + self.noise * rng.standard_normal((3, self.size, self.size))
+        if self.feature_shape is not None:
+            f = level + self.noise * rng.standard_normal(self.feature_shape)
+            x = {"feat": torch.from_numpy(f.astype(np.float16))}
+        else:
+            x = {"image": torch.from_numpy(
+                (level + self.noise * rng.standard_normal((3, self.size, self.size))).astype(np.float32))}
         return {
-            "image": torch.from_numpy(img.astype(np.float32)),
+            **x,
             "waypoints": torch.from_numpy(_curve(self.curv[i], self.var[i], self.horizon).astype(np.float32)),
             "phi": torch.tensor(self.phis[i], dtype=torch.float32),
             "stride": torch.tensor(1),
@@ -52,9 +58,10 @@ class ToyScaleDataset(torch.utils.data.Dataset):
 
 class ToyPolicyDataset(torch.utils.data.Dataset):
     def __init__(self, n: int = 256, image_size: int = 32, context: int = 4, seed: int = 0, horizon: int = 8,
-                 max_goal_dist: int = 20, noise: float = 0.3):
+                 max_goal_dist: int = 20, noise: float = 0.3, features: tuple[int, int, int] | None = None):
         rng = np.random.default_rng(seed)
         self.n, self.size, self.context, self.horizon, self.seed = n, image_size, context, horizon, seed
+        self.feature_shape = features  # (C, h, w): cached-feature samples ("obs_feat", "goal_feat")
         self.noise, self.max_goal_dist = noise, max_goal_dist
         self.curv = rng.uniform(-0.4, 0.4, size=n)
         self.distance = rng.integers(0, max_goal_dist + 1, size=n)
@@ -75,9 +82,16 @@ class ToyPolicyDataset(torch.utils.data.Dataset):
         obs[-3] += 1.5 * c  # the current frame's red channel encodes the curvature
         goal = self.noise * rng.standard_normal((3, S, S)) + (self.distance[i] / self.max_goal_dist * 3.0 - 1.5)
         dist = int(self.distance[i])
+        if self.feature_shape is not None:
+            Cf, h, w = self.feature_shape
+            of = self.noise * rng.standard_normal((C, Cf, h, w))
+            of[-1, 0] += 1.5 * c
+            gf = self.noise * rng.standard_normal((Cf, h, w)) + (self.distance[i] / self.max_goal_dist * 3.0 - 1.5)
+            x = {"obs_feat": torch.from_numpy(of.astype(np.float16)), "goal_feat": torch.from_numpy(gf.astype(np.float16))}
+        else:
+            x = {"obs": torch.from_numpy(obs.astype(np.float32)), "goal": torch.from_numpy(goal.astype(np.float32))}
         return {
-            "obs": torch.from_numpy(obs.astype(np.float32)),
-            "goal": torch.from_numpy(goal.astype(np.float32)),
+            **x,
             "actions": torch.from_numpy(self.actions[i].astype(np.float32)),
             "waypoints": torch.from_numpy(self.waypoints[i].astype(np.float32)),
             "distance": torch.tensor(dist, dtype=torch.int64),
