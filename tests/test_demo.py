@@ -15,10 +15,15 @@ def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
     assert (out / "index.html").exists()
     table = (out / "eval" / "all" / "table.md").read_text()
     for column in ("oracle (oracle scale)", "oracle (MetricNet)", "NoMaD (v_max/f)", "NoMaD (MetricNet)",
-                   "MetricNav (sim depth) (MetricNet)"):
-        assert column in table
-    assert "| Method | NoMaD | FlowNav | NaviDiffusor | MetricNav (sim depth) |" in table  # the paper's layout
-    for rep in ("dataset-scalenet", "dataset-bench", "run-scalenet", "run-nomad"):
+                   "FlowNav (v_max/f)", "FlowNav (MetricNet)", "MetricNav (sim depth) (MetricNet)"):
+        assert column in table, column
+    # the paper's layout, every cell filled (guided columns on simulator depth: no depth weights in the demo)
+    head = "| Method | NoMaD | FlowNav | NaviDiffusor (sim depth) | MetricNav (sim depth) |"
+    assert head in table
+    paper = table[table.index(head):].split("\n\n")[0]
+    rows = [r for r in paper.splitlines() if r.startswith("| Vel.") or r.startswith("| Pos.")]
+    assert len(rows) == 2 and all(" - " not in r and "| -" not in r for r in rows), paper
+    for rep in ("dataset-scalenet", "dataset-bench", "run-scalenet", "run-nomad", "run-flownav"):
         figs = list((out / "reports" / rep / "figures").glob("*.png"))
         assert figs, rep
         assert all(f.read_bytes().startswith(PNG) for f in figs)

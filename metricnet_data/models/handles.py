@@ -80,7 +80,7 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     spec = meta.get("features")
     if not spec:
         return None
-    from ..training.features import FeatureSpec
+    from ..store.feature_cache import FeatureSpec
 
     try:
         k = FeatureSpec.from_dict(spec).key  # computed, never the recorded key: an edited spec is another encoder
