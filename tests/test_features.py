@@ -30,7 +30,7 @@ def cached(tmp_path_factory, encoder):
     return root
 
 
-def test_lite0_weights_load_strictly_from_the_wheel():
+def test_lite0_weights_load_strictly_from_the_wheel(tmp_path):
     net, digest = load_lite0()
     assert digest == sha256_of(lite0_weights_path())
     assert sum(p.numel() for p in net.parameters()) == 4_652_008
@@ -40,11 +40,9 @@ def test_lite0_weights_load_strictly_from_the_wheel():
     # a state dict with one tensor missing is refused, naming it
     state = torch.load(lite0_weights_path(), weights_only=True)
     state.pop("_conv_head.weight")
-    bad = lite0_weights_path().parent / "does-not-exist.pth"
-    torch.save(state, "/tmp/lite0-missing.pth")
+    torch.save(state, tmp_path / "lite0-missing.pth")
     with pytest.raises(WeightsError, match="_conv_head.weight"):
-        load_lite0("/tmp/lite0-missing.pth")
-    assert not bad.exists()
+        load_lite0(tmp_path / "lite0-missing.pth")
 
 
 def test_cached_features_are_bit_identical_to_on_the_fly(cached, encoder):

@@ -23,7 +23,7 @@ from torch import nn
 from .flownav import FlowNav
 from .lite0 import HEAD_CHANNELS, TRUNK_CHANNELS, Lite0Head
 from .metricnet import sinusoidal_table
-from .nomad import NoMaD, PolicyConfig
+from .nomad import NoMaD, PolicyConfig, goal_masked_context
 
 
 def feature_grid(cfg: PolicyConfig) -> tuple[int, int]:
@@ -64,13 +64,7 @@ class FeatureGoalEncoder(nn.Module):
         current = maps.reshape(B, C, *maps.shape[1:])[:, -1]
         g = self.stem(goal.float())
         goal_tok = self.goal_proj(self.goal_reduce(torch.cat([current, g], dim=1)).flatten(1))[:, None]
-        parts = [obs_tok, goal_tok] + ([extra] if extra is not None else [])
-        seq = torch.cat(parts, dim=1) + self.positions.to(obs_tok.dtype)
-        pad = torch.zeros(B, seq.shape[1], dtype=torch.bool, device=seq.device)
-        pad[:, C] = goal_mask.bool()
-        out = self.transformer(seq, src_key_padding_mask=pad)
-        keep = (~pad).to(out.dtype)[..., None]
-        return (out * keep).sum(1) / keep.sum(1)
+        return goal_masked_context(self.transformer, self.positions, obs_tok, goal_tok, goal_mask, extra)
 
 
 class _FeatureEncoderMixin:

@@ -151,15 +151,22 @@ class VisionGoalEncoder(nn.Module):
         obs_tok = self.obs_proj(self._pool(self.obs_encoder, frames)).reshape(B, C, -1)
         current = obs[:, -3:]
         goal_tok = self.goal_proj(self._pool(self.goal_encoder, torch.cat([current, goal], dim=1)))[:, None]
-        parts = [obs_tok, goal_tok]
-        if extra is not None:
-            parts.append(extra)
-        seq = torch.cat(parts, dim=1) + self.positions.to(obs_tok.dtype)
-        pad = torch.zeros(B, seq.shape[1], dtype=torch.bool, device=seq.device)
-        pad[:, C] = goal_mask.bool()
-        out = self.transformer(seq, src_key_padding_mask=pad)
-        keep = (~pad).to(out.dtype)[..., None]
-        return (out * keep).sum(1) / keep.sum(1)
+        return goal_masked_context(self.transformer, self.positions, obs_tok, goal_tok, goal_mask, extra)
+
+
+def goal_masked_context(transformer: nn.Module, positions: torch.Tensor, obs_tok: torch.Tensor, goal_tok: torch.Tensor,
+                        goal_mask: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+    """NoMaD's context vector: [obs_1..obs_C, goal, extra...] + positions through ``transformer``, the goal token
+    removed from attention and from the mean pool where ``goal_mask`` (B,) is 1. obs_tok (B, C, E), goal_tok
+    (B, 1, E), extra (B, k, E) or None -> (B, E)."""
+    B, C = obs_tok.shape[:2]
+    parts = [obs_tok, goal_tok] + ([extra] if extra is not None else [])
+    seq = torch.cat(parts, dim=1) + positions.to(obs_tok.dtype)
+    pad = torch.zeros(B, seq.shape[1], dtype=torch.bool, device=seq.device)
+    pad[:, C] = goal_mask.bool()
+    out = transformer(seq, src_key_padding_mask=pad)
+    keep = (~pad).to(out.dtype)[..., None]
+    return (out * keep).sum(1) / keep.sum(1)
 
 
 def distance_head(E: int) -> nn.Module:

@@ -29,11 +29,10 @@ class WeightsError(ValueError):
 
 
 def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    """The sha256 of a weight file (``store.layout.file_sha256``)."""
+    from ..store.layout import file_sha256
+
+    return file_sha256(Path(path))
 
 
 def _read_tensor_file(path: Path) -> dict[str, torch.Tensor]:

@@ -13,7 +13,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .layout import DatasetError, DatasetLayout
+from .layout import DatasetError, DatasetLayout, file_sha256
 
 
 FEATURE_VERSION = 1
@@ -64,12 +64,6 @@ def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
     return Path(root) / "features" / spec.key
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def dataset_manifest(root: Path) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -200,3 +201,12 @@ def check_name(name: str, what: str = "dataset name") -> str:
         raise ValueError(f"{what} {n!r} is not allowed: use 1-128 letters, digits, '_', '.' or '-', starting with a "
                          f"letter or digit (no '/', no '..', not absolute), since it becomes a folder name")
     return n
+
+
+def file_sha256(path: Path) -> str:
+    """The sha256 (hex) of a file's bytes, read in 4 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()

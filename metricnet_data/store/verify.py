@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,7 +10,7 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from .layout import DatasetLayout
+from .layout import DatasetLayout, file_sha256
 from .segments import SEGMENT_COLUMNS
 
 REQUIRED_ATTRS = ("dataset", "source", "camera", "robot", "environment", "rate_hz")
@@ -29,14 +28,6 @@ class VerifyReport:
 
     def add(self, msg: str) -> None:
         self.problems.append(msg)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for b in iter(lambda: f.read(1 << 22), b""):
-            h.update(b)
-    return h.hexdigest()
 
 
 def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: int = 200) -> VerifyReport:
@@ -115,7 +106,7 @@ def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_ima
         want = manifest.get("index", {}).get(key, {}).get("sha256")
         if not path.exists():
             rep.add(f"{path}: missing")
-        elif want and _sha256(path) != want:
+        elif want and file_sha256(path) != want:
             rep.add(f"{path}: sha256 differs from the manifest (modified after writing)")
     lengths: dict[tuple[str, str], int] = {}
     counts = {"images": 0, "frames": 0}
@@ -156,7 +147,7 @@ def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
             return
         if p.stat().st_size != sh["bytes"]:
             rep.add(f"{p}: {p.stat().st_size} bytes, the manifest says {sh['bytes']} (truncated or modified)")
-        if _sha256(p) != sh["sha256"]:
+        if file_sha256(p) != sh["sha256"]:
             rep.add(f"{p}: sha256 differs from the manifest (corrupted or modified)")
         try:
             f = h5py.File(p, "r")
