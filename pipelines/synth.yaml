@@ -31,7 +31,8 @@ nav:
   max_geodesic_m: 30.0
   max_height_range_m: 0.05  # stairs excluded
   # training paths: clearance (default) = prefer room to the walls: a cell within cost_clearance_m of the
-  # clearance limit costs up to 1 + cost_weight times its length; geodesic = plain shortest paths (hug walls).
+  # clearance limit costs up to 1 + cost_weight times its length; geodesic = plain shortest paths (hug walls);
+  # mixed = each path draws one of the two (the scalenet purpose's default, below).
   # Why clearance by default: docs/benchmark.md. Benchmark episodes always use BENCHMARK_NAV (below).
   path_cost: clearance
   cost_clearance_m: 0.6
@@ -40,7 +41,9 @@ nav:
 plan_tries: 10
 procedural: {}              # overrides of the generator's parameters (sim/scenes.py DEFAULT_PARAMS)
 purposes:
-  scalenet: {spacing_m: 0.10}
+  # MetricNet data: half the paths geodesic (straight runs along walls), half clearance-keeping (curves), so the
+  # path's shape says nothing about its scale and the network must read it from the image (docs/cpu-recipes.md)
+  scalenet: {spacing_m: 0.10, nav: {path_cost: mixed}}
   policy: {spacing_m: 0.25}
   # the paper's benchmark: plain geodesic shortest paths for a 0.17 m robot (no margin, no smoothing),
   # "shortest paths that force the robot to navigate near walls" (sim/navgrid.py BENCHMARK_NAV)

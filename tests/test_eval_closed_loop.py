@@ -11,14 +11,14 @@ import pytest
 SIZE = 48
 
 
-def make_benchmark(path: Path, episodes: int = 3, size: int = SIZE) -> Path:
+def make_benchmark(path: Path, episodes: int = 3, size: int = SIZE, seed: int = 0) -> Path:
     """A small benchmark written by the real producer: `metricnet-data synth --purpose benchmark`."""
     from typer.testing import CliRunner
 
     from metricnet_data.cli.main import app
 
     res = CliRunner().invoke(app, ["synth", "--scenes", "procedural", "--purpose", "benchmark", "--trajectories",
-                                   str(episodes), "--per-scene", "1", "--image-size", f"{size}x{size}", "--seed", "0",
+                                   str(episodes), "--per-scene", "1", "--image-size", f"{size}x{size}", "--seed", str(seed),
                                    "--out", str(path)])
     assert res.exit_code == 0, res.output
     return path

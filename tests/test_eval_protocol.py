@@ -38,6 +38,59 @@ def test_benchmark_episodes_are_shortest_paths_touching_the_clearance_limit(benc
     assert min(mins) < 0.20
 
 
+def _chain(pose, wp):
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    world = np.c_[pose[0] + c * wp[:, 0] - s * wp[:, 1], pose[1] + s * wp[:, 0] + c * wp[:, 1]]
+    return np.vstack([pose[None, :2], world])
+
+
+def _chord_clearance(grid, chain) -> float:
+    t = np.linspace(0, 1, 26)[:, None]
+    pts = np.vstack([a + t * (b - a) for a, b in zip(chain[:-1], chain[1:])])
+    return float(grid.clearance(pts[:, 0], pts[:, 1]).min())
+
+
+def test_the_expert_oracle_plans_chords_that_clear_the_footprint_and_reaches_every_goal(tmp_path):
+    """The topomap's 0.25 m chords cut the corners of clearance-limit episodes; the expert (``--policy oracle``)
+    plans on the grid from wherever the robot is, so its waypoints clear the footprint and the harness check
+    (oracle policy, oracle scale, position control) reaches every goal."""
+    from test_eval_closed_loop import make_benchmark
+
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, planned_path_ahead, true_path_ahead
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.runner import run_benchmark
+    from metricnet_data.evaluation.sim_world import SimWorld
+
+    bench = make_benchmark(tmp_path / "bench", episodes=2, size=16, seed=2)  # the first: topomap chords cut a corner
+    eps = load_episodes(bench)
+    topomap_worst = []
+    for ep in eps:
+        grid = SimWorld(ep, render_size=(16, 16)).grid
+        nodes = ep.positions
+        for i in range(0, len(nodes) - 1, 2):  # from poses along the path, heading to the next node
+            d = nodes[i + 1] - nodes[i]
+            pose = np.array([*nodes[i], math.atan2(d[1], d[0])])
+            wp = planned_path_ahead(grid, nodes, i, pose, 0.25)
+            assert wp is not None and wp.shape == (8, 2)
+            chain = _chain(pose, wp)
+            assert _chord_clearance(grid, chain) >= 0.17, (ep.episode_id, i)
+            topomap_worst.append(_chord_clearance(grid, _chain(pose, true_path_ahead(nodes, i, pose, 0.25))))
+            steps = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+            assert np.all(steps <= 0.25 + 1e-6)
+            if i + 10 < len(nodes):  # 0.25 m apart until the last 2 m, where the rest is split evenly
+                assert steps.mean() > 0.2
+    assert min(topomap_worst) < 0.17  # the topomap's own chords would collide
+    ids = [e.episode_id for e in eps]
+    conds = [Condition("oracle", "oracle", "position"), Condition("oracle-topomap", "oracle", "position")]
+    res = run_benchmark(bench, ids, [0], conds, LoopConfig(), render_size=(16, 16))
+    expert = [r for r in res if r.condition == conds[0]]
+    topo = [r for r in res if r.condition == conds[1]]
+    assert len(expert) == len(topo) == len(ids)
+    assert all(r.success and not r.collided for r in expert)
+    assert any(r.collided for r in topo)  # following the topomap's chords, the same robot hits the corner
+    assert np.mean([r.fraction for r in expert]) > np.mean([r.fraction for r in topo])
+
+
 # ------------------------------------------------------------------------------------------- 7. scoring
 class StillPolicy:
     """Never moves: every waypoint at the robot."""
@@ -299,3 +352,17 @@ def test_old_reports_combine_with_honest_names(tmp_path):
     df = pd.read_csv(tmp_path / "all" / "results.csv")
     assert df["guidance"].tolist() == ["metricnav-no-goal"] and df["depth"].tolist() == ["sim"]
     assert "NoMaD + MetricNav w/o goal (sim depth) (MetricNet)" in (tmp_path / "all" / "table.md").read_text()
+
+
+def test_two_metricnet_runs_in_one_report_keep_their_own_columns():
+    from metricnet_data.evaluation.report import summary_table
+
+    rows = [_row("oracle", "none", "position", scale="scalenet:a/run-noise", frac=0.9),
+            _row("oracle", "none", "position", scale="scalenet:b/run-plain", frac=0.5)]
+    for r in rows:
+        r["policy"], r["policy_kind"] = "oracle", "oracle"
+    t = summary_table(pd.DataFrame(rows), "navigation")
+    assert t.loc["Pos. control", "oracle (MetricNet run-noise)"] == pytest.approx(0.9)
+    assert t.loc["Pos. control", "oracle (MetricNet run-plain)"] == pytest.approx(0.5)
+    one = summary_table(pd.DataFrame(rows[:1]), "navigation")
+    assert list(one.columns) == ["oracle (MetricNet)"]  # one run: the plain name

@@ -139,3 +139,19 @@ def test_benchmark_purpose_plans_geodesic_paths_training_keeps_the_option():
         "geodesic"
     with pytest.raises(ValueError, match="path_cost"):
         resolve_config(purpose="policy", overrides={"nav": {"path_cost": "shortest"}})
+
+
+def test_mixed_path_cost_draws_both_kinds_per_path_and_metricnet_data_uses_it():
+    """``nav.path_cost: mixed`` (the scalenet purpose's default): each path draws clearance or geodesic from the
+    planning rng, so MetricNet sees straight wall-hugging runs and room-keeping curves at every scale."""
+    from metricnet_data.sim.synth import resolve_config
+
+    assert resolve_config(purpose="scalenet")["nav"]["path_cost"] == "mixed"
+    assert resolve_config(purpose="policy")["nav"]["path_cost"] == "clearance"
+    grid = build_navgrids(_room_with_things(), {"path_cost": "mixed", "min_geodesic_m": 2.0, "max_geodesic_m": 6.0})[0]
+    kinds = [plan_episode(grid, np.random.default_rng([0, k]), 0.1).path_cost for k in range(12)]
+    assert set(kinds) == {"clearance", "geodesic"}
+    again = [plan_episode(grid, np.random.default_rng([0, k]), 0.1).path_cost for k in range(12)]
+    assert again == kinds  # the same seed, the same draw
+    with pytest.raises(ValueError, match="drawn per path"):
+        grid.shortest_path((0.5, -1.0), (2.5, 2.5))

@@ -32,3 +32,7 @@ train:
   keep_checkpoints: 2
   eval_batch_size: 256
   workers: 0
+  # noise on the input waypoints, sigma ~ U(0, 0.1) per sample: the closed loop feeds a policy's (or the expert's)
+  # waypoints, not recorded paths; measured on the demo benchmark (oracle policy, position control, 8 unseen
+  # episodes): 0.95 of the topomap with it, 0.76 without (docs/cpu-recipes.md)
+  waypoint_noise: 0.1

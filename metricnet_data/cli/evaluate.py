@@ -41,7 +41,7 @@ eval_app = typer.Typer(help="Closed-loop evaluation in simulation (navigation / 
 
 
 def _conditions(policies, scales, controls, guidance, depth="model", target_index=3, metricnav_velocity_tw=1):
-    from ..evaluation.closed_loop import GUIDANCE, Condition, paper_target_index
+    from ..evaluation.closed_loop import GUIDANCE, ORACLES, Condition, paper_target_index
 
     out = []
     for t in (target_index, metricnav_velocity_tw):
@@ -58,8 +58,8 @@ def _conditions(policies, scales, controls, guidance, depth="model", target_inde
         if s.startswith("scalenet:") and not Path(s.split(":", 1)[1]).exists():
             fail(f"--scale {s}: no such MetricNet run folder {s.split(':', 1)[1]!r} (train one with "
                  f"`metricnet-data train scalenet --out RUN`)")
-        if p != "oracle" and not Path(p).exists():
-            fail(f"--policy {p}: no such run folder (a `metricnet-data train nomad|flownav --out RUN` folder, or oracle)")
+        if p not in ORACLES and not Path(p).exists():
+            fail(f"--policy {p}: no such run folder (a `metricnet-data train nomad|flownav --out RUN` folder, oracle or oracle-topomap)")
         tw = paper_target_index(g, c, target_index, metricnav_velocity_tw)
         out.append(Condition(policy=p, scale=s, control=c, guidance=g, target_index=tw,
                              depth="" if g == "none" else depth))
@@ -70,7 +70,7 @@ def _conditions(policies, scales, controls, guidance, depth="model", target_inde
 @user_errors
 def sim(
     episodes: Path = typer.Option(..., "--episodes", help="Benchmark dataset written by `synth --purpose benchmark`."),
-    policy: List[str] = typer.Option(["oracle"], "--policy", help="Policy run folder, or 'oracle' (repeatable)."),
+    policy: List[str] = typer.Option(["oracle"], "--policy", help="Policy run folder, 'oracle' (the privileged planner) or 'oracle-topomap' (the topomap's polyline) (repeatable)."),
     scale: List[str] = typer.Option(["oracle"], "--scale",
                                     help="constant | constant:PHI | oracle | scalenet:RUN (repeatable)."),
     control: List[str] = typer.Option(["position"], "--control", help="position | velocity (repeatable)."),
@@ -131,7 +131,7 @@ def sim(
     g = list(guidance) or (["metricnav"] if metricnav else ["none"])
     if metricnav and "metricnav" not in g:
         g.append("metricnav")
-    from ..evaluation.closed_loop import BUDGETS, DEPTH_SOURCES
+    from ..evaluation.closed_loop import BUDGETS, DEPTH_SOURCES, ORACLES
     from ..evaluation.depth import NO_WEIGHTS
 
     if depth_source not in DEPTH_SOURCES:
@@ -161,7 +161,7 @@ def sim(
     ids = [e.episode_id for e in eps]
     from ..evaluation.sim_world import ObservationSpec, training_observations
 
-    runs = sorted({c.policy for c in conds if c.policy != "oracle"}
+    runs = sorted({c.policy for c in conds if c.policy not in ORACLES}
                   | {c.scale.split(":", 1)[1] for c in conds if c.scale.startswith("scalenet:")})
     trained, notes = training_observations(runs)
     for n in notes:

@@ -45,6 +45,10 @@ from .controllers import (
 from .metricnav import MetricNavConfig, NaviDiffusorConfig
 
 ROBOT_RADIUS = 0.17  # TurtleBot 4
+# "oracle": the privileged expert (plans on the simulator's navigable grid from wherever the robot is, keeping
+# clear of the footprint limit, so its own waypoints never cut a corner); "oracle-topomap": the topomap polyline
+# ahead as it is (its 0.25 m chords cut the corners of clearance-limit episodes: a harness-free lower bound).
+ORACLES = ("oracle", "oracle-topomap")
 GUIDANCE = ("none", "metricnav", "navidiffusor", "metricnav-no-goal")
 DEPTH_SOURCES = ("model", "sim")
 BUDGETS = ("time", "steps")
@@ -263,17 +267,8 @@ def _resample(poly: np.ndarray, spacing: float, count: int) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
-def true_path_ahead(
-    nodes: np.ndarray, progress: int, pose: np.ndarray, spacing: float, horizon: int = 8, window: int = 12
-) -> np.ndarray:
-    """The topomap path ahead of the robot, in the robot frame: (horizon, 2) metric waypoints ``spacing`` apart.
-
-    The robot's position is projected onto the topomap polyline near its progress; the path runs from the robot
-    to the next node after the projection and then along the topomap to the goal. Near the goal the remaining
-    length is split into ``horizon`` equal steps (phi shrinks), and at the goal all waypoints are the goal.
-    """
-    nodes = np.asarray(nodes, dtype=np.float64)
-    p = np.asarray(pose[:2], dtype=np.float64)
+def _next_node(nodes: np.ndarray, progress: int, p: np.ndarray, window: int) -> int:
+    """The topomap node after the robot's projection onto the polyline near its progress."""
     n = len(nodes)
     lo = max(0, progress - window)
     hi = min(n - 1, progress + window)
@@ -289,23 +284,122 @@ def true_path_ahead(
         if d < best_d - 1e-12:
             best_i, best_d, best_t = i, d, t
     nxt = best_i + 1 if best_t > 0.0 or best_i + 1 < n else best_i
-    nxt = min(nxt, n - 1)
-    poly = np.concatenate([p[None], nodes[nxt:]], axis=0)
+    return min(nxt, n - 1)
+
+
+def _waypoints_along(poly: np.ndarray, p: np.ndarray, yaw: float, spacing: float, horizon: int) -> np.ndarray:
     length = float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum()) if len(poly) > 1 else 0.0
     if length < 1e-9:
         pts = np.repeat(p[None], horizon, axis=0)
     else:
         step = spacing if length >= spacing * horizon else length / horizon
         pts = _resample(poly, step, horizon)
-    return to_local(pts, p, float(pose[2]))
+    return to_local(pts, p, float(yaw))
+
+
+def true_path_ahead(
+    nodes: np.ndarray, progress: int, pose: np.ndarray, spacing: float, horizon: int = 8, window: int = 12
+) -> np.ndarray:
+    """The topomap path ahead of the robot, in the robot frame: (horizon, 2) metric waypoints ``spacing`` apart.
+
+    The robot's position is projected onto the topomap polyline near its progress; the path runs from the robot
+    to the next node after the projection and then along the topomap to the goal. Near the goal the remaining
+    length is split into ``horizon`` equal steps (phi shrinks), and at the goal all waypoints are the goal.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+    p = np.asarray(pose[:2], dtype=np.float64)
+    nxt = _next_node(nodes, progress, p, window)
+    poly = np.concatenate([p[None], nodes[nxt:]], axis=0)
+    return _waypoints_along(poly, p, float(pose[2]), spacing, horizon)
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """The privileged expert's planner (``--policy oracle``).
+
+    A shortest path on the navigable grid (cells where the footprint fits) from the robot to the topomap node
+    ``horizon`` steps ahead, then the topomap onwards. Cells within ``prefer_m`` of the footprint limit cost up to
+    ``1 + weight`` times their length, so the path keeps a few centimetres where there is room: enough that the
+    straight chords between its waypoints (``spacing`` apart) clear the corners they round."""
+
+    robot_radius: float = ROBOT_RADIUS
+    prefer_m: float = 0.08
+    weight: float = 4.0
+    smoothing_m: float = 0.15
+
+
+def _expert_cost(grid, cfg: ExpertConfig) -> np.ndarray:
+    key = (cfg.robot_radius, cfg.prefer_m, cfg.weight)
+    cached = getattr(grid, "_expert_cost_cache", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    free = grid.free & (grid.cell_clearance >= cfg.robot_radius)
+    room = grid.cell_clearance - cfg.robot_radius
+    cost = np.where(free, 1.0 + cfg.weight * np.clip((cfg.prefer_m - room) / cfg.prefer_m, 0.0, 1.0), np.inf)
+    grid._expert_cost_cache = (key, cost)
+    return cost
+
+
+def _free_cell_near(grid, cost: np.ndarray, xy: np.ndarray, reach: int = 3):
+    ij = grid.to_cell(xy)
+    best, best_d = None, math.inf
+    for di in range(-reach, reach + 1):
+        for dj in range(-reach, reach + 1):
+            c = ij + np.array([di, dj])
+            if not grid._inside(c) or not np.isfinite(cost[c[0], c[1]]):
+                continue
+            d = float(np.linalg.norm(grid.to_world(c) - xy))
+            if d < best_d:
+                best, best_d = c, d
+    return best
+
+
+def planned_path_ahead(
+    grid, nodes: np.ndarray, progress: int, pose: np.ndarray, spacing: float, horizon: int = 8, window: int = 12,
+    cfg: ExpertConfig = ExpertConfig(),
+) -> np.ndarray | None:
+    """The expert's path ahead in the robot frame, (horizon, 2) metres ``spacing`` apart, planned on ``grid`` (a
+    ``sim.navgrid.NavGrid``) from the robot's pose; None when no plan exists (the caller falls back to the
+    topomap polyline)."""
+    from skimage.graph import MCP_Geometric
+
+    nodes = np.asarray(nodes, dtype=np.float64)
+    p = np.asarray(pose[:2], dtype=np.float64)
+    n = len(nodes)
+    nxt = _next_node(nodes, progress, p, window)
+    target = min(nxt + horizon, n - 1)
+    cost = _expert_cost(grid, cfg)
+    s = _free_cell_near(grid, cost, p)
+    g = _free_cell_near(grid, cost, nodes[target])
+    if s is None or g is None:
+        return None
+    m = MCP_Geometric(cost, fully_connected=True)
+    cum, _ = m.find_costs([tuple(int(v) for v in s)], [tuple(int(v) for v in g)])
+    if not np.isfinite(cum[g[0], g[1]]):
+        return None
+    cells = grid.to_world(np.array(m.traceback(tuple(int(v) for v in g))))
+    path = np.concatenate([p[None], cells[1:], nodes[target + 1:]], axis=0)
+    w = max(1, int(round(cfg.smoothing_m / grid.cell)))
+    if len(path) > 2 * w + 1:  # the grid's 8-connected staircase, smoothed where that keeps the clearance
+        pad = np.concatenate([np.repeat(path[:1], w, 0), path, np.repeat(path[-1:], w, 0)])
+        ker = np.ones(2 * w + 1) / (2 * w + 1)
+        sm = np.stack([np.convolve(pad[:, k], ker, mode="valid") for k in range(2)], 1)
+        sm[0], sm[-1] = path[0], path[-1]
+        keep = grid.clearance(sm[:, 0], sm[:, 1]) >= np.minimum(
+            grid.clearance(path[:, 0], path[:, 1]), cfg.robot_radius + 0.5 * cfg.prefer_m)
+        path = np.where(keep[:, None], sm, path)
+    return _waypoints_along(path, p, float(pose[2]), spacing, horizon)
 
 
 @dataclass
 class OraclePolicy:
-    """The true path ahead, normalised by its own phi (validates the harness; ignores images and guidance)."""
+    """A privileged policy: the path ahead, normalised by its own phi (validates the harness; ignores images and
+    guidance). ``planner=True`` (``--policy oracle``): the expert's plan on the simulator's grid
+    (``planned_path_ahead``); ``planner=False`` (``--policy oracle-topomap``): the topomap polyline ahead."""
 
     name: str = "oracle"
     privileged: bool = True
+    planner: bool = True
     _path: np.ndarray | None = None
 
     def observe(self, path_ahead: np.ndarray) -> None:
@@ -334,6 +428,8 @@ _CACHE = MODEL_CACHE  # its old name
 def make_policy(spec: str):
     if spec == "oracle":
         return OraclePolicy()
+    if spec == "oracle-topomap":
+        return OraclePolicy(name="oracle-topomap", planner=False)
     key = ("policy", spec)
     if key not in MODEL_CACHE:
         from ..models import load_policy
@@ -505,7 +601,9 @@ def run_episode(
         goal = topomap[min(loc.closest + cfg.goal_offset, len(nodes) - 1)] if nav else None
         ahead = true_path_ahead(nodes, loc.progress, pose, spacing, 8, cfg.window)
         if getattr(policy, "privileged", False):
-            policy.observe(ahead)
+            grid = getattr(world, "grid", None) if getattr(policy, "planner", False) else None
+            planned = None if grid is None else planned_path_ahead(grid, nodes, loc.progress, pose, spacing, 8, cfg.window)
+            policy.observe(ahead if planned is None else planned)
         sctx = ScaleContext(frame=rgb, true_path_ahead=ahead)
         metric = plan_step(
             policy, scale, ctx_frames, goal, depth, camera, cond, cfg, sctx, gen, depth_model, seed=rng_seed % 100003

@@ -10,7 +10,7 @@ the code of the local runner, so ``results.csv`` is the same; results are sorted
 
 from __future__ import annotations
 
-from .closed_loop import Condition, EpisodeResult, LoopConfig, run_episode
+from .closed_loop import ORACLES, Condition, EpisodeResult, LoopConfig, run_episode
 from .runner import Unit
 
 _WORLDS: dict = {}
@@ -19,7 +19,7 @@ _WORLDS: dict = {}
 def _policy_keys(conditions: list[Condition]) -> list[tuple[str, str]]:
     keys = []
     for c in conditions:
-        if c.policy != "oracle":
+        if c.policy not in ORACLES:
             keys.append(("policy", c.policy))
         if c.scale.startswith("scalenet:"):
             keys.append(("scale", c.scale.split(":", 1)[1]))

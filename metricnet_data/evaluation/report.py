@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from ..store.layout import atomic_write_bytes, atomic_write_json
+from .closed_loop import ORACLES
 
 KEY = ["policy", "guidance", "scale", "control", "target_index", "depth", "mode", "episode", "seed"]
 PROTOCOL = 2  # rows written since the benchmark follows the paper (issue 11); older rows are read compatibly
@@ -37,7 +38,7 @@ KIND_NAMES = {"nomad": "NoMaD", "flownav": "FlowNav", "oracle": "oracle"}
 
 def _kind_of(policy: str) -> str:
     name = Path(str(policy)).name.lower()
-    if str(policy) == "oracle":
+    if str(policy) in ORACLES:
         return "oracle"
     return "flownav" if "flownav" in name else ("nomad" if "nomad" in name else "")
 
@@ -71,8 +72,8 @@ def normalise_rows(df: pd.DataFrame) -> pd.DataFrame:
 
 def _policy_name(row) -> str:
     kind = str(row.get("policy_kind", "") or _kind_of(row["policy"]))
-    if row["policy"] == "oracle":
-        return "oracle"
+    if row["policy"] in ORACLES:
+        return str(row["policy"])
     return KIND_NAMES.get(kind, Path(str(row["policy"])).name)
 
 
@@ -113,8 +114,26 @@ def method_label(row) -> str:
     return name
 
 
-def column_label(row) -> str:
-    return f"{method_label(row)} ({scale_label(row['scale'])})"
+def column_label(row, runs: dict | None = None) -> str:
+    """``method (scale)``; ``runs`` names MetricNet runs apart when a report holds several ({spec: name})."""
+    scale = str(row["scale"])
+    label = scale_label(scale)
+    if runs and scale in runs:
+        label = f"{label} {runs[scale]}"
+    return f"{method_label(row)} ({label})"
+
+
+def _columns(d: pd.DataFrame) -> pd.Series:
+    """Column labels of rows; two MetricNet runs in one report get their run folder's name (else its path), so
+    their rows are never averaged together."""
+    specs = sorted({str(s) for s in d["scale"] if str(s).startswith("scalenet:")})
+    runs = None
+    if len(specs) > 1:
+        names = {s: Path(s.split(":", 1)[1]).name for s in specs}
+        if len(set(names.values())) < len(names):
+            names = {s: s.split(":", 1)[1] for s in specs}
+        runs = names
+    return d.apply(lambda r: column_label(r, runs), axis=1)
 
 
 def paper_cell(row) -> str | None:
@@ -192,7 +211,7 @@ def summary_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
     d = df[df["mode"] == mode].copy()
     if d.empty:
         return pd.DataFrame()
-    d["column"] = d.apply(column_label, axis=1)
+    d["column"] = _columns(d)
     d["row"] = d["control"].map({"velocity": "Vel. control", "position": "Pos. control"}).fillna(d["control"])
     t = d.pivot_table(index="row", columns="column", values=score_column(mode), aggfunc="mean")
     order = [r for r in ("Vel. control", "Pos. control") if r in t.index] + [
@@ -203,7 +222,7 @@ def summary_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
 
 def _counts(df: pd.DataFrame, mode: str) -> pd.DataFrame:  # noqa: D103
     d = df[df["mode"] == mode].copy()
-    d["column"] = d.apply(column_label, axis=1)
+    d["column"] = _columns(d)
     return d.groupby(["control", "column"]).agg(
         runs=("seed", "size"), success=("success", "mean"), collided=("collided", "mean"), steps=("steps", "mean")
     )
@@ -255,7 +274,7 @@ def _draw_boxes(ax, df: pd.DataFrame, mode: str) -> bool:
     d = df[df["mode"] == mode].copy()
     if d.empty:
         return False
-    d["column"] = d.apply(column_label, axis=1)
+    d["column"] = _columns(d)
     cols = sorted(d["column"].unique())
     controls = [c for c in ("velocity", "position") if c in set(d["control"])]
     colours = plt.get_cmap("tab10")
@@ -287,7 +306,7 @@ def _draw_boxes(ax, df: pd.DataFrame, mode: str) -> bool:
 
 def _n_boxes(df: pd.DataFrame, mode: str) -> int:
     d = df[df["mode"] == mode]
-    return max(1, len(d.apply(column_label, axis=1).unique()) * max(1, d["control"].nunique())) if len(d) else 1
+    return max(1, len(_columns(d).unique()) * max(1, d["control"].nunique())) if len(d) else 1
 
 
 def boxplot(df: pd.DataFrame, mode: str, path: Path) -> bool:

@@ -273,7 +273,7 @@ def read_scene_habitat(source, cfg):
                         continue
                     xy = resample_path(pts[:, :2], cfg["spacing_m"])
                     ep = Episode(xy, path_yaw(xy), np.full(len(xy), pts[0, 2]), xy[0], xy[-1],
-                                 float(path.geodesic_distance), float(pts[0, 2]))
+                                 float(path.geodesic_distance), float(pts[0, 2]), "navmesh")
                     break
                 if ep is None:
                     continue

@@ -60,7 +60,10 @@ BENCHMARK_NAV = {"path_cost": "geodesic", "margin_m": 0.0, "smoothing_m": 0.0}
 """What ``synth --purpose benchmark`` plans with (on top of the pipeline's nav): plain geodesic shortest paths
 for the bare robot radius, not smoothed."""
 
-PATH_COSTS = ("clearance", "geodesic")
+PATH_COSTS = ("clearance", "geodesic", "mixed")
+"""``mixed``: each path draws clearance or geodesic at random (even odds, from the planning rng), so a dataset
+holds both shapes at every scale: wall-hugging straight runs and room-keeping curves (MetricNet data: a network
+that saw only one kind reads the scale off the path's shape instead of the image)."""
 
 
 class PathError(Exception):
@@ -204,9 +207,11 @@ class NavGrid:
         return float(self.free.sum()) * self.cell * self.cell
 
     # ------------------------------------------------------------------ paths
-    def _cost(self) -> np.ndarray:
+    def _cost(self, kind: str | None = None) -> np.ndarray:
         c = self.cfg
-        kind = c.get("path_cost", "clearance")
+        kind = kind or c.get("path_cost", "clearance")
+        if kind == "mixed":
+            raise ValueError("nav.path_cost 'mixed' is drawn per path: pass path_cost= to shortest_path")
         if kind not in PATH_COSTS:
             raise ValueError(f"nav.path_cost must be one of {', '.join(PATH_COSTS)}, got {kind!r}")
         if kind == "geodesic":
@@ -224,8 +229,9 @@ class NavGrid:
         cum, _ = m.find_costs([tuple(int(v) for v in start_ij)])
         return cum * self.cell
 
-    def shortest_path(self, start_xy, goal_xy) -> np.ndarray:
-        """The minimum-cost path (M, 2) in world coordinates between two navigable points (cost: ``path_cost``)."""
+    def shortest_path(self, start_xy, goal_xy, path_cost: str | None = None) -> np.ndarray:
+        """The minimum-cost path (M, 2) in world coordinates between two navigable points (cost: ``path_cost``,
+        by default the grid's ``nav.path_cost``)."""
         from skimage.graph import MCP_Geometric
 
         s, g = self.to_cell(start_xy), self.to_cell(goal_xy)
@@ -234,7 +240,7 @@ class NavGrid:
                 raise PathError(f"{name} {tuple(np.round(self.to_world(p), 3))} is not navigable")
         if self.components[s[0], s[1]] != self.components[g[0], g[1]]:
             raise PathError("start and goal are not connected")
-        m = MCP_Geometric(self._cost(), fully_connected=True)
+        m = MCP_Geometric(self._cost(path_cost), fully_connected=True)
         m.find_costs([tuple(int(v) for v in s)], [tuple(int(v) for v in g)])
         cells = np.array(m.traceback(tuple(int(v) for v in g)))
         return self.to_world(cells)
@@ -384,15 +390,19 @@ class Episode:
     goal: np.ndarray
     geodesic_m: float
     level_z: float
+    path_cost: str = "clearance"  # the cost it was planned with (a draw of "mixed" records which)
 
 
 def plan_episode(grid: NavGrid, rng: np.random.Generator, spacing: float, tries: int = 10) -> Episode:
     """Sample start/goal, plan, smooth, resample every ``spacing`` m, and check height range and clearance."""
     c = grid.cfg
     last = "no attempt"
+    kind = c.get("path_cost", "clearance")
+    if kind == "mixed":  # one draw per episode, before any other: the same seed gives the same kind
+        kind = ("clearance", "geodesic")[int(rng.integers(2))]
     for _ in range(tries):
         start, goal, geo = grid.sample_pair(rng)
-        path = grid.smooth_path(grid.shortest_path(start, goal))
+        path = grid.smooth_path(grid.shortest_path(start, goal, kind))
         pts = resample_path(path, spacing)
         if len(pts) < 2:
             last = "path too short"
@@ -404,5 +414,5 @@ def plan_episode(grid: NavGrid, rng: np.random.Generator, spacing: float, tries:
         if np.any(grid.clearance(pts[:, 0], pts[:, 1]) <= c["robot_radius_m"]):
             last = "a resampled pose lost clearance"
             continue
-        return Episode(pts, path_yaw(pts), fz, start, goal, geo, grid.level_z)
+        return Episode(pts, path_yaw(pts), fz, start, goal, geo, grid.level_z, kind)
     raise PathError(f"no acceptable path after {tries} tries (last: {last})")

@@ -89,6 +89,7 @@ def trajectory_record(source, cfg, k, camera, ep, renderer, spec, *, backend, gr
         "floor_z": float(ep.level_z),
         "geodesic_m": round(float(ep.geodesic_m), 6),
         "path_length_m": round(float(arc[-1]), 6),
+        "path_cost": str(getattr(ep, "path_cost", "clearance")),
         "start": [float(ep.position[0, 0]), float(ep.position[0, 1]), float(ep.yaw[0])],
         "goal": [float(ep.position[-1, 0]), float(ep.position[-1, 1]), float(ep.yaw[-1])],
     }

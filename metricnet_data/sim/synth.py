@@ -63,7 +63,7 @@ def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = 
     nav.update(pur.get("nav", {}))
     if nav.get("path_cost", "clearance") not in PATH_COSTS:
         raise ValueError(f"nav.path_cost must be one of {', '.join(PATH_COSTS)}, got {nav.get('path_cost')!r} "
-                         f"(--set nav.path_cost=geodesic or clearance)")
+                         f"(--set nav.path_cost=geodesic, clearance or mixed)")
     cfg["nav"] = nav
     return cfg
 

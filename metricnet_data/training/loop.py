@@ -247,12 +247,18 @@ def _train(
             model.encoder.compile()
             model.noise_net.compile()
 
-    def batch_loss(net, batch):
+    wp_noise = float(tc.get("waypoint_noise") or 0.0)
+
+    def batch_loss(net, batch, train: bool = True):
         """(loss, logged parts) of one device batch through ``net`` (the model, or its DDP wrapper)."""
         with amp_ctx():
             if kind == "scalenet":
                 x = batch["feat"] if "feat" in batch else batch["image"]  # cached features or images
-                return model.loss(net(x, batch["waypoints"]), batch["phi"]), {}
+                wp = batch["waypoints"]
+                if train and wp_noise > 0:  # drawn from the run's generator: resumable, deterministic
+                    sig = torch.rand(wp.shape[0], 1, 1, generator=gen, device=wp.device) * wp_noise
+                    wp = wp + sig * torch.randn(wp.shape, generator=gen, device=wp.device)
+                return model.loss(net(x, wp), batch["phi"]), {}
             outd = net(batch, gen=gen, train=True)
             return outd["loss"], {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
 

@@ -1,0 +1,57 @@
+"""MetricNet on scenes it never saw: the CPU recipe, trained through the CLI as a user would, beats the mean-phi
+baseline on the held-out scenes' segments (issue 10's ranking test; no wall-clock assertion).
+
+The data: procedural scenes from `synth --purpose scalenet` (mixed path shapes, strides 1-5 as the demo), split by
+scene; frozen Lite0 features from the wheel; the `scalenet-cpu` recipe for a few epochs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from metricnet_data.cli.main import app
+
+
+def _ok(res):
+    assert res.exit_code == 0, res.output
+    return res
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("heldout")
+    data, run = root / "sim-scalenet", root / "run"
+    _ok(CliRunner().invoke(app, [
+        "synth", "--scenes", "procedural", "--purpose", "scalenet", "--trajectories", "36", "--per-scene", "2",
+        "--image-size", "128x96", "--set", "labels.strides=1-5", "--set", "nav.max_geodesic_m=12",
+        "--set", "labels.test_fraction=0.25", "--seed", "0", "--workers", "2", "--out", str(data)]))
+    _ok(CliRunner().invoke(app, ["features", str(data)]))
+    _ok(CliRunner().invoke(app, [
+        "train", "scalenet", "--config", "scalenet-cpu", "--data", str(data), "--out", str(run),
+        "--set", "train.epochs=3"]))
+    return data, run
+
+
+def test_metricnet_beats_the_mean_phi_baseline_on_held_out_scenes(trained):
+    import pandas as pd
+
+    data, run = trained
+    trajs = pd.read_parquet(data / "trajectories.parquet")
+    by_group = trajs.groupby("group")["split"].agg(set)
+    assert all(len(s) == 1 for s in by_group)  # no scene on both sides
+    held = [g for g, s in by_group.items() if s == {"test"}]
+    assert 2 <= len(held) < len(by_group)  # whole scenes held out, the rest trained on
+    last = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()][-1]
+    # the ranking: lower error than predicting the training set's mean phi for every held-out segment
+    assert last["test_samples"] > 500
+    assert last["mae_m"] < last["baseline_mean_mae_m"], last
+    assert last["rel_err"] < last["baseline_mean_rel_err"], last
+    pred = pd.read_csv(run / "predictions.csv")
+    # and it tracks the scale: predictions rise with the true phi (rank correlation on held-out segments)
+    rho = pred[["phi_true", "phi_pred"]].corr(method="spearman").iloc[0, 1]
+    assert rho > 0.5, rho
+    assert np.isfinite(pred["phi_pred"]).all()
