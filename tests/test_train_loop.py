@@ -104,7 +104,9 @@ def _weights(run):
 def test_resume_after_interrupt_gives_identical_weights(tmp_path, kind):
     over = {"epochs": 2, "batch_size": 8, "checkpoint_every_steps": 2, "deterministic": True, "keep_checkpoints": 5}
     if kind == "scalenet":
-        cfg = resolve_config(kind, "scalenet-tiny", {"model": dict(SCALE_MODEL, dropout=0.1), "train": over})
+        # with waypoint-noise augmentation on: its draws come from the run's generator, so resuming is exact
+        cfg = resolve_config(kind, "scalenet-tiny", {"model": dict(SCALE_MODEL, dropout=0.1),
+                                                     "train": dict(over, waypoint_noise=0.2)})
         data = lambda: (ToyScaleDataset(40, 32), ToyScaleDataset(8, 32, seed=1))  # noqa: E731
     else:
         cfg = resolve_config(kind, "nomad-tiny", {"model": POLICY_MODEL, "train": over})
@@ -132,6 +134,18 @@ def test_resume_after_interrupt_gives_identical_weights(tmp_path, kind):
     la = (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
     lb = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert len(la) == len(lb) == 2
+
+
+def test_waypoint_noise_changes_training_and_repeats_exactly(tmp_path):
+    over = {"epochs": 1, "batch_size": 8, "deterministic": True}
+    runs = {}
+    for name, sigma in (("a", 0.3), ("b", 0.3), ("off", 0.0)):
+        cfg = resolve_config("scalenet", "scalenet-tiny", {"model": SCALE_MODEL,
+                                                           "train": dict(over, waypoint_noise=sigma)})
+        train("scalenet", [], tmp_path / name, cfg, datasets=(ToyScaleDataset(24, 32), None), **QUIET)
+        runs[name] = _weights(tmp_path / name)
+    assert all(torch.equal(runs["a"][k], runs["b"][k]) for k in runs["a"])
+    assert any(not torch.equal(runs["a"][k], runs["off"][k]) for k in runs["a"])
 
 
 def test_wrong_weight_files_are_refused(tmp_path):

@@ -319,12 +319,12 @@ class ExpertConfig:
 
     A shortest path on the navigable grid (cells where the footprint fits) from the robot to the topomap node
     ``horizon`` steps ahead, then the topomap onwards. Cells within ``prefer_m`` of the footprint limit cost up to
-    ``1 + weight`` times their length, so the path keeps a few centimetres where there is room: enough that the
-    straight chords between its waypoints (``spacing`` apart) clear the corners they round."""
+    ``1 + weight`` times their length, so the path keeps a few centimetres where there is room: a 0.25 m chord
+    round a corner at 0.21 m clears the 0.17 m footprint."""
 
     robot_radius: float = ROBOT_RADIUS
-    prefer_m: float = 0.08
-    weight: float = 4.0
+    prefer_m: float = 0.1
+    weight: float = 8.0
     smoothing_m: float = 0.15
 
 
@@ -366,8 +366,9 @@ def planned_path_ahead(
     nodes = np.asarray(nodes, dtype=np.float64)
     p = np.asarray(pose[:2], dtype=np.float64)
     n = len(nodes)
-    nxt = _next_node(nodes, progress, p, window)
-    target = min(nxt + horizon, n - 1)
+    # the node ``horizon`` + 1 past the progress (not past the projection onto the polyline, which can jump to a
+    # later pass of a folded path: nodes beyond the localiser's window would never count as reached)
+    target = min(int(progress) + horizon + 1, n - 1)
     cost = _expert_cost(grid, cfg)
     s = _free_cell_near(grid, cost, p)
     g = _free_cell_near(grid, cost, nodes[target])
