@@ -87,7 +87,7 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
                        "--seed", 2, "--out", d / "sim-bench"], d / "sim-bench" / "manifest.json"),
         Stage("verify the datasets", ["verify", d / "sim-scalenet"], None),
         Stage("cache frozen EfficientNet-Lite0 features (each frame encoded once)",
-              ["features", d / "sim-scalenet", d / "sim-policy"], None),
+              ["features", d / "sim-scalenet", d / "sim-policy", "--workers", workers], None),
         Stage("train MetricNet (CPU recipe, Lite0 features)",
               train("scalenet", p["scalenet_epochs"]) + ["--data", d / "sim-scalenet", "--out", r / "scalenet"],
               r / "scalenet" / "DONE"),

@@ -66,6 +66,25 @@ def test_cached_features_are_bit_identical_to_on_the_fly(cached, encoder):
     assert s["obs_feat"].shape == (4, 320, 3, 4) and s["goal_feat"].shape == (320, 3, 4)
 
 
+def test_parallel_cache_build_gives_the_same_bytes(cached, encoder, tmp_path):
+    """`features --workers 2`: shards encoded in two spawned processes, the same files as one process."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    work = tmp_path / "par"
+    shutil.copytree(cached, work, ignore=shutil.ignore_patterns("features"))
+    res = CliRunner().invoke(app, ["features", str(work), "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    one, two = cache_dir(cached, encoder.spec), cache_dir(work, encoder.spec)
+    names = sorted(p.name for p in one.glob("part-*"))
+    assert len(names) >= 4 and names == sorted(p.name for p in two.glob("part-*"))
+    for n in names:
+        assert (one / n).read_bytes() == (two / n).read_bytes(), n
+
+
 def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
     d = cache_dir(cached, encoder.spec)
     spec = json.loads((d / "spec.json").read_text())

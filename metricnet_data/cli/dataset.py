@@ -97,7 +97,9 @@ def index(dataset: Path = typer.Argument(...),
 def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (format v1)."),
              encoder: str = typer.Option("lite0", "--encoder", help="Frozen encoder: lite0 (installed with the package)."),
              input_size: str = typer.Option("128x96", "--input-size", help="WxH the 4:3 frame is resized to."),
-             force: bool = typer.Option(False, "--force", help="Re-encode every shard (a damaged cache).")):
+             force: bool = typer.Option(False, "--force", help="Re-encode every shard (a damaged cache)."),
+             workers: int = typer.Option(1, "--workers", min=1,
+                                         help="Processes encoding shards in parallel (same bytes as one).")):
     """Encode every frame once with a frozen encoder and cache the features beside the shards (resumable)."""
     from ..training.features import FrameEncoder, build_cache
 
@@ -107,7 +109,7 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
         raise typer.BadParameter(f"--input-size {input_size!r}: expected WxH, e.g. 128x96")
     enc = FrameEncoder(encoder, (w, h))
     for d in dataset:
-        out = build_cache(d, enc, say=console.print, force=force)
+        out = build_cache(d, enc, say=console.print, force=force, workers=workers)
         console.print(f"{d}: {encoder} features {enc.spec.key} in {out}")
 
 

@@ -42,10 +42,12 @@ def feature_config(model_cfg: dict) -> dict | None:
     return dict(f) if f else None
 
 
-def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: bool = True, force: bool = False) -> Path:
+def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: bool = True, force: bool = False,
+                workers: int = 1) -> Path:
     """Encode every frame of the dataset ``root`` not yet cached; returns the cache folder. Resumable.
 
-    ``force`` re-encodes every shard (a damaged cache that ``verify`` reports)."""
+    ``force`` re-encodes every shard (a damaged cache that ``verify`` reports). ``workers`` > 1 encodes shards in
+    that many processes, each one frame at a time on one thread: the same bytes as one process (tested)."""
     root = Path(root)
     manifest = dataset_manifest(root)
     spec = encoder.spec
@@ -63,14 +65,68 @@ def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: boo
     # when the cores are shared: 24 frames/s on 1 thread vs 0.3 on 2 under load, measured)
     torch.set_num_threads(1)
     try:
-        return _build(root, encoder, out, layout, spec, todo, say)
+        return _build(root, encoder, out, layout, spec, todo, say, max(1, int(workers)))
     finally:
         torch.set_num_threads(threads)
 
 
-def _build(root, encoder, out, layout, spec, todo, say):
+_WORKER_ENCODERS: dict = {}
+
+
+def _encode_shard_job(job) -> int:
+    """One shard in a worker process (its own encoder and reader); returns the frames encoded."""
+    root, enc_args, out, sh = job
+    torch.set_num_threads(1)
+    if enc_args not in _WORKER_ENCODERS:
+        _WORKER_ENCODERS[enc_args] = FrameEncoder(enc_args[0], enc_args[1], enc_args[2])
+    from ..store.shard_reader import ShardReader
+
+    reader = ShardReader(root, max_open=1)
+    try:
+        return _encode_shard(Path(root), _WORKER_ENCODERS[enc_args], Path(out), DatasetLayout(root), reader, sh)
+    finally:
+        reader.close() if hasattr(reader, "close") else None
+
+
+def _encode_shard(root, encoder, out, layout, reader, sh, advance=None) -> int:
+    """Encode one shard's frames and write its features and record (atomically); returns the frames encoded."""
+    from ..store.shard_reader import read_poses
+
+    name = sh["file"]
+    record = out / (Path(name).stem + ".json")
+    if record_current(out, sh):
+        return 0
+    poses = read_poses(layout.shards_dir / name, name)
+    feats, index, row = [], {}, 0
+    for tp in poses:
+        for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)):
+            try:
+                feats.append(encoder.encode_jpeg(data).numpy())
+            except ValueError as e:
+                raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}: {e}; run "
+                                   f"`metricnet-data verify {root}`") from e
+            if advance is not None:
+                advance()
+        index[tp.traj_id] = [row, tp.num_frames]
+        row += tp.num_frames
+    arr = np.stack(feats) if feats else np.zeros((0, 0), dtype=np.float16)
+    final = out / (Path(name).stem + ".npy")
+    tmp = final.with_name(final.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.save(f, arr, allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, final)
+    fsync_dir(out)
+    atomic_write_json(record, {"file": final.name, "bytes": final.stat().st_size,
+                               "sha256": file_sha256(final), "shape": list(arr.shape),
+                               "shard_sha256": sh.get("sha256"), "trajectories": index})
+    return row
+
+
+def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
     from ..progress import bar
-    from ..store.shard_reader import ShardReader, read_poses
+    from ..store.shard_reader import ShardReader
 
     import time
 
@@ -91,38 +147,23 @@ def _build(root, encoder, out, layout, spec, todo, say):
         reader = ShardReader(root, max_open=2)
         total = sum(int(sh.get("frames", 0)) for sh in todo)
         if say:
-            say(f"caching {spec.encoder} features of {root} ({total} frames) in {out}")
+            say(f"caching {spec.encoder} features of {root} ({total} frames) in {out}"
+                + (f" with {workers} worker processes" if workers > 1 and len(todo) > 1 else ""))
         with bar(f"features {root.name}", total=total) as b:
-            for sh in todo:
-                name = sh["file"]
-                record = out / (Path(name).stem + ".json")
-                if record_current(out, sh):
-                    continue
-                poses = read_poses(layout.shards_dir / name, name)
-                feats, index, row = [], {}, 0
-                for tp in poses:
-                    for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)):
-                        try:
-                            feats.append(encoder.encode_jpeg(data).numpy())
-                        except ValueError as e:
-                            raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}: {e}; run "
-                                               f"`metricnet-data verify {root}`") from e
+            if workers > 1 and len(todo) > 1:
+                import multiprocessing as mp
+                from concurrent.futures import ProcessPoolExecutor
+
+                enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None))
+                jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
+                with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
+                    for n in pool.map(_encode_shard_job, jobs):
                         if b is not None:
-                            b.advance()
-                    index[tp.traj_id] = [row, tp.num_frames]
-                    row += tp.num_frames
-                arr = np.stack(feats) if feats else np.zeros((0, 0), dtype=np.float16)
-                final = out / (Path(name).stem + ".npy")
-                tmp = final.with_name(final.name + f".tmp{os.getpid()}")
-                with open(tmp, "wb") as f:
-                    np.save(f, arr, allow_pickle=False)
-                    f.flush()
-                    os.fsync(f.fileno())
-                os.replace(tmp, final)
-                fsync_dir(out)
-                atomic_write_json(record, {"file": final.name, "bytes": final.stat().st_size,
-                                           "sha256": file_sha256(final), "shape": list(arr.shape),
-                                           "shard_sha256": sh.get("sha256"), "trajectories": index})
+                            b.advance(n)
+            else:
+                for sh in todo:
+                    _encode_shard(root, encoder, out, layout, reader, sh,
+                                  advance=(b.advance if b is not None else None))
         reader.close() if hasattr(reader, "close") else None
     finally:
         lock.release()
