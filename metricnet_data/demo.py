@@ -56,6 +56,9 @@ class Stage:
     seconds: float = 0.0
     status: str = "pending"
     outputs: list[Path] = field(default_factory=list)
+    # consecutive stages of one group run at the same time, each on one thread (the three trainings: one core
+    # each beats three processes fighting over every core, and the demo's wall time is the longest of them)
+    group: str | None = None
 
 
 def _cli(*args) -> list[str]:
@@ -90,12 +93,13 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
               ["features", d / "sim-scalenet", d / "sim-policy", "--workers", workers], None),
         Stage("train MetricNet (CPU recipe, Lite0 features)",
               train("scalenet", p["scalenet_epochs"]) + ["--data", d / "sim-scalenet", "--out", r / "scalenet"],
-              r / "scalenet" / "DONE"),
+              r / "scalenet" / "DONE", group="train"),
         Stage("train NoMaD (CPU recipe, Lite0 features)",
-              train("nomad", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "nomad"], r / "nomad" / "DONE"),
+              train("nomad", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "nomad"], r / "nomad" / "DONE",
+              group="train"),
         Stage("train FlowNav (CPU recipe, Lite0 features)",
               train("flownav", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "flownav"],
-              r / "flownav" / "DONE"),
+              r / "flownav" / "DONE", group="train"),
         Stage("eval: oracle policy with oracle / constant / MetricNet scale (the harness, and the scale alone)",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
                "--scale", "constant", "--scale", sc, "--control", "position", "--control", "velocity", *ev,
@@ -131,26 +135,31 @@ def run_demo(out: str | Path = "demo-out", workers: int = 2, fresh: bool = False
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env.setdefault("METRICNET_PROGRESS", "1")
     t_all = time.perf_counter()
-    for i, st in enumerate(stages, 1):
-        cmd = _cli(*st.args)
-        shown = "metricnet-data " + " ".join(shlex.quote(str(a)) for a in st.args)
-        console.rule(f"[bold]{i}/{len(stages)} {st.name}")
-        if st.done_when is not None and st.done_when.exists():
-            st.status = "reused"
-            console.print(f"already done ({st.done_when}); skipping", highlight=False)
+    i = 0
+    while i < len(stages):
+        batch = [stages[i]]
+        while stages[i].group and i + len(batch) < len(stages) and stages[i + len(batch)].group == stages[i].group:
+            batch.append(stages[i + len(batch)])
+        run = []
+        for k, st in enumerate(batch, i + 1):
+            console.rule(f"[bold]{k}/{len(stages)} {st.name}")
+            if st.done_when is not None and st.done_when.exists():
+                st.status = "reused"
+                console.print(f"already done ({st.done_when}); skipping", highlight=False)
+                continue
+            if st.args[0] == "train" and "--resume" not in st.args:
+                folder = Path(st.args[st.args.index("--out") + 1])
+                if (folder / "last").exists():  # an interrupted training: continue from its last checkpoint
+                    st.args = st.args + ["--resume"]
+            console.print(f"$ {_shown(st)}", highlight=False, soft_wrap=True)
+            run.append(st)
+        i += len(batch)
+        if not run:
             continue
-        console.print(f"$ {shown}", highlight=False, soft_wrap=True)
-        t0 = time.perf_counter()
-        rc = subprocess.run(cmd, env=env).returncode
-        st.seconds = time.perf_counter() - t0
-        if rc not in (0, 3):
-            st.status = f"failed (exit {rc})"
-            console.print(f"[red]stage failed with exit status {rc}[/red]: {shown}", highlight=False)
+        rc = _run_stages(run, env)
+        if rc:
             _write_index(out, stages, time.perf_counter() - t_all)
             return rc
-        st.status = "ok" if rc == 0 else "ok (some sources rejected)"
-        if st.args[0] == "train":
-            (Path(st.args[st.args.index("--out") + 1]) / "DONE").write_text("finished\n")
     total = time.perf_counter() - t_all
     page = _write_index(out, stages, total)
     console.rule("[bold green]demo finished")
@@ -158,6 +167,54 @@ def run_demo(out: str | Path = "demo-out", workers: int = 2, fresh: bool = False
     for label, path in _where(out):
         console.print(f"  {label:<34} {path}", highlight=False)
     return 0
+
+
+def _shown(st: Stage) -> str:
+    return "metricnet-data " + " ".join(shlex.quote(str(a)) for a in st.args)
+
+
+def _finish(st: Stage, rc: int) -> int:
+    if rc not in (0, 3):
+        st.status = f"failed (exit {rc})"
+        console.print(f"[red]stage failed with exit status {rc}[/red]: {_shown(st)}", highlight=False)
+        return rc
+    st.status = "ok" if rc == 0 else "ok (some sources rejected)"
+    if st.args[0] == "train":
+        (Path(st.args[st.args.index("--out") + 1]) / "DONE").write_text("finished\n")
+    return 0
+
+
+def _run_stages(run: list[Stage], env: dict) -> int:
+    """Run one stage, or a group at once (one thread each, their output to a log beside the run); the first
+    failure's exit status, else 0."""
+    if len(run) == 1:
+        st = run[0]
+        t0 = time.perf_counter()
+        rc = subprocess.run(_cli(*st.args), env=env).returncode
+        st.seconds = time.perf_counter() - t0
+        return _finish(st, rc)
+    one = {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "METRICNET_PROGRESS": "0"}
+    procs = []
+    for st in run:
+        out = Path(st.args[st.args.index("--out") + 1]) if "--out" in st.args else None
+        log_path = (out.parent / f"{out.name}.log") if out is not None else None
+        if log_path is not None:
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(log_path, "w") if log_path is not None else None
+        console.print(f"started in parallel: {st.name}" + (f" (log: {log_path})" if log_path else ""), highlight=False)
+        procs.append((st, subprocess.Popen(_cli(*st.args), env=one, stdout=fh, stderr=subprocess.STDOUT), fh,
+                      time.perf_counter(), log_path))
+    first = 0
+    for st, proc, fh, t0, log_path in procs:
+        rc = proc.wait()
+        st.seconds = time.perf_counter() - t0
+        if fh is not None:
+            fh.close()
+        if rc not in (0, 3) and log_path is not None:
+            tail = log_path.read_text(errors="replace").splitlines()[-15:]
+            console.print("\n".join(tail), highlight=False, markup=False)
+        first = first or _finish(st, rc)
+    return first
 
 
 def _where(out: Path) -> list[tuple[str, Path]]:

@@ -32,3 +32,11 @@ def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
     assert run_demo(out, workers=1, quick=True) == 0
     again = json.loads((out / "demo.json").read_text())
     assert {s["stage"] for s in again if s["status"] == "reused"} >= {s["stage"] for s in stages[:3]}
+    # an interrupted training (its checkpoint written, no DONE marker) continues with --resume instead of
+    # refusing the existing run folder
+    (out / "runs" / "flownav" / "DONE").unlink()
+    assert run_demo(out, workers=1, quick=True) == 0
+    third = {s["stage"]: s for s in json.loads((out / "demo.json").read_text())}
+    fl = next(s for name, s in third.items() if name.startswith("train FlowNav"))
+    assert fl["status"] == "ok" and "--resume" in fl["command"]
+    assert (out / "runs" / "flownav" / "DONE").exists()
