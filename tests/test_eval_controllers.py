@@ -135,3 +135,50 @@ def test_velocity_control_cuts_the_corner_position_control_does_not():
     vel = run_episode(ep, _NarrowL(), topo, Condition("oracle", "constant", "velocity"), cfg, seed=0)
     assert pos.success and not pos.collided
     assert vel.collided and vel.fraction < 0.6
+
+
+class _Corridor:
+    """An open straight corridor whose frames say where they were taken (pixel value = 10 x position in metres)."""
+
+    def render(self, x, y, yaw):
+        return np.full((8, 8, 3), int(round(10 * x)), np.uint8), np.ones((8, 8), np.float32)
+
+    def collides(self, x, y, r=0.17):
+        return False
+
+
+class _Straight:
+    """A stand-in policy: straight ahead, mean step 1; it records where each context frame was taken."""
+
+    kind = "nomad"
+
+    def __init__(self):
+        self.seen = []
+
+    def sample(self, context, goal, num_samples, guidance=None, generator=None):
+        self.seen.append([int(f[0, 0, 0]) / 10 for f in context])
+        wp = np.stack([np.arange(1, 9, dtype=np.float32), np.zeros(8, np.float32)], 1)
+        return np.repeat(wp[None], num_samples, 0)
+
+
+@pytest.mark.parametrize("control", ["position", "velocity"])
+def test_context_frames_are_spaced_like_the_waypoints_as_in_training(control):
+    """Training's context frames are t - c * stride: spaced like the waypoints. The loop keeps that: under position
+    control (1 m a step at 0.25 m per waypoint) a frame at every waypoint passed; under velocity control
+    (0.05 m a step) frames picked 0.25 m apart from the history. ``context="steps"`` is the former loop."""
+    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.episodes import Episode
+
+    pts = np.array([(x, 0.0) for x in np.arange(0, 12.0, 0.25)])
+    ep = Episode("line", "-", pts, np.zeros(len(pts)), {}, {"kind": "toy"}, np.array([0.0, 0.0, 0.0]))
+    topo = [np.zeros((8, 8, 3), np.uint8)] * len(pts)
+    cond = Condition("stub", "constant-renorm:0.25", control)
+    steps = 6 if control == "position" else 40
+    pol = _Straight()
+    run_episode(ep, _Corridor(), topo, cond, LoopConfig(max_steps=steps), seed=0, policy=pol)
+    last = pol.seen[-1]
+    assert np.allclose(np.diff(last), 0.25, atol=0.051), pol.seen  # 0.25 m apart, the newest last
+    old = _Straight()
+    run_episode(ep, _Corridor(), topo, cond, LoopConfig(max_steps=steps, context="steps"), seed=0, policy=old)
+    gap = 1.0 if control == "position" else 0.05  # the former loop: one frame per control step
+    assert np.allclose(np.diff(old.seen[-1]), gap, atol=0.051), old.seen

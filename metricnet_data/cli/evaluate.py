@@ -94,6 +94,9 @@ def sim(
                                help="time: --budget-factor x path length / v_max of simulated time (both controllers "
                                     "could finish); steps: --max-steps (500) steps."),
     budget_factor: float = typer.Option(2.0, "--budget-factor", help="Time budget in units of path length / v_max."),
+    context: str = typer.Option("distance", "--context",
+                                help="Policy context frames: distance (spaced like the waypoints, as in training; a "
+                                     "frame at every executed waypoint) or steps (the last 4 control steps)."),
     seeds: int = typer.Option(5, "--seeds", help="Seeds per episode (0..N-1)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps",
                                             help="Step cap (default: 500 with --budget steps, none with time)."),
@@ -148,6 +151,8 @@ def sim(
         fail(f"--budget must be {' or '.join(BUDGETS)}, got {budget!r}")
     if executor not in ("local", "ray"):
         fail(f"--executor must be local or ray, got {executor!r}")
+    if context not in ("distance", "steps"):
+        fail(f"--context must be distance or steps, got {context!r}")
     if seeds < 1 or (max_steps is not None and max_steps < 1) or workers < 1 or budget_factor <= 0:
         fail("--seeds, --max-steps and --workers must be at least 1, --budget-factor positive")
     if not 0 <= goal_waypoint <= 7:
@@ -191,6 +196,7 @@ def sim(
         control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max, target_index=target_index),
         metricnav=MetricNavConfig(num_samples=samples, goal_waypoint=goal_waypoint),
         depth_source=depth_source,
+        context=context,
     )
     console.print(f"{len(eps)} episodes x {seeds} seeds x {len(conds)} conditions x {len(mode)} mode(s), "
                   + ("Ray tasks" if executor == "ray" else f"{workers} worker(s)") + f"; {base.describe_budget()}")

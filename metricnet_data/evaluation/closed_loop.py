@@ -126,6 +126,10 @@ class LoopConfig:
     # "sim" (the renderer's ground truth: the ablation, labelled "sim depth" everywhere)
     depth_source: str = "model"
     record_path: bool = True
+    # the context frames: "distance" (default) = the 4 frames the robot saw at the last step's waypoint spacing
+    # apart along its path (training's context frames are spaced as its waypoints: t - c * stride), a frame
+    # rendered at every executed waypoint; "steps" = the frames of the last 4 control steps (the former loop)
+    context: str = "distance"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -541,6 +545,51 @@ def _collider(world):
     return collides
 
 
+class FrameHistory:
+    """Frames the robot saw, by distance travelled; ``context`` picks them ``spacing`` apart, as training did."""
+
+    def __init__(self, keep: int = 64):
+        self.d: list[float] = []
+        self.f: list[np.ndarray] = []
+        self.keep = int(keep)
+
+    def add(self, distance: float, frame: np.ndarray) -> None:
+        if self.d and distance <= self.d[-1] + 1e-9:  # no motion since the last frame: the newer view wins
+            self.d[-1], self.f[-1] = max(self.d[-1], float(distance)), frame
+        else:
+            self.d.append(float(distance))
+            self.f.append(frame)
+        if len(self.d) > self.keep:
+            del self.d[0], self.f[0]
+
+    def context(self, now: float, spacing: float, n: int = 4) -> list[np.ndarray]:
+        """n frames, oldest first, the current last: for each target distance now - k * spacing, the latest frame
+        seen at or before it (the oldest kept one before the start)."""
+        from bisect import bisect_right
+
+        out = []
+        for k in range(n - 1, -1, -1):
+            i = bisect_right(self.d, now - k * spacing + 1e-6) - 1
+            out.append(self.f[max(i, 0)])
+        return out
+
+
+def waypoint_poses(path: np.ndarray, steps: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """(distance along the motion, pose) where a position-control motion passed its intermediate waypoints (their
+    step lengths ``steps``): the first pose of ``path`` at or beyond each cumulative length."""
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) < 2 or len(steps) == 0:
+        return []
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1))])
+    out = []
+    for d in np.cumsum(steps):
+        i = int(np.searchsorted(along, d - 1e-6))
+        if i >= len(path) - 1:
+            break
+        out.append((float(along[i]), path[i]))
+    return out
+
+
 def run_episode(
     episode,
     world: World,
@@ -569,6 +618,9 @@ def run_episode(
     start_index = loc.progress  # nodes within the reach radius of the spawn: not progress the robot made
     spacing = episode.spacing
     context: deque = deque(maxlen=4)
+    seen = FrameHistory()  # frames by distance travelled, for context frames spaced like the training's
+    ctx_spacing = float(spacing)  # until the first plan: the topomap's spacing
+    by_distance = cfg.context == "distance" and not getattr(policy, "privileged", False)
     poses = [pose.copy()]
     distance, collided, collision_step, steps = 0.0, False, None, 0
     nav = cfg.mode == "navigation"
@@ -598,7 +650,11 @@ def run_episode(
             for _ in range(3):
                 context.append(rgb)
         context.append(rgb)
-        ctx_frames = list(context)
+        if by_distance:
+            seen.add(distance, rgb)
+            ctx_frames = seen.context(distance, ctx_spacing, 4)
+        else:
+            ctx_frames = list(context)
         goal = topomap[min(loc.closest + cfg.goal_offset, len(nodes) - 1)] if nav else None
         ahead = true_path_ahead(nodes, loc.progress, pose, spacing, 8, cfg.window)
         if getattr(policy, "privileged", False):
@@ -613,6 +669,15 @@ def run_episode(
         tm["plan"] += t_c - t_b
         motion = execute(cond.control, pose, metric, ctl, collides)
         tm["control"] += clock() - t_c
+        if by_distance:
+            steps_m = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], metric[: ctl.target_index + 1]]), axis=0), axis=1)
+            if steps_m.size and float(steps_m.mean()) > 1e-3:
+                ctx_spacing = float(steps_m.mean())
+            if cond.control == "position" and not motion.collided:  # a frame at each waypoint passed on the way
+                t_r = clock()
+                for d_at, p_at in waypoint_poses(motion.path, steps_m[:-1]):
+                    seen.add(distance + d_at, world.render(float(p_at[0]), float(p_at[1]), float(p_at[2]))[0])
+                tm["render"] += clock() - t_r
         steps = step + 1
         sim_time += motion.duration
         distance += motion.distance
