@@ -39,8 +39,9 @@ PROFILE = {
     "scalenet_strides": "1-5",
 }
 # `metricnet-data demo --profile full`: about an hour on 2 cores; the README's measured table.
+# 16 unseen episodes x 3 seeds: the "at least 8 episodes x 3 seeds" with room to spare, within the hour
 FULL = dict(PROFILE, scalenet_trajectories=480, policy_trajectories=480, per_scene=2, bench_trajectories=16,
-            bench_max_geodesic_m=20.0, seeds=5, metricnav_samples=16, nomad_epochs=16, scalenet_epochs=6)
+            bench_max_geodesic_m=20.0, seeds=3, metricnav_samples=16, nomad_epochs=16, scalenet_epochs=6)
 # A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
 QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
              bench_trajectories=2, bench_per_scene=1, seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
