@@ -32,19 +32,22 @@ PROFILE = {
     "bench_per_scene": 1,
     "bench_max_geodesic_m": 9.0,
     "seeds": 2,
+    "guided_seeds": 1,  # NaviDiffusor and MetricNav sample K trajectories a step: the demo's costliest stage
     "max_steps": None,
     "metricnav_samples": 8,
-    "nomad_epochs": 12,
-    "scalenet_epochs": 4,
+    "nomad_epochs": 8,  # the policies' held-out action loss stops falling after about 8 epochs at this size
+    "scalenet_epochs": 3,
     "scalenet_strides": "1-5",
 }
 # `metricnet-data demo --profile full`: about an hour on 2 cores; the README's measured table.
-# 16 unseen episodes x 3 seeds: the issue's "at least 8 episodes x 3 seeds" with room to spare, within the hour
-FULL = dict(PROFILE, scalenet_trajectories=480, policy_trajectories=480, per_scene=2, bench_trajectories=16,
-            bench_max_geodesic_m=20.0, seeds=3, metricnav_samples=16, nomad_epochs=16, scalenet_epochs=6)
+# 16 unseen episodes x 3 seeds (the issue's "at least 8 episodes x 3 seeds"), 2x the MetricNet data and 4x the
+# policy data, within about an hour on 2 cores
+FULL = dict(PROFILE, scalenet_trajectories=240, policy_trajectories=480, per_scene=2, bench_trajectories=16,
+            bench_max_geodesic_m=20.0, seeds=3, guided_seeds=3, metricnav_samples=8, nomad_epochs=10,
+            scalenet_epochs=4)
 # A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
 QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
-             bench_trajectories=2, bench_per_scene=1, seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
+             bench_trajectories=2, bench_per_scene=1, seeds=1, guided_seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
              scalenet_epochs=1)
 PROFILES = {"default": PROFILE, "full": FULL, "quick": QUICK}
 
@@ -73,6 +76,7 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     synth = ["synth", "--scenes", "procedural", "--image-size", p["image_size"], "--workers", workers]
     steps = ["--max-steps", p["max_steps"]] if p["max_steps"] else []
     ev = ["--seeds", p["seeds"], *steps, "--workers", workers]
+    ev_guided = ["--seeds", p["guided_seeds"], *steps, "--workers", workers]
     sc = f"scalenet:{r / 'scalenet'}"
     train = lambda kind, epochs: ["train", kind, "--config", f"{kind}-cpu", "--set", f"train.epochs={epochs}"]  # noqa: E731
     return [
@@ -112,7 +116,7 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
         Stage("eval: NaviDiffusor and MetricNav (NoMaD + guidance; simulator depth, no depth weights here)",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", sc,
                "--guidance", "navidiffusor", "--guidance", "metricnav", "--control", "velocity", "--control", "position",
-               "--depth-source", "sim", "--samples", p["metricnav_samples"], *ev, "--out", e / "guided"],
+               "--depth-source", "sim", "--samples", p["metricnav_samples"], *ev_guided, "--out", e / "guided"],
               e / "guided" / "results.csv"),
         Stage("combine the evaluations into the paper's table",
               ["eval", "combine", e / "oracle", e / "policies", e / "guided", "--out", e / "all"], None),
