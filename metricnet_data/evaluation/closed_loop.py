@@ -386,10 +386,9 @@ def planned_path_ahead(
     path = np.concatenate([p[None], cells[1:], nodes[target + 1:]], axis=0)
     w = max(1, int(round(cfg.smoothing_m / grid.cell)))
     if len(path) > 2 * w + 1:  # the grid's 8-connected staircase, smoothed where that keeps the clearance
-        pad = np.concatenate([np.repeat(path[:1], w, 0), path, np.repeat(path[-1:], w, 0)])
-        ker = np.ones(2 * w + 1) / (2 * w + 1)
-        sm = np.stack([np.convolve(pad[:, k], ker, mode="valid") for k in range(2)], 1)
-        sm[0], sm[-1] = path[0], path[-1]
+        from ..sim.navgrid import moving_average_path
+
+        sm = moving_average_path(path, w)
         keep = grid.clearance(sm[:, 0], sm[:, 1]) >= np.minimum(
             grid.clearance(path[:, 0], path[:, 1]), cfg.robot_radius + 0.5 * cfg.prefer_m)
         path = np.where(keep[:, None], sm, path)

@@ -250,10 +250,7 @@ class NavGrid:
         w = max(1, int(round(self.cfg["smoothing_m"] / self.cell)))
         if len(path) < 3 or w < 2:
             return path
-        pad = np.concatenate([np.repeat(path[:1], w, 0), path, np.repeat(path[-1:], w, 0)])
-        ker = np.ones(2 * w + 1) / (2 * w + 1)
-        sm = np.stack([np.convolve(pad[:, k], ker, mode="valid") for k in range(2)], 1)
-        sm[0], sm[-1] = path[0], path[-1]
+        sm = moving_average_path(path, w)
         need = self.cfg["robot_radius_m"] + 0.5 * self.cfg["margin_m"]
         ok = self.clearance(sm[:, 0], sm[:, 1]) >= need
         return np.where(ok[:, None], sm, path)
@@ -278,6 +275,15 @@ class NavGrid:
             g = cand[rng.integers(len(cand))]
             return self.to_world(s), self.to_world(g), float(geo[g[0], g[1]])
         raise PathError(f"no start/goal pair at least {lo} m apart (geodesic) after {tries} tries")
+
+
+def moving_average_path(path: np.ndarray, w: int) -> np.ndarray:
+    """Each point the mean of the 2w + 1 around it (ends padded by repetition); the end points stay."""
+    pad = np.concatenate([np.repeat(path[:1], w, 0), path, np.repeat(path[-1:], w, 0)])
+    ker = np.ones(2 * w + 1) / (2 * w + 1)
+    sm = np.stack([np.convolve(pad[:, k], ker, mode="valid") for k in range(2)], 1)
+    sm[0], sm[-1] = path[0], path[-1]
+    return sm
 
 
 def resample_path(path: np.ndarray, spacing: float) -> np.ndarray:
