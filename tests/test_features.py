@@ -184,3 +184,51 @@ def test_an_undecodable_frame_in_training_names_shard_trajectory_and_frame(tmp_p
         img[t] = raw
     with pytest.raises(DatasetError, match=rf"trajectory {ds.traj_id(k)}, frame {t}"):
         ds[0]
+
+
+def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cached, tmp_path):
+    """`features --layer stride16`: Lite0 stopped after stage 5 (112 channels at 1/16), another cache key, the same
+    bytes as the closed loop's on-the-fly encoding, and a policy that reads it."""
+    import cv2
+
+    from metricnet_data.models.feature_policy import FeatureNoMaD
+    from metricnet_data.models.nomad import PolicyConfig
+
+    enc16 = FrameEncoder("lite0", SIZE, layer="stride16")
+    assert enc16.spec.channels == 112 and enc16.spec.grid() == (6, 8)
+    trunk = FrameEncoder("lite0", SIZE)
+    assert enc16.spec.key != trunk.spec.key  # a layer is another cache, never a stale one
+    out = build_cache(cached, enc16)
+    assert out == cache_dir(cached, enc16.spec) and out != cache_dir(cached, trunk.spec)
+    ds = MetricNetDataset([cached], "all", features=enc16.spec)
+    k, t, _s, _phi = ds.segment(2)
+    jpeg = ds.jpegs(k, [t])[0]
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    live = enc16.encode_rgb(rgb)
+    assert live.shape == (112, 6, 8) and torch.equal(ds[2]["feat"], live)
+    # the stride-16 map is the trunk's intermediate: running the rest of the blocks on it gives the trunk
+    from metricnet_data.models.lite0 import lite0_trunk, normalise_lite0
+
+    x = normalise_lite0(torch.from_numpy(np.ascontiguousarray(cv2.resize(rgb, SIZE).transpose(2, 0, 1)))[None])
+    y = lite0_trunk(enc16.net, x, "stride16")
+    with torch.no_grad():
+        for block in enc16.net._blocks[11:]:
+            y = block(y)
+    assert torch.allclose(y, lite0_trunk(enc16.net, x), atol=1e-5)
+    # a policy over the stride-16 cache, with the convolutional goal fusion
+    pol = PolicyDataset([cached], "all", features=enc16.spec, context=4, horizon=8)
+    s = pol[3]
+    assert s["obs_feat"].shape == (4, 112, 6, 8)
+    cfg = PolicyConfig.from_dict(dict(encoding=32, num_layers=1, num_heads=2, down_dims=[16, 32], unet_groups=4,
+                                      features={"encoder": "lite0", "input_size": list(SIZE), "layer": "stride16",
+                                                "goal_fusion": "conv"}))
+    model = FeatureNoMaD(cfg)
+    ctx = model.context(s["obs_feat"][None].float(), s["goal_feat"][None].float(), torch.zeros(1))
+    assert ctx.shape == (1, 32) and torch.isfinite(ctx).all()
+    for bad, match in [({"layer": "stride8"}, "stride8"), ({"goal_fusion": "attention"}, "goal_fusion"),
+                       ({"layer": "stride16", "head": "train"}, "trunk")]:
+        with pytest.raises(ValueError, match=match):
+            FeatureNoMaD(PolicyConfig.from_dict(dict(encoding=32, num_layers=1, num_heads=2, down_dims=[16, 32],
+                                                     unet_groups=4, features=dict(cfg.features, **bad))))
+    with pytest.raises(ValueError, match="stride8"):
+        FrameEncoder("lite0", SIZE, layer="stride8")

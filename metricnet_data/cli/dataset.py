@@ -97,6 +97,9 @@ def index(dataset: Path = typer.Argument(...),
 def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (format v1)."),
              encoder: str = typer.Option("lite0", "--encoder", help="Frozen encoder: lite0 (installed with the package)."),
              input_size: str = typer.Option("128x96", "--input-size", help="WxH the 4:3 frame is resized to."),
+             layer: str = typer.Option("trunk", "--layer",
+                                       help="Feature layer: trunk (320 ch at 1/32) or stride16 (112 ch at 1/16, the "
+                                            "policies' CPU recipes)."),
              force: bool = typer.Option(False, "--force", help="Re-encode every shard (a damaged cache)."),
              workers: int = typer.Option(1, "--workers", min=1,
                                          help="Processes encoding shards in parallel (same bytes as one).")):
@@ -107,7 +110,10 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
         w, h = (int(v) for v in input_size.lower().split("x"))
     except ValueError:
         raise typer.BadParameter(f"--input-size {input_size!r}: expected WxH, e.g. 128x96")
-    enc = FrameEncoder(encoder, (w, h))
+    try:
+        enc = FrameEncoder(encoder, (w, h), layer=layer)
+    except ValueError as e:
+        raise typer.BadParameter(str(e))
     for d in dataset:
         out = build_cache(d, enc, say=console.print, force=force, workers=workers)
         console.print(f"{d}: {encoder} features {enc.spec.key} in {out}")

@@ -105,7 +105,11 @@ def check_recipe_keys(kind: str, config, overrides: dict) -> None:
                 base.setdefault(sec, {})
                 for k, v in other[sec].items():
                     base[sec].setdefault(k, v)
-    unknown_keys(overrides, base, {"model.*"} if not base.get("model") else set(), f"{kind} recipe")
+    # the feature block's optional settings (models/feature_policy.py), which a recipe may leave at their defaults
+    optional = {"model.features.layer", "model.features.goal_fusion", "model.features.head", "model.features.weights"}
+    if not base.get("model"):
+        optional.add("model.*")
+    unknown_keys(overrides, base, optional, f"{kind} recipe")
 
 
 def check_train_values(cfg: dict) -> None:

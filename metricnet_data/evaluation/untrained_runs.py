@@ -38,7 +38,7 @@ def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = N
     if f:  # a cached-feature recipe: the handles encode frames with the same frozen encoder
         from ..training.features import FrameEncoder
 
-        spec = FrameEncoder(f.get("encoder", "lite0"), tuple(f.get("input_size", (128, 96)))).spec
+        spec = FrameEncoder.from_config(f).spec
         meta["features"] = dict(spec.to_dict(), key=spec.key)
     if kind != "scalenet":
         meta["action_normalisation"] = {"delta_min": [-2.5, -4.0], "delta_max": [5.0, 4.0]}

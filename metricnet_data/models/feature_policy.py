@@ -10,7 +10,11 @@ pixels are gone, so the CPU recipes fuse late, at the feature-map level; this is
 * observation tokens: per context frame, a 1x1 convolution (to ``obs_channels``) keeps the spatial layout
   (where the obstacles are), flattened and projected to ``encoding``;
 * goal token: the current and goal maps concatenated on channels (the pixel-level fusion moved to the feature
-  map: cell (i, j) of both frames side by side), a 1x1 convolution, GELU, flattened and projected;
+  map: cell (i, j) of both frames side by side), a 1x1 convolution, GELU (``goal_fusion: 1x1``) or a 1x1 and
+  two 3x3 convolutions (``goal_fusion: conv``: a cell compares its neighbourhood in both frames, which is how
+  the goal's direction shows), flattened and projected;
+* ``layer``: the cached Lite0 layer, ``trunk`` (320 channels at 1/32: 4x3 cells at 128x96) or ``stride16``
+  (112 at 1/16: 8x6 cells), see docs/cpu-recipes.md for what each gives;
 * the rest is NoMaD's: transformer with goal masking, the distance head, the 1-D U-Net and DDPM (NoMaD) or flow
   matching (FlowNav, with no depth token unless depth weights are given).
 """
@@ -21,14 +25,16 @@ import torch
 from torch import nn
 
 from .flownav import FlowNav
-from .lite0 import HEAD_CHANNELS, TRUNK_CHANNELS, Lite0Head
+from .lite0 import HEAD_CHANNELS, Lite0Head, layer_info
 from .metricnet import sinusoidal_table
 from .nomad import NoMaD, PolicyConfig, goal_masked_context
 
 
 def feature_grid(cfg: PolicyConfig) -> tuple[int, int]:
-    w, h = (cfg.features or {}).get("input_size", (128, 96))
-    return (int(h) + 31) // 32, (int(w) + 31) // 32
+    f = cfg.features or {}
+    w, h = f.get("input_size", (128, 96))
+    s = layer_info(f.get("layer", "trunk"))[2]
+    return (int(h) + s - 1) // s, (int(w) + s - 1) // s
 
 
 class FeatureGoalEncoder(nn.Module):
@@ -42,13 +48,25 @@ class FeatureGoalEncoder(nn.Module):
         gh, gw = feature_grid(cfg)
         oc, gc = int(f.get("obs_channels", 32)), int(f.get("goal_channels", 64))
         head = f.get("head", "none")
+        layer = f.get("layer", "trunk")
         if head not in ("none", "train"):
             raise ValueError(f"features.head must be none or train, got {head!r}")
+        if head == "train" and layer != "trunk":
+            raise ValueError(f"features.head: train needs features.layer: trunk (Lite0's head reads the trunk), "
+                             f"got {layer!r}")
         self.stem = Lite0Head() if head == "train" else nn.Identity()
-        ch = HEAD_CHANNELS if head == "train" else TRUNK_CHANNELS
+        ch = HEAD_CHANNELS if head == "train" else layer_info(layer)[1]
         self.obs_reduce = nn.Sequential(nn.Conv2d(ch, oc, 1), nn.GELU())
         self.obs_proj = nn.Linear(oc * gh * gw, E)
-        self.goal_reduce = nn.Sequential(nn.Conv2d(2 * ch, gc, 1), nn.GELU())
+        fusion = f.get("goal_fusion", "1x1")
+        if fusion == "1x1":
+            self.goal_reduce = nn.Sequential(nn.Conv2d(2 * ch, gc, 1), nn.GELU())
+        elif fusion == "conv":  # two 3x3 layers after the 1x1: a cell sees its neighbours in both frames
+            self.goal_reduce = nn.Sequential(nn.Conv2d(2 * ch, 2 * gc, 1), nn.GELU(),
+                                             nn.Conv2d(2 * gc, 2 * gc, 3, padding=1), nn.GELU(),
+                                             nn.Conv2d(2 * gc, gc, 3, padding=1), nn.GELU())
+        else:
+            raise ValueError(f"features.goal_fusion must be 1x1 or conv, got {fusion!r}")
         self.goal_proj = nn.Linear(gc * gh * gw, E)
         self.num_tokens = cfg.context + 1 + extra_tokens
         self.register_buffer("positions", sinusoidal_table(self.num_tokens, E)[None], persistent=False)

@@ -12,9 +12,18 @@ from .preprocess import crop_box
 
 
 class FrameEncoder:
-    """The frozen encoder of a FeatureSpec: JPEG bytes or RGB frames -> float16 (C, h, w) features."""
+    """The frozen encoder of a FeatureSpec: JPEG bytes or RGB frames -> float16 (C, h, w) features.
 
-    def __init__(self, encoder: str = "lite0", input_size: tuple[int, int] = (128, 96), weights: str | None = None):
+    ``layer``: ``trunk`` (320 channels at 1/32) or ``stride16`` (112 at 1/16), see models.lite0.LAYERS."""
+
+    @classmethod
+    def from_config(cls, f: dict) -> "FrameEncoder":
+        """The encoder a recipe's ``model.features`` block names."""
+        return cls(f.get("encoder", "lite0"), tuple(f.get("input_size", (128, 96))), f.get("weights"),
+                   f.get("layer", "trunk"))
+
+    def __init__(self, encoder: str = "lite0", input_size: tuple[int, int] = (128, 96), weights: str | None = None,
+                 layer: str = "trunk"):
         if encoder != "lite0":
             raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
                              "package) can be cached")
@@ -22,11 +31,14 @@ class FrameEncoder:
         if w % 32 or h % 32 or w < 32 or h < 32 or w * 3 != h * 4 or w > 1024:
             raise ValueError(f"feature input size {w}x{h}: must be 4:3 (the frames' crop), at most 1024 wide, with "
                              "both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
-        from .lite0 import load_lite0
+        from .lite0 import layer_info, load_lite0
 
+        layer_info(layer)  # a clear error before the weights load
         self.net, digest = load_lite0(weights)
         self.weights_file = weights
-        self.spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size))
+        self.layer = layer
+        self.spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size),
+                                layer=layer)
 
     def _prepare(self, rgb: np.ndarray) -> torch.Tensor:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
@@ -49,11 +61,11 @@ class FrameEncoder:
         x = self._prepare(rgb)
         threads = torch.get_num_threads()
         if threads == 1:
-            return lite0_trunk(self.net, x)[0].to(torch.float16)
+            return lite0_trunk(self.net, x, self.layer)[0].to(torch.float16)
         # always on one intra-op thread: the kernels (and so the bits) depend on the thread count
         torch.set_num_threads(1)
         try:
-            return lite0_trunk(self.net, x)[0].to(torch.float16)
+            return lite0_trunk(self.net, x, self.layer)[0].to(torch.float16)
         finally:
             torch.set_num_threads(threads)
 

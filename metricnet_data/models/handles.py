@@ -55,7 +55,7 @@ class _FeatureFrames:
         from .frame_encoder import FrameEncoder
 
         want = FeatureSpec.from_dict(spec)
-        self.encoder = FrameEncoder(want.encoder, want.input_size)
+        self.encoder = FrameEncoder(want.encoder, want.input_size, layer=want.layer)
         if self.encoder.spec.key != want.key:
             raise ValueError(
                 f"{what}: trained on {want.encoder} features {want.key} (weights sha256 {want.weights_sha256[:12]}...), "

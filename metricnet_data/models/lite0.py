@@ -30,6 +30,10 @@ LITE0_MEAN = 127.0
 LITE0_STD = 128.0
 TRUNK_CHANNELS = 320
 HEAD_CHANNELS = 1280
+# the cacheable feature layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the
+# input of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid
+# (8x6 cells at 128x96 instead of 4x3), which the policies need to see where things are (docs/cpu-recipes.md)
+LAYERS = {"trunk": (16, TRUNK_CHANNELS, 32), "stride16": (11, 112, 16)}
 
 
 def lite0_weights_path() -> Path:
@@ -77,11 +81,20 @@ def normalise_lite0(x_uint8: torch.Tensor) -> torch.Tensor:
     return (x_uint8.float() - LITE0_MEAN) / LITE0_STD
 
 
+def layer_info(layer: str) -> tuple[int, int, int]:
+    """(blocks, channels, stride) of a feature layer name; ValueError names the choices."""
+    if layer not in LAYERS:
+        raise ValueError(f"feature layer {layer!r}: use one of {', '.join(LAYERS)}")
+    return LAYERS[layer]
+
+
 @torch.no_grad()
-def lite0_trunk(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """Stem + MBConv blocks of Lite0 (no head): (B, 3, H, W) normalised -> (B, 320, ceil(H/32), ceil(W/32))."""
+def lite0_trunk(net: nn.Module, x: torch.Tensor, layer: str = "trunk") -> torch.Tensor:
+    """Stem + MBConv blocks of Lite0 (no head) up to ``layer``: (B, 3, H, W) normalised -> (B, C, H/s, W/s)
+    (``trunk``: 320 channels at 1/32; ``stride16``: 112 at 1/16)."""
+    blocks = layer_info(layer)[0]
     y = net._swish(net._bn0(net._conv_stem(x)))
-    for block in net._blocks:
+    for block in net._blocks[:blocks]:
         y = block(y)  # Lite0 has drop_connect_rate 0.2 but eval mode skips it
     return y
 

@@ -150,6 +150,10 @@ class MetricNet(nn.Module):
         if cfg.features:
             from .lite0 import HEAD_CHANNELS, Lite0Head
 
+            if cfg.features.get("layer", "trunk") != "trunk":
+                raise ValueError(f"MetricNet's feature recipe trains Lite0's head on the trunk: features.layer must "
+                                 f"be trunk, got {cfg.features.get('layer')!r}")
+
             # the encoder's trunk is frozen and cached; its 1x1 head (pretrained init, see load_pretrained) trains
             self.image_encoder = None
             self.feature_head = Lite0Head()

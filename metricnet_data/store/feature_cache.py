@@ -26,7 +26,7 @@ class FeatureSpec:
     encoder: str = "lite0"
     weights_sha256: str = ""
     input_size: tuple[int, int] = (128, 96)  # (width, height) the 4:3 centre crop is resized to
-    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32
+    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32; "stride16": 112 at 1/16 (models.lite0)
     dtype: str = "float16"
     preprocessing: dict = field(default_factory=lambda: {
         "decode": "cv2.imdecode full size, BGR -> RGB, EXIF orientation ignored",
@@ -54,10 +54,20 @@ class FeatureSpec:
         blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
+    def _layer(self) -> tuple[int, int, int]:
+        from ..models.lite0 import layer_info
+
+        return layer_info(self.layer)
+
+    @property
+    def channels(self) -> int:
+        return self._layer()[1]
+
     def grid(self) -> tuple[int, int]:
         """(h, w) of the feature map."""
         w, h = self.input_size
-        return (h + 31) // 32, (w + 31) // 32
+        s = self._layer()[2]
+        return (h + s - 1) // s, (w + s - 1) // s
 
 
 def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
@@ -135,7 +145,7 @@ class FeatureStore:
             except (OSError, ValueError) as e:
                 raise DatasetError(f"{self.dir / file}: unreadable feature array ({e}); rebuild with "
                                    f"`metricnet-data features {self.root}`") from None
-            want = (320, *self.spec.grid())
+            want = (self.spec.channels, *self.spec.grid())
             if a.dtype != np.float16 or a.ndim != 4 or tuple(a.shape[1:]) != want:
                 raise DatasetError(f"{self.dir / file}: a {a.dtype} array of shape {a.shape}, this cache holds "
                                    f"float16 (frames, {want[0]}, {want[1]}, {want[2]}); rebuild it with `metricnet-data "

@@ -78,7 +78,7 @@ def _encode_shard_job(job) -> int:
     root, enc_args, out, sh = job
     torch.set_num_threads(1)
     if enc_args not in _WORKER_ENCODERS:
-        _WORKER_ENCODERS[enc_args] = FrameEncoder(enc_args[0], enc_args[1], enc_args[2])
+        _WORKER_ENCODERS[enc_args] = FrameEncoder(*enc_args)
     from ..store.shard_reader import ShardReader
 
     reader = ShardReader(root, max_open=1)
@@ -154,7 +154,7 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
                 import multiprocessing as mp
                 from concurrent.futures import ProcessPoolExecutor
 
-                enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None))
+                enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None), spec.layer)
                 jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
                 with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
                     for n in pool.map(_encode_shard_job, jobs):

@@ -68,7 +68,7 @@ def prepare_features(roots: list[str], cfg: dict, say=print):
     f = feature_config(cfg.get("model") or {})
     if not f:
         return None
-    enc = FrameEncoder(f.get("encoder", "lite0"), tuple(f.get("input_size", (128, 96))), f.get("weights"))
+    enc = FrameEncoder.from_config(f)
     for r in roots:
         build_cache(r, enc, say=say)
     return enc.spec
