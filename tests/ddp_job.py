@@ -42,11 +42,12 @@ class Logged(torch.utils.data.Dataset):
         return getattr(self.ds, name)
 
 
-FEATURES = (320, 3, 4)  # the cached Lite0 trunk maps of a 128x96 frame (the CPU recipes)
+# the cached Lite0 maps of a 128x96 frame in the CPU recipes: MetricNet reads the trunk, the policies stride 16
+FEATURES = {"scalenet": (320, 3, 4), "policy": (112, 6, 8)}
 
 
 def datasets(kind: str, n: int):
-    f = FEATURES if kind.endswith("-features") else None
+    f = FEATURES["scalenet" if kind.startswith("scalenet") else "policy"] if kind.endswith("-features") else None
     if kind.startswith("scalenet"):
         return Logged(ToyScaleDataset(n, 32, seed=0, features=f)), None
     return Logged(ToyPolicyDataset(n, 32, seed=0, features=f)), None
