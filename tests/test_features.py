@@ -232,3 +232,49 @@ def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cach
                                                      unet_groups=4, features=dict(cfg.features, **bad))))
     with pytest.raises(ValueError, match="stride8"):
         FrameEncoder("lite0", SIZE, layer="stride8")
+
+
+def test_mirrored_samples_flip_every_frame_and_the_path(cached):
+    """`data.mirror`: a mirrored policy sample reads the mirrored cache (frames flipped left-right before encoding,
+    bit-identical to encoding the flipped frame) and negates the path's lateral axis; its other draws are the
+    plain sample's."""
+    import cv2
+
+    from metricnet_data.store.layout import DatasetError
+    from metricnet_data.training.run_data import build_datasets
+
+    plain = FrameEncoder("lite0", SIZE, layer="stride16")
+    mirrored = FrameEncoder.for_spec(plain.spec.mirrored())
+    assert mirrored.spec.is_mirrored and not plain.spec.is_mirrored
+    assert "mirror" not in plain.spec.preprocessing  # plain keys are what they were before mirroring existed
+    assert mirrored.spec.key != plain.spec.key and mirrored.spec.mirrored() == mirrored.spec
+    build_cache(cached, plain)
+    ds0 = PolicyDataset([cached], "train", features=plain.spec, negative_prob=0.0)
+    with pytest.raises(DatasetError, match="features"):  # the mirrored cache is not built yet: the fix is named
+        PolicyDataset([cached], "train", features=plain.spec, negative_prob=0.0, mirror=1.0)
+    build_cache(cached, mirrored)
+    ds1 = PolicyDataset([cached], "train", features=plain.spec, negative_prob=0.0, mirror=1.0)
+    for i in (0, 7, 19):
+        a, b = ds0[i], ds1[i]
+        pa, pb = ds0.plan(i), ds1.plan(i)
+        assert pb.mirror and not pa.mirror and (pa.goal_frame, pa.distance) == (pb.goal_frame, pb.distance)
+        assert torch.equal(b["waypoints"][:, 0], a["waypoints"][:, 0])
+        assert torch.equal(b["waypoints"][:, 1], -a["waypoints"][:, 1])
+        assert not torch.equal(b["obs_feat"], a["obs_feat"])
+    # the mirrored cache holds the flipped frames' features
+    k, t = ds1.plan(7).traj, ds1.plan(7).t
+    jpeg = ds1.jpegs(k, [t])[0]
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert torch.equal(ds1.feats(k, [t], True)[0], plain.encode_rgb(np.ascontiguousarray(rgb[:, ::-1])))
+    # the lateral range holds both signs, so a mirrored path normalises inside [-1, 1]
+    assert ds1.action_stats.min[1] == -ds1.action_stats.max[1]
+    assert float(ds1[7]["actions"].abs().max()) <= 1.0 + 1e-6
+    # the training set mirrors, the test set does not and normalises as the training set does
+    cfg = resolve_config("nomad", "nomad-cpu", {"data": {"mirror": 0.5}})
+    train_ds, test_ds = build_datasets("nomad", [str(cached)], cfg, features=plain.spec)
+    assert train_ds.mirror == 0.5 and test_ds.mirror == 0.0 and test_ds.action_stats == train_ds.action_stats
+    assert 0 < sum(train_ds.plan(i).mirror for i in range(len(train_ds))) < len(train_ds)
+    with pytest.raises(ValueError, match="policy augmentation"):
+        build_datasets("scalenet", [str(cached)], resolve_config("scalenet", "scalenet-cpu", {"data": {"mirror": 0.5}}))
+    with pytest.raises(ValueError, match="probability"):
+        PolicyDataset([cached], "train", features=plain.spec, mirror=1.5)

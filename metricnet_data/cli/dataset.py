@@ -100,6 +100,8 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
              layer: str = typer.Option("trunk", "--layer",
                                        help="Feature layer: trunk (320 ch at 1/32) or stride16 (112 ch at 1/16, the "
                                             "policies' CPU recipes)."),
+             mirror: bool = typer.Option(False, "--mirror",
+                                         help="Also cache the frames flipped left-right (the policies' data.mirror)."),
              force: bool = typer.Option(False, "--force", help="Re-encode every shard (a damaged cache)."),
              workers: int = typer.Option(1, "--workers", min=1,
                                          help="Processes encoding shards in parallel (same bytes as one).")):
@@ -114,9 +116,12 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
         enc = FrameEncoder(encoder, (w, h), layer=layer)
     except ValueError as e:
         raise typer.BadParameter(str(e))
+    encoders = [enc] + ([FrameEncoder.for_spec(enc.spec.mirrored())] if mirror else [])
     for d in dataset:
-        out = build_cache(d, enc, say=console.print, force=force, workers=workers)
-        console.print(f"{d}: {encoder} features {enc.spec.key} in {out}")
+        for e in encoders:
+            out = build_cache(d, e, say=console.print, force=force, workers=workers)
+            what = "mirrored features" if e.spec.is_mirrored else "features"
+            console.print(f"{d}: {encoder} {what} {e.spec.key} in {out}")
 
 
 @user_errors

@@ -22,8 +22,13 @@ class FrameEncoder:
         return cls(f.get("encoder", "lite0"), tuple(f.get("input_size", (128, 96))), f.get("weights"),
                    f.get("layer", "trunk"))
 
+    @classmethod
+    def for_spec(cls, spec: FeatureSpec, weights: str | None = None) -> "FrameEncoder":
+        """The encoder that makes ``spec``'s features (mirrored or not)."""
+        return cls(spec.encoder, tuple(spec.input_size), weights, spec.layer, spec.is_mirrored)
+
     def __init__(self, encoder: str = "lite0", input_size: tuple[int, int] = (128, 96), weights: str | None = None,
-                 layer: str = "trunk"):
+                 layer: str = "trunk", mirror: bool = False):
         if encoder != "lite0":
             raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
                              "package) can be cached")
@@ -37,14 +42,18 @@ class FrameEncoder:
         self.net, digest = load_lite0(weights)
         self.weights_file = weights
         self.layer = layer
-        self.spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size),
-                                layer=layer)
+        spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size),
+                           layer=layer)
+        self.mirror = bool(mirror)
+        self.spec = spec.mirrored() if mirror else spec
 
     def _prepare(self, rgb: np.ndarray) -> torch.Tensor:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an RGB uint8 image HxWx3, got {rgb.dtype} {rgb.shape}")
         x0, y0, w, h = crop_box(rgb.shape[1], rgb.shape[0])
         crop = rgb[y0:y0 + h, x0:x0 + w]
+        if self.mirror:
+            crop = np.ascontiguousarray(crop[:, ::-1])
         tw, th = self.spec.input_size
         if (w, h) != (tw, th):
             interp = cv2.INTER_AREA if (w > 2 * tw or h > 2 * th) else cv2.INTER_LINEAR

@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..store.feature_cache import LAYERS, layer_info  # noqa: F401  (the cacheable layers; re-exported)
 from .weights import WeightsError, load_strict, sha256_of
 
 LITE0_NAME = "efficientnet-lite0"
@@ -30,10 +31,6 @@ LITE0_MEAN = 127.0
 LITE0_STD = 128.0
 TRUNK_CHANNELS = 320
 HEAD_CHANNELS = 1280
-# the cacheable feature layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the
-# input of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid
-# (8x6 cells at 128x96 instead of 4x3), which the policies need to see where things are (docs/cpu-recipes.md)
-LAYERS = {"trunk": (16, TRUNK_CHANNELS, 32), "stride16": (11, 112, 16)}
 
 
 def lite0_weights_path() -> Path:
@@ -79,13 +76,6 @@ def load_lite0(path: str | Path | None = None) -> tuple[nn.Module, str]:
 def normalise_lite0(x_uint8: torch.Tensor) -> torch.Tensor:
     """uint8 (B, 3, H, W) RGB -> float32 (x - 127) / 128."""
     return (x_uint8.float() - LITE0_MEAN) / LITE0_STD
-
-
-def layer_info(layer: str) -> tuple[int, int, int]:
-    """(blocks, channels, stride) of a feature layer name; ValueError names the choices."""
-    if layer not in LAYERS:
-        raise ValueError(f"feature layer {layer!r}: use one of {', '.join(LAYERS)}")
-    return LAYERS[layer]
 
 
 @torch.no_grad()

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterable
 
@@ -17,6 +17,22 @@ from .layout import DatasetError, DatasetLayout, file_sha256
 
 
 FEATURE_VERSION = 1
+
+
+# the cacheable Lite0 layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the input
+# of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid (8x6 cells
+# at 128x96 instead of 4x3), which the policies need to see where things are (docs/cpu-recipes.md)
+LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16)}
+
+
+def layer_info(layer: str) -> tuple[int, int, int]:
+    """(blocks, channels, stride) of a feature layer name; ValueError names the choices."""
+    if layer not in LAYERS:
+        raise ValueError(f"feature layer {layer!r}: use one of {', '.join(LAYERS)}")
+    return LAYERS[layer]
+
+
+MIRROR = "horizontal: the 4:3 crop flipped left-right before the resize"
 
 
 @dataclass(frozen=True)
@@ -54,9 +70,16 @@ class FeatureSpec:
         blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
-    def _layer(self) -> tuple[int, int, int]:
-        from ..models.lite0 import layer_info
+    def mirrored(self) -> "FeatureSpec":
+        """The spec of the same frames flipped left-right before encoding (the policies' mirror augmentation):
+        another cache key, recorded in the preprocessing (absent from plain specs, so their keys do not change)."""
+        return replace(self, preprocessing=dict(self.preprocessing, mirror=MIRROR))
 
+    @property
+    def is_mirrored(self) -> bool:
+        return self.preprocessing.get("mirror") == MIRROR
+
+    def _layer(self) -> tuple[int, int, int]:
         return layer_info(self.layer)
 
     @property

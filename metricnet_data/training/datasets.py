@@ -61,6 +61,7 @@ class PolicyPlan:
     distance: int  # strided steps from t to the goal (max_goal_dist for negatives)
     negative: bool
     action_mask: bool
+    mirror: bool = False  # the sample seen in a mirror: every frame flipped left-right, the waypoints' y negated
 
 
 class _SegmentDataset(Dataset):
@@ -113,9 +114,10 @@ class _SegmentDataset(Dataset):
             raise DatasetError(f"{root}: shard {self._shards[self._traj_shard[k]]}, trajectory {self.traj_id(k)}, "
                                f"frame {frame}: {e}; run `metricnet-data verify {root}`") from None
 
-    def feats(self, k: int, frames: Sequence[int]) -> torch.Tensor:
-        """Cached float16 features (n, C, h, w) of frames of trajectory number k."""
-        arr = self._stores[int(self._traj_root[k])].frames(self.traj_id(k), frames)
+    def feats(self, k: int, frames: Sequence[int], mirror: bool = False) -> torch.Tensor:
+        """Cached float16 features (n, C, h, w) of frames of trajectory number k (of the mirrored frames)."""
+        stores = self._mirror_stores if mirror else self._stores
+        arr = stores[int(self._traj_root[k])].frames(self.traj_id(k), frames)
         return torch.from_numpy(np.ascontiguousarray(arr))
 
     # ---- index ----------------------------------------------------------------------------------------
@@ -359,9 +361,18 @@ class PolicyDataset(_SegmentDataset):
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 96,
                  context: int = 4, horizon: int = 8, max_goal_dist: int = 20, min_goal_dist: int = 0,
                  min_action_dist: int = 4, max_action_dist: int = 19, negative_prob: float = 0.05, seed: int = 0,
-                 action_stats: MinMax | dict | None = None, uint8_images: bool = False, features=None):
+                 action_stats: MinMax | dict | None = None, uint8_images: bool = False, features=None,
+                 mirror: float = 0.0):
         super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed,
                          uint8_images=uint8_images, features=features)
+        if not 0.0 <= float(mirror) <= 1.0:
+            raise ValueError(f"data.mirror must be a probability in [0, 1] (got {mirror})")
+        self.mirror = float(mirror)
+        self._mirror_stores = None
+        if features is not None and self.mirror > 0:
+            from .features import FeatureStore
+
+            self._mirror_stores = [FeatureStore(root, features.mirrored()) for root in self.roots]
         if not 0 <= min_goal_dist <= min(max_goal_dist, horizon):
             raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist and <= horizon (the distance every segment "
                              f"guarantees); got {min_goal_dist}, {max_goal_dist}, {horizon}")
@@ -374,6 +385,12 @@ class PolicyDataset(_SegmentDataset):
         self.max_action_dist = int(max_action_dist)
         self.negative_prob = float(negative_prob)
         self.action_stats, self.action_stats_source = self._action_stats(action_stats)
+        if self.mirror > 0 and self.action_stats_source != "given":
+            # a mirrored sample negates the lateral deltas: the lateral range must hold both signs
+            lo, hi = list(self.action_stats.min), list(self.action_stats.max)
+            m = max(abs(lo[1]), abs(hi[1]))
+            lo[1], hi[1] = -m, m
+            self.action_stats = MinMax(tuple(lo), tuple(hi), self.action_stats.count)
         self._build_negative_pools()
 
     def _action_stats(self, given) -> tuple[MinMax, str]:
@@ -399,6 +416,7 @@ class PolicyDataset(_SegmentDataset):
             "action_stats_source": self.action_stats_source,
             "max_goal_dist": self.max_goal_dist, "min_goal_dist": self.min_goal_dist,
             "action_distance": [self.min_action_dist, self.max_action_dist], "negative_prob": self.negative_prob,
+            "mirror": self.mirror,
         })
         return cfg
 
@@ -433,8 +451,9 @@ class PolicyDataset(_SegmentDataset):
             d = int(rng.integers(self.min_goal_dist, top + 1))
             frame = t + d * s
         mask = (not negative) and self.min_action_dist <= d <= self.max_action_dist
+        mirror = self.mirror > 0 and rng.random() < self.mirror  # drawn last: mirror 0 keeps the other draws
         return PolicyPlan(int(i), k, self.traj_id(k), t, s, context, g, self.traj_id(g), frame, d, bool(negative),
-                          bool(mask))
+                          bool(mask), bool(mirror))
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
@@ -444,9 +463,9 @@ class PolicyDataset(_SegmentDataset):
         if not p.negative and p.goal_frame not in frames:
             frames.append(p.goal_frame)  # read with the context frames; d = 0 reuses the current frame
         if self.features is not None:
-            fe = self.feats(p.traj, frames)
+            fe = self.feats(p.traj, frames, p.mirror)
             decoded = dict(zip(frames, fe))
-            goal = self.feats(p.goal_traj, [p.goal_frame])[0] if p.negative else decoded[p.goal_frame]
+            goal = self.feats(p.goal_traj, [p.goal_frame], p.mirror)[0] if p.negative else decoded[p.goal_frame]
             images = {"obs_feat": torch.stack([decoded[f] for f in p.context_frames]), "goal_feat": goal}
         else:
             decoded = {f: self.decode(p.traj, f, b, size) for f, b in zip(frames, self.jpegs(p.traj, frames))}
@@ -454,8 +473,13 @@ class PolicyDataset(_SegmentDataset):
                 goal = self.decode(p.goal_traj, p.goal_frame, self.jpegs(p.goal_traj, [p.goal_frame])[0], size)
             else:
                 goal = decoded[p.goal_frame]
+            if p.mirror:
+                decoded = {f: torch.flip(v, dims=[-1]) for f, v in decoded.items()}
+                goal = torch.flip(goal, dims=[-1])
             images = {"obs": torch.cat([decoded[f] for f in p.context_frames], dim=0), "goal": goal}
         wp = self.metric_waypoints(i) / self._seg_phi[i]
+        if p.mirror:
+            wp = wp * np.array([1.0, -1.0])
         actions = to_unit_range(deltas(wp), self.action_stats)
         return {
             **images,

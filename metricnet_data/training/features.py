@@ -154,7 +154,8 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
                 import multiprocessing as mp
                 from concurrent.futures import ProcessPoolExecutor
 
-                enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None), spec.layer)
+                enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None), spec.layer,
+                            spec.is_mirrored)
                 jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
                 with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
                     for n in pool.map(_encode_shard_job, jobs):
