@@ -278,3 +278,21 @@ def test_mirrored_samples_flip_every_frame_and_the_path(cached):
         build_datasets("scalenet", [str(cached)], resolve_config("scalenet", "scalenet-cpu", {"data": {"mirror": 0.5}}))
     with pytest.raises(ValueError, match="probability"):
         PolicyDataset([cached], "train", features=plain.spec, mirror=1.5)
+
+
+def test_features_cli_caches_the_layer_and_the_mirror(cached):
+    """The README's `metricnet-data features DATASET --layer stride16 --mirror`: both caches, each verified."""
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    r = CliRunner().invoke(app, ["features", str(cached), "--layer", "stride16", "--mirror"])
+    assert r.exit_code == 0, r.output
+    plain = FrameEncoder("lite0", SIZE, layer="stride16").spec
+    for spec in (plain, plain.mirrored()):
+        d = cache_dir(cached, spec)
+        assert json.loads((d / "spec.json").read_text())["key"] == spec.key
+    assert "mirrored features" in r.output
+    assert verify_dataset(cached, decode_images=False).ok
+    r = CliRunner().invoke(app, ["features", str(cached), "--layer", "stride8"])
+    assert r.exit_code != 0 and "stride8" in r.output and "Traceback" not in r.output
