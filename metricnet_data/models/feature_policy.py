@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from .flownav import FlowNav
+from ..store.feature_cache import layer_grid
 from .lite0 import HEAD_CHANNELS, Lite0Head, layer_info
 from .metricnet import sinusoidal_table
 from .nomad import NoMaD, PolicyConfig, goal_masked_context
@@ -32,9 +33,7 @@ from .nomad import NoMaD, PolicyConfig, goal_masked_context
 
 def feature_grid(cfg: PolicyConfig) -> tuple[int, int]:
     f = cfg.features or {}
-    w, h = f.get("input_size", (128, 96))
-    s = layer_info(f.get("layer", "trunk"))[2]
-    return (int(h) + s - 1) // s, (int(w) + s - 1) // s
+    return layer_grid(f.get("input_size", (128, 96)), f.get("layer", "trunk"))
 
 
 class FeatureGoalEncoder(nn.Module):

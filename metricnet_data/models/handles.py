@@ -55,7 +55,7 @@ class _FeatureFrames:
         from .frame_encoder import FrameEncoder
 
         want = FeatureSpec.from_dict(spec)
-        self.encoder = FrameEncoder(want.encoder, want.input_size, layer=want.layer)
+        self.encoder = FrameEncoder.for_spec(want)
         if self.encoder.spec.key != want.key:
             raise ValueError(
                 f"{what}: trained on {want.encoder} features {want.key} (weights sha256 {want.weights_sha256[:12]}...), "
@@ -83,10 +83,12 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     from ..store.feature_cache import FeatureSpec
 
     try:
-        k = FeatureSpec.from_dict(spec).key  # computed, never the recorded key: an edited spec is another encoder
+        fs = FeatureSpec.from_dict(spec)
+        k = fs.key  # computed, never the recorded key: an edited spec is another encoder
+        fs.grid(), fs.is_mirrored  # a known layer, a (w, h) size, a preprocessing mapping
     except (TypeError, ValueError, AttributeError) as e:
-        raise ValueError(f"{what}: meta.json's features entry is not a feature spec ({type(e).__name__}); the "
-                         "checkpoint is damaged") from None
+        raise ValueError(f"{what}: meta.json's features entry is not a feature spec ({type(e).__name__}: {e}); "
+                         "the checkpoint is damaged") from None
     if k not in _ENCODERS:
         _ENCODERS[k] = _FeatureFrames(spec, what)
     return _ENCODERS[k]

@@ -73,8 +73,10 @@ class MetricNetConfig:
     @property
     def image_tokens(self) -> int:
         if self.features:
-            w, h = self.features.get("input_size", (128, 96))
-            return ((int(h) + 31) // 32) * ((int(w) + 31) // 32)
+            from ..store.feature_cache import layer_grid
+
+            gh, gw = layer_grid(self.features.get("input_size", (128, 96)))  # the trunk (checked in MetricNet)
+            return gh * gw
         return efficientnet_feature_grid(self.image_size) ** 2
 
     @property

@@ -32,6 +32,13 @@ def layer_info(layer: str) -> tuple[int, int, int]:
     return LAYERS[layer]
 
 
+def layer_grid(input_size, layer: str = "trunk") -> tuple[int, int]:
+    """(h, w) cells of a layer's map for a (width, height) input (the stride's ceiling division)."""
+    w, h = (int(v) for v in input_size)
+    s = layer_info(layer)[2]
+    return (h + s - 1) // s, (w + s - 1) // s
+
+
 MIRROR = "horizontal: the 4:3 crop flipped left-right before the resize"
 
 
@@ -79,18 +86,13 @@ class FeatureSpec:
     def is_mirrored(self) -> bool:
         return self.preprocessing.get("mirror") == MIRROR
 
-    def _layer(self) -> tuple[int, int, int]:
-        return layer_info(self.layer)
-
     @property
     def channels(self) -> int:
-        return self._layer()[1]
+        return layer_info(self.layer)[1]
 
     def grid(self) -> tuple[int, int]:
         """(h, w) of the feature map."""
-        w, h = self.input_size
-        s = self._layer()[2]
-        return (h + s - 1) // s, (w + s - 1) // s
+        return layer_grid(self.input_size, self.layer)
 
 
 def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
