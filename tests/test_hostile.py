@@ -526,3 +526,24 @@ def test_bag_pipelines_split_reversals_by_default():
 
     for name in ("scand", "tartandrive", "sacson"):
         assert load_pipeline(name)["motion"]["reversals"] == "split"
+
+
+@pytest.mark.parametrize("entry, reason", [
+    ({"layer": "block99"}, "feature layer"),
+    ({"preprocessing": ["decode", "crop"]}, "preprocessing"),
+    ({"input_size": ["wide", "tall"]}, "invalid literal"),
+    ({"input_size": [100000, 75000]}, r"input size \[100000, 75000\]"),  # would size every frame at 90 GB
+    ({"input_size": [128]}, "input size"),
+    ({"dtype": "object"}, "dtype"),
+    ({"encoder": "evil"}, "feature encoder"),
+])
+def test_crafted_checkpoint_feature_entry(entry, reason):
+    """A checkpoint's meta.json 'features' entry sizes and builds the frame encoder of every eval step: a crafted
+    one is refused before anything is built or allocated, with the checkpoint named."""
+    from metricnet_data.models import handles
+    from metricnet_data.store.feature_cache import FeatureSpec
+
+    spec = dict(FeatureSpec(weights_sha256="0" * 64).to_dict(), **entry)
+    with pytest.raises(ValueError, match=reason) as e:
+        handles._feature_frames({"features": spec}, "runs/x/checkpoints/step-00000001")
+    assert "runs/x/checkpoints/step-00000001" in str(e.value) and "damaged" in str(e.value)

@@ -38,7 +38,8 @@ class FrameEncoder:
                              "both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
         from .lite0 import layer_info, load_lite0
 
-        layer_info(layer)  # a clear error before the weights load
+        layer_info(layer)  # clear errors before the weights load
+        FeatureSpec(encoder=encoder, input_size=tuple(int(v) for v in input_size), layer=layer).check()
         self.net, digest = load_lite0(weights)
         self.weights_file = weights
         self.layer = layer

@@ -83,10 +83,9 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     from ..store.feature_cache import FeatureSpec
 
     try:
-        fs = FeatureSpec.from_dict(spec)
+        fs = FeatureSpec.from_dict(spec).check()
         k = fs.key  # computed, never the recorded key: an edited spec is another encoder
-        fs.grid(), fs.is_mirrored  # a known layer, a (w, h) size, a preprocessing mapping
-    except (TypeError, ValueError, AttributeError) as e:
+    except (TypeError, ValueError, AttributeError, OverflowError) as e:
         raise ValueError(f"{what}: meta.json's features entry is not a feature spec ({type(e).__name__}: {e}); "
                          "the checkpoint is damaged") from None
     if k not in _ENCODERS:

@@ -39,6 +39,9 @@ def layer_grid(input_size, layer: str = "trunk") -> tuple[int, int]:
     return (h + s - 1) // s, (w + s - 1) // s
 
 
+MIN_INPUT, MAX_INPUT = 16, 2048  # pixels per side of a feature input (FeatureSpec.check)
+
+
 MIRROR = "horizontal: the 4:3 crop flipped left-right before the resize"
 
 
@@ -93,6 +96,24 @@ class FeatureSpec:
     def grid(self) -> tuple[int, int]:
         """(h, w) of the feature map."""
         return layer_grid(self.input_size, self.layer)
+
+    def check(self) -> "FeatureSpec":
+        """Itself, or ValueError saying what is wrong: a known layer and encoder, an input size of two whole numbers
+        in [MIN_INPUT, MAX_INPUT] (a spec read from a checkpoint or a recipe sizes the frames every step encodes:
+        a crafted 10^5-pixel side would exhaust memory), a preprocessing mapping of strings, a float dtype."""
+        layer_info(self.layer)
+        if self.encoder != "lite0":
+            raise ValueError(f"feature encoder {self.encoder!r}: only lite0 is cached (models.frame_encoder)")
+        size = tuple(self.input_size)
+        if len(size) != 2 or not all(isinstance(v, int) and MIN_INPUT <= v <= MAX_INPUT for v in size):
+            raise ValueError(f"feature input size {list(size)}: two whole numbers (width, height) in "
+                             f"[{MIN_INPUT}, {MAX_INPUT}]")
+        if not isinstance(self.preprocessing, dict) or not all(
+                isinstance(k, str) and isinstance(v, str) for k, v in self.preprocessing.items()):
+            raise ValueError("feature preprocessing: a mapping of names to descriptions")
+        if self.dtype not in ("float16", "float32"):
+            raise ValueError(f"feature dtype {self.dtype!r}: use float16 or float32")
+        return self
 
 
 def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
