@@ -274,10 +274,33 @@ def test_mirrored_samples_flip_every_frame_and_the_path(cached):
     train_ds, test_ds = build_datasets("nomad", [str(cached)], cfg, features=plain.spec)
     assert train_ds.mirror == 0.5 and test_ds.mirror == 0.0 and test_ds.action_stats == train_ds.action_stats
     assert 0 < sum(train_ds.plan(i).mirror for i in range(len(train_ds))) < len(train_ds)
-    with pytest.raises(ValueError, match="policy augmentation"):
-        build_datasets("scalenet", [str(cached)], resolve_config("scalenet", "scalenet-cpu", {"data": {"mirror": 0.5}}))
     with pytest.raises(ValueError, match="probability"):
         PolicyDataset([cached], "train", features=plain.spec, mirror=1.5)
+
+
+def test_mirrored_metricnet_samples_keep_the_scale(cached):
+    """`data.mirror` on MetricNet: the mirrored trunk cache, the path's y negated, the same phi; the test split is
+    never mirrored, and the draw is deterministic in (seed, epoch, sample)."""
+    from metricnet_data.training.run_data import build_datasets
+
+    plain = FrameEncoder("lite0", SIZE)
+    build_cache(cached, plain)
+    build_cache(cached, FrameEncoder.for_spec(plain.spec.mirrored()))
+    ds0 = MetricNetDataset([cached], "train", features=plain.spec)
+    ds1 = MetricNetDataset([cached], "train", features=plain.spec, mirror=1.0)
+    for i in (0, 5, 11):
+        a, b = ds0[i], ds1[i]
+        assert torch.equal(b["phi"], a["phi"]) and torch.equal(b["waypoints"][:, 0], a["waypoints"][:, 0])
+        assert torch.equal(b["waypoints"][:, 1], -a["waypoints"][:, 1])
+        k, t, _, _ = ds1.segment(i)
+        assert torch.equal(b["feat"], ds1.feats(k, [t], True)[0]) and not torch.equal(b["feat"], a["feat"])
+    cfg = resolve_config("scalenet", "scalenet-cpu", {"data": {"mirror": 0.5}})
+    train_ds, test_ds = build_datasets("scalenet", [str(cached)], cfg, features=plain.spec)
+    assert train_ds.mirror == 0.5 and test_ds.mirror == 0.0
+    draws = [train_ds.mirrored(i) for i in range(len(train_ds))]
+    assert 0 < sum(draws) < len(draws) and draws == [train_ds.mirrored(i) for i in range(len(train_ds))]
+    train_ds.epoch = 1
+    assert draws != [train_ds.mirrored(i) for i in range(len(train_ds))]
 
 
 def test_features_cli_caches_the_layer_and_the_mirror(cached):

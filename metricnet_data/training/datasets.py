@@ -68,7 +68,7 @@ class _SegmentDataset(Dataset):
     """Segments and poses of several datasets, and per-process image access. Not used directly."""
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, horizon: int = 8,
-                 context: int = 1, seed: int = 0, uint8_images: bool = False, features=None):
+                 context: int = 1, seed: int = 0, uint8_images: bool = False, features=None, mirror: float = 0.0):
         if isinstance(roots, (str, Path)):
             roots = [roots]
         self.roots = [str(r) for r in roots]
@@ -104,6 +104,16 @@ class _SegmentDataset(Dataset):
             from .features import FeatureStore
 
             self._stores = [FeatureStore(root, features) for root in self.roots]
+        # the mirror augmentation: with probability `mirror` a training sample is seen in a mirror (every frame
+        # flipped left-right, the waypoints' y negated); exact for centred cameras (the synthetic ones)
+        if not 0.0 <= float(mirror) <= 1.0:
+            raise ValueError(f"data.mirror must be a probability in [0, 1] (got {mirror})")
+        self.mirror = float(mirror)
+        self._mirror_stores = None
+        if features is not None and self.mirror > 0:
+            from .features import FeatureStore
+
+            self._mirror_stores = [FeatureStore(root, features.mirrored()) for root in self.roots]
 
     def decode(self, k: int, frame: int, data: bytes, size: int) -> torch.Tensor:
         """One preprocessed frame; an undecodable JPEG names the dataset, shard, trajectory and frame."""
@@ -252,6 +262,7 @@ class _SegmentDataset(Dataset):
             "datasets": [{"root": root, "name": m.get("name", ""), "labels": m.get("labels", {}),
                           "segments": int(c)} for root, m, c in zip(self.roots, self.manifests, self.root_counts)],
             "preprocess": copy.deepcopy(PREPROCESS_CONFIG),
+            "mirror": self.mirror,
         }
 
     def __len__(self) -> int:
@@ -320,19 +331,27 @@ class MetricNetDataset(_SegmentDataset):
     """
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 224,
-                 horizon: int = 8, seed: int = 0, uint8_images: bool = False, features=None):
+                 horizon: int = 8, seed: int = 0, uint8_images: bool = False, features=None, mirror: float = 0.0):
         super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed, uint8_images=uint8_images,
-                         features=features)
+                         features=features, mirror=mirror)
         self.image_size = int(image_size)
+
+    def mirrored(self, i: int) -> bool:
+        """Whether sample i is seen in a mirror this epoch; deterministic in (seed, epoch, i)."""
+        return self.mirror > 0 and np.random.default_rng([self.seed, self.epoch, int(i)]).random() < self.mirror
 
     def __getitem__(self, i: int) -> dict:
         i = int(i)
         k, t, s, phi = self.segment(i)
         wp = self.metric_waypoints(i) / phi
+        mirror = self.mirrored(i)
         if self.features is not None:
-            image = {"feat": self.feats(k, [t])[0]}
+            image = {"feat": self.feats(k, [t], mirror)[0]}
         else:
-            image = {"image": self.decode(k, t, self.jpegs(k, [t])[0], self.image_size)}
+            frame = self.decode(k, t, self.jpegs(k, [t])[0], self.image_size)
+            image = {"image": torch.flip(frame, dims=[-1]) if mirror else frame}
+        if mirror:  # the same path in the mirrored room: the same scale
+            wp = wp * np.array([1.0, -1.0])
         return {
             **image,
             "waypoints": torch.from_numpy(wp.astype(np.float32)),
@@ -364,15 +383,7 @@ class PolicyDataset(_SegmentDataset):
                  action_stats: MinMax | dict | None = None, uint8_images: bool = False, features=None,
                  mirror: float = 0.0):
         super().__init__(roots, split, weights, horizon=horizon, context=context, seed=seed,
-                         uint8_images=uint8_images, features=features)
-        if not 0.0 <= float(mirror) <= 1.0:
-            raise ValueError(f"data.mirror must be a probability in [0, 1] (got {mirror})")
-        self.mirror = float(mirror)
-        self._mirror_stores = None
-        if features is not None and self.mirror > 0:
-            from .features import FeatureStore
-
-            self._mirror_stores = [FeatureStore(root, features.mirrored()) for root in self.roots]
+                         uint8_images=uint8_images, features=features, mirror=mirror)
         if not 0 <= min_goal_dist <= min(max_goal_dist, horizon):
             raise ValueError(f"need 0 <= min_goal_dist <= max_goal_dist and <= horizon (the distance every segment "
                              f"guarantees); got {min_goal_dist}, {max_goal_dist}, {horizon}")
@@ -416,7 +427,6 @@ class PolicyDataset(_SegmentDataset):
             "action_stats_source": self.action_stats_source,
             "max_goal_dist": self.max_goal_dist, "min_goal_dist": self.min_goal_dist,
             "action_distance": [self.min_action_dist, self.max_action_dist], "negative_prob": self.negative_prob,
-            "mirror": self.mirror,
         })
         return cfg
 

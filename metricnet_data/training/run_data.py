@@ -71,7 +71,7 @@ def prepare_features(roots: list[str], cfg: dict, say=print):
     enc = FrameEncoder.from_config(f)
     for r in roots:
         build_cache(r, enc, say=say)
-    if float((cfg.get("data") or {}).get("mirror") or 0) > 0 and cfg.get("kind") != "scalenet":
+    if float((cfg.get("data") or {}).get("mirror") or 0) > 0:
         mirrored = FrameEncoder.for_spec(enc.spec.mirrored(), f.get("weights"))
         for r in roots:
             build_cache(r, mirrored, say=say)
@@ -85,7 +85,7 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     data = dict(cfg.get("data") or {})
     weights = data.pop("weights", None)
     extra = data.pop("loader", {}) or {}
-    mirror = float(data.pop("mirror", 0) or 0)  # policies: the share of training samples seen in a mirror
+    mirror = float(data.pop("mirror", 0) or 0)  # the share of training samples seen in a mirror
     if kind == "scalenet":
         cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
     else:
@@ -96,10 +96,9 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     kw["features"] = features
     kw.update(extra)
     if mirror > 0:
-        if kind == "scalenet":
-            raise ValueError("data.mirror is a policy augmentation (a mirrored view flips the path, not the scale)")
         train = cls(roots, "train", weights, mirror=mirror, **kw)
-        kw["action_stats"] = train.action_stats  # the test split normalises as the training split does
+        if kind != "scalenet":
+            kw["action_stats"] = train.action_stats  # the test split normalises as the training split does
     else:
         train = cls(roots, "train", weights, **kw)
     try:
