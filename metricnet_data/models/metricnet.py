@@ -47,6 +47,9 @@ class MetricNetConfig:
     loss_lambda: float = 1e-3
     use_depth: bool = True
     loss: str = "mse_mm"  # the paper's lambda * MSE in mm, or "log_mse": MSE of log phi (scale-relative errors)
+    # weight of an auxiliary training target (0: none, the paper): the log range of each image cell, from the
+    # renderer's depth, predicted from the image tokens by a small head; inference stays RGB + waypoints
+    aux_depth: float = 0.0
     # frozen cached features instead of images (training/features.py): {encoder: lite0, input_size: [w, h]}
     features: dict | None = None
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
@@ -78,6 +81,16 @@ class MetricNetConfig:
             gh, gw = layer_grid(self.features.get("input_size", (128, 96)))  # the trunk (checked in MetricNet)
             return gh * gw
         return efficientnet_feature_grid(self.image_size) ** 2
+
+    @property
+    def image_grid(self) -> tuple[int, int]:
+        """(h, w) of the image tokens (row-major), over the 4:3 crop the frames are cut to."""
+        if self.features:
+            from ..store.feature_cache import layer_grid
+
+            return layer_grid(self.features.get("input_size", (128, 96)))
+        g = efficientnet_feature_grid(self.image_size)
+        return g, g
 
     @property
     def depth_tokens(self) -> int:
@@ -175,6 +188,10 @@ class MetricNet(nn.Module):
         else:
             self.depth_encoder = None
             self.depth_proj = None
+        if not (isinstance(cfg.aux_depth, (int, float)) and 0.0 <= float(cfg.aux_depth) < 1e3):
+            raise ValueError(f"model.aux_depth must be a weight >= 0 (got {cfg.aux_depth!r})")
+        # the auxiliary depth head: each image token -> its cell's log range (training only)
+        self.depth_head = nn.Sequential(nn.Linear(D, 64), nn.GELU(), nn.Linear(64, 1)) if cfg.aux_depth else None
         self.waypoint_encoder = WaypointEncoder(cfg.horizon, D)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, D))
         nn.init.normal_(self.cls_token, std=0.02)
@@ -242,15 +259,29 @@ class MetricNet(nn.Module):
         # log_mse: the head predicts log(phi in mm); the output stays in mm either way
         return torch.exp(y.float().clamp(-10.0, 12.0)) if self.cfg.loss == "log_mse" else y
 
-    def forward(self, images: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, waypoints: torch.Tensor, return_depth: bool = False):
         """phi in millimetres, shape (B,). ``images`` ImageNet-normalised (B, 3, S, S) or one frame (1, 3, S, S)
-        shared by all B trajectories; ``waypoints`` (B, H, 2) with mean step 1."""
-        return self.forward_tokens(self.frame_tokens(images), waypoints)
+        shared by all B trajectories; ``waypoints`` (B, H, 2) with mean step 1. ``return_depth`` (training with
+        ``aux_depth``): also the (B, h*w) log range predicted for each image cell."""
+        ft = self.frame_tokens(images)
+        phi = self.forward_tokens(ft, waypoints)
+        if not return_depth:
+            return phi
+        if self.depth_head is None:
+            raise ValueError("this MetricNet has no depth head (model.aux_depth is 0)")
+        gh, gw = self.cfg.image_grid
+        return phi, self.depth_head(ft[:, : gh * gw]).squeeze(-1).float()
 
     def loss(self, phi_pred_mm: torch.Tensor, phi_gt_m: torch.Tensor) -> torch.Tensor:
         if self.cfg.loss == "log_mse":
             return torch.mean((torch.log(phi_pred_mm.float()) - torch.log(phi_gt_m.float() * MM_PER_M)) ** 2)
         return self.cfg.loss_lambda * torch.mean((phi_pred_mm.float() - phi_gt_m.float() * MM_PER_M) ** 2)
+
+    @staticmethod
+    def depth_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Masked MSE of log range over the image cells (0 when no cell has depth)."""
+        m = mask.float()
+        return ((pred.float() - target.float()) ** 2 * m).sum() / m.sum().clamp_min(1.0)
 
 
 def renormalise_mean_step_torch(waypoints: torch.Tensor, eps: float = 1e-9) -> tuple[torch.Tensor, torch.Tensor]:

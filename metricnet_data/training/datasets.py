@@ -321,6 +321,9 @@ class _SegmentDataset(Dataset):
         return state
 
 
+MAX_DEPTH_PIXELS = 4096 * 4096  # a depth frame larger than this is refused before it is read
+
+
 class MetricNetDataset(_SegmentDataset):
     """MetricNet samples: the current frame and the normalised future trajectory, with phi_gt as the target.
 
@@ -331,10 +334,75 @@ class MetricNetDataset(_SegmentDataset):
     """
 
     def __init__(self, roots, split: str = "train", weights: Sequence[float] | None = None, image_size: int = 224,
-                 horizon: int = 8, seed: int = 0, uint8_images: bool = False, features=None, mirror: float = 0.0):
+                 horizon: int = 8, seed: int = 0, uint8_images: bool = False, features=None, mirror: float = 0.0,
+                 depth_cells: tuple[int, int] | None = None):
         super().__init__(roots, split, weights, horizon=horizon, context=1, seed=seed, uint8_images=uint8_images,
                          features=features, mirror=mirror)
         self.image_size = int(image_size)
+        # the auxiliary depth target (model.aux_depth): the renderer's depth of the frame, as log metres per image
+        # cell of a (h, w) grid; trajectories without depth (real recordings) give a zero mask
+        self.depth_cells = None if depth_cells is None else (int(depth_cells[0]), int(depth_cells[1]))
+
+    def depth_target(self, k: int, t: int, mirror: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(log depth, mask), each (h*w,) float32 row-major over the image cells, of frame t of trajectory k: the
+        mean log range of the valid pixels (> 0, finite; 0 marks pixels outside a fisheye's field of view) of each
+        cell of the 4:3 centre crop; mask 0 where a cell has none, or the trajectory has no depth. A trajectory's
+        cells are computed once, from one read of its depth (per process; a few bytes a frame)."""
+        memo = self.__dict__.setdefault("_depth_memo", {})
+        cells = memo.get(k)
+        if cells is None:
+            if len(memo) >= 4096:
+                memo.clear()
+            cells = memo[k] = self._depth_cells_of(k)
+        if cells is None:
+            n = self.depth_cells[0] * self.depth_cells[1]
+            return np.zeros(n, np.float32), np.zeros(n, np.float32)
+        target, mask = cells[1] if mirror else cells[0]
+        return target[t], mask[t]
+
+    def _depth_cells_of(self, k: int):
+        from ..models.preprocess import crop_box
+
+        gh, gw = self.depth_cells
+        reader = self._reader(int(self._traj_root[k]))
+        shard, tid = self._shards[self._traj_shard[k]], self.traj_id(k)
+        root = self.roots[int(self._traj_root[k])]
+        try:
+            grp = reader.group(shard, tid)
+            ds = grp["depth"] if "depth" in grp else None
+            if ds is None:
+                return None
+            if ds.ndim != 3 or ds.shape[0] < int(self._traj_len[k]) or ds.shape[1] * ds.shape[2] > MAX_DEPTH_PIXELS \
+                    or not (np.issubdtype(ds.dtype, np.floating) or np.issubdtype(ds.dtype, np.unsignedinteger)):
+                raise ValueError(f"depth dataset of shape {ds.shape} and dtype {ds.dtype}: expected (frames, H, W), "
+                                 f"a frame per pose, float metres or uint16 millimetres, at most {MAX_DEPTH_PIXELS} "
+                                 "pixels a frame")
+            x0, y0, w, h = crop_box(ds.shape[2], ds.shape[1])
+            rows = np.linspace(0, h, gh + 1).round().astype(int)[:-1]
+            cols = np.linspace(0, w, gw + 1).round().astype(int)[:-1]
+            out = []
+            for lo in range(0, ds.shape[0], 64):  # 64 frames a read: bounded memory
+                d = np.asarray(ds[lo:lo + 64, y0:y0 + h, x0:x0 + w], np.float32)
+                if np.issubdtype(ds.dtype, np.integer):
+                    d = d / 1000.0
+                out.append(d)
+        except (KeyError, OSError, ValueError, TypeError) as e:
+            raise DatasetError(f"{root}: shard {shard}, trajectory {tid}: unreadable depth ({e}); run "
+                               f"`metricnet-data verify {root}`") from None
+
+        def reduce(chunks):
+            tgt, msk = [], []
+            for d in chunks:
+                valid = np.isfinite(d) & (d > 0)
+                logd = np.where(valid, np.log(np.clip(np.nan_to_num(d, nan=1.0), 1e-3, 1e3)), 0.0)
+                sums = np.add.reduceat(np.add.reduceat(logd, rows, axis=1), cols, axis=2)
+                counts = np.add.reduceat(np.add.reduceat(valid.astype(np.float64), rows, axis=1), cols, axis=2)
+                m = counts > 0
+                tgt.append(np.where(m, sums / np.maximum(counts, 1), 0.0).reshape(len(d), -1).astype(np.float32))
+                msk.append(m.reshape(len(d), -1).astype(np.float32))
+            return np.concatenate(tgt), np.concatenate(msk)
+
+        return reduce(out), reduce([d[:, :, ::-1] for d in out])
 
     def mirrored(self, i: int) -> bool:
         """Whether sample i is seen in a mirror this epoch; deterministic in (seed, epoch, i)."""
@@ -352,6 +420,9 @@ class MetricNetDataset(_SegmentDataset):
             image = {"image": torch.flip(frame, dims=[-1]) if mirror else frame}
         if mirror:  # the same path in the mirrored room: the same scale
             wp = wp * np.array([1.0, -1.0])
+        if self.depth_cells is not None:
+            target, mask = self.depth_target(k, t, mirror)
+            image.update(depth_cells=torch.from_numpy(target), depth_mask=torch.from_numpy(mask))
         return {
             **image,
             "waypoints": torch.from_numpy(wp.astype(np.float32)),

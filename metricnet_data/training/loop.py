@@ -248,6 +248,7 @@ def _train(
             model.noise_net.compile()
 
     wp_noise = float(tc.get("waypoint_noise") or 0.0)
+    aux_depth = float(getattr(model.cfg, "aux_depth", 0.0) or 0.0) if kind == "scalenet" else 0.0
 
     def batch_loss(net, batch, train: bool = True):
         """(loss, logged parts) of one device batch through ``net`` (the model, or its DDP wrapper)."""
@@ -258,6 +259,10 @@ def _train(
                 if train and wp_noise > 0:  # drawn from the run's generator: resumable, deterministic
                     sig = torch.rand(wp.shape[0], 1, 1, generator=gen, device=wp.device) * wp_noise
                     wp = wp + sig * torch.randn(wp.shape, generator=gen, device=wp.device)
+                if aux_depth and train:
+                    phi, dpred = net(x, wp, return_depth=True)
+                    dl = model.depth_loss(dpred, batch["depth_cells"], batch["depth_mask"])
+                    return model.loss(phi, batch["phi"]) + aux_depth * dl, {"depth_loss": float(dl.detach())}
                 return model.loss(net(x, wp), batch["phi"]), {}
             outd = net(batch, gen=gen, train=True)
             return outd["loss"], {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
@@ -344,6 +349,7 @@ def _train(
                                 dataset=train_ds)[batch_in_epoch:]
         loader = make_loader(train_ds, batches, workers, seed, epoch, on_cuda)
         run_loss, run_n = 0.0, 0
+        part_sums: dict[str, float] = {}
         with (progress_bar(f"{kind} epoch {epoch + 1}/{epochs}", len(batches)) if dist.main
               else nullcontext(None)) as pbar:
             for batch in loader:
@@ -366,6 +372,9 @@ def _train(
                 lv = float(loss.detach())
                 run_loss += lv
                 run_n += 1
+                if kind == "scalenet":  # the auxiliary depth loss, when there is one (the policies log theirs at test)
+                    for k, v in parts.items():
+                        part_sums[k] = part_sums.get(k, 0.0) + v
                 if writer is not None and (step % max(1, int(tc["log_every_steps"])) == 0 or step == 1):
                     writer.add_scalar("train/loss", lv, step)
                     writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
@@ -381,9 +390,11 @@ def _train(
         if kind == "scalenet" and train_mean_phi is None and mean_acc[1]:
             train_mean_phi = mean_acc[0] / mean_acc[1]
         dt = time.time() - t_epoch
-        run_loss, run_n = _reduce(dist, [run_loss, run_n], dev)  # the mean over every rank's batches
+        keys = sorted(part_sums)
+        run_loss, run_n, *sums = _reduce(dist, [run_loss, run_n, *(part_sums[k] for k in keys)], dev)  # every rank's
         m = {"epoch": epoch + 1, "step": step, "train_loss": run_loss / max(1, run_n), "lr": sched.get_last_lr()[0],
              "epoch_seconds": dt}
+        m.update({f"train_{k}": v / max(1, run_n) for k, v in zip(keys, sums)})
         if dist.main and test_ds is not None and len(test_ds):
             tb = epoch_batches(len(test_ds), eval_bs, seed, 0, Dist(), shuffle=False)
             if tc["eval_max_batches"]:
@@ -433,7 +444,8 @@ def _truncate_lines(path: Path, keep: int) -> None:
 
 def _epoch_line(kind: str, m: dict) -> str:
     if kind == "scalenet" and "mae_m" in m:
-        return (f"epoch {m['epoch']} step {m['step']}: loss {m['train_loss']:.4g}, test MAE {m['mae_m']:.4f} m "
+        aux = f" (depth aux {m['train_depth_loss']:.3g})" if "train_depth_loss" in m else ""
+        return (f"epoch {m['epoch']} step {m['step']}: loss {m['train_loss']:.4g}{aux}, test MAE {m['mae_m']:.4f} m "
                 f"(rel {m['rel_err']:.3f}); mean-phi baseline {m['baseline_mean_mae_m']:.4f} m, "
                 f"constant {m['baseline_constant_phi']} m baseline {m['baseline_constant_mae_m']:.4f} m")
     if "test_loss" in m:

@@ -88,6 +88,10 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     mirror = float(data.pop("mirror", 0) or 0)  # the share of training samples seen in a mirror
     if kind == "scalenet":
         cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
+        if float(cfg["model"].get("aux_depth") or 0) > 0:  # the renderer's depth per image cell (training only)
+            from ..models.metricnet import MetricNetConfig
+
+            kw["depth_cells"] = MetricNetConfig.from_dict(cfg["model"]).image_grid
     else:
         m = cfg["model"]
         cls, kw = dsmod.PolicyDataset, dict(image_size=int(m.get("image_size", 96)), context=int(m.get("context", 4)),
@@ -102,7 +106,7 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     else:
         train = cls(roots, "train", weights, **kw)
     try:
-        test = cls(roots, "test", None, **kw)
+        test = cls(roots, "test", None, **{k: v for k, v in kw.items() if k != "depth_cells"})  # phi only
     except DatasetError as e:
         if "no test segments" not in str(e):
             raise
