@@ -69,6 +69,40 @@ def test_losses_and_goal_masking(cls):
     assert torch.allclose(ctx, ctx2, atol=1e-5)
 
 
+@pytest.mark.parametrize("cls", [NoMaD, FlowNav])
+def test_noise_draws_average_k_denoising_errors_per_context(cls, monkeypatch):
+    """`model.noise_draws: k`: each sample's context is encoded once and the denoiser is trained at k noise levels;
+    its error is the mean of the k; evaluation keeps one level."""
+    torch.manual_seed(0)
+    m1 = cls(TINY_POLICY).eval()  # eval: no dropout, so the two models compute the same context
+    m4 = cls(dict(TINY_POLICY, noise_draws=4)).eval()
+    m4.load_state_dict(m1.state_dict())
+    ds = ToyPolicyDataset(6, 32)
+    batch = {k: torch.stack([ds[i][k] for i in range(6)]) for k in ds[0]}
+    seen = []
+    orig = cls.generative_loss
+
+    def spy(self, ctx, actions, gen):
+        err = orig(self, ctx, actions, gen)
+        seen.append((ctx.shape[0], err.detach()))
+        return err
+
+    monkeypatch.setattr(cls, "generative_loss", spy)
+    out4 = m4.losses(batch, gen=torch.Generator().manual_seed(0))
+    assert seen[-1][0] == 24  # 6 samples x 4 draws in one denoiser pass
+    per_sample = seen[-1][1].view(6, 4).mean(1)
+    mask = batch["action_mask"]
+    assert torch.allclose(out4["action_loss"], (per_sample * mask).sum() / mask.sum().clamp_min(1), atol=1e-6)
+    out4["loss"].backward()
+    m1.losses(batch, gen=torch.Generator().manual_seed(0))
+    assert seen[-1][0] == 6
+    assert m4.losses(batch, gen=torch.Generator().manual_seed(0), train=False)["action_loss"].ndim == 0
+    assert seen[-1][0] == 6  # evaluation draws one level, as the paper's loss
+    for bad in (0, 2.5, True, 1000):
+        with pytest.raises(ValueError, match="noise_draws"):
+            cls(dict(TINY_POLICY, noise_draws=bad))
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")

@@ -57,6 +57,9 @@ class PolicyConfig:
     pool_dropout: float = 0.0  # dropout on the pooled EfficientNet features; official NoMaD: 0.2 (B0's _dropout)
     groupnorm_eps: float | None = None  # eps of the GroupNorms replacing BatchNorm (None: BN's 1e-3); official 1e-5
     num_steps: int = 10  # DDPM steps / Euler steps
+    # noise levels (DDPM steps / flow times) drawn per training sample, its context encoded once: the paper's 1;
+    # k > 1 trains the denoiser k times per encoder pass (the CPU recipes: more denoiser training per second)
+    noise_draws: int = 1
     beta_schedule: str = "squaredcos_cap_v2"
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
@@ -74,6 +77,9 @@ class PolicyConfig:
         if unknown:
             raise ValueError(f"unknown policy model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
+        nd = known.get("noise_draws", 1)
+        if not isinstance(nd, int) or isinstance(nd, bool) or not 1 <= nd <= 64:
+            raise ValueError(f"noise_draws must be a whole number in [1, 64] (got {nd!r})")
         if "down_dims" in known:
             known["down_dims"] = tuple(int(x) for x in known["down_dims"])
         return cls(
@@ -254,7 +260,12 @@ class NoMaD(nn.Module):
         dist_pred = self.predict_distance(ctx)
         dist_err = (dist_pred.float() - batch["distance"].float()) ** 2
         dist_loss = masked_mean(dist_err, 1.0 - goal_mask)
-        gen_err = self.generative_loss(ctx, batch["actions"], gen)
+        k = int(self.cfg.noise_draws) if train else 1
+        if k > 1:  # k noise levels per sample, the same context: the mean of their errors
+            gen_err = self.generative_loss(ctx.repeat_interleave(k, 0), batch["actions"].repeat_interleave(k, 0),
+                                           gen).view(B, k).mean(dim=1)
+        else:
+            gen_err = self.generative_loss(ctx, batch["actions"], gen)
         action_loss = masked_mean(gen_err, batch["action_mask"])
         a = self.cfg.alpha
         loss = a * dist_loss + (1 - a) * action_loss
