@@ -35,7 +35,10 @@ PROFILE = {
     "guided_seeds": 1,  # NaviDiffusor and MetricNav sample K trajectories a step: the demo's costliest stage
     "max_steps": None,
     "metricnav_samples": 8,
-    "nomad_epochs": 8,  # the policies' held-out action loss stops falling after about 8 epochs at this size
+    # the closed loop keeps improving with training long after the held-out action loss stops falling (about 8
+    # epochs): on 8 unseen episodes x 2 seeds, NoMaD's mean goal fraction 0.15 at 8 epochs, 0.18 at 16, 0.24 at 32
+    # (docs/cpu-recipes.md); 12 is what the demo's 15 minutes hold
+    "nomad_epochs": 12,
     "scalenet_epochs": 3,
     "scalenet_strides": "1-5",
 }
