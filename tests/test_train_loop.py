@@ -179,3 +179,41 @@ def test_schedule_and_data_order():
     r1 = epoch_batches(50, 8, 3, 1, Dist(2, 1, 1))
     assert not set(sum(r0, [])) & set(sum(r1, [])) - set(sum(r0, []))  # ranks split the permutation
     assert all(len(b) == 4 for b in r0 + r1)
+
+
+class _EpochSpy(ToyPolicyDataset):
+    """Records the dataset epoch each training sample is drawn in (its goal, negative and mirror draws)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.epoch, self.seen = 0, []
+
+    def set_epoch(self, epoch):
+        self.epoch = int(epoch)
+
+    def __getitem__(self, i):
+        self.seen.append(self.epoch)
+        return super().__getitem__(i)
+
+
+def test_every_epoch_draws_its_own_goals(tmp_path):
+    """The loop calls the training set's set_epoch before each epoch: per-sample draws (a policy's goal distance,
+    its negatives, the mirror) are new each epoch, not the first epoch's repeated (and resume redraws exactly)."""
+    cfg = resolve_config("nomad", "nomad-tiny", {"model": POLICY_MODEL, "train": {"epochs": 3, "batch_size": 8}})
+    tr = _EpochSpy(24, 32)
+    train("nomad", [], tmp_path / "run", cfg, datasets=(tr, ToyPolicyDataset(8, 32, seed=1)), **QUIET)
+    assert sorted(set(tr.seen)) == [0, 1, 2] and tr.seen == sorted(tr.seen)
+
+
+def test_policy_goal_draws_change_with_the_epoch(tmp_path):
+    from dataset_factory import make_dataset
+    from metricnet_data.training.datasets import PolicyDataset
+
+    root = make_dataset(tmp_path / "ds", n_traj=2, frames=40)
+    ds = PolicyDataset([root], "train", image_size=32)
+    first = [ds.plan(i).distance for i in range(len(ds))]
+    ds.set_epoch(1)
+    again = [ds.plan(i).distance for i in range(len(ds))]
+    assert first != again
+    ds.set_epoch(0)
+    assert [ds.plan(i).distance for i in range(len(ds))] == first

@@ -350,6 +350,8 @@ def _train(
     while epoch < epochs:
         batches = epoch_batches(len(train_ds), int(tc["batch_size"]), seed, epoch, dist,
                                 dataset=train_ds)[batch_in_epoch:]
+        if hasattr(train_ds, "set_epoch"):  # the epoch's per-sample draws (goals, negatives, mirror): new each
+            train_ds.set_epoch(epoch)       # epoch, fixed by (seed, epoch, sample), so a resume redraws them exactly
         loader = make_loader(train_ds, batches, workers, seed, epoch, on_cuda)
         run_loss, run_n = 0.0, 0
         part_sums: dict[str, float] = {}
