@@ -57,20 +57,53 @@ def test_depth_cells_are_the_mean_log_range_of_each_cell(synth):
         assert s["depth_cells"].shape == (12,) and torch.equal(s["depth_mask"], torch.from_numpy(mask))
 
 
-def test_a_crafted_depth_dataset_is_refused_naming_the_file(synth, tmp_path):
+def _craft(src, dst, make):
     import shutil
 
-    bad = tmp_path / "bad"
-    shutil.copytree(synth, bad, ignore=shutil.ignore_patterns("features"))
-    ds = MetricNetDataset([bad], "all", depth_cells=(3, 4))
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("features"))
+    ds = MetricNetDataset([dst], "all", depth_cells=(3, 4))
     k, t, _, _ = ds.segment(0)
-    shard = bad / "shards" / ds._shards[ds._traj_shard[k]]
-    with h5py.File(shard, "r+") as f:
+    n = int(ds._traj_len[k])
+    with h5py.File(dst / "shards" / ds._shards[ds._traj_shard[k]], "r+") as f:
         g = f["trajectories"][ds.traj_id(k)]
         del g["depth"]
-        g.create_dataset("depth", shape=(1, 2, 2), dtype="float16")  # fewer frames than poses
-    with pytest.raises(DatasetError, match=rf"{ds.traj_id(k)}.*unreadable depth.*a frame per pose"):
-        MetricNetDataset([bad], "all", depth_cells=(3, 4)).depth_target(k, t)
+        make(g, n)
+    return MetricNetDataset([dst], "all", depth_cells=(3, 4)), k, t
+
+
+@pytest.mark.parametrize("make, reason", [
+    (lambda g, n: g.create_dataset("depth", shape=(1, 48, 64), dtype="float16"), "a frame per pose"),
+    (lambda g, n: g.create_dataset("depth", shape=(n, 1, 1), dtype="float16"), "smaller than the 4x3 grid"),
+    (lambda g, n: g.create_dataset("depth", shape=(n, 48, 0), dtype="float16"), "smaller than the 4x3 grid"),
+    (lambda g, n: g.create_group("depth"), "not a dataset"),
+    (lambda g, n: g.create_dataset("depth", shape=(n, 48, 64), dtype="int8"), "dtype int8"),
+    (lambda g, n: g.create_dataset("depth", shape=(n, 4096, 4096), dtype="float16", chunks=(1, 64, 64)),
+     "at most"),
+])
+def test_a_crafted_depth_dataset_is_refused_naming_the_file(synth, tmp_path, make, reason):
+    ds, k, t = _craft(synth, tmp_path / "bad", make)
+    with pytest.raises(DatasetError, match=rf"{ds.traj_id(k)}.*unreadable depth.*{reason}"):
+        ds.depth_target(k, t)
+
+
+def test_a_depth_dataset_declaring_millions_of_frames_reads_only_the_trajectory(synth, tmp_path):
+    """10^7 declared frames in a file of a few KB: only the trajectory's own frames are read, a few at a time."""
+    ds, k, t = _craft(synth, tmp_path / "big", lambda g, n: g.create_dataset(
+        "depth", shape=(10 ** 7, 48, 64), dtype="float32", chunks=(8, 48, 64), fillvalue=2.0))
+    target, mask = ds.depth_target(k, t)
+    assert mask.all() and np.allclose(target, np.log(2.0))
+    assert ds._depth_memo[k][0][0].shape == (int(ds._traj_len[k]), 12)
+
+
+def test_depth_less_trajectories_are_looked_up_once(synth, tmp_path, monkeypatch):
+    ds, k, t = _craft(synth, tmp_path / "none", lambda g, n: None)
+    calls = []
+    orig = MetricNetDataset._depth_cells_of
+    monkeypatch.setattr(MetricNetDataset, "_depth_cells_of", lambda self, k: calls.append(k) or orig(self, k))
+    for _ in range(3):
+        target, mask = ds.depth_target(k, t)
+        assert not mask.any()
+    assert calls == [k]
 
 
 def test_training_with_the_depth_target_and_inference_without(synth, tmp_path):

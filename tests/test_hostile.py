@@ -531,11 +531,18 @@ def test_bag_pipelines_split_reversals_by_default():
 @pytest.mark.parametrize("entry, reason", [
     ({"layer": "block99"}, "feature layer"),
     ({"preprocessing": ["decode", "crop"]}, "preprocessing"),
-    ({"input_size": ["wide", "tall"]}, "invalid literal"),
-    ({"input_size": [100000, 75000]}, r"input size \[100000, 75000\]"),  # would size every frame at 90 GB
+    ({"input_size": ["wide", "tall"]}, "whole numbers"),
+    ({"input_size": [100000, 75000]}, "input size 100000x75000"),  # would size every frame at 90 GB
     ({"input_size": [128]}, "input size"),
     ({"dtype": "object"}, "dtype"),
     ({"encoder": "evil"}, "feature encoder"),
+    ({"input_size": [64, 64]}, "4:3"),
+    ({"input_size": [2048, 1536]}, "at most 1024"),
+    ({"input_size": [True, 96]}, "whole numbers"),
+    ({"input_size": 7}, "whole numbers"),
+    ({"layer": ["trunk"]}, "feature layer"),
+    ({"weights_sha256": 7}, "sha256"),
+    ({"weights_sha256": None}, "sha256"),
 ])
 def test_crafted_checkpoint_feature_entry(entry, reason):
     """A checkpoint's meta.json 'features' entry sizes and builds the frame encoder of every eval step: a crafted
@@ -547,3 +554,27 @@ def test_crafted_checkpoint_feature_entry(entry, reason):
     with pytest.raises(ValueError, match=reason) as e:
         handles._feature_frames({"features": spec}, "runs/x/checkpoints/step-00000001")
     assert "runs/x/checkpoints/step-00000001" in str(e.value) and "damaged" in str(e.value)
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda m: m["features"].update(layer="stride16"), "disagree|model.features"),
+    (lambda m: m["model"]["features"].update(input_size=[256, 192]), "model.features"),
+    (lambda m: m["model"]["features"].update(input_size=[100000, 75000]), "at most 1024"),
+    (lambda m: m.pop("features"), "without"),
+])
+def test_checkpoint_feature_entries_must_agree(tmp_path, edit, reason):
+    """The model section's features block sizes the model, the features spec builds the encoder: a checkpoint whose
+    two entries disagree, or whose block is crafted, is refused naming meta.json before anything is built."""
+    from metricnet_data.models import handles
+    from metricnet_data.store.feature_cache import FeatureSpec
+
+    run = tmp_path / "run"
+    folder = _fake_checkpoint(run)
+    spec = FeatureSpec(weights_sha256="0" * 64).to_dict()
+    meta = {"kind": "scalenet", "model": {"features": {"encoder": "lite0", "input_size": [128, 96]}},
+            "features": spec}
+    edit(meta)
+    (folder / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match=reason) as e:
+        handles.load_scalenet(run)
+    assert "meta.json" in str(e.value)

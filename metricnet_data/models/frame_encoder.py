@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..store.feature_cache import FeatureSpec
+from ..store.feature_cache import FeatureSpec, check_feature_config, check_input_size
 from .preprocess import crop_box
 
 
@@ -19,6 +19,7 @@ class FrameEncoder:
     @classmethod
     def from_config(cls, f: dict) -> "FrameEncoder":
         """The encoder a recipe's ``model.features`` block names."""
+        check_feature_config(f)
         return cls(f.get("encoder", "lite0"), tuple(f.get("input_size", (128, 96))), f.get("weights"),
                    f.get("layer", "trunk"))
 
@@ -32,19 +33,14 @@ class FrameEncoder:
         if encoder != "lite0":
             raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
                              "package) can be cached")
-        w, h = (int(v) for v in input_size)
-        if w % 32 or h % 32 or w < 32 or h < 32 or w * 3 != h * 4 or w > 1024:
-            raise ValueError(f"feature input size {w}x{h}: must be 4:3 (the frames' crop), at most 1024 wide, with "
-                             "both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
+        w, h = check_input_size(tuple(input_size) if isinstance(input_size, (list, tuple)) else input_size)
         from .lite0 import layer_info, load_lite0
 
         layer_info(layer)  # clear errors before the weights load
-        FeatureSpec(encoder=encoder, input_size=tuple(int(v) for v in input_size), layer=layer).check()
         self.net, digest = load_lite0(weights)
         self.weights_file = weights
         self.layer = layer
-        spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=tuple(int(v) for v in input_size),
-                           layer=layer)
+        spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=(w, h), layer=layer)
         self.mirror = bool(mirror)
         self.spec = spec.mirrored() if mirror else spec
 

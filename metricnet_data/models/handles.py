@@ -55,7 +55,10 @@ class _FeatureFrames:
         from .frame_encoder import FrameEncoder
 
         want = FeatureSpec.from_dict(spec)
-        self.encoder = FrameEncoder.for_spec(want)
+        try:
+            self.encoder = FrameEncoder.for_spec(want)
+        except ValueError as e:
+            raise ValueError(f"{what}: its feature encoder cannot be built ({e})") from None
         if self.encoder.spec.key != want.key:
             raise ValueError(
                 f"{what}: trained on {want.encoder} features {want.key} (weights sha256 {want.weights_sha256[:12]}...), "
@@ -231,12 +234,40 @@ def _build(kind: str, meta: dict):
     return build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
 
 
+def _check_feature_entries(meta: dict, folder: Path) -> None:
+    """A cached-feature checkpoint records its features twice: the model section's block (which sizes the model)
+    and the full spec (which builds the encoder). Both must be valid and agree, or the checkpoint is refused."""
+    from ..store.feature_cache import FeatureSpec, check_feature_config
+
+    model = meta.get("model")
+    mf = model.get("features") if isinstance(model, dict) else None
+    top = meta.get("features")
+    if not mf and not top:
+        return
+    where = folder / "meta.json"
+    if not mf or not top:
+        raise ckpt.CheckpointError(f"{where}: {'model.features' if mf else 'features'} without "
+                                   f"{'features' if mf else 'model.features'}; the checkpoint is damaged or hand-edited")
+    try:
+        check_feature_config(mf)
+        fs = FeatureSpec.from_dict(top).check()
+    except (TypeError, ValueError, AttributeError, OverflowError) as e:
+        raise ckpt.CheckpointError(f"{where}: its features entry is not a feature spec ({type(e).__name__}: "
+                                   f"{' '.join(str(e).split())[:200]}); the checkpoint is damaged") from None
+    a = (fs.encoder, tuple(fs.input_size), fs.layer)
+    b = (mf.get("encoder", "lite0"), tuple(mf.get("input_size", (128, 96))), mf.get("layer", "trunk"))
+    if a != b:
+        raise ckpt.CheckpointError(f"{where}: features gives (encoder, input size, layer) {a}, model.features {b}; "
+                                   "the checkpoint is damaged or hand-edited")
+
+
 def _load(run_dir, device, kinds: tuple[str, ...]):
     folder = ckpt.latest_checkpoint(run_dir)
     meta = ckpt.read_meta(folder)
     kind = meta.get("kind")
     if kind not in kinds:
         raise ValueError(f"{folder}: a {kind!r} checkpoint, expected {' or '.join(kinds)}")
+    _check_feature_entries(meta, folder)
     dev = torch.device(device)
     f = ckpt.weights_file(folder, ema=kind != "scalenet")
     shapes = ckpt.tensor_shapes(f)

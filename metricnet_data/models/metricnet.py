@@ -60,6 +60,13 @@ class MetricNetConfig:
         d = dict(d or {})
         if d.get("loss", "mse_mm") not in ("mse_mm", "log_mse"):
             raise ValueError(f"MetricNet loss must be mse_mm or log_mse, got {d.get('loss')!r}")
+        aux = d.get("aux_depth", 0.0)
+        if isinstance(aux, bool) or not isinstance(aux, (int, float)) or not math.isfinite(aux) or not 0 <= aux < 1e3:
+            raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")
+        if d.get("features"):
+            from ..store.feature_cache import check_feature_config
+
+            check_feature_config(d["features"])
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
@@ -188,8 +195,6 @@ class MetricNet(nn.Module):
         else:
             self.depth_encoder = None
             self.depth_proj = None
-        if not (isinstance(cfg.aux_depth, (int, float)) and 0.0 <= float(cfg.aux_depth) < 1e3):
-            raise ValueError(f"model.aux_depth must be a weight >= 0 (got {cfg.aux_depth!r})")
         # the auxiliary depth head: each image token -> its cell's log range (training only)
         self.depth_head = nn.Sequential(nn.Linear(D, 64), nn.GELU(), nn.Linear(64, 1)) if cfg.aux_depth else None
         self.waypoint_encoder = WaypointEncoder(cfg.horizon, D)

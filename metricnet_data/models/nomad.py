@@ -80,6 +80,10 @@ class PolicyConfig:
         nd = known.get("noise_draws", 1)
         if not isinstance(nd, int) or isinstance(nd, bool) or not 1 <= nd <= 64:
             raise ValueError(f"noise_draws must be a whole number in [1, 64] (got {nd!r})")
+        if known.get("features"):
+            from ..store.feature_cache import check_feature_config
+
+            check_feature_config(known["features"])
         if "down_dims" in known:
             known["down_dims"] = tuple(int(x) for x in known["down_dims"])
         return cls(

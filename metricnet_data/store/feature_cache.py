@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterable
@@ -27,7 +28,7 @@ LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16)}
 
 def layer_info(layer: str) -> tuple[int, int, int]:
     """(blocks, channels, stride) of a feature layer name; ValueError names the choices."""
-    if layer not in LAYERS:
+    if not isinstance(layer, str) or layer not in LAYERS:
         raise ValueError(f"feature layer {layer!r}: use one of {', '.join(LAYERS)}")
     return LAYERS[layer]
 
@@ -39,7 +40,32 @@ def layer_grid(input_size, layer: str = "trunk") -> tuple[int, int]:
     return (h + s - 1) // s, (w + s - 1) // s
 
 
-MIN_INPUT, MAX_INPUT = 16, 2048  # pixels per side of a feature input (FeatureSpec.check)
+MAX_INPUT_WIDTH = 1024  # pixels; a feature input is 4:3 with both sides multiples of 32 (FeatureSpec.check)
+
+
+def check_input_size(size) -> tuple[int, int]:
+    """(width, height) of a feature input, or ValueError: two whole numbers, 4:3 (the frames' crop), both multiples
+    of 32 (Lite0's padding is fixed for them), at most MAX_INPUT_WIDTH wide. Every frame is resized to it, so a
+    crafted size in a checkpoint or a recipe must not reach an allocation."""
+    if isinstance(size, (str, bytes)) or not isinstance(size, (list, tuple)) or len(size) != 2 or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in size):
+        raise ValueError(f"feature input size {size!r}: two whole numbers (width, height), e.g. [128, 96]")
+    w, h = int(size[0]), int(size[1])
+    if w % 32 or h % 32 or w < 32 or h < 32 or w * 3 != h * 4 or w > MAX_INPUT_WIDTH:
+        raise ValueError(f"feature input size {w}x{h}: must be 4:3 (the frames' crop), at most {MAX_INPUT_WIDTH} "
+                         "wide, with both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
+    return w, h
+
+
+def check_feature_config(f) -> None:
+    """A recipe's (or a checkpoint model section's) ``features`` block: ValueError unless its encoder, layer and
+    input size are ones the cache can make."""
+    if not isinstance(f, dict):
+        raise ValueError(f"model.features must be a mapping, got {type(f).__name__}")
+    if f.get("encoder", "lite0") != "lite0":
+        raise ValueError(f"feature encoder {f.get('encoder')!r}: only lite0 is cached (models.frame_encoder)")
+    layer_info(f.get("layer", "trunk"))
+    check_input_size(f.get("input_size", [128, 96]))
 
 
 MIRROR = "horizontal: the 4:3 crop flipped left-right before the resize"
@@ -72,7 +98,8 @@ class FeatureSpec:
     def from_dict(cls, d: dict) -> "FeatureSpec":
         d = dict(d)
         d.pop("key", None)
-        d["input_size"] = tuple(int(v) for v in d.get("input_size", (128, 96)))
+        size = d.get("input_size", (128, 96))
+        d["input_size"] = tuple(size) if isinstance(size, (list, tuple)) else size  # values checked by check()
         return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
     @property
@@ -98,16 +125,16 @@ class FeatureSpec:
         return layer_grid(self.input_size, self.layer)
 
     def check(self) -> "FeatureSpec":
-        """Itself, or ValueError saying what is wrong: a known layer and encoder, an input size of two whole numbers
-        in [MIN_INPUT, MAX_INPUT] (a spec read from a checkpoint or a recipe sizes the frames every step encodes:
-        a crafted 10^5-pixel side would exhaust memory), a preprocessing mapping of strings, a float dtype."""
+        """Itself, or ValueError saying what is wrong: a known layer and encoder, an input size ``check_input_size``
+        accepts (a spec read from a checkpoint sizes the frames every step encodes: a crafted 10^5-pixel side
+        would exhaust memory), a sha256 digest, a preprocessing mapping of strings, a float dtype."""
         layer_info(self.layer)
         if self.encoder != "lite0":
             raise ValueError(f"feature encoder {self.encoder!r}: only lite0 is cached (models.frame_encoder)")
-        size = tuple(self.input_size)
-        if len(size) != 2 or not all(isinstance(v, int) and MIN_INPUT <= v <= MAX_INPUT for v in size):
-            raise ValueError(f"feature input size {list(size)}: two whole numbers (width, height) in "
-                             f"[{MIN_INPUT}, {MAX_INPUT}]")
+        check_input_size(self.input_size)
+        if not (isinstance(self.weights_sha256, str) and (self.weights_sha256 == "" or re.fullmatch(
+                "[0-9a-f]{64}", self.weights_sha256))):
+            raise ValueError(f"feature weights_sha256 {self.weights_sha256!r}: a sha256 hex digest")
         if not isinstance(self.preprocessing, dict) or not all(
                 isinstance(k, str) and isinstance(v, str) for k, v in self.preprocessing.items()):
             raise ValueError("feature preprocessing: a mapping of names to descriptions")

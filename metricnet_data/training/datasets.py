@@ -321,7 +321,22 @@ class _SegmentDataset(Dataset):
         return state
 
 
-MAX_DEPTH_PIXELS = 4096 * 4096  # a depth frame larger than this is refused before it is read
+MAX_DEPTH_PIXELS = 2048 * 2048  # a depth frame larger than this is refused before it is read
+DEPTH_READ_PIXELS = 1 << 22  # pixels of depth held in memory at once (a few frames a read)
+DEPTH_MEMO_BYTES = 256 << 20  # the per-process memo of depth cells is cleared beyond this
+_MISSING = object()
+
+
+def _cell_means(d: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, H, W) range in metres -> ((n, cells) mean log range of the valid pixels, (n, cells) mask)."""
+    valid = np.isfinite(d) & (d > 0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        logd = np.where(valid, np.log(np.clip(np.where(valid, d, 1.0), 1e-3, 1e3)), 0.0)
+    sums = np.add.reduceat(np.add.reduceat(logd, rows, axis=1), cols, axis=2)
+    counts = np.add.reduceat(np.add.reduceat(valid.astype(np.float64), rows, axis=1), cols, axis=2)
+    m = counts > 0
+    tgt = np.where(m, sums / np.maximum(counts, 1), 0.0).reshape(len(d), -1).astype(np.float32)
+    return tgt, m.reshape(len(d), -1).astype(np.float32)
 
 
 class MetricNetDataset(_SegmentDataset):
@@ -347,11 +362,12 @@ class MetricNetDataset(_SegmentDataset):
         """(log depth, mask), each (h*w,) float32 row-major over the image cells, of frame t of trajectory k: the
         mean log range of the valid pixels (> 0, finite; 0 marks pixels outside a fisheye's field of view) of each
         cell of the 4:3 centre crop; mask 0 where a cell has none, or the trajectory has no depth. A trajectory's
-        cells are computed once, from one read of its depth (per process; a few bytes a frame)."""
+        cells are computed once, from bounded reads of its depth (per process; 16 bytes a frame and cell)."""
         memo = self.__dict__.setdefault("_depth_memo", {})
-        cells = memo.get(k)
-        if cells is None:
-            if len(memo) >= 4096:
+        cells = memo.get(k, _MISSING)
+        if cells is _MISSING:
+            size = sum(a.nbytes for c in memo.values() if c is not None for pair in c for a in pair)
+            if size > DEPTH_MEMO_BYTES:
                 memo.clear()
             cells = memo[k] = self._depth_cells_of(k)
         if cells is None:
@@ -360,49 +376,53 @@ class MetricNetDataset(_SegmentDataset):
         target, mask = cells[1] if mirror else cells[0]
         return target[t], mask[t]
 
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_depth_memo", None)  # each process computes its own
+        return state
+
     def _depth_cells_of(self, k: int):
+        import h5py
+
         from ..models.preprocess import crop_box
 
         gh, gw = self.depth_cells
+        n = int(self._traj_len[k])
         reader = self._reader(int(self._traj_root[k]))
         shard, tid = self._shards[self._traj_shard[k]], self.traj_id(k)
         root = self.roots[int(self._traj_root[k])]
+        rows = cols = None
+        acc = {False: [], True: []}
         try:
             grp = reader.group(shard, tid)
-            ds = grp["depth"] if "depth" in grp else None
+            ds = grp.get("depth") if "depth" in grp else None
             if ds is None:
                 return None
-            if ds.ndim != 3 or ds.shape[0] < int(self._traj_len[k]) or ds.shape[1] * ds.shape[2] > MAX_DEPTH_PIXELS \
-                    or not (np.issubdtype(ds.dtype, np.floating) or np.issubdtype(ds.dtype, np.unsignedinteger)):
+            if not isinstance(ds, h5py.Dataset):
+                raise ValueError(f"'depth' is a {type(ds).__name__}, not a dataset")
+            if ds.ndim != 3 or ds.shape[0] < n or ds.shape[1] * ds.shape[2] > MAX_DEPTH_PIXELS or not (
+                    np.issubdtype(ds.dtype, np.floating) or np.issubdtype(ds.dtype, np.unsignedinteger)):
                 raise ValueError(f"depth dataset of shape {ds.shape} and dtype {ds.dtype}: expected (frames, H, W), "
                                  f"a frame per pose, float metres or uint16 millimetres, at most {MAX_DEPTH_PIXELS} "
                                  "pixels a frame")
             x0, y0, w, h = crop_box(ds.shape[2], ds.shape[1])
+            if h < gh or w < gw:
+                raise ValueError(f"depth frames of {ds.shape[2]}x{ds.shape[1]}: the 4:3 crop {w}x{h} is smaller "
+                                 f"than the {gw}x{gh} grid of image cells")
             rows = np.linspace(0, h, gh + 1).round().astype(int)[:-1]
             cols = np.linspace(0, w, gw + 1).round().astype(int)[:-1]
-            out = []
-            for lo in range(0, ds.shape[0], 64):  # 64 frames a read: bounded memory
-                d = np.asarray(ds[lo:lo + 64, y0:y0 + h, x0:x0 + w], np.float32)
+            per = max(1, DEPTH_READ_PIXELS // (h * w))  # frames a read: at most DEPTH_READ_PIXELS pixels in memory
+            for lo in range(0, n, per):
+                d = np.asarray(ds[lo:min(n, lo + per), y0:y0 + h, x0:x0 + w], np.float64)
                 if np.issubdtype(ds.dtype, np.integer):
                     d = d / 1000.0
-                out.append(d)
-        except (KeyError, OSError, ValueError, TypeError) as e:
-            raise DatasetError(f"{root}: shard {shard}, trajectory {tid}: unreadable depth ({e}); run "
-                               f"`metricnet-data verify {root}`") from None
-
-        def reduce(chunks):
-            tgt, msk = [], []
-            for d in chunks:
-                valid = np.isfinite(d) & (d > 0)
-                logd = np.where(valid, np.log(np.clip(np.nan_to_num(d, nan=1.0), 1e-3, 1e3)), 0.0)
-                sums = np.add.reduceat(np.add.reduceat(logd, rows, axis=1), cols, axis=2)
-                counts = np.add.reduceat(np.add.reduceat(valid.astype(np.float64), rows, axis=1), cols, axis=2)
-                m = counts > 0
-                tgt.append(np.where(m, sums / np.maximum(counts, 1), 0.0).reshape(len(d), -1).astype(np.float32))
-                msk.append(m.reshape(len(d), -1).astype(np.float32))
-            return np.concatenate(tgt), np.concatenate(msk)
-
-        return reduce(out), reduce([d[:, :, ::-1] for d in out])
+                for flip in (False, True):
+                    acc[flip].append(_cell_means(d[:, :, ::-1] if flip else d, rows, cols))
+        except (KeyError, OSError, ValueError, TypeError, MemoryError) as e:
+            raise DatasetError(f"{root}: shard {shard}, trajectory {tid}: unreadable depth ({type(e).__name__}: "
+                               f"{e}); run `metricnet-data verify {root}`") from None
+        return tuple((np.concatenate([a[0] for a in acc[f]]), np.concatenate([a[1] for a in acc[f]]))
+                     for f in (False, True))
 
     def mirrored(self, i: int) -> bool:
         """Whether sample i is seen in a mirror this epoch; deterministic in (seed, epoch, i)."""

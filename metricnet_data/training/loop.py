@@ -263,6 +263,9 @@ def _train(
                     sig = torch.rand(wp.shape[0], 1, 1, generator=gen, device=wp.device) * wp_noise
                     wp = wp + sig * torch.randn(wp.shape, generator=gen, device=wp.device)
                 if aux_depth and train:
+                    if "depth_cells" not in batch:
+                        raise ValueError("model.aux_depth needs depth targets in the training samples "
+                                         "(MetricNetDataset(depth_cells=...), which build_datasets makes)")
                     phi, dpred = net(x, wp, return_depth=True)
                     dl = model.depth_loss(dpred, batch["depth_cells"], batch["depth_mask"])
                     return model.loss(phi, batch["phi"]) + aux_depth * dl, {"depth_loss": float(dl.detach())}
@@ -400,6 +403,9 @@ def _train(
         m = {"epoch": epoch + 1, "step": step, "train_loss": run_loss / max(1, run_n), "lr": sched.get_last_lr()[0],
              "epoch_seconds": dt}
         m.update({f"train_{k}": v / max(1, run_n) for k, v in zip(keys, sums)})
+        if dist.main and aux_depth and epoch == 0 and m.get("train_depth_loss") == 0.0:
+            say("warning: model.aux_depth is on, but no training frame has depth (real recordings carry none; "
+                "synthetic ones do): the depth target trained nothing")
         if dist.main and test_ds is not None and len(test_ds):
             tb = epoch_batches(len(test_ds), eval_bs, seed, 0, Dist(), shuffle=False)
             if tc["eval_max_batches"]:

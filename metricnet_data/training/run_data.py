@@ -61,6 +61,14 @@ def make_loader(ds, batches: list[list[int]], workers: int, seed: int, epoch: in
     )
 
 
+def mirror_share(cfg: dict) -> float:
+    """The recipe's ``data.mirror``: a probability, or ValueError naming the key."""
+    v = (cfg.get("data") or {}).get("mirror") or 0
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= 1.0:
+        raise ValueError(f"data.mirror must be a probability in [0, 1] (got {v!r})")
+    return float(v)
+
+
 def prepare_features(roots: list[str], cfg: dict, say=print):
     """The FeatureSpec of a cached-feature recipe after caching every dataset (None for image recipes)."""
     from .features import FrameEncoder, build_cache, feature_config
@@ -71,7 +79,7 @@ def prepare_features(roots: list[str], cfg: dict, say=print):
     enc = FrameEncoder.from_config(f)
     for r in roots:
         build_cache(r, enc, say=say)
-    if float((cfg.get("data") or {}).get("mirror") or 0) > 0:
+    if mirror_share(cfg) > 0:
         mirrored = FrameEncoder.for_spec(enc.spec.mirrored(), f.get("weights"))
         for r in roots:
             build_cache(r, mirrored, say=say)
@@ -85,13 +93,15 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     data = dict(cfg.get("data") or {})
     weights = data.pop("weights", None)
     extra = data.pop("loader", {}) or {}
-    mirror = float(data.pop("mirror", 0) or 0)  # the share of training samples seen in a mirror
+    mirror = mirror_share(cfg)  # the share of training samples seen in a mirror
+    data.pop("mirror", None)
     if kind == "scalenet":
-        cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
-        if float(cfg["model"].get("aux_depth") or 0) > 0:  # the renderer's depth per image cell (training only)
-            from ..models.metricnet import MetricNetConfig
+        from ..models.metricnet import MetricNetConfig
 
-            kw["depth_cells"] = MetricNetConfig.from_dict(cfg["model"]).image_grid
+        cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
+        mc = MetricNetConfig.from_dict(cfg["model"])  # validates aux_depth (and the rest) before any data is read
+        if mc.aux_depth > 0:  # the renderer's depth per image cell (training only)
+            kw["depth_cells"] = mc.image_grid
     else:
         m = cfg["model"]
         cls, kw = dsmod.PolicyDataset, dict(image_size=int(m.get("image_size", 96)), context=int(m.get("context", 4)),
