@@ -79,6 +79,8 @@ def _craft(src, dst, make):
     (lambda g, n: g.create_dataset("depth", shape=(n, 48, 64), dtype="int8"), "dtype int8"),
     (lambda g, n: g.create_dataset("depth", shape=(n, 4096, 4096), dtype="float16", chunks=(1, 64, 64)),
      "at most"),
+    (lambda g, n: g.create_dataset("depth", shape=(n, 2048, 2048), dtype="float32", chunks=(8, 2048, 2048)),
+     "chunks"),  # 128 MB chunks: one frame's read would inflate 8
 ])
 def test_a_crafted_depth_dataset_is_refused_naming_the_file(synth, tmp_path, make, reason):
     ds, k, t = _craft(synth, tmp_path / "bad", make)
@@ -99,7 +101,7 @@ def test_depth_less_trajectories_are_looked_up_once(synth, tmp_path, monkeypatch
     ds, k, t = _craft(synth, tmp_path / "none", lambda g, n: None)
     calls = []
     orig = MetricNetDataset._depth_cells_of
-    monkeypatch.setattr(MetricNetDataset, "_depth_cells_of", lambda self, k: calls.append(k) or orig(self, k))
+    monkeypatch.setattr(MetricNetDataset, "_depth_cells_of", lambda self, k, **kw: calls.append(k) or orig(self, k, **kw))
     for _ in range(3):
         target, mask = ds.depth_target(k, t)
         assert not mask.any()

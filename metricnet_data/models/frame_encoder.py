@@ -33,7 +33,7 @@ class FrameEncoder:
         if encoder != "lite0":
             raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
                              "package) can be cached")
-        w, h = check_input_size(tuple(input_size) if isinstance(input_size, (list, tuple)) else input_size)
+        w, h = check_input_size(input_size)
         from .lite0 import layer_info, load_lite0
 
         layer_info(layer)  # clear errors before the weights load

@@ -81,23 +81,19 @@ class MetricNetConfig:
         return asdict(self)
 
     @property
-    def image_tokens(self) -> int:
-        if self.features:
-            from ..store.feature_cache import layer_grid
-
-            gh, gw = layer_grid(self.features.get("input_size", (128, 96)))  # the trunk (checked in MetricNet)
-            return gh * gw
-        return efficientnet_feature_grid(self.image_size) ** 2
-
-    @property
     def image_grid(self) -> tuple[int, int]:
         """(h, w) of the image tokens (row-major), over the 4:3 crop the frames are cut to."""
         if self.features:
             from ..store.feature_cache import layer_grid
 
-            return layer_grid(self.features.get("input_size", (128, 96)))
+            return layer_grid(self.features.get("input_size", (128, 96)))  # the trunk (checked in MetricNet)
         g = efficientnet_feature_grid(self.image_size)
         return g, g
+
+    @property
+    def image_tokens(self) -> int:
+        gh, gw = self.image_grid
+        return gh * gw
 
     @property
     def depth_tokens(self) -> int:

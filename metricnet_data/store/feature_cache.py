@@ -128,10 +128,7 @@ class FeatureSpec:
         """Itself, or ValueError saying what is wrong: a known layer and encoder, an input size ``check_input_size``
         accepts (a spec read from a checkpoint sizes the frames every step encodes: a crafted 10^5-pixel side
         would exhaust memory), a sha256 digest, a preprocessing mapping of strings, a float dtype."""
-        layer_info(self.layer)
-        if self.encoder != "lite0":
-            raise ValueError(f"feature encoder {self.encoder!r}: only lite0 is cached (models.frame_encoder)")
-        check_input_size(self.input_size)
+        check_feature_config({"encoder": self.encoder, "layer": self.layer, "input_size": self.input_size})
         if not (isinstance(self.weights_sha256, str) and (self.weights_sha256 == "" or re.fullmatch(
                 "[0-9a-f]{64}", self.weights_sha256))):
             raise ValueError(f"feature weights_sha256 {self.weights_sha256!r}: a sha256 hex digest")

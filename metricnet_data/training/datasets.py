@@ -323,6 +323,7 @@ class _SegmentDataset(Dataset):
 
 MAX_DEPTH_PIXELS = 2048 * 2048  # a depth frame larger than this is refused before it is read
 DEPTH_READ_PIXELS = 1 << 22  # pixels of depth held in memory at once (a few frames a read)
+MAX_DEPTH_CHUNK_BYTES = 64 << 20  # an HDF5 chunk of depth larger than this is refused (reads inflate whole chunks)
 DEPTH_MEMO_BYTES = 256 << 20  # the per-process memo of depth cells is cleared beyond this
 _MISSING = object()
 
@@ -365,11 +366,15 @@ class MetricNetDataset(_SegmentDataset):
         cells are computed once, from bounded reads of its depth (per process; 16 bytes a frame and cell)."""
         memo = self.__dict__.setdefault("_depth_memo", {})
         cells = memo.get(k, _MISSING)
+        if cells is not _MISSING and mirror and cells is not None and cells[1] is None:
+            cells = _MISSING  # computed without the mirrored cells (mirror 0): once more, with them
         if cells is _MISSING:
-            size = sum(a.nbytes for c in memo.values() if c is not None for pair in c for a in pair)
-            if size > DEPTH_MEMO_BYTES:
+            if self.__dict__.get("_depth_memo_bytes", 0) > DEPTH_MEMO_BYTES:
                 memo.clear()
-            cells = memo[k] = self._depth_cells_of(k)
+                self._depth_memo_bytes = 0
+            cells = memo[k] = self._depth_cells_of(k, mirrored=mirror or self.mirror > 0)
+            self._depth_memo_bytes = self.__dict__.get("_depth_memo_bytes", 0) + sum(
+                a.nbytes for pair in (cells or ()) if pair is not None for a in pair)
         if cells is None:
             n = self.depth_cells[0] * self.depth_cells[1]
             return np.zeros(n, np.float32), np.zeros(n, np.float32)
@@ -379,9 +384,10 @@ class MetricNetDataset(_SegmentDataset):
     def __getstate__(self):
         state = super().__getstate__()
         state.pop("_depth_memo", None)  # each process computes its own
+        state.pop("_depth_memo_bytes", None)
         return state
 
-    def _depth_cells_of(self, k: int):
+    def _depth_cells_of(self, k: int, mirrored: bool = True):
         import h5py
 
         from ..models.preprocess import crop_box
@@ -391,8 +397,8 @@ class MetricNetDataset(_SegmentDataset):
         reader = self._reader(int(self._traj_root[k]))
         shard, tid = self._shards[self._traj_shard[k]], self.traj_id(k)
         root = self.roots[int(self._traj_root[k])]
-        rows = cols = None
-        acc = {False: [], True: []}
+        flips = (False, True) if mirrored else (False,)  # the mirrored cells only where samples mirror
+        acc = {f: [] for f in flips}
         try:
             grp = reader.group(shard, tid)
             ds = grp.get("depth") if "depth" in grp else None
@@ -405,6 +411,9 @@ class MetricNetDataset(_SegmentDataset):
                 raise ValueError(f"depth dataset of shape {ds.shape} and dtype {ds.dtype}: expected (frames, H, W), "
                                  f"a frame per pose, float metres or uint16 millimetres, at most {MAX_DEPTH_PIXELS} "
                                  "pixels a frame")
+            if ds.chunks is not None and int(np.prod(ds.chunks)) * ds.dtype.itemsize > MAX_DEPTH_CHUNK_BYTES:
+                raise ValueError(f"depth chunks of {ds.chunks}: over {MAX_DEPTH_CHUNK_BYTES >> 20} MB each (a read "
+                                 "decompresses whole chunks)")
             x0, y0, w, h = crop_box(ds.shape[2], ds.shape[1])
             if h < gh or w < gw:
                 raise ValueError(f"depth frames of {ds.shape[2]}x{ds.shape[1]}: the 4:3 crop {w}x{h} is smaller "
@@ -416,13 +425,14 @@ class MetricNetDataset(_SegmentDataset):
                 d = np.asarray(ds[lo:min(n, lo + per), y0:y0 + h, x0:x0 + w], np.float64)
                 if np.issubdtype(ds.dtype, np.integer):
                     d = d / 1000.0
-                for flip in (False, True):
+                for flip in flips:
                     acc[flip].append(_cell_means(d[:, :, ::-1] if flip else d, rows, cols))
         except (KeyError, OSError, ValueError, TypeError, MemoryError) as e:
             raise DatasetError(f"{root}: shard {shard}, trajectory {tid}: unreadable depth ({type(e).__name__}: "
                                f"{e}); run `metricnet-data verify {root}`") from None
-        return tuple((np.concatenate([a[0] for a in acc[f]]), np.concatenate([a[1] for a in acc[f]]))
-                     for f in (False, True))
+        plain, mirrored = ((np.concatenate([a[0] for a in acc[f]]), np.concatenate([a[1] for a in acc[f]]))
+                           if f in acc else None for f in (False, True))
+        return plain, mirrored
 
     def mirrored(self, i: int) -> bool:
         """Whether sample i is seen in a mirror this epoch; deterministic in (seed, epoch, i)."""
