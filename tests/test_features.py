@@ -319,3 +319,39 @@ def test_features_cli_caches_the_layer_and_the_mirror(cached):
     assert verify_dataset(cached, decode_images=False).ok
     r = CliRunner().invoke(app, ["features", str(cached), "--layer", "stride8"])
     assert r.exit_code != 0 and "stride8" in r.output and "Traceback" not in r.output
+
+
+def test_metricnet_fine_tunes_lite0s_last_stages_on_the_stride16_cache(cached, tmp_path):
+    """`model.features.layer: stride16` for MetricNet: the cached stride-16 map goes through Lite0's stages 6-7 and
+    head, trained from the pretrained values. At initialisation the tokens are exactly those of the trunk recipe
+    (the same network, cut elsewhere); the blocks train; a trained checkpoint loads and predicts from a frame."""
+    from metricnet_data.models.handles import load_scalenet
+    from metricnet_data.models.lite0 import Lite0Head
+    from metricnet_data.models.metricnet import MetricNet
+
+    net, _ = load_lite0()
+    enc16, trunk = FrameEncoder("lite0", SIZE, layer="stride16"), FrameEncoder("lite0", SIZE)
+    rgb = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    top, head = Lite0Head(net, "stride16").eval(), Lite0Head(net).eval()
+    assert len(top.blocks) == 5 and len(head.blocks) == 0
+    assert set(head.state_dict()) == {k for k in top.state_dict() if not k.startswith("blocks.")}  # old checkpoints
+    with torch.no_grad():
+        a = top(enc16.encode_rgb(rgb)[None].float())
+        b = head(trunk.encode_rgb(rgb)[None].float())
+    assert a.shape == (1, 1280, 3, 4) and torch.allclose(a, b, atol=2e-3, rtol=2e-2)  # the caches hold float16
+    m = MetricNet(dict(d_model=32, num_layers=1, num_heads=2, ff_dim=64, use_depth=False, loss="log_mse",
+                       features={"encoder": "lite0", "input_size": list(SIZE), "layer": "stride16"}))
+    assert m.cfg.image_tokens == 12
+    assert all(q.requires_grad for q in m.feature_head.blocks.parameters())
+    cfg = resolve_config("scalenet", "scalenet-cpu", {
+        "train": {"epochs": 1, "batch_size": 16}, "model": {"d_model": 32, "ff_dim": 64, "features": {"layer": "stride16"}}})
+    run = tmp_path / "run"
+    train("scalenet", [str(cached)], str(run), cfg, say=lambda *_: None)
+    h = load_scalenet(run)
+    assert h.meta["features"]["layer"] == "stride16"
+    start = Lite0Head(net, "stride16").state_dict()
+    moved = h.model.feature_head.state_dict()
+    assert not torch.equal(start["blocks.0._expand_conv.weight"], moved["blocks.0._expand_conv.weight"])
+    wp = np.cumsum(np.tile([[1.0, 0.0]], (8, 1)), 0)[None]
+    phi = h.predict(rgb, wp)
+    assert phi.shape == (1,) and np.isfinite(phi).all() and phi[0] > 0

@@ -55,3 +55,28 @@ def test_metricnet_beats_the_mean_phi_baseline_on_held_out_scenes(trained):
     rho = pred[["phi_true", "phi_pred"]].corr(method="spearman").iloc[0, 1]
     assert rho > 0.5, rho
     assert np.isfinite(pred["phi_pred"]).all()
+
+
+def test_eval_scalenet_scores_a_dataset_with_turning_and_straight_figures(trained, tmp_path):
+    """`eval scalenet` on the held-out scenes (the test split) gives the training run's own last figures, split
+    into turning and straight segments, and warns when the segments include ones the run trained on."""
+    data, run = trained
+    out = tmp_path / "ev"
+    res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--split", "test",
+                                       "--out", str(out)]))
+    assert "warning" not in res.output
+    fig = json.loads((out / "metrics.json").read_text())
+    last = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()][-1]
+    assert fig["samples"] == last["test_samples"]
+    assert fig["mae_m"] == pytest.approx(last["mae_m"], rel=1e-5)
+    assert fig["baseline_mean_mae_m"] == pytest.approx(last["baseline_mean_mae_m"], rel=1e-9)
+    assert fig["turning"]["samples"] + fig["straight"]["samples"] == fig["samples"]
+    assert fig["turning"]["samples"] > 0 and fig["straight"]["samples"] > 0
+    assert fig["turning"]["rel_err"] == pytest.approx(last["turning_rel_err"], rel=1e-5)
+    assert set(fig["by_stride"]) <= {"1", "2", "3", "4", "5"}
+    pred = np.loadtxt(out / "predictions.csv", delimiter=",", skiprows=1)
+    assert pred.shape == (fig["samples"], 4)
+    assert (out / "index.html").read_text().count("<img") == 2
+    res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--out", str(tmp_path / "all")]))
+    assert "warning" in res.output and "trained on" in res.output
+    assert json.loads((tmp_path / "all" / "metrics.json").read_text())["samples"] > fig["samples"]

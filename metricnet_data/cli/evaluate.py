@@ -1,4 +1,5 @@
-"""``metricnet-data eval sim`` and ``metricnet-data eval combine``: the closed-loop simulation benchmark.
+"""``metricnet-data eval sim`` and ``metricnet-data eval combine``: the closed-loop simulation benchmark;
+``metricnet-data eval scalenet``: MetricNet's figures on any dataset (overall, turning, straight, per stride).
 
 One invocation runs the grid policy x guidance x scale x controller on the same episodes and seeds::
 
@@ -17,6 +18,10 @@ One invocation runs the grid policy x guidance x scale x controller on the same 
         --weights-depth Depth-Anything-V2-Metric-Indoor-Base-hf --out eval/guided
     # one table from several runs, or from slices run on different machines (--num-shards K --shard-index I)
     metricnet-data eval combine eval/oracle eval/policies eval/guided --out eval/all
+    # MetricNet alone on scenes it never saw (another synth seed): MAE against the mean-phi baseline, turning and
+    # straight segments, the scatter
+    metricnet-data synth --scenes procedural --purpose scalenet --trajectories 60 --seed 7 --out heldout
+    metricnet-data eval scalenet runs/scalenet --data heldout --out eval/scalenet-heldout
 
 ``--metricnav`` is short for ``--guidance metricnav``; ``metricnav-no-goal`` is MetricNav without its goal terms
 (an ablation). ``--depth-source sim`` replaces Depth-Anything-V2 by the renderer's depth (an ablation: every label
@@ -274,6 +279,36 @@ def combine(
     tables = combine_reports(list(reports), out)
     console.print(json.dumps(tables, indent=1))
     console.print(f"report: {out}/index.html")
+
+
+@eval_app.command("scalenet")
+@user_errors
+def scalenet(
+    run: Path = typer.Argument(..., help="A `metricnet-data train scalenet --out RUN` folder (its latest checkpoint)."),
+    data: List[Path] = typer.Option(..., "--data", help="Dataset folder(s) to score on (repeatable)."),
+    split: str = typer.Option("all", "--split", help="all | train | test: which segments of the datasets."),
+    out: Path = typer.Option(..., "--out", help="Report folder (metrics.json, predictions.csv, index.html)."),
+    batch_size: int = typer.Option(256, "--batch-size"),
+    workers: int = typer.Option(0, "--workers", help="DataLoader worker processes."),
+):
+    """Score MetricNet on datasets (e.g. scenes it never trained on): MAE and relative error against the mean-phi and
+    constant baselines, overall, on turning and on straight segments, per stride, with the scatter."""
+    from ..evaluation.scale_eval import score_scalenet, write_scale_report
+    from ..progress import console
+
+    if split not in ("all", "train", "test"):
+        fail(f"--split {split!r}: use all, train or test")
+    for d in data:
+        if not (Path(d) / "manifest.json").is_file():
+            fail(f"--data {d}: not a dataset folder (no manifest.json)")
+    fig, pred = score_scalenet(run, list(data), split, batch_size, workers, say=console.print)
+    page = write_scale_report(out, fig, pred)
+    t, st = fig["turning"], fig["straight"]
+    console.print(f"{fig['samples']} segments: MAE {fig['mae_m']:.4f} m, {fig['mae_over_mean_baseline']:.3f}x the "
+                  f"mean-phi baseline ({fig['baseline_mean_mae_m']:.4f} m); relative error {fig['rel_err']:.3f} "
+                  f"(turning {t.get('rel_err', float('nan')):.3f} over {t['samples']}, straight "
+                  f"{st.get('rel_err', float('nan')):.3f} over {st['samples']})")
+    console.print(f"report: {page}")
 
 
 def register(app: typer.Typer) -> None:

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..store.feature_cache import LAYERS, layer_info  # noqa: F401  (the cacheable layers; re-exported)
+from ..store.feature_cache import LAYERS, layer_info  # the cacheable layers (re-exported)
 from .weights import WeightsError, load_strict, sha256_of
 
 LITE0_NAME = "efficientnet-lite0"
@@ -90,10 +90,28 @@ def lite0_trunk(net: nn.Module, x: torch.Tensor, layer: str = "trunk") -> torch.
 
 
 class Lite0Head(nn.Module):
-    """Lite0's 1x1 head convolution (320 -> 1280) + BN + ReLU6, initialised from the pretrained network."""
+    """The trained top of Lite0 on a cached layer: the MBConv blocks after ``from_layer`` (none for ``trunk``),
+    then the 1x1 head convolution (320 -> 1280) + BN + ReLU6, all initialised from the pretrained network.
 
-    def __init__(self, pretrained: nn.Module | None = None):
+    ``from_layer="trunk"`` is the head alone (the demo's MetricNet). ``from_layer="stride16"`` also fine-tunes
+    stages 6-7 (blocks 11-15: 2.3 M parameters) on the cached stride-16 maps, ending on the same 1/32 grid: the
+    encoder's last stages learn the task instead of staying ImageNet's. The blocks run without drop-connect.
+    """
+
+    def __init__(self, pretrained: nn.Module | None = None, from_layer: str = "trunk"):
         super().__init__()
+        first = layer_info(from_layer)[0]
+        self.from_layer = from_layer
+        total = LAYERS["trunk"][0]
+        if first < total:
+            import copy
+
+            src = pretrained if pretrained is not None else build_lite0()
+            self.blocks = nn.ModuleList(copy.deepcopy(src._blocks[i]) for i in range(first, total))
+            for q in self.blocks.parameters():
+                q.requires_grad_(True)
+        else:
+            self.blocks = nn.ModuleList()
         self.conv = nn.Conv2d(TRUNK_CHANNELS, HEAD_CHANNELS, 1, bias=False)
         self.bn = nn.BatchNorm2d(HEAD_CHANNELS, momentum=0.01, eps=1e-3)
         self.act = nn.ReLU6()
@@ -103,4 +121,8 @@ class Lite0Head(nn.Module):
                 self.bn.load_state_dict(pretrained._bn1.state_dict())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if len(self.blocks):
+            x = x.contiguous(memory_format=torch.channels_last)  # the depthwise convolutions: 1.5x faster on CPU
+        for block in self.blocks:
+            x = block(x)
         return self.act(self.bn(self.conv(x)))

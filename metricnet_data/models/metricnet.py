@@ -86,7 +86,7 @@ class MetricNetConfig:
         if self.features:
             from ..store.feature_cache import layer_grid
 
-            return layer_grid(self.features.get("input_size", (128, 96)))  # the trunk (checked in MetricNet)
+            return layer_grid(self.features.get("input_size", (128, 96)))  # the 1/32 grid the head ends on
         g = efficientnet_feature_grid(self.image_size)
         return g, g
 
@@ -168,13 +168,10 @@ class MetricNet(nn.Module):
         if cfg.features:
             from .lite0 import HEAD_CHANNELS, Lite0Head
 
-            if cfg.features.get("layer", "trunk") != "trunk":
-                raise ValueError(f"MetricNet's feature recipe trains Lite0's head on the trunk: features.layer must "
-                                 f"be trunk, got {cfg.features.get('layer')!r}")
-
-            # the encoder's trunk is frozen and cached; its 1x1 head (pretrained init, see load_pretrained) trains
+            # the encoder is frozen and cached up to features.layer; what follows it (Lite0's 1x1 head on the
+            # trunk, or stages 6-7 and the head on stride16) trains from the pretrained values (load_pretrained)
             self.image_encoder = None
-            self.feature_head = Lite0Head()
+            self.feature_head = Lite0Head(from_layer=cfg.features.get("layer", "trunk"))
             self.image_proj = ResidualProjection(HEAD_CHANNELS, D)
         else:
             self.feature_head = None
@@ -226,7 +223,7 @@ class MetricNet(nn.Module):
     def frame_tokens(self, images: torch.Tensor) -> torch.Tensor:
         """Image (+ depth) tokens (B, T, D) of preprocessed frames (or cached trunk features), before positions."""
         if self.feature_head is not None:
-            feats = self.feature_head(images.float())  # cached (B, 320, h, w) -> (B, 1280, h, w)
+            feats = self.feature_head(images.float())  # cached (B, C, h, w) -> (B, 1280, h', w') on the 1/32 grid
             return self.image_proj(feats.flatten(2).transpose(1, 2))
         feats = self.image_encoder.extract_features(images)  # (B, F, h, w)
         parts = [self.image_proj(feats.flatten(2).transpose(1, 2))]

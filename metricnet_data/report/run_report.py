@@ -78,7 +78,15 @@ def run_report(run: str | Path, out: str | Path) -> Path:
     if pred is not None and {"phi_true", "phi_pred"} <= set(pred.columns):
         page.h2("Predicted vs true phi (test split)")
         fig, ax = plt.subplots(figsize=(5, 5))
-        ax.scatter(pred["phi_true"], pred["phi_pred"], s=4, alpha=0.5)
+        if "heading_deg" in pred.columns:  # turning (heading change over the horizon > 30 deg) and straight apart
+            from ..evaluation.scale_metrics import TURN_DEG
+
+            turn = pred["heading_deg"] > TURN_DEG
+            ax.scatter(pred["phi_true"][~turn], pred["phi_pred"][~turn], s=4, alpha=0.4, label="straight")
+            ax.scatter(pred["phi_true"][turn], pred["phi_pred"][turn], s=4, alpha=0.4, label="turning")
+            ax.legend(loc="upper left")
+        else:
+            ax.scatter(pred["phi_true"], pred["phi_pred"], s=4, alpha=0.5)
         lo, hi = float(min(pred["phi_true"].min(), pred["phi_pred"].min())), float(max(pred["phi_true"].max(), pred["phi_pred"].max()))
         ax.plot([lo, hi], [lo, hi], "k--", lw=1)
         ax.set_xlabel("true phi (m)")

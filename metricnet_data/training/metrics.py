@@ -18,39 +18,60 @@ def to_device(batch: dict, device) -> dict:
 
 
 @torch.no_grad()
-def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx,
-                      predictions: Path | None = None) -> dict:
+def predict_scalenet(model, loader, device, amp_ctx) -> dict:
+    """Numpy arrays over every sample of ``loader``: phi_true, phi_pred (metres), heading_deg (the heading change
+    over the horizon, evaluation.scale_metrics) and stride."""
+    import numpy as np
+
+    from ..evaluation.scale_metrics import heading_change_deg
+
+    was = model.training
     model.eval()
-    preds, gts, strides = [], [], []
+    preds, gts, strides, heads = [], [], [], []
     for batch in loader:
         batch = to_device(batch, device)
         with amp_ctx():
             mm = model(batch["feat"] if "feat" in batch else batch["image"], batch["waypoints"])
-        preds.append(mm.float().cpu() / 1000.0)
-        gts.append(batch["phi"].float().cpu())
-        if "stride" in batch:
-            strides.append(batch["stride"].cpu())
-    model.train()
-    if not preds:
+        preds.append(mm.float().cpu().double().numpy() / 1000.0)
+        gts.append(batch["phi"].float().cpu().double().numpy())
+        heads.append(heading_change_deg(batch["waypoints"].float().cpu().numpy()))
+        strides.append(batch["stride"].cpu().numpy() if "stride" in batch else np.zeros(len(gts[-1]), np.int64))
+    model.train(was)
+    cat = lambda xs, dt: np.concatenate(xs) if xs else np.zeros(0, dt)  # noqa: E731
+    return {"phi_true": cat(gts, np.float64), "phi_pred": cat(preds, np.float64),
+            "heading_deg": cat(heads, np.float64), "stride": cat(strides, np.int64)}
+
+
+def write_scale_predictions(path: Path, pred: dict) -> None:
+    rows = "".join(f"{a:.6f},{b:.6f},{int(c)},{h:.2f}\n" for a, b, c, h in
+                   zip(pred["phi_true"].tolist(), pred["phi_pred"].tolist(), pred["stride"].tolist(),
+                       pred["heading_deg"].tolist()))
+    atomic_write_bytes(path, ("phi_true,phi_pred,stride,heading_deg\n" + rows).encode())
+
+
+def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx,
+                      predictions: Path | None = None) -> dict:
+    """The test split's figures: MAE and relative error with the mean-phi and constant-phi baselines, and the
+    same on turning and straight segments (``turning_rel_err``, ...; evaluation.scale_metrics)."""
+    from ..evaluation.scale_metrics import flat_metrics, scale_figures
+
+    pred = predict_scalenet(model, loader, device, amp_ctx)
+    if not pred["phi_true"].size:
         return {}
-    p, g = torch.cat(preds).double(), torch.cat(gts).double()
     if predictions is not None:  # the test split's predictions, for the run report's scatter plot
-        st = torch.cat(strides).tolist() if strides else [""] * len(g)
-        rows = "".join(f"{a:.6f},{b:.6f},{c}\n" for a, b, c in zip(g.tolist(), p.tolist(), st))
-        atomic_write_bytes(predictions, ("phi_true,phi_pred,stride\n" + rows).encode())
-    rel = lambda x: float(((x - g).abs() / g.clamp_min(1e-9)).mean())  # noqa: E731
-    mae = lambda x: float((x - g).abs().mean())  # noqa: E731
-    mean_b, const_b = torch.full_like(g, train_mean_phi), torch.full_like(g, constant_phi)
+        write_scale_predictions(predictions, pred)
+    fig = scale_figures(pred["phi_true"], pred["phi_pred"], pred["heading_deg"], train_mean_phi, constant_phi)
     return {
-        "test_samples": int(g.numel()),
-        "mae_m": mae(p),
-        "rel_err": rel(p),
+        "test_samples": fig["samples"],
+        "mae_m": fig["mae_m"],
+        "rel_err": fig["rel_err"],
         "baseline_train_mean_phi": float(train_mean_phi),
-        "baseline_mean_mae_m": mae(mean_b),
-        "baseline_mean_rel_err": rel(mean_b),
+        "baseline_mean_mae_m": fig["baseline_mean_mae_m"],
+        "baseline_mean_rel_err": fig["baseline_mean_rel_err"],
         "baseline_constant_phi": float(constant_phi),
-        "baseline_constant_mae_m": mae(const_b),
-        "baseline_constant_rel_err": rel(const_b),
+        "baseline_constant_mae_m": fig["baseline_constant_mae_m"],
+        "baseline_constant_rel_err": fig["baseline_constant_rel_err"],
+        **flat_metrics(fig),
     }
 
 
