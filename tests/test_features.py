@@ -339,10 +339,20 @@ def test_metricnet_fine_tunes_lite0s_last_stages_on_the_stride16_cache(cached, t
         a = top(enc16.encode_rgb(rgb)[None].float())
         b = head(trunk.encode_rgb(rgb)[None].float())
     assert a.shape == (1, 1280, 3, 4) and torch.allclose(a, b, atol=2e-3, rtol=2e-2)  # the caches hold float16
-    m = MetricNet(dict(d_model=32, num_layers=1, num_heads=2, ff_dim=64, use_depth=False, loss="log_mse",
-                       features={"encoder": "lite0", "input_size": list(SIZE), "layer": "stride16"}))
-    assert m.cfg.image_tokens == 12
-    assert all(q.requires_grad for q in m.feature_head.blocks.parameters())
+    from metricnet_data.training.model_setup import load_pretrained
+
+    for layer, blocks in [("stride16", 5), ("stage6", 1)]:
+        m = MetricNet(dict(d_model=32, num_layers=1, num_heads=2, ff_dim=64, use_depth=False, loss="log_mse",
+                           features={"encoder": "lite0", "input_size": list(SIZE), "layer": layer}))
+        assert m.cfg.image_tokens == 12 and len(m.feature_head.blocks) == blocks
+        assert all(q.requires_grad for q in m.feature_head.blocks.parameters())
+        load_pretrained(m, "scalenet", None, None, say=lambda *_: None)  # what `train` does: the pretrained start
+        want = Lite0Head(net, layer).state_dict()
+        assert all(torch.equal(v, want[k]) for k, v in m.feature_head.state_dict().items())
+        enc = FrameEncoder("lite0", SIZE, layer=layer)
+        with torch.no_grad():
+            tok = m.feature_head.eval()(enc.encode_rgb(rgb)[None].float())
+        assert torch.allclose(tok, b, atol=2e-3, rtol=2e-2)
     cfg = resolve_config("scalenet", "scalenet-cpu", {
         "train": {"epochs": 1, "batch_size": 16}, "model": {"d_model": 32, "ff_dim": 64, "features": {"layer": "stride16"}}})
     run = tmp_path / "run"

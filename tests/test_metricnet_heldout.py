@@ -59,12 +59,17 @@ def test_metricnet_beats_the_mean_phi_baseline_on_held_out_scenes(trained):
 
 def test_eval_scalenet_scores_a_dataset_with_turning_and_straight_figures(trained, tmp_path):
     """`eval scalenet` on the held-out scenes (the test split) gives the training run's own last figures, split
-    into turning and straight segments, and warns when the segments include ones the run trained on."""
+    into turning and straight segments; it warns when the segments include groups the run trained on (the dataset
+    itself, or a re-split copy of it), and writes only into --out."""
+    import shutil
+
     data, run = trained
     out = tmp_path / "ev"
+    before = sorted(p.relative_to(data) for p in data.rglob("*"))
     res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--split", "test",
                                        "--out", str(out)]))
     assert "warning" not in res.output
+    assert sorted(p.relative_to(data) for p in data.rglob("*")) == before  # nothing written into the dataset
     fig = json.loads((out / "metrics.json").read_text())
     last = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()][-1]
     assert fig["samples"] == last["test_samples"]
@@ -77,6 +82,56 @@ def test_eval_scalenet_scores_a_dataset_with_turning_and_straight_figures(traine
     pred = np.loadtxt(out / "predictions.csv", delimiter=",", skiprows=1)
     assert pred.shape == (fig["samples"], 4)
     assert (out / "index.html").read_text().count("<img") == 2
-    res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--out", str(tmp_path / "all")]))
+    # the whole dataset: its training scenes are flagged
+    res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--data", str(data),
+                                       "--out", str(tmp_path / "all")]))
     assert "warning" in res.output and "trained on" in res.output
-    assert json.loads((tmp_path / "all" / "metrics.json").read_text())["samples"] > fig["samples"]
+    n_all = json.loads((tmp_path / "all" / "metrics.json").read_text())["samples"]
+    assert n_all > fig["samples"]  # and a folder given twice is scored once:
+    assert n_all == len(pd_segments(data))
+    # a copy re-split with another seed: its test side now holds training scenes, and is flagged by group
+    copy = tmp_path / "resplit"
+    shutil.copytree(data, copy)
+    _ok(CliRunner().invoke(app, ["index", str(copy), "--seed", "2"]))
+    res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(copy), "--split", "test",
+                                       "--out", str(tmp_path / "rs")]))
+    assert "warning" in res.output and "re-split" in res.output
+    # --out may not be a run or a dataset folder; a dataset without the run's feature cache names the command
+    for bad in (run, data):
+        res = CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--out", str(bad)])
+        assert res.exit_code != 0 and "folder of its own" in res.output and "Traceback" not in res.output
+    shutil.rmtree(copy / "features")
+    res = CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(copy), "--out", str(tmp_path / "nc")])
+    assert res.exit_code != 0 and f"metricnet-data features {copy}" in res.output, res.output
+    assert not (copy / "features").exists()
+
+
+def pd_segments(root: Path):
+    import pandas as pd
+
+    return pd.read_parquet(root / "segments.parquet", columns=["t"])
+
+
+@pytest.mark.parametrize("edit, match", [
+    ({"train_mean_phi": "abc"}, "train_mean_phi"), ({"train_mean_phi": float("nan")}, "train_mean_phi"),
+    ({"train_mean_phi": [1]}, "train_mean_phi"), ({"constant_phi": None}, "constant_phi"),
+    ({"train_mean_phi": True}, "train_mean_phi"), ({"datasets": [{"manifest_sha256": [1]}]}, None)])
+def test_eval_scalenet_refuses_a_hand_edited_checkpoint_naming_it(trained, tmp_path, edit, match):
+    import shutil
+
+    from metricnet_data.models.checkpoint import latest_checkpoint
+
+    data, run = trained
+    bad = tmp_path / "run"
+    shutil.copytree(run, bad)
+    meta_p = latest_checkpoint(bad) / "meta.json"
+    meta = json.loads(meta_p.read_text())
+    meta.update(edit)
+    meta_p.write_text(json.dumps(meta))
+    res = CliRunner().invoke(app, ["eval", "scalenet", str(bad), "--data", str(data), "--split", "test",
+                                   "--out", str(tmp_path / "o")])
+    assert "Traceback" not in res.output and res.exception is None or isinstance(res.exception, SystemExit)
+    if match is None:  # a digest of the wrong type is ignored
+        assert res.exit_code == 0, res.output
+    else:
+        assert res.exit_code != 0 and match in res.output and "meta.json" in res.output, res.output

@@ -98,8 +98,13 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
              encoder: str = typer.Option("lite0", "--encoder", help="Frozen encoder: lite0 (installed with the package)."),
              input_size: str = typer.Option("128x96", "--input-size", help="WxH the 4:3 frame is resized to."),
              layer: str = typer.Option("trunk", "--layer",
-                                       help="Feature layer: trunk (320 ch at 1/32) or stride16 (112 ch at 1/16, the "
-                                            "policies' CPU recipes)."),
+                                       help="Feature layer: trunk (320 ch at 1/32), stride16 (112 ch at 1/16, the "
+                                            "policies' CPU recipes) or stage6 (192 ch at 1/32, the input of Lite0's "
+                                            "last block)."),
+             weights: Optional[Path] = typer.Option(None, "--weights",
+                                                    help="Lite0 weight file (default: the one installed with the "
+                                                         "package); a run trained with model.features.weights reads "
+                                                         "features made with the same file."),
              mirror: bool = typer.Option(False, "--mirror",
                                          help="Also cache the frames flipped left-right (the policies' data.mirror)."),
              force: bool = typer.Option(False, "--force", help="Re-encode every shard (a damaged cache)."),
@@ -113,10 +118,10 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
     except ValueError:
         raise typer.BadParameter(f"--input-size {input_size!r}: expected WxH, e.g. 128x96")
     try:
-        enc = FrameEncoder(encoder, (w, h), layer=layer)
+        enc = FrameEncoder(encoder, (w, h), str(weights) if weights else None, layer=layer)
     except ValueError as e:
         raise typer.BadParameter(str(e))
-    encoders = [enc] + ([FrameEncoder.for_spec(enc.spec.mirrored())] if mirror else [])
+    encoders = [enc] + ([FrameEncoder.for_spec(enc.spec.mirrored(), str(weights) if weights else None)] if mirror else [])
     for d in dataset:
         for e in encoders:
             out = build_cache(d, e, say=console.print, force=force, workers=workers)

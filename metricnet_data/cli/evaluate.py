@@ -293,18 +293,20 @@ def scalenet(
 ):
     """Score MetricNet on datasets (e.g. scenes it never trained on): MAE and relative error against the mean-phi and
     constant baselines, overall, on turning and on straight segments, per stride, with the scatter."""
-    from ..evaluation.scale_eval import score_scalenet, write_scale_report
+    from ..evaluation.scale_eval import check_out_folder, score_scalenet, write_scale_report
     from ..progress import console
 
     if split not in ("all", "train", "test"):
         fail(f"--split {split!r}: use all, train or test")
+    check_out_folder(out)
     for d in data:
         if not (Path(d) / "manifest.json").is_file():
             fail(f"--data {d}: not a dataset folder (no manifest.json)")
     fig, pred = score_scalenet(run, list(data), split, batch_size, workers, say=console.print)
     page = write_scale_report(out, fig, pred)
     t, st = fig["turning"], fig["straight"]
-    console.print(f"{fig['samples']} segments: MAE {fig['mae_m']:.4f} m, {fig['mae_over_mean_baseline']:.3f}x the "
+    ratio = fig["mae_over_mean_baseline"]
+    console.print(f"{fig['samples']} segments: MAE {fig['mae_m']:.4f} m, {ratio if ratio is None else round(ratio, 3)}x the "
                   f"mean-phi baseline ({fig['baseline_mean_mae_m']:.4f} m); relative error {fig['rel_err']:.3f} "
                   f"(turning {t.get('rel_err', float('nan')):.3f} over {t['samples']}, straight "
                   f"{st.get('rel_err', float('nan')):.3f} over {st['samples']})")

@@ -4,74 +4,130 @@ The training run's own test split holds a few scenes; a dataset synthesised with
 ingested apart) is the honest held-out set. The figures are those of ``evaluation.scale_metrics``: MAE and relative
 error against the training-set mean phi and the constant v_max / f, on turning and straight segments, per stride,
 and the share of predictions off by more than 1.5x. Writes ``metrics.json``, ``predictions.csv`` and
-``index.html`` (scatter, error against the heading change, table).
+``index.html`` (scatter, error against the heading change, table). It reads the datasets and their feature caches
+and writes only into ``--out``; a dataset (or a re-split copy) the run trained on is recognised and warned about.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..models.checkpoint import CheckpointError
 from ..store.layout import atomic_write_bytes
 
 
-def _trained_on(meta: dict, roots: list[Path]) -> list[str]:
-    """The roots whose manifest is one the run trained on (compared by the manifest's sha256)."""
-    import hashlib
+def _checkpoint_number(meta: dict, key: str, where: Path, default=None) -> float:
+    v = meta.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 < v < 1e3:
+        raise CheckpointError(f"{where}: {key} must be a scale in metres (a number in (0, 1000)), got {v!r}; the "
+                              "checkpoint is damaged or from another tool")
+    return float(v)
 
-    digests = {c.get("manifest_sha256") for c in meta.get("datasets") or [] if isinstance(c, dict)}
+
+def trained_overlap(meta: dict, roots: list[Path], split: str) -> list[str]:
+    """Warnings for the roots whose scored segments include groups (scenes, recordings) the run trained on.
+
+    A dataset is recognised by its shards' digests (so a re-split, relabelled or moved copy is still the same
+    data), then compared group by group with the training split the run recorded; checkpoints from before the
+    groups were recorded fall back to the manifest's digest (the whole dataset is flagged)."""
+    from ..training.run_data import content_digest, split_groups
+
+    cards = [c for c in meta.get("datasets") or [] if isinstance(c, dict)]
     out = []
     for r in roots:
         try:
-            if hashlib.sha256((Path(r) / "manifest.json").read_bytes()).hexdigest() in digests:
-                out.append(str(r))
-        except OSError:
-            pass
+            raw = (Path(r) / "manifest.json").read_bytes()
+            man = json.loads(raw)
+        except (OSError, ValueError):
+            continue
+        digest = content_digest(man)
+        for c in cards:
+            groups = c.get("train_groups")
+            if c.get("content_sha256") == digest and isinstance(groups, list):
+                seen = set(split_groups(man, None if split == "all" else split)) & {str(g) for g in groups}
+                if seen:
+                    out.append(f"{r}: {len(seen)} of the groups (scenes or recordings) scored here are ones this run "
+                               f"trained on, e.g. {sorted(seen)[0]} (the dataset was re-split after training?); its "
+                               "figures are not held out")
+                break
+            if c.get("manifest_sha256") == hashlib.sha256(raw).hexdigest() and split != "test":
+                out.append(f"{r}: a dataset this run trained on: its {split} segments include training segments "
+                           "(use --split test, or a dataset of other scenes)")
+                break
     return out
+
+
+def check_out_folder(out: Path) -> None:
+    """``--out`` must be a new or report folder: never a run, a dataset or a file (nothing there is overwritten
+    but the report's own files)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: a file, not a folder")
+    for marker, what in [("manifest.json", "a dataset"), ("checkpoints", "a training run"),
+                         ("metrics.jsonl", "a training run"), ("results.csv", "an eval sim report")]:
+        if (out / marker).exists():
+            raise ValueError(f"--out {out}: {what} folder ({marker}); write the report to a folder of its own")
 
 
 def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size: int = 256, workers: int = 0,
                    say=print) -> tuple[dict, dict]:
-    """(figures, predictions) of the run's latest checkpoint on ``roots``' ``split`` segments."""
-    from ..models.frame_encoder import FrameEncoder
+    """(figures, predictions) of the run's latest checkpoint on ``roots``' ``split`` segments. Reads the datasets
+    (and their feature caches) only: nothing is written into them."""
     from ..models.handles import load_scalenet
-    from ..store.feature_cache import FeatureSpec
+    from ..store.feature_cache import FeatureSpec, cache_dir
     from ..training.datasets import MetricNetDataset
-    from ..training.features import build_cache
     from ..training.metrics import predict_scalenet
     from ..training.run_data import make_loader
     from .scale_metrics import scale_figures
 
-    if batch_size < 1:
-        raise ValueError(f"--batch-size must be at least 1 (got {batch_size})")
+    if batch_size < 1 or batch_size > 65536:
+        raise ValueError(f"--batch-size must be in 1..65536 (got {batch_size})")
+    roots = list(dict.fromkeys(Path(r) for r in roots))  # a folder given twice is scored once
     h = load_scalenet(run)
-    meta = h.meta
-    seen = _trained_on(meta, roots)
-    if seen and split != "test":
-        say(f"warning: {', '.join(seen)} is a dataset this run trained on: its {split} segments include "
-            "training segments (use --split test, or a dataset of other scenes)")
+    meta, where = h.meta, h.checkpoint / "meta.json"
+    mean_phi = _checkpoint_number(meta, "train_mean_phi", where)
+    constant_phi = _checkpoint_number(meta, "constant_phi", where, 0.05)
+    for w in trained_overlap(meta, roots, split):
+        say(f"warning: {w}")
     spec = None
     if meta.get("features"):
         spec = FeatureSpec.from_dict(meta["features"]).check()
-        enc = FrameEncoder.for_spec(spec)
         for r in roots:
-            build_cache(str(r), enc, say=say)
-    size = int((meta.get("preprocessing") or {}).get("image_size", 224))
+            if not (cache_dir(r, spec) / "spec.json").is_file():
+                w, hh = spec.input_size
+                wfile = (meta.get("weights") or {}).get("lite0", {}).get("file") if isinstance(
+                    (meta.get("weights") or {}).get("lite0"), dict) else None
+                cmd = (f"metricnet-data features {r} --layer {spec.layer} --input-size {w}x{hh}"
+                       + (" --mirror" if spec.is_mirrored else ""))
+                raise ValueError(f"{r}: no cache of the features this run reads (key {spec.key}: Lite0 weights "
+                                 f"sha256 {spec.weights_sha256[:12]}..., layer {spec.layer}, {w}x{hh}); build it "
+                                 f"with `{cmd}`, adding `--weights FILE` if the run trained on other Lite0 weights "
+                                 f"than the installed ones (it trained on {wfile or 'the installed file'})")
+        size = 224  # unused: the samples are cached features
+    else:
+        size = int(getattr(getattr(h.model, "cfg", None), "image_size", 0) or 0)
+        got = (meta.get("preprocessing") or {}).get("image_size")
+        if size < 16 or got != size:
+            raise CheckpointError(f"{where}: preprocessing.image_size {got!r} is not the model's image size "
+                                  f"{size}; the checkpoint is damaged or hand-edited")
     ds = MetricNetDataset([str(r) for r in roots], split, None, image_size=size, features=spec, uint8_images=True)
     order = list(range(len(ds)))
     batches = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
     loader = make_loader(ds, batches, workers, 0, 0, False)
     pred = predict_scalenet(h.model, loader, h.device, nullcontext)
-    mean_phi = meta.get("train_mean_phi")
-    if mean_phi is None:
-        raise ValueError(f"{h.checkpoint / 'meta.json'}: no train_mean_phi (the mean-phi baseline); the checkpoint "
-                         "is damaged or from another tool")
-    fig = scale_figures(pred["phi_true"], pred["phi_pred"], pred["heading_deg"], float(mean_phi),
-                        float(meta.get("constant_phi", 0.05)), strides=pred["stride"])
+    bad = ~np.isfinite(pred["phi_pred"])
+    if bad.any():
+        raise ValueError(f"{h.checkpoint}: {int(bad.sum())} of {bad.size} predictions on {', '.join(map(str, roots))} "
+                         "are not finite (a damaged checkpoint or feature cache: `metricnet-data verify DATASET`)")
+    fig = scale_figures(pred["phi_true"], pred["phi_pred"], pred["heading_deg"], mean_phi, constant_phi,
+                        strides=pred["stride"])
     fig.update(run=str(run), checkpoint=str(h.checkpoint), datasets=[str(r) for r in roots], split=split)
     return fig, pred
 
@@ -91,7 +147,7 @@ def write_scale_report(out: Path, fig: dict, pred: dict) -> Path:
     from .scale_metrics import TURN_DEG
 
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "metrics.json", (json.dumps(fig, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(out / "metrics.json", (json.dumps(fig, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
     write_scale_predictions(out / "predictions.csv", pred)
     page = Page("MetricNet on " + ", ".join(Path(d).name for d in fig["datasets"]), out)
     rows = []

@@ -2,9 +2,9 @@
 
 Part of phi is not determined by one image and a normalised shape (a straight path down a corridor fits any
 scale), so one average hides where the scale matters. A segment *turns* when its heading changes by more than
-``TURN_DEG`` over the horizon: the angle between the robot's heading at the segment's start (the +x axis of its
-robot-frame waypoints) and the direction of its last step. Both ``train`` (each epoch's test split) and
-``eval scalenet`` (any dataset, e.g. scenes no model trained on) report these figures.
+``TURN_DEG`` over the horizon: one of its steps points more than that away from the robot's heading at the
+segment's start, the +x axis of its robot-frame waypoints (``heading_change_deg``). Both ``train`` (each epoch's
+test split) and ``eval scalenet`` (any dataset, e.g. scenes no model trained on) report these figures.
 """
 
 from __future__ import annotations
@@ -12,18 +12,22 @@ from __future__ import annotations
 import numpy as np
 
 TURN_DEG = 30.0
+MIN_STEP_SHARE = 0.05  # steps shorter than this share of the segment's mean step have no heading (a stop, jitter)
 
 
 def heading_change_deg(waypoints: np.ndarray) -> np.ndarray:
     """(N, H, 2) robot-frame waypoints (any scale) -> (N,) heading change over the horizon in degrees, in [0, 180]:
-    from the start heading (+x) to the direction of the last step (the last waypoint minus the one before; the
-    origin before the first)."""
+    the largest absolute heading of any step (waypoint k minus waypoint k-1, the origin before the first) relative
+    to the start heading (+x). Steps shorter than ``MIN_STEP_SHARE`` of the mean step are left out, so a robot that
+    stops and jitters is not turning; a segment with no step left has 0."""
     wp = np.asarray(waypoints, dtype=np.float64)
     if wp.ndim != 3 or wp.shape[-1] != 2 or wp.shape[1] < 1:
         raise ValueError(f"waypoints: expected (N, H, 2), got {wp.shape}")
-    prev = wp[:, -2] if wp.shape[1] > 1 else np.zeros_like(wp[:, -1])
-    d = wp[:, -1] - prev
-    return np.degrees(np.abs(np.arctan2(d[:, 1], d[:, 0])))
+    steps = np.diff(np.concatenate([np.zeros_like(wp[:, :1]), wp], axis=1), axis=1)
+    length = np.linalg.norm(steps, axis=-1)
+    ang = np.degrees(np.abs(np.arctan2(steps[..., 1], steps[..., 0])))
+    keep = np.isfinite(ang) & (length > MIN_STEP_SHARE * np.nanmean(length, axis=1, keepdims=True))
+    return np.where(keep, ang, 0.0).max(axis=1)
 
 
 def _block(g: np.ndarray, p: np.ndarray, base: float, constant: float) -> dict:
@@ -40,9 +44,10 @@ def _block(g: np.ndarray, p: np.ndarray, base: float, constant: float) -> dict:
         "baseline_mean_rel_err": float((np.abs(base - g) / gg).mean()),
         "baseline_constant_mae_m": float(np.abs(constant - g).mean()),
         "baseline_constant_rel_err": float((np.abs(constant - g) / gg).mean()),
-        "mae_over_mean_baseline": mae / mean_mae if mean_mae > 0 else float("nan"),
+        "mae_over_mean_baseline": mae / mean_mae if mean_mae > 0 else None,
         # the share of predictions more than 1.5x off either way: the errors a position controller does not survive
-        "share_off_by_1_5x": float((np.maximum(p / gg, gg / np.maximum(p, 1e-9)) > 1.5).mean()),
+        # (a non-finite prediction counts as off)
+        "share_off_by_1_5x": float((~(np.maximum(p / gg, gg / np.maximum(p, 1e-9)) <= 1.5)).mean()),
     }
 
 
@@ -74,9 +79,9 @@ def flat_metrics(fig: dict) -> dict:
     out = {}
     for part in ("turning", "straight"):
         for k in ("samples", "mae_m", "rel_err", "mae_over_mean_baseline"):
-            if k in fig.get(part, {}):
+            if fig.get(part, {}).get(k) is not None:
                 out[f"{part}_{k}"] = fig[part][k]
     for k in ("mae_over_mean_baseline", "share_off_by_1_5x"):
-        if k in fig:
+        if fig.get(k) is not None:
             out[k] = fig[k]
     return out

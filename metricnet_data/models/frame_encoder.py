@@ -14,7 +14,8 @@ from .preprocess import crop_box
 class FrameEncoder:
     """The frozen encoder of a FeatureSpec: JPEG bytes or RGB frames -> float16 (C, h, w) features.
 
-    ``layer``: ``trunk`` (320 channels at 1/32) or ``stride16`` (112 at 1/16), see models.lite0.LAYERS."""
+    ``layer``: ``trunk`` (320 channels at 1/32), ``stride16`` (112 at 1/16) or ``stage6`` (192 at 1/32), see
+    store.feature_cache.LAYERS."""
 
     @classmethod
     def from_config(cls, f: dict) -> "FrameEncoder":

@@ -33,6 +33,7 @@ from .backbones import (
 )
 
 MM_PER_M = 1000.0
+LOSSES = ("mse_mm", "log_mse", "log_l1")
 
 
 @dataclass
@@ -46,7 +47,9 @@ class MetricNetConfig:
     dropout: float = 0.1
     loss_lambda: float = 1e-3
     use_depth: bool = True
-    loss: str = "mse_mm"  # the paper's lambda * MSE in mm, or "log_mse": MSE of log phi (scale-relative errors)
+    # the paper's lambda * MSE in mm; "log_mse": MSE of log phi (scale-relative errors); "log_l1": L1 of log phi
+    # (its minimiser is the median of phi given the input, the prediction that minimises the MAE)
+    loss: str = "mse_mm"
     # weight of an auxiliary training target (0: none, the paper): the log range of each image cell, from the
     # renderer's depth, predicted from the image tokens by a small head; inference stays RGB + waypoints
     aux_depth: float = 0.0
@@ -58,8 +61,8 @@ class MetricNetConfig:
     @classmethod
     def from_dict(cls, d: dict | None) -> "MetricNetConfig":
         d = dict(d or {})
-        if d.get("loss", "mse_mm") not in ("mse_mm", "log_mse"):
-            raise ValueError(f"MetricNet loss must be mse_mm or log_mse, got {d.get('loss')!r}")
+        if d.get("loss", "mse_mm") not in LOSSES:
+            raise ValueError(f"MetricNet loss must be one of {', '.join(LOSSES)}, got {d.get('loss')!r}")
         aux = d.get("aux_depth", 0.0)
         if isinstance(aux, bool) or not isinstance(aux, (int, float)) or not math.isfinite(aux) or not 0 <= aux < 1e3:
             raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")
@@ -217,7 +220,7 @@ class MetricNet(nn.Module):
     def set_output_bias_mm(self, value_mm: float) -> None:
         """Start the head at a given scale (the training-set mean phi): only an initialisation."""
         with torch.no_grad():
-            v = math.log(max(float(value_mm), 1e-3)) if self.cfg.loss == "log_mse" else float(value_mm)
+            v = math.log(max(float(value_mm), 1e-3)) if self.cfg.loss != "mse_mm" else float(value_mm)
             self.head[-1].bias.fill_(v)
 
     def frame_tokens(self, images: torch.Tensor) -> torch.Tensor:
@@ -254,8 +257,8 @@ class MetricNet(nn.Module):
     def forward_tokens(self, frame_tokens: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
         out = self.transformer(self.tokens(frame_tokens, waypoints))
         y = self.head(out[:, 0]).squeeze(-1)
-        # log_mse: the head predicts log(phi in mm); the output stays in mm either way
-        return torch.exp(y.float().clamp(-10.0, 12.0)) if self.cfg.loss == "log_mse" else y
+        # log losses: the head predicts log(phi in mm); the output stays in mm either way
+        return torch.exp(y.float().clamp(-10.0, 12.0)) if self.cfg.loss != "mse_mm" else y
 
     def forward(self, images: torch.Tensor, waypoints: torch.Tensor, return_depth: bool = False):
         """phi in millimetres, shape (B,). ``images`` ImageNet-normalised (B, 3, S, S) or one frame (1, 3, S, S)
@@ -271,8 +274,9 @@ class MetricNet(nn.Module):
         return phi, self.depth_head(ft[:, : gh * gw]).squeeze(-1).float()
 
     def loss(self, phi_pred_mm: torch.Tensor, phi_gt_m: torch.Tensor) -> torch.Tensor:
-        if self.cfg.loss == "log_mse":
-            return torch.mean((torch.log(phi_pred_mm.float()) - torch.log(phi_gt_m.float() * MM_PER_M)) ** 2)
+        if self.cfg.loss != "mse_mm":
+            err = torch.log(phi_pred_mm.float()) - torch.log(phi_gt_m.float() * MM_PER_M)
+            return torch.mean(err.abs() if self.cfg.loss == "log_l1" else err ** 2)
         return self.cfg.loss_lambda * torch.mean((phi_pred_mm.float() - phi_gt_m.float() * MM_PER_M) ** 2)
 
     @staticmethod

@@ -22,8 +22,9 @@ FEATURE_VERSION = 1
 
 # the cacheable Lite0 layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the input
 # of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid (8x6 cells
-# at 128x96 instead of 4x3), which the policies need to see where things are (docs/cpu-recipes.md)
-LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16)}
+# at 128x96 instead of 4x3), which the policies need to see where things are (docs/cpu-recipes.md); "stage6" stops
+# after stage 6 (block 14): 192 channels at 1/32, the input of Lite0's last block (a MetricNet that fine-tunes it)
+LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16), "stage6": (15, 192, 32)}
 
 
 def layer_info(layer: str) -> tuple[int, int, int]:
@@ -187,8 +188,12 @@ class FeatureStore:
         self._arrays: dict[str, np.ndarray] = {}
         self._where: dict[str, tuple[str, int]] = {}
         if not (self.dir / "spec.json").is_file():
+            w, h = spec.input_size
+            opts = "".join([f" --layer {spec.layer}" if spec.layer != "trunk" else "",
+                            f" --input-size {w}x{h}" if (w, h) != (128, 96) else "",
+                            " --mirror" if spec.is_mirrored else ""])
             raise DatasetError(f"{self.root}: no {spec.encoder} feature cache {spec.key} (build it with "
-                               f"`metricnet-data features {self.root}`, or let `train` build it)")
+                               f"`metricnet-data features {self.root}{opts}`, or let `train` build it)")
         manifest = dataset_manifest(self.root)
         for sh in manifest.get("shards", []):
             rec_path = self.dir / (Path(sh["file"]).stem + ".json")

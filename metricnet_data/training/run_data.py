@@ -167,6 +167,25 @@ def label_phis(ds) -> np.ndarray | None:
     return None
 
 
+def content_digest(manifest: dict) -> str:
+    """sha256 over a dataset's shard digests: the same data whatever its split, labels or folder."""
+    import hashlib
+
+    shas = sorted(str(sh.get("sha256")) for sh in manifest.get("shards") or [] if isinstance(sh, dict))
+    return hashlib.sha256("\n".join(shas).encode()).hexdigest()
+
+
+def split_groups(manifest: dict, side: str | None = None) -> list[str]:
+    """The groups (scenes, recordings) on one side of a manifest's split (both sides when ``side`` is None)."""
+    out = set()
+    for per_source in ((manifest.get("split") or {}).get("groups") or {}).values():
+        if isinstance(per_source, dict):
+            for k, names in per_source.items():
+                if (side is None or k == side) and isinstance(names, list):
+                    out.update(str(n) for n in names)
+    return sorted(out)
+
+
 def dataset_cards(roots: list[str]) -> list[dict]:
     cards = []
     for r in roots:
@@ -176,7 +195,10 @@ def dataset_cards(roots: list[str]) -> list[dict]:
             man = json.loads(m.read_text())
             card.update({k: man.get(k) for k in ("name", "format_version", "labels") if k in man})
             card["manifest_sha256"] = __import__("hashlib").sha256(m.read_bytes()).hexdigest()
-        except (OSError, ValueError):
+            # what `eval scalenet` needs to tell a re-split or moved copy of this dataset, and its trained groups
+            card["content_sha256"] = content_digest(man)
+            card["train_groups"] = split_groups(man, "train")
+        except (OSError, ValueError, TypeError, AttributeError):
             pass
         cards.append(card)
     return cards
