@@ -59,6 +59,22 @@ def test_loss_is_lambda_times_mse_in_millimetres():
     assert torch.isclose(m.loss(pred_mm, phi_m), torch.tensor(1e-3 * (100.0**2 + 0.0) / 2))
 
 
+def test_log_losses_are_scale_relative_and_the_head_predicts_log_phi():
+    import math
+
+    import pytest
+
+    pred_mm = torch.tensor([100.0, 300.0])
+    phi_m = torch.tensor([0.2, 0.3])
+    for loss, want in [("log_mse", (math.log(0.5) ** 2 + 0.0) / 2), ("log_l1", (abs(math.log(0.5)) + 0.0) / 2)]:
+        m = MetricNet(dict(TINY, loss=loss))
+        assert torch.isclose(m.loss(pred_mm, phi_m), torch.tensor(want))
+        m.set_output_bias_mm(250.0)  # the head starts at the training mean: exp(bias) mm
+        assert math.isclose(float(m.head[-1].bias), math.log(250.0), rel_tol=1e-6)
+    with pytest.raises(ValueError, match="log_l1"):
+        MetricNetConfig.from_dict(dict(TINY, loss="l2"))
+
+
 def test_scale_trajectories_renormalises_any_mean_step():
     torch.manual_seed(0)
     m = MetricNet(TINY).eval()

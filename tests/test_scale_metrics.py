@@ -1,11 +1,11 @@
-"""MetricNet's figures split by turning and straight segments (evaluation.scale_metrics)."""
+"""MetricNet's figures split by turning and straight segments (core.scale_metrics)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from metricnet_data.evaluation.scale_metrics import TURN_DEG, flat_metrics, heading_change_deg, scale_figures
+from metricnet_data.core.scale_metrics import TURN_DEG, flat_metrics, heading_change_deg, scale_figures
 
 
 def _arc(total_turn_deg: float, h: int = 8) -> np.ndarray:

@@ -1,7 +1,7 @@
 """``metricnet-data eval scalenet``: score a MetricNet run on any dataset, e.g. scenes it never trained on.
 
 The training run's own test split holds a few scenes; a dataset synthesised with another seed (or a real recording
-ingested apart) is the honest held-out set. The figures are those of ``evaluation.scale_metrics``: MAE and relative
+ingested apart) is the honest held-out set. The figures are those of ``core.scale_metrics``: MAE and relative
 error against the training-set mean phi and the constant v_max / f, on turning and straight segments, per stride,
 and the share of predictions off by more than 1.5x. Writes ``metrics.json``, ``predictions.csv`` and
 ``index.html`` (scatter, error against the heading change, table). It reads the datasets and their feature caches
@@ -85,7 +85,7 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
     from ..training.datasets import MetricNetDataset
     from ..training.metrics import predict_scalenet
     from ..training.run_data import make_loader
-    from .scale_metrics import scale_figures
+    from ..core.scale_metrics import scale_figures
 
     if batch_size < 1 or batch_size > 65536:
         raise ValueError(f"--batch-size must be in 1..65536 (got {batch_size})")
@@ -144,7 +144,7 @@ def write_scale_report(out: Path, fig: dict, pred: dict) -> Path:
 
     from ..report.html import Page
     from ..training.metrics import write_scale_predictions
-    from .scale_metrics import TURN_DEG
+    from ..core.scale_metrics import TURN_DEG
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "metrics.json", (json.dumps(fig, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())

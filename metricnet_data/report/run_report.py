@@ -79,7 +79,7 @@ def run_report(run: str | Path, out: str | Path) -> Path:
         page.h2("Predicted vs true phi (test split)")
         fig, ax = plt.subplots(figsize=(5, 5))
         if "heading_deg" in pred.columns:  # turning (heading change over the horizon > 30 deg) and straight apart
-            from ..evaluation.scale_metrics import TURN_DEG
+            from ..core.scale_metrics import TURN_DEG
 
             turn = pd.to_numeric(pred["heading_deg"], errors="coerce").fillna(0.0) > TURN_DEG
             ax.scatter(pred["phi_true"][~turn], pred["phi_pred"][~turn], s=4, alpha=0.4, label="straight")

@@ -20,10 +20,10 @@ def to_device(batch: dict, device) -> dict:
 @torch.no_grad()
 def predict_scalenet(model, loader, device, amp_ctx) -> dict:
     """Numpy arrays over every sample of ``loader``: phi_true, phi_pred (metres), heading_deg (the heading change
-    over the horizon, evaluation.scale_metrics) and stride."""
+    over the horizon, core.scale_metrics) and stride."""
     import numpy as np
 
-    from ..evaluation.scale_metrics import heading_change_deg
+    from ..core.scale_metrics import heading_change_deg
 
     was = model.training
     model.eval()
@@ -52,8 +52,8 @@ def write_scale_predictions(path: Path, pred: dict) -> None:
 def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx,
                       predictions: Path | None = None) -> dict:
     """The test split's figures: MAE and relative error with the mean-phi and constant-phi baselines, and the
-    same on turning and straight segments (``turning_rel_err``, ...; evaluation.scale_metrics)."""
-    from ..evaluation.scale_metrics import flat_metrics, scale_figures
+    same on turning and straight segments (``turning_rel_err``, ...; core.scale_metrics)."""
+    from ..core.scale_metrics import flat_metrics, scale_figures
 
     pred = predict_scalenet(model, loader, device, amp_ctx)
     if not pred["phi_true"].size:
