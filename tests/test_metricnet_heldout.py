@@ -97,9 +97,14 @@ def test_eval_scalenet_scores_a_dataset_with_turning_and_straight_figures(traine
                                        "--out", str(tmp_path / "rs")]))
     assert "warning" in res.output and "re-split" in res.output
     # --out may not be a run or a dataset folder; a dataset without the run's feature cache names the command
-    for bad in (run, data):
+    for bad in (run, data, run / "checkpoints", data / "features", data / "newsub"):
         res = CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--out", str(bad)])
         assert res.exit_code != 0 and "folder of its own" in res.output and "Traceback" not in res.output
+    assert not (data / "newsub").exists()
+    # the same folder named two ways is scored once
+    res = _ok(CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(data), "--data",
+                                       str(data / ".." / data.name), "--split", "test", "--out", str(tmp_path / "two")]))
+    assert json.loads((tmp_path / "two" / "metrics.json").read_text())["samples"] == fig["samples"]
     shutil.rmtree(copy / "features")
     res = CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(copy), "--out", str(tmp_path / "nc")])
     assert res.exit_code != 0 and f"metricnet-data features {copy}" in res.output, res.output
@@ -115,7 +120,9 @@ def pd_segments(root: Path):
 @pytest.mark.parametrize("edit, match", [
     ({"train_mean_phi": "abc"}, "train_mean_phi"), ({"train_mean_phi": float("nan")}, "train_mean_phi"),
     ({"train_mean_phi": [1]}, "train_mean_phi"), ({"constant_phi": None}, "constant_phi"),
-    ({"train_mean_phi": True}, "train_mean_phi"), ({"datasets": [{"manifest_sha256": [1]}]}, None)])
+    ({"train_mean_phi": True}, "train_mean_phi"), ({"datasets": [{"manifest_sha256": [1]}]}, None),
+    ({"datasets": 5}, None), ({"weights": "x"}, None), ({"preprocessing": "x"}, None),
+    ({"model": {"image_size": 100000}}, "image_size")])
 def test_eval_scalenet_refuses_a_hand_edited_checkpoint_naming_it(trained, tmp_path, edit, match):
     import shutil
 
@@ -126,7 +133,11 @@ def test_eval_scalenet_refuses_a_hand_edited_checkpoint_naming_it(trained, tmp_p
     shutil.copytree(run, bad)
     meta_p = latest_checkpoint(bad) / "meta.json"
     meta = json.loads(meta_p.read_text())
-    meta.update(edit)
+    for k, v in edit.items():  # a section edited in place, a value replaced
+        if isinstance(v, dict) and isinstance(meta.get(k), dict):
+            meta[k].update(v)
+        else:
+            meta[k] = v
     meta_p.write_text(json.dumps(meta))
     res = CliRunner().invoke(app, ["eval", "scalenet", str(bad), "--data", str(data), "--split", "test",
                                    "--out", str(tmp_path / "o")])

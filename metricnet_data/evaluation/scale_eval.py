@@ -39,8 +39,12 @@ def trained_overlap(meta: dict, roots: list[Path], split: str) -> list[str]:
     groups were recorded fall back to the manifest's digest (the whole dataset is flagged)."""
     from ..training.run_data import content_digest, split_groups
 
-    cards = [c for c in meta.get("datasets") or [] if isinstance(c, dict)]
+    ds = meta.get("datasets")
+    cards = [c for c in ds if isinstance(c, dict)] if isinstance(ds, list) else []
     out = []
+    if cards and not any("content_sha256" in c for c in cards):
+        out.append("this checkpoint predates the group records of its training data: a re-split or moved copy of "
+                   "a dataset it trained on cannot be recognised (only the unchanged dataset is)")
     for r in roots:
         try:
             raw = (Path(r) / "manifest.json").read_bytes()
@@ -53,13 +57,14 @@ def trained_overlap(meta: dict, roots: list[Path], split: str) -> list[str]:
             if c.get("content_sha256") == digest and isinstance(groups, list):
                 seen = set(split_groups(man, None if split == "all" else split)) & {str(g) for g in groups}
                 if seen:
+                    why = (" (the dataset was re-split after training?)" if split == "test" else
+                           f" (--split {split} includes its training side; --split test scores its held-out groups)")
                     out.append(f"{r}: {len(seen)} of the groups (scenes or recordings) scored here are ones this run "
-                               f"trained on, e.g. {sorted(seen)[0]} (the dataset was re-split after training?); its "
-                               "figures are not held out")
+                               f"trained on, e.g. {sorted(seen)[0]}{why}; these figures are not held out")
                 break
             if c.get("manifest_sha256") == hashlib.sha256(raw).hexdigest() and split != "test":
-                out.append(f"{r}: a dataset this run trained on: its {split} segments include training segments "
-                           "(use --split test, or a dataset of other scenes)")
+                out.append(f"{r}: a dataset this run trained on: with --split {split} the segments scored include "
+                           "training segments (use --split test, or a dataset of other scenes)")
                 break
     return out
 
@@ -67,13 +72,28 @@ def trained_overlap(meta: dict, roots: list[Path], split: str) -> list[str]:
 def check_out_folder(out: Path) -> None:
     """``--out`` must be a new or report folder: never a run, a dataset or a file (nothing there is overwritten
     but the report's own files)."""
+    if not str(out).strip():
+        raise ValueError("--out is empty: name a report folder")
     out = Path(out)
+    if out.is_symlink():
+        raise ValueError(f"--out {out}: a symbolic link; name a folder")
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: a file, not a folder")
+    full = out.resolve()
     for marker, what in [("manifest.json", "a dataset"), ("checkpoints", "a training run"),
                          ("metrics.jsonl", "a training run"), ("results.csv", "an eval sim report")]:
-        if (out / marker).exists():
+        if (full / marker).exists():
             raise ValueError(f"--out {out}: {what} folder ({marker}); write the report to a folder of its own")
+    for folder in full.parents:  # nor inside one (told apart by two of its entries, so other folders pass)
+        for (a, b), what in [(("manifest.json", "shards"), "a dataset"), (("checkpoints", "config.yaml"), "a training run"),
+                             (("results.csv", "table.md"), "an eval sim report")]:
+            if (folder / a).exists() and (folder / b).exists():
+                raise ValueError(f"--out {out}: inside {what} folder ({folder}); write the report to a folder of "
+                                 "its own")
+    try:
+        full.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot create the folder ({e.strerror or e})") from None
 
 
 def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size: int = 256, workers: int = 0,
@@ -89,7 +109,7 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
 
     if batch_size < 1 or batch_size > 65536:
         raise ValueError(f"--batch-size must be in 1..65536 (got {batch_size})")
-    roots = list(dict.fromkeys(Path(r) for r in roots))  # a folder given twice is scored once
+    roots = list({Path(r).resolve(): Path(r) for r in roots}.values())  # a folder given twice is scored once
     h = load_scalenet(run)
     meta, where = h.meta, h.checkpoint / "meta.json"
     mean_phi = _checkpoint_number(meta, "train_mean_phi", where)
@@ -102,8 +122,9 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
         for r in roots:
             if not (cache_dir(r, spec) / "spec.json").is_file():
                 w, hh = spec.input_size
-                wfile = (meta.get("weights") or {}).get("lite0", {}).get("file") if isinstance(
-                    (meta.get("weights") or {}).get("lite0"), dict) else None
+                wts = meta.get("weights")
+                lite = wts.get("lite0") if isinstance(wts, dict) else None
+                wfile = lite.get("file") if isinstance(lite, dict) and isinstance(lite.get("file"), str) else None
                 cmd = (f"metricnet-data features {r} --layer {spec.layer} --input-size {w}x{hh}"
                        + (" --mirror" if spec.is_mirrored else ""))
                 raise ValueError(f"{r}: no cache of the features this run reads (key {spec.key}: Lite0 weights "
@@ -113,7 +134,8 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
         size = 224  # unused: the samples are cached features
     else:
         size = int(getattr(getattr(h.model, "cfg", None), "image_size", 0) or 0)
-        got = (meta.get("preprocessing") or {}).get("image_size")
+        prep = meta.get("preprocessing")
+        got = prep.get("image_size") if isinstance(prep, dict) else None
         if size < 16 or got != size:
             raise CheckpointError(f"{where}: preprocessing.image_size {got!r} is not the model's image size "
                                   f"{size}; the checkpoint is damaged or hand-edited")

@@ -34,6 +34,7 @@ from .backbones import (
 
 MM_PER_M = 1000.0
 LOSSES = ("mse_mm", "log_mse", "log_l1")
+MAX_IMAGE_SIZE = 1024  # pixels a side: every frame is resized to it, so a crafted checkpoint must not reach an allocation
 
 
 @dataclass
@@ -63,6 +64,10 @@ class MetricNetConfig:
         d = dict(d or {})
         if d.get("loss", "mse_mm") not in LOSSES:
             raise ValueError(f"MetricNet loss must be one of {', '.join(LOSSES)}, got {d.get('loss')!r}")
+        size = d.get("image_size", 224)
+        if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= MAX_IMAGE_SIZE:
+            raise ValueError(f"MetricNet image_size must be a whole number of pixels in 16..{MAX_IMAGE_SIZE} "
+                             f"(got {size!r})")
         aux = d.get("aux_depth", 0.0)
         if isinstance(aux, bool) or not isinstance(aux, (int, float)) or not math.isfinite(aux) or not 0 <= aux < 1e3:
             raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")

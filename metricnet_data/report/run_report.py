@@ -26,14 +26,22 @@ def load_metrics(run: Path) -> pd.DataFrame:
 
 
 def _predictions(run: Path) -> pd.DataFrame | None:
-    for name in ("predictions.csv", "test_predictions.csv"):
+    """The run's test predictions, numeric columns coerced (unparsable cells dropped); ValueError names the file."""
+    for name in ("predictions.csv", "test_predictions.csv", "predictions.parquet", "test_predictions.parquet"):
         p = run / name
-        if p.exists():
-            return pd.read_csv(p)
-    for name in ("predictions.parquet", "test_predictions.parquet"):
-        p = run / name
-        if p.exists():
-            return pd.read_parquet(p)
+        if not p.exists():
+            continue
+        try:
+            df = pd.read_csv(p) if p.suffix == ".csv" else pd.read_parquet(p)
+        except Exception as e:  # noqa: BLE001 - any damage to a file another tool may have written
+            raise ValueError(f"{p}: not a readable predictions table ({type(e).__name__}: {str(e)[:120]})") from None
+        for c in ("phi_true", "phi_pred", "heading_deg"):
+            if c in df.columns:
+                df[c] = pd.to_numeric(df[c], errors="coerce")
+        keep = [c for c in ("phi_true", "phi_pred") if c in df.columns]
+        if keep:
+            df = df[np.isfinite(df[keep]).all(axis=1)]
+        return df
     return None
 
 
