@@ -103,6 +103,34 @@ def test_noise_draws_average_k_denoising_errors_per_context(cls, monkeypatch):
             cls(dict(TINY_POLICY, noise_draws=bad))
 
 
+@pytest.mark.parametrize("cls", [NoMaD, FlowNav])
+def test_aux_waypoints_adds_a_masked_l1_regression_that_trains_the_encoder(cls):
+    """`model.aux_waypoints: w`: a training-only head regresses the normalised actions from the context encoding;
+    its L1 error, over goal-conditioned samples with an action label only, is added with weight w. w = 0 (the
+    paper) builds no head, so the paper's state dict is unchanged."""
+    torch.manual_seed(0)
+    m0 = cls(TINY_POLICY).eval()
+    assert m0.aux_head is None and not any(k.startswith("aux_head") for k in m0.state_dict())
+    m = cls(dict(TINY_POLICY, aux_waypoints=0.5)).eval()
+    m.load_state_dict({**m.state_dict(), **m0.state_dict()})
+    ds = ToyPolicyDataset(8, 32)
+    batch = {k: torch.stack([ds[i][k] for i in range(8)]) for k in ds[0]}
+    batch["action_mask"] = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0])
+    out = m.losses(batch, gen=torch.Generator().manual_seed(0), train=False)  # train=False: no goal masking
+    base = m0.losses(batch, gen=torch.Generator().manual_seed(0), train=False)
+    ctx = m.context(batch["obs"], batch["goal"], torch.zeros(8))
+    err = (m.aux_head(ctx).view(8, -1, 2) - batch["actions"]).abs().mean(dim=(1, 2))
+    want = (err * batch["action_mask"]).sum() / batch["action_mask"].sum()
+    assert torch.allclose(out["aux_loss"], want, atol=1e-6)
+    assert torch.allclose(out["loss"], base["loss"] + 0.5 * want, atol=1e-6)
+    out["loss"].backward()
+    assert all(p.grad is not None for p in m.aux_head.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.encoder.parameters())
+    for bad in (-1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="aux_waypoints"):
+            cls(dict(TINY_POLICY, aux_waypoints=bad))
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")

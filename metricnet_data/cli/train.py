@@ -108,7 +108,7 @@ def check_recipe_keys(kind: str, config, overrides: dict) -> None:
     # the feature block's optional settings (models/feature_policy.py), which a recipe may leave at their defaults
     optional = {"model.features.layer", "model.features.goal_fusion", "model.features.head", "model.features.weights",
                 "data.mirror"}
-    optional.add("model.aux_depth" if kind == "scalenet" else "model.noise_draws")
+    optional.update({"model.aux_depth"} if kind == "scalenet" else {"model.noise_draws", "model.aux_waypoints"})
     if not base.get("model"):
         optional.add("model.*")
     unknown_keys(overrides, base, optional, f"{kind} recipe")

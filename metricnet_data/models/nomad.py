@@ -17,6 +17,7 @@ per-axis min/max statistics (``DeltaNormaliser``); waypoints are the cumulative 
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
@@ -60,6 +61,10 @@ class PolicyConfig:
     # noise levels (DDPM steps / flow times) drawn per training sample, its context encoded once: the paper's 1;
     # k > 1 trains the denoiser k times per encoder pass (the CPU recipes: more denoiser training per second)
     noise_draws: int = 1
+    # training only (a CPU-recipe option, not the paper's): weight of an auxiliary L1 regression of the normalised
+    # actions from the context encoding, on goal-conditioned samples with an action label; sampling never calls
+    # the head. 0 (the paper): no head.
+    aux_waypoints: float = 0.0
     beta_schedule: str = "squaredcos_cap_v2"
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
@@ -80,6 +85,9 @@ class PolicyConfig:
         nd = known.get("noise_draws", 1)
         if not isinstance(nd, int) or isinstance(nd, bool) or not 1 <= nd <= 64:
             raise ValueError(f"noise_draws must be a whole number in [1, 64] (got {nd!r})")
+        aw = known.get("aux_waypoints", 0.0)
+        if isinstance(aw, bool) or not isinstance(aw, (int, float)) or not math.isfinite(aw) or aw < 0:
+            raise ValueError(f"aux_waypoints must be a finite weight >= 0 (got {aw!r})")
         if known.get("features"):
             from ..store.feature_cache import check_feature_config
 
@@ -209,6 +217,9 @@ class NoMaD(nn.Module):
             cond_predict_scale=cfg.cond_predict_scale,
         )
         self.dist_head = distance_head(cfg.encoding)
+        E = cfg.encoding
+        self.aux_head = (nn.Sequential(nn.Linear(E, E), nn.GELU(), nn.Linear(E, cfg.horizon * 2))
+                         if cfg.aux_waypoints > 0 else None)
         self.normaliser = DeltaNormaliser(delta_min, delta_max)
         self._build_sampler()
 
@@ -273,15 +284,24 @@ class NoMaD(nn.Module):
         action_loss = masked_mean(gen_err, batch["action_mask"])
         a = self.cfg.alpha
         loss = a * dist_loss + (1 - a) * action_loss
+        aux_loss = None
+        if self.aux_head is not None:  # where the goal is seen and the action is supervised
+            pred = self.aux_head(ctx).view(B, self.cfg.horizon, 2)
+            err = (pred.float() - batch["actions"].float()).abs().mean(dim=(1, 2))
+            aux_loss = masked_mean(err, batch["action_mask"] * (1.0 - goal_mask))
+            loss = loss + float(self.cfg.aux_waypoints) * aux_loss
         correct = (torch.round(dist_pred.detach()).clamp(0, self.cfg.max_goal_dist) == batch["distance"].float())
         unmasked = 1.0 - goal_mask
-        return {
+        out = {
             "loss": loss,
             "dist_loss": dist_loss.detach(),
             "action_loss": action_loss.detach(),
             "dist_correct": (correct.float() * unmasked).sum().detach(),
             "dist_count": unmasked.sum().detach(),
         }
+        if aux_loss is not None:
+            out["aux_loss"] = aux_loss.detach()
+        return out
 
     def forward(self, batch: dict, gen: torch.Generator | None = None, train: bool = True) -> dict:
         """The losses (so DistributedDataParallel can wrap the policy)."""

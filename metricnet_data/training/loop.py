@@ -271,7 +271,10 @@ def _train(
                     return model.loss(phi, batch["phi"]) + aux_depth * dl, {"depth_loss": float(dl.detach())}
                 return model.loss(net(x, wp), batch["phi"]), {}
             outd = net(batch, gen=gen, train=True)
-            return outd["loss"], {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
+            parts = {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
+            if "aux_loss" in outd:
+                parts["aux_loss"] = float(outd["aux_loss"])
+            return outd["loss"], parts
 
     fwd = model
     if dist.world > 1:
