@@ -131,6 +131,28 @@ def test_aux_waypoints_adds_a_masked_l1_regression_that_trains_the_encoder(cls):
             cls(dict(TINY_POLICY, aux_waypoints=bad))
 
 
+def test_fine_tuning_may_add_or_drop_the_auxiliary_head(monkeypatch, tmp_path):
+    """train.init_from: a run without the auxiliary head can start a run with one (a fresh head) and the other way
+    round; every other weight still loads strictly."""
+    from metricnet_data.training import finetune
+
+    torch.manual_seed(0)
+    plain, aux = NoMaD(TINY_POLICY), NoMaD(dict(TINY_POLICY, aux_waypoints=1.0))
+    for src, dst in ((plain, aux), (aux, plain)):
+        dst_before = {k: v.clone() for k, v in dst.state_dict().items()}
+        monkeypatch.setattr(finetune.ckpt, "read_weights", lambda folder, ema=True, s=src: s.state_dict())
+        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: {"weights": {}})
+        finetune.load_init(dst, tmp_path, {})
+        for k, v in dst.state_dict().items():
+            want = dst_before[k] if k.startswith("aux_head.") else src.state_dict()[k]
+            assert torch.equal(v, want), k
+    bad = dict(plain.state_dict())
+    bad.pop("dist_head.0.weight")
+    monkeypatch.setattr(finetune.ckpt, "read_weights", lambda folder, ema=True: bad)
+    with pytest.raises(ValueError, match="do not fit"):
+        finetune.load_init(NoMaD(TINY_POLICY), tmp_path, {})
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")

@@ -16,6 +16,8 @@ import torch
 from ..config import deep_merge
 from ..models import checkpoint as ckpt
 
+AUX_PREFIX = "aux_head."
+
 
 def resolve_init(kind: str, cfg: dict) -> tuple[dict, Path | None]:
     """(recipe with the source's model config and action statistics, source checkpoint folder) or (cfg, None)."""
@@ -47,6 +49,11 @@ def resolve_init(kind: str, cfg: dict) -> tuple[dict, Path | None]:
 def load_init(model: torch.nn.Module, folder: Path, prov: dict) -> dict:
     """Load the source weights strictly; returns the provenance with ``init_from`` added."""
     state = ckpt.read_weights(folder, ema=True)
+    # the training-only auxiliary head (model.aux_waypoints) may be added or dropped when fine-tuning: a new head
+    # starts from its initial values, a source's head is left out; every other weight loads strictly
+    own = {k: v for k, v in model.state_dict().items() if k.startswith(AUX_PREFIX)}
+    state = {**{k: v for k, v in state.items() if not k.startswith(AUX_PREFIX)},
+             **{k: state.get(k, v) for k, v in own.items()}}
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
