@@ -126,7 +126,14 @@ def test_aux_waypoints_adds_a_masked_l1_regression_that_trains_the_encoder(cls):
     out["loss"].backward()
     assert all(p.grad is not None for p in m.aux_head.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.encoder.parameters())
-    for bad in (-1.0, float("nan"), True, "1"):
+    from contextlib import nullcontext
+
+    from metricnet_data.training.metrics import evaluate_policy
+
+    logged = evaluate_policy(m, [batch], "cpu", 0, nullcontext)  # the test log names the term the loss includes
+    assert torch.isclose(torch.tensor(logged["test_aux_loss"]), want, atol=1e-6)
+    assert "test_aux_loss" not in evaluate_policy(m0, [batch], "cpu", 0, nullcontext)
+    for bad in (-1.0, float("nan"), True, "1", 1e6):
         with pytest.raises(ValueError, match="aux_waypoints"):
             cls(dict(TINY_POLICY, aux_waypoints=bad))
 

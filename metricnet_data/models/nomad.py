@@ -86,8 +86,8 @@ class PolicyConfig:
         if not isinstance(nd, int) or isinstance(nd, bool) or not 1 <= nd <= 64:
             raise ValueError(f"noise_draws must be a whole number in [1, 64] (got {nd!r})")
         aw = known.get("aux_waypoints", 0.0)
-        if isinstance(aw, bool) or not isinstance(aw, (int, float)) or not math.isfinite(aw) or aw < 0:
-            raise ValueError(f"aux_waypoints must be a finite weight >= 0 (got {aw!r})")
+        if isinstance(aw, bool) or not isinstance(aw, (int, float)) or not math.isfinite(aw) or not 0 <= aw < 1e3:
+            raise ValueError(f"aux_waypoints must be a weight in [0, 1000) (got {aw!r})")
         if known.get("features"):
             from ..store.feature_cache import check_feature_config
 

@@ -87,6 +87,8 @@ def evaluate_policy(model, loader, device, seed: int, amp_ctx) -> dict:
         with amp_ctx():
             out = model.losses(batch, gen=gen, train=False)
         b = batch["actions"].shape[0]
+        if "aux_loss" in out:  # model.aux_waypoints: its term is part of the loss, so log it beside
+            sums.setdefault("aux_loss", 0.0)
         for k in sums:
             sums[k] += float(out[k]) * b
         correct += float(out["dist_correct"])
