@@ -8,7 +8,8 @@ on the same episodes and seeds:
 - a small NoMaD (8 samples, executes the first) + constant scale, velocity control;
 - a small NoMaD + small MetricNet, position control;
 - MetricNav (K = 40 samples twice, sim depth, cost map, guidance) with the small NoMaD + MetricNet;
-- the NoMaD condition again with 2 worker processes (aggregate steps/s).
+- the NoMaD condition again with 2 worker processes (aggregate steps/s);
+- the NoMaD condition again with the eager U-Net (``METRICNET_TRACE=0``, the naive way): the traced one's ratio.
 
 Prints steps/s (one core per worker: torch threads = 1) and the share of rendering, planning (policy, scale,
 MetricNav) and control (kinematics + collision checks). It prints numbers; it asserts nothing.
@@ -19,6 +20,7 @@ MetricNav) and control (kinematics + collision checks). It prints numbers; it as
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 import time
@@ -70,9 +72,19 @@ def main() -> None:
                                                    depth="sim")],
          1, {}),
         ("small NoMaD/constant/velocity, 2 workers", [Condition(str(nomad), "constant", "velocity")], 2, {}),
+        # the naive way: every denoising step through the eager U-Net (METRICNET_TRACE=0)
+        ("small NoMaD/constant/velocity, eager U-Net", [Condition(str(nomad), "constant", "velocity")], 1,
+         {"_eager": True}),
     ]
     print(f"{'condition':44s} {'steps':>6s} {'wall s':>7s} {'steps/s':>8s} {'per worker':>10s}  render/plan/control")
+    from metricnet_data.evaluation.closed_loop import MODEL_CACHE
+
+    per_worker = {}
     for name, conds, workers, kw in cases:
+        kw = dict(kw)
+        if kw.pop("_eager", False):
+            os.environ["METRICNET_TRACE"] = "0"
+            MODEL_CACHE.clear()
         cfg = LoopConfig(max_steps=a.steps, **kw)
         t = time.perf_counter()
         res = run_benchmark(bench, ids, [0], conds, cfg, workers=workers, render_size=size)
@@ -82,7 +94,11 @@ def main() -> None:
         tm = {k: sum(r.timings.get(k, 0.0) for r in res) for k in ("render", "plan", "control")}
         tot = max(sum(tm.values()), 1e-9)
         share = "/".join(f"{100 * v / tot:.0f}%" for v in tm.values())
-        print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {steps / max(busy, 1e-9):10.1f}  {share}")
+        per_worker[name] = steps / max(busy, 1e-9)
+        print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {per_worker[name]:10.1f}  {share}")
+    os.environ.pop("METRICNET_TRACE", None)
+    fast, slow = per_worker["small NoMaD/constant/velocity"], per_worker["small NoMaD/constant/velocity, eager U-Net"]
+    print(f"traced U-Net sampling vs eager (the same numbers): {fast / slow:.2f}x steps/s per worker")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:

@@ -219,6 +219,42 @@ def test_policy_sampling_api(runs, kind):
     np.testing.assert_allclose(g, a - corr.numpy(), atol=2e-4)
 
 
+@pytest.mark.parametrize("kind", ["nomad", "flownav"])
+def test_traced_sampling_gives_the_eager_numbers_and_leaves_the_model_alone(runs, kind):
+    from metricnet_data.models.unet1d import TracedSampler
+
+    fast, eager = load_policy(runs[kind]), load_policy(runs[kind], fast=False)
+    assert isinstance(fast.model._sample_net, TracedSampler) and eager.model._sample_net is None
+    assert fast.model.state_dict().keys() == eager.model.state_dict().keys()  # not a submodule
+    ctx, goal = _frames(), _frames(1, seed=1)[0]
+    for k in (1, 3, 1):  # one trace per batch size, reused
+        for g in (goal, None):
+            a = fast.sample(ctx, g, k, generator=torch.Generator().manual_seed(k))
+            b = eager.sample(ctx, g, k, generator=torch.Generator().manual_seed(k))
+            np.testing.assert_array_equal(a, b)
+    traced = [v for v in fast.model._sample_net._traced.values()]
+    assert len(traced) == 2 and all(v is not False for v in traced)  # K = 1 and K = 3, both traced
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::torch.jit.TracerWarning")
+def test_traced_sampler_falls_back_to_eager_when_the_trace_differs(monkeypatch):
+    from metricnet_data.models.unet1d import TracedSampler
+
+    net = ConditionalUnet1D(input_dim=2, cond_dim=16, down_dims=(16, 32), time_embed_dim=16, groups=4).eval()
+    real = torch.jit.trace
+    monkeypatch.setattr(torch.jit, "trace", lambda m, args, **kw: (lambda *a: real(m, args, **kw)(*a) + 1e-7))
+    ts = TracedSampler(net)
+    x, t, c = torch.randn(2, 8, 2), torch.tensor([3, 3]), torch.randn(2, 16)
+    with torch.no_grad():
+        assert torch.equal(ts(x, t, c), net(x, t, c))
+    assert list(ts._traced.values()) == [False]  # refused: this signature stays eager
+    monkeypatch.setattr(torch.jit, "trace", lambda *a, **kw: (_ for _ in ()).throw(RuntimeError("untraceable")))
+    with torch.no_grad():
+        assert torch.equal(ts(x[:1], t[:1], c[:1]), net(x[:1], t[:1], c[:1]))
+    y = ts(x, t, c)  # autograd on: always eager, so gradients flow
+    assert y.requires_grad and len(ts._traced) == 2
+
+
 def test_scalenet_handle(runs):
     sc = load_scalenet(runs["scalenet"])
     frame = _frames(1)[0]

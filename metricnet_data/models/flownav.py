@@ -93,9 +93,10 @@ class FlowNav(NoMaD):
         cond = ctx.expand(num_samples, -1)
         x = torch.randn((num_samples, self.cfg.horizon, 2), generator=generator, device="cpu").to(dev)
         dt = 1.0 / n
+        net = self._denoiser()
         for i in range(n):
             t = i / n
-            v = self.noise_net(x, torch.full((num_samples,), t, device=dev), cond).float()
+            v = net(x, torch.full((num_samples,), t, device=dev), cond).float()
             nxt = x + dt * v
             x1 = x + (1 - t) * v
             corrected = self._apply_guidance(x1, guidance, i, n, clip=False)

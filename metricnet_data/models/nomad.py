@@ -222,6 +222,18 @@ class NoMaD(nn.Module):
                          if cfg.aux_waypoints > 0 else None)
         self.normaliser = DeltaNormaliser(delta_min, delta_max)
         self._build_sampler()
+        self._sample_net = None  # set by fast_sampling(): the traced U-Net sampling uses (not a submodule)
+
+    def fast_sampling(self, on: bool = True) -> "NoMaD":
+        """Sample with the U-Net traced per input signature (``unet1d.TracedSampler``): the same numbers as
+        eager, with less Python overhead a denoising step. Inference handles turn it on; training never uses it."""
+        from .unet1d import TracedSampler
+
+        self._sample_net = TracedSampler(self.noise_net) if on else None
+        return self
+
+    def _denoiser(self):
+        return self._sample_net if self._sample_net is not None else self.noise_net
 
     # --- hooks FlowNav overrides -------------------------------------------------------------------------
     def _extra_tokens(self) -> int:
@@ -343,8 +355,9 @@ class NoMaD(nn.Module):
         cond = ctx.expand(num_samples, -1)
         x = torch.randn((num_samples, self.cfg.horizon, 2), generator=generator, device="cpu").to(dev)
         n = len(sched.timesteps)
+        net = self._denoiser()
         for i, t in enumerate(sched.timesteps):
-            eps = self.noise_net(x, t.to(dev).expand(num_samples), cond).float()
+            eps = net(x, t.to(dev).expand(num_samples), cond).float()
             out = sched.step(eps.cpu(), int(t), x.cpu(), generator=generator)
             prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
             corrected = self._apply_guidance(x0, guidance, i, n)

@@ -140,3 +140,50 @@ class ConditionalUnet1D(nn.Module):
             x = torch.cat([x, skips.pop()], dim=1)
             x = upsample(res2(res1(x, c), c))
         return self.final(x).transpose(1, 2)
+
+
+class TracedSampler:
+    """The U-Net as sampling calls it: TorchScript-traced once per input signature, the same numbers as eager.
+
+    Sampling calls the U-Net ``num_steps`` times a plan, on a batch of K 8-step sequences: at that size most of an
+    eager call is Python dispatch over its ~60 modules, which a trace removes (``benchmarks/eval.py`` prints the
+    ratio). A trace is kept only if its output equals the eager module's bit for bit on the inputs it was traced
+    with, checked on its first calls (the profiling executor re-optimises a graph on its early runs); otherwise that
+    signature stays eager. Eager whenever autograd is on, the module is training, or tracing fails (torch has
+    deprecated ``torch.jit.trace``: when a release drops it, sampling runs eager, only slower). A plain object, not
+    a submodule: the model's state dict and parameters are unchanged.
+    """
+
+    CHECK_CALLS = 3
+    MAX_SIGNATURES = 8
+
+    def __init__(self, net: nn.Module):
+        self.net = net
+        self._traced: dict = {}
+
+    def __call__(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        if torch.is_grad_enabled() or net.training or not isinstance(timestep, torch.Tensor):
+            return net(sample, timestep, cond)
+        key = tuple((tuple(a.shape), a.dtype, a.device) for a in (sample, timestep, cond))
+        fn = self._traced.get(key)
+        if fn is None:
+            if len(self._traced) >= self.MAX_SIGNATURES:
+                self._traced.clear()
+            fn = self._traced[key] = self._trace(sample, timestep, cond)
+        return fn(sample, timestep, cond) if fn is not False else net(sample, timestep, cond)
+
+    def _trace(self, sample, timestep, cond):
+        import warnings
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # TracerWarnings: the shape checks are constant for one signature
+                traced = torch.jit.trace(self.net, (sample, timestep, cond), check_trace=False)
+                ref = self.net(sample, timestep, cond)
+                for _ in range(self.CHECK_CALLS):
+                    if not torch.equal(traced(sample, timestep, cond), ref):
+                        return False
+        except Exception:  # noqa: BLE001 - any tracing failure: this signature runs eager
+            return False
+        return traced
