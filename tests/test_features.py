@@ -66,6 +66,21 @@ def test_cached_features_are_bit_identical_to_on_the_fly(cached, encoder):
     assert s["obs_feat"].shape == (4, 320, 3, 4) and s["goal_feat"].shape == (320, 3, 4)
 
 
+@pytest.mark.parametrize("layer", ["trunk", "stride16"])
+def test_the_traced_trunk_gives_the_eager_bits(monkeypatch, layer):
+    """encode_rgb runs Lite0 traced (tracing.TracedPerSignature); its features equal the eager module's on frames
+    it was not traced with, so caches and closed loops built either way hold the same bytes."""
+    enc = FrameEncoder("lite0", SIZE, layer=layer)
+    rng = np.random.default_rng(1)
+    frames = [rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(3)]
+    frames.append(np.full((96, 128, 3), 17, np.uint8))
+    traced = [enc.encode_rgb(f) for f in frames]
+    assert [v is not False for v in enc._trunk._traced.values()] == [True]  # one signature, traced
+    monkeypatch.setenv("METRICNET_TRACE", "0")
+    for f, t in zip(frames, traced):
+        assert torch.equal(enc.encode_rgb(f), t)
+
+
 def test_parallel_cache_build_gives_the_same_bytes(cached, encoder, tmp_path):
     """`features --workers 2`: shards encoded in two spawned processes, the same files as one process."""
     import shutil

@@ -221,7 +221,7 @@ def test_policy_sampling_api(runs, kind):
 
 @pytest.mark.parametrize("kind", ["nomad", "flownav"])
 def test_traced_sampling_gives_the_eager_numbers_and_leaves_the_model_alone(runs, kind):
-    from metricnet_data.models.unet1d import TracedSampler
+    from metricnet_data.models.tracing import TracedPerSignature as TracedSampler
 
     fast, eager = load_policy(runs[kind]), load_policy(runs[kind], fast=False)
     assert isinstance(fast.model._sample_net, TracedSampler) and eager.model._sample_net is None
@@ -238,7 +238,7 @@ def test_traced_sampling_gives_the_eager_numbers_and_leaves_the_model_alone(runs
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::torch.jit.TracerWarning")
 def test_traced_sampler_falls_back_to_eager_when_the_trace_differs(monkeypatch):
-    from metricnet_data.models.unet1d import TracedSampler
+    from metricnet_data.models.tracing import TracedPerSignature as TracedSampler
 
     net = ConditionalUnet1D(input_dim=2, cond_dim=16, down_dims=(16, 32), time_embed_dim=16, groups=4).eval()
     real = torch.jit.trace

@@ -289,10 +289,8 @@ def _load(run_dir, device, kinds: tuple[str, ...]):
 
 def load_policy(run_dir: str | Path, device: str = "cpu", fast: bool = True) -> PolicyHandle:
     """``fast``: sample with the traced U-Net (bit-identical to eager; ``METRICNET_TRACE=0`` turns it off)."""
-    import os
-
     model, meta, dev, folder = _load(run_dir, device, ("nomad", "flownav"))
-    if fast and os.environ.get("METRICNET_TRACE", "1") != "0" and hasattr(model, "fast_sampling"):
+    if fast and hasattr(model, "fast_sampling"):
         model.fast_sampling()
     return PolicyHandle(model, meta, dev, folder)
 

@@ -225,11 +225,11 @@ class NoMaD(nn.Module):
         self._sample_net = None  # set by fast_sampling(): the traced U-Net sampling uses (not a submodule)
 
     def fast_sampling(self, on: bool = True) -> "NoMaD":
-        """Sample with the U-Net traced per input signature (``unet1d.TracedSampler``): the same numbers as
-        eager, with less Python overhead a denoising step. Inference handles turn it on; training never uses it."""
-        from .unet1d import TracedSampler
+        """Sample with the U-Net traced per input signature (``tracing.TracedPerSignature``): the same numbers
+        as eager, with less Python overhead a denoising step. Inference handles turn it on; training never does."""
+        from .tracing import TracedPerSignature
 
-        self._sample_net = TracedSampler(self.noise_net) if on else None
+        self._sample_net = TracedPerSignature(self.noise_net) if on else None
         return self
 
     def _denoiser(self):
