@@ -77,14 +77,11 @@ def main() -> None:
          {"_eager": True}),
     ]
     print(f"{'condition':44s} {'steps':>6s} {'wall s':>7s} {'steps/s':>8s} {'per worker':>10s}  render/plan/control")
-    from metricnet_data.evaluation.closed_loop import MODEL_CACHE
-
     per_worker = {}
     for name, conds, workers, kw in cases:
         kw = dict(kw)
         if kw.pop("_eager", False):
-            os.environ["METRICNET_TRACE"] = "0"
-            MODEL_CACHE.clear()
+            os.environ["METRICNET_TRACE"] = "0"  # read at every call: the loaded models need no reload
         cfg = LoopConfig(max_steps=a.steps, **kw)
         t = time.perf_counter()
         res = run_benchmark(bench, ids, [0], conds, cfg, workers=workers, render_size=size)

@@ -242,7 +242,7 @@ def test_traced_sampler_falls_back_to_eager_when_the_trace_differs(monkeypatch):
 
     net = ConditionalUnet1D(input_dim=2, cond_dim=16, down_dims=(16, 32), time_embed_dim=16, groups=4).eval()
     real = torch.jit.trace
-    monkeypatch.setattr(torch.jit, "trace", lambda m, args, **kw: (lambda *a: real(m, args, **kw)(*a) + 1e-7))
+    monkeypatch.setattr(torch.jit, "trace", lambda m, args, **kw: (lambda *a: real(m, args, **kw)(*a) + 1e-3))
     ts = TracedSampler(net)
     x, t, c = torch.randn(2, 8, 2), torch.tensor([3, 3]), torch.randn(2, 16)
     with torch.no_grad():

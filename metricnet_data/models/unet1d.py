@@ -140,4 +140,3 @@ class ConditionalUnet1D(nn.Module):
             x = torch.cat([x, skips.pop()], dim=1)
             x = upsample(res2(res1(x, c), c))
         return self.final(x).transpose(1, 2)
-
