@@ -95,7 +95,8 @@ def main() -> None:
         print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {per_worker[name]:10.1f}  {share}")
     os.environ.pop("METRICNET_TRACE", None)
     fast, slow = per_worker["small NoMaD/constant/velocity"], per_worker["small NoMaD/constant/velocity, eager U-Net"]
-    print(f"traced U-Net sampling vs eager (the same numbers): {fast / slow:.2f}x steps/s per worker")
+    print(f"traced U-Net sampling vs eager (the same numbers): {fast / slow:.2f}x steps/s per worker (the traced run "
+          "pays its one-off traces, about 0.5 s a batch size: below about 100 steps that cost dominates)")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:
