@@ -41,7 +41,9 @@ PROFILE = {
     # epochs): on 8 unseen episodes x 2 seeds, NoMaD's mean goal fraction 0.15 at 8 epochs, 0.18 at 16, 0.24 at 32
     # (docs/cpu-recipes.md); 12 is what the demo's 15 minutes hold
     "nomad_epochs": 12,
-    "scalenet_epochs": 3,
+    # MetricNet's held-out quality is the same after 1 epoch as after 3 (0.659 vs 0.662 of the mean-phi baseline on
+    # 30 unseen scenes; the closed-loop harness 0.95 vs 0.92): the 2 epochs' core time goes to the policies
+    "scalenet_epochs": 1,
     "scalenet_strides": "1-5",
 }
 # `metricnet-data demo --profile full`: about an hour on 2 cores; the README's measured table.
