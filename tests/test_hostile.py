@@ -360,7 +360,8 @@ def test_out_is_a_file_and_bad_values_are_usage_errors(tmp_path):
     f.write_text("x")
     r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(f)])
     assert r.exit_code == 2 and "existing file" in r.output
-    for bad in ("rate_hz=fast", "images.crop=banana", "motion.max_step_m=-1", "labels.horizon=0"):
+    for bad in ("rate_hz=fast", "images.crop=banana", "images.crop=243", "images.crop=0:3", "motion.max_step_m=-1",
+                "labels.horizon=0"):
         out = tmp_path / bad.split("=")[0]
         r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(out), "--set", bad])
         assert r.exit_code == 2, (bad, r.output)
@@ -578,3 +579,17 @@ def test_checkpoint_feature_entries_must_agree(tmp_path, edit, reason):
     with pytest.raises(ckpt.CheckpointError, match=reason) as e:
         handles.load_scalenet(run)
     assert "meta.json" in str(e.value)
+
+
+def test_set_keeps_ratios_as_text_and_a_yaml_base60_crop_is_refused():
+    from metricnet_data.cli.common import parse_sets
+    from metricnet_data.sources.jpeg import parse_aspect
+
+    assert parse_sets(["images.crop=4:3", "a.b=1e-3", "c=[1,2]"]) == {"images": {"crop": "4:3"}, "a": {"b": 1e-3},
+                                                                       "c": [1, 2]}
+    assert parse_aspect("4:3") == 4 / 3 and parse_aspect(1.5) == 1.5 and parse_aspect(None) is None
+    with pytest.raises(ValueError, match="in quotes"):
+        parse_aspect(243)  # what an unquoted `crop: 4:3` in a YAML file loads as
+    for bad in ("4:0", "a:b", "4:3:2", "-4:3", True):
+        with pytest.raises(ValueError, match="images.crop"):
+            parse_aspect(bad)

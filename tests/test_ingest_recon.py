@@ -117,6 +117,16 @@ def test_recon_resume_workers_and_determinism(tmp_path):
     assert shard_hashes(tmp_path / "c") == shard_hashes(tmp_path / "b")
 
 
+def test_recon_crop_ratio_from_the_command_line_is_a_ratio(tmp_path):
+    """YAML 1.1 reads an unquoted 1:1 as the base-60 number 61: `--set images.crop=1:1` must still crop square."""
+    write_recon(tmp_path / "raw" / "x.hdf5", n=14)
+    out = tmp_path / "ds"
+    r = runner.invoke(app, ["ingest", "recon", str(tmp_path / "raw"), "--out", str(out), "--set", "images.crop=1:1"])
+    assert r.exit_code == 0, r.output
+    t = read_dataset(out)["trajs"]["x"]
+    assert all(jpeg_size(b) == (48, 48) for b in t["images"])  # the centre square of the 64x48 frames
+
+
 def test_recon_crop_resize_reencodes_once(tmp_path):
     write_recon(tmp_path / "raw" / "x.hdf5", n=14)
     out = tmp_path / "ds"

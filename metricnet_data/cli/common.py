@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 
 import typer
 
@@ -43,6 +44,9 @@ def clean_message(text: str) -> str:
     return last.split(": ", 1)[1] if ": " in last and not last.startswith(" ") else last
 
 
+_RATIO = re.compile(r"[0-9]+(?::[0-9]+)+")
+
+
 def parse_sets(sets: list[str] | None) -> dict:
     """``--set a.b=1`` pairs into a nested dict (values parsed as YAML scalars)."""
     import yaml
@@ -56,6 +60,9 @@ def parse_sets(sets: list[str] | None) -> dict:
         parts = k.split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
+        if _RATIO.fullmatch(v.strip()):  # YAML 1.1 reads 4:3 as the base-60 number 243: a ratio stays text
+            node[parts[-1]] = v.strip()
+            continue
         value = yaml.safe_load(v)
         if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string: numbers are numbers here
             try:

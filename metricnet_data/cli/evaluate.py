@@ -77,7 +77,7 @@ def sim(
     episodes: Path = typer.Option(..., "--episodes", help="Benchmark dataset written by `synth --purpose benchmark`."),
     policy: List[str] = typer.Option(["oracle"], "--policy", help="Policy run folder, 'oracle' (the privileged planner) or 'oracle-topomap' (the topomap's polyline) (repeatable)."),
     scale: List[str] = typer.Option(["oracle"], "--scale",
-                                    help="constant | constant:PHI | oracle | scalenet:RUN (repeatable)."),
+                                    help="constant | constant:PHI | constant-renorm[:PHI] | oracle | scalenet:RUN (repeatable)."),
     control: List[str] = typer.Option(["position"], "--control", help="position | velocity (repeatable)."),
     metricnav: bool = typer.Option(False, "--metricnav", help="Run with MetricNav guidance (same as --guidance metricnav)."),
     guidance: List[str] = typer.Option([], "--guidance",

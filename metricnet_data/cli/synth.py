@@ -54,7 +54,7 @@ def synth(
     backend: str = typer.Option("embree", "--backend", help="embree (CPU ray casting) or habitat (habitat-sim)"),
     seed: int = typer.Option(0, "--seed", help="seed of every random choice"),
     workers: int = typer.Option(1, "--workers", help="processes (scenes in parallel)"),
-    image_size: Optional[str] = typer.Option(None, "--image-size", help="WxH (default from the pipeline: 224x224)"),
+    image_size: Optional[str] = typer.Option(None, "--image-size", help="WxH (default from the pipeline: 160x120)"),
     pipeline: Optional[str] = typer.Option(None, "--pipeline", help="pipeline file (default pipelines/synth.yaml)"),
     sets: Optional[List[str]] = typer.Option(None, "--set", help="override a pipeline key: key.sub=value"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing dataset"),

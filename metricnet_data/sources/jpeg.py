@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
@@ -74,10 +75,24 @@ def parse_aspect(spec) -> float | None:
     """'4:3' -> 1.333..; a number -> itself; None/'none'/'' -> None."""
     if spec in (None, "", "none", False):
         return None
-    if isinstance(spec, (int, float)):
-        return float(spec)
-    a, b = str(spec).split(":")
-    return float(a) / float(b)
+    if isinstance(spec, bool) or not isinstance(spec, (int, float, str)):
+        raise ValueError(f"images.crop must be a ratio like \"4:3\" or a number, got {spec!r}")
+    if isinstance(spec, str):
+        parts = spec.split(":")
+        try:
+            a, b = (float(x) for x in parts) if len(parts) == 2 else (None, None)
+        except ValueError:
+            a, b = None, None
+        if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or a <= 0 or b <= 0:
+            raise ValueError(f"images.crop must be a ratio like \"4:3\" (width:height), got {spec!r}")
+        value = a / b
+    else:
+        value = float(spec)
+    if not (math.isfinite(value) and 0.1 <= value <= 10.0):
+        # an unquoted 4:3 in a YAML file is the base-60 number 243 (YAML 1.1)
+        raise ValueError(f"images.crop {spec!r} is not a plausible width/height ratio (0.1 to 10); in a YAML file "
+                         f"write the ratio in quotes, crop: \"4:3\" (unquoted, YAML reads 4:3 as the number 243)")
+    return value
 
 
 class FramePolicy:

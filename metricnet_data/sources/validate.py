@@ -88,12 +88,7 @@ def validate_ingest_config(cfg: dict) -> None:
     images = cfg.get("images") or {}
     if not isinstance(images, dict):
         raise ValueError(f"images must be a mapping (got {images!r})")
-    try:
-        aspect = parse_aspect(images.get("crop"))
-    except (ValueError, TypeError, ZeroDivisionError):
-        raise ValueError(f"images.crop must be null or an aspect ratio such as '4:3' (got {images.get('crop')!r})")
-    if aspect is not None and not (aspect > 0 and aspect < float("inf")):
-        raise ValueError(f"images.crop must be a positive aspect ratio (got {images.get('crop')!r})")
+    parse_aspect(images.get("crop"))  # ValueError naming images.crop (null, "4:3" or a ratio in 0.1..10)
     size = images.get("resize")
     if size is not None and not (isinstance(size, (list, tuple)) and len(size) == 2
                                  and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size)):
