@@ -22,7 +22,7 @@ from .progress import console
 
 # Sizes chosen so the demo finishes in about 15 minutes on 2 cores (measured 12.5, 17.8 and 26.7 minutes on three
 # 2-core machines lent to this project: torch's speed varies 2x between them; 18.1 with the traced inference of
-# session 8 on the 26.7-minute machine's type); `--scale` multiplies the data sizes. Synthetic
+# session 8 on the 26.7-minute machine's type, 17.1 with the 1-epoch MetricNet of session 9); `--scale` multiplies the data sizes. Synthetic
 # data is cheap (about 100 frames/s), so the models see many distinct scenes: generalisation to unseen scenes is
 # what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.
 PROFILE = {
@@ -46,9 +46,9 @@ PROFILE = {
     "scalenet_epochs": 1,
     "scalenet_strides": "1-5",
 }
-# `metricnet-data demo --profile full`: about an hour on 2 cores; the README's measured table.
+# `metricnet-data demo --profile full`: about 75 minutes on 2 cores (1 h 14 min measured); the README's table.
 # 16 unseen episodes x 3 seeds (the "at least 8 episodes x 3 seeds"), 2x the MetricNet data and 4x the
-# policy data, within about an hour on 2 cores
+# policy data
 FULL = dict(PROFILE, scalenet_trajectories=240, policy_trajectories=480, per_scene=2, bench_trajectories=16,
             bench_max_geodesic_m=20.0, seeds=3, guided_seeds=3, metricnav_samples=8, nomad_epochs=10,
             scalenet_epochs=4)
