@@ -360,8 +360,8 @@ def test_out_is_a_file_and_bad_values_are_usage_errors(tmp_path):
     f.write_text("x")
     r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(f)])
     assert r.exit_code == 2 and "existing file" in r.output
-    for bad in ("rate_hz=fast", "images.crop=banana", "images.crop=243", "images.crop=0:3", "motion.max_step_m=-1",
-                "labels.horizon=0"):
+    for bad in ("rate_hz=fast", "images.crop=banana", "images.crop=243", "images.crop=0:3", "images.crop=0",
+                "images.crop=1" + "0" * 400, "motion.max_step_m=-1", "labels.horizon=0"):
         out = tmp_path / bad.split("=")[0]
         r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(out), "--set", bad])
         assert r.exit_code == 2, (bad, r.output)
@@ -590,6 +590,22 @@ def test_set_keeps_ratios_as_text_and_a_yaml_base60_crop_is_refused():
     assert parse_aspect("4:3") == 4 / 3 and parse_aspect(1.5) == 1.5 and parse_aspect(None) is None
     with pytest.raises(ValueError, match="in quotes"):
         parse_aspect(243)  # what an unquoted `crop: 4:3` in a YAML file loads as
-    for bad in ("4:0", "a:b", "4:3:2", "-4:3", True):
+    for bad in ("4:0", "a:b", "4:3:2", "-4:3", "0:5.0", "inf:1", True, 0, 0.0, 10 ** 400, [4, 3]):
         with pytest.raises(ValueError, match="images.crop"):
             parse_aspect(bad)
+    assert parse_aspect(False) is None and parse_aspect(" none ") is None  # YAML's `no` / `off`: no crop
+    # signed and decimal ratios stay text too, so they are judged as ratios, not as YAML's base-60 numbers
+    assert parse_sets(["x=1:1.5", "y=-4:3", "z=1-5"]) == {"x": "1:1.5", "y": "-4:3", "z": "1-5"}
+    assert parse_aspect("1:1.5") == pytest.approx(2 / 3)
+
+
+def test_huge_numbers_in_a_pipeline_or_set_are_usage_errors(tmp_path):
+    src = tmp_path / "raw"
+    write_recon(src / "a.hdf5", n=20)
+    big = "1" + "0" * 400  # too large for a float: int -> float conversions raise OverflowError
+    pipe = tmp_path / "p.yaml"
+    pipe.write_text(f"images:\n  quality: {big}\n")
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o1"), "--pipeline", str(pipe)])
+    assert r.exit_code == 2 and "images.quality" in r.output and not isinstance(r.exception, OverflowError)
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o2"), "--set", f"labels.horizon={big}"])
+    assert r.exit_code == 2 and "labels.horizon" in r.output and "too large" in r.output

@@ -29,6 +29,8 @@ def user_errors(fn):
             return fn(*a, **kw)
         except (DatasetError, SourceError, FileNotFoundError, ValueError) as e:
             fail(clean_message(str(e)))
+        except OverflowError as e:  # a number too large for a float somewhere in a config: not a traceback
+            fail(f"a configured number is too large ({e}); check the --set values and the pipeline file")
         except (IsADirectoryError, NotADirectoryError, FileExistsError, PermissionError) as e:
             fail(f"{e.filename or ''}: {e.strerror or e}" if getattr(e, "filename", None) else str(e))
 
@@ -44,7 +46,7 @@ def clean_message(text: str) -> str:
     return last.split(": ", 1)[1] if ": " in last and not last.startswith(" ") else last
 
 
-_RATIO = re.compile(r"[0-9]+(?::[0-9]+)+")
+_RATIO = re.compile(r"[-+]?[0-9_.]+(?::[0-9_.]+)+")  # 4:3, 1:1.5, -4:3: what YAML 1.1 would read as base 60
 
 
 def parse_sets(sets: list[str] | None) -> dict:
@@ -69,5 +71,7 @@ def parse_sets(sets: list[str] | None) -> dict:
                 value = float(value) if any(c in value for c in ".eE") else int(value)
             except ValueError:
                 pass
+        if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 1 << 63:
+            fail(f"--set {k}: {v[:40]}{'...' if len(v) > 40 else ''} is too large a number (at most 2**63 - 1)")
         node[parts[-1]] = value
     return out

@@ -72,26 +72,29 @@ def center_crop(img: np.ndarray, aspect: float) -> np.ndarray:
 
 
 def parse_aspect(spec) -> float | None:
-    """'4:3' -> 1.333..; a number -> itself; None/'none'/'' -> None."""
-    if spec in (None, "", "none", False):
+    """'4:3' -> 1.333..; a number -> itself; None/false/'none'/'' -> None (no crop). Anything else: ValueError."""
+    if spec is None or spec is False or (isinstance(spec, str) and spec.strip().lower() in ("", "none")):
         return None
     if isinstance(spec, bool) or not isinstance(spec, (int, float, str)):
         raise ValueError(f"images.crop must be a ratio like \"4:3\" or a number, got {spec!r}")
     if isinstance(spec, str):
-        parts = spec.split(":")
+        parts = spec.strip().split(":")
         try:
             a, b = (float(x) for x in parts) if len(parts) == 2 else (None, None)
-        except ValueError:
+        except (ValueError, OverflowError):
             a, b = None, None
         if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or a <= 0 or b <= 0:
-            raise ValueError(f"images.crop must be a ratio like \"4:3\" (width:height), got {spec!r}")
+            raise ValueError(f"images.crop must be a ratio like \"4:3\" (width:height, both positive), got {spec!r}")
         value = a / b
     else:
-        value = float(spec)
+        try:
+            value = float(spec)
+        except OverflowError:
+            value = math.inf
     if not (math.isfinite(value) and 0.1 <= value <= 10.0):
         # an unquoted 4:3 in a YAML file is the base-60 number 243 (YAML 1.1)
-        raise ValueError(f"images.crop {spec!r} is not a plausible width/height ratio (0.1 to 10); in a YAML file "
-                         f"write the ratio in quotes, crop: \"4:3\" (unquoted, YAML reads 4:3 as the number 243)")
+        raise ValueError(f"images.crop {spec!r} is not a plausible width/height ratio (0.1 to 10); write a ratio as "
+                         f"\"4:3\", in quotes in a YAML file (unquoted, YAML reads 4:3 as the number 243)")
     return value
 
 
