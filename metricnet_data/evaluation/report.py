@@ -294,7 +294,8 @@ def _draw_boxes(ax, df: pd.DataFrame, mode: str) -> bool:
             b.set_alpha(0.6)
         ax.plot([], [], color=colours(ci), lw=8, alpha=0.6, label=f"{ctl} control")
     ax.set_xticks(range(len(cols)))
-    ax.set_xticklabels(cols, rotation=20, ha="right", fontsize=7)
+    # "NaviDiffusor (sim depth) (MetricNet)" -> method over scale: readable upright where the page scales it down
+    ax.set_xticklabels([_two_lines(c) for c in cols], fontsize=8)
     ax.set_ylabel("fraction of topomap reached" if mode == "navigation" else "distance before collision (m)")
     ax.set_title("Navigation" if mode == "navigation" else "Exploration")
     if mode == "navigation":
@@ -302,6 +303,12 @@ def _draw_boxes(ax, df: pd.DataFrame, mode: str) -> bool:
     ax.legend(fontsize=8, loc="best")
     ax.grid(axis="y", alpha=0.3)
     return True
+
+
+def _two_lines(label: str) -> str:
+    """A condition label's last parenthesis (its scale) on a second line."""
+    head, sep, tail = label.rpartition(" (")
+    return f"{head}\n({tail}" if sep and head else label
 
 
 def _n_boxes(df: pd.DataFrame, mode: str) -> int:
