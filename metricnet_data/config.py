@@ -24,12 +24,41 @@ def deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
+class _NotBase60:
+    """A YAML 1.1 int/float resolver that leaves out base 60: ``4:3`` is the text "4:3", as YAML 1.2 reads it."""
+
+    def __init__(self, regexp):
+        self.regexp = regexp
+
+    def match(self, value: str):
+        return None if ":" in value else self.regexp.match(value)
+
+
+class ConfigLoader(yaml.SafeLoader):
+    """``safe_load`` for configuration: the same safe constructors, without YAML 1.1's base-60 numbers (an unquoted
+    crop ratio 4:3 would otherwise load as 243)."""
+
+
+ConfigLoader.yaml_implicit_resolvers = {
+    first: [(tag, _NotBase60(rx) if tag in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float") else rx)
+            for tag, rx in resolvers]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+
+
+def loads(text: str):
+    """A YAML document from configuration text (``--set`` values, pipeline and recipe files)."""
+    try:
+        return yaml.load(text, Loader=ConfigLoader)  # a SafeLoader subclass: no object construction
+    except RecursionError:  # PyYAML composes recursively: a crafted [[[[...]]]] must not become a traceback
+        raise yaml.YAMLError("nested too deeply") from None
+
+
 def load_yaml(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such configuration file")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = loads(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML ({e})") from e
     if not isinstance(data, dict):

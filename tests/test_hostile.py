@@ -361,7 +361,7 @@ def test_out_is_a_file_and_bad_values_are_usage_errors(tmp_path):
     r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(f)])
     assert r.exit_code == 2 and "existing file" in r.output
     for bad in ("rate_hz=fast", "images.crop=banana", "images.crop=243", "images.crop=0:3", "images.crop=0",
-                "images.crop=1" + "0" * 400, "motion.max_step_m=-1", "labels.horizon=0"):
+                "images.crop=1" + "0" * 400, "images.resize=[1,", "motion.max_step_m=-1", "labels.horizon=0"):
         out = tmp_path / bad.split("=")[0]
         r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(out), "--set", bad])
         assert r.exit_code == 2, (bad, r.output)
@@ -609,3 +609,14 @@ def test_huge_numbers_in_a_pipeline_or_set_are_usage_errors(tmp_path):
     assert r.exit_code == 2 and "images.quality" in r.output and not isinstance(r.exception, OverflowError)
     r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o2"), "--set", f"labels.horizon={big}"])
     assert r.exit_code == 2 and "labels.horizon" in r.output and "too large" in r.output
+    deep = tmp_path / "deep.yaml"  # PyYAML composes recursively: this used to be a RecursionError traceback
+    deep.write_text("images:\n  resize: " + "[" * 5000 + "]" * 5000 + "\n")
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o3"), "--pipeline", str(deep)])
+    assert r.exit_code == 2 and "deep.yaml" in r.output and "nested too deeply" in r.output
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o4"), "--set", "images=1",
+                            "--set", "images.crop=4:3"])
+    assert r.exit_code == 2 and "images.crop" in r.output and "cannot have keys" in r.output
+    pipe.write_text("images:\n  crop: 4:3\n")  # unquoted: YAML 1.1 would read 243; the config loader reads "4:3"
+    r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o5"), "--pipeline", str(pipe)])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "o5" / "manifest.json").read_text())["config"]["images"]["crop"] == "4:3"

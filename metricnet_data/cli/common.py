@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import re
 
 import typer
 
@@ -46,12 +45,12 @@ def clean_message(text: str) -> str:
     return last.split(": ", 1)[1] if ": " in last and not last.startswith(" ") else last
 
 
-_RATIO = re.compile(r"[-+]?[0-9_.]+(?::[0-9_.]+)+")  # 4:3, 1:1.5, -4:3: what YAML 1.1 would read as base 60
-
-
 def parse_sets(sets: list[str] | None) -> dict:
-    """``--set a.b=1`` pairs into a nested dict (values parsed as YAML scalars)."""
+    """``--set a.b=1`` pairs into a nested dict (values parsed as YAML scalars, with no base-60 numbers: a ratio
+    such as 4:3 stays text)."""
     import yaml
+
+    from ..config import loads
 
     out: dict = {}
     for s in sets or []:
@@ -60,12 +59,14 @@ def parse_sets(sets: list[str] | None) -> dict:
         k, v = s.split("=", 1)
         node = out
         parts = k.split(".")
-        for p in parts[:-1]:
+        for i, p in enumerate(parts[:-1]):
             node = node.setdefault(p, {})
-        if _RATIO.fullmatch(v.strip()):  # YAML 1.1 reads 4:3 as the base-60 number 243: a ratio stays text
-            node[parts[-1]] = v.strip()
-            continue
-        value = yaml.safe_load(v)
+            if not isinstance(node, dict):
+                fail(f"--set {k}: {'.'.join(parts[:i + 1])} was set to a value, so it cannot have keys")
+        try:
+            value = loads(v)
+        except yaml.YAMLError as e:
+            fail(f"--set {k}: {v[:40]!r} is not a YAML value ({getattr(e, 'problem', None) or e})")
         if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string: numbers are numbers here
             try:
                 value = float(value) if any(c in value for c in ".eE") else int(value)

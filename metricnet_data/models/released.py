@@ -363,12 +363,12 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
     cfg = json.loads(json.dumps(NOMAD_ORIGINAL_CONFIG))
     if path is None:
         return cfg, "built-in (the released train/config/nomad.yaml and data_config.yaml)"
-    import yaml
+    from ..config import loads
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such original config file (--original-config)")
-    given = yaml.safe_load(p.read_text()) or {}
+    given = loads(p.read_text()) or {}
     if not isinstance(given, dict):
         raise ValueError(f"{p}: not a YAML mapping")
     if "model_type" in given and given["model_type"] != "nomad":

@@ -78,12 +78,11 @@ def parse_aspect(spec) -> float | None:
     if isinstance(spec, bool) or not isinstance(spec, (int, float, str)):
         raise ValueError(f"images.crop must be a ratio like \"4:3\" or a number, got {spec!r}")
     if isinstance(spec, str):
-        parts = spec.strip().split(":")
         try:
-            a, b = (float(x) for x in parts) if len(parts) == 2 else (None, None)
-        except (ValueError, OverflowError):
-            a, b = None, None
-        if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or a <= 0 or b <= 0:
+            a, b = (float(x) for x in spec.strip().split(":"))  # not exactly two numbers: ValueError
+        except ValueError:
+            a = b = math.nan
+        if not (math.isfinite(a) and math.isfinite(b) and a > 0 and b > 0):
             raise ValueError(f"images.crop must be a ratio like \"4:3\" (width:height, both positive), got {spec!r}")
         value = a / b
     else:
@@ -94,7 +93,7 @@ def parse_aspect(spec) -> float | None:
     if not (math.isfinite(value) and 0.1 <= value <= 10.0):
         # an unquoted 4:3 in a YAML file is the base-60 number 243 (YAML 1.1)
         raise ValueError(f"images.crop {spec!r} is not a plausible width/height ratio (0.1 to 10); write a ratio as "
-                         f"\"4:3\", in quotes in a YAML file (unquoted, YAML reads 4:3 as the number 243)")
+                         f"\"4:3\", in quotes for YAML 1.1 tools (they read an unquoted 4:3 as the number 243)")
     return value
 
 

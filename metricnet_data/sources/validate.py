@@ -67,7 +67,8 @@ def _number(cfg: dict, path: str, lo: float | None = None, strict: bool = False,
     v = node[parts[-1]]
     if v is None and allow_none:
         return
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (not integer or isinstance(v, int) or float(v).is_integer())
+    ok = (isinstance(v, (int, float)) and not isinstance(v, bool)
+          and (not integer or isinstance(v, int) or float(v).is_integer()))  # a huge int never goes through float
     if ok and lo is not None:
         ok = v > lo if strict else v >= lo
     if not ok:
