@@ -45,6 +45,18 @@ def test_run_report_from_metrics(tmp_path):
     assert "figures/phi_scatter.png" in links and "figures/losses.png" in links
 
 
+def test_run_report_of_one_evaluation_has_a_table_not_dot_curves(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    row = {"epoch": 1, "train_loss": 0.2, "mae_m": 0.07, "rel_err": 0.3, "turning_samples": 2025}
+    (run / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+    r = CliRunner().invoke(app, ["report", str(run), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert "One evaluation so far" in html and "figures/losses.png" not in html and "figures/errors.png" not in html
+    assert "0.07" in html and "mae_m" in html
+
+
 def test_report_unknown_folder(tmp_path):
     r = CliRunner().invoke(app, ["report", str(tmp_path), "--out", str(tmp_path / "rep")])
     assert r.exit_code == 2 and "neither a dataset" in r.output

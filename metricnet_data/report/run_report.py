@@ -62,10 +62,14 @@ def run_report(run: str | Path, out: str | Path) -> Path:
     numeric = [c for c in m.columns if c not in ("epoch", "step", "time", "split", "kind") and pd.api.types.is_numeric_dtype(m[c])]
     loss_cols = [c for c in numeric if "loss" in c]
     skip = {"test_samples", "epoch_seconds", "baseline_train_mean_phi", "baseline_constant_phi"}
-    err_cols = [c for c in numeric if c not in loss_cols and c not in skip and not c.endswith("lr") and c != "lr"]
+    err_cols = [c for c in numeric if c not in loss_cols and c not in skip and not c.endswith("lr") and c != "lr"
+                and not c.endswith("_samples")]  # counts would squash the errors (metres, ratios) to the axis
     page.h2("Curves")
+    if len(m) < 2:  # one evaluation (a 1-epoch run): a curve would be a dot
+        page.p("One evaluation so far (per-step training losses are in the run's TensorBoard log, tb/): its values "
+               "are in the table below.")
     for name, cols, ylabel in (("losses", loss_cols, "loss"), ("errors", err_cols, "value")):
-        if not cols:
+        if not cols or len(m) < 2:
             continue
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for c in cols:
