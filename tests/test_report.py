@@ -45,7 +45,7 @@ def test_run_report_from_metrics(tmp_path):
     assert "figures/phi_scatter.png" in links and "figures/losses.png" in links
 
 
-def test_run_report_of_one_evaluation_has_a_table_not_dot_curves(tmp_path):
+def test_run_report_of_one_evaluation_says_so(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     row = {"epoch": 1, "train_loss": 0.2, "mae_m": 0.07, "rel_err": 0.3, "turning_samples": 2025}
@@ -53,8 +53,8 @@ def test_run_report_of_one_evaluation_has_a_table_not_dot_curves(tmp_path):
     r = CliRunner().invoke(app, ["report", str(run), "--out", str(tmp_path / "rep")])
     assert r.exit_code == 0, r.output
     html = (tmp_path / "rep" / "index.html").read_text()
-    assert "One evaluation so far" in html and "figures/losses.png" not in html and "figures/errors.png" not in html
-    assert "0.07" in html and "mae_m" in html
+    assert "One evaluation so far" in html and "0.07" in html and "mae_m" in html
+    assert "figures/losses.png" in _check_pngs(tmp_path / "rep" / "index.html")
 
 
 def test_report_unknown_folder(tmp_path):

@@ -65,11 +65,11 @@ def run_report(run: str | Path, out: str | Path) -> Path:
     err_cols = [c for c in numeric if c not in loss_cols and c not in skip and not c.endswith("lr") and c != "lr"
                 and not c.endswith("_samples")]  # counts would squash the errors (metres, ratios) to the axis
     page.h2("Curves")
-    if len(m) < 2:  # one evaluation (a 1-epoch run): a curve would be a dot
-        page.p("One evaluation so far (per-step training losses are in the run's TensorBoard log, tb/): its values "
-               "are in the table below.")
+    if len(m) < 2:  # one evaluation (a 1-epoch run): each curve is a single point
+        page.p("One evaluation so far, so each curve below is a single point (per-step training losses are in the "
+               "run's TensorBoard log, tb/); its values are in the table.")
     for name, cols, ylabel in (("losses", loss_cols, "loss"), ("errors", err_cols, "value")):
-        if not cols or len(m) < 2:
+        if not cols:
             continue
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for c in cols:
