@@ -267,3 +267,36 @@ def test_flownav_run_folder_in_the_loop_with_metricnav(bench, tmp_path):
     assert res.exit_code == 0, res.output
     df = pd.read_csv(out / "results.csv")
     assert len(df) == 1 and df["guidance"].iloc[0] == "metricnav" and df["steps"].iloc[0] >= 1
+
+
+def test_plan_selection_through_the_cli_and_combine(bench, small_runs, tmp_path):
+    """`--select medoid --policy-samples K` runs the real policy, is recorded per row, and a combined report keeps
+    it apart from the first-sample rows (its own column; the paper table keeps the paper's first sample)."""
+    import json
+
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    nomad, _ = small_runs
+    common = ["eval", "sim", "--episodes", str(bench), "--policy", str(nomad), "--scale", "oracle", "--control",
+              "position", "--seeds", "1", "--max-steps", "2", "--limit", "1", "--render-size", "32",
+              "--trajectory-plots", "0"]
+    res = CliRunner().invoke(app, [*common, "--select", "medoid", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--policy-samples" in res.output  # a choice among one sample is no choice
+    res = CliRunner().invoke(app, [*common, "--select", "best", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--select" in res.output
+    a, b = tmp_path / "first", tmp_path / "medoid"
+    assert CliRunner().invoke(app, [*common, "--out", str(a)]).exit_code == 0
+    res = CliRunner().invoke(app, [*common, "--select", "medoid", "--policy-samples", "4", "--out", str(b)])
+    assert res.exit_code == 0, res.output
+    assert set(pd.read_csv(b / "results.csv")["plan"]) == {"medoid/4"}
+    assert json.loads((b / "results.json").read_text())["settings"]["loop"]["select"] == "medoid"
+    res = CliRunner().invoke(app, ["eval", "combine", str(a), str(b), "--out", str(tmp_path / "all")])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(tmp_path / "all" / "results.csv")
+    assert sorted(df["plan"]) == ["first/1", "medoid/4"]
+    md = (tmp_path / "all" / "results.md").read_text() if (tmp_path / "all" / "results.md").exists() else ""
+    page = (tmp_path / "all" / "index.html").read_text()
+    assert "medoid of 4" in page + md

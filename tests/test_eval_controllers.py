@@ -182,3 +182,27 @@ def test_context_frames_are_spaced_like_the_waypoints_as_in_training(control):
     run_episode(ep, _Corridor(), topo, cond, LoopConfig(max_steps=steps, context="steps"), seed=0, policy=old)
     gap = 1.0 if control == "position" else 0.05  # the former loop: one frame per control step
     assert np.allclose(np.diff(old.seen[-1]), gap, atol=0.051), old.seen
+
+
+def test_plan_selection_first_medoid_mean():
+    from metricnet_data.evaluation.closed_loop import select_plan
+
+    straight = np.stack([np.arange(1, 9), np.zeros(8)], axis=1).astype(float)
+    left = straight + np.array([0.0, 0.5])
+    right = straight - np.array([0.0, 0.5])
+    stray = straight * np.array([0.2, 1.0]) + np.array([0.0, 3.0])
+    k = np.stack([stray, left, straight, right, straight + 0.01])
+    assert np.array_equal(select_plan(k, "first")[0], stray)  # NoMaD's deployment: whatever came first
+    med = select_plan(k, "medoid")[0]
+    assert np.array_equal(med, straight)  # the typical plan, never the stray one
+    assert select_plan(k, "medoid").shape == (1, 8, 2)
+    np.testing.assert_allclose(select_plan(k, "mean")[0], k.mean(axis=0))
+    # two modes: the medoid is one of them, the mean lies between (why medoid is the default choice to offer)
+    two = np.stack([left + [0, 1], left + [0, 1], right - [0, 1], right - [0, 1], right - [0, 1]])
+    assert np.array_equal(select_plan(two, "medoid")[0], right - [0, 1])
+    assert abs(select_plan(two, "mean")[0][:, 1].mean()) < 0.7
+    assert np.array_equal(select_plan(k[:1], "medoid")[0], stray)  # one sample: itself
+    with pytest.raises(ValueError, match="plan selection"):
+        select_plan(k, "best")
+    with pytest.raises(ValueError, match="samples"):
+        select_plan(np.zeros((3, 8)), "medoid")

@@ -116,7 +116,10 @@ def sim(
                                          "quality of the checkpoints' training frames (a warning when overridden)."),
     samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
     policy_samples: int = typer.Option(1, "--policy-samples",
-                                       help="Samples per step without guidance (the first is executed)."),
+                                       help="Samples per step without guidance (--select picks the executed one)."),
+    select: str = typer.Option("first", "--select",
+                               help="Which of the --policy-samples samples a plain policy executes: first (NoMaD's "
+                                    "deployment), medoid (the one nearest the others) or mean (waypoint-wise)."),
     v_max: float = typer.Option(0.2, "--v-max", help="m/s"),
     w_max: float = typer.Option(0.4, "--w-max", help="rad/s"),
     rate: float = typer.Option(4.0, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
@@ -158,6 +161,14 @@ def sim(
         fail(f"--executor must be local or ray, got {executor!r}")
     if context not in ("distance", "steps"):
         fail(f"--context must be distance or steps, got {context!r}")
+    from ..evaluation.closed_loop import SELECTIONS
+
+    if select not in SELECTIONS:
+        fail(f"--select must be one of {', '.join(SELECTIONS)}, got {select!r}")
+    if policy_samples < 1:
+        fail(f"--policy-samples must be at least 1, got {policy_samples}")
+    if select != "first" and policy_samples < 2:
+        fail(f"--select {select} chooses among samples: give --policy-samples 2 or more (NoMaD draws 8)")
     if seeds < 1 or (max_steps is not None and max_steps < 1) or workers < 1 or budget_factor <= 0:
         fail("--seeds, --max-steps and --workers must be at least 1, --budget-factor positive")
     if not 0 <= goal_waypoint <= 7:
@@ -198,6 +209,7 @@ def sim(
         budget_factor=budget_factor,
         max_steps=max_steps,
         num_samples=policy_samples,
+        select=select,
         control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max, target_index=target_index),
         metricnav=MetricNavConfig(num_samples=samples, goal_waypoint=goal_waypoint),
         depth_source=depth_source,

@@ -49,6 +49,7 @@ ROBOT_RADIUS = 0.17  # TurtleBot 4
 # clear of the footprint limit, so its own waypoints never cut a corner); "oracle-topomap": the topomap polyline
 # ahead as it is (its 0.25 m chords cut the corners of clearance-limit episodes: a harness-free lower bound).
 ORACLES = ("oracle", "oracle-topomap")
+SELECTIONS = ("first", "medoid", "mean")
 GUIDANCE = ("none", "metricnav", "navidiffusor", "metricnav-no-goal")
 DEPTH_SOURCES = ("model", "sim")
 BUDGETS = ("time", "steps")
@@ -117,6 +118,10 @@ class LoopConfig:
     # plain policies: NoMaD's deployment samples 8 and executes the first; the first of K i.i.d. samples has the
     # same distribution as a single sample, so 1 by default (8x less denoising work); set 8 to copy NoMaD exactly
     num_samples: int = 1
+    # how a plain policy's num_samples samples become the executed plan: "first" (NoMaD's deployment), "medoid"
+    # (the sample nearest the others: the policy's typical plan, robust to a stray sample and to a second mode) or
+    # "mean" (the waypoint-wise mean); see docs/benchmark.md, section 13
+    select: str = "first"
     window: int = 12  # localisation window: nodes progress-window..progress+window can be reached
     control: ControlConfig = field(default_factory=ControlConfig)
     metricnav: MetricNavConfig = field(default_factory=MetricNavConfig)
@@ -189,6 +194,7 @@ class EpisodeResult:
     sim_time: float = 0.0  # simulated seconds the episode took
     time_limit: float = math.inf  # the time budget (inf with the step budget)
     budget: str = ""  # LoopConfig.budget_key()
+    plan: str = "first/1"  # plain policies: LoopConfig.select / num_samples ("guided" for guided conditions)
 
     def row(self) -> dict:
         d = {
@@ -207,6 +213,7 @@ class EpisodeResult:
             "sim_time": self.sim_time,
             "time_limit": self.time_limit if math.isfinite(self.time_limit) else -1.0,
             "budget": self.budget,
+            "plan": self.plan,
             "protocol": 2,
             "start_index": self.start_index,
             "reached_index": self.reached_index,
@@ -494,7 +501,7 @@ def plan_step(
     """Metric waypoints (8, 2) to execute for this step."""
     if cond.guidance == "none":
         wp = np.asarray(policy.sample(context, goal, cfg.num_samples, None, generator), dtype=np.float64)
-        return apply_scale(scale, wp[:1], sctx)[0]
+        return apply_scale(scale, select_plan(wp, cfg.select), sctx)[0]
     if cond.guidance not in GUIDANCE:
         raise ValueError(f"unknown guidance {cond.guidance!r}: use {', '.join(GUIDANCE)}")
     from . import metricnav as mn
@@ -523,6 +530,27 @@ def plan_step(
     metric = apply_scale(scale, guided, sctx)
     best, _ = mn.select(metric, cmap, goal_dir, mcfg)
     return metric[best]
+
+
+def select_plan(samples: np.ndarray, how: str = "first") -> np.ndarray:
+    """(1, H, 2): the plan to execute out of K sampled trajectories (K, H, 2), normalised.
+
+    ``first``: the first sample (NoMaD's deployment). ``medoid``: the sample with the least summed distance to the
+    others (mean Euclidean distance over the waypoints; ties to the lowest index). ``mean``: the waypoint-wise mean
+    (it can average two modes into a path between them; the medoid cannot)."""
+    s = np.asarray(samples, dtype=np.float64)
+    if s.ndim != 3 or s.shape[0] < 1 or s.shape[-1] != 2:
+        raise ValueError(f"expected samples (K, H, 2), got {s.shape}")
+    if how == "first" or s.shape[0] == 1:
+        if how not in SELECTIONS:
+            raise ValueError(f"unknown plan selection {how!r}: use {', '.join(SELECTIONS)}")
+        return s[:1]
+    if how == "mean":
+        return s.mean(axis=0, keepdims=True)
+    if how == "medoid":
+        d = np.linalg.norm(s[:, None] - s[None], axis=-1).mean(axis=-1)  # (K, K)
+        return s[int(np.argmin(d.sum(axis=1)))][None]
+    raise ValueError(f"unknown plan selection {how!r}: use {', '.join(SELECTIONS)}")
 
 
 def _replace(cfg, **kw):
@@ -711,4 +739,5 @@ def run_episode(
         sim_time=float(sim_time),
         time_limit=float(time_limit),
         budget=cfg.budget_key(),
+        plan="guided" if cond.guidance != "none" else f"{cfg.select}/{cfg.num_samples}",
     )

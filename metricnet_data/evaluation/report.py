@@ -29,7 +29,7 @@ import pandas as pd
 from ..store.layout import atomic_write_bytes, atomic_write_json
 from .closed_loop import ORACLES
 
-KEY = ["policy", "guidance", "scale", "control", "target_index", "depth", "mode", "episode", "seed"]
+KEY = ["policy", "guidance", "scale", "control", "target_index", "depth", "plan", "mode", "episode", "seed"]
 PROTOCOL = 2  # rows written since the benchmark follows the paper (issue 11); older rows are read compatibly
 PAPER_COLUMNS = ("NoMaD", "FlowNav", "NaviDiffusor", "MetricNav")
 PAPER_ROWS = (("velocity", "Vel. control"), ("position", "Pos. control"))
@@ -67,6 +67,9 @@ def normalise_rows(df: pd.DataFrame) -> pd.DataFrame:
     df.loc[df["policy_kind"] == "", "policy_kind"] = "policy"
     if "budget" not in df:
         df["budget"] = "steps:500"
+    if "plan" not in df:  # before --select: plain policies executed their first sample
+        df["plan"] = np.nan
+    df["plan"] = df["plan"].where(df["plan"].notna(), np.where(df["guidance"] == "none", "first/1", "guided"))
     return df
 
 
@@ -111,6 +114,10 @@ def method_label(row) -> str:
     tw = int(row.get("target_index", 3))
     if tw != paper_target_index(g, row["control"]):
         name += f" T_W={tw}"
+    plan = str(row.get("plan", "first/1") or "first/1")
+    if g == "none" and plan not in ("first/1", "guided", "nan"):
+        how, _, k = plan.partition("/")
+        name += f" ({how} of {k})" if how != "first" else f" (first of {k})"
     return name
 
 
@@ -169,6 +176,10 @@ def paper_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
                 if model.empty:
                     names[col] = f"{col} (sim depth)"
                 part = model if not model.empty else part
+            plans = set(part["plan"].astype(str)) if "plan" in part else set()
+            if len(plans) > 1:  # a report holding several plan selections: the paper's (the first sample)
+                keep = part["plan"].astype(str).isin(["first/1", "guided"])
+                part = part[keep] if keep.any() else part[part["plan"].astype(str) == sorted(plans)[0]]
             for ctl, rname in PAPER_ROWS:
                 v = part[part["control"] == ctl][score_column(mode)]
                 cells[rname][col] = float(v.mean()) if len(v) else np.nan
