@@ -65,9 +65,20 @@ def config(kind: str, **train):
     return loop.resolve_config(kind, f"{kind}-tiny", {"model": model, "train": dict(base, **train)})
 
 
-def run(out: Path, tag: str, kind: str, n: int, resume: bool = False, stop_at: int | None = None, **train):
+def run(out: Path, tag: str, kind: str, n: int, resume: bool = False, stop_at: int | None = None,
+        slow_save: float = 0.0, **train):
     made = []
     build = loop.build_model
+    write = loop.ckpt.save_checkpoint
+
+    def slow_write(*a, **k):  # rank 0 writes slowly: the other rank must not run ahead of the checkpoint on disk
+        import time
+
+        time.sleep(slow_save)
+        return write(*a, **k)
+
+    if slow_save:
+        loop.ckpt.save_checkpoint = slow_write
 
     def capture(*a, **k):  # the rank's own model object, to save its weights after training
         made.append(build(*a, **k))
@@ -87,6 +98,7 @@ def run(out: Path, tag: str, kind: str, n: int, resume: bool = False, stop_at: i
         pass
     finally:
         loop.build_model = build
+        loop.ckpt.save_checkpoint = write
     import torch.distributed as tdist
 
     rank = tdist.get_rank()
@@ -106,7 +118,9 @@ def main(out: Path) -> None:
         run(out, f"few-{kind}", kind, 6 * B)
     # resume under torchrun: stopped after step 3 (checkpoint every step), resumed, vs not stopped
     run(out, "whole-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1)
-    run(out, "cut-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1, stop_at=3)
+    # rank 0 takes 2 s to write each checkpoint: stopped at step 3, the resume right after must find step 3 on
+    # every rank (session 10: rank 1 resumed from step 2 while rank 0 still wrote step 3, and the job hung)
+    run(out, "cut-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1, stop_at=3, slow_save=2.0)
     run(out, "cut-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1, resume=True)
     import torch.distributed as tdist
 

@@ -279,14 +279,16 @@ def test_plan_selection_through_the_cli_and_combine(bench, small_runs, tmp_path)
 
     from metricnet_data.cli.main import app
 
-    nomad, _ = small_runs
-    common = ["eval", "sim", "--episodes", str(bench), "--policy", str(nomad), "--scale", "oracle", "--control",
+    nomad, scalenet = small_runs
+    common = ["eval", "sim", "--episodes", str(bench), "--policy", str(nomad), "--scale", f"scalenet:{scalenet}", "--control",
               "position", "--seeds", "1", "--max-steps", "2", "--limit", "1", "--render-size", "32",
               "--trajectory-plots", "0"]
     res = CliRunner().invoke(app, [*common, "--select", "medoid", "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "--policy-samples" in res.output  # a choice among one sample is no choice
     res = CliRunner().invoke(app, [*common, "--select", "best", "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "--select" in res.output
+    res = CliRunner().invoke(app, [*common, "--select", "medoid", "--policy-samples", "100000", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "--policy-samples must be 1..256" in res.output
     a, b = tmp_path / "first", tmp_path / "medoid"
     assert CliRunner().invoke(app, [*common, "--out", str(a)]).exit_code == 0
     res = CliRunner().invoke(app, [*common, "--select", "medoid", "--policy-samples", "4", "--out", str(b)])
@@ -297,6 +299,19 @@ def test_plan_selection_through_the_cli_and_combine(bench, small_runs, tmp_path)
     assert res.exit_code == 0, res.output
     df = pd.read_csv(tmp_path / "all" / "results.csv")
     assert sorted(df["plan"]) == ["first/1", "medoid/4"]
-    md = (tmp_path / "all" / "results.md").read_text() if (tmp_path / "all" / "results.md").exists() else ""
-    page = (tmp_path / "all" / "index.html").read_text()
-    assert "medoid of 4" in page + md
+    assert "medoid of 4" in (tmp_path / "all" / "index.html").read_text()
+    # the paper table of a medoid-only report says whose plan it shows
+    from metricnet_data.evaluation.report import combine_reports, normalise_rows, paper_table
+
+    t = paper_table(normalise_rows(pd.read_csv(b / "results.csv")), "navigation")
+    assert "NoMaD (medoid of 4)" in t.columns
+    # rows written before plans existed (no plan key) are the first sample: combining them with a report that
+    # already holds them (with plan filled in) keeps one copy each
+    old = tmp_path / "old"
+    old.mkdir()
+    data = json.loads((a / "results.json").read_text())
+    for r in data["results"]:
+        del r["plan"]
+    (old / "results.json").write_text(json.dumps(data))
+    again = combine_reports([old, a], tmp_path / "again")
+    assert len(pd.read_csv(tmp_path / "again" / "results.csv")) == len(data["results"]) and again

@@ -197,11 +197,19 @@ def test_plan_selection_first_medoid_mean():
     assert np.array_equal(med, straight)  # the typical plan, never the stray one
     assert select_plan(k, "medoid").shape == (1, 8, 2)
     np.testing.assert_allclose(select_plan(k, "mean")[0], k.mean(axis=0))
-    # two modes: the medoid is one of them, the mean lies between (why medoid is the default choice to offer)
+    # two modes: the medoid is one of them, the mean lies between them
     two = np.stack([left + [0, 1], left + [0, 1], right - [0, 1], right - [0, 1], right - [0, 1]])
     assert np.array_equal(select_plan(two, "medoid")[0], right - [0, 1])
     assert abs(select_plan(two, "mean")[0][:, 1].mean()) < 0.7
     assert np.array_equal(select_plan(k[:1], "medoid")[0], stray)  # one sample: itself
+    bad = k.copy()
+    bad[0, 2, 0] = np.inf  # a non-finite sample is never the medoid, nor part of the mean
+    bad[4, 1, 1] = np.nan
+    assert np.array_equal(select_plan(bad, "medoid")[0], straight)
+    np.testing.assert_allclose(select_plan(bad, "mean")[0], k[[1, 2, 3]].mean(axis=0))
+    assert np.isinf(select_plan(bad[:1], "medoid")).any()  # nothing finite to choose: the first, as drawn
+    with pytest.raises(ValueError, match="at most 256"):
+        select_plan(np.zeros((257, 8, 2)), "medoid")
     with pytest.raises(ValueError, match="plan selection"):
         select_plan(k, "best")
     with pytest.raises(ValueError, match="samples"):

@@ -161,19 +161,19 @@ def sim(
         fail(f"--executor must be local or ray, got {executor!r}")
     if context not in ("distance", "steps"):
         fail(f"--context must be distance or steps, got {context!r}")
-    from ..evaluation.closed_loop import SELECTIONS
+    from ..evaluation.closed_loop import MAX_POLICY_SAMPLES, SELECTIONS
 
     if select not in SELECTIONS:
         fail(f"--select must be one of {', '.join(SELECTIONS)}, got {select!r}")
-    if policy_samples < 1:
-        fail(f"--policy-samples must be at least 1, got {policy_samples}")
-    if select != "first" and policy_samples < 2:
-        fail(f"--select {select} chooses among samples: give --policy-samples 2 or more (NoMaD draws 8)")
+    if not 1 <= policy_samples <= MAX_POLICY_SAMPLES:
+        fail(f"--policy-samples must be 1..{MAX_POLICY_SAMPLES} (NoMaD draws 8), got {policy_samples}")
     if seeds < 1 or (max_steps is not None and max_steps < 1) or workers < 1 or budget_factor <= 0:
         fail("--seeds, --max-steps and --workers must be at least 1, --budget-factor positive")
     if not 0 <= goal_waypoint <= 7:
         fail(f"--goal-waypoint must be a waypoint index 0..7, got {goal_waypoint}")
     conds = _conditions(policy, scale, control, g, depth_source, target_index, metricnav_velocity_tw)
+    if select != "first" and policy_samples < 2 and any(c.guidance == "none" for c in conds):
+        fail(f"--select {select} chooses among samples: give --policy-samples 2 or more (NoMaD draws 8)")
     if num_shards < 1 or not (0 <= shard_index < num_shards):
         fail(f"--shard-index must be in [0, {num_shards}) (got {shard_index})")
     eps = load_episodes(episodes, limit=limit)[shard_index::num_shards]

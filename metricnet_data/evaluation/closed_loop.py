@@ -194,7 +194,7 @@ class EpisodeResult:
     sim_time: float = 0.0  # simulated seconds the episode took
     time_limit: float = math.inf  # the time budget (inf with the step budget)
     budget: str = ""  # LoopConfig.budget_key()
-    plan: str = "first/1"  # plain policies: LoopConfig.select / num_samples ("guided" for guided conditions)
+    plan: str = "first/1"  # plain policies: LoopConfig.select / num_samples; guided ones: guided / samples drawn
 
     def row(self) -> dict:
         d = {
@@ -532,25 +532,41 @@ def plan_step(
     return metric[best]
 
 
+MAX_POLICY_SAMPLES = 256  # --policy-samples: NoMaD draws 8, MetricNav 40; the medoid's distances grow as K^2
+
+
 def select_plan(samples: np.ndarray, how: str = "first") -> np.ndarray:
     """(1, H, 2): the plan to execute out of K sampled trajectories (K, H, 2), normalised.
 
     ``first``: the first sample (NoMaD's deployment). ``medoid``: the sample with the least summed distance to the
     others (mean Euclidean distance over the waypoints; ties to the lowest index). ``mean``: the waypoint-wise mean
-    (it can average two modes into a path between them; the medoid cannot)."""
+    (it can average two modes into a path between them; the medoid cannot). ``medoid`` and ``mean`` use the finite
+    samples only (all of them non-finite: the first, which the controller then refuses like any other)."""
+    if how not in SELECTIONS:
+        raise ValueError(f"unknown plan selection {how!r}: use {', '.join(SELECTIONS)}")
     s = np.asarray(samples, dtype=np.float64)
     if s.ndim != 3 or s.shape[0] < 1 or s.shape[-1] != 2:
         raise ValueError(f"expected samples (K, H, 2), got {s.shape}")
-    if how == "first" or s.shape[0] == 1:
-        if how not in SELECTIONS:
-            raise ValueError(f"unknown plan selection {how!r}: use {', '.join(SELECTIONS)}")
+    if s.shape[0] > MAX_POLICY_SAMPLES:
+        raise ValueError(f"{s.shape[0]} samples: at most {MAX_POLICY_SAMPLES} to choose among")
+    ok = np.isfinite(s).all(axis=(1, 2))
+    if how == "first" or s.shape[0] == 1 or not ok.any():
         return s[:1]
+    s = s[ok]
     if how == "mean":
         return s.mean(axis=0, keepdims=True)
-    if how == "medoid":
-        d = np.linalg.norm(s[:, None] - s[None], axis=-1).mean(axis=-1)  # (K, K)
-        return s[int(np.argmin(d.sum(axis=1)))][None]
-    raise ValueError(f"unknown plan selection {how!r}: use {', '.join(SELECTIONS)}")
+    d = np.zeros(len(s))
+    for i in range(len(s)):  # row by row: K^2 distances in memory at most, never K^2 x H x 2
+        d[i] = np.linalg.norm(s - s[i], axis=-1).mean(axis=-1).sum()
+    return s[int(np.argmin(d))][None]
+
+
+def _plan_key(cond: Condition, cfg: LoopConfig) -> str:
+    """A result row's ``plan``: ``select/K`` for a plain policy, ``guided/K`` (the samples the guidance drew)."""
+    if cond.guidance == "none":
+        return f"{cfg.select}/{cfg.num_samples}"
+    k = cfg.navidiffusor.num_samples if cond.guidance == "navidiffusor" else cfg.metricnav.num_samples
+    return f"guided/{k}"
 
 
 def _replace(cfg, **kw):
@@ -739,5 +755,5 @@ def run_episode(
         sim_time=float(sim_time),
         time_limit=float(time_limit),
         budget=cfg.budget_key(),
-        plan="guided" if cond.guidance != "none" else f"{cfg.select}/{cfg.num_samples}",
+        plan=_plan_key(cond, cfg),
     )

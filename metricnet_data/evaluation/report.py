@@ -114,11 +114,24 @@ def method_label(row) -> str:
     tw = int(row.get("target_index", 3))
     if tw != paper_target_index(g, row["control"]):
         name += f" T_W={tw}"
-    plan = str(row.get("plan", "first/1") or "first/1")
-    if g == "none" and plan not in ("first/1", "guided", "nan"):
-        how, _, k = plan.partition("/")
-        name += f" ({how} of {k})" if how != "first" else f" (first of {k})"
-    return name
+    return name + plan_suffix(row.get("plan"), g)
+
+
+def plan_suffix(plan, guidance: str = "none") -> str:
+    """`` (medoid of 8)`` for a plain policy's non-default plan (``--select``), else empty."""
+    plan = "" if plan is None or (isinstance(plan, float) and not np.isfinite(plan)) else str(plan)
+    if guidance != "none" or plan in ("", "first/1", "guided", "nan"):
+        return ""
+    how, _, k = plan.partition("/")
+    return f" ({how} of {k})" if k else f" ({how})"
+
+
+def _row_plan(row: dict) -> str:
+    """A raw result row's plan, older rows (no ``plan``) included: what ``normalise_rows`` fills in."""
+    p = row.get("plan")
+    if p is None or (isinstance(p, float) and not np.isfinite(p)):
+        return "first/1" if row.get("guidance", "none") == "none" else "guided"
+    return str(p)
 
 
 def column_label(row, runs: dict | None = None) -> str:
@@ -176,10 +189,15 @@ def paper_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:
                 if model.empty:
                     names[col] = f"{col} (sim depth)"
                 part = model if not model.empty else part
-            plans = set(part["plan"].astype(str)) if "plan" in part else set()
-            if len(plans) > 1:  # a report holding several plan selections: the paper's (the first sample)
-                keep = part["plan"].astype(str).isin(["first/1", "guided"])
-                part = part[keep] if keep.any() else part[part["plan"].astype(str) == sorted(plans)[0]]
+            plans = sorted(set(part["plan"].astype(str))) if "plan" in part else []
+            if len(plans) > 1:  # a report holding several plans: the paper's (the first sample; MetricNav's K = 40)
+                pick = next((p for p in ("first/1", "guided/40", "guided") if p in plans), None)
+                pick = pick or next((p for p in plans if p.startswith("first/")), None)
+                pick = pick or max(plans, key=_plan_samples)
+                part = part[part["plan"].astype(str) == pick]
+                plans = [pick]
+            if plans and col in ("NoMaD", "FlowNav"):
+                names[col] += plan_suffix(plans[0])
             for ctl, rname in PAPER_ROWS:
                 v = part[part["control"] == ctl][score_column(mode)]
                 cells[rname][col] = float(v.mean()) if len(v) else np.nan
@@ -195,10 +213,44 @@ def budgets_used(df: pd.DataFrame) -> list[str]:
 PAPER_NOTE = (
     "NoMaD and FlowNav: the policies alone. NaviDiffusor: NoMaD sampled once with NaviDiffusor's collision guidance "
     "(timesteps k <= 6, fixed scale 0.4 inside its cost). MetricNav: NoMaD + MetricNet + goal and collision guidance "
-    "(K = 40, waypoint 5 for the goal direction). Every cell executes MetricNet-scaled waypoints; '(sim depth)': the "
+    "({k}; waypoint {w} for the goal direction). Every cell executes MetricNet-scaled waypoints; '(sim depth)': the "
     "guidance saw the simulator's true depth instead of Depth-Anything-V2 (an ablation); '-': not run. "
     "Navigation counts progress from the spawn (a robot that never moves scores 0)."
 )
+
+
+def _plan_samples(plan: str) -> int:
+    """K of a ``plan`` value (``medoid/8``, ``guided/40``); 0 when it names none (rows older than K was recorded)."""
+    tail = str(plan).rpartition("/")[2]
+    return int(tail) if tail.isdigit() else 0
+
+
+def _metricnav_settings(settings: dict, key: str) -> set:
+    """The MetricNav ``key`` values (``num_samples``, ``goal_waypoint``) in a report's settings (a combined report's:
+    in each part's)."""
+    parts = [settings] + list((settings.get("settings") or {}).values()) if isinstance(settings, dict) else []
+    out = set()
+    for st in parts:
+        loop = (st.get("loop") or {}) if isinstance(st, dict) else {}
+        v = (loop.get("metricnav") or {}).get(key) if isinstance(loop, dict) else None
+        if isinstance(v, int) and not isinstance(v, bool):
+            out.add(v)
+    return out
+
+
+def paper_note(df: pd.DataFrame, settings: dict | None = None) -> str:
+    """PAPER_NOTE with the MetricNav samples K and goal waypoint the report's rows and settings used."""
+    rows = df[df["guidance"].isin(["metricnav", "metricnav-no-goal"])] if not df.empty else df
+    ks = sorted({_plan_samples(p) for p in rows.get("plan", pd.Series(dtype=str)).astype(str)} - {0})
+    if not ks and len(rows):  # rows written before the plan recorded K: the settings say
+        ks = sorted(_metricnav_settings(settings or {}, "num_samples"))
+    if len(ks) > 1 and not (rows.get("plan", pd.Series(dtype=str)).astype(str) != "guided").any():
+        k = "K samples as `eval sim --samples` set them, the paper's 40"  # old rows, parts that differ: unknown
+    else:
+        k = "K = 40" if ks in ([], [40]) else "K = " + ", ".join(map(str, ks)) + " samples, the paper's 40"
+    ws = sorted(_metricnav_settings(settings or {}, "goal_waypoint")) or [5]
+    return PAPER_NOTE.format(k=k, w=", ".join(map(str, ws)))
+
 
 def budget_text(key: str) -> str:
     """``time:2x[,cap:N]`` / ``steps:N`` (the ``budget`` column) in words."""
@@ -436,6 +488,7 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
         line = "Budget: " + "; ".join(budget_text(b) for b in budgets) + "."
         md_parts.append(line + "\n")
         html_parts.append(f"<p>{html.escape(line)}</p>")
+    note = paper_note(df, settings)
     for mode in ("navigation", "exploration"):
         if df.empty or not (df["mode"] == mode).any():
             continue
@@ -444,9 +497,9 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
                                             for r, vals in pt.to_dict(orient="index").items()}
         what = "Goal reached (fraction of the topomap)" if mode == "navigation" else "Distance before collision (m)"
         title = f"{what}, the paper's layout: MetricNet scale, T_W = 3 (MetricNav under velocity control: T_W = 1)"
-        md_parts.append(f"## {mode.capitalize()}\n\n" + table_markdown(pt, mode, title) + "\n" + PAPER_NOTE + "\n")
+        md_parts.append(f"## {mode.capitalize()}\n\n" + table_markdown(pt, mode, title) + "\n" + note + "\n")
         html_parts.append(f"<h2>{mode.capitalize()}</h2>" + table_html(pt, mode, title)
-                          + f"<p><small>{html.escape(PAPER_NOTE)}</small></p>")
+                          + f"<p><small>{html.escape(note)}</small></p>")
         t = summary_table(df, mode)
         tables[mode] = {r: {c: (None if not np.isfinite(v) else float(v)) for c, v in vals.items()}
                         for r, vals in t.to_dict(orient="index").items()}
@@ -503,7 +556,7 @@ def combine_reports(reports: list[Path], out: Path) -> dict:
                 shutil.copyfile(f, out / name)
                 figs.append(name)
         for row in data.get("results", []):
-            k = tuple(row.get(c) for c in KEY)
+            k = tuple(_row_plan(row) if c == "plan" else row.get(c) for c in KEY)
             if k in seen:
                 continue
             seen.add(k)

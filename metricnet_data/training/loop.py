@@ -320,14 +320,20 @@ def _train(
     last_folder = None
 
     def save(epoch_next: int, batch_next: int, epoch_metrics: dict | None = None):
-        nonlocal last_folder
         rng_ranks = None
         if dist.world > 1:
             from .distributed import gather_objects
 
             rng_ranks = gather_objects(rng_state(gen))  # every rank takes part; rank 0 alone writes
-        if not dist.main:
-            return
+        if dist.main:
+            _write(epoch_next, batch_next, epoch_metrics, rng_ranks)
+        if dist.world > 1:  # no rank goes on (or stops) before the checkpoint is on disk, so that a resume right
+            import torch.distributed as tdist  # after finds the same latest checkpoint on every rank
+
+            tdist.barrier()
+
+    def _write(epoch_next: int, batch_next: int, epoch_metrics: dict | None, rng_ranks):
+        nonlocal last_folder
         meta = dict(meta_base, step=step, epoch=epoch_next, train_mean_phi=train_mean_phi,
                     constant_phi=constant_phi, last_metrics=epoch_metrics)
         state = {
