@@ -247,6 +247,10 @@ def test_trained_run_folders_in_the_loop_with_metricnav(bench, small_runs, tmp_p
     df = pd.read_csv(out / "results.csv")
     assert len(df) == 4 and set(df["guidance"]) == {"none", "metricnav"}
     assert (df["steps"] >= 1).all()
+    assert set(df[df["guidance"] == "metricnav"]["plan"]) == {"guided/6"}
+    # the report's note says the K this run drew, not the paper's 40
+    assert "K = 6 samples, the paper&#x27;s 40" in (out / "index.html").read_text() or \
+        "K = 6 samples, the paper's 40" in (out / "index.html").read_text()
 
 
 def test_flownav_run_folder_in_the_loop_with_metricnav(bench, tmp_path):
