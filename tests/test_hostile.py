@@ -620,3 +620,105 @@ def test_huge_numbers_in_a_pipeline_or_set_are_usage_errors(tmp_path):
     r = runner.invoke(app, ["ingest", "recon", str(src), "--out", str(tmp_path / "o5"), "--pipeline", str(pipe)])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "o5" / "manifest.json").read_text())["config"]["images"]["crop"] == "4:3"
+
+
+@pytest.fixture(scope="module")
+def two_episodes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench2") / "bench"
+    res = CliRunner().invoke(app, ["synth", "--scenes", "procedural", "--purpose", "benchmark", "--trajectories", "2",
+                                   "--per-scene", "1", "--image-size", "64x48", "--seed", "3", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def _tampered(src: Path, dst: Path, edit) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    shard = sorted((dst / "shards").glob("part-*.h5"))[0]
+    with h5py.File(shard, "r+") as f:
+        g = next(iter(f["trajectories"].values()))
+        edit(f, g, {k: json.loads(g.attrs[k]) for k in ("episode", "scene", "camera")})
+    return dst
+
+
+def _set(g, key, value):
+    g.attrs[key] = value if isinstance(value, str) else json.dumps(value)
+
+
+CRAFTED_EPISODES = {
+    # a scene file outside the dataset (no --scene-dir): never read
+    "mesh_outside": (lambda f, g, a: _set(g, "scene", {"kind": "mesh", "path": "/etc/hostname"}), "--scene-dir"),
+    "mesh_relative": (lambda f, g, a: _set(g, "scene", "../../../../etc/passwd"), "--scene-dir"),
+    # parameters that would build millions of objects (a hang) or allocate gigabytes
+    "furniture": (lambda f, g, a: _set(g, "scene", dict(a["scene"], params=dict(a["scene"]["params"],
+                                                                               furniture_per_room=[10**9, 10**9]))),
+                  "furniture_per_room"),
+    "tiles": (lambda f, g, a: _set(g, "scene", dict(a["scene"], params=dict(a["scene"]["params"], tile_m=[1e-4, 1e-4]))),
+              "tile_m"),
+    "grid": (lambda f, g, a: _set(g, "episode", dict(a["episode"], nav=dict(a["episode"]["nav"], cell_m=1e-3))),
+             "nav.cell_m"),
+    "camera": (lambda f, g, a: _set(g, "camera", dict(a["camera"], width=10**6)), "at most 8192"),
+    "camera_nan": (lambda f, g, a: _set(g, "camera", dict(a["camera"], xi=float("nan"))), "finite"),
+    # malformed values: named, not a traceback
+    "start": (lambda f, g, a: _set(g, "start", '{"x": 1}'), "needs x and y"),
+    "nested": (lambda f, g, a: _set(g, "scene", "[" * 100000 + "]" * 100000), "nested too deeply"),
+    "seed": (lambda f, g, a: _set(g, "scene", {k: v for k, v in a["scene"].items() if k != "seed"}), "seed"),
+    # data stored outside the shard: the whole shard is refused, nothing read from it
+    "external": (lambda f, g, a: (g.__delitem__("yaw"), g.create_dataset("yaw", shape=(len(g["position"]),),
+                                                                           dtype="f8", external=[("/etc/passwd", 0, 10**6)])),
+                 "external files"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CRAFTED_EPISODES))
+def test_crafted_benchmark_episodes_are_rejected_by_name(two_episodes, tmp_path, case):
+    """A crafted episode is refused naming its shard, the episode and why; the other episode is still evaluated
+    (exit 3), nothing outside the dataset is read, and no traceback reaches the user."""
+    edit, why = CRAFTED_EPISODES[case]
+    bad = _tampered(two_episodes, tmp_path / "bad", edit)
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(app, ["eval", "sim", "--episodes", str(bad), "--policy", "oracle", "--scale", "oracle",
+                                   "--control", "position", "--seeds", "1", "--max-steps", "2", "--render-size", "32",
+                                   "--trajectory-plots", "1", "--out", str(out)])
+    assert res.exit_code == 3, res.output
+    assert "REJECTED" in res.output and "Traceback" not in res.output
+    assert why in " ".join(res.output.split()) or why in res.output.replace("\n", "")
+    (reason,) = [r["rejected"] for r in json.loads((out / "failed.json").read_text()) if "rejected" in r]
+    assert "part-00000.h5" in reason and why in reason
+    df = pd.read_csv(out / "results.csv")
+    assert set(df["episode"]) == {"procedural_scene-0001_000"}  # the untouched episode, evaluated
+
+
+def test_mesh_episodes_read_only_inside_scene_dir(tmp_path):
+    from metricnet_data.evaluation.episodes import check_scene_spec
+
+    scenes = tmp_path / "mp3d"
+    (scenes / "abc").mkdir(parents=True)
+    inside = check_scene_spec({"kind": "mesh", "path": "abc/abc.glb"}, scenes)
+    assert inside["path"] == str((scenes / "abc" / "abc.glb").resolve())
+    assert check_scene_spec({"kind": "mesh", "path": str(scenes / "abc" / "abc.glb")}, scenes)["path"] == inside["path"]
+    for path in ("../x.glb", "/etc/hostname", str(tmp_path / "other.glb")):
+        with pytest.raises(ValueError, match="outside --scene-dir"):
+            check_scene_spec({"kind": "mesh", "path": path}, scenes)
+    with pytest.raises(ValueError, match="--scene-dir"):
+        check_scene_spec({"kind": "mesh", "path": "abc/abc.glb"}, None)
+
+
+def test_a_jpeg_declaring_a_gigapixel_is_not_decoded():
+    """30000 x 30000 pixels in a 300-byte header: refused by OpenCV's pixel cap (set by the package), not 2.7 GB."""
+    import cv2
+
+    import metricnet_data  # noqa: F401 - sets OPENCV_IO_MAX_IMAGE_PIXELS
+    from metricnet_data.core.jpeg import decode
+    from metricnet_data.models.preprocess import decode_jpeg
+
+    ok, b = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))
+    b = bytearray(b.tobytes())
+    i = b.find(b"\xff\xc0")
+    b[i + 5:i + 7] = (30000).to_bytes(2, "big")
+    b[i + 7:i + 9] = (30000).to_bytes(2, "big")
+    assert int(os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"]) == 8192 * 8192
+    assert decode(bytes(b)) is None
+    with pytest.raises(ValueError, match="not a decodable JPEG"):
+        decode_jpeg(bytes(b))

@@ -133,3 +133,28 @@ def test_cli_mesh_scenes_rejects_bad_files_and_bad_usage(tmp_path):
     assert r.exit_code == 2 and "--purpose" in r.output
     r = runner.invoke(app, ["synth", "--scenes", "procedural", "--out", str(out)])
     assert r.exit_code == 2 and "--force" in r.output  # never overwrites another dataset
+
+
+def test_mesh_benchmark_episodes_evaluate_only_with_their_scene_dir(tmp_path):
+    """A benchmark made in mp3d scenes names its mesh; `eval sim` reads it only from inside --scene-dir."""
+    scenes = tmp_path / "mp3d"
+    export_glb(generate_scene(11), scenes / "aaa" / "aaa.glb")
+    bench = tmp_path / "bench"
+    runner = CliRunner()
+    r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--scene-dir", str(scenes), "--out", str(bench),
+                            "--per-scene", "1", "--image-size", "32x24", "--purpose", "benchmark"])
+    assert r.exit_code == 0, r.output
+    ev = ["eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--scale", "oracle", "--control", "position",
+          "--seeds", "1", "--max-steps", "2", "--render-size", "16", "--trajectory-plots", "0"]
+    r = runner.invoke(app, [*ev, "--out", str(tmp_path / "e0")])
+    assert r.exit_code == 2 and "--scene-dir" in " ".join(r.output.split()), r.output  # nothing left to evaluate
+    r = runner.invoke(app, [*ev, "--scene-dir", str(tmp_path / "elsewhere"), "--out", str(tmp_path / "e1")])
+    assert r.exit_code == 2 and "--scene-dir" in r.output
+    (tmp_path / "elsewhere").mkdir()
+    r = runner.invoke(app, [*ev, "--scene-dir", str(tmp_path / "elsewhere"), "--out", str(tmp_path / "e1")])
+    assert r.exit_code == 2 and "outside --scene-dir" in " ".join(r.output.split()), r.output
+    r = runner.invoke(app, [*ev, "--scene-dir", str(scenes), "--out", str(tmp_path / "e2")])
+    assert r.exit_code == 0, r.output
+    import pandas as pd
+
+    assert len(pd.read_csv(tmp_path / "e2" / "results.csv")) == 1

@@ -115,6 +115,9 @@ def sim(
                                          "(0 = the camera's own size). Default: the size, anti-aliasing and JPEG "
                                          "quality of the checkpoints' training frames (a warning when overridden)."),
     samples: int = typer.Option(40, "--samples", help="MetricNav samples K."),
+    scene_dir: Optional[Path] = typer.Option(None, "--scene-dir",
+                                             help="The folder of the mesh scenes (mp3d / hm3d) the episodes were made "
+                                                  "in: an episode's mesh is read only from inside it."),
     policy_samples: int = typer.Option(1, "--policy-samples",
                                        help="Samples per step without guidance (--select picks the executed one)."),
     select: str = typer.Option("first", "--select",
@@ -176,7 +179,12 @@ def sim(
         fail(f"--select {select} chooses among samples: give --policy-samples 2 or more (NoMaD draws 8)")
     if num_shards < 1 or not (0 <= shard_index < num_shards):
         fail(f"--shard-index must be in [0, {num_shards}) (got {shard_index})")
-    eps = load_episodes(episodes, limit=limit)[shard_index::num_shards]
+    if scene_dir is not None and not scene_dir.is_dir():
+        fail(f"--scene-dir {scene_dir}: no such folder")
+    rejected: list = []
+    eps = load_episodes(episodes, limit=limit, scene_dir=scene_dir, rejected=rejected)[shard_index::num_shards]
+    for r in rejected:
+        console.print(f"REJECTED {r}", style="red", highlight=False, markup=False)
     if not eps:
         fail(f"{episodes}: slice {shard_index} of {num_shards} holds no episode")
     ids = [e.episode_id for e in eps]
@@ -214,6 +222,7 @@ def sim(
         metricnav=MetricNavConfig(num_samples=samples, goal_waypoint=goal_waypoint),
         depth_source=depth_source,
         context=context,
+        scene_dir=str(scene_dir.resolve()) if scene_dir is not None else None,
     )
     console.print(f"{len(eps)} episodes x {seeds} seeds x {len(conds)} conditions x {len(mode)} mode(s), "
                   + ("Ray tasks" if executor == "ray" else f"{workers} worker(s)") + f"; {base.describe_budget()}")
@@ -229,8 +238,10 @@ def sim(
                                              depth_weights=dw, progress=b.advance)
                 failed.extend(dict(f, mode=m) for f in bad)
             else:
+                bad: list = []
                 res = run_benchmark(episodes, ids, list(range(seeds)), conds, cfg, workers=workers,
-                                    render_size=size, depth_weights=dw, progress=b.advance)
+                                    render_size=size, depth_weights=dw, progress=b.advance, failed=bad)
+                failed.extend(dict(f, mode=m) for f in bad)
         results_all.extend(res)
         rows.extend(r.row() for r in res)
         rates[m] = steps_per_second(res)
@@ -248,15 +259,17 @@ def sim(
         console.print(json.dumps(t, indent=1))
     console.print(f"closed-loop steps/s per worker: {json.dumps({k: round(v, 1) for k, v in rates.items()})}")
     console.print(f"report: {out}/index.html")
-    if failed:  # the table holds the units that ran; a rerun with the same options repeats the whole grid
+    if failed or rejected:  # the table holds the units that ran; a rerun with the same options repeats the grid
         from ..store.layout import atomic_write_json
 
-        atomic_write_json(Path(out) / "failed.json", failed)
+        atomic_write_json(Path(out) / "failed.json", failed + [{"rejected": str(r)} for r in rejected])
+        for r in rejected:
+            console.print(f"REJECTED {r}", style="red", highlight=False, markup=False)
         for f in failed:
             console.print(f"FAILED {f['mode']} episode {f['episode_id']} seed {f['seed']}: {f['reason']}",
-                          style="red", highlight=False)
-        console.print(f"{len(failed)} unit(s) failed (listed in {out}/failed.json); the report covers the rest",
-                      style="red", highlight=False)
+                          style="red", highlight=False, markup=False)
+        console.print(f"{len(rejected)} episode(s) or shard(s) rejected, {len(failed)} unit(s) failed (listed in "
+                      f"{out}/failed.json); the report covers the rest", style="red", highlight=False)
         raise typer.Exit(3)
 
 
@@ -264,16 +277,32 @@ def _trajectory_figures(out: Path, root: Path, eps, results, size, cfg) -> list[
     from ..evaluation.report import trajectory_plot
     from ..evaluation.sim_world import SimWorld
 
+    import hashlib
+    import re
+
+    from ..progress import console
+
     figs = []
     for ep in eps:
-        world = SimWorld(ep, render_size=size, robot_radius=cfg.robot_radius)
         paths = {}
         for r in results:
             if r.episode_id == ep.episode_id and r.seed == 0 and r.path is not None:
                 tag = f"{r.condition.label} {r.mode[:3]} {r.fraction:.2f}" + (" [collided]" if r.collided else "")
                 paths[tag] = r.path
-        name = f"trajectories/{ep.episode_id}.png"
-        trajectory_plot(world.occupancy(), ep.positions, paths, f"episode {ep.episode_id} (seed 0)", Path(out) / name)
+        if not paths:  # the episode's units failed: nothing to draw
+            continue
+        safe = re.sub(r"[^A-Za-z0-9._-]", "_", ep.episode_id).strip(".")[:80] or "episode"
+        if safe != ep.episode_id:  # a name that is not a plain file name keeps a hash of the original
+            safe += "-" + hashlib.sha256(ep.episode_id.encode()).hexdigest()[:8]
+        name = f"trajectories/{safe}.png"
+        try:
+            world = SimWorld(ep, render_size=size, robot_radius=cfg.robot_radius)
+            trajectory_plot(world.occupancy(), ep.positions, paths, f"episode {ep.episode_id[:80]} (seed 0)",
+                            Path(out) / name)
+        except (ValueError, OSError, MemoryError) as e:
+            console.print(f"[yellow]warning:[/yellow] no trajectory plot for episode {ep.episode_id[:80]!r}: {e}",
+                          highlight=False)
+            continue
         figs.append(name)
     return figs
 

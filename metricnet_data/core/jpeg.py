@@ -39,7 +39,10 @@ def decode(b: bytes, flags: int | None = None):
     import cv2
 
     with quiet_stderr():
-        return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+        try:
+            return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+        except cv2.error:  # e.g. more pixels than OPENCV_IO_MAX_IMAGE_PIXELS (metricnet_data/__init__.py)
+            return None
 
 
 def decodes(b: bytes) -> bool:

@@ -135,6 +135,9 @@ class LoopConfig:
     # apart along its path (training's context frames are spaced as its waypoints: t - c * stride), a frame
     # rendered at every executed waypoint; "steps" = the frames of the last 4 control steps (the former loop)
     context: str = "distance"
+    # where mesh scenes may be read from (``eval sim --scene-dir``): a benchmark episode names its scene file, and a
+    # crafted one could name any file; None: procedural scenes only
+    scene_dir: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -46,6 +46,7 @@ class Episode:
         """Decode every topomap image (RGB uint8), optionally resized to (width, height)."""
         import cv2
 
+        from ..core.jpeg import decode
         from ..store.shard_reader import ShardReader
 
         if self.root is None:
@@ -53,7 +54,7 @@ class Episode:
         rd = reader or ShardReader(self.root)
         out = []
         for jpg in rd.jpegs(self.shard, self.episode_id, range(self.num_nodes)):
-            bgr = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+            bgr = decode(jpg, cv2.IMREAD_COLOR)
             if bgr is None:
                 raise DatasetError(f"{self.root}: undecodable topomap image in {self.shard}/{self.episode_id}")
             if size is not None and (bgr.shape[1], bgr.shape[0]) != tuple(size):
@@ -62,9 +63,17 @@ class Episode:
         return out
 
 
+MAX_NODES = 100_000  # topomap nodes per episode (0.25 m apart: 25 km)
+MAX_COORD_M = 1e5
+
+
+class EpisodeRejected(DatasetError):
+    """One episode (or shard) of a benchmark dataset that cannot be evaluated: the file, the episode and why."""
+
+
 def _maybe_json(v):
     if isinstance(v, (bytes, bytearray)):
-        v = v.decode()
+        v = v.decode(errors="replace")
     if isinstance(v, str):
         s = v.strip()
         if s[:1] in "{[":
@@ -72,7 +81,19 @@ def _maybe_json(v):
                 return json.loads(s)
             except json.JSONDecodeError:
                 return v
+            except RecursionError:
+                raise ValueError("an attribute's JSON is nested too deeply") from None
     return v
+
+
+def _finite(a, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} is not numeric") from None
+    if not np.isfinite(arr).all() or (np.abs(arr) > MAX_COORD_M).any():
+        raise ValueError(f"{what} holds non-finite or implausibly large values (beyond {MAX_COORD_M:g} m)")
+    return arr
 
 
 def _start_pose(attrs: dict, position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -80,8 +101,10 @@ def _start_pose(attrs: dict, position: np.ndarray, yaw: np.ndarray) -> np.ndarra
         if key in attrs:
             v = _maybe_json(attrs[key])
             if isinstance(v, dict):
-                return np.array([float(v["x"]), float(v["y"]), float(v.get("yaw", yaw[0]))])
-            arr = np.asarray(v, dtype=np.float64).reshape(-1)
+                if "x" not in v or "y" not in v:
+                    raise ValueError(f"attribute {key} needs x and y, got keys {sorted(map(str, v))[:5]}")
+                return _finite([v["x"], v["y"], v.get("yaw", yaw[0])], f"attribute {key}")
+            arr = _finite(v, f"attribute {key}").reshape(-1)
             if arr.size >= 3:
                 return arr[:3].copy()
             if arr.size == 2:
@@ -89,14 +112,82 @@ def _start_pose(attrs: dict, position: np.ndarray, yaw: np.ndarray) -> np.ndarra
     return np.array([float(position[0, 0]), float(position[0, 1]), float(yaw[0])])
 
 
-def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | None = None) -> list[Episode]:
-    """Every episode of a benchmark dataset, sorted by id (deterministic)."""
+def check_scene_spec(scene, scene_dir: Path | None = None):
+    """The scene spec, checked: a procedural spec's seed and params (``sim.procedural.check_params``), or a mesh
+    path that must lie inside ``scene_dir`` (the folder the user passes: a crafted episode may name any file)."""
+    from ..sim.procedural import check_params
+
+    if isinstance(scene, str):
+        scene = {"kind": "mesh", "path": scene}
+    if not isinstance(scene, dict):
+        raise ValueError(f"the scene spec must be a mapping, got {type(scene).__name__}")
+    kind = scene.get("kind")
+    if kind == "procedural":
+        seed = scene.get("seed")
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+            raise ValueError(f"procedural scene seed {seed!r}: must be an integer in [0, 2^63)")
+        return dict(scene, params=check_params(scene.get("params")))
+    if kind == "mesh":
+        path = scene.get("path")
+        if not isinstance(path, str) or not path:
+            raise ValueError("a mesh scene spec needs a path")
+        if scene_dir is None:
+            raise ValueError(f"its scene is the mesh {path!r}, outside the dataset: pass --scene-dir with the folder "
+                             "that holds the meshes (the one synth read) to allow reading it")
+        base = Path(scene_dir).resolve()
+        p = Path(path)
+        full = (p if p.is_absolute() else base / p).resolve()
+        if not full.is_relative_to(base):
+            raise ValueError(f"its mesh {path!r} lies outside --scene-dir {base}; refused")
+        return dict(scene, path=str(full))
+    raise ValueError(f"unknown scene spec kind {kind!r} (procedural or mesh)")
+
+
+def _episode(tp, lay, scene_dir) -> Episode:
+    from ..sim.camera import Camera
+    from ..sim.navgrid import check_nav
+
+    attrs = {k: _maybe_json(v) for k, v in tp.attrs.items()}
+    pos = _finite(tp.position, "position")
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3) or not 2 <= len(pos) <= MAX_NODES:
+        raise ValueError(f"position has shape {pos.shape}: an episode needs 2 to {MAX_NODES:,} nodes (N, 2)")
+    yaw = _finite(tp.yaw, "yaw").reshape(-1)
+    if len(yaw) != len(pos):
+        raise ValueError(f"{len(pos)} positions but {len(yaw)} yaws")
+    cam = _maybe_json(attrs.get("camera", "{}") or "{}")
+    if not isinstance(cam, dict):
+        raise ValueError(f"the camera attribute must be a mapping, got {type(cam).__name__}")
+    Camera.from_dict(cam)  # refuses a bad model, size, focal length or non-finite parameter
+    scene = attrs.get("scene", attrs.get("scene_spec"))
+    if scene is None:
+        raise ValueError("no 'scene' attribute, so its scene cannot be rebuilt; evaluation needs a dataset written "
+                         "by `metricnet-data synth --purpose benchmark`")
+    scene = check_scene_spec(scene, scene_dir)
+    attrs["scene"] = scene
+    ep = attrs.get("episode")
+    if isinstance(ep, dict) and "nav" in ep:
+        check_nav(ep["nav"])
+    for k in ("nav", "navgrid", "nav_cfg"):
+        if isinstance(attrs.get(k), dict):
+            check_nav(attrs[k])
+    return Episode(episode_id=tp.traj_id, shard=tp.shard, positions=pos[:, :2].copy(), yaw=yaw, camera=cam,
+                   scene=scene, start=_start_pose(attrs, pos, yaw), attrs=attrs, root=lay.root)
+
+
+def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | None = None,
+                  scene_dir: Path | str | None = None, rejected: list | None = None) -> list[Episode]:
+    """Every episode of a benchmark dataset, sorted by id (deterministic).
+
+    Each shard and episode is checked (the file may be crafted): array shapes and values, the camera, the scene
+    spec (a mesh only inside ``scene_dir``) and the navigation settings. A bad one raises ``EpisodeRejected``
+    naming the file, the episode and the reason, or, when a ``rejected`` list is given, is appended to it and
+    left out (the caller reports it)."""
     from ..store.shard_reader import read_poses
 
     lay = DatasetLayout(Path(root))
     if not lay.root.is_dir():
         raise FileNotFoundError(f"{lay.root}: no such dataset folder (pass the folder `synth --purpose benchmark` wrote)")
-    if not lay.manifest.exists():
+    if not lay.manifest.is_file():
         raise DatasetError(
             f"{lay.root}: no manifest.json, so the dataset is incomplete; rerun `metricnet-data synth --purpose "
             f"benchmark --out {lay.root}` to finish it"
@@ -104,41 +195,41 @@ def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | N
     shards = sorted(lay.shards_dir.glob("part-*.h5"))
     if not shards:
         raise DatasetError(f"{lay.root}: no shards under {lay.shards_dir}")
+
+    refused_ids: set = set()
+
+    def reject(err: EpisodeRejected, tid: str | None = None):
+        if rejected is None:
+            raise err
+        rejected.append(err)
+        if tid is not None:
+            refused_ids.add(tid)
+
     eps: list[Episode] = []
     for sp in shards:
-        for tp in read_poses(sp):
-            attrs = {k: _maybe_json(v) for k, v in tp.attrs.items()}
-            scene = attrs.get("scene", attrs.get("scene_spec"))
-            eps.append(
-                Episode(
-                    episode_id=tp.traj_id,
-                    shard=tp.shard,
-                    positions=np.asarray(tp.position, dtype=np.float64),
-                    yaw=np.asarray(tp.yaw, dtype=np.float64),
-                    camera=tp.camera,
-                    scene=scene,
-                    start=_start_pose(attrs, tp.position, tp.yaw),
-                    attrs=attrs,
-                    root=lay.root,
-                )
-            )
+        try:
+            poses = read_poses(sp)
+        except DatasetError as e:
+            reject(EpisodeRejected(str(e)))
+            continue
+        for tp in poses:
+            if ids and tp.traj_id not in ids:
+                continue
+            try:
+                eps.append(_episode(tp, lay, scene_dir))
+            except (ValueError, TypeError, KeyError, IndexError, OverflowError, RecursionError) as e:
+                reject(EpisodeRejected(f"{sp}: episode {tp.traj_id!r}: {e}"), tp.traj_id)
     eps.sort(key=lambda e: e.episode_id)
     if ids:
         want = set(ids)
-        missing = want - {e.episode_id for e in eps}
+        missing = want - {e.episode_id for e in eps} - refused_ids
         if missing:
             raise DatasetError(f"{lay.root}: no episode(s) {', '.join(sorted(missing))}")
-        eps = [e for e in eps if e.episode_id in want]
     if limit is not None:
         eps = eps[: int(limit)]
     if not eps:
-        raise DatasetError(f"{lay.root}: the dataset holds no episodes")
-    for e in eps:
-        if e.scene is None:
-            raise DatasetError(
-                f"{lay.root}: episode {e.episode_id} has no 'scene' attribute, so its scene cannot be rebuilt; "
-                f"evaluation needs a dataset written by `metricnet-data synth --purpose benchmark`"
-            )
+        why = f" ({len(rejected)} rejected; the first: {rejected[0]})" if rejected else ""
+        raise DatasetError(f"{lay.root}: the dataset holds no episode that can be evaluated{why}")
     return eps
 
 

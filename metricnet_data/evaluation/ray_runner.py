@@ -79,7 +79,7 @@ def run_benchmark_ray(root, episode_ids: list[str], seeds: list[int], conditions
     from .sim_world import observation_size
 
     ray = connect()
-    episodes = {e.episode_id: e for e in load_episodes(root, ids=list(episode_ids))}
+    episodes = {e.episode_id: e for e in load_episodes(root, ids=list(episode_ids), scene_dir=cfg.scene_dir, rejected=[])}
     boxes = {}
     for eid in episode_ids:
         ep = episodes[eid]

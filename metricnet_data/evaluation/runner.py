@@ -37,7 +37,7 @@ def _episode_and_world(root: str, episode_id: str, cfg: LoopConfig, render_size)
 
         if len(_WORLDS) >= 2:
             _WORLDS.clear()
-        ep = load_episodes(root, ids=[episode_id])[0]
+        ep = load_episodes(root, ids=[episode_id], scene_dir=cfg.scene_dir, rejected=[])[0]  # others: the CLI says
         world = SimWorld(ep, render_size=render_size, robot_radius=cfg.robot_radius)
         topomap = ep.images(size=(world.camera.width, world.camera.height))
         hit = (ep, world, topomap)
@@ -90,25 +90,37 @@ def run_benchmark(
     render_size: tuple[int, int] | None = (96, 96),
     depth_weights: str | None = None,
     progress=None,
+    failed: list | None = None,
 ) -> list[EpisodeResult]:
-    """Every condition on every (episode, seed); sorted by (condition order, episode, seed)."""
+    """Every condition on every (episode, seed); sorted by (condition order, episode, seed).
+
+    ``failed``: a list to collect the units that raise ({episode_id, seed, reason}: a scene that cannot be rebuilt,
+    say), which are then left out; without it the first such error propagates."""
     units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
     results: list[EpisodeResult] = []
+
+    def take(u: Unit, get):
+        try:
+            results.extend(get())
+        except Exception as e:  # noqa: BLE001 - one unit's failure is reported, the others go on
+            if failed is None or isinstance(e, (KeyboardInterrupt, SystemExit)):
+                raise
+            failed.append({"episode_id": u.episode_id, "seed": u.seed,
+                           "reason": f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"})
+        if progress:
+            progress(1)
+
     if workers <= 1 or len(units) <= 1:
         for u in units:
-            results.extend(run_unit(u, conditions, cfg, render_size, depth_weights))
-            if progress:
-                progress(1)
+            take(u, lambda u=u: run_unit(u, conditions, cfg, render_size, depth_weights))
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as ex:
-            futs = [ex.submit(run_unit, u, conditions, cfg, render_size, depth_weights) for u in units]
+            futs = {ex.submit(run_unit, u, conditions, cfg, render_size, depth_weights): u for u in units}
             for f in as_completed(futs):
-                results.extend(f.result())
-                if progress:
-                    progress(1)
+                take(futs[f], f.result)
     order = {c: i for i, c in enumerate(conditions)}
     results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
     return results

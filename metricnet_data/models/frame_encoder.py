@@ -78,7 +78,10 @@ class FrameEncoder:
             torch.set_num_threads(threads)
 
     def encode_jpeg(self, data: bytes) -> torch.Tensor:
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        try:
+            img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error:  # more pixels than OPENCV_IO_MAX_IMAGE_PIXELS allows (metricnet_data/__init__.py)
+            img = None
         if img is None:
             raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
         return self.encode_rgb(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))

@@ -117,7 +117,10 @@ def decode_jpeg(data: bytes, target_size=None, aspect: tuple[int, int] | None = 
         if size is not None:
             f = reduction_factor(size[0], size[1], target_size, aspect)
             flag = dict(_REDUCED).get(f, flag)
-    img = cv2.imdecode(buf, flag)
+    try:
+        img = cv2.imdecode(buf, flag)
+    except cv2.error:  # e.g. more pixels than OPENCV_IO_MAX_IMAGE_PIXELS (metricnet_data/__init__.py)
+        img = None
     if img is None:
         raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img

@@ -37,6 +37,9 @@ DEPTH_CONVENTION = "range"  # recorded with every synthetic dataset
 REFERENCE_SIZE = (640, 480)
 
 
+MAX_SIDE = 8192  # pixels: a crafted camera of 10^6 pixels a side would allocate gigabytes per frame
+
+
 @dataclass
 class Camera:
     model: str = "double_sphere"
@@ -56,11 +59,20 @@ class Camera:
     def __post_init__(self):
         if self.model not in MODELS:
             raise ValueError(f"unknown camera model {self.model!r} (one of {', '.join(MODELS)})")
+        for k in ("width", "height"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+                raise ValueError(f"camera {k} must be a number of pixels, got {v!r}")
         self.width, self.height = int(self.width), int(self.height)
         if self.width < 1 or self.height < 1:
             raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+        if max(self.width, self.height) > MAX_SIDE:
+            raise ValueError(f"camera size {self.width}x{self.height}: at most {MAX_SIDE} pixels a side")
         for k in ("fx", "fy", "cx", "cy", "xi", "alpha", "height_m", "pitch", "max_fov_deg"):
-            setattr(self, k, float(getattr(self, k)))
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+                raise ValueError(f"camera {k} must be a finite number, got {v!r}")
+            setattr(self, k, float(v))
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if not (0.0 <= self.alpha < 1.0):

@@ -306,19 +306,54 @@ def path_yaw(points: np.ndarray) -> np.ndarray:
     return np.arctan2(g[:, 1], g[:, 0])
 
 
+# what navigation settings may be (a crafted benchmark episode carries its own): (low, high) per number
+NAV_BOUNDS = {
+    "cell_m": (0.01, 1.0), "robot_radius_m": (0.01, 2.0), "margin_m": (0.0, 2.0), "floor_clearance_m": (0.0, 1.0),
+    "obstacle_top_m": (0.05, 5.0), "floor_normal_z": (0.0, 1.0), "min_level_area_m2": (0.0, 1e5),
+    "level_window_m": (0.0, 5.0), "section_heights": (1, 64), "cost_clearance_m": (0.0, 10.0),
+    "cost_weight": (0.0, 1e3), "smoothing_m": (0.0, 10.0), "min_geodesic_m": (0.0, 1e4), "max_geodesic_m": (0.0, 1e5),
+    "max_height_range_m": (0.0, 10.0),
+}
+MAX_GRID_CELLS = 16_000_000  # 200 m x 200 m at 5 cm: far beyond an indoor floor
+
+
+def check_nav(cfg: dict | None) -> dict:
+    """The full navigation settings (defaults + ``cfg``), or ValueError naming the first bad key."""
+    if cfg is None:
+        cfg = {}
+    if not isinstance(cfg, dict):
+        raise ValueError(f"navigation settings must be a mapping, got {type(cfg).__name__}")
+    c = dict(DEFAULT_NAV)
+    c.update(cfg)
+    for k, (lo, hi) in NAV_BOUNDS.items():
+        v = c[k]
+        integer = isinstance(lo, int)
+        if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi
+                or (integer and not float(v).is_integer())):
+            raise ValueError(f"nav.{k} = {v!r}: must be {'an integer' if integer else 'a number'} in [{lo}, {hi}]")
+        c[k] = int(v) if integer else float(v)
+    if c.get("path_cost", "clearance") not in PATH_COSTS:
+        raise ValueError(f"nav.path_cost must be one of {', '.join(PATH_COSTS)}, got {c.get('path_cost')!r}")
+    return c
+
+
 def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list[NavGrid]:
     """One NavGrid per floor level of the scene (largest navigable area first)."""
     from scipy import ndimage
 
     from .render import Renderer
 
-    c = dict(DEFAULT_NAV)
-    c.update(cfg or {})
+    c = check_nav(cfg)
     r = renderer or Renderer(scene, threads=1)
     res = float(c["cell_m"])
     lo, hi = scene.bounds
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        raise ValueError("the scene's bounds are not finite (a damaged mesh)")
     nx = int(math.ceil((hi[0] - lo[0]) / res)) + 1
     ny = int(math.ceil((hi[1] - lo[1]) / res)) + 1
+    if nx * ny > MAX_GRID_CELLS:
+        raise ValueError(f"a navigation grid of {nx} x {ny} cells ({(hi[0] - lo[0]):.0f} m x {(hi[1] - lo[1]):.0f} m at "
+                         f"nav.cell_m {res:g}) is more than {MAX_GRID_CELLS:,}: the scene is too large, or cell_m too small")
     origin = lo[:2].astype(np.float64)
     ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     xs = origin[0] + ix.ravel() * res

@@ -32,6 +32,55 @@ DEFAULT_PARAMS = {
 }
 
 
+# what a procedural scene's parameters may be: (low, high) for each number; a crafted or careless spec outside them
+# could build a scene of millions of objects or tiles (hours, gigabytes), so it is refused before anything is built
+PARAM_BOUNDS = {
+    "size_m": (2.0, 100.0),
+    "wall_height_m": (1.0, 10.0),
+    "wall_thickness_m": (0.02, 1.0),
+    "min_room_m": (1.0, 50.0),
+    "max_room_area_m2": (1.0, 10000.0),
+    "door_width_m": (0.3, 5.0),
+    "door_height_m": (0.5, 10.0),
+    "corridor_probability": (0.0, 1.0),
+    "corridor_width_m": (0.5, 10.0),
+    "furniture_per_room": (0, 50),
+    "clutter_per_room": (0, 50),
+    "tile_m": (0.05, 10.0),
+    "wall_panel_m": (0.1, 20.0),
+}
+
+
+def check_params(params) -> dict:
+    """The full parameter set (defaults + ``params``), or ValueError naming the first bad key and its bounds."""
+    import math
+
+    if params is None:
+        params = {}
+    if not isinstance(params, dict):
+        raise ValueError(f"procedural scene params must be a mapping, got {type(params).__name__}")
+    unknown = sorted(str(k) for k in params if k not in DEFAULT_PARAMS)
+    if unknown:
+        raise ValueError(f"unknown procedural scene param(s) {', '.join(unknown)}; known: {', '.join(DEFAULT_PARAMS)}")
+    p = copy.deepcopy(DEFAULT_PARAMS)
+    p.update(params)
+    for k, (lo, hi) in PARAM_BOUNDS.items():
+        v, pair = p[k], isinstance(DEFAULT_PARAMS[k], list)
+        vals = v if pair and isinstance(v, (list, tuple)) else [v]
+        integer = isinstance(lo, int)
+        ok = (len(vals) == 2 if pair else len(vals) == 1) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and lo <= x <= hi
+            and (not integer or float(x).is_integer()) for x in vals)
+        if ok and pair and vals[0] > vals[1]:
+            ok = False
+        if not ok:
+            shape = "a pair [low, high] of" if pair else "a number"
+            kind = " integers" if integer else (" numbers" if pair else "")
+            raise ValueError(f"procedural scene param {k} = {v!r}: must be {shape}{kind} in [{lo}, {hi}]")
+        p[k] = [int(x) for x in vals] if pair and integer else (list(map(float, vals)) if pair else float(vals[0]))
+    return p
+
+
 def _hsv(h, s, v):
     h = (h % 1.0) * 6.0
     i = int(h)
@@ -133,8 +182,7 @@ def _layout(rng, W, D, p):
 
 def generate_scene(seed: int, params: dict | None = None) -> Scene:
     """A procedural indoor scene: BSP rooms and corridors with doorways, furniture, clutter, tiled floors."""
-    p = copy.deepcopy(DEFAULT_PARAMS)
-    p.update(params or {})
+    p = check_params(params)
     rng = np.random.default_rng([int(seed), 0x5CE7E])
     W, D = _u(rng, p["size_m"]), _u(rng, p["size_m"])
     H = _u(rng, p["wall_height_m"])

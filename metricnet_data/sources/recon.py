@@ -86,30 +86,12 @@ def _open(source: Source) -> h5py.File:
 def _check_links(f: h5py.File, source: str) -> None:
     """Only hard links inside the file, and no dataset stored outside it (external raw storage, virtual sources):
     either would let a crafted file copy any local file into the shard."""
-    bad: list[str] = []
+    from ..store.h5safe import describe, foreign_objects
 
-    def link(name, lk):
-        if isinstance(lk, h5py.ExternalLink):
-            bad.append(f"{name} is an external link to {lk.filename}:{lk.path}")
-        elif isinstance(lk, h5py.SoftLink):
-            bad.append(f"{name} is a soft link to {lk.path}")
-        elif not isinstance(lk, h5py.HardLink):
-            bad.append(f"{name} is a user-defined link")
-
-    f.visititems_links(link)
-
-    def obj(name, o):
-        if isinstance(o, h5py.Dataset):
-            if o.external:
-                bad.append(f"{name} keeps its data in external files ({', '.join(str(e[0]) for e in o.external)})")
-            elif o.is_virtual:
-                bad.append(f"{name} is a virtual dataset (its data comes from other files)")
-
-    f.visititems(obj)
+    bad = foreign_objects(f)
     if bad:
-        raise SourceError(source, f"refused: {bad[0]}" + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else "")
-                                  + "; RECON files hold all their data inside the file, so this one is crafted or "
-                                    "damaged and nothing from it was read")
+        raise SourceError(source, describe(bad) + "; RECON files hold all their data inside the file, so this one "
+                                                  "is crafted or damaged and nothing from it was read")
 
 
 def _check_declared(ds: h5py.Dataset, name: str, n: int | None, file_size: int, source: str) -> None:

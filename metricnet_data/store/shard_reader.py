@@ -42,22 +42,95 @@ def _attrs(g: h5py.Group) -> dict:
     return out
 
 
+MAX_FRAMES = 10_000_000  # per trajectory: far beyond any recording, far below a declared-shape memory bomb
+_CHECKED: dict = {}  # shard files found self-contained in this process: (path, size, mtime) -> True
+
+
+def open_shard(path: Path | str) -> h5py.File:
+    """A dataset shard, opened for reading once it is known to hold all its data inside itself.
+
+    Refused (``DatasetError`` naming the file): a link whose target lies outside the dataset folder, a non-regular
+    file, an unreadable HDF5 file, and one with external or soft links, external raw storage or virtual datasets
+    (``store.h5safe``), which would make a reader copy bytes from other local files."""
+    import stat
+
+    from .h5safe import describe, foreign_objects
+    from .layout import DatasetError
+
+    p = Path(path)
+    if p.is_symlink():
+        base = p.parent.parent.resolve()  # <dataset>/shards/part-*.h5
+        target = p.resolve()
+        if not target.is_relative_to(base):
+            raise DatasetError(f"{p}: a link to {target}, outside the dataset folder {base}; refused")
+    try:
+        st = os.stat(p)
+    except OSError as e:
+        raise DatasetError(f"{p}: cannot read the shard ({e.strerror or e}); run `metricnet-data verify`") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise DatasetError(f"{p}: not a regular file; refused")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as e:
+        raise DatasetError(f"{p}: not a readable HDF5 shard ({e}); run `metricnet-data verify`") from None
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _CHECKED:
+        try:
+            bad = foreign_objects(f)
+        except Exception as e:  # noqa: BLE001 - a damaged object table
+            f.close()
+            raise DatasetError(f"{p}: damaged HDF5 structure ({type(e).__name__}: {e}); run `metricnet-data verify`") from None
+        if bad:
+            f.close()
+            raise DatasetError(f"{p}: {describe(bad)}; a shard holds all its data inside itself, so this one is "
+                               "crafted or damaged and nothing was read from it")
+        if len(_CHECKED) > 4096:
+            _CHECKED.clear()
+        _CHECKED[key] = True
+    return f
+
+
+def _rows(g: h5py.Group, name: str, where: str, dims: tuple[int, ...] | None = None) -> np.ndarray:
+    from .layout import DatasetError
+
+    if name not in g or not isinstance(g[name], h5py.Dataset):
+        raise DatasetError(f"{where}: no '{name}' array")
+    ds = g[name]
+    if ds.ndim < 1 or ds.shape[0] > MAX_FRAMES or (dims is not None and tuple(ds.shape[1:]) not in dims):
+        raise DatasetError(f"{where}: '{name}' has shape {ds.shape}, not ({'N' if dims is None else 'N, ...'}) with N "
+                           f"at most {MAX_FRAMES:,}")
+    if ds.dtype.kind not in "fiub":
+        raise DatasetError(f"{where}: '{name}' holds {ds.dtype}, not numbers")
+    return ds[()]
+
+
 def read_poses(shard_path: Path, shard_name: str | None = None) -> list[TrajectoryPoses]:
     """Every trajectory's poses and attributes in a shard, in stored (sorted) order."""
+    from .layout import DatasetError
+
     shard_name = shard_name or Path(shard_path).name
     out = []
-    with h5py.File(shard_path, "r") as f:
-        root = f["trajectories"]
+    with open_shard(shard_path) as f:
+        root = f.get("trajectories")
+        if not isinstance(root, h5py.Group):
+            raise DatasetError(f"{shard_path}: no 'trajectories' group; not a dataset shard (run `metricnet-data verify`)")
         for tid in sorted(root.keys()):
             g = root[tid]
+            where = f"{shard_path}: trajectory {tid!r}"
+            if not isinstance(g, h5py.Group):
+                raise DatasetError(f"{where}: not a group")
+            pos = _rows(g, "position", where, dims=((2,), (3,)))
+            yaw, t = _rows(g, "yaw", where, dims=((),)), _rows(g, "time", where, dims=((),))
+            if not (len(pos) == len(yaw) == len(t)):
+                raise DatasetError(f"{where}: {len(pos)} positions, {len(yaw)} yaws and {len(t)} times")
             out.append(
                 TrajectoryPoses(
                     traj_id=tid,
                     shard=shard_name,
-                    position=g["position"][()],
-                    yaw=g["yaw"][()],
-                    time=g["time"][()],
-                    target_ok=g["target_ok"][()].astype(bool) if "target_ok" in g else None,
+                    position=pos,
+                    yaw=yaw,
+                    time=t,
+                    target_ok=_rows(g, "target_ok", where, dims=((),)).astype(bool) if "target_ok" in g else None,
                     attrs=_attrs(g),
                 )
             )
@@ -98,7 +171,7 @@ class ShardReader:
                     fh.close()
                 except Exception:
                     pass
-            f = h5py.File(self.root / "shards" / shard, "r")
+            f = open_shard(self.root / "shards" / shard)
             if self.cache_bytes > 0:
                 self._cap_metadata_cache(f)
             self._files[shard] = f

@@ -155,6 +155,12 @@ def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
             rep.add(f"{p}: cannot be opened as HDF5 ({e})")
             return
         with f:
+            from .h5safe import describe, foreign_objects
+
+            bad = foreign_objects(f)
+            if bad:  # nothing is read from such a shard: its data would come from other files
+                rep.add(f"{p}: {describe(bad)} (a shard holds all its data inside itself)")
+                return
             if "trajectories" not in f or not isinstance(f["trajectories"], h5py.Group):
                 rep.add(f"{p}: no 'trajectories' group")
                 return
