@@ -664,6 +664,8 @@ CRAFTED_EPISODES = {
     "start": (lambda f, g, a: _set(g, "start", '{"x": 1}'), "needs x and y"),
     "nested": (lambda f, g, a: _set(g, "scene", "[" * 100000 + "]" * 100000), "nested too deeply"),
     "seed": (lambda f, g, a: _set(g, "scene", {k: v for k, v in a["scene"].items() if k != "seed"}), "seed"),
+    "floor": (lambda f, g, a: g.attrs.__setitem__("floor_z", np.nan), "floor_z"),
+    "no_images": (lambda f, g, a: g.__delitem__("images"), "'images'"),
     # data stored outside the shard: the whole shard is refused, nothing read from it
     "external": (lambda f, g, a: (g.__delitem__("yaw"), g.create_dataset("yaw", shape=(len(g["position"]),),
                                                                            dtype="f8", external=[("/etc/passwd", 0, 10**6)])),
@@ -722,3 +724,26 @@ def test_a_jpeg_declaring_a_gigapixel_is_not_decoded():
     assert decode(bytes(b)) is None
     with pytest.raises(ValueError, match="not a decodable JPEG"):
         decode_jpeg(bytes(b))
+
+
+def test_an_episode_that_fails_while_running_is_reported_and_nothing_left_is_exit_2(two_episodes, tmp_path):
+    """A topomap frame declaring a gigapixel passes the episode checks and fails in its worker: named (FAILED ...),
+    the rest evaluated (exit 3); when it was the only episode asked for, nothing could be evaluated (exit 2)."""
+    import cv2
+
+    def bomb(f, g, a):
+        ok, b = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))
+        b = bytearray(b.tobytes())
+        i = b.find(b"\xff\xc0")
+        b[i + 5:i + 9] = (30000).to_bytes(2, "big") * 2
+        g["images"][0] = np.frombuffer(bytes(b), np.uint8)
+
+    bad = _tampered(two_episodes, tmp_path / "bad", bomb)
+    ev = ["eval", "sim", "--episodes", str(bad), "--policy", "oracle", "--scale", "oracle", "--control", "position",
+          "--seeds", "1", "--max-steps", "2", "--render-size", "32", "--trajectory-plots", "0"]
+    res = CliRunner().invoke(app, [*ev, "--out", str(tmp_path / "all")])
+    assert res.exit_code == 3 and "FAILED" in res.output and "Traceback" not in res.output, res.output
+    (f,) = json.loads((tmp_path / "all" / "failed.json").read_text())
+    assert f["episode_id"] == "procedural_scene-0000_000" and "undecodable" in f["reason"]
+    res = CliRunner().invoke(app, [*ev, "--limit", "1", "--out", str(tmp_path / "one")])
+    assert res.exit_code == 2 and "nothing could be evaluated" in " ".join(res.output.split()), res.output

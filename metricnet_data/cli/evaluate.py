@@ -268,6 +268,9 @@ def sim(
         for f in failed:
             console.print(f"FAILED {f['mode']} episode {f['episode_id']} seed {f['seed']}: {f['reason']}",
                           style="red", highlight=False, markup=False)
+        if not rows:
+            fail(f"nothing could be evaluated: {len(rejected)} episode(s) or shard(s) rejected, {len(failed)} unit(s) "
+                 f"failed (listed in {out}/failed.json)")
         console.print(f"{len(rejected)} episode(s) or shard(s) rejected, {len(failed)} unit(s) failed (listed in "
                       f"{out}/failed.json); the report covers the rest", style="red", highlight=False)
         raise typer.Exit(3)

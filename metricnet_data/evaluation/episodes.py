@@ -164,6 +164,11 @@ def _episode(tp, lay, scene_dir) -> Episode:
                          "by `metricnet-data synth --purpose benchmark`")
     scene = check_scene_spec(scene, scene_dir)
     attrs["scene"] = scene
+    for k in ("level_z", "floor_z"):  # the floor level the episode was planned on (sim_world picks its grid by it)
+        if k in attrs:
+            v = attrs[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or abs(v) > MAX_COORD_M:
+                raise ValueError(f"attribute {k} = {v!r}: must be a finite height in metres")
     ep = attrs.get("episode")
     if isinstance(ep, dict) and "nav" in ep:
         check_nav(ep["nav"])

@@ -106,7 +106,7 @@ def run_benchmark(
             if failed is None or isinstance(e, (KeyboardInterrupt, SystemExit)):
                 raise
             failed.append({"episode_id": u.episode_id, "seed": u.seed,
-                           "reason": f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"})
+                           "reason": f"{type(e).__name__}: {' '.join(str(e).split())[:600]}"})
         if progress:
             progress(1)
 

@@ -123,6 +123,10 @@ def read_poses(shard_path: Path, shard_name: str | None = None) -> list[Trajecto
             yaw, t = _rows(g, "yaw", where, dims=((),)), _rows(g, "time", where, dims=((),))
             if not (len(pos) == len(yaw) == len(t)):
                 raise DatasetError(f"{where}: {len(pos)} positions, {len(yaw)} yaws and {len(t)} times")
+            im = g.get("images")
+            if not isinstance(im, h5py.Dataset) or im.ndim != 1 or len(im) != len(pos):
+                what = "no 'images' array" if not isinstance(im, h5py.Dataset) else f"'images' of shape {im.shape}"
+                raise DatasetError(f"{where}: {what} for its {len(pos)} poses")
             out.append(
                 TrajectoryPoses(
                     traj_id=tid,
@@ -210,7 +214,9 @@ class ShardReader:
     def _damaged(self, shard: str, traj_id: str, frames, e: BaseException):
         from .layout import DatasetError
 
-        what = f"frame {frames}" if isinstance(frames, int) else f"frames {list(frames)}"
+        fr = [frames] if isinstance(frames, int) else list(frames)
+        what = (f"frame {fr[0]}" if len(fr) == 1 else f"frames {fr}" if len(fr) <= 8
+                else f"{len(fr)} frames ({fr[0]}..{fr[-1]})")
         return DatasetError(
             f"dataset {self.root}, shard {shard}, trajectory {traj_id}, {what}: cannot be read "
             f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); the shard is truncated or corrupt: run "
