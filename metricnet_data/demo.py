@@ -22,7 +22,7 @@ from .progress import console
 
 # Sizes chosen so the demo finishes in about 15 minutes on 2 cores (measured 12.5, 17.8 and 26.7 minutes on three
 # 2-core machines lent to this project: torch's speed varies 2x between them; 18.1 with the traced inference of
-# session 8 on the 26.7-minute machine's type, 17.1 with the 1-epoch MetricNet of session 9, 15.6 on another machine of
+# session 8 on the 26.7-minute machine's type, 17.1 with the 1-epoch MetricNet of session 9, 14.4 on another machine of
 # that type in session 10); `--scale` multiplies
 # the data sizes. Synthetic data is cheap (about 100 frames/s), so the models see many distinct scenes:
 # generalisation to unseen scenes is what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.

@@ -526,7 +526,8 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
     atomic_write_bytes(out / "table.html", f"<html><body>{body}</body></html>".encode())
     settings_html = html.escape(json.dumps(settings, indent=2, default=str))
     atomic_write_bytes(out / "index.html", (
-        "<html><head><meta charset='utf-8'><title>metricnet-data eval sim</title></head><body>"
+        "<html><head><meta charset='utf-8'><title>metricnet-data eval sim</title>"
+        "<style>img{max-width:100%;height:auto}pre{white-space:pre-wrap}</style></head><body>"
         f"<h1>Closed-loop simulation benchmark</h1>{body}<h2>Settings</h2><pre>{settings_html}</pre>"
         "<p>Raw results: <a href='results.csv'>results.csv</a>, <a href='results.json'>results.json</a></p>"
         "</body></html>").encode())

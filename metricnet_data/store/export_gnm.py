@@ -9,14 +9,13 @@ import json
 import pickle
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from ..progress import bar
 from .layout import DatasetError, DatasetLayout, atomic_write_bytes
 from .segments import LabelConfig, trajectory_split
 import pandas as pd
-from .shard_reader import read_poses
+from .shard_reader import open_shard, read_poses
 
 
 def _safe_component(name: str, what: str) -> str:
@@ -88,7 +87,7 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
         for sh in manifest["shards"]:
             path = layout.shards_dir / sh["file"]
             poses = {tp.traj_id: tp for tp in read_poses(path, sh["file"])}
-            with h5py.File(path, "r") as f:
+            with open_shard(path) as f:
                 for tid, tp in poses.items():
                     ds = _safe_component(str(tp.attrs.get("dataset", manifest["name"])), "dataset name")
                     _safe_component(tid, "trajectory name")
