@@ -90,3 +90,19 @@ def test_split_is_seeded_and_stable():
     assert 0.07 < frac < 0.13
     other = {i: assign_split(i, "recon", 1, 0.1) for i in ids}
     assert other != s1
+
+
+def test_is_real_refuses_what_a_crafted_file_can_smuggle_in():
+    """The one check every reader of untrusted numbers uses: bools, strings, NaN, infinities and huge ints fail."""
+    import numpy as np
+
+    from metricnet_data.core.checks import is_real
+
+    for good in (0, 1.5, np.float32(2.0), np.int64(3), -7):
+        assert is_real(good)
+    for bad in (True, np.bool_(False), "1", None, [1.0], float("nan"), float("inf"), -float("inf"), 10 ** 400):
+        assert not is_real(bad), bad
+    assert is_real(0, 0, 1) and not is_real(0, 0, 1, lo_open=True)
+    assert is_real(1, 0, 1) and not is_real(1, 0, 1, hi_open=True)
+    assert not is_real(-0.1, 0, 1) and not is_real(1.1, 0, 1)
+    assert is_real(4.0, 1, 8, integer=True) and not is_real(4.5, 1, 8, integer=True)

@@ -60,3 +60,23 @@ def test_run_report_of_one_evaluation_says_so(tmp_path):
 def test_report_unknown_folder(tmp_path):
     r = CliRunner().invoke(app, ["report", str(tmp_path), "--out", str(tmp_path / "rep")])
     assert r.exit_code == 2 and "neither a dataset" in r.output
+
+
+def test_rows_from_before_plans_get_the_plan_a_raw_row_would_be_keyed_by():
+    """normalise_rows (tables) and _row_plan (eval combine's dedupe) must agree on what an old row executed."""
+    import numpy as np
+    import pandas as pd
+
+    from metricnet_data.evaluation.report import _row_plan, normalise_rows
+
+    raw = [{"policy": "runs/nomad", "guidance": "none", "scale": "constant", "control": "velocity", "episode": "e",
+            "seed": 0},
+           {"policy": "runs/nomad", "guidance": "metricnav", "scale": "scalenet:x", "control": "position",
+            "episode": "e", "seed": 0},
+           {"policy": "runs/nomad", "guidance": "none", "scale": "constant", "control": "position", "episode": "e",
+            "seed": 0, "plan": "mean/8"}]
+    df = normalise_rows(pd.DataFrame(raw))
+    assert list(df["plan"]) == ["first/1", "guided", "mean/8"]
+    assert [_row_plan(r) for r in raw] == list(df["plan"])
+    raw[0]["plan"] = np.nan  # a csv round trip turns a missing plan into NaN
+    assert _row_plan(raw[0]) == "first/1"

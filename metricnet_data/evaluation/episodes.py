@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.checks import is_real
 from ..store.layout import DatasetError, DatasetLayout
 
 DEFAULT_SEEDS = 5
@@ -167,7 +168,7 @@ def _episode(tp, lay, scene_dir) -> Episode:
     for k in ("level_z", "floor_z"):  # the floor level the episode was planned on (sim_world picks its grid by it)
         if k in attrs:
             v = attrs[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or abs(v) > MAX_COORD_M:
+            if not is_real(v, -MAX_COORD_M, MAX_COORD_M):
                 raise ValueError(f"attribute {k} = {v!r}: must be a finite height in metres")
     ep = attrs.get("episode")
     if isinstance(ep, dict) and "nav" in ep:

@@ -69,7 +69,7 @@ def normalise_rows(df: pd.DataFrame) -> pd.DataFrame:
         df["budget"] = "steps:500"
     if "plan" not in df:  # before --select: plain policies executed their first sample
         df["plan"] = np.nan
-    df["plan"] = df["plan"].where(df["plan"].notna(), np.where(df["guidance"] == "none", "first/1", "guided"))
+    df["plan"] = df["plan"].where(df["plan"].notna(), df["guidance"].map(_default_plan))
     return df
 
 
@@ -126,11 +126,16 @@ def plan_suffix(plan, guidance: str = "none") -> str:
     return f" ({how} of {k})" if k else f" ({how})"
 
 
+def _default_plan(guidance) -> str:
+    """The plan of a row from before ``--select``: a plain policy executed its first sample, a guided one its own."""
+    return "first/1" if guidance == "none" else "guided"
+
+
 def _row_plan(row: dict) -> str:
     """A raw result row's plan, older rows (no ``plan``) included: what ``normalise_rows`` fills in."""
     p = row.get("plan")
     if p is None or (isinstance(p, float) and not np.isfinite(p)):
-        return "first/1" if row.get("guidance", "none") == "none" else "guided"
+        return _default_plan(row.get("guidance", "none"))
     return str(p)
 
 

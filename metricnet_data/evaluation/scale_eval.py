@@ -12,20 +12,20 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..core.checks import is_real
 from ..models.checkpoint import CheckpointError
 from ..store.layout import atomic_write_bytes
 
 
 def _checkpoint_number(meta: dict, key: str, where: Path, default=None) -> float:
     v = meta.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 < v < 1e3:
+    if not is_real(v, 0, 1e3, lo_open=True, hi_open=True):
         raise CheckpointError(f"{where}: {key} must be a scale in metres (a number in (0, 1000)), got {v!r}; the "
                               "checkpoint is damaged or from another tool")
     return float(v)

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
+from ..core.checks import is_real
 from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
@@ -69,7 +70,7 @@ class MetricNetConfig:
             raise ValueError(f"MetricNet image_size must be a whole number of pixels in 16..{MAX_IMAGE_SIZE} "
                              f"(got {size!r})")
         aux = d.get("aux_depth", 0.0)
-        if isinstance(aux, bool) or not isinstance(aux, (int, float)) or not math.isfinite(aux) or not 0 <= aux < 1e3:
+        if not is_real(aux, 0, 1e3, hi_open=True):
             raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")
         if d.get("features"):
             from ..store.feature_cache import check_feature_config

@@ -17,13 +17,13 @@ per-axis min/max statistics (``DeltaNormaliser``); waypoints are the cumulative 
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import torch
 from torch import nn
 
+from ..core.checks import is_real
 from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
@@ -86,7 +86,7 @@ class PolicyConfig:
         if not isinstance(nd, int) or isinstance(nd, bool) or not 1 <= nd <= 64:
             raise ValueError(f"noise_draws must be a whole number in [1, 64] (got {nd!r})")
         aw = known.get("aux_waypoints", 0.0)
-        if isinstance(aw, bool) or not isinstance(aw, (int, float)) or not math.isfinite(aw) or not 0 <= aw < 1e3:
+        if not is_real(aw, 0, 1e3, hi_open=True):
             raise ValueError(f"aux_waypoints must be a weight in [0, 1000) (got {aw!r})")
         if known.get("features"):
             from ..store.feature_cache import check_feature_config

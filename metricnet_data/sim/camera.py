@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ..core.checks import is_real
+
 MODELS = ("pinhole", "equidistant", "double_sphere")
 DEPTH_CONVENTION = "range"  # recorded with every synthetic dataset
 
@@ -61,7 +63,7 @@ class Camera:
             raise ValueError(f"unknown camera model {self.model!r} (one of {', '.join(MODELS)})")
         for k in ("width", "height"):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            if not is_real(v):
                 raise ValueError(f"camera {k} must be a number of pixels, got {v!r}")
         self.width, self.height = int(self.width), int(self.height)
         if self.width < 1 or self.height < 1:
@@ -70,7 +72,7 @@ class Camera:
             raise ValueError(f"camera size {self.width}x{self.height}: at most {MAX_SIDE} pixels a side")
         for k in ("fx", "fy", "cx", "cy", "xi", "alpha", "height_m", "pitch", "max_fov_deg"):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            if not is_real(v):
                 raise ValueError(f"camera {k} must be a finite number, got {v!r}")
             setattr(self, k, float(v))
         if self.fx <= 0 or self.fy <= 0:

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.checks import is_real
 from .scenes import Scene
 
 DEFAULT_NAV = {
@@ -328,8 +329,7 @@ def check_nav(cfg: dict | None) -> dict:
     for k, (lo, hi) in NAV_BOUNDS.items():
         v = c[k]
         integer = isinstance(lo, int)
-        if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi
-                or (integer and not float(v).is_integer())):
+        if not is_real(v, lo, hi, integer=integer):
             raise ValueError(f"nav.{k} = {v!r}: must be {'an integer' if integer else 'a number'} in [{lo}, {hi}]")
         c[k] = int(v) if integer else float(v)
     if c.get("path_cost", "clearance") not in PATH_COSTS:

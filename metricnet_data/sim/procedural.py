@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.checks import is_real
 from .scene_mesh import MeshBuilder, Scene
 
 
@@ -69,8 +70,7 @@ def check_params(params) -> dict:
         vals = v if pair and isinstance(v, (list, tuple)) else [v]
         integer = isinstance(lo, int)
         ok = (len(vals) == 2 if pair else len(vals) == 1) and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and lo <= x <= hi
-            and (not integer or float(x).is_integer()) for x in vals)
+            is_real(x, lo, hi, integer=integer) for x in vals)
         if ok and pair and vals[0] > vals[1]:
             ok = False
         if not ok:
