@@ -106,3 +106,19 @@ def test_is_real_refuses_what_a_crafted_file_can_smuggle_in():
     assert is_real(1, 0, 1) and not is_real(1, 0, 1, hi_open=True)
     assert not is_real(-0.1, 0, 1) and not is_real(1.1, 0, 1)
     assert is_real(4.0, 1, 8, integer=True) and not is_real(4.5, 1, 8, integer=True)
+
+
+def test_a_numpy_weight_in_a_model_config_is_stored_as_a_plain_float():
+    """is_real accepts NumPy scalars; the configs convert them, so the checkpoint's JSON meta reloads."""
+    import json
+
+    import numpy as np
+
+    from metricnet_data.models.metricnet import MetricNetConfig
+    from metricnet_data.models.nomad import PolicyConfig
+
+    m = MetricNetConfig.from_dict({"aux_depth": np.float32(0.5)})
+    p = PolicyConfig.from_dict({"aux_waypoints": np.int64(1)})
+    assert type(m.aux_depth) is float and type(p.aux_waypoints) is float
+    assert MetricNetConfig.from_dict(json.loads(json.dumps(m.to_dict()))).aux_depth == 0.5
+    assert PolicyConfig.from_dict(json.loads(json.dumps(p.to_dict()))).aux_waypoints == 1.0

@@ -72,6 +72,8 @@ class MetricNetConfig:
         aux = d.get("aux_depth", 0.0)
         if not is_real(aux, 0, 1e3, hi_open=True):
             raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")
+        if "aux_depth" in d:
+            d["aux_depth"] = float(aux)  # a NumPy scalar would not survive the checkpoint's JSON
         if d.get("features"):
             from ..store.feature_cache import check_feature_config
 

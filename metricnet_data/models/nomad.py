@@ -88,6 +88,8 @@ class PolicyConfig:
         aw = known.get("aux_waypoints", 0.0)
         if not is_real(aw, 0, 1e3, hi_open=True):
             raise ValueError(f"aux_waypoints must be a weight in [0, 1000) (got {aw!r})")
+        if "aux_waypoints" in known:
+            known["aux_waypoints"] = float(aw)  # a NumPy scalar would not survive the checkpoint's JSON
         if known.get("features"):
             from ..store.feature_cache import check_feature_config
 
