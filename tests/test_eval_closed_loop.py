@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -156,10 +157,10 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
     from metricnet_data.cli.main import app
 
     out = tmp_path / "report"
-    res = CliRunner().invoke(app, [
-        "eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--scale", "oracle", "--scale", "constant",
-        "--control", "position", "--control", "velocity", "--seeds", "2", "--max-steps", "40", "--limit", "2",
-        "--render-size", "32", "--trajectory-plots", "1", "--workers", "2", "--out", str(out)])
+    grid = ["eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--scale", "oracle", "--scale", "constant",
+            "--control", "position", "--control", "velocity", "--seeds", "2", "--max-steps", "40", "--limit", "2",
+            "--render-size", "32", "--trajectory-plots", "1"]
+    res = CliRunner().invoke(app, grid + ["--workers", "2", "--out", str(out)])
     assert res.exit_code == 0, res.output
     import pandas as pd
 
@@ -173,6 +174,16 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
         assert (out / f).exists(), f
     assert len(list((out / "trajectories").glob("*.png"))) == 1
     assert (out / "boxplot_navigation.png").read_bytes()[:4] == b"\x89PNG"
+    # the same inputs and seeds give the same bytes, with 1 worker as with 2: wall-clock figures live apart
+    again = tmp_path / "again"
+    res = CliRunner().invoke(app, grid + ["--workers", "1", "--out", str(again)])
+    assert res.exit_code == 0, res.output
+    for f in ("results.csv", "results.json", "table.md", "table.html"):
+        assert (out / f).read_bytes() == (again / f).read_bytes(), f
+    assert "seconds" not in df
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing["runs"]) == len(df) and all(r["seconds"] > 0 for r in timing["runs"])
+    assert set(timing["steps_per_second_per_worker"]) == {"navigation"}
     # 2 worker processes give the same numbers as one process
     from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
     from metricnet_data.evaluation.runner import run_benchmark

@@ -146,6 +146,10 @@ def test_waypoint_noise_changes_training_and_repeats_exactly(tmp_path):
         runs[name] = _weights(tmp_path / name)
     assert all(torch.equal(runs["a"][k], runs["b"][k]) for k in runs["a"])
     assert any(not torch.equal(runs["a"][k], runs["off"][k]) for k in runs["a"])
+    # the same inputs and seed give the same bytes: the checkpoint holds no wall-clock time
+    a, b = ckpt.latest_checkpoint(tmp_path / "a"), ckpt.latest_checkpoint(tmp_path / "b")
+    for f in sorted(p.name for p in a.iterdir()):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
 
 
 def test_wrong_weight_files_are_refused(tmp_path):

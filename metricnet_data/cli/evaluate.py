@@ -250,10 +250,10 @@ def sim(
         "episodes": str(episodes), "episode_ids": ids, "seeds": seeds, "conditions": [c.__dict__ for c in conds],
         "modes": list(mode), "loop": base.to_dict(),
         "observations": {"size": list(size.size) if size.size else None, "antialias": size.antialias,
-                         "jpeg_quality": size.jpeg_quality}, "steps_per_second_per_worker": rates,
+                         "jpeg_quality": size.jpeg_quality},
         "weights_depth": str(weights_depth) if weights_depth else None, "budget": base.describe_budget(),
     }
-    tables = write_report(out, rows, settings, figs)
+    tables = write_report(out, rows, settings, figs, timing={"steps_per_second_per_worker": rates})
     for m, t in tables.items():
         console.print(f"[bold]{m}[/bold]")
         console.print(json.dumps(t, indent=1))

@@ -4,6 +4,8 @@ A report folder holds::
 
     results.csv          one row per (condition, episode, seed)
     results.json         the same rows plus the run's settings
+    timing.json          wall-clock figures (seconds per run, closed-loop steps/s per worker): apart, so that the
+                         files above are the same bytes for the same inputs and seeds
     table.md / table.html  the paper's table (rows Vel. / Pos. control, columns NoMaD, FlowNav, NaviDiffusor,
                          MetricNav, all with the MetricNet scale; "-" where a run is missing), then every condition
                          (columns policy [+ guidance] (scale)), counts, and the budget used
@@ -477,15 +479,29 @@ def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray]
     plt.close(fig)
 
 
-def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: list[str] | None = None) -> dict:
-    """Write results.csv/json, tables, box plots and index.html; returns {mode: table as nested dict}."""
+WALL_CLOCK_SETTINGS = ("steps_per_second_per_worker",)
+
+
+def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: list[str] | None = None,
+                 timing: dict | None = None) -> dict:
+    """Write results.csv/json, timing.json, tables, box plots and index.html; returns {mode: table as nested dict}.
+
+    Wall-clock figures (a row's ``seconds``, settings' steps/s) go to ``timing.json`` with ``timing``: the results
+    depend on the inputs and seeds only."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     df = normalise_rows(pd.DataFrame(rows))
     if not df.empty:
         df = df.sort_values(KEY, kind="stable").reset_index(drop=True)
+    timing = dict(timing or {})
+    settings = {k: v for k, v in settings.items() if k not in WALL_CLOCK_SETTINGS}
+    if "seconds" in df:
+        keep = [c for c in KEY if c in df]
+        timing["runs"] = df[keep + ["seconds"]].to_dict(orient="records")
+        df = df.drop(columns="seconds")
     atomic_write_bytes(out / "results.csv", df.to_csv(index=False).encode())
     atomic_write_json(out / "results.json", {"settings": settings, "results": df.to_dict(orient="records")})
+    atomic_write_json(out / "timing.json", timing)
     tables: dict = {}
     md_parts, html_parts, figs = ["# Closed-loop simulation benchmark\n"], [], []
     budgets = budgets_used(df)

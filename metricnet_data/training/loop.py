@@ -334,8 +334,10 @@ def _train(
 
     def _write(epoch_next: int, batch_next: int, epoch_metrics: dict | None, rng_ranks):
         nonlocal last_folder
+        # the wall-clock epoch time stays in metrics.jsonl: a checkpoint's bytes depend on the inputs and seed only
+        last = None if epoch_metrics is None else {k: v for k, v in epoch_metrics.items() if k != "epoch_seconds"}
         meta = dict(meta_base, step=step, epoch=epoch_next, train_mean_phi=train_mean_phi,
-                    constant_phi=constant_phi, last_metrics=epoch_metrics)
+                    constant_phi=constant_phi, last_metrics=last)
         state = {
             "optimizer": opt.state_dict(),
             "scheduler": sched.state_dict(),
