@@ -112,5 +112,7 @@ def test_eval_on_ray_gives_the_local_results(bench, tmp_path):
     assert b.exit_code == 0, b.output
     la, lb = (pd.read_csv(tmp_path / d / "results.csv") for d in ("local", "ray"))
     assert len(la) == 2 * 2 * 4
-    # identical but for the wall-clock seconds each episode took
-    pd.testing.assert_frame_equal(la.drop(columns="seconds"), lb.drop(columns="seconds"), check_exact=True)
+    # the same bytes: the wall-clock seconds each episode took live apart, in timing.json
+    for f in ("results.csv", "table.md"):
+        assert (tmp_path / "local" / f).read_bytes() == (tmp_path / "ray" / f).read_bytes(), f
+    assert "seconds" not in la
