@@ -207,6 +207,19 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
     assert res.exit_code == 0, res.output
     df = pd.read_csv(comb / "results.csv")
     assert len(df) == 16 + 1 and (df["guidance"] == "metricnav").sum() == 1
+    # the inputs' timings carry over, as strict JSON; a report from before timing.json gives its rows' seconds
+    runs = json.loads((comb / "timing.json").read_text(), parse_constant=lambda c: pytest.fail(c))["runs"]
+    assert len(runs) == 16 + 1 and all(r["seconds"] > 0 for r in runs)
+    old = json.loads((out2 / "results.json").read_text())
+    for row, t in zip(old["results"], json.loads((out2 / "timing.json").read_text())["runs"]):
+        row["seconds"] = t["seconds"]
+    (out2 / "results.json").write_text(json.dumps(old))
+    (out2 / "timing.json").unlink()
+    res = CliRunner().invoke(app, ["eval", "combine", str(out), str(out2), "--out", str(tmp_path / "mixed")])
+    assert res.exit_code == 0, res.output
+    assert "seconds" not in pd.read_csv(tmp_path / "mixed" / "results.csv")
+    runs = json.loads((tmp_path / "mixed" / "timing.json").read_text(), parse_constant=lambda c: pytest.fail(c))["runs"]
+    assert len(runs) == 16 + 1
 
 
 def test_cli_errors_name_the_problem(tmp_path):

@@ -497,7 +497,8 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
     settings = {k: v for k, v in settings.items() if k not in WALL_CLOCK_SETTINGS}
     if "seconds" in df:
         keep = [c for c in KEY if c in df]
-        timing["runs"] = df[keep + ["seconds"]].to_dict(orient="records")
+        timed = df[pd.to_numeric(df["seconds"], errors="coerce").notna()]
+        timing["runs"] = list(timing.get("runs", [])) + timed[keep + ["seconds"]].to_dict(orient="records")
         df = df.drop(columns="seconds")
     atomic_write_bytes(out / "results.csv", df.to_csv(index=False).encode())
     atomic_write_json(out / "results.json", {"settings": settings, "results": df.to_dict(orient="records")})
@@ -564,10 +565,12 @@ def combine_reports(reports: list[Path], out: Path) -> dict:
     seen = set()
     figs: list[str] = []
     out = Path(out)
+    timed: list[dict] = []
     for r in reports:
         p = Path(r) / "results.json"
         if not p.exists():
             raise FileNotFoundError(f"{p}: not an evaluation report (no results.json); pass folders `eval sim --out` wrote")
+        timed.extend(_timing_runs(Path(r) / "timing.json"))
         data = json.loads(p.read_text())
         settings["settings"][str(r)] = data.get("settings", {})
         src = Path(r) / "trajectories"
@@ -583,4 +586,20 @@ def combine_reports(reports: list[Path], out: Path) -> dict:
                 continue
             seen.add(k)
             rows.append(row)
-    return write_report(out, rows, settings, figs)
+    return write_report(out, rows, settings, figs, timing={"runs": timed} if timed else None)
+
+
+def _timing_runs(path: Path) -> list[dict]:
+    """The per-run wall-clock seconds of a report's timing.json; [] when it is missing or not what eval sim writes
+    (timings are informative: a bad file loses them, not the results)."""
+    try:
+        runs = json.loads(path.read_text()).get("runs", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    if not isinstance(runs, list):
+        return []
+    out = []
+    for r in runs:
+        if isinstance(r, dict) and isinstance(r.get("seconds"), (int, float)) and np.isfinite(r["seconds"]):
+            out.append({k: r[k] for k in (*KEY, "seconds") if k in r and isinstance(r[k], (str, int, float))})
+    return out
