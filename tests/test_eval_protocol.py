@@ -354,6 +354,69 @@ def test_old_reports_combine_with_honest_names(tmp_path):
     assert "NoMaD + MetricNav w/o goal (sim depth) (MetricNet)" in (tmp_path / "all" / "table.md").read_text()
 
 
+@pytest.mark.parametrize("timing", [
+    "[" * 100_000,  # nesting deep enough to overflow the parser's recursion
+    '{"runs": [{"seconds": 1e999999}, {"seconds": ' + "9" * 400 + '}, {"seconds": "x"}, [1], "s", {"seed": 0}]}',
+    '{"runs": {"seconds": 1}}', "not json", "link to /dev/zero", "link to a valid file outside"])
+def test_combine_survives_a_crafted_timing_json(tmp_path, timing):
+    """timing.json is informative: a bad one loses its timings, never the results, and is not followed out."""
+    import json
+
+    from metricnet_data.evaluation.report import combine_reports
+
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    row = {"episode": "e", "seed": 0, "policy": "oracle", "scale": "oracle", "control": "position",
+           "guidance": "none", "condition": "x", "mode": "navigation", "steps": 3, "fraction": 0.5,
+           "distance": 1.0, "success": False, "collided": False, "protocol": 2}
+    (rep / "results.json").write_text(json.dumps({"settings": {}, "results": [row]}))
+    if timing == "link to /dev/zero":
+        (rep / "timing.json").symlink_to("/dev/zero")
+    elif timing == "link to a valid file outside":
+        (tmp_path / "outside.json").write_text(json.dumps({"runs": [dict(episode="secret", seconds=1.0)]}))
+        (rep / "timing.json").symlink_to(tmp_path / "outside.json")
+    else:
+        (rep / "timing.json").write_text(timing)
+    combine_reports([rep], tmp_path / "all")
+    assert pd.read_csv(tmp_path / "all" / "results.csv")["fraction"].tolist() == [0.5]
+    assert json.loads((tmp_path / "all" / "timing.json").read_text()) == {}
+
+
+@pytest.mark.parametrize("results", ["[" * 100_000, "not json", "[1, 2]", '{"results": 7}', '{"results": ["row"]}',
+                                     '{"results": [{"episode": [1]}]}', "link to /dev/zero"])
+def test_combine_names_a_crafted_results_json(tmp_path, results):
+    """A crafted results.json is a clear error naming it (exit 2), never a traceback, a hang or a read elsewhere;
+    a trajectory plot that is a link is not copied."""
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    rep = tmp_path / "rep"
+    (rep / "trajectories").mkdir(parents=True)
+    if results == "link to /dev/zero":
+        (rep / "results.json").symlink_to("/dev/zero")
+    else:
+        (rep / "results.json").write_text(results)
+    res = CliRunner().invoke(app, ["eval", "combine", str(rep), "--out", str(tmp_path / "all")])
+    assert res.exit_code == 2, res.output
+    assert "results.json" in res.output and "Traceback" not in res.output
+
+
+def test_combine_copies_no_linked_trajectory_plot(tmp_path):
+    import json
+
+    from metricnet_data.evaluation.report import combine_reports
+
+    rep = tmp_path / "rep"
+    (rep / "trajectories").mkdir(parents=True)
+    (rep / "results.json").write_text(json.dumps({"settings": {}, "results": []}))
+    (tmp_path / "secret.png").write_bytes(b"not for the report")
+    (rep / "trajectories" / "a.png").symlink_to(tmp_path / "secret.png")
+    (rep / "trajectories" / "b.png").symlink_to("/dev/zero")
+    combine_reports([rep], tmp_path / "all")
+    assert not list((tmp_path / "all").glob("trajectories/*"))
+
+
 def test_two_metricnet_runs_in_one_report_keep_their_own_columns():
     from metricnet_data.evaluation.report import summary_table
 

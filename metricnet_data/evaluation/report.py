@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -479,22 +480,18 @@ def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray]
     plt.close(fig)
 
 
-WALL_CLOCK_SETTINGS = ("steps_per_second_per_worker",)
-
-
 def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: list[str] | None = None,
                  timing: dict | None = None) -> dict:
     """Write results.csv/json, timing.json, tables, box plots and index.html; returns {mode: table as nested dict}.
 
-    Wall-clock figures (a row's ``seconds``, settings' steps/s) go to ``timing.json`` with ``timing``: the results
-    depend on the inputs and seeds only."""
+    Wall-clock figures (a row's ``seconds``) go to ``timing.json`` with ``timing``: the results depend on the inputs
+    and seeds only."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     df = normalise_rows(pd.DataFrame(rows))
     if not df.empty:
         df = df.sort_values(KEY, kind="stable").reset_index(drop=True)
     timing = dict(timing or {})
-    settings = {k: v for k, v in settings.items() if k not in WALL_CLOCK_SETTINGS}
     if "seconds" in df:
         keep = [c for c in KEY if c in df]
         timed = df[pd.to_numeric(df["seconds"], errors="coerce").notna()]
@@ -571,17 +568,24 @@ def combine_reports(reports: list[Path], out: Path) -> dict:
         if not p.exists():
             raise FileNotFoundError(f"{p}: not an evaluation report (no results.json); pass folders `eval sim --out` wrote")
         timed.extend(_timing_runs(Path(r) / "timing.json"))
-        data = json.loads(p.read_text())
+        data = read_report_json(p)
         settings["settings"][str(r)] = data.get("settings", {})
         src = Path(r) / "trajectories"
         if src.is_dir() and src.resolve() != (out / "trajectories").resolve():
             for f in sorted(src.glob("*.png")):
+                if f.is_symlink() or not f.is_file():  # never copy bytes from outside the report folder
+                    continue
                 name = f"trajectories/{Path(r).name}-{f.name}"
                 (out / "trajectories").mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(f, out / name)
                 figs.append(name)
-        for row in data.get("results", []):
+        results = data.get("results", [])
+        if not isinstance(results, list) or not all(isinstance(row, dict) for row in results):
+            raise ValueError(f"{p}: 'results' is not a list of rows; pass folders `eval sim --out` wrote")
+        for row in results:
             k = tuple(_row_plan(row) if c == "plan" else row.get(c) for c in KEY)
+            if any(isinstance(v, (list, dict)) for v in k):
+                raise ValueError(f"{p}: a row whose {', '.join(KEY)} are not plain values")
             if k in seen:
                 continue
             seen.add(k)
@@ -589,17 +593,39 @@ def combine_reports(reports: list[Path], out: Path) -> dict:
     return write_report(out, rows, settings, figs, timing={"runs": timed} if timed else None)
 
 
+MAX_REPORT_JSON_BYTES = 256 << 20
+
+
+def read_report_json(path: Path) -> dict:
+    """A report folder's JSON file as a mapping; ValueError naming the file when it is a link, not a regular file,
+    over 256 MB, not JSON, nested too deep to parse, or not a mapping (it is never followed out of its folder)."""
+    path = Path(path)
+    if path.is_symlink() or not path.is_file():
+        raise ValueError(f"{path}: not a regular file (a link or a device); report files are read only as written")
+    if path.stat().st_size > MAX_REPORT_JSON_BYTES:
+        raise ValueError(f"{path}: over {MAX_REPORT_JSON_BYTES >> 20} MB, larger than any report eval sim writes")
+    try:
+        data = json.loads(path.read_bytes())
+    except (ValueError, RecursionError) as e:
+        raise ValueError(f"{path}: not a JSON report file ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: not a report file (a JSON {type(data).__name__}, expected a mapping)")
+    return data
+
+
 def _timing_runs(path: Path) -> list[dict]:
     """The per-run wall-clock seconds of a report's timing.json; [] when it is missing or not what eval sim writes
     (timings are informative: a bad file loses them, not the results)."""
     try:
-        runs = json.loads(path.read_text()).get("runs", [])
-    except (OSError, ValueError, AttributeError):
-        return []
-    if not isinstance(runs, list):
+        runs = read_report_json(path).get("runs", []) if path.exists() or path.is_symlink() else []
+    except (OSError, ValueError):
         return []
     out = []
-    for r in runs:
-        if isinstance(r, dict) and isinstance(r.get("seconds"), (int, float)) and np.isfinite(r["seconds"]):
-            out.append({k: r[k] for k in (*KEY, "seconds") if k in r and isinstance(r[k], (str, int, float))})
+    for r in runs if isinstance(runs, list) else []:
+        try:
+            seconds = float(r["seconds"])
+        except (TypeError, KeyError, ValueError, OverflowError):
+            continue
+        if math.isfinite(seconds):
+            out.append({k: r[k] for k in KEY if isinstance(r.get(k), (str, int, float))} | {"seconds": seconds})
     return out
