@@ -14,8 +14,8 @@ import typer
 from ..progress import console
 from .common import user_errors
 
-import_app = typer.Typer(help="Import the authors' released checkpoints (NoMaD nomad.pth, MetricNet latest.pth) "
-                              "as run folders.", no_args_is_help=True)
+import_app = typer.Typer(help="Import the authors' released checkpoints (NoMaD nomad.pth, MetricNet latest.pth, "
+                              "FlowNav) as run folders.", no_args_is_help=True)
 
 _FILE = typer.Argument(..., help="The released .pth (a plain state dict; read with torch.load(weights_only=True)).")
 _OUT = typer.Option(..., "--out", help="Run folder to write (must not hold a run yet).")
@@ -61,10 +61,12 @@ def scalenet(file: Path = _FILE, out: Path = _OUT):
 @import_app.command("flownav")
 @user_errors
 def flownav(file: Path = _FILE, out: Path = _OUT):
-    """FlowNav as the MetricNet benchmark loads it: refused, its depth branch's layout is not ours (says which)."""
+    """FlowNav (utn-air/flownav checkpoints as the MetricNet benchmark loads them: NoMaD_ViNT with a DINOv2 depth
+    encoder). The run folder is a FlowNav with depth_branch nomad_vint, the same architecture train flownav
+    builds from the paper recipe."""
     from ..models.released import import_flownav
 
-    import_flownav(file, out)
+    _done(import_flownav(file, out), "flownav")
 
 
 def register(app: typer.Typer) -> None:

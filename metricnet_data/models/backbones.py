@@ -198,10 +198,14 @@ def use_depth_anything_positions(model: nn.Module) -> nn.Module:
     return model
 
 
-def dinov2_patch_tokens(model: nn.Module, images: torch.Tensor) -> torch.Tensor:
-    """Patch tokens (B, (S/p)^2, C) of the last block after the final LayerNorm, class token dropped."""
-    out = model(pixel_values=images)
-    return out.last_hidden_state[:, 1:, :]
+def dinov2_patch_tokens(model: nn.Module, images: torch.Tensor, layer: int | None = None) -> torch.Tensor:
+    """Patch tokens (B, (S/p)^2, C) after the final LayerNorm, class token dropped: of the last block, or of
+    block ``layer`` (0-based; DINOv2's ``get_intermediate_layers(x, [layer])`` with ``norm=True``)."""
+    last = model.config.num_hidden_layers - 1
+    if layer is None or int(layer) == last:
+        return model(pixel_values=images).last_hidden_state[:, 1:, :]
+    out = model(pixel_values=images, output_hidden_states=True)
+    return model.layernorm(out.hidden_states[int(layer) + 1])[:, 1:, :]
 
 
 def set_frozen(module: nn.Module, frozen: bool) -> None:

@@ -1,8 +1,20 @@
 """FlowNav: NoMaD's goal-masked encoder plus one depth token, and conditional flow matching instead of DDPM.
 
-* depth token: a frozen DINOv2 (Depth-Anything-V2's ViT-S encoder by default) on the current frame, resized to
-  ``depth_image_size``; the mean of its patch tokens (after the final LayerNorm) is projected to ``encoding`` and
-  appended to the transformer's input as one extra token;
+* depth token: a frozen DINOv2 (Depth-Anything-V2's ViT-S encoder by default) on the current frame; its patch
+  tokens after the final LayerNorm (of block ``depth_layer``; the last by default) become one extra token, in
+  one of two ways (``depth_branch``):
+
+  - ``mean`` (the default): the frame resized to ``depth_image_size``, the mean patch token projected by
+    ``depth_proj`` = Linear(hidden -> encoding), the token appended after the goal token, the goal-masked
+    average the exact mean of the attended tokens;
+  - ``nomad_vint`` (the MetricNet benchmark's FlowNav, utn-air/metricnet ``NoMaD_ViNT`` with
+    ``depth.include_depth_encoding``): the ImageNet-normalised frame zero-padded on all sides to
+    ``depth_image_size`` (96 -> 98: 7 x 7 patches of 14), the tokens (B, N, hidden) read as (B, hidden, N),
+    ``depth_proj`` = [AdaptiveAvgPool1d(depth_pool), Flatten, Linear(hidden * depth_pool -> encoding)] (N = 49
+    tokens spread over 64 bins, flattened channel-major), the token placed between the observation tokens and
+    the goal token ([obs_1..obs_C, depth, goal]), and a goal-masked row averaged as NoMaD_ViNT does
+    (:func:`nomad.goal_masked_context`, ``average="nomad_vint"``: the C + 1 kept tokens times (C + 1) / C, then
+    the mean over all C + 2);
 * flow matching: x0 ~ N(0, I), x1 = the normalised actions, t ~ U(0, 1), x_t = t x1 + (1 - t) x0; the U-Net
   predicts the velocity x1 - x0 (MSE, masked by ``action_mask``); the loss keeps NoMaD's
   alpha * distance MSE + (1 - alpha) * action term;
@@ -33,9 +45,23 @@ class FlowNav(NoMaD):
             raise ValueError(
                 f"depth_image_size {c.depth_image_size} is not a multiple of the depth patch size {c.depth.patch_size}"
             )
+        if c.depth_layer is not None and c.depth_layer >= c.depth.num_hidden_layers:
+            raise ValueError(f"depth_layer {c.depth_layer}: the depth encoder has {c.depth.num_hidden_layers} blocks "
+                             f"(0..{c.depth.num_hidden_layers - 1})")
         self.depth_encoder = build_dinov2(c.depth)
         set_frozen(self.depth_encoder, c.depth.frozen)
-        self.depth_proj = nn.Linear(c.depth.hidden_size, c.encoding)
+        if c.depth_branch == "nomad_vint":
+            pad = c.depth_image_size - c.image_size
+            if pad < 0 or pad % 2:
+                raise ValueError(f"depth_branch nomad_vint pads the {c.image_size} px frame equally on all sides to "
+                                 f"depth_image_size; {c.depth_image_size} is not {c.image_size} + an even number")
+            self.depth_proj = nn.Sequential(
+                nn.AdaptiveAvgPool1d(c.depth_pool),
+                nn.Flatten(),
+                nn.Linear(c.depth.hidden_size * c.depth_pool, c.encoding),
+            )
+        else:
+            self.depth_proj = nn.Linear(c.depth.hidden_size, c.encoding)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -47,7 +73,7 @@ class FlowNav(NoMaD):
         return 1 if self.cfg.use_depth else 0
 
     def _time_scale(self) -> float:
-        return 100.0  # t in [0, 1] spread over the sinusoidal embedding's range
+        return float(self.cfg.flow_time_scale)  # 100 (default): t in [0, 1] spread over the embedding's range
 
     def _build_sampler(self) -> None:
         self.scheduler = None
@@ -55,15 +81,22 @@ class FlowNav(NoMaD):
     def extra_tokens(self, obs: torch.Tensor) -> torch.Tensor | None:
         if self.depth_encoder is None:
             return None
+        c = self.cfg
         current = obs[:, -3:]
-        s = self.cfg.depth_image_size
-        if current.shape[-1] != s:
+        s = c.depth_image_size
+        if c.depth_branch == "nomad_vint":
+            p = (s - current.shape[-1]) // 2
+            if p:
+                current = F.pad(current, (p, p, p, p), mode="constant", value=0.0)
+        elif current.shape[-1] != s:
             current = F.interpolate(current, size=(s, s), mode="bilinear", align_corners=False)
-        if self.cfg.depth.frozen:
+        if c.depth.frozen:
             with torch.no_grad():
-                tok = dinov2_patch_tokens(self.depth_encoder, current)
+                tok = dinov2_patch_tokens(self.depth_encoder, current, c.depth_layer)
         else:
-            tok = dinov2_patch_tokens(self.depth_encoder, current)
+            tok = dinov2_patch_tokens(self.depth_encoder, current, c.depth_layer)
+        if c.depth_branch == "nomad_vint":
+            return self.depth_proj(tok.float().transpose(1, 2))[:, None, :]
         return self.depth_proj(tok.mean(dim=1))[:, None, :]
 
     def generative_loss(self, ctx: torch.Tensor, actions: torch.Tensor, gen: torch.Generator | None):

@@ -72,6 +72,18 @@ class PolicyConfig:
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)  # FlowNav only
     depth_image_size: int = 224  # FlowNav only: the current frame is resized to this for the DINOv2 token
     use_depth: bool = True  # FlowNav only: false drops the depth token (no depth weights: the CPU recipes)
+    # FlowNav only: how the depth token is made and placed (models/flownav.py). "mean": the mean patch token,
+    # Linear(hidden -> encoding), appended after the goal token, the exact goal-masked mean. "nomad_vint": the
+    # MetricNet benchmark's FlowNav (NoMaD_ViNT with a depth encoder): the current frame zero-padded to
+    # depth_image_size, the patch tokens of DINOv2 block depth_layer pooled to depth_pool along the tokens
+    # (AdaptiveAvgPool1d), flattened channel-major, Linear(hidden * depth_pool -> encoding); the token sits
+    # between the observation tokens and the goal token, and a goal-masked row is averaged as NoMaD_ViNT does it.
+    depth_branch: str = "mean"
+    depth_layer: int | None = None  # DINOv2 block (0-based) whose LayerNorm'd patch tokens are used; None: the last
+    depth_pool: int = 64  # nomad_vint: tokens after AdaptiveAvgPool1d
+    # FlowNav only: the flow time t in [0, 1] is multiplied by this before the U-Net's sinusoidal embedding
+    # (the original FlowNav passes t itself: 1.0)
+    flow_time_scale: float = 100.0
     # frozen cached features instead of images (models/feature_policy.py): {encoder: lite0, input_size: [w, h]}
     features: dict | None = None
 
@@ -96,6 +108,7 @@ class PolicyConfig:
             check_feature_config(known["features"])
         if "down_dims" in known:
             known["down_dims"] = tuple(int(x) for x in known["down_dims"])
+        check_depth_branch(known)
         return cls(
             **known,
             effnet=EfficientNetConfig.from_dict(d.get("effnet")),
@@ -106,6 +119,30 @@ class PolicyConfig:
         d = asdict(self)
         d["down_dims"] = list(self.down_dims)
         return d
+
+
+DEPTH_BRANCHES = ("mean", "nomad_vint")
+
+
+def check_depth_branch(known: dict) -> None:
+    """Validate (and normalise in place) the FlowNav depth-token settings of a policy config dict."""
+    br = known.get("depth_branch", "mean")
+    if br not in DEPTH_BRANCHES:
+        raise ValueError(f"depth_branch must be one of {list(DEPTH_BRANCHES)} (got {br!r})")
+    layer = known.get("depth_layer")
+    if layer is not None and (not isinstance(layer, int) or isinstance(layer, bool) or not 0 <= layer < 1000):
+        raise ValueError(f"depth_layer must be a block index >= 0 or null (the last block) (got {layer!r})")
+    pool = known.get("depth_pool", 64)
+    if not isinstance(pool, int) or isinstance(pool, bool) or not 1 <= pool <= 4096:
+        raise ValueError(f"depth_pool must be a whole number in [1, 4096] (got {pool!r})")
+    ts = known.get("flow_time_scale", 100.0)
+    if not is_real(ts, 1e-6, 1e6):
+        raise ValueError(f"flow_time_scale must be a number in [1e-6, 1e6] (got {ts!r})")
+    if "flow_time_scale" in known:
+        known["flow_time_scale"] = float(ts)
+    if br == "nomad_vint" and known.get("features"):
+        raise ValueError("depth_branch nomad_vint reads the current frame's pixels; a cached-feature policy "
+                         "(model.features) has none")
 
 
 class DeltaNormaliser(nn.Module):
@@ -171,20 +208,38 @@ class VisionGoalEncoder(nn.Module):
         obs_tok = self.obs_proj(self._pool(self.obs_encoder, frames)).reshape(B, C, -1)
         current = obs[:, -3:]
         goal_tok = self.goal_proj(self._pool(self.goal_encoder, torch.cat([current, goal], dim=1)))[:, None]
-        return goal_masked_context(self.transformer, self.positions, obs_tok, goal_tok, goal_mask, extra)
+        nomad_vint = self.cfg.depth_branch == "nomad_vint"
+        return goal_masked_context(self.transformer, self.positions, obs_tok, goal_tok, goal_mask, extra,
+                                   extra_before_goal=nomad_vint, average="nomad_vint" if nomad_vint else "exact")
 
 
 def goal_masked_context(transformer: nn.Module, positions: torch.Tensor, obs_tok: torch.Tensor, goal_tok: torch.Tensor,
-                        goal_mask: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
-    """NoMaD's context vector: [obs_1..obs_C, goal, extra...] + positions through ``transformer``, the goal token
-    removed from attention and from the mean pool where ``goal_mask`` (B,) is 1. obs_tok (B, C, E), goal_tok
-    (B, 1, E), extra (B, k, E) or None -> (B, E)."""
+                        goal_mask: torch.Tensor, extra: torch.Tensor | None = None, extra_before_goal: bool = False,
+                        average: str = "exact") -> torch.Tensor:
+    """NoMaD's context vector: [obs_1..obs_C, goal, extra...] (``extra_before_goal``: [obs_1..obs_C, extra...,
+    goal]) + positions through ``transformer``, the goal token removed from attention where ``goal_mask`` (B,)
+    is 1. obs_tok (B, C, E), goal_tok (B, 1, E), extra (B, k, E) or None -> (B, E).
+
+    ``average``: "exact", the mean of the tokens attended to; "nomad_vint", NoMaD_ViNT's rule: every token
+    times a weight, then the mean over all T tokens, the weight being 0 for a masked goal, (C + 1) / C for the
+    other tokens of a masked row and 1 in an unmasked row. With T = C + 1 (NoMaD: no extra token) both are the
+    same; with one extra token a masked row sums its C + 1 tokens times (C + 1) / (C (C + 2)) instead of 1 / (C + 1).
+    """
     B, C = obs_tok.shape[:2]
-    parts = [obs_tok, goal_tok] + ([extra] if extra is not None else [])
+    extras = [extra] if extra is not None else []
+    parts = [obs_tok, *extras, goal_tok] if extra_before_goal else [obs_tok, goal_tok, *extras]
+    goal_at = C + (extra.shape[1] if extra is not None and extra_before_goal else 0)
     seq = torch.cat(parts, dim=1) + positions.to(obs_tok.dtype)
     pad = torch.zeros(B, seq.shape[1], dtype=torch.bool, device=seq.device)
-    pad[:, C] = goal_mask.bool()
+    pad[:, goal_at] = goal_mask.bool()
     out = transformer(seq, src_key_padding_mask=pad)
+    if average == "nomad_vint":
+        masked_row = goal_mask.bool()[:, None].expand_as(pad)
+        weight = torch.where(masked_row, torch.full_like(out[..., 0], (C + 1) / C), torch.ones_like(out[..., 0]))
+        weight = weight.masked_fill(pad, 0.0)
+        return (out * weight[..., None]).mean(dim=1)
+    if average != "exact":
+        raise ValueError(f"average must be exact or nomad_vint (got {average!r})")
     keep = (~pad).to(out.dtype)[..., None]
     return (out * keep).sum(1) / keep.sum(1)
 

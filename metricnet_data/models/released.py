@@ -19,10 +19,13 @@ forward never reads are dropped by name, with the reason recorded in ``meta.json
   original's parameter names: the key map strips torch.compile's ``_orig_mod.`` prefix and maps
   Depth-Anything-V2's DINOv2 names onto transformers' ``Dinov2Model`` (qkv split into q/k/v,
   :func:`weights.map_depth_anything_keys`).
-* FlowNav (the MetricNet benchmark's NoMaD_ViNT with a depth encoder): its depth token (DINOv2 layer 11 on the
-  96 px frame padded to 98, 49 tokens adaptively pooled to 64, Linear(384*64 -> 256)), its token order
-  [obs, depth, goal] and its goal-masked average are not our FlowNav's, so ``import flownav`` refuses with the
-  tensors that differ instead of guessing.
+* FlowNav (utn-air/flownav, as the MetricNet benchmark loads it: NoMaD_ViNT with a depth encoder): NoMaD's
+  rename table for the shared parts, Depth-Anything-V2's DINOv2 names for ``vision_encoder.depth_encoder.*``
+  (as for MetricNet), and ``vision_encoder.compress_depth_enc.2`` (the Linear after AdaptiveAvgPool1d and
+  Flatten) onto ``depth_proj.2``. The run folder is our FlowNav with ``depth_branch: nomad_vint``
+  (models/flownav.py): DINOv2 layer-11 tokens of the frame zero-padded 96 -> 98, pooled to 64, the token order
+  [obs, depth, goal] and NoMaD_ViNT's goal-masked average; flow time passed to the U-Net as t itself, and 9
+  Euler steps (the benchmark integrates over ``torch.linspace(0, 1, 10)``).
 """
 
 from __future__ import annotations
@@ -75,16 +78,77 @@ NOMAD_ORIGINAL_CONFIG = {
 }
 
 
+FLOWNAV_SOURCE = {
+    "repository": "https://github.com/utn-air/metricnet",
+    "commit": "6feb0a726964e89e1677af23539f668cc736d4b1",
+    "config": "metricnet/config/flownav.yaml; the model built by metricnet/benchmark/models_utils.py load_model "
+              "(metricnet/models/nomad/nomad_vint.py NoMaD_ViNT with depth.include_depth_encoding), sampled by "
+              "metricnet/benchmark/evaluator_utils.py (torchdiffeq Euler over linspace(0, 1, 10))",
+    "training": "https://github.com/utn-air/flownav (flownav/config/flownav.yaml, flownav/training/train.py)",
+    "published": "FlowNav checkpoints of https://github.com/utn-air/flownav releases",
+}
+
+# metricnet/config/flownav.yaml at FLOWNAV_SOURCE's commit (the NoMaD keys in the original's names) plus the depth
+# block; the action statistics are metricnet/data/data_config.yaml's.
+FLOWNAV_ORIGINAL_CONFIG = dict(
+    NOMAD_ORIGINAL_CONFIG,
+    depth={"include_depth_encoding": True, "depth_encoder": "vits", "dino_layer_idx": {"vits": [2, 5, 8, 11]},
+           "pool_dim": 64, "out_dim": {"vits": 384}},
+    ode_time_points=10,  # evaluator_utils.py: torchdiffeq.odeint(..., torch.linspace(0, 1, k_steps=10), method="euler")
+)
+
+
 class ReleasedLayoutError(WeightsError):
     """A checkpoint that does not have the released layout (names the file, the tensor and the fix)."""
 
 
 # ----------------------------------------------------------------------------------------------- reading
+MAX_CHECKPOINT_BYTES = 8 << 30  # the released files are 0.1-0.2 GB; nothing here is bigger
+
+
+def check_torch_zip(path: Path) -> None:
+    """Refuse anything but the zip container ``torch.save`` writes, before torch reads a byte of it.
+
+    torch.save stores every record uncompressed (ZIP_STORED), so a record's size is its size on disk and
+    reading the file takes no more memory than the file holds: a compressed record (a zip bomb), a record
+    bigger than the file, links, the pre-1.6 pickle container (not a zip at all) and files over
+    ``MAX_CHECKPOINT_BYTES`` are refused with the reason.
+    """
+    import zipfile
+
+    if path.is_symlink():
+        raise ReleasedLayoutError(f"{path}: is a symbolic link; pass the checkpoint file itself")
+    size = path.stat().st_size
+    if size > MAX_CHECKPOINT_BYTES:
+        raise ReleasedLayoutError(f"{path}: {size} bytes, over the {MAX_CHECKPOINT_BYTES} a released checkpoint can "
+                                  "be; refused")
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise ReleasedLayoutError(
+            f"{path}: not the zip container torch.save writes ({type(e).__name__}: {e}); the released files are "
+            "torch.save zip archives. Fix: pass the authors' file, or re-save it with torch.save(state_dict, FILE) "
+            "(torch >= 1.6)") from None
+    if not infos:
+        raise ReleasedLayoutError(f"{path}: an empty zip archive, not a torch.save checkpoint")
+    for info in infos:
+        if info.compress_type != zipfile.ZIP_STORED:
+            raise ReleasedLayoutError(
+                f"{path}: record {info.filename!r} is compressed (method {info.compress_type}); torch.save stores "
+                "every record uncompressed, so this file was not written by it (a compressed record can expand "
+                "far beyond the file: refused)")
+        if info.file_size > size or info.file_size != info.compress_size:
+            raise ReleasedLayoutError(f"{path}: record {info.filename!r} declares {info.file_size} bytes in a "
+                                      f"{size}-byte file; the archive is damaged or crafted")
+
+
 def read_released(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
     """(state dict, sha256) of a released ``.pth``, loaded with ``weights_only=True``."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
+    check_torch_zip(path)
     digest = sha256_of(path)
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True)
@@ -269,10 +333,15 @@ def nomad_policy_config(orig: dict) -> dict:
     }
 
 
-def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None) -> tuple[dict, dict]:
+def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None, extra_tokens: int = 0,
+              what: str = "NoMaD", provided: dict[str, torch.Tensor] | None = None,
+              provided_origin: dict[str, str] | None = None) -> tuple[dict, dict]:
     """(our state dict, report) for a visualnav-transformer NoMaD state dict; strict.
 
     ``normaliser`` (delta min, delta max): the action statistics of the original config (not in the file).
+    ``extra_tokens``: tokens beyond [obs_1..obs_C, goal] in the position table (FlowNav: 1, the depth token).
+    ``provided``: tensors already mapped to our names by the caller (FlowNav's depth branch), with
+    ``provided_origin`` (our name -> the file's) to name them in errors.
     """
     from .metricnet import sinusoidal_table
 
@@ -297,26 +366,31 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None
             mapped[ours] = v
             origin[ours] = k
     if unmapped:
-        raise _unmapped_error(path, unmapped, "NoMaD")
+        raise _unmapped_error(path, unmapped, what)
     C, E = model.cfg.context, model.cfg.encoding
+    T = C + 1 + extra_tokens
     if pos is None:
-        raise ReleasedLayoutError(f"{path}: no {NOMAD_POS_ENC}: not a visualnav-transformer NoMaD state dict (pass nomad.pth)")
-    if tuple(pos.shape) != (1, C + 1, E):
+        raise ReleasedLayoutError(f"{path}: no {NOMAD_POS_ENC}: not a visualnav-transformer {what} state dict")
+    if tuple(pos.shape) != (1, T, E):
+        fix = (f"Fix: pass --original-config with the file's context_size (here {pos.shape[1] - 2 - extra_tokens})"
+               if what == "NoMaD" else f"the released {what} has context_size {C - 1}")
         raise ReleasedLayoutError(
-            f"{path}: {NOMAD_POS_ENC} has shape {tuple(pos.shape)}, the configuration expects (1, {C + 1}, {E}) "
-            f"(context_size {C - 1} + current frame + goal). Fix: pass --original-config with the file's "
-            f"context_size (here {pos.shape[1] - 2})"
+            f"{path}: {NOMAD_POS_ENC} has shape {tuple(pos.shape)}, the configuration expects (1, {T}, {E}) "
+            f"(context_size {C - 1} + current frame + goal" + (" + depth" if extra_tokens else "") + f"). {fix}"
         )
-    table = sinusoidal_table(C + 1, E)[None]
+    table = sinusoidal_table(T, E)[None]
     if not torch.allclose(pos.float(), table, atol=1e-5):
         raise ReleasedLayoutError(f"{path}: {NOMAD_POS_ENC} is not the fixed sinusoidal table NoMaD builds (max difference "
                            f"{(pos.float() - table).abs().max():.3g}); the file was modified")
+    if provided:
+        mapped.update(provided)
+        origin.update(provided_origin or {})
     n_file = len(mapped)
     if normaliser is not None:
         mapped["normaliser.dmin"] = torch.tensor([float(x) for x in normaliser[0]])
         mapped["normaliser.dmax"] = torch.tensor([float(x) for x in normaliser[1]])
-    weights = strict_fill(model, mapped, path, "NoMaD", provided_elsewhere=("normaliser.",),
-                          origin=origin | _nomad_expected_names(model, rules))
+    weights = strict_fill(model, mapped, path, what, provided_elsewhere=("normaliser.",),
+                          origin=_nomad_expected_names(model, rules) | (provided_origin or {}) | origin)
     report = {
         "mapped": n_file,
         "checked": {NOMAD_POS_ENC: "equals the sinusoidal position table our encoder computes"},
@@ -474,24 +548,125 @@ def import_metricnet(file: str | Path, out: str | Path) -> Path:
     return _write_run(Path(out), "scalenet", weights, meta, ema=False)
 
 
-FLOWNAV_DIFFERENCES = (
-    "vision_encoder.compress_depth_enc.2.weight is Linear(384 * 64 -> 256) over DINOv2 layer-11 tokens adaptively "
-    "pooled to 64 (ours: Linear(384 -> 256) over the mean token); the depth token sits before the goal token "
-    "(ours: after it), and the goal-masked average divides by the NoMaD factor for 6 tokens over 7"
-)
+# ----------------------------------------------------------------------------------------------- FlowNav
+FLOWNAV_DEPTH = "vision_encoder.depth_encoder."
+FLOWNAV_COMPRESS = "vision_encoder.compress_depth_enc."
+FLOWNAV_COMPRESS_PARTS = {"2.weight": "depth_proj.2.weight", "2.bias": "depth_proj.2.bias"}
+
+
+def flownav_policy_config(orig: dict) -> dict:
+    """Our PolicyConfig (as a dict) for the benchmark's FlowNav trained with the original configuration ``orig``."""
+    d = nomad_policy_config(orig)
+    depth = orig["depth"]
+    enc = str(depth["depth_encoder"])
+    if enc != "vits":
+        raise ValueError(f"depth.depth_encoder {enc!r}: only vits (DINOv2 ViT-S/14, the released FlowNav) imports")
+    layers = [int(x) for x in depth["dino_layer_idx"][enc]]
+    hidden = int(depth["out_dim"][enc])
+    d.update({
+        "num_steps": int(orig["ode_time_points"]) - 1,  # Euler over linspace(0, 1, n): n - 1 steps of 1 / (n - 1)
+        "flow_time_scale": 1.0,  # the U-Net embeds t in [0, 1] itself
+        "depth_branch": "nomad_vint",
+        "depth_layer": layers[-1],  # get_intermediate_layers(...)[-1]: the last listed block, LayerNorm'd
+        "depth_pool": int(depth["pool_dim"]),
+        "depth_image_size": d["image_size"] + 2,  # F.pad(frame, (1, 1, 1, 1)): 96 -> 98 = 7 patches of 14
+        "depth": {"hidden_size": hidden, "num_hidden_layers": 12, "num_attention_heads": 6, "patch_size": 14,
+                  "pretrain_image_size": 518, "mlp_ratio": 4, "frozen": True},
+    })
+    return d
+
+
+def _dav2_origin(model: nn.Module) -> dict[str, str]:
+    """Our depth-encoder name -> the released file's, for every tensor of our DINOv2 (names missing tensors)."""
+    from .weights import _DAV2_BLOCK_PARTS, _DAV2_TOP, to_naming_of
+
+    ours = model.depth_encoder.state_dict().keys()
+    out = {}
+    names = list(_DAV2_TOP) + [f"pretrained.blocks.{i}.{part}" for i in range(model.cfg.depth.num_hidden_layers)
+                               for part in (*_DAV2_BLOCK_PARTS, "attn.qkv.weight", "attn.qkv.bias")]
+    for name in names:
+        for k in to_naming_of(map_depth_anything_keys({name: torch.zeros(3)}, Path(name)), ours):
+            out["depth_encoder." + k] = FLOWNAV_DEPTH + name[len("pretrained."):]
+    return out
+
+
+def map_flownav(state: dict[str, torch.Tensor], model, path: Path, normaliser=None) -> tuple[dict, dict]:
+    """(our state dict, report) for the benchmark FlowNav's state dict (NoMaD_ViNT with a depth encoder); strict."""
+    from .weights import to_naming_of
+
+    depth = {"pretrained." + k[len(FLOWNAV_DEPTH):]: v for k, v in state.items() if k.startswith(FLOWNAV_DEPTH)}
+    compress = {k: v for k, v in state.items() if k.startswith(FLOWNAV_COMPRESS)}
+    rest = {k: v for k, v in state.items() if k not in compress and not k.startswith(FLOWNAV_DEPTH)}
+    odd = [k for k in compress if k[len(FLOWNAV_COMPRESS):] not in FLOWNAV_COMPRESS_PARTS]
+    if odd:
+        raise _unmapped_error(path, odd, "FlowNav")
+    try:
+        depth_mapped = map_depth_anything_keys(depth, path)
+    except WeightsError as e:
+        raise ReleasedLayoutError(str(e).replace("pretrained.", FLOWNAV_DEPTH)) from None
+    own_depth = model.depth_encoder.state_dict().keys()
+    provided = {"depth_encoder." + k: v for k, v in to_naming_of(depth_mapped, own_depth).items()}
+    origin = _dav2_origin(model)
+    for k, v in compress.items():
+        ours = FLOWNAV_COMPRESS_PARTS[k[len(FLOWNAV_COMPRESS):]]
+        provided[ours] = v
+        origin[ours] = k
+    for ours, theirs in FLOWNAV_COMPRESS_PARTS.items():
+        origin[theirs] = FLOWNAV_COMPRESS + ours
+    weights, report = map_nomad(rest, model, path, normaliser=normaliser, extra_tokens=1, what="FlowNav",
+                                provided=provided, provided_origin=origin)
+    report["depth_encoder"] = "Depth-Anything-V2 DINOv2 names -> transformers Dinov2Model (qkv split)"
+    return weights, report
 
 
 def import_flownav(file: str | Path, out: str | Path) -> Path:
+    from .flownav import FlowNav
+    from .preprocess import preprocessing_record
+
     path = Path(file)
-    state, _ = read_released(path)
-    if not any(k.startswith("vision_encoder.depth_encoder.") for k in state):
-        raise ReleasedLayoutError(f"{path}: no vision_encoder.depth_encoder.* tensors: not a FlowNav checkpoint (a NoMaD? "
-                           "use `import nomad`)")
-    raise ReleasedLayoutError(
-        f"{path}: a FlowNav checkpoint of the MetricNet benchmark, whose layout our FlowNav does not share: "
-        f"{FLOWNAV_DIFFERENCES}. Importing it would need its depth branch, token order and pooling rebuilt, which "
-        "this version does not do. Fix: evaluate the released NoMaD (`import nomad`) or train FlowNav here"
-    )
+    state, digest = read_released(path)
+    if not any(k.startswith(FLOWNAV_DEPTH) for k in state):
+        raise ReleasedLayoutError(f"{path}: no {FLOWNAV_DEPTH}* tensors: not a FlowNav checkpoint (a NoMaD? use "
+                                  "`import nomad`)")
+    orig = json.loads(json.dumps(FLOWNAV_ORIGINAL_CONFIG))
+    mcfg = flownav_policy_config(orig)
+    st = orig["action_stats"]
+    with torch.device("meta"):  # shapes and names only: every value comes from the file (or the config)
+        model = FlowNav(mcfg, tuple(st["min"]), tuple(st["max"]))
+    weights, report = map_flownav(state, model, path, normaliser=(st["min"], st["max"]))
+    amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
+    meta = {
+        "format": 1,
+        "kind": "flownav",
+        "imported": True,
+        "model": model.cfg.to_dict(),
+        "action_normalisation": {
+            "delta_min": [float(x) for x in st["min"]], "delta_max": [float(x) for x in st["max"]],
+            "source": "metricnet/data/data_config.yaml action_stats (flownav/data/data_config.yaml: the same)",
+            "mapping": "actions = (delta - min) / (max - min) * 2 - 1 per axis; waypoints = cumsum(delta)",
+        },
+        "labels": {
+            "horizon": int(orig["len_traj_pred"]),
+            "waypoints": "the next len_traj_pred positions in the current robot frame (x forward, y left) divided "
+                         "by the dataset's metric_waypoint_spacing x waypoint_spacing (normalize: True)",
+            "distance": f"temporal distance to the goal in frames, classes {orig['distance']['min_dist_cat']}.."
+                        f"{orig['distance']['max_dist_cat']}",
+            "action_mask": f"actions trained for goals {amin} < d < {amax} frames away (action.min/max_dist_cat)",
+            "goal_mask_prob": float(orig["goal_mask_prob"]),
+        },
+        "preprocessing": dict(preprocessing_record("flownav", model.cfg),
+                              original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
+                                       "(metricnet/benchmark/models_utils.py transform_images_nomad); the depth "
+                                       "encoder reads the normalised current frame zero-padded by 1 px"),
+        "sampling": {"steps": model.cfg.num_steps, "original": "torchdiffeq.odeint(v, x0, torch.linspace(0, 1, 10), "
+                     "method='euler'): Euler steps at t = 0, 1/9, ..., 8/9 from x0 ~ N(0, I), the U-Net given t"},
+        "weights": {"import": {"file": str(path.resolve()), "sha256": digest, "format": "utn-air FlowNav state dict "
+                               "(NoMaD_ViNT with a DINOv2 depth encoder)", "source": FLOWNAV_SOURCE,
+                               "original_config": orig, **report}},
+        "step": 0,
+        "epoch": 0,
+    }
+    return _write_run(Path(out), "flownav", weights, meta, ema=True)
 
 
 def build_scalenet(meta: dict) -> nn.Module:
