@@ -228,15 +228,16 @@ def test_a_file_that_needs_more_than_tensors_is_refused(tmp_path):
     assert r.exit_code == 2 and "not a plain state dict" in " ".join(r.output.split())
 
 
-def test_flownav_import_says_which_layout_differs(tmp_path):
+def test_a_nomad_file_is_not_a_flownav_and_back(tmp_path):
     keep = ("vision_encoder.compress_depth_enc.", "vision_encoder.depth_encoder.cls_token", "dist_pred_net.")
     state = {k: v for k, v in seeded_state("flownav").items() if k.startswith(keep)}
     f = tmp_path / "flownav.pth"
     torch.save(state, str(f))
-    r = _import("flownav", f, tmp_path / "run")
-    assert r.exit_code == 2 and "compress_depth_enc" in " ".join(r.output.split())
     r = _import("nomad", f, tmp_path / "run")
     assert r.exit_code == 2 and "import flownav" in " ".join(r.output.split())
+    f2 = write_released("nomad", tmp_path / "nomad.pth")
+    r = _import("flownav", f2, tmp_path / "run2")
+    assert r.exit_code == 2 and "import nomad" in " ".join(r.output.split()) and str(f2) in r.output.replace("\n", "")
 
 
 def test_fine_tune_an_imported_nomad_on_our_data(nomad_files, tmp_path):

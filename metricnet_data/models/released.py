@@ -597,16 +597,16 @@ def map_flownav(state: dict[str, torch.Tensor], model, path: Path, normaliser=No
     depth = {"pretrained." + k[len(FLOWNAV_DEPTH):]: v for k, v in state.items() if k.startswith(FLOWNAV_DEPTH)}
     compress = {k: v for k, v in state.items() if k.startswith(FLOWNAV_COMPRESS)}
     rest = {k: v for k, v in state.items() if k not in compress and not k.startswith(FLOWNAV_DEPTH)}
+    origin = _dav2_origin(model)
+    known = set(origin.values())
     odd = [k for k in compress if k[len(FLOWNAV_COMPRESS):] not in FLOWNAV_COMPRESS_PARTS]
+    odd += [FLOWNAV_DEPTH + k[len("pretrained."):] for k in depth
+            if FLOWNAV_DEPTH + k[len("pretrained."):] not in known]
     if odd:
         raise _unmapped_error(path, odd, "FlowNav")
-    try:
-        depth_mapped = map_depth_anything_keys(depth, path)
-    except WeightsError as e:
-        raise ReleasedLayoutError(str(e).replace("pretrained.", FLOWNAV_DEPTH)) from None
+    depth_mapped = map_depth_anything_keys(depth, path)
     own_depth = model.depth_encoder.state_dict().keys()
     provided = {"depth_encoder." + k: v for k, v in to_naming_of(depth_mapped, own_depth).items()}
-    origin = _dav2_origin(model)
     for k, v in compress.items():
         ours = FLOWNAV_COMPRESS_PARTS[k[len(FLOWNAV_COMPRESS):]]
         provided[ours] = v
@@ -615,6 +615,7 @@ def map_flownav(state: dict[str, torch.Tensor], model, path: Path, normaliser=No
         origin[theirs] = FLOWNAV_COMPRESS + ours
     weights, report = map_nomad(rest, model, path, normaliser=normaliser, extra_tokens=1, what="FlowNav",
                                 provided=provided, provided_origin=origin)
+    report["mapped"] = report["mapped"] - len(provided) + len(depth) + len(compress)  # the file's tensors
     report["depth_encoder"] = "Depth-Anything-V2 DINOv2 names -> transformers Dinov2Model (qkv split)"
     return weights, report
 
