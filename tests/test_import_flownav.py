@@ -190,7 +190,13 @@ def test_imported_flownav_samples_like_the_benchmark(flownav_src, flownav_policy
         got = net.time_mlp(timestep_embedding(t * net.time_scale, net.time_embed_dim))
     assert torch.allclose(got, want, atol=1e-5)
     ctx = torch.randn(1, 256, generator=torch.Generator().manual_seed(1))
-    out = pol.model.sample_actions(ctx, 3, generator=torch.Generator().manual_seed(2))
+    times = []
+    hook = net.register_forward_pre_hook(lambda m, args: times.append(float(torch.as_tensor(args[1]).reshape(-1)[0])))
+    try:
+        out = pol.model.sample_actions(ctx, 3, generator=torch.Generator().manual_seed(2))
+    finally:
+        hook.remove()
+    assert times == pytest.approx(torch.linspace(0, 1, 10)[:-1].tolist(), abs=1e-6)  # the U-Net sees t itself
     x = torch.randn((3, 8, 2), generator=torch.Generator().manual_seed(2))
     grid = torch.linspace(0, 1, 10)
     with torch.no_grad():

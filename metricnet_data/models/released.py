@@ -578,13 +578,11 @@ def flownav_policy_config(orig: dict) -> dict:
 
 def _dav2_origin(model: nn.Module) -> dict[str, str]:
     """Our depth-encoder name -> the released file's, for every tensor of our DINOv2 (names missing tensors)."""
-    from .weights import _DAV2_BLOCK_PARTS, _DAV2_TOP, to_naming_of
+    from .weights import depth_anything_encoder_names, to_naming_of
 
     ours = model.depth_encoder.state_dict().keys()
     out = {}
-    names = list(_DAV2_TOP) + [f"pretrained.blocks.{i}.{part}" for i in range(model.cfg.depth.num_hidden_layers)
-                               for part in (*_DAV2_BLOCK_PARTS, "attn.qkv.weight", "attn.qkv.bias")]
-    for name in names:
+    for name in depth_anything_encoder_names(model.cfg.depth.num_hidden_layers):
         for k in to_naming_of(map_depth_anything_keys({name: torch.zeros(3)}, Path(name)), ours):
             out["depth_encoder." + k] = FLOWNAV_DEPTH + name[len("pretrained."):]
     return out

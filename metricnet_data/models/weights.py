@@ -180,6 +180,12 @@ def _head_key(k: str) -> str | None:
     return None
 
 
+def depth_anything_encoder_names(num_layers: int) -> list[str]:
+    """Every key of an original Depth-Anything-V2 ViT encoder with ``num_layers`` blocks (``pretrained.*``)."""
+    return list(_DAV2_TOP) + [f"pretrained.blocks.{i}.{part}" for i in range(int(num_layers))
+                              for part in (*_DAV2_BLOCK_PARTS, "attn.qkv.weight", "attn.qkv.bias")]
+
+
 def map_depth_anything_keys(state: dict[str, torch.Tensor], path: Path, with_head: bool = False
                             ) -> dict[str, torch.Tensor]:
     """Original Depth-Anything-V2 keys (``pretrained.*``, ``depth_head.*``) -> transformers keys (5.x names).
