@@ -322,3 +322,19 @@ def test_a_zip_bomb_is_refused_before_loading(tmp_path):
         out.writestr("archive/data/99999", b"\0" * (64 << 20), compress_type=zipfile.ZIP_DEFLATED)
     assert bomb.stat().st_size < (1 << 20)
     _refused(tmp_path / "a", bomb.read_bytes(), "is compressed", "archive/data/99999")
+
+
+def test_imported_flownav_in_one_closed_loop_episode(flownav_files, tmp_path):
+    import pandas as pd
+
+    from test_eval_closed_loop import make_benchmark
+
+    bench = make_benchmark(tmp_path / "bench", episodes=1)
+    out = tmp_path / "rep"
+    r = CliRunner().invoke(app, [
+        "eval", "sim", "--episodes", str(bench), "--policy", str(flownav_files[1]), "--scale", "constant",
+        "--control", "position", "--guidance", "none", "--samples", "2", "--seeds", "1", "--max-steps", "2",
+        "--limit", "1", "--render-size", "48", "--trajectory-plots", "0", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    df = pd.read_csv(out / "results.csv")
+    assert len(df) == 1 and df["steps"].iloc[0] >= 1
