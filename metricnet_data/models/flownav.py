@@ -17,8 +17,10 @@
     the mean over all C + 2);
 * flow matching: x0 ~ N(0, I), x1 = the normalised actions, t ~ U(0, 1), x_t = t x1 + (1 - t) x0; the U-Net
   predicts the velocity x1 - x0 (MSE, masked by ``action_mask``); the loss keeps NoMaD's
-  alpha * distance MSE + (1 - alpha) * action term;
-* sampling: 10 Euler steps from t = 0 to t = 1.
+  alpha * distance MSE + (1 - alpha) * action term; the U-Net embeds t * ``flow_time_scale`` (100 by default,
+  1 in the paper recipe and an imported FlowNav: the original embeds t itself);
+* sampling: ``num_steps`` Euler steps from t = 0 to t = 1 (t_i = i / num_steps; the paper recipe's 9 are the
+  original's Euler integration over ``torch.linspace(0, 1, 10)``).
 """
 
 from __future__ import annotations

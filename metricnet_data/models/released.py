@@ -1,7 +1,8 @@
-"""The authors' released checkpoints as run folders: NoMaD's ``nomad.pth`` and MetricNet's ``latest.pth``.
+"""The authors' released checkpoints as run folders: NoMaD's ``nomad.pth``, MetricNet's ``latest.pth`` and FlowNav.
 
-``import_checkpoint(kind, file, out)`` reads the file with ``torch.load(weights_only=True)`` (a file that needs
-more than tensors is refused), maps every tensor explicitly onto our module names, and writes a normal run folder
+``import_nomad`` / ``import_metricnet`` / ``import_flownav(file, out)`` check that the file is the zip container
+``torch.save`` writes (uncompressed records, no bigger than the file: no zip bombs), read it with
+``torch.load(weights_only=True)`` (a file that needs more than tensors is refused), map every tensor explicitly onto our module names, and writes a normal run folder
 (``checkpoints/step-00000000`` with safetensors weights and a ``meta.json`` carrying the original's action
 normalisation, label definition and preprocessing, the file's sha256 and the source repository). Strict: a
 tensor of the file that no rule maps, a mapped tensor our model lacks or holds in another shape, and a tensor of
