@@ -295,6 +295,11 @@ def test_wrong_shape_extra_and_unknown_tensors_are_named(tmp_path):
              "vision_encoder.compress_depth_enc.3.weight")
     _refused(tmp_path / "d", _part(**{"vision_encoder.extra_head.weight": torch.zeros(2)}),
              "vision_encoder.extra_head.weight")
+    s = _part()
+    s["dist_pred_net.network.2.bias"] = torch.full((16,), float("nan"))
+    s["vision_encoder.compress_depth_enc.2.bias"] = torch.zeros(256, dtype=torch.int64)
+    _refused(tmp_path / "e", s, "dist_pred_net.network.2.bias", "NaN", "vision_encoder.compress_depth_enc.2.bias",
+             "torch.int64")
 
 
 def test_a_missing_tensor_is_named_as_the_file_spells_it(tmp_path):
@@ -338,3 +343,23 @@ def test_imported_flownav_in_one_closed_loop_episode(flownav_files, tmp_path):
     assert r.exit_code == 0, r.output
     df = pd.read_csv(out / "results.csv")
     assert len(df) == 1 and df["steps"].iloc[0] >= 1
+
+
+def test_fine_tune_an_imported_flownav(flownav_files, tmp_path):
+    """The depth encoder's weights come from the imported run: no --weights-depth needed."""
+    from dataset_factory import make_dataset
+    from metricnet_data.models import checkpoint as ckpt
+
+    data = make_dataset(tmp_path / "ds", n_traj=2, frames=24, test_fraction=0.0, splits=["train", "test"])
+    run = tmp_path / "ft"
+    r = CliRunner().invoke(app, ["train", "flownav", "--config", "flownav-finetune", "--data", str(data), "--out",
+                                 str(run), "--set", f"train.init_from={flownav_files[1]}", "--set", "train.epochs=1",
+                                 "--set", "train.batch_size=64", "--set", "train.warmup_epochs=0",
+                                 "--set", "model.image_size=32", "--set", "model.depth_image_size=42",  # 3 x 3 patches
+                                 "--workers", "0"])
+    assert r.exit_code == 0, r.output
+    meta = ckpt.read_meta(ckpt.latest_checkpoint(run))
+    assert meta["model"]["depth_branch"] == "nomad_vint" and meta["model"]["flow_time_scale"] == 1.0
+    assert meta["weights"]["init_from"]["weights"]["import"]["sha256"]
+    r = CliRunner().invoke(app, ["train", "flownav", "--data", str(data), "--out", str(flownav_files[1]), "--resume"])
+    assert r.exit_code == 2 and "flownav-finetune" in " ".join(r.output.split())

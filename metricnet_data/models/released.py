@@ -195,6 +195,8 @@ def strict_fill(model: nn.Module, mapped: dict[str, torch.Tensor], path: Path, w
             problems.append(f"{name}: file shape {tuple(v.shape)}, the released layout has {tuple(own[ours].shape)}")
         elif v.is_floating_point() != own[ours].is_floating_point():
             problems.append(f"{name}: file dtype {v.dtype}, the released layout has {own[ours].dtype}")
+        elif v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            problems.append(f"{name}: holds NaN or infinite values")
     inverse_missing = [k for k in own if k not in mapped and not k.startswith(provided_elsewhere)]
     missing = [origin.get(k, k) for k in inverse_missing]
     if problems or missing:

@@ -174,7 +174,8 @@ def _train(
     # -- model
     torch.manual_seed(seed)  # the same initial weights on every rank
     model = build_model(kind, cfg, action_stats).to(dev)
-    prov = {} if resume else load_pretrained(model, kind, weights_effnet, weights_depth, say=say)
+    prov = {} if resume else load_pretrained(model, kind, weights_effnet, weights_depth, say=say,
+                                             init_from=init_folder is not None)
     if init_folder is not None:
         from .finetune import load_init
 

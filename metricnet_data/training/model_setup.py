@@ -20,8 +20,12 @@ def build_model(kind: str, cfg: dict, action_stats: dict | None = None):
     return build_policy(kind, cfg["model"], st["delta_min"], st["delta_max"])
 
 
-def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth: str | None, say=print) -> dict:
-    """Apply the weight files (strictly); returns their provenance for the checkpoint."""
+def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth: str | None, say=print,
+                    init_from: bool = False) -> dict:
+    """Apply the weight files (strictly); returns their provenance for the checkpoint.
+
+    ``init_from``: every weight comes from a run folder next (fine-tuning), so a frozen depth encoder without a
+    ``--weights-depth`` file is not random and is not refused."""
     from ..models.weights import load_depth_weights, load_effnet_weights, warn_random_init
 
     prov: dict = {}
@@ -68,7 +72,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
         digest = load_depth_weights(depth, weights_depth)
         prov["depth"] = {"file": str(weights_depth), "sha256": digest}
         say(f"depth encoder weights {weights_depth} sha256 {digest}")
-    elif depth is not None:
+    elif depth is not None and not init_from:
         mc = model.cfg.depth
         if mc.frozen and not mc.allow_random_frozen:
             raise ValueError(
