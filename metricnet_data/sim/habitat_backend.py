@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.trajectory import SourceError
+from .habitat_frame import from_habitat, habitat_principal_point, to_habitat  # noqa: F401 (re-exported)
 
 INSTALL_HINT = ("habitat-sim is not installed (it has no PyPI wheel): install its headless build with conda, e.g. "
                 "`conda install habitat-sim withbullet headless -c conda-forge -c aihabitat` (a host without a GPU "
@@ -61,16 +62,6 @@ def require_habitat():
     return habitat_sim
 
 
-def to_habitat(xyz: np.ndarray) -> np.ndarray:
-    p = np.asarray(xyz, dtype=np.float64)
-    return np.stack([p[..., 0], p[..., 2], -p[..., 1]], -1)
-
-
-def from_habitat(p: np.ndarray) -> np.ndarray:
-    p = np.asarray(p, dtype=np.float64)
-    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], -1)
-
-
 def effective_navmesh_radius(radius: float, cell: float = RECAST_CELL_M) -> float:
     """The agent radius Recast really erodes by: rounded up to whole cells (0.17 m -> 0.20 m at 0.05 m cells)."""
     return math.ceil(float(radius) / cell - 1e-9) * cell
@@ -78,7 +69,7 @@ def effective_navmesh_radius(radius: float, cell: float = RECAST_CELL_M) -> floa
 
 def fisheye_principal_point(camera) -> list[float]:
     """Our (cx, cy) (pixel centres at integers, rows down) -> habitat's principal_point_offset (GL window coords)."""
-    return [float(camera.cx) + 0.5, float(camera.height) - 0.5 - float(camera.cy)]
+    return habitat_principal_point(camera.cx, camera.cy, camera.height)
 
 
 def cube_depth_to_range(depth: np.ndarray, rays: np.ndarray) -> np.ndarray:
