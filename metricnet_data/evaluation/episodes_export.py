@@ -47,7 +47,7 @@ def _write_npz(path: Path, arrays: dict) -> None:
             zi = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_DATE)
             zi.external_attr = 0o644 << 16
             with zf.open(zi, "w", force_zip64=True) as f:
-                npf.write_array(f, np.asanyarray(arr), allow_pickle=True, pickle_kwargs={"protocol": 3})
+                npf.write_array(f, np.asanyarray(arr), allow_pickle=True)
     _atomic(path, buf.getvalue())
 
 
