@@ -181,7 +181,7 @@ def test_import_their_layout_runs_in_eval_sim(theirs, tmp_path):
     assert len(df) == len(made) and set(df["episode"]) == {e.episode_id for e in eps}
 
 
-def test_import_without_info_uses_their_defaults(theirs, tmp_path):
+def test_import_without_info_and_mp3d_names(theirs, tmp_path):
     import shutil
 
     from metricnet_data.evaluation.episodes import load_episodes
@@ -193,9 +193,16 @@ def test_import_without_info_uses_their_defaults(theirs, tmp_path):
     npz = src / name / "0000" / "config.npz"
     d = np.load(npz)  # positions and quaternions only: allow_pickle=False reads them
     np.savez(npz, positions=d["positions"], quaternions=d["quaternions"])
-    res = _cli("import", "episodes", src, "--scenes", sdir, "--out", tmp_path / "ds")
+    # the scene as a Matterport3D copy names it (<scene>/<name>.glb, not the .basis.glb scene_config.yaml says)
+    mp3d = tmp_path / "mp3d"
+    k = name.split("-")[1]
+    (mp3d / name).mkdir(parents=True)
+    shutil.copy(sdir / name / f"{k}.basis.glb", mp3d / name / f"{k}.glb")
+    res = _cli("import", "episodes", src, "--scenes", mp3d, "--out", tmp_path / "ds")
     assert res.exit_code == 0, res.output
-    cam = load_episodes(tmp_path / "ds", scene_dir=sdir)[0].camera
+    ep = load_episodes(tmp_path / "ds", scene_dir=mp3d)[0]
+    assert ep.scene["path"] == str(mp3d / name / f"{k}.glb")
+    cam = ep.camera
     assert (cam["height_m"], cam["xi"], cam["alpha"], cam["fx"]) == (0.5, 1.0, 0.0, 364.8)
     assert (cam["width"], cam["height"]) == (SIZE, SIZE)
 

@@ -131,6 +131,8 @@ def _suffix_candidates(p: PurePosixPath, base: Path, scene: str) -> list[Path]:
     cands = [base / Path(*parts[k:]) for k in range(len(parts)) if ".." not in parts[k:]]
     if parts:
         cands.append(base / scene / parts[-1])
+    # their generator names every scene <scene>/<name>.basis.glb (HM3D); a Matterport3D copy has <name>.glb
+    cands += [c.with_name(c.name[: -len(".basis.glb")] + ".glb") for c in cands if c.name.endswith(".basis.glb")]
     return cands
 
 
