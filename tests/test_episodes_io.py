@@ -291,13 +291,13 @@ def test_hostile_episodes_rejected_by_name_rest_converted(theirs, tmp_path):
     good = bdir / name / "0000"
     root = tmp_path / "b"
     sc = root / name
-    n_bad = 9
+    n_bad = 10
     sc.mkdir(parents=True)
     (sc / "scene_config.yaml").write_text(yaml.safe_dump({"glb_path": f"/elsewhere/{name}/scene0.basis.glb",
                                                           "num_agents": 2 + n_bad}))
     for i in range(1 + n_bad):
         shutil.copytree(good, sc / f"{i:04d}")
-    # 0000 stays good; 0001..: one defect each; 0010 (listed by num_agents) has no folder
+    # 0000 stays good; 0001..0010: one defect each; 0011 (listed by num_agents) has no folder
     np.savez(sc / "0001" / "config.npz", positions=np.array([{"a": 1}] * 3, dtype=object),
              quaternions=np.zeros((3, 4)))
     c = dict(np.load(good / "config.npz", allow_pickle=True))
@@ -315,6 +315,8 @@ def test_hostile_episodes_rejected_by_name_rest_converted(theirs, tmp_path):
     bad_info = dict(c["info"].item(), focal_length=float("nan"))
     np.savez(sc / "0007" / "config.npz", positions=c["positions"], quaternions=c["quaternions"], info=bad_info)
     (sc / "0008" / "0.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)  # truncated PNG
+    five = (sc / "0010" / "5.png").read_bytes()
+    (sc / "0010" / "5.png").write_bytes(five[: len(five) // 3])  # a later frame truncated: found mid-stream
     shutil.rmtree(sc / "0009")
     (sc / "0009").symlink_to(tmp_path / "elsewhere", target_is_directory=True)  # an episode folder linked out
     (tmp_path / "elsewhere").mkdir()
@@ -333,7 +335,7 @@ def test_hostile_episodes_rejected_by_name_rest_converted(theirs, tmp_path):
     expect = {
         "0001": "dtype object", "0002": "not plain data", "0003": "declares shape", "0004": "link",
         "0005": "index 3", "0006": "norm", "0007": "focal_length", "0008": "not a PNG",
-        "0009": "symbolic link", "0010": "no episode folder", "bad-escape": "not found inside --scenes",
+        "0009": "symbolic link", "0010": "5.png does not decode", "0011": "no episode folder", "bad-escape": "not found inside --scenes",
         "bad-yaml": "not valid YAML",
     }
     for key, why in expect.items():

@@ -202,7 +202,7 @@ def export_episodes(dataset: str | Path, out: str | Path, scene_dir: str | Path 
                 cam = Camera.from_dict(ep.camera)
                 info, why = habitat_info(cam, ep.attrs.get("spacing_m", ep.spacing), ep.episode_id)
                 _episode_files(ep, folder / f"{n:04d}", info)
-            except (ValueError, DatasetError, EpisodeRejected) as e:
+            except (ValueError, TypeError, DatasetError, EpisodeRejected) as e:
                 shutil.rmtree(folder / f"{n:04d}", ignore_errors=True)
                 reasons.append(f"{ep.root}: episode {ep.episode_id!r}: {e}")
                 continue

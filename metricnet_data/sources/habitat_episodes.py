@@ -223,8 +223,9 @@ def _numeric(npz, name: str, ncols: int, key: str) -> np.ndarray:
 
 
 def _plain_value(v, depth: int = 0):
-    if depth > 4:
-        raise ValueError("nested too deeply")
+    """A number, text, or a short list of them (nothing nested deeper: a settings dict needs no more)."""
+    if depth > 1:
+        raise ValueError("nested lists")
     if isinstance(v, np.generic):
         v = v.item()
     if v is None or isinstance(v, (bool, int, float, str)):
@@ -298,13 +299,9 @@ def png_size(b: bytes) -> tuple[int, int] | None:
     return struct.unpack(">II", b[16:24])
 
 
-def read_frames(folder: Path, count: int, quality: int, key: str) -> tuple[list[bytes], tuple[int, int], int]:
-    """The JPEG frames of ``0.png .. (count-1).png``, their (width, height), and how many were kept losslessly."""
-    import cv2
-
-    from ..core.jpeg import decode
+def frame_names(folder: Path, count: int, key: str) -> tuple[int, int]:
+    """Check that the folder holds exactly ``0.png .. (count-1).png``; the (width, height) of ``0.png``."""
     from ..sim.camera import MAX_SIDE
-    from ..sim.recording import encode_jpeg
 
     try:
         names = sorted((n for n in os.listdir(folder) if PNG_NAME.match(n)), key=lambda n: int(n[:-4]))
@@ -319,7 +316,30 @@ def read_frames(folder: Path, count: int, quality: int, key: str) -> tuple[list[
                                f"is missing or doubled")
     if len(idx) != count:
         raise SourceError(key, f"{len(idx)} topomap images but {count} positions in {CONFIG_NPZ}")
-    frames, size, kept = [], None, 0
+    first = folder / "0.png"
+    if not is_regular(first):
+        raise SourceError(key, "0.png is a link or not a regular file; refused")
+    try:
+        with open_regular(first) as fh:
+            wh = png_size(fh.read(24))
+    except OSError as e:
+        raise SourceError(key, f"0.png cannot be read ({e.strerror or e})") from None
+    if wh is None:
+        raise SourceError(key, "0.png is not a PNG image")
+    if not (1 <= wh[0] <= MAX_SIDE and 1 <= wh[1] <= MAX_SIDE):
+        raise SourceError(key, f"0.png is {wh[0]}x{wh[1]}; at most {MAX_SIDE} pixels a side")
+    return wh
+
+
+def iter_frames(folder: Path, count: int, size: tuple[int, int], quality: int, key: str):
+    """The JPEG frames of ``0.png .. (count-1).png``, one at a time (the store consumes them as it writes), each
+    checked: a regular file, a PNG of ``size``, decodable. An ``N.jpg`` beside ``N.png`` that decodes to exactly
+    its pixels is kept as it is (what ``export episodes`` writes), else the PNG is encoded at ``quality``."""
+    import cv2
+
+    from ..core.jpeg import decode
+    from ..sim.recording import encode_jpeg
+
     for i in range(count):
         p = folder / f"{i}.png"
         if not is_regular(p):
@@ -328,24 +348,19 @@ def read_frames(folder: Path, count: int, quality: int, key: str) -> tuple[list[
         wh = png_size(b)
         if wh is None:
             raise SourceError(key, f"{p.name} is not a PNG image")
-        if not (1 <= wh[0] <= MAX_SIDE and 1 <= wh[1] <= MAX_SIDE):
-            raise SourceError(key, f"{p.name} is {wh[0]}x{wh[1]}; at most {MAX_SIDE} pixels a side")
-        if size is None:
-            size = wh
-        elif wh != size:
+        if wh != size:
             raise SourceError(key, f"{p.name} is {wh[0]}x{wh[1]}, 0.png {size[0]}x{size[1]}: one camera per episode")
         bgr = decode(b, cv2.IMREAD_COLOR)
         if bgr is None or bgr.shape[:2] != (wh[1], wh[0]):
             raise SourceError(key, f"{p.name} does not decode (truncated or corrupt)")
         side = folder / f"{i}.jpg"
-        jpg = None
         if is_regular(side):
             cand = read_capped(side, MAX_PNG_BYTES, "images", key)
             same = decode(cand, cv2.IMREAD_COLOR)
             if same is not None and same.shape == bgr.shape and np.array_equal(same, bgr):
-                jpg, kept = cand, kept + 1
-        frames.append(jpg if jpg is not None else encode_jpeg(np.ascontiguousarray(bgr[..., ::-1]), quality))
-    return frames, size, kept
+                yield cand
+                continue
+        yield encode_jpeg(np.ascontiguousarray(bgr[..., ::-1]), quality)
 
 
 # ---------------------------------------------------------------------------------------------- the camera
@@ -478,10 +493,10 @@ def read_episode(source: Source, cfg: dict):
     if zr > MAX_HEIGHT_RANGE_M:
         raise SourceError(key, f"{CONFIG_NPZ}: the nodes span {zr:.2f} m of height; an episode runs on one floor "
                                f"(at most {MAX_HEIGHT_RANGE_M} m)")
-    frames, size, kept = read_frames(folder, len(xyz), int(cfg.get("jpeg_quality", 95)), key)
+    size = frame_names(folder, len(xyz), key)
+    frames = iter_frames(folder, len(xyz), size, int(cfg.get("jpeg_quality", 95)), key)
     camera = camera_from_info(info, size, key)
-    spacing = float((info or {}).get("max_distance_between_images_in_topomap", DEFAULT_INFO[
-        "max_distance_between_images_in_topomap"]))
+    spacing = _real(dict(DEFAULT_INFO, **(info or {})), "max_distance_between_images_in_topomap", key, 1e-3, 100.0)
     xy = xyz[:, :2].copy()
     level = float(xyz[0, 2])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
@@ -505,7 +520,7 @@ def read_episode(source: Source, cfg: dict):
                     "backend": "habitat"},
         "imported": {"format": FORMAT, "scene": source.params["scene"], "agent": int(source.params["agent"]),
                      "glb_path": source.params["glb_path"], "info": info is not None,
-                     "frames_kept_lossless": kept, "navmesh_agent_radius_m": NAVMESH_AGENT_RADIUS_M,
+                     "navmesh_agent_radius_m": NAVMESH_AGENT_RADIUS_M,
                      "frame": "ours (x, y, z) = Habitat (x, -z, y); yaw = Habitat angle about +y + pi/2"},
     }
     if info is not None and "metricnet_episode_id" in info:
