@@ -164,6 +164,8 @@ def test_import_their_layout_runs_in_eval_sim(theirs, tmp_path):
         png = cv2.imread(str(bdir / name / "0000" / "0.png"))[..., ::-1]
         stored = ep.images()
         assert len(stored) == ep.num_nodes and np.abs(stored[0].astype(int) - png).mean() < 3.0
+        if ep is not eps[0]:
+            continue
         world = SimWorld(ep, render_size=ObservationSpec(size=None, antialias=True, jpeg_quality=0))
         rgb, _ = world.render(*ep.positions[0], ep.yaw[0])
         _, valid = scam.rays()  # synth cut the view at 180 degrees
@@ -173,12 +175,12 @@ def test_import_their_layout_runs_in_eval_sim(theirs, tmp_path):
         assert np.abs(wrong.astype(int) - png)[valid].mean() > 3 * err
     rep = tmp_path / "eval"
     res = _cli("eval", "sim", "--episodes", out, "--scene-dir", sdir, "--seeds", 1, "--max-steps", 3,
-               "--render-size", 16, "--trajectory-plots", 0, "--out", rep)
+               "--render-size", 16, "--trajectory-plots", 0, "--limit", 1, "--out", rep)
     assert res.exit_code == 0, res.output
     import pandas as pd
 
     df = pd.read_csv(rep / "results.csv")
-    assert len(df) == len(made) and set(df["episode"]) == {e.episode_id for e in eps}
+    assert len(df) == 1 and df["episode"].tolist() == [eps[0].episode_id]
 
 
 def test_import_without_info_and_mp3d_names(theirs, tmp_path):

@@ -15,7 +15,8 @@ from ..progress import console
 from .common import user_errors
 
 import_app = typer.Typer(help="Import the authors' released checkpoints (NoMaD nomad.pth, MetricNet latest.pth) "
-                              "as run folders.", no_args_is_help=True)
+                              "as run folders, and their Habitat benchmark episodes as a dataset (episodes).",
+                         no_args_is_help=True)
 
 _FILE = typer.Argument(..., help="The released .pth (a plain state dict; read with torch.load(weights_only=True)).")
 _OUT = typer.Option(..., "--out", help="Run folder to write (must not hold a run yet).")

@@ -62,7 +62,6 @@ MAX_TEXT_BYTES = 1 << 20  # scene_config.yaml, a stage config
 MAX_HEIGHT_RANGE_M = 0.25  # an episode spans one floor (their generator keeps paths within 0.05 m)
 MAX_TILT_DEG = 5.0  # their agents only turn about the vertical
 PNG_NAME = re.compile(r"^\d+\.png$")
-EPISODE_NAME = re.compile(r"^\d{4,}$")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 # their evaluator's defaults for an episode without ``info`` (benchmark/evaluator.py)
