@@ -20,12 +20,10 @@ from pathlib import Path
 
 from .progress import console
 
-# Sizes chosen so the demo finishes in about 15 minutes on 2 cores (measured 12.5, 17.8 and 26.7 minutes on three
-# 2-core machines lent to this project: torch's speed varies 2x between them; 18.1 with the traced inference of
-# session 8 on the 26.7-minute machine's type, 17.1 with the 1-epoch MetricNet of session 9, 14.4 on another machine of
-# that type in session 10); `--scale` multiplies
-# the data sizes. Synthetic data is cheap (about 100 frames/s), so the models see many distinct scenes:
-# generalisation to unseen scenes is what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.
+# Sizes chosen so the demo finishes in about 15 minutes on 2 cores (docs/results.md has the measured times; torch's
+# speed varies up to 2x between CPUs of one nominal type); `--scale` multiplies the data sizes. Synthetic data is
+# cheap (about 100 frames/s), so the models see many distinct scenes: generalisation to unseen scenes is what the
+# closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.
 PROFILE = {
     "image_size": "128x96",
     "scalenet_trajectories": 120,
@@ -40,16 +38,15 @@ PROFILE = {
     "metricnav_samples": 8,
     # the closed loop keeps improving with training long after the held-out action loss stops falling (about 8
     # epochs): on 8 unseen episodes x 2 seeds, NoMaD's mean goal fraction 0.15 at 8 epochs, 0.18 at 16, 0.24 at 32
-    # (docs/cpu-recipes.md); 12 is what the demo's 15 minutes hold
+    # (docs/experiments.md); 12 is what the demo's 15 minutes hold
     "nomad_epochs": 12,
     # MetricNet's held-out quality is the same after 1 epoch as after 3 (0.659 vs 0.662 of the mean-phi baseline on
     # 30 unseen scenes; the closed-loop harness 0.95 vs 0.92): the 2 epochs' core time goes to the policies
     "scalenet_epochs": 1,
     "scalenet_strides": "1-5",
 }
-# `metricnet-data demo --profile full`: about 75 minutes on 2 cores (1 h 14 min measured); the README's table.
-# 16 unseen episodes x 3 seeds (the issue's "at least 8 episodes x 3 seeds"), 2x the MetricNet data and 4x the
-# policy data
+# `metricnet-data demo --profile full`: about 75 minutes on 2 cores (docs/results.md). 16 unseen episodes x 3 seeds,
+# 2x the MetricNet data and 4x the policy data
 FULL = dict(PROFILE, scalenet_trajectories=240, policy_trajectories=480, per_scene=2, bench_trajectories=16,
             bench_max_geodesic_m=20.0, seeds=3, guided_seeds=3, metricnav_samples=8, nomad_epochs=10,
             scalenet_epochs=4)
@@ -58,6 +55,14 @@ QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajec
              bench_trajectories=2, bench_per_scene=1, seeds=1, guided_seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
              scalenet_epochs=1)
 PROFILES = {"default": PROFILE, "full": FULL, "quick": QUICK}
+
+# What a demo run shows and what it does not (the README's "Limitations" says the same).
+SHOWS = ("This run exercises every stage (synthetic data, feature caches, MetricNet, NoMaD and FlowNav training, "
+         "closed-loop evaluation, reports) on a CPU without a download.")
+DOES_NOT_SHOW = ("It is not a reproduction of the paper's numbers: CPU recipes trained for minutes on procedural "
+                 "scenes give a MetricNet whose scale works (the oracle harness) and policies that rarely reach a "
+                 "goal, and at 16 runs a cell the table's differences are mostly noise; see the README's "
+                 "Limitations.")
 
 
 @dataclass
@@ -91,7 +96,7 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
         Stage("synth MetricNet data (0.10 m spacing)",
               synth + ["--purpose", "scalenet", "--trajectories", n("scalenet_trajectories"), "--per-scene", p["per_scene"],
                        # strides 1-5 (phi 0.1-0.5 m): the range the benchmark runs at (0.25 m between waypoints);
-                       # with the paper's 1-10 the scale of ambiguous views regresses to ~0.5 m (docs/cpu-recipes.md)
+                       # with the paper's 1-10 the scale of ambiguous views regresses to ~0.5 m (docs/experiments.md)
                        "--set", f"labels.strides={p['scalenet_strides']}",
                        "--seed", 0, "--out", d / "sim-scalenet"], d / "sim-scalenet" / "manifest.json"),
         Stage("synth policy data (0.25 m spacing)",
@@ -181,6 +186,7 @@ def run_demo(out: str | Path = "demo-out", workers: int = 2, fresh: bool = False
     console.print(f"{total / 60:.1f} min in all. Start here: {page}", highlight=False)
     for label, path in _where(out):
         console.print(f"  {label:<34} {path}", highlight=False)
+    console.print(f"{SHOWS} {DOES_NOT_SHOW}", highlight=False)
     return 0
 
 
@@ -262,6 +268,7 @@ def _write_index(out: Path, stages: list[Stage], total: float) -> Path:
         "<!doctype html><html><head><meta charset='utf-8'><title>metricnet-data demo</title>"
         "<style>body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto}td,th{border:1px solid #ccc;"
         "padding:4px 8px}table{border-collapse:collapse}</style></head><body><h1>metricnet-data demo</h1>"
+        f"<p>{html.escape(SHOWS)} {html.escape(DOES_NOT_SHOW)}</p>"
         f"<p>Total {total / 60:.1f} min.</p><table><tr><th>stage</th><th>status</th><th>time</th></tr>{rows}</table>"
         f"{table}<h2>Reports</h2><ul>{''.join(links)}</ul></body></html>"
     )

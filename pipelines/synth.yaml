@@ -42,7 +42,7 @@ plan_tries: 10
 procedural: {}              # overrides of the generator's parameters (sim/scenes.py DEFAULT_PARAMS)
 purposes:
   # MetricNet data: half the paths geodesic (straight runs along walls), half clearance-keeping (curves), so the
-  # path's shape says nothing about its scale and the network must read it from the image (docs/cpu-recipes.md)
+  # path's shape says nothing about its scale and the network must read it from the image (docs/experiments.md)
   scalenet: {spacing_m: 0.10, nav: {path_cost: mixed}}
   policy: {spacing_m: 0.25}
   # the paper's benchmark: plain geodesic shortest paths for a 0.17 m robot (no margin, no smoothing),

@@ -119,7 +119,7 @@ def main(out: Path) -> None:
     # resume under torchrun: stopped after step 3 (checkpoint every step), resumed, vs not stopped
     run(out, "whole-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1)
     # rank 0 takes 2 s to write each checkpoint: stopped at step 3, the resume right after must find step 3 on
-    # every rank (session 10: rank 1 resumed from step 2 while rank 0 still wrote step 3, and the job hung)
+    # every rank (otherwise rank 1 can resume from step 2 while rank 0 still writes step 3, and the job hangs)
     run(out, "cut-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1, stop_at=3, slow_save=2.0)
     run(out, "cut-nomad", "nomad", 4 * B, epochs=2, checkpoint_every_steps=1, resume=True)
     import torch.distributed as tdist

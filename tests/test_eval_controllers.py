@@ -165,7 +165,7 @@ class _Straight:
 def test_context_frames_are_spaced_like_the_waypoints_as_in_training(control):
     """Training's context frames are t - c * stride: spaced like the waypoints. The loop keeps that: under position
     control (1 m a step at 0.25 m per waypoint) a frame at every waypoint passed; under velocity control
-    (0.05 m a step) frames picked 0.25 m apart from the history. ``context="steps"`` is the former loop."""
+    (0.05 m a step) frames picked 0.25 m apart from the history. ``context="steps"`` is the ablation."""
     from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
     from metricnet_data.evaluation.episodes import Episode
 
@@ -180,7 +180,7 @@ def test_context_frames_are_spaced_like_the_waypoints_as_in_training(control):
     assert np.allclose(np.diff(last), 0.25, atol=0.051), pol.seen  # 0.25 m apart, the newest last
     old = _Straight()
     run_episode(ep, _Corridor(), topo, cond, LoopConfig(max_steps=steps, context="steps"), seed=0, policy=old)
-    gap = 1.0 if control == "position" else 0.05  # the former loop: one frame per control step
+    gap = 1.0 if control == "position" else 0.05  # context="steps": one frame per control step
     assert np.allclose(np.diff(old.seen[-1]), gap, atol=0.051), old.seen
 
 

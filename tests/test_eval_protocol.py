@@ -1,4 +1,4 @@
-"""The benchmark's protocol choices as the paper runs it (issue 11); docs/benchmark.md says why for each."""
+"""The benchmark's protocol choices as the paper runs it; docs/benchmark.md says why for each."""
 
 from __future__ import annotations
 
@@ -337,7 +337,7 @@ def test_paper_table_layout_labels_and_missing_cells(tmp_path):
 
 
 def test_old_reports_combine_with_honest_names(tmp_path):
-    """Rows from before issue 11: 'navidiffusor' was MetricNav without its goal terms, on simulator depth."""
+    """Rows of protocol 1: 'navidiffusor' was MetricNav without its goal terms, on simulator depth."""
     import json
 
     from metricnet_data.evaluation.report import combine_reports

@@ -1,4 +1,4 @@
-"""Hostile and careless input (issue 12): every case an adversarial run found, each failing on the old code."""
+"""Hostile and careless input: every case an adversarial review found, each with a test that fails without its guard."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """MetricNet on scenes it never saw: the CPU recipe, trained through the CLI as a user would, beats the mean-phi
-baseline on the held-out scenes' segments (issue 10's ranking test; no wall-clock assertion).
+baseline on the held-out scenes' segments (a ranking test; no wall-clock assertion).
 
 The data: procedural scenes from `synth --purpose scalenet` (mixed path shapes, strides 1-5 as the demo), split by
 scene; frozen Lite0 features from the wheel; the `scalenet-cpu` recipe for a few epochs."""

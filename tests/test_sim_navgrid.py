@@ -104,7 +104,7 @@ def test_paths_over_a_step_are_rejected():
 
 
 def test_geodesic_paths_hug_the_clearance_limit_clearance_paths_keep_room():
-    """Benchmark episodes: plain geodesic shortest paths for the bare 0.17 m radius (issue 11); training paths
+    """Benchmark episodes: plain geodesic shortest paths for the bare 0.17 m radius; training paths
     keep their clearance preference, an explicit option (nav.path_cost)."""
     from metricnet_data.sim.navgrid import BENCHMARK_NAV, NavGrid
 

@@ -2,7 +2,7 @@
 # (installed with the package). Deviations from train/nomad.yaml: Lite0 frozen and cached (to stride 16) instead
 # of a B0 trained from scratch, the goal fused late (current and goal feature maps side by side) instead of at
 # pixel level, no depth token (none installs with the package), a smaller transformer and U-Net; flow
-# matching with 10 Euler steps as the paper. See docs/cpu-recipes.md and models/feature_policy.py.
+# matching with 10 Euler steps as the paper. See docs/experiments.md and models/feature_policy.py.
 kind: flownav
 model:
   image_size: 128              # unused with features
@@ -19,7 +19,7 @@ model:
   alpha: 2.0e-3               # distance-loss weight: 1e-4 (the paper) leaves the distance head at chance in a CPU run
   use_depth: false            # no depth token without depth weights (pass --weights-depth and set true)
   # Lite0 stopped at stride 16 (112 ch, 8x6 cells) and the goal fused by convolutions: against the trunk's 4x3
-  # cells with a 1x1 fusion, a held-out path error 0.70 vs 0.84 of going straight's 0.91 (docs/cpu-recipes.md)
+  # cells with a 1x1 fusion, a held-out path error 0.70 vs 0.84 of going straight's 0.91 (docs/experiments.md)
   features: {encoder: lite0, input_size: [128, 96], layer: stride16, goal_fusion: conv, obs_channels: 32,
              goal_channels: 64}
 data:

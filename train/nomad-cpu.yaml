@@ -1,7 +1,7 @@
 # NoMaD for CPUs (the demo, tests): the paper's structure on cached, frozen ImageNet EfficientNet-Lite0 features
 # (installed with the package). Deviations from train/nomad.yaml: Lite0 frozen and cached (to stride 16) instead
 # of a B0 trained from scratch, the goal fused late (current and goal feature maps side by side) instead of at
-# pixel level, a smaller transformer and U-Net. See docs/cpu-recipes.md and models/feature_policy.py.
+# pixel level, a smaller transformer and U-Net. See docs/experiments.md and models/feature_policy.py.
 kind: nomad
 model:
   image_size: 128              # unused with features
@@ -17,7 +17,7 @@ model:
   num_steps: 10
   alpha: 2.0e-3               # distance-loss weight: 1e-4 (the paper) leaves the distance head at chance in a CPU run
   # Lite0 stopped at stride 16 (112 ch, 8x6 cells) and the goal fused by convolutions: against the trunk's 4x3
-  # cells with a 1x1 fusion, a held-out path error 0.70 vs 0.84 of going straight's 0.91 (docs/cpu-recipes.md)
+  # cells with a 1x1 fusion, a held-out path error 0.70 vs 0.84 of going straight's 0.91 (docs/experiments.md)
   features: {encoder: lite0, input_size: [128, 96], layer: stride16, goal_fusion: conv, obs_channels: 32,
              goal_channels: 64}
 data:

@@ -3,7 +3,7 @@
 # Lite0 instead of B0 (its trunk frozen and cached, its 1x1 head trained from the pretrained values), the frame
 # at its own 4:3 size (128x96 -> 4 x 3 tokens) instead of a 224 square, no depth tokens (no depth weights
 # install with the package; pass --weights-depth with a B0 recipe for them), a smaller transformer, and a
-# log-phi loss (errors relative to the scale). See docs/cpu-recipes.md.
+# log-phi loss (errors relative to the scale). See docs/experiments.md.
 kind: scalenet
 model:
   image_size: 128              # unused with features (the feature input size is below)
@@ -34,5 +34,5 @@ train:
   workers: 0
   # noise on the input waypoints, sigma ~ U(0, 0.1) per sample: the closed loop feeds a policy's (or the expert's)
   # waypoints, not recorded paths; measured on the demo benchmark (oracle policy, position control, 8 unseen
-  # episodes): 0.95 of the topomap with it, 0.76 without (docs/cpu-recipes.md)
+  # episodes): 0.95 of the topomap with it, 0.76 without (docs/experiments.md)
   waypoint_noise: 0.1

@@ -133,7 +133,7 @@ class LoopConfig:
     record_path: bool = True
     # the context frames: "distance" (default) = the 4 frames the robot saw at the last step's waypoint spacing
     # apart along its path (training's context frames are spaced as its waypoints: t - c * stride), a frame
-    # rendered at every executed waypoint; "steps" = the frames of the last 4 control steps (the former loop)
+    # rendered at every executed waypoint; "steps" = the frames of the last 4 control steps (an ablation)
     context: str = "distance"
     # where mesh scenes may be read from (``eval sim --scene-dir``): a benchmark episode names its scene file, and a
     # crafted one could name any file; None: procedural scenes only

@@ -33,7 +33,7 @@ from ..store.layout import atomic_write_bytes, atomic_write_json
 from .closed_loop import ORACLES
 
 KEY = ["policy", "guidance", "scale", "control", "target_index", "depth", "plan", "mode", "episode", "seed"]
-PROTOCOL = 2  # rows written since the benchmark follows the paper (issue 11); older rows are read compatibly
+PROTOCOL = 2  # rows of the paper's benchmark protocol (docs/benchmark.md); rows of protocol 1 are read compatibly
 PAPER_COLUMNS = ("NoMaD", "FlowNav", "NaviDiffusor", "MetricNav")
 PAPER_ROWS = (("velocity", "Vel. control"), ("position", "Pos. control"))
 KIND_NAMES = {"nomad": "NoMaD", "flownav": "FlowNav", "oracle": "oracle"}

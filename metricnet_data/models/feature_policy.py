@@ -14,7 +14,7 @@ pixels are gone, so the CPU recipes fuse late, at the feature-map level; this is
   two 3x3 convolutions (``goal_fusion: conv``: a cell compares its neighbourhood in both frames, which is how
   the goal's direction shows), flattened and projected;
 * ``layer``: the cached Lite0 layer, ``trunk`` (320 channels at 1/32: 4x3 cells at 128x96) or ``stride16``
-  (112 at 1/16: 8x6 cells), see docs/cpu-recipes.md for what each gives;
+  (112 at 1/16: 8x6 cells), see docs/experiments.md for what each gives;
 * the rest is NoMaD's: transformer with goal masking, the distance head, the 1-D U-Net and DDPM (NoMaD) or flow
   matching (FlowNav, with no depth token unless depth weights are given).
 """

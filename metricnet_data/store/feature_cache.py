@@ -22,7 +22,7 @@ FEATURE_VERSION = 1
 
 # the cacheable Lite0 layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the input
 # of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid (8x6 cells
-# at 128x96 instead of 4x3), which the policies need to see where things are (docs/cpu-recipes.md); "stage6" stops
+# at 128x96 instead of 4x3), which the policies need to see where things are (docs/experiments.md); "stage6" stops
 # after stage 6 (block 14): 192 channels at 1/32, the input of Lite0's last block (a MetricNet that fine-tunes it)
 LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16), "stage6": (15, 192, 32)}
 

@@ -34,7 +34,7 @@ TRAIN_DEFAULTS = {
     "init_head_bias_to_mean": True,  # MetricNet: start the head at the training-set mean phi
     # MetricNet: Gaussian noise on the normalised input waypoints while training, its sigma drawn per sample
     # from U(0, waypoint_noise) (mean step 1 units). A policy's waypoints are not a recorded path: without it the
-    # network reads the scale off the path's fine texture (docs/cpu-recipes.md). 0 = off.
+    # network reads the scale off the path's fine texture (docs/experiments.md). 0 = off.
     "waypoint_noise": 0.0,
     "workers": 0,
 }
