@@ -263,11 +263,12 @@ def _write_index(out: Path, stages: list[Stage], total: float) -> Path:
                 "reports/run-scalenet/index.html", "reports/run-nomad/index.html", "reports/run-flownav/index.html"]:
         if (out / rel).exists():
             links.append(f'<li><a href="{rel}">{rel}</a></li>')
+    from .report.html import CSS
+
     page = out / "index.html"
     page.write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>metricnet-data demo</title>"
-        "<style>body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto}td,th{border:1px solid #ccc;"
-        "padding:4px 8px}table{border-collapse:collapse}</style></head><body><h1>metricnet-data demo</h1>"
+        f"<style>{CSS}</style></head><body><h1>metricnet-data demo</h1>"
         f"<p>{html.escape(SHOWS)} {html.escape(DOES_NOT_SHOW)}</p>"
         f"<p>Total {total / 60:.1f} min.</p><table><tr><th>stage</th><th>status</th><th>time</th></tr>{rows}</table>"
         f"{table}<h2>Reports</h2><ul>{''.join(links)}</ul></body></html>"

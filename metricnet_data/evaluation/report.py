@@ -534,8 +534,16 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
             md_parts.append(f"\n![{mode}]({png.name})\n")
             html_parts.append(f"<p><img src='{png.name}'></p>")
     if boxplots(df, out / "boxplots.png"):
-        md_parts.append("\n![navigation and exploration](boxplots.png)\n")
-        html_parts.append("<h2>Navigation and exploration</h2><p><img src='boxplots.png'></p>")
+        has = {m for m in ("navigation", "exploration") if (df["mode"] == m).any()}
+        if len(has) == 2:  # the paper's figure: both panels side by side
+            md_parts.append("\n## Navigation and exploration\n\n![navigation and exploration](boxplots.png)\n")
+            html_parts.append("<h2>Navigation and exploration</h2><p><img src='boxplots.png'></p>")
+        else:  # one panel only: its box plot is above, so say what is missing instead of showing it twice
+            missing = ({"navigation", "exploration"} - has).pop()
+            line = (f"This run has no {missing} mode, so the paper's two-panel figure has one panel, shown above "
+                    f"(`eval sim --mode navigation --mode exploration` runs both).")
+            md_parts.append("\n## Navigation and exploration\n\n" + line + "\n")
+            html_parts.append(f"<h2>Navigation and exploration</h2><p class='note'>{html.escape(line)}</p>")
     for f in trajectory_figs or []:
         md_parts.append(f"\n![trajectory]({f})\n")
         html_parts.append(f"<p><img src='{html.escape(f)}'></p>")
@@ -544,9 +552,11 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
     body = "".join(html_parts)
     atomic_write_bytes(out / "table.html", f"<html><body>{body}</body></html>".encode())
     settings_html = html.escape(json.dumps(settings, indent=2, default=str))
+    from ..report.html import CSS
+
     atomic_write_bytes(out / "index.html", (
-        "<html><head><meta charset='utf-8'><title>metricnet-data eval sim</title>"
-        "<style>img{max-width:100%;height:auto}pre{white-space:pre-wrap}</style></head><body>"
+        "<!doctype html><html><head><meta charset='utf-8'><title>metricnet-data eval sim</title>"
+        f"<style>{CSS}pre{{white-space:pre-wrap;text-align:left}}</style></head><body>"
         f"<h1>Closed-loop simulation benchmark</h1>{body}<h2>Settings</h2><pre>{settings_html}</pre>"
         "<p>Raw results: <a href='results.csv'>results.csv</a>, <a href='results.json'>results.json</a></p>"
         "</body></html>").encode())
