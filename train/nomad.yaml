@@ -44,7 +44,7 @@ data:
   weights: null
   loader: {}                  # e.g. {negative_prob: 0.05}
 train:
-  epochs: 100                 # official: 100 (we had 30, FlowNav's count)
+  epochs: 100                 # the official recipe's count
   batch_size: 256
   lr: 1.0e-4
   weight_decay: 0.01
