@@ -77,7 +77,7 @@ def test_every_command_and_flag_a_page_names_exists(page):
             words = shlex.split(tail, comments=True)
         except ValueError:
             words = tail.split()
-        if not words or words[0].startswith(("--", "[", "<", "{", "...")) or words[0] in ("...", "X"):
+        if not words or words[0].startswith(("--", "[", "<", "{", "...")) or words[0].isupper():
             if words and words[0].startswith("--") and words[0] not in TREE[()]:
                 problems.append(f"{line}: {words[0]} is not an option of metricnet-data")
             continue
@@ -87,7 +87,7 @@ def test_every_command_and_flag_a_page_names_exists(page):
             continue
         cmd = TREE[path]
         children = [p for p in TREE if len(p) == len(path) + 1 and p[:len(path)] == path]
-        if children and rest and rest[0].startswith("{"):  # `ingest {recon,scand,...} SRC ...`: any of them
+        if children and rest and (rest[0].startswith("{") or rest[0].isupper()):  # `ingest SOURCE SRC`: any of them
             cmd = set().union(*(TREE[c] for c in children))
         is_group = any(len(p) > len(path) and p[:len(path)] == path for p in TREE)
         if is_group and rest and re.fullmatch(r"[a-z][a-z0-9-]*", rest[0]):
