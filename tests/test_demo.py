@@ -1,5 +1,6 @@
 """The README's first command, at tiny sizes: every stage runs as the CLI command a user would type."""
 
+import html
 import json
 
 from metricnet_data.demo import run_demo
@@ -12,7 +13,10 @@ def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
     assert run_demo(out, workers=1, quick=True) == 0
     stages = json.loads((out / "demo.json").read_text())
     assert stages and all(s["status"].startswith("ok") for s in stages), stages
-    assert (out / "index.html").exists()
+    from metricnet_data.demo import DOES_NOT_SHOW, SHOWS
+
+    index = (out / "index.html").read_text()  # says what the run shows and does not, as the README does
+    assert html.escape(SHOWS) in index and html.escape(DOES_NOT_SHOW) in index
     table = (out / "eval" / "all" / "table.md").read_text()
     for column in ("oracle (oracle scale)", "oracle (MetricNet)", "NoMaD (v_max/f)", "NoMaD (MetricNet)",
                    "FlowNav (v_max/f)", "FlowNav (MetricNet)", "MetricNav (sim depth) (MetricNet)"):

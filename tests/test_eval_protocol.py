@@ -336,6 +336,23 @@ def test_paper_table_layout_labels_and_missing_cells(tmp_path):
     assert (tmp_path / "boxplots.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_the_report_page_has_the_reports_style_and_shows_each_box_plot_once(tmp_path):
+    """Navigation only: the two-panel section says exploration is missing instead of repeating the navigation box
+    plot; both modes: the paper's two-panel figure. The page uses the reports' style sheet."""
+    from metricnet_data.evaluation.report import write_report
+    from metricnet_data.report.html import CSS
+
+    nav = [_row("nomad", "none", c, frac=0.4) for c in ("velocity", "position")]
+    write_report(tmp_path / "nav", nav, {})
+    page = (tmp_path / "nav" / "index.html").read_text()
+    assert CSS in page
+    assert page.count("boxplot_navigation.png") == 1 and "boxplots.png" not in page
+    assert "no exploration mode" in page
+    write_report(tmp_path / "both", nav + [_row("nomad", "none", "position", mode="exploration")], {})
+    page = (tmp_path / "both" / "index.html").read_text()
+    assert page.count("boxplots.png") == 1 and "no exploration mode" not in page
+
+
 def test_old_reports_combine_with_honest_names(tmp_path):
     """Rows of protocol 1: 'navidiffusor' was MetricNav without its goal terms, on simulator depth."""
     import json
