@@ -1,5 +1,23 @@
-"""The scene type (``Scene``: a z-up triangle mesh in metres with one RGB colour per face and the spec that
-re-creates it) and ``MeshBuilder``, the boxes-and-quads builder the procedural generator draws with."""
+"""The scene type (``Scene``: a z-up triangle mesh in metres with one RGB colour per face, optional textures, and
+the spec that re-creates it) and ``MeshBuilder``, the boxes-and-quads builder the procedural generator draws with.
+
+Textures (all optional; a Scene without them is *untextured*: rendered with lit flat face colours, and its digest
+is that of the colours and geometry alone):
+
+- ``Scene.materials``: list of ``Material``.
+- ``Scene.face_material``: (F,) int32, an index into ``materials`` per face, -1 = no material.
+- ``Scene.face_uv``: (F, 3, 2) float32 texture coordinates of each face's three corners, in glTF's convention
+  (u to the right, v *down*: (0, 0) is the top-left corner of the image, (1, 1) the bottom-right; values outside
+  [0, 1] repeat, clamp or mirror by the material's wrap modes).
+- ``Scene.face_vertex_colors``: (F, 3, 3) uint8 RGB of each face's three corners (glTF COLOR_0), interpolated
+  across the face.
+
+A Scene with any of the three arrays is *textured*: rendered unlit (photographic textures carry their own
+lighting, as in Habitat). A face's colour at a point is ``factor * texture(uv) * vertex colour``, each term
+present only where the face has it (a material without an image contributes its factor; a face with neither a
+material nor vertex colours shows its ``face_colors`` entry). ``face_colors`` always holds one representative
+colour per face (fallback, navigable-grid code, exports to formats without textures).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +27,79 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# glTF sampler wrap modes
+REPEAT, CLAMP_TO_EDGE, MIRRORED_REPEAT = 10497, 33071, 33648
+WRAP_MODES = (REPEAT, CLAMP_TO_EDGE, MIRRORED_REPEAT)
+
+
+@dataclass
+class Material:
+    """A glTF-style base-colour material.
+
+    ``image``: (H, W, 3) or (H, W, 4) uint8 base-colour texture (sRGB values, row 0 = v 0 = the top), or None.
+    ``factor``: baseColorFactor RGBA in [0, 1], multiplied with the texture (alpha is kept, not blended).
+    ``wrap_s`` / ``wrap_t``: wrap mode along u / v, one of REPEAT (10497), CLAMP_TO_EDGE (33071),
+    MIRRORED_REPEAT (33648).
+    ``uv_transform``: (3, 3) float64 matrix applied to (u, v, 1) before wrapping (KHR_texture_transform:
+    ``T(offset) @ R(rotation) @ S(scale)``; identity when absent).
+    ``texcoord``: which TEXCOORD_n set the face UVs were read from (informational; written back on export).
+    ``name``: free text.
+    """
+
+    image: np.ndarray | None = None
+    factor: tuple = (1.0, 1.0, 1.0, 1.0)
+    wrap_s: int = REPEAT
+    wrap_t: int = REPEAT
+    uv_transform: np.ndarray = field(default_factory=lambda: np.eye(3))
+    texcoord: int = 0
+    name: str = ""
+
+    def __post_init__(self):
+        if self.image is not None:
+            img = np.asarray(self.image)
+            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] not in (3, 4) or min(img.shape[:2]) < 1:
+                raise ValueError(f"material image must be (H, W, 3|4) uint8, got {img.shape} {img.dtype}")
+            self.image = np.ascontiguousarray(img)
+        f = np.asarray(self.factor, dtype=np.float64).reshape(-1)
+        if len(f) == 3:
+            f = np.r_[f, 1.0]
+        if len(f) != 4 or not np.all(np.isfinite(f)):
+            raise ValueError(f"material factor must be RGBA, got {self.factor!r}")
+        self.factor = tuple(float(x) for x in np.clip(f, 0.0, 1.0))
+        for w in (self.wrap_s, self.wrap_t):
+            if int(w) not in WRAP_MODES:
+                raise ValueError(f"wrap mode must be one of {WRAP_MODES}, got {w!r}")
+        self.wrap_s, self.wrap_t = int(self.wrap_s), int(self.wrap_t)
+        t = np.asarray(self.uv_transform, dtype=np.float64)
+        if t.shape != (3, 3) or not np.all(np.isfinite(t)):
+            raise ValueError("material uv_transform must be a finite 3x3 matrix")
+        self.uv_transform = t
+        self.texcoord = int(self.texcoord)
+
+    @staticmethod
+    def texture_transform(offset=(0.0, 0.0), rotation: float = 0.0, scale=(1.0, 1.0)) -> np.ndarray:
+        """The 3x3 UV matrix of KHR_texture_transform (offset, rotation in radians, scale)."""
+        c, s = math.cos(rotation), math.sin(rotation)
+        t = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+        r = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        return t @ r @ np.diag([float(scale[0]), float(scale[1]), 1.0])
+
+    def mean_color(self) -> np.ndarray:
+        """(3,) float64 RGB 0..255: the mean texture colour times the factor (the face colour of textured faces)."""
+        base = np.asarray(self.factor[:3]) * 255.0
+        if self.image is None:
+            return base
+        return self.image[..., :3].reshape(-1, 3).mean(axis=0) * np.asarray(self.factor[:3])
+
+    def digest_into(self, h) -> None:
+        h.update(repr((self.factor, self.wrap_s, self.wrap_t, self.texcoord)).encode())
+        h.update(np.ascontiguousarray(self.uv_transform, dtype=np.float64).tobytes())
+        if self.image is None:
+            h.update(b"no-image")
+        else:
+            h.update(repr(self.image.shape).encode())
+            h.update(self.image.tobytes())
+
 
 @dataclass
 class Scene:
@@ -17,6 +108,35 @@ class Scene:
     face_colors: np.ndarray  # (F, 3) uint8 RGB
     spec: dict = field(default_factory=dict)
     name: str = ""
+    face_uv: np.ndarray | None = None  # (F, 3, 2) float32 corner UVs (glTF convention, v down)
+    face_material: np.ndarray | None = None  # (F,) int32 index into materials, -1 = none
+    face_vertex_colors: np.ndarray | None = None  # (F, 3, 3) uint8 corner RGB
+    materials: list = field(default_factory=list)  # list[Material]
+
+    def __post_init__(self):
+        n = len(self.faces)
+        if self.face_uv is not None:
+            self.face_uv = np.ascontiguousarray(self.face_uv, dtype=np.float32)
+            if self.face_uv.shape != (n, 3, 2):
+                raise ValueError(f"face_uv must be ({n}, 3, 2), got {self.face_uv.shape}")
+        if self.face_material is not None:
+            self.face_material = np.ascontiguousarray(self.face_material, dtype=np.int32)
+            if self.face_material.shape != (n,):
+                raise ValueError(f"face_material must be ({n},), got {self.face_material.shape}")
+            if n and (self.face_material.min() < -1 or self.face_material.max() >= len(self.materials)):
+                raise ValueError(f"face_material indices must be -1 or below {len(self.materials)} materials")
+        if self.face_vertex_colors is not None:
+            self.face_vertex_colors = np.ascontiguousarray(self.face_vertex_colors, dtype=np.uint8)
+            if self.face_vertex_colors.shape != (n, 3, 3):
+                raise ValueError(f"face_vertex_colors must be ({n}, 3, 3), got {self.face_vertex_colors.shape}")
+        if self.face_material is not None and self.face_uv is None and any(
+                m.image is not None for m in self.materials):
+            raise ValueError("a scene with textured materials needs face_uv")
+
+    @property
+    def textured(self) -> bool:
+        """True when the scene carries UVs, materials or vertex colours (rendered unlit)."""
+        return self.face_uv is not None or self.face_material is not None or self.face_vertex_colors is not None
 
     @property
     def bounds(self) -> np.ndarray:
@@ -44,6 +164,12 @@ class Scene:
         h = hashlib.sha256()
         for a in (self.vertices[self.faces].astype(np.float32), self.face_colors):  # independent of vertex sharing
             h.update(np.ascontiguousarray(a).tobytes())
+        if self.textured:  # untextured scenes keep the digest of geometry and colours alone
+            for tag, a in ((b"uv", self.face_uv), (b"mat", self.face_material), (b"vc", self.face_vertex_colors)):
+                h.update(tag)
+                h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+            for m in self.materials:
+                m.digest_into(h)
         return h.hexdigest()[:16]
 
 
@@ -62,21 +188,87 @@ BOX_FACES = np.array([
 
 
 class MeshBuilder:
-    """Collects triangles with colours; every piece is a closed solid or a one-sided quad."""
+    """Collects triangles with colours; every piece is a closed solid or a one-sided quad.
+
+    Textured pieces: register a ``Material`` with ``material(m) -> index``, then draw with ``textured_quad`` /
+    ``textured_box`` (UVs in metres: one texture repeat per ``tile_m`` metres) or ``add(..., uv=, material=)``.
+    ``scene(spec, name)`` returns the Scene (textured when any textured piece was drawn; untextured pieces of a
+    textured scene get material -1 and show their flat colour, unlit). ``build()`` returns the bare
+    (vertices, faces, face colours).
+    """
 
     def __init__(self):
         self.verts: list[np.ndarray] = []
         self.faces: list[np.ndarray] = []
         self.colors: list[np.ndarray] = []
+        self.uvs: list[np.ndarray | None] = []  # per piece: (f, 3, 2) corner UVs or None
+        self.mats: list[int] = []  # per piece: material index or -1
+        self.materials: list[Material] = []
+        self._mat_color: list[np.ndarray] = []
         self.n = 0
 
-    def add(self, v: np.ndarray, f: np.ndarray, color) -> None:
+    def material(self, m: Material) -> int:
+        """Register a material (the same object twice gives the same index); returns its index."""
+        for i, have in enumerate(self.materials):
+            if have is m:
+                return i
+        self.materials.append(m)
+        self._mat_color.append(m.mean_color())
+        return len(self.materials) - 1
+
+    def add(self, v: np.ndarray, f: np.ndarray, color, uv: np.ndarray | None = None, material: int = -1) -> None:
+        """Vertices (V, 3), faces (f, 3) local indices, colour (3,) or (f, 3); optional per-vertex UVs (V, 2) and
+        a material index. ``color=None`` with a material uses the material's mean colour."""
+        if color is None:
+            if material < 0:
+                raise ValueError("a piece without a material needs a colour")
+            color = self._mat_color[material]
         c = np.asarray(color, dtype=np.float64).reshape(-1, 3)
         c = np.broadcast_to(c, (len(f), 3)) if len(c) == 1 else c
+        if material >= len(self.materials) or material < -1:
+            raise ValueError(f"material index {material} out of range ({len(self.materials)} registered)")
         self.verts.append(v)
         self.faces.append(f + self.n)
         self.colors.append(np.clip(np.rint(c), 0, 255).astype(np.uint8))
+        self.uvs.append(None if uv is None else np.asarray(uv, dtype=np.float32)[f])
+        self.mats.append(int(material))
         self.n += len(v)
+
+    def textured_quad(self, origin, u_edge, v_edge, material: int, tile_m=1.0, uv_offset=(0.0, 0.0),
+                      color=None) -> None:
+        """A one-sided parallelogram textured like a picture: ``origin`` is the image's top-left corner,
+        ``u_edge`` runs to the right and ``v_edge`` down as seen from the front (the front normal is
+        ``v_edge x u_edge``; triangles wind counter-clockwise seen from there). UVs are in metres: one texture
+        repeat per ``tile_m`` metres (a number or (along u, along v)), starting at ``uv_offset``."""
+        o, eu, ev = (np.asarray(a, dtype=np.float64) for a in (origin, u_edge, v_edge))
+        su, sv = np.broadcast_to(np.asarray(tile_m, dtype=np.float64), (2,))
+        v = np.stack([o, o + eu, o + eu + ev, o + ev])
+        lu, lv = np.linalg.norm(eu) / su, np.linalg.norm(ev) / sv
+        uv = np.array([[0.0, 0.0], [lu, 0.0], [lu, lv], [0.0, lv]]) + np.asarray(uv_offset, dtype=np.float64)
+        self.add(v, np.array([[0, 2, 1], [0, 3, 2]], np.int64), color, uv=uv, material=material)
+
+    def textured_box(self, lo, hi, material: int, yaw: float = 0.0, tile_m=1.0, color=None) -> None:
+        """An axis-aligned box (turned by ``yaw`` about its centre), each face a ``textured_quad`` seen from
+        outside: sides upright (image top at the box top), the top with image right = +x and up = +y, the bottom
+        with right = +x seen from below. ``tile_m``: metres per texture repeat."""
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        s = hi - lo
+        ex, ey, ez = np.array([s[0], 0, 0]), np.array([0, s[1], 0]), np.array([0, 0, s[2]])
+        quads = [  # (top-left corner, right, down) seen from outside
+            (lo + ey + ez, -ey, -ez),  # x = lo
+            (lo + ex + ez, ey, -ez),  # x = hi
+            (lo + ez, ex, -ez),  # y = lo
+            (lo + ex + ey + ez, -ex, -ez),  # y = hi
+            (lo, ex, ey),  # z = lo (bottom)
+            (lo + ey + ez, ex, -ey),  # z = hi (top)
+        ]
+        if yaw:
+            c = 0.5 * (lo + hi)
+            cs, sn = math.cos(yaw), math.sin(yaw)
+            rz = np.array([[cs, -sn, 0.0], [sn, cs, 0.0], [0.0, 0.0, 1.0]])
+            quads = [(c + rz @ (o - c), rz @ eu, rz @ ev) for o, eu, ev in quads]
+        for o, eu, ev in quads:
+            self.textured_quad(o, eu, ev, material, tile_m=tile_m, color=color)
 
     def box(self, lo, hi, color, yaw: float = 0.0) -> None:
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
@@ -128,3 +320,18 @@ class MeshBuilder:
     def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         v = np.concatenate(self.verts).astype(np.float32).astype(np.float64)  # float32-exact: glb round trip
         return v, np.concatenate(self.faces), np.concatenate(self.colors)
+
+    @property
+    def textured(self) -> bool:
+        return any(u is not None for u in self.uvs) or any(m >= 0 for m in self.mats)
+
+    def scene(self, spec: dict | None = None, name: str = "") -> Scene:
+        """The Scene of everything drawn (untextured, exactly as ``Scene(*build())``, when nothing is textured)."""
+        v, f, c = self.build()
+        if not self.textured:
+            return Scene(v, f, c, spec=dict(spec or {}), name=name)
+        uv = np.concatenate([np.zeros((len(fa), 3, 2), np.float32) if u is None else u
+                             for u, fa in zip(self.uvs, self.faces)])
+        mat = np.concatenate([np.full(len(fa), m, np.int32) for m, fa in zip(self.mats, self.faces)])
+        return Scene(v, f, c, spec=dict(spec or {}), name=name, face_uv=uv, face_material=mat,
+                     materials=list(self.materials))

@@ -3,7 +3,8 @@
 This module is the front door (``load_scene``, ``find_scene_files``, ``export_procedural``); the scene type is in
 ``scene_mesh``, the generator in ``procedural``, glTF reading and writing in ``gltf``.
 
-Every ``Scene`` is z-up in metres (x, y on the floor, z up), with one RGB colour per triangle. glTF files are
+Every ``Scene`` is z-up in metres (x, y on the floor, z up), with one RGB colour per triangle and optionally
+textures (UVs, materials, vertex colours; see ``scene_mesh``). glTF files are
 y-up (Habitat's convention too); ``load_scene`` turns them into z-up with (x, y, z) = (x_gl, -z_gl, y_gl) and
 ``export_glb`` writes the inverse, so procedural scenes round-trip through the same loader as real scans.
 
@@ -21,7 +22,7 @@ import numpy as np
 # the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
 from .gltf import ZUP_FROM_YUP, export_glb, face_colors_of, load_glb
 from .procedural import DEFAULT_PARAMS, GENERATOR, generate_scene  # noqa: F401
-from .scene_mesh import BOX_CORNERS, BOX_FACES, MeshBuilder, Scene
+from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
 
 # their names before the split (tests build meshes with them)
 _BOX_CORNERS, _BOX_FACES, _Builder, _ZUP_FROM_YUP, _load_glb = BOX_CORNERS, BOX_FACES, MeshBuilder, ZUP_FROM_YUP, load_glb
