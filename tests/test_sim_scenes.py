@@ -1,5 +1,3 @@
-import warnings
-
 import numpy as np
 import pytest
 import trimesh
@@ -49,17 +47,15 @@ def test_dataset_layouts(tmp_path):
         find_scene_files("mp3d", tmp_path / "nope")
 
 
-def test_textures_that_cannot_be_decoded_fall_back_with_a_warning(tmp_path):
+def test_materials_without_a_texture_give_their_plain_colour(tmp_path):
     box = trimesh.creation.box((2.0, 3.0, 1.0))
     mat = trimesh.visual.material.PBRMaterial(baseColorFactor=[200, 100, 50, 255])
     box.visual = trimesh.visual.TextureVisuals(uv=np.zeros((len(box.vertices), 2)), material=mat)
     p = tmp_path / "tex.glb"
     p.write_bytes(trimesh.Scene(box).export(file_type="glb"))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        s = load_scene(p)
-    assert any("texture could not be decoded" in str(w.message) and str(p) in str(w.message) for w in caught)
+    s = load_scene(p)
     assert (s.face_colors == [200, 100, 50]).all()
+    assert not s.textured  # flat colours only: lit like any untextured scene
 
 
 def test_unreadable_scene_names_the_file(tmp_path):

@@ -5,9 +5,15 @@ Embree together, and frames are spread over threads (Embree releases the GIL). C
 colours lit by two fixed directional lights plus ambient (precomputed per face, so shading is one table lookup).
 Depth is *range* along each ray in metres (see ``camera.py``); 0 where there is no measurement.
 
+Textured scenes (``Scene.textured``: UVs, materials or vertex colours) are rendered *unlit*, as Habitat does
+(photographic textures carry their own lighting): each hit's colour comes from ``texture.TextureSampler`` at
+the hit's barycentric coordinates, with a mip level from the ray footprint (range x pixel angle / |cos
+incidence|), so distant floors do not alias. Untextured scenes keep the lit flat shading above.
+
 Anti-aliasing (``antialias=True``): pixels on a visible edge (R+G+B differs from a 4-neighbour's by more than
 ``_AA_THRESHOLD``) get two more rays at sub-pixel offsets (-0.3, -0.3) and (+0.3, +0.3), averaged with the centre
 sample; typically ~10% of the pixels, so it costs about a third more, not 3x. Depth always comes from the pixel-centre ray.
+On textured scenes the sub-rays sample the textures too.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 
 from .camera import Camera
 from .scenes import Scene
+from .texture import TextureSampler, footprint_log2, pixel_angles
 
 BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
@@ -46,7 +53,10 @@ def shade_faces(scene: Scene, ambient: float = 0.38) -> np.ndarray:
 class Renderer:
     """Renders RGB and range depth of ``scene`` from robot poses (x, y, yaw) with a ``Camera``."""
 
-    def __init__(self, scene: Scene, *, antialias: bool = False, threads: int | None = None, ambient: float = 0.38):
+    def __init__(self, scene: Scene, *, antialias: bool = False, threads: int | None = None, ambient: float = 0.38,
+                 mip: str = "trilinear"):
+        """``mip``: how textured scenes pick texture detail, "trilinear" (two mip levels blended) or "nearest"
+        (the nearest level, bilinear within it; faster)."""
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -60,6 +70,7 @@ class Renderer:
                                   indices=np.ascontiguousarray(scene.faces, dtype=np.int32))
         self.lut = shade_faces(scene, ambient)
         self.lum = self.lut.sum(axis=1, dtype=np.int16)  # brightness per face (edge detection)
+        self.sampler = TextureSampler(scene, mip=mip) if scene.textured else None
         self._ray_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
@@ -90,6 +101,32 @@ class Renderer:
                 self._ray_cache.clear()
             self._ray_cache[key] = hit
         return hit
+
+    def _pixel_angles(self, camera: Camera) -> np.ndarray:
+        """(H*W,) float32 angular size of every pixel (radians; mip selection on textured scenes)."""
+        import json
+
+        key = "pa:" + json.dumps(camera.to_dict(), sort_keys=True)
+        hit = self._ray_cache.get(key)
+        if hit is None:
+            u, v = camera.pixel_grid()
+            hit = pixel_angles(camera, u, v).reshape(-1)
+            self._ray_cache[key] = hit
+        return hit
+
+    def _shade_hits(self, res: dict, d: np.ndarray, pa: np.ndarray) -> np.ndarray:
+        """(N, 3) uint8 unlit texture colours of Embree results ``res`` (output=1) for rays ``d`` (N, 3) with
+        pixel angles ``pa`` (N,); background where a ray missed."""
+        prim = np.asarray(res["primID"])
+        out = np.empty((len(prim), 3), np.uint8)
+        out[:] = BACKGROUND
+        hit = np.flatnonzero(prim >= 0)
+        if len(hit):
+            ng = np.asarray(res["Ng"], dtype=np.float32)[hit]
+            cos = np.einsum("ij,ij->i", d[hit], ng) / np.maximum(np.linalg.norm(ng, axis=1), np.float32(1e-30))
+            lod = footprint_log2(np.asarray(res["tfar"], dtype=np.float32)[hit], pa[hit], cos)
+            out[hit] = self.sampler.shade(prim[hit], np.asarray(res["u"])[hit], np.asarray(res["v"])[hit], lod)
+        return out
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame rays (N, 3) -> (face index or -1, range in metres; inf for a miss). Directions must be unit."""
@@ -154,11 +191,20 @@ class Renderer:
             pf = np.full((k, rgb.shape[1]), -1, np.int32)
             pf[:, idx] = prim
             depth[f0:f1, idx] = tfar
-        for j in range(k):
-            np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
+        if self.sampler is None:
+            for j in range(k):
+                np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
+        else:
+            pa = self._pixel_angles(camera)
+            col = self._shade_hits(res, d_all.reshape(-1, 3), np.tile(pa[idx], k)).reshape(k, P, 3)
+            if P == rgb.shape[1]:
+                rgb[f0:f1] = col
+            else:
+                rgb[f0:f1] = BACKGROUND
+                rgb[f0:f1, idx] = col
         np.copyto(depth[f0:f1], np.float32(0.0), where=pf < 0)
         if self.antialias:
-            lum = self.lum[pf]
+            lum = self.lum[pf] if self.sampler is None else rgb[f0:f1].sum(axis=2, dtype=np.int16)
             self._antialias(f0, f1, rt, org, camera, rgb, lum)
 
     def _sub_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -198,8 +244,16 @@ class Renderer:
                 d[a:b] = d[a:b] @ rt[j]
         ns = d.shape[1]
         o = np.repeat(org.astype(np.float32)[fr], ns, axis=0)
-        p = np.asarray(self._embree.run(o, d.reshape(-1, 3), output=0)).reshape(-1, ns)
-        p = np.where(ok[pix], p, -1)
         flat = rgb[f0:f1]
-        col = self.lut[p].sum(axis=1, dtype=np.uint16) + flat[fr, pix]
+        if self.sampler is None:
+            p = np.asarray(self._embree.run(o, d.reshape(-1, 3), output=0)).reshape(-1, ns)
+            p = np.where(ok[pix], p, -1)
+            col = self.lut[p].sum(axis=1, dtype=np.uint16) + flat[fr, pix]
+        else:
+            d = d.reshape(-1, 3)
+            res = self._embree.run(o, d, output=1)
+            res["primID"] = np.where(ok[pix].reshape(-1), np.asarray(res["primID"]), -1)
+            pa = np.repeat(self._pixel_angles(camera)[pix], ns)
+            sub = self._shade_hits(res, d, pa).reshape(-1, ns, 3)
+            col = sub.sum(axis=1, dtype=np.uint16) + flat[fr, pix]
         flat[fr, pix] = ((col + (ns + 1) // 2) // (ns + 1)).astype(np.uint8)

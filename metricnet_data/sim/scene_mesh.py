@@ -14,8 +14,8 @@ is that of the colours and geometry alone):
 
 A Scene with any of the three arrays is *textured*: rendered unlit (photographic textures carry their own
 lighting, as in Habitat). A face's colour at a point is ``factor * texture(uv) * vertex colour``, each term
-present only where the face has it (a material without an image contributes its factor; a face with neither a
-material nor vertex colours shows its ``face_colors`` entry). ``face_colors`` always holds one representative
+present only where the face has it (a material without an image contributes its factor; a face without a
+material shows its vertex colours when the scene has them, else its ``face_colors`` entry). ``face_colors`` always holds one representative
 colour per face (fallback, navigable-grid code, exports to formats without textures).
 """
 

@@ -14,13 +14,12 @@ or ``{"kind": "mesh", "path": "/abs/file.glb", "up": "y"}``; ``load_scene(spec)`
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
 # the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
-from .gltf import ZUP_FROM_YUP, export_glb, face_colors_of, load_glb
+from .gltf import ZUP_FROM_YUP, export_glb, load_glb, load_glb_bytes
 from .procedural import DEFAULT_PARAMS, GENERATOR, generate_scene  # noqa: F401
 from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
 
@@ -32,8 +31,9 @@ def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: di
                       layout: str = "mp3d") -> list[Path]:
     """Write ``count`` procedural scenes as .glb files in a dataset layout (for ``--scenes mp3d`` / habitat).
 
-    mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (no basis
-    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i``.
+    mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (textured
+    scenes get KTX2 / Basis Universal textures there, as HM3D has; PNG in mp3d). Scene i uses seed
+    ``seed * 100000 + i``.
     """
     out = Path(out_dir)
     paths = []
@@ -45,7 +45,7 @@ def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: di
             p = out / f"{i:05d}-proc{i:04d}" / f"proc{i:04d}.basis.glb"
         else:
             raise ValueError(f"layout must be mp3d or hm3d, got {layout!r}")
-        export_glb(s, p)
+        export_glb(s, p, ktx2=layout == "hm3d")
         paths.append(p)
     return paths
 
@@ -62,15 +62,7 @@ def load_scene(path_or_spec, up: str = "y") -> Scene:
             return load_glb(Path(spec["path"]), spec.get("up", "y"))
         raise ValueError(f"unknown scene spec kind {spec.get('kind')!r} (procedural or mesh)")
     if isinstance(path_or_spec, (bytes, bytearray)):
-        import trimesh
-
-        loaded = trimesh.load(io.BytesIO(bytes(path_or_spec)), file_type="glb", force="scene", process=False)
-        tmp = Path("<bytes>")
-        m = loaded.dump(concatenate=True) if hasattr(loaded, "dump") else loaded
-        v = np.asarray(m.vertices, dtype=np.float64)
-        if up == "y":
-            v = v @ ZUP_FROM_YUP.T
-        return Scene(v, np.asarray(m.faces, np.int64), face_colors_of(m, str(tmp)), spec={"kind": "bytes"})
+        return load_glb_bytes(bytes(path_or_spec), up)
     return load_glb(Path(path_or_spec), up)
 
 
