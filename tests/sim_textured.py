@@ -22,15 +22,15 @@ def gradient(n: int = 64) -> np.ndarray:
 
 
 def textured_room(size: float = 10.0, height: float = 3.0, box: bool = True):
-    """A size x size room centred on the origin: checker floor (one repeat per 2 m), gradient walls (one image
-    per wall, the red-green-blue factor (1, 0.8, 0.8)), a flat red box at (1..2, 1..2)."""
+    """A size x size room centred on the origin: checker floor (one repeat per 2 m), gradient walls facing
+    inwards (one image per wall, upright seen from inside, factor (1, 0.8, 0.8)), a flat red box at (1..2, 1..2)."""
     b = MeshBuilder()
     fl = b.material(Material(checker(8, 16)))
     wl = b.material(Material(gradient(64), factor=(1.0, 0.8, 0.8, 1.0)))
     h = size / 2
     b.textured_quad([-h, h, 0], [size, 0, 0], [0, -size, 0], fl, tile_m=2.0)
-    for o, e in (([h, -h, height], [0, size, 0]), ([-h, h, height], [0, -size, 0]),
-                 ([-h, -h, height], [size, 0, 0]), ([h, h, height], [-size, 0, 0])):
+    for o, e in (([h, h, height], [0, -size, 0]), ([-h, -h, height], [0, size, 0]),  # seen from inside
+                 ([h, -h, height], [-size, 0, 0]), ([-h, h, height], [size, 0, 0])):
         b.textured_quad(o, e, [0, 0, -height], wl, tile_m=(size, height))
     if box:
         b.box([1, 1, 0], [2, 2, 1], (200, 50, 50))

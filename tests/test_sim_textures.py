@@ -76,11 +76,11 @@ def test_checker_wall_matches_the_analytic_colours():
     cam = Camera.pinhole_fov(96, 96, 90.0, height_m=1.2)
     rgb, depth = Renderer(s, threads=1).render(0.0, 0.0, 0.0, cam)
     o, d, ok = _world_rays(cam, 0.0, 0.0, 0.0)
-    # wall x = 5 facing -x: image top-left at (5, -5, 3), u along +y (10 m), v down (3 m); factor (1, .8, .8)
+    # wall x = 5 facing -x: image top-left at (5, 5, 3), u along -y (10 m), v down (3 m); factor (1, .8, .8)
     t = (5.0 - o[0]) / np.where(d[..., 0] > 1e-9, d[..., 0], np.nan)
     p = o + t[..., None] * d
     wall = ok & (np.abs(p[..., 1]) < 4.9) & (p[..., 2] > 0.05) & (p[..., 2] < 2.95)
-    u, v = (p[..., 1] + 5.0) / 10.0, (3.0 - p[..., 2]) / 3.0
+    u, v = (5.0 - p[..., 1]) / 10.0, (3.0 - p[..., 2]) / 3.0
     g = gradient(64).astype(np.float64)
     x, y = u * 64 - 0.5, v * 64 - 0.5  # bilinear between texel centres (magnified: level 0)
     x0, y0 = np.clip(np.floor(x).astype(int), 0, 62), np.clip(np.floor(y).astype(int), 0, 62)
