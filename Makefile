@@ -7,7 +7,7 @@ DEMO_OUT ?= demo-out
 # ordinary Linux box PyPI's torch is a multi-GB CUDA build: `make demo TORCH_INDEX=https://download.pytorch.org/whl/cpu`
 TORCH_INDEX ?=
 
-.PHONY: demo test env clean-demo
+.PHONY: demo test env clean-demo reference-renderer
 
 env: $(VENV)/.installed
 
@@ -20,7 +20,15 @@ $(VENV)/.installed: pyproject.toml
 demo: env
 	$(BIN)/metricnet-data demo --out $(DEMO_OUT)
 
-test: env
+# the independent rasteriser the textured-rendering tests compare against (pyrender on OSMesa): best effort,
+# its tests skip where it cannot be installed (no apt, not root, no network)
+reference-renderer: env
+	-@dpkg -s libosmesa6 >/dev/null 2>&1 || (command -v apt-get >/dev/null 2>&1 && (apt-get install -y -q libosmesa6 \
+	  || (apt-get update -q && apt-get install -y -q libosmesa6))) >/dev/null 2>&1 || echo "libosmesa6 not installed: reference-renderer tests will skip"
+	-@$(BIN)/python -c "import pyrender, OpenGL; assert OpenGL.__version__ >= '3.1.7'" >/dev/null 2>&1 || \
+	  ($(BIN)/pip install -q pyrender && $(BIN)/pip install -q pyopengl==3.1.7) >/dev/null 2>&1 || echo "pyrender not installed: reference-renderer tests will skip"
+
+test: env reference-renderer
 	$(BIN)/python -m pytest
 
 clean-demo:

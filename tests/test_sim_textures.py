@@ -367,3 +367,48 @@ def test_uris_outside_the_folder_are_not_read(tmp_path):
     doc, blob = quad_doc(png(checker(2, 2)), uv=[[0, 0]] * 4)
     doc["images"] = [{"uri": "tex.png"}]
     assert load_scene(_write(scene_dir, doc, blob, "c.glb")).textured
+
+
+def test_mutated_gltf_files_fail_cleanly():
+    """Seeded random edits of a valid textured file: each loads (and renders) or is a ValueError, nothing else."""
+    import copy
+    import random
+
+    base, blob = quad_doc(png(checker(2, 2)), uv=[[0, 0], [1, 0], [1, 1], [0, 1]], colors=[[255, 0, 0, 255]] * 4,
+                          material={"pbrMetallicRoughness": {"baseColorFactor": [1, 1, 1, 1]}}, sampler={"wrapS": 10497})
+    vals = [None, -1, 0, 1, 2, 7, 1 << 40, 3.5, float("nan"), "x", [], [0], {}, True, [1, 2, 3], "../x"]
+
+    def paths(o, pre=()):
+        items = o.items() if isinstance(o, dict) else enumerate(o) if isinstance(o, list) else ()
+        for k, v in items:
+            yield pre + (k,)
+            yield from paths(v, pre + (k,))
+
+    every = list(paths(base))
+    rng = random.Random(7)
+    cam = Camera.pinhole_fov(12, 12, 90.0, height_m=0.5)
+    loaded = 0
+    for _ in range(250):
+        d = copy.deepcopy(base)
+        for _ in range(rng.randint(1, 3)):
+            p = rng.choice(every)
+            o = d
+            try:
+                for k in p[:-1]:
+                    o = o[k]
+                o[p[-1]] = rng.choice(vals)
+            except (KeyError, IndexError, TypeError):
+                pass
+        b = bytearray(blob)
+        if rng.random() < 0.2:
+            for _ in range(5):
+                b[rng.randrange(len(b))] = rng.randrange(256)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                s = load_scene(glb(d, bytes(b)))
+            except ValueError:
+                continue
+            Renderer(s, threads=1, antialias=True).render(0.5, -2.0, 1.57, cam)
+            loaded += 1
+    assert 10 < loaded < 240  # some edits are harmless, most break the file

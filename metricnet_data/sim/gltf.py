@@ -686,10 +686,18 @@ def export_glb(scene: Scene, path: str | Path | None = None, ktx2: bool = False)
 
 
 # ---------------------------------------------------------------------- entry points
+def _guarded(doc: _Doc, up: str, spec: dict, name: str) -> Scene:
+    """_doc_scene with any stray type error of a crafted document turned into a ValueError naming the file."""
+    try:
+        return _doc_scene(doc, up, spec, name)
+    except (TypeError, KeyError, AttributeError, IndexError, OverflowError, struct.error) as e:
+        raise doc.fail(f"malformed glTF ({type(e).__name__}: {e})") from e
+
+
 def load_glb_bytes(data: bytes, up: str = "y", name: str = "<bytes>") -> Scene:
     """A Scene from glb bytes (external URIs are not read: the bytes have no folder)."""
     doc = _parse(bytes(data), name, None)
-    return _doc_scene(doc, up, {"kind": "bytes"}, "")
+    return _guarded(doc, up, {"kind": "bytes"}, "")
 
 
 def load_glb(path: Path, up: str = "y") -> Scene:
@@ -701,4 +709,4 @@ def load_glb(path: Path, up: str = "y") -> Scene:
     if size > MAX_FILE_BYTES:
         raise ValueError(f"{path}: {size} bytes, more than {MAX_FILE_BYTES}")
     doc = _parse(path.read_bytes(), str(path), path.parent)
-    return _doc_scene(doc, up, {"kind": "mesh", "path": str(path.resolve()), "up": up}, path.stem.split(".")[0])
+    return _guarded(doc, up, {"kind": "mesh", "path": str(path.resolve()), "up": up}, path.stem.split(".")[0])
