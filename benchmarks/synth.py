@@ -49,6 +49,36 @@ def _rate(renderer, poses, camera, repeat=1):
     return best_wall, best_cpu
 
 
+def noise_texture(rng, n: int) -> np.ndarray:
+    """An (n, n, 3) photo-like texture: noise at several scales around a random mean colour."""
+    import cv2
+
+    img = np.zeros((n, n, 3), np.float32)
+    for s in (4, 16, 64, n):
+        lo = rng.uniform(0, 1, (s, s, 3)).astype(np.float32)
+        img += cv2.resize(lo, (n, n), interpolation=cv2.INTER_CUBIC) * (64.0 / (1 + np.log2(s)))
+    img = (img - img.mean()) / img.std() * 40 + rng.uniform(80, 180, 3)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def textured_version(scene, size: int = 1024, count: int = 6, tile_m: float = 1.0, seed: int = 0):
+    """The scene with every face textured: planar UVs in metres (the face's dominant axis dropped), one of
+    ``count`` size x size noise textures per face colour, so every pixel samples a texture."""
+    from metricnet_data.sim.scene_mesh import Material, Scene
+
+    rng = np.random.default_rng(seed)
+    mats = [Material(noise_texture(rng, size)) for _ in range(count)]
+    tri = scene.vertices[scene.faces]
+    axis = np.abs(scene.face_normals()).argmax(axis=1)
+    keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # (F, 2) axes kept
+    uv = np.take_along_axis(tri, np.repeat(keep[:, None, :], 3, axis=1), axis=2) / tile_m
+    uv[:, :, 1] *= -1.0  # v down: image top up on walls
+    key = scene.face_colors.astype(np.int64) @ [65536, 256, 1]
+    fm = (np.unique(key, return_inverse=True)[1].reshape(-1) % count).astype(np.int32)
+    return Scene(scene.vertices, scene.faces, scene.face_colors, spec=dict(scene.spec), name=scene.name,
+                 face_uv=uv.astype(np.float32), face_material=fm, materials=mats)
+
+
 def bare_render(frames: int, sizes, cores: int, seed: int = 3):
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.navgrid import build_navgrids

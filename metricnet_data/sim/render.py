@@ -118,14 +118,25 @@ class Renderer:
         """(N, 3) uint8 unlit texture colours of Embree results ``res`` (output=1) for rays ``d`` (N, 3) with
         pixel angles ``pa`` (N,); background where a ray missed."""
         prim = np.asarray(res["primID"])
+        hit = np.flatnonzero(prim >= 0)
+        if len(hit) == 0:
+            out = np.empty((len(prim), 3), np.uint8)
+            out[:] = BACKGROUND
+            return out
+        every = len(hit) == len(prim)  # indoors most rays hit: skip the gathers
+
+        def sel(a):
+            return a if every else a[hit]
+
+        ng = sel(np.asarray(res["Ng"], dtype=np.float32))
+        cos = np.einsum("ij,ij->i", sel(d), ng) / np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng), np.float32(1e-30)))
+        lod = footprint_log2(sel(np.asarray(res["tfar"], dtype=np.float32)), sel(pa), cos)
+        col = self.sampler.shade(sel(prim), sel(np.asarray(res["u"])), sel(np.asarray(res["v"])), lod)
+        if every:
+            return col
         out = np.empty((len(prim), 3), np.uint8)
         out[:] = BACKGROUND
-        hit = np.flatnonzero(prim >= 0)
-        if len(hit):
-            ng = np.asarray(res["Ng"], dtype=np.float32)[hit]
-            cos = np.einsum("ij,ij->i", d[hit], ng) / np.maximum(np.linalg.norm(ng, axis=1), np.float32(1e-30))
-            lod = footprint_log2(np.asarray(res["tfar"], dtype=np.float32)[hit], pa[hit], cos)
-            out[hit] = self.sampler.shade(prim[hit], np.asarray(res["u"])[hit], np.asarray(res["v"])[hit], lod)
+        out[hit] = col
         return out
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -131,6 +131,8 @@ class TextureSampler:
         self.ht = ht.reshape(-1)
         self.wrap_s = np.array([m.wrap_s for m in mats], np.int32)
         self.wrap_t = np.array([m.wrap_t for m in mats], np.int32)
+        used = has_img[:-1]
+        self.repeat_only = bool(np.all(self.wrap_s[used] == REPEAT) and np.all(self.wrap_t[used] == REPEAT))
         self.uniform_wrap = (len(set(self.wrap_s[has_img[:-1]])) == 1 and len(set(self.wrap_t[has_img[:-1]])) == 1)
         # log2 texels per metre at level 0, per face (0 for untextured faces)
         tri = scene.vertices[scene.faces]
@@ -180,14 +182,20 @@ class TextureSampler:
         fy = (y - y0)[:, None]
         x0 = x0.astype(np.int32)
         y0 = y0.astype(np.int32)
-        if self.uniform_wrap:
-            ws, wt_ = int(self.wrap_s[m[0]]), int(self.wrap_t[m[0]])
-        else:
-            ws, wt_ = self.wrap_s[m], self.wrap_t[m]
         x1 = x0 + 1
         y1 = y0 + 1
-        xa, xb = _wrap(x0, w, ws), _wrap(x1, w, ws)
-        ya, yb = _wrap(y0, h, wt_) * w + off, _wrap(y1, h, wt_) * w + off
+        if self.repeat_only:  # u, v already in [0, 1): x0 in [-1, w - 1], x1 in [0, w]
+            xa = np.where(x0 < 0, x0 + w, x0)
+            xb = np.where(x1 >= w, x1 - w, x1)
+            ya = np.where(y0 < 0, y0 + h, y0) * w + off
+            yb = np.where(y1 >= h, y1 - h, y1) * w + off
+        else:
+            if self.uniform_wrap:
+                ws, wt_ = int(self.wrap_s[m[0]]), int(self.wrap_t[m[0]])
+            else:
+                ws, wt_ = self.wrap_s[m], self.wrap_t[m]
+            xa, xb = _wrap(x0, w, ws), _wrap(x1, w, ws)
+            ya, yb = _wrap(y0, h, wt_) * w + off, _wrap(y1, h, wt_) * w + off
         at = self.atlas
 
         def get(i):
@@ -219,6 +227,9 @@ class TextureSampler:
                 w0 = 1.0 - a - b
                 u = w0 * uv[:, 0, 0] + a * uv[:, 1, 0] + b * uv[:, 2, 0]
                 v = w0 * uv[:, 0, 1] + a * uv[:, 1, 1] + b * uv[:, 2, 1]
+                if self.repeat_only:  # wrap in float first: exact for any UV magnitude, cheaper texel wrapping
+                    u -= np.floor(u)
+                    v -= np.floor(v)
                 m = self.face_mat[f]
                 lvl = np.clip(ld + self.face_lod[f], np.float32(0.0), self.levels_f[m])
                 if self.mip == "nearest":
