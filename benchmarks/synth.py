@@ -5,11 +5,17 @@ synth renders), 224x224 and 96x96, a 90-degree pinhole and a 180-degree double-s
 all cores, anti-aliasing off and on. Wall-clock frames/s; the machine may be shared, so the CPU-time rate
 (frames per CPU-second of this process) is printed too.
 
+Textured: the same scene with every face textured (planar UVs in metres, six 1024^2 noise textures), unlit
+and trilinear mip-mapped (and nearest-mip), against the untextured scene: frames/s and the textured/untextured
+ratio (stable on a shared machine). ``--large``: peak RSS of a 1.26 M-triangle scene with four 2048^2 textures
+written to .glb, loaded and rendered.
+
 Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled cameras, JPEG, depth, HDF5 shards,
 segments, manifest) of a few trajectories in one scene, as trajectories/minute and frames/s, and its ratio to
 bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores).
 
     python benchmarks/synth.py [--frames 200] [--trajectories 20] [--size 224] [--workdir DIR]
+                               [--textured-only] [--large]
 
 It prints numbers; it asserts nothing.
 """
@@ -50,14 +56,20 @@ def _rate(renderer, poses, camera, repeat=1):
 
 
 def noise_texture(rng, n: int) -> np.ndarray:
-    """An (n, n, 3) photo-like texture: noise at several scales around a random mean colour."""
+    """An (n, n, 3) photo-like texture: a random colour modulated by brightness noise at several scales, with
+    faint tile seams every eighth of the image."""
     import cv2
 
-    img = np.zeros((n, n, 3), np.float32)
+    g = np.zeros((n, n), np.float32)
     for s in (4, 16, 64, n):
-        lo = rng.uniform(0, 1, (s, s, 3)).astype(np.float32)
-        img += cv2.resize(lo, (n, n), interpolation=cv2.INTER_CUBIC) * (64.0 / (1 + np.log2(s)))
-    img = (img - img.mean()) / img.std() * 40 + rng.uniform(80, 180, 3)
+        lo = rng.uniform(0, 1, (s, s)).astype(np.float32)
+        g += cv2.resize(lo, (n, n), interpolation=cv2.INTER_CUBIC) * (1.0 / (1 + np.log2(s)))
+    g = (g - g.mean()) / g.std()
+    seam = (np.arange(n) % max(1, n // 8)) < max(1, n // 256)
+    g[seam] -= 2.0
+    g[:, seam] -= 2.0
+    base = rng.uniform(70, 200, 3)
+    img = base * (1.0 + 0.18 * g[..., None])
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -77,6 +89,96 @@ def textured_version(scene, size: int = 1024, count: int = 6, tile_m: float = 1.
     fm = (np.unique(key, return_inverse=True)[1].reshape(-1) % count).astype(np.int32)
     return Scene(scene.vertices, scene.faces, scene.face_colors, spec=dict(scene.spec), name=scene.name,
                  face_uv=uv.astype(np.float32), face_material=fm, materials=mats)
+
+
+def subdivide(scene, times: int):
+    """Each triangle cut into 4 (midpoints), ``times`` times: the same picture from 4**times as many faces."""
+    from metricnet_data.sim.scene_mesh import Scene
+
+    tri, uv = scene.vertices[scene.faces], scene.face_uv.astype(np.float64)
+    fm, fc = scene.face_material, scene.face_colors
+    for _ in range(times):
+        out_t, out_u = [], []
+        for a in (tri, uv):
+            m01, m12, m20 = (a[:, 0] + a[:, 1]) / 2, (a[:, 1] + a[:, 2]) / 2, (a[:, 2] + a[:, 0]) / 2
+            parts = [np.stack(p, 1) for p in ((a[:, 0], m01, m20), (m01, a[:, 1], m12), (m20, m12, a[:, 2]),
+                                               (m01, m12, m20))]
+            (out_t if a is tri else out_u).append(np.concatenate(parts))
+        tri, uv = out_t[0], out_u[0]
+        fm, fc = np.tile(fm, 4), np.tile(fc, (4, 1))
+    F = len(tri)
+    return Scene(tri.reshape(-1, 3), np.arange(3 * F).reshape(-1, 3), fc, name=scene.name + f"-x{4 ** times}",
+                 face_uv=uv.astype(np.float32), face_material=fm, materials=scene.materials)
+
+
+def large_scene(frames: int, cores: int, workdir: Path, size: int = 224):
+    """Peak memory (RSS) of a textured scan-sized scene: 1.26 M triangles, four 2048^2 textures, written to .glb
+    (in a child process), loaded back and rendered."""
+    import resource
+
+    from metricnet_data.sim.camera import Camera
+    from metricnet_data.sim.navgrid import build_navgrids
+    from metricnet_data.sim.render import Renderer
+    from metricnet_data.sim.scenes import export_glb, generate_scene, load_scene
+
+    def rss():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    base = generate_scene(3)
+    grid = build_navgrids(base)[0]
+    poses = _poses(grid, frames)
+    path = workdir / "large" / "large.glb"
+
+    def write():  # in a child process, so that the peak RSS below is loading and rendering alone
+        export_glb(subdivide(textured_version(base, size=2048, count=4), 4), path)
+
+    import multiprocessing
+
+    t0 = time.perf_counter()
+    child = multiprocessing.get_context("fork").Process(target=write)
+    child.start()
+    child.join()
+    print(f"\nlarge textured scene: {path.stat().st_size / 2 ** 20:.0f} MiB .glb written in "
+          f"{time.perf_counter() - t0:.1f} s; peak RSS of this process before loading {rss():.0f} MiB")
+    t0 = time.perf_counter()
+    scene = load_scene(path)
+    print(f"loaded {scene.num_faces} triangles, {len(scene.materials)} textures "
+          f"{[m.image.shape[:2] for m in scene.materials]} in {time.perf_counter() - t0:.1f} s; "
+          f"peak RSS {rss():.0f} MiB")
+    t0 = time.perf_counter()
+    r = Renderer(scene, threads=cores)
+    print(f"renderer built in {time.perf_counter() - t0:.1f} s (BVH, mip chains: {r.sampler.atlas.nbytes / 2 ** 20:.0f} "
+          f"MiB); peak RSS {rss():.0f} MiB")
+    cam = Camera.pinhole_fov(size, size, 90.0, height_m=0.5)
+    wall, _ = _rate(r, poses, cam)
+    r.close()
+    print(f"{size}x{size} pinhole, {cores} threads: {wall:.1f} frames/s; peak RSS {rss():.0f} MiB")
+
+
+def textured_render(scene, grid, frames: int, cores: int, size: int = 224):
+    """frames/s untextured vs the same scene fully textured (six 1024^2 textures), and their ratio."""
+    from metricnet_data.sim.camera import Camera
+    from metricnet_data.sim.render import Renderer
+
+    tex = textured_version(scene)
+    poses = _poses(grid, frames)
+    cams = {"pinhole90": Camera.pinhole_fov(size, size, 90.0, height_m=0.5),
+            "fisheye180": Camera.fisheye_180(size, size, height_m=0.5)}
+    print(f"\ntextured ({len(tex.materials)} textures 1024^2, every face) vs untextured, {size}x{size}")
+    print(f"{'camera':>10} {'aa':>3} {'threads':>7} {'mip':>9} {'untextured':>10} {'textured':>9} {'ratio':>6} "
+          f"{'(per CPU-s)':>11}")
+    for aa in (False, True):
+        for threads in sorted({1, cores}):
+            for name, cam in cams.items():
+                plain = Renderer(scene, threads=threads, antialias=aa)
+                w0, c0 = _rate(plain, poses, cam, repeat=2)
+                plain.close()
+                for mip in ("trilinear", "nearest") if not aa else ("trilinear",):
+                    r = Renderer(tex, threads=threads, antialias=aa, mip=mip)
+                    w1, c1 = _rate(r, poses, cam, repeat=2)
+                    r.close()
+                    print(f"{name:>10} {'on' if aa else 'off':>3} {threads:>7} {mip:>9} {w0:10.1f} {w1:9.1f} "
+                          f"{w1 / w0:6.2f} {c1 / c0:11.2f}")
 
 
 def bare_render(frames: int, sizes, cores: int, seed: int = 3):
@@ -139,11 +241,25 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=224, help="image size of the pipeline run")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--textured-only", action="store_true", help="only the textured-vs-untextured table")
+    ap.add_argument("--large", action="store_true", help="also the peak memory of a 1.3 M-triangle textured scene")
     args = ap.parse_args()
     cores = os.cpu_count() or 1
     work = args.workdir or Path(tempfile.mkdtemp(prefix="synth-bench-"))
     try:
+        if args.textured_only:
+            from metricnet_data.sim.navgrid import build_navgrids
+            from metricnet_data.sim.scenes import generate_scene
+
+            scene = generate_scene(3)
+            textured_render(scene, build_navgrids(scene)[0], args.frames, cores)
+            if args.large:
+                large_scene(args.frames, cores, work)
+            return
         results, scene, grid = bare_render(args.frames, (224, 96), cores)
+        textured_render(scene, grid, args.frames, cores)
+        if args.large:
+            large_scene(args.frames, cores, work)
         print()
         for size in (224, 96):
             f, p = results[(size, "fisheye180", False, cores)], results[(size, "pinhole90", False, cores)]

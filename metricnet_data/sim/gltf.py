@@ -41,6 +41,11 @@ MAX_TEXTURE_BYTES = 1 << 30  # decoded RGB texture bytes of one scene, all image
 MAX_FACES = 1 << 26  # triangles of one scene (64 M)
 MAX_NODE_DEPTH = 256
 
+def _apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """p @ m.T for many small row vectors (einsum: several times faster than a BLAS call here, same values)."""
+    return np.einsum("ij,kj->ik", p, m)
+
+
 _COMP = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _NORM_SCALE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
@@ -499,7 +504,7 @@ def _doc_scene(doc: _Doc, up: str, spec: dict, name: str) -> Scene:
                 materials.append(mat if uv is not None or mat.image is None else Material(
                     factor=mat.factor, wrap_s=mat.wrap_s, wrap_t=mat.wrap_t, texcoord=mat.texcoord, name=mat.name))
                 index[key] = len(materials) - 1
-            verts.append(pos @ m4[:3, :3].T + m4[:3, 3])
+            verts.append(pos if np.array_equal(m4, np.eye(4)) else _apply(m4[:3, :3], pos) + m4[:3, 3])
             faces.append(tri + nv)
             nv += len(pos)
             uvs.append(None if uv is None else uv[tri].astype(np.float32))
@@ -516,7 +521,7 @@ def _doc_scene(doc: _Doc, up: str, spec: dict, name: str) -> Scene:
         raise doc.fail("the file holds no triangles")
     v = np.concatenate(verts)
     if up == "y":
-        v = v @ ZUP_FROM_YUP.T
+        v = _apply(ZUP_FROM_YUP, v)
     f = np.concatenate(faces)
     F = len(f)
     fm = np.concatenate(fmat)
@@ -540,7 +545,7 @@ def _doc_scene(doc: _Doc, up: str, spec: dict, name: str) -> Scene:
             mt = materials[k]
             sel = np.flatnonzero(fm == k)
             muv = uv_all[sel].astype(np.float64).mean(axis=1)
-            muv = muv @ mt.uv_transform[:2, :2].T + mt.uv_transform[:2, 2]
+            muv = _apply(mt.uv_transform[:2, :2], muv) + mt.uv_transform[:2, 2]
             col[sel] *= _sample_nearest(mt.image, muv, mt.wrap_s, mt.wrap_t) / 255.0
     if vc is not None:
         col *= vc.astype(np.float64).mean(axis=1) / 255.0
@@ -587,7 +592,7 @@ def _export_textured(scene: Scene, ktx2: bool) -> bytes:
     KHR_texture_transform is needed), COLOR_0 where the scene has vertex colours or a face has no material."""
     F = scene.num_faces
     fm = scene.face_material if scene.face_material is not None else np.full(F, -1, np.int32)
-    pos = (scene.vertices[scene.faces] @ ZUP_FROM_YUP).astype(np.float32)  # (F, 3, 3) y-up
+    pos = _apply(ZUP_FROM_YUP.T, scene.vertices[scene.faces].reshape(-1, 3)).astype(np.float32).reshape(-1, 3, 3)
     uv = scene.face_uv
     vc = scene.face_vertex_colors
     blob = bytearray()
@@ -643,7 +648,7 @@ def _export_textured(scene: Scene, ktx2: bool) -> bytes:
             m = scene.materials[k]
             if m.image is not None and uv is not None:
                 t = m.uv_transform
-                u = uv[sel].reshape(-1, 2).astype(np.float64) @ t[:2, :2].T + t[:2, 2]
+                u = _apply(t[:2, :2], uv[sel].reshape(-1, 2).astype(np.float64)) + t[:2, 2]
                 attrs["TEXCOORD_0"] = add_accessor(u.astype(np.float32), 5126, "VEC2")
         if vc is not None or k < 0:
             # faces without a material show their vertex colours, or their face colour

@@ -98,7 +98,7 @@ class TextureSampler:
                 continue
             sel = fm == k
             t = m.uv_transform
-            uv[sel] = uv[sel] @ t[:2, :2].T + t[:2, 2]
+            uv[sel] = np.einsum("fcj,kj->fck", uv[sel], t[:2, :2]) + t[:2, 2]
         self.uv = uv.astype(np.float32)
         # mip chains packed into one atlas; tables (M, L) of offset, width, height per level
         chains = [None if img is None else _mip_chain(img) for img in images]
