@@ -146,6 +146,39 @@ def test_fisheye_and_antialias_sample_textures():
     assert b[changed].sum(axis=1).min() > 0
 
 
+def test_antialias_sub_rays_sample_the_texture_not_the_face_colour():
+    """Grey textured floor, white textured box, face colours black: every anti-aliased pixel stays between grey and
+    white (sub-rays that used the flat face colours would pull edge pixels towards black)."""
+    b = MeshBuilder()
+    grey = b.material(Material(np.full((4, 4, 3), 128, np.uint8)))
+    white = b.material(Material(np.full((4, 4, 3), 255, np.uint8)))
+    b.textured_quad([-20, 20, 0], [40, 0, 0], [0, -40, 0], grey, tile_m=1.0)
+    b.textured_box([0.8, -0.3, 0], [1.4, 0.3, 0.4], white, tile_m=0.5)
+    s = b.scene()
+    s.face_colors[:] = 0
+    cam = Camera.pinhole_fov(64, 64, 60.0, height_m=0.5, pitch=0.8)
+    flat, depth = Renderer(s, threads=1).render(0.0, 0.0, 0.0, cam)
+    aa, _ = Renderer(s, threads=1, antialias=True).render(0.0, 0.0, 0.0, cam)
+    assert (depth > 0).all() and (flat == 255).any() and (flat == 128).any()
+    changed = np.any(aa != flat, axis=-1)
+    assert changed.sum() > 10
+    assert aa.min() >= 127 and aa[changed].min() > 128  # blends of grey and white only
+
+
+def test_per_material_wrap_modes():
+    """Two materials with different wrap modes in one scene (the per-hit wrap path)."""
+    strip = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255]]], np.uint8)
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    uv = np.asarray([[0, 0.5], [2, 0.5], [0, 0.5]], np.float32)
+    mats = [Material(strip, wrap_s=m, wrap_t=m) for m in (REPEAT, CLAMP_TO_EDGE, MIRRORED_REPEAT)]
+    s = Scene(np.concatenate([v, v + 2, v + 4]), np.arange(9).reshape(3, 3), np.zeros((3, 3), np.uint8),
+              face_uv=np.stack([uv] * 3), face_material=np.arange(3, dtype=np.int32), materials=mats)
+    smp = TextureSampler(s)
+    assert not smp.uniform_wrap
+    col = smp.shade(np.arange(3), np.full(3, 0.6875), np.zeros(3), np.full(3, -60.0))
+    assert [tuple(c) for c in col] == [tuple(strip[0, 1]), tuple(strip[0, 3]), tuple(strip[0, 2])]
+
+
 def test_batch_and_threads_give_the_same_bytes():
     s = textured_room()
     cam = Camera.pinhole_fov(48, 40, 90.0, height_m=0.5)
