@@ -101,7 +101,11 @@ class TextureSampler:
             uv[sel] = np.einsum("fcj,kj->fck", uv[sel], t[:2, :2]) + t[:2, 2]
         self.uv = uv.astype(np.float32)
         # mip chains packed into one atlas; tables (M, L) of offset, width, height per level
-        chains = [None if img is None else _mip_chain(img) for img in images]
+        built: dict[int, list] = {}  # one chain per distinct image (materials may share one)
+        for img in images:
+            if img is not None and id(img) not in built:
+                built[id(img)] = _mip_chain(img)
+        chains = [None if img is None else built[id(img)] for img in images]
         L = max(len(c) for c in chains if c is not None) + 1  # + 1: trilinear reads level l + 1 of the last (1x1)
         M = len(mats)
         self.levels = np.array([len(c) - 1 if c else 0 for c in chains], np.int32)
@@ -109,19 +113,22 @@ class TextureSampler:
         off = np.zeros((M, L), np.int64)
         wt = np.ones((M, L), np.int32)
         ht = np.ones((M, L), np.int32)
-        parts, pos = [], 0
+        parts, pos, placed = [], 0, {}
         for k, c in enumerate(chains):
             if c is None:
                 continue
-            for li in range(L):
-                lvl = c[min(li, len(c) - 1)]
-                if li < len(c):
+            if id(c) not in placed:  # the first material with this image lays its chain out
+                starts = []
+                for lvl in c:
                     parts.append(_pack(lvl))
-                    off[k, li] = pos
+                    starts.append(pos)
                     pos += lvl.shape[0] * lvl.shape[1]
-                else:
-                    off[k, li] = off[k, len(c) - 1]
-                ht[k, li], wt[k, li] = lvl.shape[:2]
+                placed[id(c)] = starts
+            starts = placed[id(c)]
+            for li in range(L):
+                j = min(li, len(c) - 1)
+                off[k, li] = starts[j]
+                ht[k, li], wt[k, li] = c[j].shape[:2]
         self.atlas = np.concatenate(parts)
         if len(self.atlas) >= 1 << 31:
             raise ValueError("textures too large to index")
@@ -153,7 +160,8 @@ class TextureSampler:
         images = list(images)
 
         def total():
-            return sum(img.shape[0] * img.shape[1] * 4 // 3 + 1 for img in images if img is not None)
+            distinct = {id(img): img for img in images if img is not None}.values()
+            return sum(img.shape[0] * img.shape[1] * 4 // 3 + 1 for img in distinct)
 
         if total() <= MAX_ATLAS_TEXELS:
             return images
