@@ -445,3 +445,26 @@ def test_mutated_gltf_files_fail_cleanly():
             Renderer(s, threads=1, antialias=True).render(0.5, -2.0, 1.57, cam)
             loaded += 1
     assert 10 < loaded < 240  # some edits are harmless, most break the file
+
+
+def test_texcoord_set_and_strips(tmp_path):
+    """A material's texCoord picks TEXCOORD_1; a triangle strip (mode 5) gives the same two faces."""
+    strip = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255]]], np.uint8)
+    mat = {"pbrMetallicRoughness": {"baseColorTexture": {"index": 0, "texCoord": 1}}}
+    doc, blob = quad_doc(png(strip), uv=[[0.125, 0.5]] * 4, material=mat)
+    uv1 = np.full((4, 2), [0.625, 0.5], np.float32).tobytes()
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(uv1)})
+    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126, "count": 4,
+                             "type": "VEC2"})
+    doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_1"] = len(doc["accessors"]) - 1
+    doc["buffers"][0]["byteLength"] = len(blob) + len(uv1)
+    s = load_scene(glb(doc, blob + uv1))
+    assert s.materials[0].texcoord == 1 and (s.face_colors == [0, 0, 255]).all()  # texel 2, from TEXCOORD_1
+    doc, blob = quad_doc()
+    idx = np.array([0, 1, 3, 2], np.uint16).tobytes()
+    off = doc["bufferViews"][1]["byteOffset"]
+    blob = blob[:off] + idx + b"\0" * 4 + blob[off + 8:]
+    doc["accessors"][1]["count"] = 4
+    doc["meshes"][0]["primitives"][0]["mode"] = 5
+    s = load_scene(glb(doc, blob), up="z")
+    assert s.num_faces == 2 and (s.face_normals()[:, 2] > 0.99).all()  # both counter-clockwise from +z
