@@ -15,8 +15,11 @@ is that of the colours and geometry alone):
 A Scene with any of the three arrays is *textured*: rendered unlit (photographic textures carry their own
 lighting, as in Habitat). A face's colour at a point is ``factor * texture(uv) * vertex colour``, each term
 present only where the face has it (a material without an image contributes its factor; a face without a
-material shows its vertex colours when the scene has them, else its ``face_colors`` entry). ``face_colors`` always holds one representative
-colour per face (fallback, navigable-grid code, exports to formats without textures).
+material shows its vertex colours when the scene has them, else its ``face_colors`` entry). ``face_colors``
+always holds one representative colour per face (fallback, navigable-grid code, exports to formats without
+textures).
+
+Vertex colours multiply as display values (``/ 255``), and so does ``factor``: no sRGB-to-linear conversion.
 """
 
 from __future__ import annotations
