@@ -21,7 +21,7 @@ def _register_optional() -> None:
     """Command groups living in their own modules (each exposes ``register(app)``)."""
     import importlib
 
-    for name in ("ingest", "synth", "train", "importing", "evaluate", "report", "demo"):
+    for name in ("ingest", "synth", "train", "importing", "exporting", "evaluate", "report", "demo"):
         try:
             mod = importlib.import_module(f"metricnet_data.cli.{name}")
         except ModuleNotFoundError as e:

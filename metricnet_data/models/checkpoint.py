@@ -10,6 +10,8 @@
       checkpoints/step-NNNNNNNN/
         model.safetensors         weights (the model being trained)
         ema.safetensors           EMA weights (policies)
+        released_unused.safetensors  (imported NoMaD only) the file's tensors the model does not hold, kept so
+                                  that `export nomad` writes them back unchanged
         state.pt                  optimizer, scheduler, RNG states, epoch/step, data-order seed (torch.save;
                                   read back with torch.load(weights_only=True))
         meta.json                 kind, model config, normalisation stats, label definition, preprocessing,
@@ -51,7 +53,11 @@ def save_checkpoint(
     state: dict,
     ema_weights: dict[str, torch.Tensor] | None = None,
     keep: int = 3,
+    extra: dict[str, dict[str, torch.Tensor]] | None = None,
 ) -> Path:
+    """Write checkpoint ``step`` of ``run`` atomically and point ``last`` at it. ``extra``: more safetensors
+    files of the checkpoint (file name -> tensors), e.g. the tensors of an imported file that the model does
+    not hold (``released_unused.safetensors``)."""
     run = Path(run)
     root = run / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
@@ -65,6 +71,10 @@ def save_checkpoint(
     save_file(_contiguous_cpu(weights), str(tmp / "model.safetensors"), metadata={"meta": meta_json})
     if ema_weights is not None:
         save_file(_contiguous_cpu(ema_weights), str(tmp / "ema.safetensors"), metadata={"meta": meta_json})
+    for fname, tensors in (extra or {}).items():
+        if "/" in fname or not fname.endswith(".safetensors") or fname in ("model.safetensors", "ema.safetensors"):
+            raise ValueError(f"extra checkpoint file {fname!r}: a plain *.safetensors name other than the weights")
+        save_file(_contiguous_cpu(tensors), str(tmp / fname))
     torch.save(state, str(tmp / "state.pt"))
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
     for f in tmp.iterdir():

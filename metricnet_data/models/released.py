@@ -227,6 +227,7 @@ def _nomad_candidates(ours: str) -> list[str]:
 
 
 NOMAD_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
+UNUSED_FILE = "released_unused.safetensors"  # an imported NoMaD's tensors that our model does not hold
 NOMAD_DROPPED = {
     "vision_encoder.sa_layer.": "the template nn.TransformerEncoderLayer NoMaD_ViNT keeps registered after "
                                 "handing it to nn.TransformerEncoder (which deep-copies it); its forward never "
@@ -269,8 +270,10 @@ def nomad_policy_config(orig: dict) -> dict:
     }
 
 
-def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None) -> tuple[dict, dict]:
-    """(our state dict, report) for a visualnav-transformer NoMaD state dict; strict.
+def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None) -> tuple[dict, dict, dict]:
+    """(our state dict, report, the file's tensors our model does not hold) for a visualnav-transformer NoMaD
+    state dict; strict. The third part (the position table and the template layer) is kept in the checkpoint
+    (:data:`UNUSED_FILE`) so that ``export nomad`` writes the file back bit for bit.
 
     ``normaliser`` (delta min, delta max): the action statistics of the original config (not in the file).
     """
@@ -317,13 +320,16 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None
         mapped["normaliser.dmax"] = torch.tensor([float(x) for x in normaliser[1]])
     weights = strict_fill(model, mapped, path, "NoMaD", provided_elsewhere=("normaliser.",),
                           origin=origin | _nomad_expected_names(model, rules))
+    unused = {NOMAD_POS_ENC: pos, **{k: state[k] for k in dropped}}
     report = {
         "mapped": n_file,
+        "kept_unused": {"file": UNUSED_FILE, "tensors": len(unused),
+                        "why": "written back unchanged by `export nomad`"},
         "checked": {NOMAD_POS_ENC: "equals the sinusoidal position table our encoder computes"},
         "dropped": {p + "*": f"{sum(1 for d in dropped if d.startswith(p))} tensors: {why}"
                     for p, why in NOMAD_DROPPED.items()},
     }
-    return weights, report
+    return weights, report, unused
 
 
 # ----------------------------------------------------------------------------------------------- MetricNet
@@ -381,7 +387,7 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
     return cfg, str(p)
 
 
-def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Path:
+def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool, extra: dict | None = None) -> Path:
     import yaml
 
     from . import checkpoint as ckpt
@@ -393,7 +399,7 @@ def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Pa
     (out / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "imported": meta["weights"]["import"],
                                                      "model": meta["model"]}, sort_keys=False))
     return ckpt.save_checkpoint(out, 0, weights, meta, {"imported": True}, ema_weights=weights if ema else None,
-                                keep=1)
+                                keep=1, extra=extra)
 
 
 def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
@@ -411,7 +417,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
     st = orig["action_stats"]
     with torch.device("meta"):  # shapes and names only: every value comes from the file (or the config)
         model = NoMaD(mcfg, tuple(st["min"]), tuple(st["max"]))
-    weights, report = map_nomad(state, model, path, normaliser=(st["min"], st["max"]))
+    weights, report, unused = map_nomad(state, model, path, normaliser=(st["min"], st["max"]))
     amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
     meta = {
         "format": 1,
@@ -441,7 +447,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
         "step": 0,
         "epoch": 0,
     }
-    return _write_run(Path(out), "nomad", weights, meta, ema=True)
+    return _write_run(Path(out), "nomad", weights, meta, ema=True, extra={UNUSED_FILE: unused})
 
 
 def import_metricnet(file: str | Path, out: str | Path) -> Path:

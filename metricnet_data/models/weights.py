@@ -286,3 +286,43 @@ def warn_random_init(what: str, flag: str) -> None:
 
 def describe(path: str | Path, digest: str) -> str:
     return json.dumps({"file": str(path), "sha256": digest})
+
+
+def unmap_depth_anything_keys(state: dict[str, torch.Tensor], path: Path | str = "") -> dict[str, torch.Tensor]:
+    """transformers ``Dinov2Model`` keys (either attention naming) -> Depth-Anything-V2's ``pretrained.*`` keys.
+
+    The inverse of :func:`map_depth_anything_keys` for the encoder: ``q_proj``/``k_proj``/``v_proj`` are
+    concatenated back into ``attn.qkv`` (rows in q, k, v order), so mapping there and back gives the same bits.
+    A key outside the encoder's layout is an error naming it.
+    """
+    state = to_naming_of(state, ())  # 5.x names
+    top = {v: k for k, v in _DAV2_TOP.items()}
+    parts = {v: k for k, v in _DAV2_BLOCK_PARTS.items()}
+    block = re.compile(r"^encoder\.layer\.(\d+)\.(.+)$")
+    out: dict[str, torch.Tensor] = {}
+    qkv: dict[tuple[str, str], dict[str, torch.Tensor]] = {}
+    unknown = []
+    for k, v in state.items():
+        if k in top:
+            out[top[k]] = v
+            continue
+        m = block.match(k)
+        if m:
+            i, rest = m.group(1), m.group(2)
+            q = re.match(r"^attention\.([qkv])_proj\.(weight|bias)$", rest)
+            if q:
+                qkv.setdefault((i, q.group(2)), {})[q.group(1)] = v
+                continue
+            if rest in parts:
+                out[f"pretrained.blocks.{i}.{parts[rest]}"] = v
+                continue
+        unknown.append(k)
+    for (i, kind), pieces in qkv.items():
+        if set(pieces) != {"q", "k", "v"}:
+            unknown.extend(f"encoder.layer.{i}.attention.{n}_proj.{kind}" for n in pieces)
+            continue
+        out[f"pretrained.blocks.{i}.attn.qkv.{kind}"] = torch.cat([pieces["q"], pieces["k"], pieces["v"]], dim=0)
+    if unknown:
+        raise WeightsError(f"{path}: depth-encoder tensors outside the DINOv2 encoder layout (or a q/k/v projection "
+                           f"without its siblings): [{_summarise(unknown)}]")
+    return out
