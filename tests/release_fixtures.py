@@ -40,3 +40,23 @@ def write_released(name: str, path: Path, seed: int = 0, edit=None) -> Path:
         edit(state)
     torch.save(state, str(path))
     return path
+
+
+def layout_module(tensors: dict) -> torch.nn.Module:
+    """An empty module holding exactly the manifest's tensors (name -> [shape, dtype]) as buffers: what their
+    model is to ``load_state_dict(strict=True)``, names, shapes and nothing else."""
+    root = torch.nn.Module()
+    for name, (shape, dtype) in tensors.items():
+        *path, leaf = name.split(".")
+        m = root
+        for part in path:
+            if part not in m._modules:
+                m.add_module(part, torch.nn.Module())
+            m = m._modules[part]
+        m.register_buffer(leaf, torch.zeros(shape, dtype=getattr(torch, dtype)))
+    return root
+
+
+def layout_of(state: dict) -> dict:
+    """A state dict's layout in the manifests' form (name -> [shape, dtype])."""
+    return {k: [list(v.shape), str(v.dtype).replace("torch.", "")] for k, v in state.items()}
