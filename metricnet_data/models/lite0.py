@@ -48,12 +48,15 @@ def lite0_weights_path() -> Path:
     return p
 
 
-def build_lite0() -> nn.Module:
+def build_lite0(image_size: int | None = None, in_channels: int = 3) -> nn.Module:
+    """Lite0 with random weights; ``image_size`` sets its static 'same' padding (224 when None), ``in_channels``
+    its stem (the weight names do not depend on either)."""
     try:
         from efficientnet_lite_pytorch import EfficientNet
     except ImportError as e:  # pragma: no cover
         raise WeightsError("efficientnet-lite-pytorch is not installed (`pip install efficientnet-lite-pytorch`)") from e
-    return EfficientNet.from_name(LITE0_NAME)
+    over = {} if image_size is None else {"image_size": int(image_size)}
+    return EfficientNet.from_name(LITE0_NAME, in_channels=int(in_channels), **over)
 
 
 def load_lite0(path: str | Path | None = None) -> tuple[nn.Module, str]:
@@ -126,3 +129,74 @@ class Lite0Head(nn.Module):
         for block in self.blocks:
             x = block(x)
         return self.act(self.bn(self.conv(x)))
+
+
+def read_lite0_state(path: str | Path | None = None) -> tuple[dict[str, torch.Tensor], Path, str]:
+    """(the wheel's Lite0 state dict, its path, its sha256), checked against Lite0's layout (strict)."""
+    p = Path(path) if path else lite0_weights_path()
+    net, digest = load_lite0(p)
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}, p, digest
+
+
+class Lite0Encoder(nn.Module):
+    """EfficientNet-Lite0 as a trainable image encoder of the paper recipes (``model.encoder: lite0``).
+
+    It takes the frames as the recipes prepare them (ImageNet mean/std per channel; ``in_channels`` a multiple of
+    3: the goal encoder's current + goal frames) and maps them to Lite0's own input normalisation
+    ``(x * 255 - 127) / 128`` with a fixed per-channel affine step before the stem, so the ImageNet weights see
+    what they were trained on while the data pipeline and the checkpoints' preprocessing stay those of B0.
+    ``extract_features`` and ``_conv_head`` are efficientnet-pytorch's, so it stands wherever a B0 does. The
+    weights live under ``net.`` with the wheel's names (:meth:`load_imagenet` fills them).
+    """
+
+    def __init__(self, image_size: int, in_channels: int = 3):
+        super().__init__()
+        from .backbones import IMAGENET_MEAN, IMAGENET_STD
+
+        if in_channels % 3:
+            raise ValueError(f"Lite0 encoder: {in_channels} input channels, expected RGB frames (a multiple of 3)")
+        self.in_channels = int(in_channels)
+        self.net = build_lite0(image_size, in_channels)
+        frames = in_channels // 3
+        std = torch.tensor(IMAGENET_STD * frames)
+        mean = torch.tensor(IMAGENET_MEAN * frames)
+        self.register_buffer("in_scale", (std * 255.0 / LITE0_STD).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("in_shift", ((mean * 255.0 - LITE0_MEAN) / LITE0_STD).view(1, -1, 1, 1),
+                             persistent=False)
+
+    @property
+    def _conv_head(self) -> nn.Module:
+        return self.net._conv_head
+
+    def extract_features(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) ImageNet-normalised -> (B, 1280, H/32, W/32) (Lite0's head: 1x1 conv, norm, ReLU6)."""
+        return self.net.extract_features(x * self.in_scale.to(x.dtype) + self.in_shift.to(x.dtype))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.extract_features(x)
+
+    @torch.no_grad()
+    def load_imagenet(self, state: dict[str, torch.Tensor], path: Path | str) -> None:
+        """Copy the wheel's weights in (strictly; ``state`` from :func:`read_lite0_state`).
+
+        Where this encoder has GroupNorm in place of BatchNorm (the policies), the norms take the BatchNorm's
+        affine weight and bias and no running statistics, as NoMaD's ``replace_bn_with_gn`` does. With more than
+        3 input channels (the goal encoder: current + goal), the stem kernel is the ImageNet one repeated for
+        each frame and divided by the number of frames: two equal frames give the pretrained response.
+        """
+        state = dict(state)
+        frames = self.in_channels // 3
+        if frames > 1:
+            w = state["_conv_stem.weight"]
+            state["_conv_stem.weight"] = torch.cat([w] * frames, dim=1) / frames
+        own = self.net.state_dict()
+        state = {k: v for k, v in state.items() if k in own or not _is_bn_statistic(k)}
+        load_strict(self.net, state, Path(path), "EfficientNet-Lite0 image encoder (efficientnet-lite-pytorch names)")
+
+
+def _is_bn_statistic(key: str) -> bool:
+    return key.endswith(("running_mean", "running_var", "num_batches_tracked"))
+
+
+def lite0_encoders(model: nn.Module) -> list[tuple[str, Lite0Encoder]]:
+    return [(n, m) for n, m in model.named_modules() if isinstance(m, Lite0Encoder)]

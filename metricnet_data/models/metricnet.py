@@ -26,7 +26,8 @@ from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
     build_dinov2,
-    build_efficientnet,
+    build_image_encoder,
+    check_image_encoder,
     dinov2_patch_tokens,
     efficientnet_feature_dim,
     efficientnet_feature_grid,
@@ -57,6 +58,9 @@ class MetricNetConfig:
     aux_depth: float = 0.0
     # frozen cached features instead of images (training/features.py): {encoder: lite0, input_size: [w, h]}
     features: dict | None = None
+    # the image encoder: "effnet" (the EfficientNet of `effnet`, B0 in the paper) or "lite0" (EfficientNet-Lite0
+    # from the ImageNet weights installed with the package, BatchNorm and its statistics kept, trained end to end)
+    encoder: str = "effnet"
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)
 
@@ -74,6 +78,7 @@ class MetricNetConfig:
             raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")
         if "aux_depth" in d:
             d["aux_depth"] = float(aux)  # a NumPy scalar would not survive the checkpoint's JSON
+        check_image_encoder(d.get("encoder", "effnet"), d.get("features"))
         if d.get("features"):
             from ..store.feature_cache import check_feature_config
 
@@ -186,7 +191,7 @@ class MetricNet(nn.Module):
             self.image_proj = ResidualProjection(HEAD_CHANNELS, D)
         else:
             self.feature_head = None
-            self.image_encoder = build_efficientnet(cfg.effnet, cfg.image_size)
+            self.image_encoder = build_image_encoder(cfg.encoder, cfg.effnet, cfg.image_size)
             self.image_proj = ResidualProjection(efficientnet_feature_dim(self.image_encoder), D)
         if cfg.use_depth:
             if cfg.image_size % cfg.depth.patch_size:

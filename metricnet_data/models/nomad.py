@@ -27,7 +27,8 @@ from ..core.checks import is_real
 from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
-    build_efficientnet,
+    build_image_encoder,
+    check_image_encoder,
     efficientnet_feature_dim,
     replace_batchnorm_with_groupnorm,
 )
@@ -68,6 +69,9 @@ class PolicyConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
+    # the image encoders: "effnet" (the EfficientNet of `effnet`, B0 in the paper) or "lite0" (EfficientNet-Lite0
+    # from the ImageNet weights installed with the package, BatchNorm -> GroupNorm like B0, trained end to end)
+    encoder: str = "effnet"
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)  # FlowNav only
     depth_image_size: int = 224  # FlowNav only: the current frame is resized to this for the DINOv2 token
@@ -90,6 +94,7 @@ class PolicyConfig:
             raise ValueError(f"aux_waypoints must be a weight in [0, 1000) (got {aw!r})")
         if "aux_waypoints" in known:
             known["aux_waypoints"] = float(aw)  # a NumPy scalar would not survive the checkpoint's JSON
+        check_image_encoder(known.get("encoder", "effnet"), known.get("features"))
         if known.get("features"):
             from ..store.feature_cache import check_feature_config
 
@@ -142,8 +147,11 @@ class VisionGoalEncoder(nn.Module):
         self.cfg = cfg
         E = cfg.encoding
         eps = cfg.groupnorm_eps
-        self.obs_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 3), eps=eps)
-        self.goal_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 6), eps=eps)
+        enc = cfg.encoder
+        self.obs_encoder = replace_batchnorm_with_groupnorm(build_image_encoder(enc, cfg.effnet, cfg.image_size, 3),
+                                                            eps=eps)
+        self.goal_encoder = replace_batchnorm_with_groupnorm(build_image_encoder(enc, cfg.effnet, cfg.image_size, 6),
+                                                             eps=eps)
         self.pool_dropout = nn.Dropout(cfg.pool_dropout)
         self.obs_proj = nn.Linear(efficientnet_feature_dim(self.obs_encoder), E)
         self.goal_proj = nn.Linear(efficientnet_feature_dim(self.goal_encoder), E)

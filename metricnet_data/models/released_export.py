@@ -134,7 +134,7 @@ def nomad_refusals(meta: dict) -> list[str]:
                    "EfficientNet-B0s and stacks the goal with the current frame on channels")
     enc = m.get("encoder", "efficientnet-b0")
     eff = m.get("effnet") or {}
-    if enc not in (None, "efficientnet-b0"):
+    if enc not in (None, "effnet"):
         why.append(f"its image encoder is {enc!r}; the original NoMaD_ViNT builds efficientnet-b0")
     elif eff.get("name", "efficientnet-b0") != "efficientnet-b0" or eff.get("width_coefficient") is not None \
             or eff.get("depth_coefficient") is not None:
