@@ -93,7 +93,7 @@ def test_trained_nomad_exports_to_their_layout_and_imports_back(trained_nomad, t
     out = tmp_path / "nomad.pth"
     r = _cli("export", "nomad", trained_nomad, "--out", out)
     assert r.exit_code == 0, r.output
-    assert "ema weights" in r.output and "freshly initialised" in r.output
+    assert "ema weights" in " ".join(r.output.split()) and "freshly initialised" in " ".join(r.output.split())
     exported = _load(out)
     _strict_load_their_layout(exported, "nomad")
     folder = ckpt.latest_checkpoint(trained_nomad)
@@ -115,7 +115,7 @@ def test_export_is_deterministic_atomic_and_needs_force(trained_nomad, tmp_path)
     assert _cli("export", "nomad", trained_nomad, "--out", out).exit_code == 0
     first = hashlib.sha256(out.read_bytes()).hexdigest(), (out.parent / "nomad.yaml").read_bytes()
     r = _cli("export", "nomad", trained_nomad, "--out", out)
-    assert r.exit_code == 2 and "exists" in r.output and "--force" in r.output
+    assert r.exit_code == 2 and "exists" in r.output and "--force" in " ".join(r.output.split())
     (out.parent / "nomad.yaml").unlink()
     r = _cli("export", "nomad", trained_nomad, "--out", out)  # the .pth alone blocks it too
     assert r.exit_code == 2 and "exists" in r.output
@@ -161,7 +161,8 @@ def test_runs_that_are_not_their_nomad_are_refused(tmp_path, model, needle):
     m = dict(resolve_config("nomad")["model"], **model)
     run = _fake_run(tmp_path / "run", {"kind": "nomad", "model": m})
     r = _cli("export", "nomad", run, "--out", tmp_path / "x.pth")
-    assert r.exit_code == 2 and needle in r.output and "not the original architecture" in r.output
+    text = " ".join(r.output.split())  # the console wraps long lines
+    assert r.exit_code == 2 and needle in text and "not the original architecture" in text
     assert not (tmp_path / "x.pth").exists()
 
 
@@ -170,7 +171,8 @@ def test_other_kinds_are_refused_with_the_reason(tmp_path):
 
     ours = _fake_run(tmp_path / "ours", {"kind": "scalenet", "model": resolve_config("scalenet")["model"]})
     r = _cli("export", "scalenet", ours, "--out", tmp_path / "x.pth")
-    assert r.exit_code == 2 and "not the released architecture" in r.output and "img_proj" in r.output
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and "not the released architecture" in text and "img_proj" in text
     fn = _fake_run(tmp_path / "fn", {"kind": "flownav", "model": resolve_config("flownav")["model"]})
     r = _cli("export", "nomad", fn, "--out", tmp_path / "x.pth")
     assert r.exit_code == 2 and "'flownav' run" in r.output
@@ -178,4 +180,24 @@ def test_other_kinds_are_refused_with_the_reason(tmp_path):
     assert r.exit_code == 2 and "'flownav' run" in r.output
     r = _cli("export", "nomad", tmp_path / "nowhere", "--out", tmp_path / "x.pth")
     assert r.exit_code == 2 and "no checkpoint" in r.output
+    assert not (tmp_path / "x.pth").exists()
+
+
+@pytest.mark.parametrize("edit, needle", [
+    ({"image_size": "big"}, "meta.json"),
+    ({"context": 10 ** 9}, "meta.json"),
+    ({"down_dims": None}, "meta.json"),
+])
+def test_a_crafted_meta_json_is_a_clear_error(trained_nomad, tmp_path, edit, needle):
+    import json
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_nomad, run)
+    f = ckpt.latest_checkpoint(run) / "meta.json"
+    meta = json.loads(f.read_text())
+    meta["model"].update(edit)
+    f.write_text(json.dumps(meta))
+    r = _cli("export", "nomad", run, "--out", tmp_path / "x.pth")
+    assert r.exit_code == 2 and needle in " ".join(r.output.split()) and "Traceback" not in r.output
     assert not (tmp_path / "x.pth").exists()

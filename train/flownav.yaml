@@ -15,6 +15,8 @@ model:
   time_embed_dim: 256
   num_steps: 10               # Euler steps
   ema_power: 0.75
+  encoder: effnet             # or lite0: EfficientNet-Lite0 from the installed ImageNet weights, GroupNorm,
+                              # trained end to end (no --weights-effnet file needed)
   effnet: {name: efficientnet-b0}
   depth_image_size: 224       # the current frame resized for the frozen DINOv2 ViT-S depth token
   depth: {hidden_size: 384, num_hidden_layers: 12, num_attention_heads: 6, patch_size: 14,

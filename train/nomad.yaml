@@ -39,6 +39,9 @@ model:
   num_steps: 10               # DDPM, squared cosine, epsilon prediction, clipped samples
   beta_schedule: squaredcos_cap_v2
   ema_power: 0.75
+  encoder: effnet             # effnet: the EfficientNet below (B0, --weights-effnet FILE for ImageNet init);
+                              # lite0: EfficientNet-Lite0 from the ImageNet weights installed with the package,
+                              # BatchNorm -> GroupNorm like B0, trained end to end (no weight file needed)
   effnet: {name: efficientnet-b0}   # random init, BatchNorm -> GroupNorm
 data:
   weights: null

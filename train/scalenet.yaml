@@ -10,6 +10,8 @@ model:
   dropout: 0.1
   loss_lambda: 1.0e-3        # loss = lambda * MSE in millimetres
   use_depth: true
+  encoder: effnet            # or lite0: EfficientNet-Lite0 from the installed ImageNet weights (BatchNorm kept,
+                             # trained end to end; 7 x 7 x 1280 tokens at 224 as B0), no --weights-effnet file
   effnet: {name: efficientnet-b0}   # 7 x 7 x 1280 tokens at 224
   depth:                      # Depth-Anything-V2 ViT-S/14 encoder: 16 x 16 tokens of 384 at 224
     hidden_size: 384

@@ -26,13 +26,12 @@ from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
     build_dinov2,
-    build_image_encoder,
-    check_image_encoder,
     dinov2_patch_tokens,
     efficientnet_feature_dim,
     efficientnet_feature_grid,
     set_frozen,
 )
+from .image_encoders import build_image_encoder, check_image_encoder
 
 MM_PER_M = 1000.0
 LOSSES = ("mse_mm", "log_mse", "log_l1")

@@ -27,11 +27,10 @@ from ..core.checks import is_real
 from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
-    build_image_encoder,
-    check_image_encoder,
     efficientnet_feature_dim,
     replace_batchnorm_with_groupnorm,
 )
+from .image_encoders import build_image_encoder, check_image_encoder
 from .metricnet import sinusoidal_table
 from .unet1d import ConditionalUnet1D
 

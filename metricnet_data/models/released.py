@@ -226,6 +226,16 @@ def _nomad_candidates(ours: str) -> list[str]:
     return [s, re.sub(r"_modules\.(\d+)\.2\.(weight|bias)$", r"_modules.\1.2.conv.\2", s)]
 
 
+def released_nomad_name(ours: str, rules=None) -> str | None:
+    """The visualnav-transformer name of one of our NoMaD tensors (None: their model has no such tensor); the
+    inverse of the rename table, checked by applying the table forward."""
+    rules = rules or _nomad_rules()
+    for theirs in _nomad_candidates(ours):
+        if _apply_rules(theirs, rules) == ours:
+            return theirs
+    return None
+
+
 NOMAD_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
 UNUSED_FILE = "released_unused.safetensors"  # an imported NoMaD's tensors that our model does not hold
 NOMAD_DROPPED = {

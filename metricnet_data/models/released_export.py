@@ -43,10 +43,7 @@ from .released import (
     METRICNET_SOURCE,
     RELEASED_METRICNET,
     UNUSED_FILE,
-    ReleasedLayoutError,
-    _apply_rules,
-    _nomad_candidates,
-    _nomad_rules,
+    released_nomad_name,
 )
 
 NOMAD_TEMPLATE = "vision_encoder.sa_layer."
@@ -108,6 +105,20 @@ def _read_run(run: Path, kinds: tuple[str, ...], command: str) -> tuple[Path, di
     return folder, meta
 
 
+MAX_CONTEXT = 64  # frames: bounds the position table written for a crafted meta.json
+
+
+def _guarded(folder: Path, fn, *args):
+    """``fn(*args)``, a malformed model configuration in meta.json (wrong types, missing keys) as an ExportError."""
+    try:
+        return fn(*args)
+    except (ExportError, ckpt.CheckpointError):
+        raise
+    except (TypeError, KeyError, AttributeError, ValueError, IndexError, OverflowError) as e:
+        raise ExportError(f"{folder / 'meta.json'}: its model configuration does not describe a model that can be "
+                          f"built ({type(e).__name__}: {e}); the run is damaged") from None
+
+
 def _float32(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Their dtypes: float32 for every floating tensor (BatchNorm's num_batches_tracked stays int64)."""
     return {k: (v.to(torch.float32) if v.is_floating_point() else v).contiguous().clone() for k, v in state.items()}
@@ -132,7 +143,7 @@ def nomad_refusals(meta: dict) -> list[str]:
         why.append("it is a cached-feature policy (model.features: a frozen EfficientNet-Lite0 trunk with late "
                    "fusion of the goal at the feature-map level); the original encodes pixels with two "
                    "EfficientNet-B0s and stacks the goal with the current frame on channels")
-    enc = m.get("encoder", "efficientnet-b0")
+    enc = m.get("encoder", "effnet")
     eff = m.get("effnet") or {}
     if enc not in (None, "effnet"):
         why.append(f"its image encoder is {enc!r}; the original NoMaD_ViNT builds efficientnet-b0")
@@ -175,15 +186,6 @@ def _template_layer(E: int, heads: int, ff: int) -> dict[str, torch.Tensor]:
         torch.manual_seed(0)
         layer = torch.nn.TransformerEncoderLayer(E, heads, ff, activation="gelu", batch_first=True, norm_first=True)
     return {NOMAD_TEMPLATE + k: v.detach() for k, v in layer.state_dict().items()}
-
-
-def their_nomad_name(ours: str, rules=None) -> str | None:
-    """The visualnav-transformer name of one of our NoMaD tensors (None: their model has no such tensor)."""
-    rules = rules or _nomad_rules()
-    for theirs in _nomad_candidates(ours):
-        if _apply_rules(theirs, rules) == ours:
-            return theirs
-    return None
 
 
 def nomad_original_config(meta: dict) -> dict:
@@ -233,7 +235,6 @@ def nomad_state(folder: Path, meta: dict, weights: str = "ema") -> tuple[dict[st
     with torch.device("meta"):
         model = NoMaD(m, tuple(st.get("delta_min", (-2.5, -4.0))), tuple(st.get("delta_max", (5.0, 4.0))))
     _check_against_model(model, state, f)
-    rules = _nomad_rules()
     out: dict[str, torch.Tensor] = {}
     dropped = []
     for k in model.state_dict():  # the model's registration order (a file's order may differ)
@@ -243,12 +244,14 @@ def nomad_state(folder: Path, meta: dict, weights: str = "ema") -> tuple[dict[st
         if k.startswith(AUX_PREFIX):
             dropped.append(k)
             continue
-        theirs = their_nomad_name(k, rules)
+        theirs = released_nomad_name(k)
         if theirs is None:
             raise ExportError(f"{f}: tensor {k} has no place in the original NoMaD layout; this run's model is "
                               "not the original architecture")
         out[theirs] = v
     C, E = int(m["context"]), int(m["encoding"])
+    if not 1 <= C <= MAX_CONTEXT:
+        raise ExportError(f"{folder / 'meta.json'}: model.context {C}: expected 1..{MAX_CONTEXT} frames")
     unused_f = folder / UNUSED_FILE
     kept = _read_unused(unused_f) if unused_f.is_file() else {}
     template = {k: v for k, v in kept.items() if k.startswith(NOMAD_TEMPLATE)}
@@ -294,15 +297,15 @@ def export_nomad(run: str | Path, out: str | Path, force: bool = False, weights:
     if weights not in ("ema", "model"):
         raise ExportError(f"--weights {weights!r}: ema or model")
     folder, meta = _read_run(run, ("nomad",), "export nomad")
-    why = nomad_refusals(meta)
+    why = _guarded(folder, nomad_refusals, meta)
     if why:
         raise ExportError(f"{run}: not exported: its NoMaD is not the original architecture, so their code could "
                           "not load it: " + "; ".join(why) + ". Runs of the paper recipe (train nomad, train/"
                           "nomad.yaml) and imported ones export")
     yml = yaml_path(out)
     _check_out(out, force, yml)
-    state, report = nomad_state(folder, meta, weights)
-    config = nomad_original_config(meta)
+    state, report = _guarded(folder, nomad_state, folder, meta, weights)
+    config = _guarded(folder, nomad_original_config, meta)
     header = (
         "# visualnav-transformer model config for the NoMaD exported by metricnet-data\n"
         f"# ({NOMAD_SOURCE['repository']} @ {NOMAD_SOURCE['commit'][:8]}); the keys of train/config/nomad.yaml\n"
@@ -372,12 +375,12 @@ def export_metricnet(run: str | Path, out: str | Path, force: bool = False) -> d
 
     run, out = Path(run), Path(out)
     folder, meta = _read_run(run, ("scalenet",), "export scalenet")
-    why = metricnet_refusals(meta)
+    why = _guarded(folder, metricnet_refusals, meta)
     if why:
         raise ExportError(f"{run}: not exported: " + "; ".join(why))
     yml = yaml_path(out)
     _check_out(out, force, yml)
-    state, report = metricnet_state(folder, meta)
+    state, report = _guarded(folder, metricnet_state, folder, meta)
     m = meta["model"]
     config = {
         # metricnet/config/metricnet.yaml (training) keys
