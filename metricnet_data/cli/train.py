@@ -24,7 +24,9 @@ _OUT = typer.Option(..., "--out", help="Run folder: config, TensorBoard logs, ch
 _CONFIG = typer.Option(None, "--config", help="Recipe YAML or name in train/ (default: the paper recipe).")
 _SET = typer.Option(None, "--set", help="Override a recipe key, e.g. --set train.epochs=3 (repeatable).")
 _RESUME = typer.Option(False, "--resume", help="Continue the run in --out exactly where its last checkpoint ended.")
-_EFF = typer.Option(None, "--weights-effnet", help="ImageNet EfficientNet-B0 state dict (efficientnet-pytorch names).")
+_EFF = typer.Option(None, "--weights-effnet", help="ImageNet EfficientNet-B0 state dict (efficientnet-pytorch names). "
+                                                    "Without one, --set model.encoder=lite0 trains EfficientNet-Lite0 "
+                                                    "from the ImageNet weights installed with the package.")
 _DEPTH = typer.Option(
     None, "--weights-depth", help="depth_anything_v2_vits.pth (original keys) or a transformers folder (safetensors)."
 )

@@ -4,7 +4,9 @@ Architecture (``specs/method.md``; the defaults below are the paper's):
 
 * waypoint token: Conv1d(2->64, k3, s2, p1) -> BN -> GELU -> Conv1d(64->128, k3, s2, p1) -> BN -> GELU ->
   flatten (128 x 2 = 256) -> Linear(256->D) -> BN -> GELU: one token;
-* image tokens: EfficientNet-B0 ``extract_features`` (7 x 7 x 1280 at 224) -> residual projection block to D;
+* image tokens: EfficientNet-B0 ``extract_features`` (7 x 7 x 1280 at 224) -> residual projection block to D
+  (``encoder: lite0``: EfficientNet-Lite0 from the installed ImageNet weights, its BatchNorms and their running
+  statistics kept as MetricNet keeps B0's, trained end to end; the same 7 x 7 x 1280 grid);
 * depth tokens: DINOv2 ViT-S/14 (Depth-Anything-V2's encoder), last block after the final LayerNorm, class token
   dropped (16 x 16 = 256 tokens of 384 at 224) -> residual MLP block to D; frozen by default;
 * transformer encoder over [CLS, image, depth, waypoint] (307 tokens at the paper config): 3 layers, 6 heads,

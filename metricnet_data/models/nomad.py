@@ -3,6 +3,10 @@
 * observation encoder: EfficientNet-B0 (random init, BatchNorm replaced by GroupNorm) applied to each of the
   ``context`` frames (oldest first, current last), average-pooled and projected to ``encoding`` (256);
 * goal encoder: EfficientNet-B0 over [current, goal] stacked on channels (6 channels) -> ``encoding``;
+* ``encoder: lite0`` puts EfficientNet-Lite0 (``lite0.Lite0Encoder``) in both places instead, initialised from the
+  ImageNet weights installed with the package and trained end to end; its BatchNorms become GroupNorms with the
+  pretrained affine weights, NoMaD's rule for B0 (per-sample statistics: the same in training, under the EMA
+  weights and at deployment's batch of one);
 * a transformer (4 layers, 4 heads, width 256) over [obs_1..obs_C, goal] with fixed sinusoidal positions; goal
   masking: the goal token is removed from attention and from the average pool when ``goal_mask`` is 1
   (probability 0.5 in training; always for exploration);
