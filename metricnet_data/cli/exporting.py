@@ -14,8 +14,9 @@ from ..progress import console
 from .common import user_errors
 
 _RUN = typer.Argument(..., help="Run folder (or one checkpoint folder) to export.")
-_OUT = typer.Option(..., "--out", help="The .pth to write; its config goes beside it (FILE.yaml).")
-_FORCE = typer.Option(False, "--force", help="Overwrite FILE and FILE.yaml if they exist.")
+_OUT = typer.Option(..., "--out", help="The .pth to write; its config goes beside it, named like it with .yaml "
+                                           "(nomad.pth -> nomad.yaml).")
+_FORCE = typer.Option(False, "--force", help="Overwrite the .pth and its .yaml if they exist.")
 
 
 def _say(r: dict, what: str) -> None:
