@@ -15,7 +15,7 @@ from .common import user_errors
 
 _RUN = typer.Argument(..., help="Run folder (or one checkpoint folder) to export.")
 _OUT = typer.Option(..., "--out", help="The .pth to write; its config goes beside it, named like it with .yaml "
-                                           "(nomad.pth -> nomad.yaml).")
+                                       "(nomad.pth -> nomad.yaml).")
 _FORCE = typer.Option(False, "--force", help="Overwrite the .pth and its .yaml if they exist.")
 
 
