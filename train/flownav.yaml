@@ -51,6 +51,8 @@ model:
   num_steps: 9                # Euler steps: official odeint over torch.linspace(0, 1, 10)
   flow_time_scale: 1.0        # official: the U-Net's sinusoidal embedding of t in [0, 1] itself
   ema_power: 0.75
+  encoder: effnet             # or lite0: EfficientNet-Lite0 from the installed ImageNet weights, GroupNorm,
+                              # trained end to end (no --weights-effnet file needed)
   effnet: {name: efficientnet-b0}   # random init, BatchNorm -> GroupNorm
   depth_branch: nomad_vint    # official NoMaD_ViNT depth token (see above)
   depth_layer: 11             # official: dino_layer_idx.vits [2, 5, 8, 11], get_intermediate_layers(...)[-1]

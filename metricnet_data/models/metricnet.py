@@ -4,7 +4,9 @@ Architecture (``specs/method.md``; the defaults below are the paper's):
 
 * waypoint token: Conv1d(2->64, k3, s2, p1) -> BN -> GELU -> Conv1d(64->128, k3, s2, p1) -> BN -> GELU ->
   flatten (128 x 2 = 256) -> Linear(256->D) -> BN -> GELU: one token;
-* image tokens: EfficientNet-B0 ``extract_features`` (7 x 7 x 1280 at 224) -> residual projection block to D;
+* image tokens: EfficientNet-B0 ``extract_features`` (7 x 7 x 1280 at 224) -> residual projection block to D
+  (``encoder: lite0``: EfficientNet-Lite0 from the installed ImageNet weights, its BatchNorms and their running
+  statistics kept as MetricNet keeps B0's, trained end to end; the same 7 x 7 x 1280 grid);
 * depth tokens: DINOv2 ViT-S/14 (Depth-Anything-V2's encoder), last block after the final LayerNorm, class token
   dropped (16 x 16 = 256 tokens of 384 at 224) -> residual MLP block to D; frozen by default;
 * transformer encoder over [CLS, image, depth, waypoint] (307 tokens at the paper config): 3 layers, 6 heads,
@@ -26,12 +28,12 @@ from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
     build_dinov2,
-    build_efficientnet,
     dinov2_patch_tokens,
     efficientnet_feature_dim,
     efficientnet_feature_grid,
     set_frozen,
 )
+from .image_encoders import build_image_encoder, check_image_encoder
 
 MM_PER_M = 1000.0
 LOSSES = ("mse_mm", "log_mse", "log_l1")
@@ -57,6 +59,9 @@ class MetricNetConfig:
     aux_depth: float = 0.0
     # frozen cached features instead of images (training/features.py): {encoder: lite0, input_size: [w, h]}
     features: dict | None = None
+    # the image encoder: "effnet" (the EfficientNet of `effnet`, B0 in the paper) or "lite0" (EfficientNet-Lite0
+    # from the ImageNet weights installed with the package, BatchNorm and its statistics kept, trained end to end)
+    encoder: str = "effnet"
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)
 
@@ -74,6 +79,7 @@ class MetricNetConfig:
             raise ValueError(f"model.aux_depth must be a weight >= 0 (got {aux!r})")
         if "aux_depth" in d:
             d["aux_depth"] = float(aux)  # a NumPy scalar would not survive the checkpoint's JSON
+        check_image_encoder(d.get("encoder", "effnet"), d.get("features"))
         if d.get("features"):
             from ..store.feature_cache import check_feature_config
 
@@ -186,7 +192,7 @@ class MetricNet(nn.Module):
             self.image_proj = ResidualProjection(HEAD_CHANNELS, D)
         else:
             self.feature_head = None
-            self.image_encoder = build_efficientnet(cfg.effnet, cfg.image_size)
+            self.image_encoder = build_image_encoder(cfg.encoder, cfg.effnet, cfg.image_size)
             self.image_proj = ResidualProjection(efficientnet_feature_dim(self.image_encoder), D)
         if cfg.use_depth:
             if cfg.image_size % cfg.depth.patch_size:

@@ -3,6 +3,10 @@
 * observation encoder: EfficientNet-B0 (random init, BatchNorm replaced by GroupNorm) applied to each of the
   ``context`` frames (oldest first, current last), average-pooled and projected to ``encoding`` (256);
 * goal encoder: EfficientNet-B0 over [current, goal] stacked on channels (6 channels) -> ``encoding``;
+* ``encoder: lite0`` puts EfficientNet-Lite0 (``lite0.Lite0Encoder``) in both places instead, initialised from the
+  ImageNet weights installed with the package and trained end to end; its BatchNorms become GroupNorms with the
+  pretrained affine weights, NoMaD's rule for B0 (per-sample statistics: the same in training, under the EMA
+  weights and at deployment's batch of one);
 * a transformer (4 layers, 4 heads, width 256) over [obs_1..obs_C, goal] with fixed sinusoidal positions; goal
   masking: the goal token is removed from attention and from the average pool when ``goal_mask`` is 1
   (probability 0.5 in training; always for exploration);
@@ -27,10 +31,10 @@ from ..core.checks import is_real
 from .backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
-    build_efficientnet,
     efficientnet_feature_dim,
     replace_batchnorm_with_groupnorm,
 )
+from .image_encoders import build_image_encoder, check_image_encoder
 from .metricnet import sinusoidal_table
 from .unet1d import ConditionalUnet1D
 
@@ -68,6 +72,9 @@ class PolicyConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
+    # the image encoders: "effnet" (the EfficientNet of `effnet`, B0 in the paper) or "lite0" (EfficientNet-Lite0
+    # from the ImageNet weights installed with the package, BatchNorm -> GroupNorm like B0, trained end to end)
+    encoder: str = "effnet"
     effnet: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     depth: DepthEncoderConfig = field(default_factory=DepthEncoderConfig)  # FlowNav only
     depth_image_size: int = 224  # FlowNav only: the current frame is resized to this for the DINOv2 token
@@ -102,6 +109,7 @@ class PolicyConfig:
             raise ValueError(f"aux_waypoints must be a weight in [0, 1000) (got {aw!r})")
         if "aux_waypoints" in known:
             known["aux_waypoints"] = float(aw)  # a NumPy scalar would not survive the checkpoint's JSON
+        check_image_encoder(known.get("encoder", "effnet"), known.get("features"))
         if known.get("features"):
             from ..store.feature_cache import check_feature_config
 
@@ -179,8 +187,11 @@ class VisionGoalEncoder(nn.Module):
         self.cfg = cfg
         E = cfg.encoding
         eps = cfg.groupnorm_eps
-        self.obs_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 3), eps=eps)
-        self.goal_encoder = replace_batchnorm_with_groupnorm(build_efficientnet(cfg.effnet, cfg.image_size, 6), eps=eps)
+        enc = cfg.encoder
+        self.obs_encoder = replace_batchnorm_with_groupnorm(build_image_encoder(enc, cfg.effnet, cfg.image_size, 3),
+                                                            eps=eps)
+        self.goal_encoder = replace_batchnorm_with_groupnorm(build_image_encoder(enc, cfg.effnet, cfg.image_size, 6),
+                                                             eps=eps)
         self.pool_dropout = nn.Dropout(cfg.pool_dropout)
         self.obs_proj = nn.Linear(efficientnet_feature_dim(self.obs_encoder), E)
         self.goal_proj = nn.Linear(efficientnet_feature_dim(self.goal_encoder), E)

@@ -293,7 +293,18 @@ def _nomad_candidates(ours: str) -> list[str]:
     return [s, re.sub(r"_modules\.(\d+)\.2\.(weight|bias)$", r"_modules.\1.2.conv.\2", s)]
 
 
+def released_nomad_name(ours: str, rules=None) -> str | None:
+    """The visualnav-transformer name of one of our NoMaD tensors (None: their model has no such tensor); the
+    inverse of the rename table, checked by applying the table forward."""
+    rules = rules or _nomad_rules()
+    for theirs in _nomad_candidates(ours):
+        if _apply_rules(theirs, rules) == ours:
+            return theirs
+    return None
+
+
 NOMAD_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
+UNUSED_FILE = "released_unused.safetensors"  # an imported NoMaD's tensors that our model does not hold
 NOMAD_DROPPED = {
     "vision_encoder.sa_layer.": "the template nn.TransformerEncoderLayer NoMaD_ViNT keeps registered after "
                                 "handing it to nn.TransformerEncoder (which deep-copies it); its forward never "
@@ -338,8 +349,10 @@ def nomad_policy_config(orig: dict) -> dict:
 
 def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None, extra_tokens: int = 0,
               what: str = "NoMaD", provided: dict[str, torch.Tensor] | None = None,
-              provided_origin: dict[str, str] | None = None) -> tuple[dict, dict]:
-    """(our state dict, report) for a visualnav-transformer NoMaD state dict; strict.
+              provided_origin: dict[str, str] | None = None) -> tuple[dict, dict, dict]:
+    """(our state dict, report, the file's tensors our model does not hold) for a visualnav-transformer NoMaD
+    state dict; strict. The third part (the position table and the template layer) is kept in an imported
+    NoMaD's checkpoint (:data:`UNUSED_FILE`) so that ``export nomad`` writes the file back bit for bit.
 
     ``normaliser`` (delta min, delta max): the action statistics of the original config (not in the file).
     ``extra_tokens``: tokens beyond [obs_1..obs_C, goal] in the position table (FlowNav: 1, the depth token).
@@ -394,13 +407,14 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None
         mapped["normaliser.dmax"] = torch.tensor([float(x) for x in normaliser[1]])
     weights = strict_fill(model, mapped, path, what, provided_elsewhere=("normaliser.",),
                           origin=_nomad_expected_names(model, rules) | (provided_origin or {}) | origin)
+    unused = {NOMAD_POS_ENC: pos, **{k: state[k] for k in dropped}}
     report = {
         "mapped": n_file,
         "checked": {NOMAD_POS_ENC: "equals the sinusoidal position table our encoder computes"},
         "dropped": {p + "*": f"{sum(1 for d in dropped if d.startswith(p))} tensors: {why}"
                     for p, why in NOMAD_DROPPED.items()},
     }
-    return weights, report
+    return weights, report, unused
 
 
 # ----------------------------------------------------------------------------------------------- MetricNet
@@ -458,7 +472,7 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
     return cfg, str(p)
 
 
-def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Path:
+def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool, extra: dict | None = None) -> Path:
     import yaml
 
     from . import checkpoint as ckpt
@@ -470,7 +484,7 @@ def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool) -> Pa
     (out / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "imported": meta["weights"]["import"],
                                                      "model": meta["model"]}, sort_keys=False))
     return ckpt.save_checkpoint(out, 0, weights, meta, {"imported": True}, ema_weights=weights if ema else None,
-                                keep=1)
+                                keep=1, extra=extra)
 
 
 def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
@@ -488,7 +502,9 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
     st = orig["action_stats"]
     with torch.device("meta"):  # shapes and names only: every value comes from the file (or the config)
         model = NoMaD(mcfg, tuple(st["min"]), tuple(st["max"]))
-    weights, report = map_nomad(state, model, path, normaliser=(st["min"], st["max"]))
+    weights, report, unused = map_nomad(state, model, path, normaliser=(st["min"], st["max"]))
+    report["kept_unused"] = {"file": UNUSED_FILE, "tensors": len(unused),
+                             "why": "written back unchanged by `export nomad`"}
     amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
     meta = {
         "format": 1,
@@ -518,7 +534,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
         "step": 0,
         "epoch": 0,
     }
-    return _write_run(Path(out), "nomad", weights, meta, ema=True)
+    return _write_run(Path(out), "nomad", weights, meta, ema=True, extra={UNUSED_FILE: unused})
 
 
 def import_metricnet(file: str | Path, out: str | Path) -> Path:
@@ -614,7 +630,7 @@ def map_flownav(state: dict[str, torch.Tensor], model, path: Path, normaliser=No
         origin[ours] = k
     for ours, theirs in FLOWNAV_COMPRESS_PARTS.items():
         origin[theirs] = FLOWNAV_COMPRESS + ours
-    weights, report = map_nomad(rest, model, path, normaliser=normaliser, extra_tokens=1, what="FlowNav",
+    weights, report, _unused = map_nomad(rest, model, path, normaliser=normaliser, extra_tokens=1, what="FlowNav",
                                 provided=provided, provided_origin=origin)
     report["mapped"] = report["mapped"] - len(provided) + len(depth) + len(compress)  # the file's tensors
     report["depth_encoder"] = "Depth-Anything-V2 DINOv2 names -> transformers Dinov2Model (qkv split)"
