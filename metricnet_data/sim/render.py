@@ -26,7 +26,7 @@ import numpy as np
 
 from .camera import Camera
 from .scenes import Scene
-from .texture import TextureSampler, footprint_log2, pixel_angles
+from .texture import TextureSampler, compiled_kernel, footprint_log2, pixel_angles
 
 BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
@@ -54,9 +54,13 @@ class Renderer:
     """Renders RGB and range depth of ``scene`` from robot poses (x, y, yaw) with a ``Camera``."""
 
     def __init__(self, scene: Scene, *, antialias: bool = False, threads: int | None = None, ambient: float = 0.38,
-                 mip: str = "trilinear"):
+                 mip: str = "trilinear", texture_kernel: str = "auto"):
         """``mip``: how textured scenes pick texture detail, "trilinear" (two mip levels blended) or "nearest"
-        (the nearest level, bilinear within it; faster)."""
+        (the nearest level, bilinear within it; faster). ``texture_kernel``: how textured hits are shaded,
+        "numba" (the compiled kernel of ``texture_kernel.py``), "numpy" (the vectorised reference sampler, the
+        same bytes, slower) or "auto" (numba where it is importable and compiles, else numpy)."""
+        if texture_kernel not in ("auto", "numba", "numpy"):
+            raise ValueError(f"texture_kernel must be 'auto', 'numba' or 'numpy', got {texture_kernel!r}")
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -71,6 +75,12 @@ class Renderer:
         self.lut = shade_faces(scene, ambient)
         self.lum = self.lut.sum(axis=1, dtype=np.int16)  # brightness per face (edge detection)
         self.sampler = TextureSampler(scene, mip=mip) if scene.textured else None
+        self._kernel = None
+        if self.sampler is not None and texture_kernel != "numpy":
+            self._kernel = compiled_kernel()
+            if self._kernel is None and texture_kernel == "numba":
+                raise RuntimeError("texture_kernel='numba' but the compiled kernel is unavailable (is numba "
+                                   "installed?)")
         self._ray_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
@@ -139,6 +149,39 @@ class Renderer:
         out[hit] = col
         return out
 
+    def _shade_rays(self, res: dict, d: np.ndarray, pa: np.ndarray, out: np.ndarray, idx=None, hw: int = 0):
+        """Unlit texture colours of Embree results ``res`` (output=1) for rays ``d`` (N, 3) with pixel angles
+        ``pa`` (N,), written into ``out`` ((R, 3) uint8) at ray i's row, or with ``idx`` at pixel idx[i % P] of
+        frame i // P (``hw`` rows per frame); background where a ray missed. The compiled kernel where there
+        is one, else ``_shade_hits``: the same bytes."""
+        if self._kernel is None:
+            col = self._shade_hits(res, d, pa)
+            if idx is None:
+                out[:len(col)] = col
+            else:
+                P = len(idx)
+                o3 = out.reshape(-1, hw, 3)
+                o3[:len(col) // P, idx] = col.reshape(-1, P, 3)
+            return
+        prim = np.asarray(res["primID"])
+        ng = np.asarray(res["Ng"], dtype=np.float32)
+        with np.errstate(all="ignore"):  # rays that missed have no normal; their footprint is not used
+            cos = np.einsum("ij,ij->i", d, ng) / np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng),
+                                                                    np.float32(1e-30)))
+            lod = footprint_log2(np.asarray(res["tfar"], dtype=np.float32), pa, cos)
+        self.sampler.shade_into(out, prim, res["u"], res["v"], lod, BACKGROUND, idx=idx, hw=hw)
+
+    def _tiled_pixel_angles(self, camera: Camera, idx: np.ndarray, k: int) -> np.ndarray:
+        """(k * P,) float32 pixel angles of the valid pixels ``idx`` of k frames (cached per camera)."""
+        import json
+
+        key = "pat:" + json.dumps(camera.to_dict(), sort_keys=True)
+        hit = self._ray_cache.get(key)
+        if hit is None or len(hit) < k * len(idx):
+            hit = np.tile(self._pixel_angles(camera)[idx], max(k, 1))
+            self._ray_cache[key] = hit
+        return hit[:k * len(idx)]
+
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame rays (N, 3) -> (face index or -1, range in metres; inf for a miss). Directions must be unit."""
         o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64) - self.origin, dtype=np.float32)
@@ -206,13 +249,11 @@ class Renderer:
             for j in range(k):
                 np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
         else:
-            pa = self._pixel_angles(camera)
-            col = self._shade_hits(res, d_all.reshape(-1, 3), np.tile(pa[idx], k)).reshape(k, P, 3)
-            if P == rgb.shape[1]:
-                rgb[f0:f1] = col
-            else:
+            full = P == rgb.shape[1]
+            if not full:
                 rgb[f0:f1] = BACKGROUND
-                rgb[f0:f1, idx] = col
+            self._shade_rays(res, d_all.reshape(-1, 3), self._tiled_pixel_angles(camera, idx, k),
+                             rgb[f0:f1].reshape(-1, 3), idx=None if full else idx, hw=rgb.shape[1])
         np.copyto(depth[f0:f1], np.float32(0.0), where=pf < 0)
         if self.antialias:
             lum = self.lum[pf] if self.sampler is None else rgb[f0:f1].sum(axis=2, dtype=np.int16)
@@ -265,6 +306,8 @@ class Renderer:
             res = self._embree.run(o, d, output=1)
             res["primID"] = np.where(ok[pix].reshape(-1), np.asarray(res["primID"]), -1)
             pa = np.repeat(self._pixel_angles(camera)[pix], ns)
-            sub = self._shade_hits(res, d, pa).reshape(-1, ns, 3)
+            sub = np.empty((len(d), 3), np.uint8)
+            self._shade_rays(res, d, pa, sub)
+            sub = sub.reshape(-1, ns, 3)
             col = sub.sum(axis=1, dtype=np.uint16) + flat[fr, pix]
         flat[fr, pix] = ((col + (ns + 1) // 2) // (ns + 1)).astype(np.uint8)

@@ -16,6 +16,8 @@ Memory: every material's mip chain lives in one packed uint32 (RGBX) array, 4/3 
 
 from __future__ import annotations
 
+import os
+import threading
 import warnings
 
 import numpy as np
@@ -89,7 +91,18 @@ class TextureSampler:
         self.any_tex = bool(self.face_tex.any())
         self.all_tex = bool(self.face_tex.all())
         self.unit_factor = bool(np.all(factor == 1.0))
+        self.nearest = mip == "nearest"
+        self._kargs = None
         if not self.any_tex:
+            self.repeat_only = True
+            self.L = 1
+            self.levels_f = np.zeros(max(1, len(mats)), np.float32)
+            self.uv = np.zeros((F, 3, 2), np.float32)
+            self.face_lod = np.zeros(F, np.float32)
+            self.atlas = np.zeros(1, np.uint32)
+            self.off = np.zeros(max(1, len(mats)), np.int32)
+            self.wt = self.ht = np.ones(max(1, len(mats)), np.int32)
+            self.wrap_s = self.wrap_t = np.full(max(1, len(mats)), REPEAT, np.int32)
             return
         # UVs with each material's texture transform applied (affine maps commute with barycentric interpolation)
         uv = scene.face_uv.astype(np.float64)
@@ -178,6 +191,55 @@ class TextureSampler:
         return images
 
     # ------------------------------------------------------------------ sampling
+    def shade_into(self, out: np.ndarray, prim: np.ndarray, bu: np.ndarray, bv: np.ndarray, lod: np.ndarray,
+                   background=(0, 0, 0), idx: np.ndarray | None = None, hw: int = 0) -> None:
+        """The colours ``shade`` gives, written into ``out`` (uint8 (R, 3), C-contiguous) by the compiled kernel
+        (see ``texture_kernel``); rays that missed (``prim`` < 0) get ``background``. Ray i goes to row i, or
+        with ``idx`` (P,) to row (i // P) * hw + idx[i % P] (rays of whole frames into their pixels). Without
+        the compiled kernel, the same bytes from ``shade``."""
+        prim = np.ascontiguousarray(prim, dtype=np.int32)
+        bu = np.ascontiguousarray(bu, dtype=np.float32)
+        bv = np.ascontiguousarray(bv, dtype=np.float32)
+        lod = np.ascontiguousarray(lod, dtype=np.float32)
+        k = compiled_kernel()
+        if k is None:
+            col = np.empty((len(prim), 3), np.uint8)
+            col[:] = background
+            hit = np.flatnonzero(prim >= 0)
+            if len(hit):
+                col[hit] = self.shade(prim[hit], bu[hit], bv[hit], lod[hit])
+            if idx is None:
+                out[:len(prim)] = col
+            else:
+                P = len(idx)
+                rows = (np.arange(len(prim)) // P) * hw + np.tile(idx, len(prim) // P)
+                out[rows] = col
+            return
+        if not (out.flags.c_contiguous and out.dtype == np.uint8 and out.ndim == 2 and out.shape[1] == 3):
+            raise ValueError("out must be a C-contiguous (R, 3) uint8 array")
+        if idx is None:
+            if len(out) < len(prim):
+                raise ValueError("out has fewer rows than rays")
+            idx_a, P = _NO_IDX, 0
+        else:
+            idx_a, P = np.ascontiguousarray(idx, dtype=np.int64), len(idx)
+            if P == 0 or len(prim) % P or (len(prim) and (idx_a.min() < 0 or idx_a.max() >= hw
+                                                          or len(out) < (len(prim) // P) * hw)):
+                raise ValueError("idx does not map the rays into out")
+        if len(prim) and (prim.max() >= len(self.face_mat)):
+            raise ValueError("face index out of range")
+        if self._kargs is None:  # C-contiguous, fixed dtypes: one compiled specialisation
+            c = np.ascontiguousarray
+            vcol = _NO_VCOL if self.vcol is None else c(self.vcol, dtype=np.uint8)
+            self._kargs = (c(self.face_tex, dtype=np.bool_), c(self.face_const, dtype=np.float32),
+                           c(self.face_mat, dtype=np.int32), c(self.uv, dtype=np.float32),
+                           c(self.face_lod, dtype=np.float32), c(self.levels_f, dtype=np.float32),
+                           c(self.factor, dtype=np.float32), vcol, self.vcol is not None,
+                           c(self.atlas, dtype=np.uint32), c(self.off, dtype=np.int32), c(self.wt, dtype=np.int32),
+                           c(self.ht, dtype=np.int32), int(self.L), c(self.wrap_s, dtype=np.int32),
+                           c(self.wrap_t, dtype=np.int32), bool(self.repeat_only), bool(self.nearest))
+        k(out, idx_a, P, int(hw), np.asarray(background, np.uint8), prim, bu, bv, lod, *self._kargs)
+
     def _bilinear(self, m, lv, u, v):
         """(n, 4) float32 colours (RGB and a zero channel) at mip level lv (int32 (n,)) of materials m (int32)."""
         k = m * np.int32(self.L) + lv
@@ -267,6 +329,39 @@ class TextureSampler:
         return col.astype(np.uint8)
 
 
+_NO_IDX = np.zeros(1, np.int64)
+_NO_VCOL = np.zeros((1, 3, 3), np.uint8)
+_KERNEL: list = []
+_KERNEL_LOCK = threading.Lock()
+
+
+def compiled_kernel():
+    """The compiled shading kernel (``texture_kernel.shade_into``), compiled or loaded from numba's cache on first
+    use; None where numba is not importable, compiling fails (a warning says why), or the environment variable
+    ``METRICNET_TEXTURE_KERNEL=numpy`` selects the numpy sampler."""
+    with _KERNEL_LOCK:
+        if not _KERNEL:
+            _KERNEL.append(_load_kernel())
+    return _KERNEL[0]
+
+
+def _load_kernel():
+    k = None
+    if os.environ.get("METRICNET_TEXTURE_KERNEL", "").strip().lower() == "numpy":
+        return None
+    try:
+        from . import texture_kernel
+    except ImportError:
+        return None
+    try:
+        texture_kernel.warm()
+        k = texture_kernel.shade_into
+    except Exception as e:  # a broken numba / LLVM install: render with numpy
+        warnings.warn(f"compiled texture kernel unavailable ({type(e).__name__}: {e}); "
+                      f"textures are sampled with numpy", stacklevel=3)
+    return k
+
+
 def footprint_log2(dist: np.ndarray, pixel_angle: np.ndarray, cos_incidence: np.ndarray) -> np.ndarray:
     """log2 of a ray's footprint on the surface in metres: range * pixel angle / max(|cos incidence|, 1/64)."""
     c = np.maximum(np.abs(cos_incidence), np.float32(1.0 / 64.0))
@@ -289,4 +384,4 @@ def pixel_angles(camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(out), out, fallback).astype(np.float32)
 
 
-__all__ = ["TextureSampler", "footprint_log2", "pixel_angles", "MAX_ATLAS_TEXELS"]
+__all__ = ["TextureSampler", "compiled_kernel", "footprint_log2", "pixel_angles", "MAX_ATLAS_TEXELS"]
