@@ -27,14 +27,16 @@ from .scene_mesh import CLAMP_TO_EDGE, REPEAT
 _INT_MIN = -2147483648
 
 
-def _jit(fn):
+def _jit(fn=None, **kw):
+    if fn is None:
+        return lambda f: _jit(f, **kw)
     try:
-        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
+        return numba.njit(cache=True, nogil=True, fastmath=False, **kw)(fn)
     except RuntimeError:  # no writable cache location: compile in memory
-        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
+        return numba.njit(cache=False, nogil=True, fastmath=False, **kw)(fn)
 
 
-@_jit
+@_jit(inline="always")
 def to_i32(x):
     """float64 -> int32 as numpy's astype does on x86: out of range and NaN give INT_MIN."""
     if x >= -2147483648.0 and x < 2147483648.0:
@@ -42,19 +44,32 @@ def to_i32(x):
     return np.int64(_INT_MIN)
 
 
-@_jit
+@_jit(inline="always")
+def _mod(i, n):
+    """i mod n in [0, n) (floor division as numpy's np.mod), without a division for i in [-n, 2n)."""
+    if i >= 0:
+        if i < n:
+            return i
+        if i < 2 * n:
+            return i - n
+    elif i >= -n:
+        return i + n
+    return i % n
+
+
+@_jit(inline="always")
 def wrap(i, n, mode):
     if mode == REPEAT:
-        return i % n
+        return _mod(i, n)
     if mode == CLAMP_TO_EDGE:
         return min(max(i, 0), n - 1)
-    m = i % (2 * n)
+    m = _mod(i, 2 * n)
     return m if m < n else 2 * n - 1 - m
 
 
-@_jit
-def bilinear(atlas, off, wt, ht, ws, wt_, k, u, v, rgb):
-    """rgb[:] = bilinear colour (float32) at texel table entry k (material * L + level) and (u, v)."""
+@_jit(inline="always")  # inlined in numba IR: no array reference counting per call
+def bilinear(atlas, off, wt, ht, ws, wt_, k, u, v):
+    """Bilinear colour (3 float32) at texel table entry k (material * L + level) and (u, v)."""
     w = np.int64(wt[k])
     h = np.int64(ht[k])
     o = np.int64(off[k])
@@ -76,14 +91,19 @@ def bilinear(atlas, off, wt, ht, ws, wt_, k, u, v, rgb):
     t01 = atlas[ya + xb]
     t10 = atlas[yb + xa]
     t11 = atlas[yb + xb]
-    for c in range(3):
-        s = np.uint32(8 * c)
-        a = np.float32((t00 >> s) & np.uint32(255))
-        a = np.float32(np.float64(a) + np.float64(np.float32(np.float32((t01 >> s) & np.uint32(255)) - a)) * fx)
-        b = np.float32((t10 >> s) & np.uint32(255))
-        b = np.float32(np.float64(b) + np.float64(np.float32(np.float32((t11 >> s) & np.uint32(255)) - b)) * fx)
-        a = np.float32(np.float64(a) + np.float64(np.float32(b - a)) * fy)
-        rgb[c] = a
+    return (lerp2(t00, t01, t10, t11, np.uint32(0), fx, fy), lerp2(t00, t01, t10, t11, np.uint32(8), fx, fy),
+            lerp2(t00, t01, t10, t11, np.uint32(16), fx, fy))
+
+
+@_jit(inline="always")
+def lerp2(t00, t01, t10, t11, s, fx, fy):
+    """One channel (the byte at bit s) of four RGBX texels blended as numpy does: differences in float32, the
+    float64 weight products added in float64, each result rounded to float32."""
+    a = np.float32((t00 >> s) & np.uint32(255))
+    a = np.float32(np.float64(a) + np.float64(np.float32(np.float32((t01 >> s) & np.uint32(255)) - a)) * fx)
+    b = np.float32((t10 >> s) & np.uint32(255))
+    b = np.float32(np.float64(b) + np.float64(np.float32(np.float32((t11 >> s) & np.uint32(255)) - b)) * fx)
+    return np.float32(np.float64(a) + np.float64(np.float32(b - a)) * fy)
 
 
 @_jit
@@ -93,9 +113,6 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
     """Colour hits i = 0..N-1 into out[dst] (uint8 (R, 3)); dst = i if P == 0, else pixel idx[i % P] of frame
     i // P (HW pixels per frame). Misses (prim < 0) get the background colour bg."""
     n = prim.shape[0]
-    c0 = np.empty(3, np.float32)
-    c1 = np.empty(3, np.float32)
-    col = np.empty(3, np.float32)
     one = np.float32(1.0)
     for i in range(n):
         if P == 0:
@@ -105,8 +122,9 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
             d = fr * HW + idx[i - fr * P]
         f = prim[i]
         if f < 0:
-            for c in range(3):
-                out[d, c] = bg[c]
+            out[d, 0] = bg[0]
+            out[d, 1] = bg[1]
+            out[d, 2] = bg[2]
             continue
         a = bu[i]
         b = bv[i]
@@ -128,32 +146,48 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
             ws = wrap_s[m]
             wtm = wrap_t[m]
             if nearest:
-                bilinear(atlas, off, wt, ht, ws, wtm, m * L + np.int64(np.rint(lv)), u, v, col)
+                r, g, bl = bilinear(atlas, off, wt, ht, ws, wtm, m * L + np.int64(np.rint(lv)), u, v)
             else:
                 l0 = np.floor(lv)
                 fl = lv - l0
                 k = m * L + np.int64(l0)
-                bilinear(atlas, off, wt, ht, ws, wtm, k, u, v, c0)
-                bilinear(atlas, off, wt, ht, ws, wtm, k + 1, u, v, c1)
-                for c in range(3):
-                    col[c] = c0[c] + (c1[c] - c0[c]) * fl
-            for c in range(3):
-                col[c] = col[c] * factor[m, c]
+                r, g, bl = bilinear(atlas, off, wt, ht, ws, wtm, k, u, v)
+                r1, g1, b1 = bilinear(atlas, off, wt, ht, ws, wtm, k + 1, u, v)
+                r = r + (r1 - r) * fl
+                g = g + (g1 - g) * fl
+                bl = bl + (b1 - bl) * fl
+            r = r * factor[m, 0]
+            g = g * factor[m, 1]
+            bl = bl * factor[m, 2]
         else:
-            for c in range(3):
-                col[c] = face_const[f, c]
+            r = face_const[f, 0]
+            g = face_const[f, 1]
+            bl = face_const[f, 2]
         if has_vcol:
-            for c in range(3):
-                s = ((w0 * np.float32(vcol[f, 0, c]) + a * np.float32(vcol[f, 1, c]))
-                     + b * np.float32(vcol[f, 2, c])) * np.float32(1.0 / 255.0)
-                col[c] = col[c] * s
-        for c in range(3):
-            x = col[c] + np.float32(0.5)
-            if x > np.float32(255.0):
-                x = np.float32(255.0)
-            if not (x >= np.float32(0.0)):  # negative or NaN
-                x = np.float32(0.0)
-            out[d, c] = np.uint8(x)
+            r = r * vmix(vcol, f, 0, w0, a, b)
+            g = g * vmix(vcol, f, 1, w0, a, b)
+            bl = bl * vmix(vcol, f, 2, w0, a, b)
+        out[d, 0] = to_u8(r)
+        out[d, 1] = to_u8(g)
+        out[d, 2] = to_u8(bl)
+
+
+@_jit(inline="always")
+def vmix(vcol, f, c, w0, a, b):
+    """Channel c of face f's vertex colours at barycentrics (w0, a, b), / 255, in float32 as numpy sums it."""
+    return ((w0 * np.float32(vcol[f, 0, c]) + a * np.float32(vcol[f, 1, c])) + b * np.float32(vcol[f, 2, c])) \
+        * np.float32(1.0 / 255.0)
+
+
+@_jit(inline="always")
+def to_u8(x):
+    """float32 colour -> uint8: + 0.5, clipped to [0, 255], truncated (NaN -> 0)."""
+    x = x + np.float32(0.5)
+    if x > np.float32(255.0):
+        x = np.float32(255.0)
+    if not (x >= np.float32(0.0)):
+        x = np.float32(0.0)
+    return np.uint8(x)
 
 
 def warm():
