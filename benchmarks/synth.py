@@ -7,7 +7,8 @@ all cores, anti-aliasing off and on. Wall-clock frames/s; the machine may be sha
 
 Textured: the same scene with every face textured (planar UVs in metres, six 1024^2 noise textures), unlit
 and trilinear mip-mapped (and nearest-mip), against the untextured scene: frames/s and the textured/untextured
-ratio (stable on a shared machine). ``--large``: peak RSS of a 1.26 M-triangle scene with four 2048^2 textures
+ratio (stable on a shared machine), with the compiled (numba) shading kernel and with the numpy reference
+sampler; and the start-up cost of the compiled kernel in a new process (compiling, then loading the cache). ``--large``: peak RSS of a 1.26 M-triangle scene with four 2048^2 textures
 written to .glb, loaded and rendered.
 
 Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled cameras, JPEG, depth, HDF5 shards,
@@ -156,29 +157,59 @@ def large_scene(frames: int, cores: int, workdir: Path, size: int = 224):
 
 
 def textured_render(scene, grid, frames: int, cores: int, size: int = 224):
-    """frames/s untextured vs the same scene fully textured (six 1024^2 textures), and their ratio."""
+    """frames/s untextured vs the same scene fully textured (six 1024^2 textures) shaded by the compiled kernel
+    (numba) and by the numpy reference sampler (the same bytes), and the ratios to untextured."""
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.render import Renderer
+    from metricnet_data.sim.texture import compiled_kernel
 
     tex = textured_version(scene)
     poses = _poses(grid, frames)
     cams = {"pinhole90": Camera.pinhole_fov(size, size, 90.0, height_m=0.5),
             "fisheye180": Camera.fisheye_180(size, size, height_m=0.5)}
-    print(f"\ntextured ({len(tex.materials)} textures 1024^2, every face) vs untextured, {size}x{size}")
-    print(f"{'camera':>10} {'aa':>3} {'threads':>7} {'mip':>9} {'untextured':>10} {'textured':>9} {'ratio':>6} "
-          f"{'(per CPU-s)':>11}")
+    kernels = ("numba", "numpy") if compiled_kernel() is not None else ("numpy",)
+    print(f"\ntextured ({len(tex.materials)} textures 1024^2, every face) vs untextured, {size}x{size}; frames/s "
+          f"wall-clock, ratios textured/untextured wall-clock and (per CPU-second)")
+    print(f"{'camera':>10} {'aa':>3} {'threads':>7} {'mip':>9} {'untextured':>10} "
+          + " ".join(f"{k:>9} {'ratio':>6} {'(CPU-s)':>7}" for k in kernels))
     for aa in (False, True):
-        for threads in sorted({1, cores}):
+        for threads in sorted({1, min(cores, 2)} | {cores}):
             for name, cam in cams.items():
                 plain = Renderer(scene, threads=threads, antialias=aa)
                 w0, c0 = _rate(plain, poses, cam, repeat=2)
                 plain.close()
                 for mip in ("trilinear", "nearest") if not aa else ("trilinear",):
-                    r = Renderer(tex, threads=threads, antialias=aa, mip=mip)
-                    w1, c1 = _rate(r, poses, cam, repeat=2)
-                    r.close()
-                    print(f"{name:>10} {'on' if aa else 'off':>3} {threads:>7} {mip:>9} {w0:10.1f} {w1:9.1f} "
-                          f"{w1 / w0:6.2f} {c1 / c0:11.2f}")
+                    cells = []
+                    for kern in kernels:
+                        r = Renderer(tex, threads=threads, antialias=aa, mip=mip, texture_kernel=kern)
+                        w1, c1 = _rate(r, poses, cam, repeat=2)
+                        r.close()
+                        cells.append(f"{w1:9.1f} {w1 / w0:6.2f} {c1 / c0:7.2f}")
+                    print(f"{name:>10} {'on' if aa else 'off':>3} {threads:>7} {mip:>9} {w0:10.1f} " + " ".join(cells))
+
+
+def kernel_startup():
+    """Seconds until the compiled texture kernel is ready in a fresh (spawned) process: compiling into an empty
+    numba cache, then loading from it (what each synth worker process pays)."""
+    import subprocess
+    import sys
+
+    code = ("import time; t = time.perf_counter(); c = time.process_time()\n"
+            "from metricnet_data.sim.texture import compiled_kernel\n"
+            "k = compiled_kernel()\n"
+            "print(f'{time.perf_counter() - t:.2f} {time.process_time() - c:.2f} {k is not None}')")
+    cache = tempfile.mkdtemp(prefix="numba-cache-")
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+    try:
+        out = []
+        for _ in range(2):
+            r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+            out.append(r.stdout.split() or ["?", "?", r.stderr.strip()[-200:]])
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    (w0, c0, ok), (w1, c1, _) = out
+    print(f"\ncompiled texture kernel (available: {ok}): first use with an empty cache {w0} s wall / {c0} CPU-s "
+          f"(compiling), a new process with the cache {w1} s wall / {c1} CPU-s (imports and cache load)")
 
 
 def bare_render(frames: int, sizes, cores: int, seed: int = 3):
@@ -252,11 +283,13 @@ def main() -> None:
             from metricnet_data.sim.scenes import generate_scene
 
             scene = generate_scene(3)
+            kernel_startup()
             textured_render(scene, build_navgrids(scene)[0], args.frames, cores)
             if args.large:
                 large_scene(args.frames, cores, work)
             return
         results, scene, grid = bare_render(args.frames, (224, 96), cores)
+        kernel_startup()
         textured_render(scene, grid, args.frames, cores)
         if args.large:
             large_scene(args.frames, cores, work)

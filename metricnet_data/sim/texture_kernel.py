@@ -27,16 +27,16 @@ from .scene_mesh import CLAMP_TO_EDGE, REPEAT
 _INT_MIN = -2147483648
 
 
-def _jit(fn=None, **kw):
-    if fn is None:
-        return lambda f: _jit(f, **kw)
+def _jit(fn):
+    """Compiled without the GIL, cached on disk where a cache directory is writable, strict IEEE arithmetic;
+    helpers take scalars only (no array reference counting per call; LLVM inlines them)."""
     try:
-        return numba.njit(cache=True, nogil=True, fastmath=False, **kw)(fn)
+        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
     except RuntimeError:  # no writable cache location: compile in memory
-        return numba.njit(cache=False, nogil=True, fastmath=False, **kw)(fn)
+        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
 
 
-@_jit(inline="always")
+@_jit
 def to_i32(x):
     """float64 -> int32 as numpy's astype does on x86: out of range and NaN give INT_MIN."""
     if x >= -2147483648.0 and x < 2147483648.0:
@@ -44,7 +44,7 @@ def to_i32(x):
     return np.int64(_INT_MIN)
 
 
-@_jit(inline="always")
+@_jit
 def _mod(i, n):
     """i mod n in [0, n) (floor division as numpy's np.mod), without a division for i in [-n, 2n)."""
     if i >= 0:
@@ -57,7 +57,7 @@ def _mod(i, n):
     return i % n
 
 
-@_jit(inline="always")
+@_jit
 def wrap(i, n, mode):
     if mode == REPEAT:
         return _mod(i, n)
@@ -67,12 +67,10 @@ def wrap(i, n, mode):
     return m if m < n else 2 * n - 1 - m
 
 
-@_jit(inline="always")  # inlined in numba IR: no array reference counting per call
-def bilinear(atlas, off, wt, ht, ws, wt_, k, u, v):
-    """Bilinear colour (3 float32) at texel table entry k (material * L + level) and (u, v)."""
-    w = np.int64(wt[k])
-    h = np.int64(ht[k])
-    o = np.int64(off[k])
+@_jit
+def texels(w, h, o, ws, wt_, u, v):
+    """Atlas indices of the 2 x 2 texels around (u, v) in the w x h level at offset o (wrapped, clamped into the
+    level) and the bilinear weights fx, fy, as numpy computes them (float64: float32 UV times the int size)."""
     x = np.float64(u) * np.float64(w) - 0.5
     y = np.float64(v) * np.float64(h) - 0.5
     x0f = np.floor(x)
@@ -87,15 +85,10 @@ def bilinear(atlas, off, wt, ht, ws, wt_, k, u, v):
     xb = min(max(wrap(x1, w, ws), 0), w - 1)
     ya = min(max(wrap(y0, h, wt_), 0), h - 1) * w + o
     yb = min(max(wrap(y1, h, wt_), 0), h - 1) * w + o
-    t00 = atlas[ya + xa]
-    t01 = atlas[ya + xb]
-    t10 = atlas[yb + xa]
-    t11 = atlas[yb + xb]
-    return (lerp2(t00, t01, t10, t11, np.uint32(0), fx, fy), lerp2(t00, t01, t10, t11, np.uint32(8), fx, fy),
-            lerp2(t00, t01, t10, t11, np.uint32(16), fx, fy))
+    return ya + xa, ya + xb, yb + xa, yb + xb, fx, fy
 
 
-@_jit(inline="always")
+@_jit
 def lerp2(t00, t01, t10, t11, s, fx, fy):
     """One channel (the byte at bit s) of four RGBX texels blended as numpy does: differences in float32, the
     float64 weight products added in float64, each result rounded to float32."""
@@ -146,16 +139,24 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
             ws = wrap_s[m]
             wtm = wrap_t[m]
             if nearest:
-                r, g, bl = bilinear(atlas, off, wt, ht, ws, wtm, m * L + np.int64(np.rint(lv)), u, v)
+                k = m * L + np.int64(np.rint(lv))
             else:
                 l0 = np.floor(lv)
                 fl = lv - l0
                 k = m * L + np.int64(l0)
-                r, g, bl = bilinear(atlas, off, wt, ht, ws, wtm, k, u, v)
-                r1, g1, b1 = bilinear(atlas, off, wt, ht, ws, wtm, k + 1, u, v)
-                r = r + (r1 - r) * fl
-                g = g + (g1 - g) * fl
-                bl = bl + (b1 - bl) * fl
+            i00, i01, i10, i11, fx, fy = texels(np.int64(wt[k]), np.int64(ht[k]), np.int64(off[k]), ws, wtm, u, v)
+            t00, t01, t10, t11 = atlas[i00], atlas[i01], atlas[i10], atlas[i11]
+            r = lerp2(t00, t01, t10, t11, np.uint32(0), fx, fy)
+            g = lerp2(t00, t01, t10, t11, np.uint32(8), fx, fy)
+            bl = lerp2(t00, t01, t10, t11, np.uint32(16), fx, fy)
+            if not nearest:  # the next level, blended by the fraction of the level
+                k += 1
+                i00, i01, i10, i11, fx, fy = texels(np.int64(wt[k]), np.int64(ht[k]), np.int64(off[k]), ws, wtm,
+                                                    u, v)
+                t00, t01, t10, t11 = atlas[i00], atlas[i01], atlas[i10], atlas[i11]
+                r = r + (lerp2(t00, t01, t10, t11, np.uint32(0), fx, fy) - r) * fl
+                g = g + (lerp2(t00, t01, t10, t11, np.uint32(8), fx, fy) - g) * fl
+                bl = bl + (lerp2(t00, t01, t10, t11, np.uint32(16), fx, fy) - bl) * fl
             r = r * factor[m, 0]
             g = g * factor[m, 1]
             bl = bl * factor[m, 2]
@@ -172,14 +173,14 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
         out[d, 2] = to_u8(bl)
 
 
-@_jit(inline="always")
+@_jit
 def vmix(vcol, f, c, w0, a, b):
     """Channel c of face f's vertex colours at barycentrics (w0, a, b), / 255, in float32 as numpy sums it."""
     return ((w0 * np.float32(vcol[f, 0, c]) + a * np.float32(vcol[f, 1, c])) + b * np.float32(vcol[f, 2, c])) \
         * np.float32(1.0 / 255.0)
 
 
-@_jit(inline="always")
+@_jit
 def to_u8(x):
     """float32 colour -> uint8: + 0.5, clipped to [0, 255], truncated (NaN -> 0)."""
     x = x + np.float32(0.5)
