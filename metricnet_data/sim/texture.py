@@ -355,7 +355,15 @@ def _load_kernel():
         return None
     try:
         texture_kernel.warm()
+        return texture_kernel.shade_into
+    except Exception as e:  # an unreadable numba cache: compile in memory instead
+        first = e
+    try:
+        texture_kernel.without_cache()
+        texture_kernel.warm()
         k = texture_kernel.shade_into
+        warnings.warn(f"numba's cache of the texture kernel failed to load ({type(first).__name__}: {first}); "
+                      f"compiled it in memory", stacklevel=3)
     except Exception as e:  # a broken numba / LLVM install: render with numpy
         warnings.warn(f"compiled texture kernel unavailable ({type(e).__name__}: {e}); "
                       f"textures are sampled with numpy", stacklevel=3)

@@ -191,6 +191,15 @@ def to_u8(x):
     return np.uint8(x)
 
 
+def without_cache():
+    """Stop using numba's on-disk cache for this module's functions (after a cache file failed to load): they
+    compile in memory from here on."""
+    from numba.core.caching import NullCache
+
+    for fn in (to_i32, _mod, wrap, texels, lerp2, vmix, to_u8, shade_into):
+        fn._cache = NullCache()
+
+
 def warm():
     """Compile (or load) for the argument types the sampler passes, on a one-face scene."""
     f32, i32 = np.float32, np.int32
@@ -202,4 +211,4 @@ def warm():
                np.ones(2, i32), 2, np.full(1, REPEAT, i32), np.full(1, REPEAT, i32), True, False)
 
 
-__all__ = ["shade_into", "warm"]
+__all__ = ["shade_into", "warm", "without_cache"]
