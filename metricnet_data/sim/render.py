@@ -8,7 +8,10 @@ Depth is *range* along each ray in metres (see ``camera.py``); 0 where there is 
 Textured scenes (``Scene.textured``: UVs, materials or vertex colours) are rendered *unlit*, as Habitat does
 (photographic textures carry their own lighting): each hit's colour comes from ``texture.TextureSampler`` at
 the hit's barycentric coordinates, with a mip level from the ray footprint (range x pixel angle / |cos
-incidence|), so distant floors do not alias. Untextured scenes keep the lit flat shading above.
+incidence|), so distant floors do not alias. Hits are shaded by a compiled numba kernel (``texture_kernel.py``,
+GIL released, colours written straight into the frame), byte-identical to the numpy sampler, which is used
+where numba is unavailable (``texture_kernel="numpy"`` selects it). Untextured scenes keep the lit flat shading
+above.
 
 Anti-aliasing (``antialias=True``): pixels on a visible edge (R+G+B differs from a 4-neighbour's by more than
 ``_AA_THRESHOLD``) get two more rays at sub-pixel offsets (-0.3, -0.3) and (+0.3, +0.3), averaged with the centre
