@@ -1,6 +1,6 @@
 # Synthetic trajectories (metricnet-data synth). Paper: 20 trajectories per scene, double-sphere fisheye,
 # camera height U(0.25, 1.0) m, 0.10 m spacing for MetricNet data, 0.25 m for policy data, no stairs.
-dataset: null               # default: sim-<scenes>
+dataset: null               # default: sim-<scenes>-<purpose>, e.g. sim-procedural-scalenet
 image_size: [160, 120]      # width, height; --image-size WxH (4:3 like the 640x480 reference: no crop later)
 jpeg_quality: 90            # frames are encoded once with OpenCV at this quality
 speed_mps: 0.5              # time stamps: arc length / speed (rate_hz = speed / spacing)

@@ -58,7 +58,8 @@ def synth(
     pipeline: Optional[str] = typer.Option(None, "--pipeline", help="pipeline file (default pipelines/synth.yaml)"),
     sets: Optional[List[str]] = typer.Option(None, "--set", help="override a pipeline key: key.sub=value"),
     force: bool = typer.Option(False, "--force", help="overwrite an existing dataset"),
-    name: Optional[str] = typer.Option(None, "--name", help="dataset name (default sim-<scenes>)"),
+    name: Optional[str] = typer.Option(None, "--name", help="dataset name (default sim-<scenes>-<purpose>, e.g. "
+                                      "sim-procedural-policy)"),
     executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "
                                  "scene on the Ray runtime RAY_ADDRESS names, or a local one)"),
 ) -> None:

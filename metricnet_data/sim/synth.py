@@ -34,6 +34,13 @@ PURPOSES = ("scalenet", "policy", "benchmark")
 SCENE_KINDS = ("procedural", "mp3d", "hm3d")
 BACKENDS = ("embree", "habitat")
 # ---------------------------------------------------------------------------------------------- configuration
+def default_name(scenes: str, purpose: str) -> str:
+    """The dataset name when neither --name nor the pipeline's ``dataset`` gives one: what the data are, e.g.
+    ``sim-procedural-scalenet``, ``sim-procedural-policy``, ``sim-mp3d-benchmark``. Datasets of different scenes
+    or purposes never share a name, so their exports (``export gnm``) and data_config.yaml keys never collide."""
+    return f"sim-{scenes}-{purpose}"
+
+
 def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = None, *, purpose: str = "scalenet",
                    spacing: float | None = None, image_size: tuple[int, int] | None = None,
                    backend: str = "embree", seed: int = 0) -> dict:
@@ -193,7 +200,7 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
         from .habitat_backend import require_habitat
 
         require_habitat()
-    cfg["dataset"] = name or cfg.get("dataset") or f"sim-{scenes}"
+    cfg["dataset"] = name or cfg.get("dataset") or default_name(scenes, purpose)
     cfg["scenes"] = scenes
     cfg["per_scene"] = int(per_scene)
     if scenes == "procedural":
