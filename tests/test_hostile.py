@@ -80,9 +80,15 @@ def test_export_names_never_leave_dest(tmp_path):
         for g in f["trajectories"].values():
             g.attrs["dataset"] = str(tmp_path / "outside")
     dest = tmp_path / "dest"
-    r = runner.invoke(app, ["export", "gnm", str(out), str(dest)])
-    assert r.exit_code == 2 and "not allowed" in r.output
-    assert not (tmp_path / "outside").exists()
+    r = runner.invoke(app, ["export", "gnm", str(out), "--out", str(dest)])  # the export is named by the manifest
+    assert r.exit_code == 0 and (dest / "good").is_dir() and not (tmp_path / "outside").exists()
+    man = json.loads((out / "manifest.json").read_text())
+    os.chmod(out / "manifest.json", 0o644)
+    for crafted in (str(tmp_path / "outside"), "../outside", "1.5"):  # and a manifest naming a path or a non-key
+        (out / "manifest.json").write_text(json.dumps({**man, "name": crafted}))
+        r = runner.invoke(app, ["export", "gnm", str(out), "--out", str(tmp_path / "dest2")])
+        assert r.exit_code == 2 and ("not allowed" in r.output or "YAML" in r.output), r.output
+    assert not (tmp_path / "outside").exists() and not (tmp_path / "dest2").exists()
 
 
 def test_pickle_bombs_are_refused_fast(tmp_path):

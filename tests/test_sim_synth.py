@@ -45,6 +45,7 @@ def test_synth_passes_verification(policy_set):
     assert rep.ok, rep.problems
     manifest = json.loads((policy_set / "manifest.json").read_text())
     assert manifest["totals"]["trajectories"] == 2 and manifest["totals"]["segments"] > 0
+    assert manifest["name"] == "sim-procedural-policy"  # named after its scenes and purpose
     for tid, arrays, attrs, n in _groups(policy_set):
         assert attrs["environment"] == "sim"
         cam = Camera.from_dict(json.loads(attrs["camera"]))
@@ -65,6 +66,26 @@ def test_same_seed_same_bytes_any_worker_count(policy_set, tmp_path):
     other = tmp_path / "other"
     synthesize(other, trajectories=2, purpose="policy", seed=6, **SMALL)
     assert _digests(other)["part-00000.h5"] != _digests(policy_set)["part-00000.h5"]
+
+
+def test_two_synth_datasets_export_into_one_folder(policy_set, tmp_path):
+    """Same scenes, other purpose: the trajectory names are the same, the dataset names are not, so both exports
+    share one folder (and one data_config.yaml) under their default names."""
+    import yaml
+
+    scalenet = tmp_path / "scalenet"
+    assert synthesize(scalenet, trajectories=1, purpose="scalenet", seed=5, **SMALL).exit_code == 0
+    dest = tmp_path / "gnm"
+    for root in (policy_set, scalenet):
+        r = CliRunner().invoke(app, ["export", "gnm", str(root), "--out", str(dest)])
+        assert r.exit_code == 0, r.output
+    a = dest / "sim-procedural-policy" / "procedural_scene-0000_000"
+    b = dest / "sim-procedural-scalenet" / "procedural_scene-0000_000"
+    assert (a / "traj_data.pkl").is_file() and (b / "traj_data.pkl").is_file()
+    assert len(list(b.glob("*.jpg"))) > len(list(a.glob("*.jpg")))  # 0.10 m against 0.25 m between frames
+    spacing = {k: v["metric_waypoint_spacing"] for k, v in yaml.safe_load((dest / "data_config.yaml").read_text()).items()}
+    assert set(spacing) == {"sim-procedural-policy", "sim-procedural-scalenet"}
+    assert spacing["sim-procedural-scalenet"] < spacing["sim-procedural-policy"] <= 0.25
 
 
 def test_every_pose_collision_free(policy_set):
@@ -126,6 +147,7 @@ def test_cli_mesh_scenes_rejects_bad_files_and_bad_usage(tmp_path):
     with h5py.File(next((out / "shards").glob("*.h5")), "r") as f:
         (tid,) = list(f["trajectories"])
         assert tid == "mp3d_aaa_000" and f["trajectories"][tid].attrs["source"] == "aaa/aaa.glb"
+        assert f["trajectories"][tid].attrs["dataset"] == "sim-mp3d-policy"
         assert json.loads(f["trajectories"][tid].attrs["scene"])["kind"] == "mesh"
     r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "--scene-dir" in r.output

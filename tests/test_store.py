@@ -200,7 +200,7 @@ def test_export_gnm_layout(tmp_path, toy):
 
     root, _ = toy
     dest = tmp_path / "gnm"
-    res = CliRunner().invoke(app, ["export", "gnm", str(root), str(dest)])
+    res = CliRunner().invoke(app, ["export", "gnm", str(root), "--out", str(dest)])
     assert res.exit_code == 0, res.output
     tdir = dest / "toy" / "traj_002"
     assert sorted(int(p.stem) for p in tdir.glob("*.jpg")) == list(range(30))

@@ -186,7 +186,7 @@ def export_gnm_cmd(
                   highlight=False, markup=False, soft_wrap=True)
     # YAML blocks go through typer.echo: never wrapped or restyled, so they paste as printed
     typer.echo(f"\n# data_config.yaml entry (every export in {dest} is in {r['data_config_path']}); append it to "
-               f"{DATA_CONFIG_FILES['vint']} and {DATA_CONFIG_FILES['metricnet']}:")
+               f"{', '.join(DATA_CONFIG_FILES)}:")
     typer.echo(r["data_config"].lstrip("\n"), nl=False)
     for c, entry in r["entries"].items():
         typer.echo(f"\n# {CONSUMERS[c]}: under datasets: in {TRAIN_CONFIGS[c]}")

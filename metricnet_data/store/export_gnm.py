@@ -38,12 +38,14 @@ from .shard_reader import open_shard, read_poses
 RECORDS = ".metricnet-export"
 SHARED_SPLITS = "splits"
 CONSUMERS = {
-    "vint": "ViNT / NoMaD (visualnav-transformer train/train.py; FlowNav reads the same entries)",
+    "vint": "ViNT / NoMaD / FlowNav (visualnav-transformer train/train.py, utn-air/flownav train.py)",
     "metricnet": "MetricNet (utn-air/metricnet train.py)",
 }
-# the file their loaders read beside their dataset class, and the configs holding their `datasets:` mapping
-DATA_CONFIG_FILES = {"vint": "train/vint_train/data/data_config.yaml", "metricnet": "metricnet/data/data_config.yaml"}
-TRAIN_CONFIGS = {"vint": "train/config/{vint,nomad}.yaml", "metricnet": "metricnet/config/metricnet.yaml"}
+# the file each loader reads beside its dataset class, and the training configs holding its `datasets:` mapping
+DATA_CONFIG_FILES = ("train/vint_train/data/data_config.yaml (ViNT/NoMaD)", "flownav/data/data_config.yaml (FlowNav)",
+                     "metricnet/data/data_config.yaml (MetricNet)")
+TRAIN_CONFIGS = {"vint": "train/config/{vint,nomad}.yaml or flownav/config/flownav.yaml",
+                 "metricnet": "metricnet/config/metricnet.yaml"}
 MAX_RECORD_BYTES = 1 << 20
 _TOOL = "metricnet-data export gnm"
 
