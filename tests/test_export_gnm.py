@@ -262,3 +262,47 @@ def test_data_config_appends_to_their_files(two, tmp_path):
         for n in ("fixture", "fixture-b"):
             assert cfg[n] == mine[n] and set(cfg[n]) == {"metric_waypoint_spacing"}
             assert isinstance(cfg[n]["metric_waypoint_spacing"], float) and cfg[n]["metric_waypoint_spacing"] > 0
+
+
+def test_an_interrupted_export_is_redone_with_force_and_refusals_leave_nothing(two, tmp_path, monkeypatch):
+    from metricnet_data.store import export_gnm as eg
+
+    a, b = two
+    dest = tmp_path / "g"
+    real, calls = eg._Dest.write, []
+
+    def dies_midway(self, p, data):
+        calls.append(p)
+        if len(calls) == 50:
+            raise KeyboardInterrupt
+        real(self, p, data)
+
+    monkeypatch.setattr(eg._Dest, "write", dies_midway)
+    with pytest.raises(KeyboardInterrupt):
+        eg.export_gnm(a, dest)
+    monkeypatch.setattr(eg._Dest, "write", real)
+    assert not (dest / "data_config.yaml").exists()
+    r = _export(a, "--out", dest)
+    assert r.exit_code == 2 and "interrupted" in r.output and "--force" in r.output
+    r = _export(b, "--out", dest)  # the interrupted export is a's: b may not take the name
+    assert r.exit_code == 2 and "another dataset" in r.output
+    r = _export(a, "--out", dest, "--force")
+    assert r.exit_code == 0, r.output
+    assert len(list((dest / "fixture").glob("*/*.jpg"))) == 40 + 33 + 36 + 30
+    # a refused export leaves DEST as it was (no record folder, no lock)
+    other = tmp_path / "other"
+    (other / "fixture").mkdir(parents=True)
+    r = _export(a, "--out", other)
+    assert r.exit_code == 2 and "no export record" in r.output
+    assert [p.name for p in other.iterdir()] == ["fixture"]
+    # the export lock is no way out either
+    (dest / ".metricnet-export" / ".lock").symlink_to(tmp_path / "lock_target")
+    r = _export(a, "--out", dest, "--force")
+    assert r.exit_code == 2 and "symbolic link" in r.output and not (tmp_path / "lock_target").exists()
+
+
+def test_same_dataset_same_bytes(two, tmp_path):
+    a, _ = two
+    for d in ("x", "y"):
+        assert _export(a, "--out", tmp_path / d, "--split-folders", "vint,metricnet").exit_code == 0
+    assert _tree(tmp_path / "x") == _tree(tmp_path / "y")

@@ -31,7 +31,7 @@ import pandas as pd
 import yaml
 
 from ..progress import bar
-from .layout import DatasetError, DatasetLayout, atomic_write_bytes, check_name
+from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_bytes, check_name
 from .segments import LabelConfig, split_map
 from .shard_reader import open_shard, read_poses
 
@@ -328,26 +328,6 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
         if _inside(src, a):
             raise DatasetError(f"the dataset {layout.root} lies inside {a}, which this export would write; choose "
                                f"another --out or --name")
-    others = _records(dest_r) if dest_r.is_dir() else {}
-    mine = others.pop(name, None)
-    rec_path = dest_r / RECORDS / f"{name}.json"
-    if mine is not None and mine["dataset"] != str(src):
-        raise DatasetError(f"{dest_r / name}: holds the export of another dataset ({mine['dataset']}) under the name "
-                           f"{name!r}; pass another --name (or remove that export yourself); --force replaces only "
-                           f"an export of the same dataset")
-    if mine is None:
-        taken = [a for a in _areas(dest_r, name, sfolders) if _lexists(a)]
-        if taken:
-            raise DatasetError(f"{taken[0]}: exists and no export record ({rec_path}) says which dataset wrote it; "
-                               f"pass another --name, or remove it yourself")
-        if not others and _lexists(dest_r / "data_config.yaml"):
-            raise DatasetError(f"{dest_r / 'data_config.yaml'}: exists but DEST holds no export records "
-                               f"({dest_r / RECORDS}); it was not written by {_TOOL}; choose another --out or remove it")
-    elif not force:
-        raise DatasetError(f"{dest_r / name}: this dataset is already exported there as {name!r}; pass --force to "
-                           f"replace that export (only it)")
-    old_folders = list(mine["split_folders"]) if mine else []
-
     # ---- what: the poses of every trajectory (no images), the frames kept, the splits
     labels = LabelConfig.from_dict(manifest.get("labels"))
     poses = []
@@ -382,15 +362,68 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
     for tp in exported:
         s = split_of[tp.traj_id] if split_of and tp.traj_id in split_of else drawn[tp.traj_id]
         splits.setdefault(s if s in ("train", "test") else "train", []).append(tp.traj_id)
+    plan = {"poses": poses, "keep": keep, "exported": exported, "spacing": spacing, "splits": splits,
+            "labels": labels}
 
-    # ---- write
+    # ---- write, holding DEST's export lock: whose NAME is, then this export's record first (so an interrupted
+    # export is still this dataset's, and --force redoes it), the files, data_config.yaml last
+    created = not _lexists(dest_r)
     dest_r.mkdir(parents=True, exist_ok=True)
     out = _Dest(dest_r)
+    rec_dir = dest_r / RECORDS
+    had_records = _lexists(rec_dir)
+    lock = FolderLock(out.target(out.folder(rec_dir) / ".lock"))
+    try:
+        with lock:
+            return _write(layout, manifest, out, name, src, sfolders, consumers, force, plan)
+    finally:
+        if not had_records and rec_dir.is_dir() and not any(rec_dir.iterdir()):  # refused before any record
+            rec_dir.rmdir()
+            if created and not any(dest_r.iterdir()):
+                dest_r.rmdir()
+
+
+def _owner_check(dest_r: Path, name: str, src: Path, sfolders, force: bool) -> tuple[dict, dict | None]:
+    others = _records(dest_r)
+    mine = others.pop(name, None)
+    rec_path = dest_r / RECORDS / f"{name}.json"
+    if mine is not None and mine["dataset"] != str(src):
+        raise DatasetError(f"{dest_r / name}: holds the export of another dataset ({mine['dataset']}) under the name "
+                           f"{name!r}; pass another --name (or remove that export yourself); --force replaces only "
+                           f"an export of the same dataset")
+    if mine is None:
+        taken = [a for a in _areas(dest_r, name, sfolders) if _lexists(a)]
+        if taken:
+            raise DatasetError(f"{taken[0]}: exists and no export record ({rec_path}) says which dataset wrote it; "
+                               f"pass another --name, or remove it yourself")
+        if not others and _lexists(dest_r / "data_config.yaml"):
+            raise DatasetError(f"{dest_r / 'data_config.yaml'}: exists but DEST holds no export records "
+                               f"({dest_r / RECORDS}); it was not written by {_TOOL}; choose another --out or remove it")
+    elif not force:
+        what = "already exported there" if mine.get("complete") else "partly exported there (interrupted)"
+        raise DatasetError(f"{dest_r / name}: this dataset is {what} as {name!r}; pass --force to replace that "
+                           f"export (only it)")
+    return others, mine
+
+
+def _write(layout, manifest, out: _Dest, name, src, sfolders, consumers, force, plan) -> dict:
+    dest_r = out.root
+    others, mine = _owner_check(dest_r, name, src, sfolders, force)
+    old_folders = list(mine["split_folders"]) if mine else []
+    poses, keep, exported, splits, labels = (plan[k] for k in ("poses", "keep", "exported", "splits", "labels"))
+    spacing = plan["spacing"]
+    n_frames = sum(keep[tp.traj_id] for tp in exported)
+    rec_path = dest_r / RECORDS / f"{name}.json"
+    record = {"tool": _TOOL, "name": name, "dataset": str(src), "dataset_name": str(manifest.get("name", "")),
+              "split_folders": sfolders, "trajectories": len(exported), "frames": n_frames, "complete": False,
+              "metric_waypoint_spacing": _yaml_number(spacing), "strides": list(labels.strides),
+              "horizon": labels.horizon, "context": labels.context,
+              "splits": {s: len(v) for s, v in sorted(splits.items())}}
+    out.write_atomic(rec_path, (json.dumps(record, indent=2, sort_keys=True) + "\n").encode())
     data_dir = out.folder(dest_r / name)
     by_shard: dict[str, list] = {}
     for tp in exported:
         by_shard.setdefault(tp.shard, []).append(tp)
-    n_frames = 0
     with bar("export gnm", total=len(exported)) as b:
         for shard, tps in by_shard.items():
             with open_shard(layout.shards_dir / shard) as f:
@@ -405,7 +438,6 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
                             old.unlink()
                     data = {"position": tp.position[:k, :2].astype(np.float64), "yaw": tp.yaw[:k].astype(np.float64)}
                     out.write_atomic(tdir / "traj_data.pkl", pickle.dumps(data, protocol=4))
-                    n_frames += k
                     b.advance()
     stale = 0
     names = {tp.traj_id for tp in exported}
@@ -435,12 +467,7 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
             caches += _remove_caches(d, name)
             out.write_atomic(d / "traj_names.txt", "".join(f"{n}\n" for n in sorted(splits.get(s, []))).encode())
         written[sf] = {s: dest_r / sf / name / s for s in ("train", "test")}
-    record = {"tool": _TOOL, "name": name, "dataset": str(src), "dataset_name": str(manifest.get("name", "")),
-              "split_folders": sfolders, "trajectories": len(exported), "frames": n_frames,
-              "metric_waypoint_spacing": _yaml_number(spacing), "strides": list(labels.strides),
-              "horizon": labels.horizon, "context": labels.context,
-              "splits": {s: len(v) for s, v in sorted(splits.items())}}
-    out.folder(dest_r / RECORDS)
+    record["complete"] = True
     out.write_atomic(rec_path, (json.dumps(record, indent=2, sort_keys=True) + "\n").encode())
     everything = dict(others)
     everything[name] = record
