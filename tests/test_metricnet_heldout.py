@@ -28,7 +28,9 @@ def trained(tmp_path_factory) -> tuple[Path, Path]:
     _ok(CliRunner().invoke(app, [
         "synth", "--scenes", "procedural", "--purpose", "scalenet", "--trajectories", "36", "--per-scene", "2",
         "--image-size", "128x96", "--set", "labels.strides=1-5", "--set", "nav.max_geodesic_m=12",
-        "--set", "labels.test_fraction=0.25", "--seed", "0", "--workers", "2", "--out", str(data)]))
+        "--set", "labels.test_fraction=0.25", "--seed", "0", "--workers", "2", "--out", str(data),
+        # the split is drawn per (dataset name, scene): the name fixes which 4 of the 18 scenes are held out
+        "--name", "sim-procedural"]))
     _ok(CliRunner().invoke(app, ["features", str(data)]))
     _ok(CliRunner().invoke(app, [
         "train", "scalenet", "--config", "scalenet-cpu", "--data", str(data), "--out", str(run),
