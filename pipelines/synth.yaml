@@ -4,7 +4,9 @@ dataset: null               # default: sim-<scenes>
 image_size: [160, 120]      # width, height; --image-size WxH (4:3 like the 640x480 reference: no crop later)
 jpeg_quality: 90            # frames are encoded once with OpenCV at this quality
 speed_mps: 0.5              # time stamps: arc length / speed (rate_hz = speed / spacing)
-scene_up: y                 # up axis of .glb scenes (glTF and Habitat scenes are y-up)
+scene_up: null              # up axis of --scenes mp3d/hm3d .glb files (y or z); null: the layout's default, z
+                            # (raw Matterport3D and HM3D scans are z-up, as habitat-sim loads a bare .glb);
+                            # --set scene_up=y for glTF-convention exports
 camera:                     # drawn per trajectory, recorded in the camera attribute
   model: double_sphere      # double_sphere | equidistant | pinhole
   xi: [0.0, 1.0]            # uniform

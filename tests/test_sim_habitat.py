@@ -30,11 +30,11 @@ def test_habitat_backend_agrees_with_embree_on_the_same_scene(tmp_path, model):
 
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.scenes import export_glb, generate_scene, load_scene
+    from metricnet_data.sim.scenes import export_scene, generate_scene, load_scene
     from metricnet_data.sim.synth import synthesize
     from metricnet_data.store.verify import verify_dataset
 
-    export_glb(generate_scene(0), tmp_path / "mp3d" / "s0" / "s0.glb")
+    export_scene(generate_scene(0), tmp_path / "mp3d" / "s0" / "s0.glb", up="z")  # z-up like MP3D (the default)
     res = synthesize(tmp_path / "out", scenes="mp3d", scene_dir=tmp_path / "mp3d", trajectories=1, per_scene=1,
                      backend="habitat", image_size=(48, 36), purpose="benchmark",
                      overrides={"camera": {"model": model, "max_fov_deg": 170.0}})
@@ -46,7 +46,7 @@ def test_habitat_backend_agrees_with_embree_on_the_same_scene(tmp_path, model):
         depth = g["depth"][()].astype(np.float64)
         scene_spec, cam = json.loads(g.attrs["scene"]), Camera.from_dict(json.loads(g.attrs["camera"]))
         floor_z = float(g.attrs["floor_z"])
-    assert scene_spec["up"] == "y"
+    assert scene_spec["up"] == "z"
     scene = load_scene(scene_spec)
     assert abs(floor_z - scene.vertices[:, 2].min()) < 0.05  # poses on the re-created scene's floor
     idx = np.linspace(0, len(pos) - 1, 5).astype(int)
@@ -246,12 +246,12 @@ def test_habitat_backend_code_path_with_a_stand_in(tmp_path, monkeypatch):
     from metricnet_data.sim.synth import synthesize
     from metricnet_data.store.verify import verify_dataset
 
-    export_glb(generate_scene(0), tmp_path / "mp3d" / "s0" / "s0.glb")  # a y-up file (scene_up: y, the default)
+    export_glb(generate_scene(0), tmp_path / "mp3d" / "s0" / "s0.glb")  # a y-up file (glTF convention)
     calls = _fake_habitat(monkeypatch, _corridor_yup)
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
     monkeypatch.delenv("METRICNET_HABITAT_GPU", raising=False)
     res = synthesize(tmp_path / "out", scenes="mp3d", scene_dir=tmp_path / "mp3d", trajectories=2, per_scene=2,
-                     backend="habitat", image_size=(16, 12), purpose="policy")
+                     backend="habitat", image_size=(16, 12), purpose="policy", overrides={"scene_up": "y"})
     assert res.exit_code == 0, res.rejected
     assert verify_dataset(tmp_path / "out").ok
     # a y-up file goes through a stage config that keeps it unrotated (habitat would treat a bare .glb as z-up)
@@ -285,17 +285,17 @@ def test_habitat_backend_z_up_file_is_loaded_bare(tmp_path, monkeypatch):
     import h5py
     import numpy as np
 
-    from metricnet_data.sim.scenes import export_glb, generate_scene
+    from metricnet_data.sim.scenes import export_procedural
     from metricnet_data.sim.synth import synthesize
 
-    export_glb(generate_scene(0), tmp_path / "mp3d" / "s0" / "s0.glb")
+    export_procedural(tmp_path / "mp3d", 1)  # z-up, like Matterport3D's files: no scene_up needed
     calls = _fake_habitat(monkeypatch, _corridor_zup)
     res = synthesize(tmp_path / "out", scenes="mp3d", scene_dir=tmp_path / "mp3d", trajectories=1, per_scene=1,
-                     backend="habitat", image_size=(16, 12), purpose="benchmark", overrides={"scene_up": "z"})
+                     backend="habitat", image_size=(16, 12), purpose="benchmark")
     assert res.exit_code == 0, res.rejected
-    assert calls["scene_id"].endswith("s0.glb")  # habitat's own z-up handling
+    assert calls["scene_id"].endswith("proc-0000.glb")  # habitat's own z-up handling
     with h5py.File(next((tmp_path / "out" / "shards").glob("*.h5")), "r") as f:
-        g = f["trajectories"]["mp3d_s0_000"]
+        g = f["trajectories"]["mp3d_proc-0000_000"]
         pos = g["position"][()]
         episode = json.loads(g.attrs["episode"])
     assert np.allclose(pos[:, 0], 1.0, atol=1e-5) and np.ptp(pos[:, 1]) >= 7.5 - 1e-6  # file (1, t, 0) = ours

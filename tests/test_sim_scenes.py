@@ -77,4 +77,4 @@ def test_export_procedural_layouts(tmp_path):
     paths = export_procedural(tmp_path / "hm", 2, seed=1, layout="hm3d")
     found = find_scene_files("hm3d", tmp_path / "hm")
     assert [p for _, p in found] == paths
-    assert load_scene(paths[1]).digest() == generate_scene(100001).digest()
+    assert load_scene(paths[1], up="z").digest() == generate_scene(100001).digest()  # z-up like HM3D

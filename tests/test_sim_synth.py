@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
 from metricnet_data.sim.camera import Camera
-from metricnet_data.sim.scenes import export_glb, generate_scene
+from metricnet_data.sim.scenes import export_glb, export_procedural, export_scene, generate_scene
 from metricnet_data.sim.synth import encode_depth, synthesize
 
 SMALL = dict(image_size=(32, 24), per_scene=1)
@@ -114,7 +114,7 @@ def test_depth_encodings():
 
 def test_cli_mesh_scenes_rejects_bad_files_and_bad_usage(tmp_path):
     scenes = tmp_path / "mp3d"
-    export_glb(generate_scene(11), scenes / "aaa" / "aaa.glb")
+    export_scene(generate_scene(11), scenes / "aaa" / "aaa.glb", up="z")  # z-up like MP3D
     (scenes / "bbb").mkdir(parents=True)
     (scenes / "bbb" / "bbb.glb").write_bytes(b"glTF but broken")
     out = tmp_path / "mesh"
@@ -138,7 +138,7 @@ def test_cli_mesh_scenes_rejects_bad_files_and_bad_usage(tmp_path):
 def test_mesh_benchmark_episodes_evaluate_only_with_their_scene_dir(tmp_path):
     """A benchmark made in mp3d scenes names its mesh; `eval sim` reads it only from inside --scene-dir."""
     scenes = tmp_path / "mp3d"
-    export_glb(generate_scene(11), scenes / "aaa" / "aaa.glb")
+    export_scene(generate_scene(11), scenes / "aaa" / "aaa.glb", up="z")  # z-up like MP3D
     bench = tmp_path / "bench"
     runner = CliRunner()
     r = runner.invoke(app, ["synth", "--scenes", "mp3d", "--scene-dir", str(scenes), "--out", str(bench),
@@ -158,3 +158,40 @@ def test_mesh_benchmark_episodes_evaluate_only_with_their_scene_dir(tmp_path):
     import pandas as pd
 
     assert len(pd.read_csv(tmp_path / "e2" / "results.csv")) == 1
+
+
+@pytest.mark.parametrize("layout", ["mp3d", "hm3d"])
+def test_z_up_scenes_load_in_each_layout_with_no_flag(tmp_path, layout):
+    """Raw MP3D / HM3D files are z-up; export_procedural writes them so and synth reads them by default."""
+    export_procedural(tmp_path / layout, 1, seed=3, layout=layout)
+    res = synthesize(tmp_path / "out", scenes=layout, scene_dir=tmp_path / layout, purpose="policy",
+                     image_size=(16, 12), per_scene=1)
+    assert res.exit_code == 0, res.rejected
+    (tid, arrays, attrs, _), = list(_groups(tmp_path / "out"))
+    scene = json.loads(attrs["scene"])
+    assert scene["kind"] == "mesh" and scene["up"] == "z"
+    assert abs(float(attrs["floor_z"])) < 0.05  # on the floor at z = 0, not on a wall
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["config"]["scene_up"] == "z"
+
+
+def test_wrong_up_axis_is_refused_even_with_short_paths(tmp_path):
+    """With the wrong axis a house lies on its side: its "floors" are walls (slabs over rooms) and the outside.
+    Short paths fit on them, so only the floor check stops it: the scene is rejected naming scene_up and the file,
+    the other scene is converted, exit 3."""
+    scenes = tmp_path / "mp3d"
+    export_procedural(scenes, 1, seed=4)  # proc-0000, z-up
+    export_glb(generate_scene(7), scenes / "ybbb" / "ybbb.glb")  # a glTF-convention (y-up) file
+    short = {"nav": {"min_geodesic_m": 1.0}}
+    res = synthesize(tmp_path / "o1", scenes="mp3d", scene_dir=scenes, purpose="policy", image_size=(16, 12),
+                     per_scene=1, overrides=short)
+    assert res.exit_code == 3
+    (rej,) = res.rejected
+    assert rej["key"] == "ybbb/ybbb.glb" and "scene_up z" in rej["reason"] and "floor" in rej["reason"]
+    assert [t for t, *_ in _groups(tmp_path / "o1")] == ["mp3d_proc-0000_000"]
+    # the other way round: the z-up file read as y-up
+    res = synthesize(tmp_path / "o2", scenes="mp3d", scene_dir=scenes, purpose="policy", image_size=(16, 12),
+                     per_scene=1, overrides={**short, "scene_up": "y"})
+    assert res.exit_code == 3
+    assert [r["key"] for r in res.rejected] == ["proc-0000/proc-0000.glb"]
+    assert "scene_up y" in res.rejected[0]["reason"]
+    assert [t for t, *_ in _groups(tmp_path / "o2")] == ["mp3d_ybbb_000"]

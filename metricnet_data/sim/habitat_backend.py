@@ -4,7 +4,8 @@ What it does per scene (habitat-sim semantics as read from its source, v0.2.3 to
 
 * **Up axis.** habitat-sim loads a bare ``.glb`` as z-up (gravity -Z, the Matterport3D convention: stage ``up``
   [0, 0, 1], ``front`` [0, 1, 0]) and rotates it into its y-up world. The pipeline's ``scene_up`` says what the
-  file is: ``z`` (MP3D / HM3D scans) loads the file as is; ``y`` (glTF convention, our ``export_glb`` scenes) loads
+  file is: ``z`` (MP3D / HM3D scans, and ``export_procedural``'s files; the default for both layouts) loads the
+  file as is; ``y`` (glTF convention, our ``export_glb`` scenes) loads
   it through a stage config with ``up`` [0, 1, 0], ``front`` [0, 0, -1], i.e. unrotated. Either way our coordinates
   are exactly those of ``load_scene(path, up=scene_up)``, and the recorded scene spec says ``up: scene_up``, so the
   embree backend re-creates the same frame.
@@ -225,7 +226,7 @@ def read_scene_habitat(source, cfg):
     nav = dict(cfg.get("nav", {}))
     radius = float(nav.get("robot_radius_m", 0.17)) + float(nav.get("margin_m", 0.05))
     nav["habitat_navmesh_radius_m"] = effective_navmesh_radius(radius)
-    up = str(cfg.get("scene_up", "y"))
+    up = str(cfg.get("scene_up") or "z")  # synthesize resolves null to the layout's default (z for mp3d, hm3d)
     seed = int(cfg.get("seed", 0))
     sseed = scene_seed(seed, source.key)
     n = int(source.params.get("trajectories", cfg.get("per_scene", 20)))

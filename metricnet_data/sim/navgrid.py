@@ -457,3 +457,71 @@ def plan_episode(grid: NavGrid, rng: np.random.Generator, spacing: float, tries:
             continue
         return Episode(pts, path_yaw(pts), fz, start, goal, geo, grid.level_z, kind)
     raise PathError(f"no acceptable path after {tries} tries (last: {last})")
+
+
+# ---------------------------------------------------------------------------------------------- is it a floor?
+FLOOR_CHECK = {
+    "samples": 256,  # navigable cells probed per level (evenly strided, so deterministic)
+    "ceiling_share": 0.5,  # at least this share of them has a surface overhead (else open sky: a roof, the outside)
+    "min_room_height_m": 1.5,  # median free height above the floor (else a crawl space under furniture)
+    "open_view_share": 0.5,  # at most this share of horizontal rays at 0.5 m may leave the scene unhit
+    "below_tolerance_m": 0.03,  # surfaces this close under the floor are part of it (rugs, doubled sheets, noise)
+    "ground_share": 0.5,  # a ground floor is the lowest surface under at least this share of its cells
+}
+
+
+@dataclass
+class FloorCheck:
+    """What probing rays found about one floor level (``check_floor``); ``problem`` is None for a plausible floor."""
+
+    level_z: float
+    free_area_m2: float
+    ceiling_share: float  # share of probed cells with a surface straight above
+    room_height_m: float  # median free height above the floor where there is a ceiling (inf: none)
+    open_view_share: float  # share of horizontal rays at 0.5 m that hit nothing
+    lowest_share: float  # share of probed cells with nothing under the floor (beyond below_tolerance_m)
+    problem: str | None = None
+
+    @property
+    def ground(self) -> bool:
+        return self.problem is None and self.lowest_share >= FLOOR_CHECK["ground_share"]
+
+    def describe(self) -> str:
+        height = f"median room height {self.room_height_m:.2f} m" if math.isfinite(self.room_height_m) else "none"
+        return (f"level z={self.level_z:.2f} m ({self.free_area_m2:.0f} m2): ceiling over {self.ceiling_share:.0%} "
+                f"({height}), horizontal rays open {self.open_view_share:.0%}, "
+                f"nothing under the floor at {self.lowest_share:.0%}")
+
+
+def check_floor(grid: NavGrid, renderer, eye_m: float = 0.5) -> FloorCheck:
+    """Probe a level with rays from its navigable cells: is there a ceiling (and room under it), do views at camera
+    height see an enclosed room, and is the floor the lowest surface there (a ground floor) or a slab over
+    something? A scene loaded with the wrong up axis puts the "floor" on a wall (a slab over the rooms beside it)
+    or on the outside of the building (open sky); a real floor has a ceiling, walls around, and, on the ground
+    storey, nothing under it."""
+    k = FLOOR_CHECK
+    ij = np.argwhere(grid.free)
+    if len(ij) == 0:
+        return FloorCheck(grid.level_z, 0.0, 0.0, 0.0, 1.0, 0.0, "no navigable cells")
+    ij = ij[np.linspace(0, len(ij) - 1, min(len(ij), k["samples"])).round().astype(np.int64)]
+    xy = grid.to_world(ij)
+    fz = grid.floor[ij[:, 0], ij[:, 1]]
+    n = len(xy)
+    up = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (n, 1))
+    prim, dist = renderer.cast(np.c_[xy, fz + 0.02], up)
+    ceiling = prim >= 0
+    height = float(np.median(dist[ceiling] + 0.02)) if ceiling.any() else math.inf
+    prim_b, _ = renderer.cast(np.c_[xy, fz - k["below_tolerance_m"]], -up)
+    lowest = float((prim_b < 0).mean())
+    ang = np.arange(16) * (2 * math.pi / 16)
+    dirs = np.c_[np.cos(ang), np.sin(ang), np.zeros(16)].astype(np.float32)
+    prim_h, _ = renderer.cast(np.repeat(np.c_[xy, fz + eye_m], 16, axis=0), np.tile(dirs, (n, 1)))
+    open_view = float((prim_h < 0).mean())
+    fc = FloorCheck(grid.level_z, grid.free_area_m2, float(ceiling.mean()), height, open_view, lowest)
+    if fc.ceiling_share < k["ceiling_share"]:
+        fc.problem = "open sky above (a roof or the outside of the building, not a room's floor)"
+    elif fc.open_view_share > k["open_view_share"]:
+        fc.problem = "most views at camera height see no walls (outside the building)"
+    elif fc.room_height_m < k["min_room_height_m"]:
+        fc.problem = f"room height {fc.room_height_m:.2f} m (a crawl space, not a room)"
+    return fc

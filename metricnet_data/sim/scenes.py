@@ -3,9 +3,11 @@
 This module is the front door (``load_scene``, ``find_scene_files``, ``export_procedural``); the scene type is in
 ``scene_mesh``, the generator in ``procedural``, glTF reading and writing in ``gltf``.
 
-Every ``Scene`` is z-up in metres (x, y on the floor, z up), with one RGB colour per triangle. glTF files are
-y-up (Habitat's convention too); ``load_scene`` turns them into z-up with (x, y, z) = (x_gl, -z_gl, y_gl) and
-``export_glb`` writes the inverse, so procedural scenes round-trip through the same loader as real scans.
+Every ``Scene`` is z-up in metres (x, y on the floor, z up), with one RGB colour per triangle. A .glb file's up
+axis is given when it is loaded: ``up="y"`` (the glTF convention) maps (x, y, z) = (x_gl, -z_gl, y_gl), ``up="z"``
+(raw Matterport3D and HM3D scans, which habitat-sim also loads as z-up) keeps the file's coordinates.
+``export_scene`` writes either; ``export_procedural`` writes z-up files in the MP3D / HM3D layouts, so procedural
+scenes round-trip through the same loader, with the same default ``scene_up``, as real scans.
 
 ``Scene.spec`` re-creates the scene anywhere: ``{"kind": "procedural", "seed": s, "generator": ..., "params": {...}}``
 or ``{"kind": "mesh", "path": "/abs/file.glb", "up": "y"}``; ``load_scene(spec)`` accepts either.
@@ -13,6 +15,7 @@ or ``{"kind": "mesh", "path": "/abs/file.glb", "up": "y"}``; ``load_scene(spec)`
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from pathlib import Path
 
@@ -27,12 +30,26 @@ from .scene_mesh import BOX_CORNERS, BOX_FACES, MeshBuilder, Scene
 _BOX_CORNERS, _BOX_FACES, _Builder, _ZUP_FROM_YUP, _load_glb = BOX_CORNERS, BOX_FACES, MeshBuilder, ZUP_FROM_YUP, load_glb
 
 
+def export_scene(scene: Scene, path: str | Path | None = None, up: str = "y") -> bytes:
+    """Write ``scene`` as a .glb whose up axis is ``up``: "y" (the glTF convention, ``export_glb``) or "z" (the
+    Matterport3D / HM3D convention: the file's coordinates are the scene's own). Returns the bytes."""
+    if up == "y":
+        return export_glb(scene, path)
+    if up != "z":
+        raise ValueError(f"up axis must be 'y' or 'z', got {up!r}")
+    # export_glb maps z-up to y-up with ZUP_FROM_YUP's inverse; handing it the scene pre-rotated the other way
+    # writes the scene's own coordinates
+    return export_glb(dataclasses.replace(scene, vertices=scene.vertices @ ZUP_FROM_YUP.T), path)
+
+
 def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: dict | None = None,
-                      layout: str = "mp3d") -> list[Path]:
+                      layout: str = "mp3d", up: str = "z", generator: str | None = None) -> list[Path]:
     """Write ``count`` procedural scenes as .glb files in a dataset layout (for ``--scenes mp3d`` / habitat).
 
     mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (no basis
-    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i``.
+    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i``. The files
+    are z-up like the real datasets' (``up="y"`` writes the glTF convention instead), so ``synth --scenes mp3d``
+    and ``--scenes hm3d`` load them with their default ``scene_up``.
     """
     out = Path(out_dir)
     paths = []
@@ -44,7 +61,7 @@ def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: di
             p = out / f"{i:05d}-proc{i:04d}" / f"proc{i:04d}.basis.glb"
         else:
             raise ValueError(f"layout must be mp3d or hm3d, got {layout!r}")
-        export_glb(s, p)
+        export_scene(s, p, up)
         paths.append(p)
     return paths
 

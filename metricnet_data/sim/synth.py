@@ -27,11 +27,23 @@ import numpy as np
 
 from ..config import load_pipeline
 from ..core.trajectory import SourceError
-from .navgrid import BENCHMARK_NAV, PATH_COSTS, PathError, build_navgrids, plan_episode
+from .navgrid import BENCHMARK_NAV, PATH_COSTS, PathError, build_navgrids, check_floor, plan_episode
 from .recording import ROBOT, camera_for, encode_depth, encode_jpeg, scene_seed, trajectory_record  # noqa: F401 (re-exported)
 
 PURPOSES = ("scalenet", "policy", "benchmark")
 SCENE_KINDS = ("procedural", "mp3d", "hm3d")
+SCENE_UP = {"mp3d": "z", "hm3d": "z"}
+"""The up axis of each layout's .glb files when the pipeline's ``scene_up`` is null: raw Matterport3D and HM3D
+scans are z-up (habitat-sim loads a bare .glb as z-up too), and ``scenes.export_procedural`` writes them so."""
+
+
+def scene_up_for(scenes: str, value) -> str | None:
+    """The ``scene_up`` a dataset of ``scenes`` uses: ``value`` ('y' or 'z') or, when null, the layout's default."""
+    if value is None or value == "":
+        return SCENE_UP.get(scenes)
+    if value not in ("y", "z"):
+        raise ValueError(f"scene_up must be y or z (or null: the layout's default), got {value!r}")
+    return str(value)
 BACKENDS = ("embree", "habitat")
 # ---------------------------------------------------------------------------------------------- configuration
 def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = None, *, purpose: str = "scalenet",
@@ -120,7 +132,7 @@ def _open_scene(source, cfg) -> _SceneContext:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             if source.path:
-                scene = load_scene(source.path, up=cfg.get("scene_up", "y"))
+                scene = load_scene(source.path, up=cfg.get("scene_up") or "z")
             else:
                 spec = dict(source.params["scene"])
                 spec.setdefault("params", {})
@@ -132,11 +144,27 @@ def _open_scene(source, cfg) -> _SceneContext:
         scene.spec["warnings"] = sorted(set(notes))
     threads = int(os.environ.get("METRICNET_RENDER_THREADS", "0")) or None
     renderer = Renderer(scene, antialias=bool(cfg.get("render", {}).get("antialias", True)), threads=threads)
+    up = f"scene_up {cfg.get('scene_up')}" if source.path else "procedural scenes are z-up"
     grids = [g for g in build_navgrids(scene, cfg.get("nav"), renderer) if g.free_area_m2 >= 2.0]
     if not grids:
-        raise SourceError(where, "no navigable floor found (no up-facing surface with room for a 0.17 m robot); "
-                                 "check the scene's up axis (scene_up) and scale (metres)")
-    return _SceneContext(scene, renderer, grids, scene.spec)
+        raise SourceError(where, f"no navigable floor found (no up-facing surface with room for a 0.17 m robot; "
+                                 f"{up}); check the scene's up axis (--set scene_up=y or z) and scale (metres)")
+    return _SceneContext(scene, renderer, _real_floors(where, up, grids, renderer), scene.spec)
+
+
+def _real_floors(where, up: str, grids: list, renderer) -> list:
+    """The levels that look like floors (``navgrid.check_floor``), or SourceError naming ``scene_up`` when the scene
+    has no ground floor among them: with the wrong up axis the "floors" are walls or the outside of the building,
+    and paths on them would be views along a wall of a house lying on its side."""
+    checks = [check_floor(g, renderer) for g in grids]
+    kept = [g for g, c in zip(grids, checks) if c.problem is None]
+    if not any(c.ground for c in checks):
+        worst = "; ".join(c.describe() + (f": {c.problem}" if c.problem else ": a slab over other surfaces, not "
+                                          "the lowest surface under the camera") for c in checks[:3])
+        raise SourceError(where, f"no floor level looks like a floor with {up} (a ground floor needs a ceiling, "
+                                 f"walls around and nothing under it): {worst}; check the scene's up axis "
+                                 f"(--set scene_up=y or z; MP3D/HM3D scans are z-up, glTF exports y-up)")
+    return kept
 
 
 def read_scene(source, cfg: dict):
@@ -195,6 +223,7 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
         require_habitat()
     cfg["dataset"] = name or cfg.get("dataset") or f"sim-{scenes}"
     cfg["scenes"] = scenes
+    cfg["scene_up"] = scene_up_for(scenes, cfg.get("scene_up"))
     cfg["per_scene"] = int(per_scene)
     if scenes == "procedural":
         if trajectories is None:
