@@ -41,7 +41,10 @@ nav:
   cost_weight: 3.0
   smoothing_m: 0.4
 plan_tries: 10
-procedural: {}              # overrides of the generator's parameters (sim/scenes.py DEFAULT_PARAMS)
+generator: rooms-v2         # procedural scenes: rooms-v2 (textured rooms, furniture of many shapes) or rooms-v1
+                            # (flat-coloured boxes; its scenes stay byte for byte what they were); --generator
+procedural: {}              # overrides of the generator's parameters (sim/rooms_v2.py / sim/procedural.py
+                            # DEFAULT_PARAMS)
 purposes:
   # MetricNet data: half the paths geodesic (straight runs along walls), half clearance-keeping (curves), so the
   # path's shape says nothing about its scale and the network must read it from the image (docs/cpu-recipes.md)

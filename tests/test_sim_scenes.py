@@ -8,7 +8,8 @@ from metricnet_data.sim.scenes import export_glb, find_scene_files, generate_sce
 
 
 def test_procedural_scene_is_seeded_and_varied():
-    a, b, c = generate_scene(3), generate_scene(3), generate_scene(4)
+    v1 = {"generator": "rooms-v1"}
+    a, b, c = generate_scene(3, **v1), generate_scene(3, **v1), generate_scene(4, **v1)
     assert a.digest() == b.digest()
     assert a.digest() != c.digest()
     assert a.spec["kind"] == "procedural" and a.spec["seed"] == 3
@@ -20,10 +21,10 @@ def test_procedural_scene_is_seeded_and_varied():
 
 
 def test_glb_round_trip_and_y_up(tmp_path):
-    s = generate_scene(1)
+    s = generate_scene(1, generator="rooms-v1")  # untextured: the file holds all of it
     p = tmp_path / "scene" / "scene.glb"
     data = export_glb(s, p)
-    assert p.read_bytes() == data == export_glb(generate_scene(1))  # deterministic bytes
+    assert p.read_bytes() == data == export_glb(generate_scene(1, generator="rooms-v1"))  # deterministic bytes
     back = load_scene(p)
     assert back.digest() == s.digest()
     assert back.spec == {"kind": "mesh", "path": str(p.resolve()), "up": "y"}
@@ -74,7 +75,63 @@ def test_unreadable_scene_names_the_file(tmp_path):
 def test_export_procedural_layouts(tmp_path):
     from metricnet_data.sim.scenes import export_procedural
 
-    paths = export_procedural(tmp_path / "hm", 2, seed=1, layout="hm3d")
+    paths = export_procedural(tmp_path / "hm", 2, seed=1, layout="hm3d", generator="rooms-v1")
     found = find_scene_files("hm3d", tmp_path / "hm")
     assert [p for _, p in found] == paths
-    assert load_scene(paths[1], up="z").digest() == generate_scene(100001).digest()  # z-up like HM3D
+    # z-up like HM3D: the file's coordinates are the scene's own
+    assert load_scene(paths[1], up="z").digest() == generate_scene(100001, generator="rooms-v1").digest()
+    (p2,) = export_procedural(tmp_path / "mp", 1, seed=1)  # the default generator
+    s2, back2 = generate_scene(100000), load_scene(p2, up="z")
+    np.testing.assert_allclose(back2.vertices[back2.faces], s2.vertices[s2.faces], atol=1e-5)
+
+
+def test_rooms_v1_scenes_stay_byte_for_byte():
+    """Old datasets name rooms-v1 scenes by seed: their geometry and colours never change (digests pinned)."""
+    assert generate_scene(0, generator="rooms-v1").digest() == "598582b2be6f920c"
+    assert generate_scene(7, generator="rooms-v1").digest() == "0146e8919f219211"
+    # a spec without a generator was written when rooms-v1 was the only one
+    assert load_scene({"kind": "procedural", "seed": 7}).digest() == "0146e8919f219211"
+
+
+def test_rooms_v2_is_the_default_textured_and_deterministic():
+    from metricnet_data.sim.procedural import DEFAULT_GENERATOR
+
+    s = generate_scene(5)
+    assert DEFAULT_GENERATOR == "rooms-v2" and s.spec["generator"] == "rooms-v2" and s.textured
+    assert s.digest() == generate_scene(5).digest() == load_scene(s.spec).digest()
+    assert s.digest() != generate_scene(6).digest()
+    imgs = [m.image for m in s.materials if m.image is not None]
+    assert len(imgs) >= 8 and all(im.shape[0] <= 128 and im.shape[1] <= 128 for im in imgs)
+    assert all((a.image is None) == (b.image is None) and (a.image is None or np.array_equal(a.image, b.image))
+               for a, b in zip(s.materials, generate_scene(5).materials))
+    # every face of the floors, walls and ceilings carries a textured material
+    n = s.face_normals()
+    floor = (n[:, 2] > 0.99) & (np.abs(s.vertices[s.faces][:, :, 2]).max(axis=1) < 1e-6)
+    assert floor.any() and (s.face_material[floor] >= 0).all()
+    # UVs in metres: along a floor face, one texture repeat covers a real size (0.2 m to 3 m here)
+    tri = s.vertices[s.faces[floor]]
+    uv = s.face_uv[floor].astype(np.float64)
+    metres = np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1) / np.linalg.norm(uv[:, 1] - uv[:, 0], axis=1)
+    assert 0.2 < metres.min() and metres.max() < 3.0
+    # furniture of several shapes at a low camera's heights: round parts (cylinders) and table/seat tops
+    assert (np.abs(n[:, 2]) < 0.1).any() and ((np.abs(n[:, 0]) > 0.2) & (np.abs(n[:, 1]) > 0.2)).any()
+    tops = (n[:, 2] > 0.99) & (s.vertices[s.faces][:, 0, 2] > 0.3) & (s.vertices[s.faces][:, 0, 2] < 1.0)
+    assert tops.sum() >= 4
+
+
+def test_rooms_v2_parameters_are_bounded_and_vary_per_scene():
+    from metricnet_data.sim.procedural import check_params
+
+    p = check_params({"texture_px": 64, "door_width_m": [0.8, 0.9]}, "rooms-v2")
+    assert p["texture_px"] == 64 and p["door_width_m"] == [0.8, 0.9]
+    for bad in ({"texture_px": 100000}, {"texture_px": 1.5}, {"furniture_per_room": [1, 10**6]}, {"tile_m": 0.5}):
+        with pytest.raises(ValueError, match="procedural scene param"):
+            check_params(bad, "rooms-v2")
+    with pytest.raises(ValueError, match="rooms-v3"):
+        check_params({}, "rooms-v3")
+    with pytest.raises(ValueError, match="not available"):
+        load_scene({"kind": "procedural", "seed": 1, "generator": "rooms-v3"})
+    s = generate_scene(3, {"texture_px": 32})
+    assert max(m.image.shape[0] for m in s.materials if m.image is not None) == 32
+    heights = {round(float(generate_scene(k).bounds[1][2]), 2) for k in range(4)}
+    assert len(heights) == 4  # wall heights (and the other proportions) are drawn per scene

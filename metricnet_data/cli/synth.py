@@ -23,7 +23,7 @@ def _size(text: Optional[str]):
 
 
 def _run(scenes, scene_dir, out, purpose, trajectories, per_scene, spacing, backend, seed, workers, image_size,
-         pipeline, sets, force, name, executor="local"):
+         pipeline, sets, force, name, executor="local", generator=None):
     from ..sim.synth import synthesize
     from ..store.builder import print_summary
 
@@ -37,7 +37,7 @@ def _run(scenes, scene_dir, out, purpose, trajectories, per_scene, spacing, back
     res = synthesize(out, scenes=scenes, scene_dir=scene_dir, purpose=purpose, trajectories=trajectories,
                      per_scene=per_scene, spacing=spacing, backend=backend, seed=seed, workers=workers,
                      image_size=_size(image_size), pipeline=pipeline, overrides=parse_sets(sets), force=force,
-                     name=name, executor=executor)
+                     name=name, executor=executor, generator=generator)
     print_summary(res)
     raise typer.Exit(res.exit_code)
 
@@ -61,10 +61,13 @@ def synth(
     name: Optional[str] = typer.Option(None, "--name", help="dataset name (default sim-<scenes>)"),
     executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "
                                  "scene on the Ray runtime RAY_ADDRESS names, or a local one)"),
+    generator: Optional[str] = typer.Option(None, "--generator", help="procedural scenes: rooms-v2 (textured "
+                                            "rooms and furniture; the pipeline's default) or rooms-v1 (flat-"
+                                            "coloured boxes, as older datasets)"),
 ) -> None:
     """Render synthetic trajectories (format v1, environment sim) with depth, or evaluation episodes."""
     user_errors(_run)(scenes, scene_dir, out, purpose, trajectories, per_scene, spacing, backend, seed, workers,
-                      image_size, pipeline, sets, force, name, executor)
+                      image_size, pipeline, sets, force, name, executor, generator)
 
 
 def register(app: typer.Typer) -> None:

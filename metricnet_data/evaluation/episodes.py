@@ -127,7 +127,12 @@ def check_scene_spec(scene, scene_dir: Path | None = None):
         seed = scene.get("seed")
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
             raise ValueError(f"procedural scene seed {seed!r}: must be an integer in [0, 2^63)")
-        return dict(scene, params=check_params(scene.get("params")))
+        from ..sim.procedural import SPEC_GENERATOR
+
+        gen = scene.get("generator", SPEC_GENERATOR)
+        if not isinstance(gen, str):
+            raise ValueError(f"procedural scene generator {gen!r}: must be a name")
+        return dict(scene, params=check_params(scene.get("params"), gen))
     if kind == "mesh":
         path = scene.get("path")
         if not isinstance(path, str) or not path:

@@ -1,5 +1,7 @@
-"""The seeded procedural indoor generator (``rooms-v1``): a footprint cut into rooms and corridors by walls
-with doors, then floors, ceilings, skirting, wall panels, furniture and clutter, one colour per face."""
+"""The seeded procedural indoor generators: ``rooms-v1`` here (a footprint cut into rooms and corridors by walls
+with doors, then floors, ceilings, skirting, wall panels, furniture and clutter, one colour per face) and
+``rooms-v2`` (``rooms_v2.py``: the same floor plans with textured surfaces and furniture of many shapes, the
+default); ``generate_scene`` and ``check_params`` take the generator's name."""
 
 from __future__ import annotations
 
@@ -52,21 +54,45 @@ PARAM_BOUNDS = {
 }
 
 
-def check_params(params) -> dict:
-    """The full parameter set (defaults + ``params``), or ValueError naming the first bad key and its bounds."""
+GENERATORS = ("rooms-v1", "rooms-v2")
+"""The procedural generators this version has. A generator's scenes never change: a spec that names one (its seed
+and parameters) gives the same scene, byte for byte, in every later version."""
+DEFAULT_GENERATOR = "rooms-v2"
+"""What ``synth --scenes procedural`` (pipeline key ``generator``) and ``generate_scene`` use unless told: textured
+rooms with furniture (``rooms_v2.py``). ``rooms-v1`` (flat-coloured boxes, this module) stays selectable."""
+SPEC_GENERATOR = "rooms-v1"
+"""The generator of a procedural spec that names none (written before there was a choice)."""
+
+
+def _tables(generator: str):
+    if generator == GENERATOR:
+        return DEFAULT_PARAMS, PARAM_BOUNDS
+    if generator == "rooms-v2":
+        from . import rooms_v2
+
+        return rooms_v2.DEFAULT_PARAMS, rooms_v2.PARAM_BOUNDS
+    raise ValueError(f"procedural scene generator {generator!r} is not available (this version has "
+                     f"{', '.join(GENERATORS)})")
+
+
+def check_params(params, generator: str = GENERATOR) -> dict:
+    """The full parameter set of ``generator`` (defaults + ``params``), or ValueError naming the first bad key and
+    its bounds (or an unknown generator)."""
     import math
 
+    defaults, bounds = _tables(generator)
     if params is None:
         params = {}
     if not isinstance(params, dict):
         raise ValueError(f"procedural scene params must be a mapping, got {type(params).__name__}")
-    unknown = sorted(str(k) for k in params if k not in DEFAULT_PARAMS)
+    unknown = sorted(str(k) for k in params if k not in defaults)
     if unknown:
-        raise ValueError(f"unknown procedural scene param(s) {', '.join(unknown)}; known: {', '.join(DEFAULT_PARAMS)}")
-    p = copy.deepcopy(DEFAULT_PARAMS)
+        raise ValueError(f"unknown procedural scene param(s) {', '.join(unknown)} for {generator}; known: "
+                         f"{', '.join(defaults)}")
+    p = copy.deepcopy(defaults)
     p.update(params)
-    for k, (lo, hi) in PARAM_BOUNDS.items():
-        v, pair = p[k], isinstance(DEFAULT_PARAMS[k], list)
+    for k, (lo, hi) in bounds.items():
+        v, pair = p[k], isinstance(defaults[k], list)
         vals = v if pair and isinstance(v, (list, tuple)) else [v]
         integer = isinstance(lo, int)
         ok = (len(vals) == 2 if pair else len(vals) == 1) and all(
@@ -77,7 +103,10 @@ def check_params(params) -> dict:
             shape = "a pair [low, high] of" if pair else "a number"
             kind = " integers" if integer else (" numbers" if pair else "")
             raise ValueError(f"procedural scene param {k} = {v!r}: must be {shape}{kind} in [{lo}, {hi}]")
-        p[k] = [int(x) for x in vals] if pair and integer else (list(map(float, vals)) if pair else float(vals[0]))
+        if pair:
+            p[k] = [int(x) for x in vals] if integer else list(map(float, vals))
+        else:
+            p[k] = int(vals[0]) if integer else float(vals[0])
     return p
 
 
@@ -180,8 +209,18 @@ def _layout(rng, W, D, p):
     return walls, leaves
 
 
-def generate_scene(seed: int, params: dict | None = None) -> Scene:
-    """A procedural indoor scene: BSP rooms and corridors with doorways, furniture, clutter, tiled floors."""
+def generate_scene(seed: int, params: dict | None = None, generator: str = DEFAULT_GENERATOR) -> Scene:
+    """A procedural indoor scene of ``generator`` (``GENERATORS``) from its seed and parameter overrides."""
+    if generator != GENERATOR:
+        p = check_params(params, generator)
+        from . import rooms_v2
+
+        return rooms_v2.generate(seed, p)
+    return _rooms_v1(seed, params)
+
+
+def _rooms_v1(seed: int, params: dict | None = None) -> Scene:
+    """A ``rooms-v1`` scene: BSP rooms and corridors with doorways, furniture, clutter, tiled floors."""
     p = check_params(params)
     rng = np.random.default_rng([int(seed), 0x5CE7E])
     W, D = _u(rng, p["size_m"]), _u(rng, p["size_m"])

@@ -24,7 +24,7 @@ import numpy as np
 
 # the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
 from .gltf import ZUP_FROM_YUP, export_glb, face_colors_of, load_glb
-from .procedural import DEFAULT_PARAMS, GENERATOR, generate_scene  # noqa: F401
+from .procedural import DEFAULT_GENERATOR, DEFAULT_PARAMS, GENERATOR, GENERATORS, SPEC_GENERATOR, generate_scene  # noqa: F401
 from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
 
 # their names before the split (tests build meshes with them)
@@ -48,14 +48,15 @@ def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: di
     """Write ``count`` procedural scenes as .glb files in a dataset layout (for ``--scenes mp3d`` / habitat).
 
     mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (no basis
-    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i``. The files
+    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i`` of ``generator`` (default
+    ``DEFAULT_GENERATOR``). The files
     are z-up like the real datasets' (``up="y"`` writes the glTF convention instead), so ``synth --scenes mp3d``
     and ``--scenes hm3d`` load them with their default ``scene_up``.
     """
     out = Path(out_dir)
     paths = []
     for i in range(int(count)):
-        s = generate_scene(int(seed) * 100000 + i, params)
+        s = generate_scene(int(seed) * 100000 + i, params, generator or DEFAULT_GENERATOR)
         if layout == "mp3d":
             p = out / f"proc-{i:04d}" / f"proc-{i:04d}.glb"
         elif layout == "hm3d":
@@ -72,9 +73,10 @@ def load_scene(path_or_spec, up: str = "y") -> Scene:
     if isinstance(path_or_spec, dict):
         spec = path_or_spec
         if spec.get("kind") == "procedural":
-            if spec.get("generator", GENERATOR) != GENERATOR:
-                raise ValueError(f"scene generator {spec.get('generator')!r} is not available (this version has {GENERATOR})")
-            return generate_scene(int(spec["seed"]), spec.get("params"))
+            gen = spec.get("generator", SPEC_GENERATOR)
+            if gen not in GENERATORS:
+                raise ValueError(f"scene generator {gen!r} is not available (this version has {', '.join(GENERATORS)})")
+            return generate_scene(int(spec["seed"]), spec.get("params"), gen)
         if spec.get("kind") == "mesh":
             return load_glb(Path(spec["path"]), spec.get("up", "y"))
         raise ValueError(f"unknown scene spec kind {spec.get('kind')!r} (procedural or mesh)")

@@ -81,17 +81,22 @@ def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = 
 
 
 # ---------------------------------------------------------------------------------------------- sources
-def procedural_sources(trajectories: int, per_scene: int, seed: int, params: dict | None = None):
+def procedural_sources(trajectories: int, per_scene: int, seed: int, params: dict | None = None,
+                       generator: str | None = None):
     from ..store.builder import Source
+    from .procedural import DEFAULT_GENERATOR, check_params
 
     if trajectories < 1 or per_scene < 1:
         raise ValueError("--trajectories and --per-scene must be at least 1")
+    generator = generator or DEFAULT_GENERATOR
+    check_params(params, generator)  # an unknown generator or a bad parameter: a usage error, before any work
     n_scenes = math.ceil(trajectories / per_scene)
     out = []
     for i in range(n_scenes):
         key = f"procedural/scene-{i:04d}"
         count = min(per_scene, trajectories - i * per_scene)
-        spec = {"kind": "procedural", "seed": scene_seed(seed, key), "params": dict(params or {})}
+        spec = {"kind": "procedural", "seed": scene_seed(seed, key), "generator": generator,
+                "params": dict(params or {})}
         out.append(Source(key=key, params={"scene": spec, "trajectories": count, "index": i}))
     return out
 
@@ -207,7 +212,7 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
                spacing: float | None = None, backend: str = "embree", seed: int = 0, workers: int = 1,
                image_size: tuple[int, int] | None = None, pipeline: str | Path | None = None,
                overrides: dict | None = None, force: bool = False, name: str | None = None,
-               num_shards: int = 1, shard_index: int = 0, executor: str = "local"):
+               num_shards: int = 1, shard_index: int = 0, executor: str = "local", generator: str | None = None):
     """Generate a synthetic dataset (format v1). Returns the store's BuildResult (``.exit_code`` 0 or 3)."""
     from ..store.builder import build_dataset
 
@@ -224,11 +229,19 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
     cfg["dataset"] = name or cfg.get("dataset") or f"sim-{scenes}"
     cfg["scenes"] = scenes
     cfg["scene_up"] = scene_up_for(scenes, cfg.get("scene_up"))
+    if generator is not None:
+        cfg["generator"] = generator
+    if scenes == "procedural":
+        from .procedural import DEFAULT_GENERATOR, GENERATORS
+
+        cfg["generator"] = cfg.get("generator") or DEFAULT_GENERATOR
+        if cfg["generator"] not in GENERATORS:
+            raise ValueError(f"--generator must be one of {', '.join(GENERATORS)}, got {cfg['generator']!r}")
     cfg["per_scene"] = int(per_scene)
     if scenes == "procedural":
         if trajectories is None:
             trajectories = int(cfg.get("trajectories", per_scene))
-        sources = procedural_sources(trajectories, per_scene, seed, cfg.get("procedural", {}))
+        sources = procedural_sources(trajectories, per_scene, seed, cfg.get("procedural", {}), cfg.get("generator"))
         input_root = ""
     else:
         if scene_dir is None:
