@@ -1,5 +1,3 @@
-import warnings
-
 import numpy as np
 import pytest
 import trimesh
@@ -50,17 +48,15 @@ def test_dataset_layouts(tmp_path):
         find_scene_files("mp3d", tmp_path / "nope")
 
 
-def test_textures_that_cannot_be_decoded_fall_back_with_a_warning(tmp_path):
+def test_materials_without_a_texture_give_their_plain_colour(tmp_path):
     box = trimesh.creation.box((2.0, 3.0, 1.0))
     mat = trimesh.visual.material.PBRMaterial(baseColorFactor=[200, 100, 50, 255])
     box.visual = trimesh.visual.TextureVisuals(uv=np.zeros((len(box.vertices), 2)), material=mat)
     p = tmp_path / "tex.glb"
     p.write_bytes(trimesh.Scene(box).export(file_type="glb"))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        s = load_scene(p)
-    assert any("texture could not be decoded" in str(w.message) and str(p) in str(w.message) for w in caught)
+    s = load_scene(p)
     assert (s.face_colors == [200, 100, 50]).all()
+    assert not s.textured  # flat colours only: lit like any untextured scene
 
 
 def test_unreadable_scene_names_the_file(tmp_path):
@@ -82,7 +78,13 @@ def test_export_procedural_layouts(tmp_path):
     assert load_scene(paths[1], up="z").digest() == generate_scene(100001, generator="rooms-v1").digest()
     (p2,) = export_procedural(tmp_path / "mp", 1, seed=1)  # the default generator
     s2, back2 = generate_scene(100000), load_scene(p2, up="z")
-    np.testing.assert_allclose(back2.vertices[back2.faces], s2.vertices[s2.faces], atol=1e-5)
+    assert back2.textured and back2.num_faces == s2.num_faces
+
+    def triangles(sc):  # the set of triangles, whatever order the file groups them in
+        t = np.round(sc.vertices[sc.faces].reshape(-1, 9), 4)
+        return t[np.lexsort(t.T[::-1])]
+
+    np.testing.assert_array_equal(triangles(back2), triangles(s2))
 
 
 def test_rooms_v1_scenes_stay_byte_for_byte():

@@ -17,13 +17,12 @@ or ``{"kind": "mesh", "path": "/abs/file.glb", "up": "y"}``; ``load_scene(spec)`
 from __future__ import annotations
 
 import dataclasses
-import io
 from pathlib import Path
 
 import numpy as np
 
 # the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
-from .gltf import ZUP_FROM_YUP, export_glb, face_colors_of, load_glb
+from .gltf import ZUP_FROM_YUP, export_glb, load_glb, load_glb_bytes
 from .procedural import DEFAULT_GENERATOR, DEFAULT_PARAMS, GENERATOR, GENERATORS, SPEC_GENERATOR, generate_scene  # noqa: F401
 from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
 
@@ -31,27 +30,27 @@ from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # 
 _BOX_CORNERS, _BOX_FACES, _Builder, _ZUP_FROM_YUP, _load_glb = BOX_CORNERS, BOX_FACES, MeshBuilder, ZUP_FROM_YUP, load_glb
 
 
-def export_scene(scene: Scene, path: str | Path | None = None, up: str = "y") -> bytes:
+def export_scene(scene: Scene, path: str | Path | None = None, up: str = "y", ktx2: bool = False) -> bytes:
     """Write ``scene`` as a .glb whose up axis is ``up``: "y" (the glTF convention, ``export_glb``) or "z" (the
     Matterport3D / HM3D convention: the file's coordinates are the scene's own). Returns the bytes."""
     if up == "y":
-        return export_glb(scene, path)
+        return export_glb(scene, path, ktx2=ktx2)
     if up != "z":
         raise ValueError(f"up axis must be 'y' or 'z', got {up!r}")
     # export_glb maps z-up to y-up with ZUP_FROM_YUP's inverse; handing it the scene pre-rotated the other way
     # writes the scene's own coordinates
-    return export_glb(dataclasses.replace(scene, vertices=scene.vertices @ ZUP_FROM_YUP.T), path)
+    return export_glb(dataclasses.replace(scene, vertices=scene.vertices @ ZUP_FROM_YUP.T), path, ktx2=ktx2)
 
 
 def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: dict | None = None,
                       layout: str = "mp3d", up: str = "z", generator: str | None = None) -> list[Path]:
     """Write ``count`` procedural scenes as .glb files in a dataset layout (for ``--scenes mp3d`` / habitat).
 
-    mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (no basis
-    textures are involved; the name only follows the layout). Scene i uses seed ``seed * 100000 + i`` of ``generator`` (default
-    ``DEFAULT_GENERATOR``). The files
-    are z-up like the real datasets' (``up="y"`` writes the glTF convention instead), so ``synth --scenes mp3d``
-    and ``--scenes hm3d`` load them with their default ``scene_up``.
+    mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (textured
+    scenes get KTX2 / Basis Universal textures there, as HM3D has; PNG in mp3d). Scene i uses seed
+    ``seed * 100000 + i`` of ``generator`` (default ``DEFAULT_GENERATOR``). The files are z-up like the real
+    datasets' (``up="y"`` writes the glTF convention instead), so ``synth --scenes mp3d`` and ``--scenes hm3d``
+    load them with their default ``scene_up``.
     """
     out = Path(out_dir)
     paths = []
@@ -63,7 +62,7 @@ def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: di
             p = out / f"{i:05d}-proc{i:04d}" / f"proc{i:04d}.basis.glb"
         else:
             raise ValueError(f"layout must be mp3d or hm3d, got {layout!r}")
-        export_scene(s, p, up)
+        export_scene(s, p, up, ktx2=layout == "hm3d")
         paths.append(p)
     return paths
 
@@ -81,15 +80,7 @@ def load_scene(path_or_spec, up: str = "y") -> Scene:
             return load_glb(Path(spec["path"]), spec.get("up", "y"))
         raise ValueError(f"unknown scene spec kind {spec.get('kind')!r} (procedural or mesh)")
     if isinstance(path_or_spec, (bytes, bytearray)):
-        import trimesh
-
-        loaded = trimesh.load(io.BytesIO(bytes(path_or_spec)), file_type="glb", force="scene", process=False)
-        tmp = Path("<bytes>")
-        m = loaded.dump(concatenate=True) if hasattr(loaded, "dump") else loaded
-        v = np.asarray(m.vertices, dtype=np.float64)
-        if up == "y":
-            v = v @ ZUP_FROM_YUP.T
-        return Scene(v, np.asarray(m.faces, np.int64), face_colors_of(m, str(tmp)), spec={"kind": "bytes"})
+        return load_glb_bytes(bytes(path_or_spec), up)
     return load_glb(Path(path_or_spec), up)
 
 
