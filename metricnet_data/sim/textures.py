@@ -110,14 +110,14 @@ def carpet(rng, size: int = SIZE):
 def paint(rng, size: int = SIZE, base: np.ndarray | None = None):
     """Painted plaster: a flat colour with faint roller texture and low-frequency unevenness."""
     if base is None:
-        base = _hsv(rng.uniform(0, 1), rng.uniform(0.03, 0.4), rng.uniform(0.6, 0.95))
+        base = _hsv(rng.uniform(0, 1), rng.uniform(0.03, 0.25), rng.uniform(0.6, 0.95))
     field = 0.93 + 0.07 * noise(rng, size, 3, 2) + 0.04 * (rng.random((size, size)) - 0.5)
     return _img(_shade(base, field)), float(rng.uniform(0.8, 1.6))
 
 
 def wallpaper(rng, size: int = SIZE):
     """Wallpaper: vertical stripes or a lattice of motifs (dots / diamonds) over a paper texture."""
-    base = _hsv(rng.uniform(0, 1), rng.uniform(0.05, 0.45), rng.uniform(0.55, 0.92))
+    base = _hsv(rng.uniform(0, 1), rng.uniform(0.05, 0.35), rng.uniform(0.55, 0.92))
     alt = base * rng.uniform(0.6, 0.85) if rng.uniform() < 0.6 else _hsv(rng.uniform(0, 1), rng.uniform(0.1, 0.5),
                                                                           rng.uniform(0.35, 0.8))
     paper = 0.95 + 0.05 * noise(rng, size, 8, 2)
