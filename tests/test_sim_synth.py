@@ -195,3 +195,20 @@ def test_wrong_up_axis_is_refused_even_with_short_paths(tmp_path):
     assert [r["key"] for r in res.rejected] == ["proc-0000/proc-0000.glb"]
     assert "scene_up y" in res.rejected[0]["reason"]
     assert [t for t, *_ in _groups(tmp_path / "o2")] == ["mp3d_ybbb_000"]
+
+
+def test_generator_is_chosen_by_name_and_recorded(tmp_path):
+    """rooms-v2 by default; --generator rooms-v1 gives the older scenes (recorded in the scene spec); a name this
+    version does not have is a usage error."""
+    runner = CliRunner()
+    base = ["synth", "--scenes", "procedural", "--trajectories", "1", "--per-scene", "1", "--image-size", "16x12",
+            "--purpose", "policy"]
+    for gen, flag in (("rooms-v2", []), ("rooms-v1", ["--generator", "rooms-v1"])):
+        r = runner.invoke(app, [*base, *flag, "--out", str(tmp_path / gen)])
+        assert r.exit_code == 0, r.output
+        ((_, _, attrs, _),) = list(_groups(tmp_path / gen))
+        assert json.loads(attrs["scene"])["generator"] == gen
+    r = runner.invoke(app, [*base, "--generator", "rooms-v9", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "rooms-v9" in r.output
+    r = runner.invoke(app, [*base, "--set", "procedural.texture_px=99999", "--out", str(tmp_path / "y")])
+    assert r.exit_code == 2 and "texture_px" in r.output
