@@ -102,6 +102,8 @@ def test_rooms_v2_is_the_default_textured_and_deterministic():
     assert DEFAULT_GENERATOR == "rooms-v2" and s.spec["generator"] == "rooms-v2" and s.textured
     assert s.digest() == generate_scene(5).digest() == load_scene(s.spec).digest()
     assert s.digest() != generate_scene(6).digest()
+    # rooms-v2 datasets name their scenes by seed too: pinned, so a change to the generator cannot pass unseen
+    assert [generate_scene(k).digest() for k in (0, 1)] == ["da56acf807ab2312", "98371ceb4175b3ff"]
     imgs = [m.image for m in s.materials if m.image is not None]
     assert len(imgs) >= 8 and all(im.shape[0] <= 128 and im.shape[1] <= 128 for im in imgs)
     assert all((a.image is None) == (b.image is None) and (a.image is None or np.array_equal(a.image, b.image))

@@ -296,7 +296,8 @@ def _furnish(b, pal, rng, p, inner, kind, zones, H):
             cx, cy = float(rng.uniform(ix0 + 0.3, ix1 - 0.3)), float(rng.uniform(iy0 + 0.3, iy1 - 0.3))
             r = 0.5 * math.hypot(s[0], s[1])
             rect = (cx - r, cy - r, cx + r, cy + r)
-            if _overlaps(rect, zones) or _overlaps((rect[0] - 0.1, rect[1] - 0.1, rect[2] + 0.1, rect[3] + 0.1), placed):
+            grown = (rect[0] - 0.1, rect[1] - 0.1, rect[2] + 0.1, rect[3] + 0.1)
+            if _overlaps(rect, zones) or _overlaps(grown, placed):
                 continue
             placed.append(rect)
             if rng.uniform() < 0.6:
@@ -394,7 +395,8 @@ def _piece(b, pal, rng, name, rect, facing, H):
         back_h = float(rng.uniform(0.75, 0.95)) if name == "sofa" else float(rng.uniform(0.8, 1.1))
         lo, hi = [((x0, y0), (x0 + bt, y1)), ((x1 - bt, y0), (x1, y1)), ((x0, y0), (x1, y0 + bt)),
                   ((x0, y1 - bt), (x1, y1))][back]
-        b.textured_box((*lo, base_h), (*hi, back_h), fab if name == "sofa" else wood, tile_m=fm if name == "sofa" else wm)
+        back_mat, back_m = (fab, fm) if name == "sofa" else (wood, wm)
+        b.textured_box((*lo, base_h), (*hi, back_h), back_mat, tile_m=back_m)
         if name == "sofa":  # arms at both ends
             arm_h = base_h + float(rng.uniform(0.15, 0.25))
             at = 0.15
@@ -404,8 +406,10 @@ def _piece(b, pal, rng, name, rect, facing, H):
                 b.textured_box((*lo, base_h), (*hi, arm_h), fab, tile_m=fm)
         else:  # a pillow
             pw = 0.35
-            plo, phi = [((x0 + bt, y0 + 0.1), (x0 + bt + pw, y1 - 0.1)), ((x1 - bt - pw, y0 + 0.1), (x1 - bt, y1 - 0.1)),
-                        ((x0 + 0.1, y0 + bt), (x1 - 0.1, y0 + bt + pw)), ((x0 + 0.1, y1 - bt - pw), (x1 - 0.1, y1 - bt))][back]
+            plo, phi = [((x0 + bt, y0 + 0.1), (x0 + bt + pw, y1 - 0.1)),
+                        ((x1 - bt - pw, y0 + 0.1), (x1 - bt, y1 - 0.1)),
+                        ((x0 + 0.1, y0 + bt), (x1 - 0.1, y0 + bt + pw)),
+                        ((x0 + 0.1, y1 - bt - pw), (x1 - 0.1, y1 - bt))][back]
             lin, lm = pal.pick("linen", 1, tx.fabric)
             b.textured_box((*plo, base_h), (*phi, base_h + 0.12), lin, tile_m=lm)
     elif name == "cabinet":

@@ -23,7 +23,8 @@ import numpy as np
 
 # the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
 from .gltf import ZUP_FROM_YUP, export_glb, load_glb, load_glb_bytes
-from .procedural import DEFAULT_GENERATOR, DEFAULT_PARAMS, GENERATOR, GENERATORS, SPEC_GENERATOR, generate_scene  # noqa: F401
+from .procedural import (DEFAULT_GENERATOR, DEFAULT_PARAMS, GENERATOR, GENERATORS, SPEC_GENERATOR,  # noqa: F401
+                         generate_scene)
 from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
 
 # their names before the split (tests build meshes with them)
