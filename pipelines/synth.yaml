@@ -4,7 +4,9 @@ dataset: null               # default: sim-<scenes>-<purpose>, e.g. sim-procedur
 image_size: [160, 120]      # width, height; --image-size WxH (4:3 like the 640x480 reference: no crop later)
 jpeg_quality: 90            # frames are encoded once with OpenCV at this quality
 speed_mps: 0.5              # time stamps: arc length / speed (rate_hz = speed / spacing)
-scene_up: y                 # up axis of .glb scenes (glTF and Habitat scenes are y-up)
+scene_up: null              # up axis of --scenes mp3d/hm3d .glb files (y or z); null: the layout's default, z
+                            # (raw Matterport3D and HM3D scans are z-up, as habitat-sim loads a bare .glb);
+                            # --set scene_up=y for glTF-convention exports
 camera:                     # drawn per trajectory, recorded in the camera attribute
   model: double_sphere      # double_sphere | equidistant | pinhole
   xi: [0.0, 1.0]            # uniform
@@ -39,7 +41,10 @@ nav:
   cost_weight: 3.0
   smoothing_m: 0.4
 plan_tries: 10
-procedural: {}              # overrides of the generator's parameters (sim/scenes.py DEFAULT_PARAMS)
+generator: rooms-v2         # procedural scenes: rooms-v2 (textured rooms, furniture of many shapes) or rooms-v1
+                            # (flat-coloured boxes; its scenes stay byte for byte what they were); --generator
+procedural: {}              # overrides of the generator's parameters (sim/rooms_v2.py / sim/procedural.py
+                            # DEFAULT_PARAMS)
 purposes:
   # MetricNet data: half the paths geodesic (straight runs along walls), half clearance-keeping (curves), so the
   # path's shape says nothing about its scale and the network must read it from the image (docs/experiments.md)

@@ -4,9 +4,11 @@ This module is the front door (``load_scene``, ``find_scene_files``, ``export_pr
 ``scene_mesh``, the generator in ``procedural``, glTF reading and writing in ``gltf``.
 
 Every ``Scene`` is z-up in metres (x, y on the floor, z up), with one RGB colour per triangle and optionally
-textures (UVs, materials, vertex colours; see ``scene_mesh``). glTF files are
-y-up (Habitat's convention too); ``load_scene`` turns them into z-up with (x, y, z) = (x_gl, -z_gl, y_gl) and
-``export_glb`` writes the inverse, so procedural scenes round-trip through the same loader as real scans.
+textures (UVs, materials, vertex colours; see ``scene_mesh``). A .glb file's up
+axis is given when it is loaded: ``up="y"`` (the glTF convention) maps (x, y, z) = (x_gl, -z_gl, y_gl), ``up="z"``
+(raw Matterport3D and HM3D scans, which habitat-sim also loads as z-up) keeps the file's coordinates.
+``export_scene`` writes either; ``export_procedural`` writes z-up files in the MP3D / HM3D layouts, so procedural
+scenes round-trip through the same loader, with the same default ``scene_up``, as real scans.
 
 ``Scene.spec`` re-creates the scene anywhere: ``{"kind": "procedural", "seed": s, "generator": ..., "params": {...}}``
 or ``{"kind": "mesh", "path": "/abs/file.glb", "up": "y"}``; ``load_scene(spec)`` accepts either.
@@ -14,38 +16,54 @@ or ``{"kind": "mesh", "path": "/abs/file.glb", "up": "y"}``; ``load_scene(spec)`
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 # the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
 from .gltf import ZUP_FROM_YUP, export_glb, load_glb, load_glb_bytes
-from .procedural import DEFAULT_PARAMS, GENERATOR, generate_scene  # noqa: F401
+from .procedural import (DEFAULT_GENERATOR, DEFAULT_PARAMS, GENERATOR, GENERATORS, SPEC_GENERATOR,  # noqa: F401
+                         generate_scene)
 from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
 
 # their names before the split (tests build meshes with them)
 _BOX_CORNERS, _BOX_FACES, _Builder, _ZUP_FROM_YUP, _load_glb = BOX_CORNERS, BOX_FACES, MeshBuilder, ZUP_FROM_YUP, load_glb
 
 
+def export_scene(scene: Scene, path: str | Path | None = None, up: str = "y", ktx2: bool = False) -> bytes:
+    """Write ``scene`` as a .glb whose up axis is ``up``: "y" (the glTF convention, ``export_glb``) or "z" (the
+    Matterport3D / HM3D convention: the file's coordinates are the scene's own). Returns the bytes."""
+    if up == "y":
+        return export_glb(scene, path, ktx2=ktx2)
+    if up != "z":
+        raise ValueError(f"up axis must be 'y' or 'z', got {up!r}")
+    # export_glb maps z-up to y-up with ZUP_FROM_YUP's inverse; handing it the scene pre-rotated the other way
+    # writes the scene's own coordinates
+    return export_glb(dataclasses.replace(scene, vertices=scene.vertices @ ZUP_FROM_YUP.T), path, ktx2=ktx2)
+
+
 def export_procedural(out_dir: str | Path, count: int, seed: int = 0, params: dict | None = None,
-                      layout: str = "mp3d") -> list[Path]:
+                      layout: str = "mp3d", up: str = "z", generator: str | None = None) -> list[Path]:
     """Write ``count`` procedural scenes as .glb files in a dataset layout (for ``--scenes mp3d`` / habitat).
 
     mp3d: ``<out>/proc-NNNN/proc-NNNN.glb``; hm3d: ``<out>/NNNNN-procNNNN/procNNNN.basis.glb`` (textured
     scenes get KTX2 / Basis Universal textures there, as HM3D has; PNG in mp3d). Scene i uses seed
-    ``seed * 100000 + i``.
+    ``seed * 100000 + i`` of ``generator`` (default ``DEFAULT_GENERATOR``). The files are z-up like the real
+    datasets' (``up="y"`` writes the glTF convention instead), so ``synth --scenes mp3d`` and ``--scenes hm3d``
+    load them with their default ``scene_up``.
     """
     out = Path(out_dir)
     paths = []
     for i in range(int(count)):
-        s = generate_scene(int(seed) * 100000 + i, params)
+        s = generate_scene(int(seed) * 100000 + i, params, generator or DEFAULT_GENERATOR)
         if layout == "mp3d":
             p = out / f"proc-{i:04d}" / f"proc-{i:04d}.glb"
         elif layout == "hm3d":
             p = out / f"{i:05d}-proc{i:04d}" / f"proc{i:04d}.basis.glb"
         else:
             raise ValueError(f"layout must be mp3d or hm3d, got {layout!r}")
-        export_glb(s, p, ktx2=layout == "hm3d")
+        export_scene(s, p, up, ktx2=layout == "hm3d")
         paths.append(p)
     return paths
 
@@ -55,9 +73,10 @@ def load_scene(path_or_spec, up: str = "y") -> Scene:
     if isinstance(path_or_spec, dict):
         spec = path_or_spec
         if spec.get("kind") == "procedural":
-            if spec.get("generator", GENERATOR) != GENERATOR:
-                raise ValueError(f"scene generator {spec.get('generator')!r} is not available (this version has {GENERATOR})")
-            return generate_scene(int(spec["seed"]), spec.get("params"))
+            gen = spec.get("generator", SPEC_GENERATOR)
+            if gen not in GENERATORS:
+                raise ValueError(f"scene generator {gen!r} is not available (this version has {', '.join(GENERATORS)})")
+            return generate_scene(int(spec["seed"]), spec.get("params"), gen)
         if spec.get("kind") == "mesh":
             return load_glb(Path(spec["path"]), spec.get("up", "y"))
         raise ValueError(f"unknown scene spec kind {spec.get('kind')!r} (procedural or mesh)")
