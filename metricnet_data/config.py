@@ -6,8 +6,6 @@ import copy
 import os
 from pathlib import Path
 
-import yaml
-
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 PIPELINES_DIR = PROJECT_ROOT / "pipelines"
 TRAIN_DIR = PROJECT_ROOT / "train"
@@ -24,46 +22,23 @@ def deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
-class _NotBase60:
-    """A YAML 1.1 int/float resolver that leaves out base 60: ``4:3`` is the text "4:3", as YAML 1.2 reads it."""
-
-    def __init__(self, regexp):
-        self.regexp = regexp
-
-    def match(self, value: str):
-        return None if ":" in value else self.regexp.match(value)
-
-
-class ConfigLoader(yaml.SafeLoader):
-    """``safe_load`` for configuration: the same safe constructors, without YAML 1.1's base-60 numbers (an unquoted
-    crop ratio 4:3 would otherwise load as 243)."""
-
-
-ConfigLoader.yaml_implicit_resolvers = {
-    first: [(tag, _NotBase60(rx) if tag in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float") else rx)
-            for tag, rx in resolvers]
-    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
-
-
 def loads(text: str):
-    """A YAML document from configuration text (``--set`` values, pipeline and recipe files)."""
-    try:
-        return yaml.load(text, Loader=ConfigLoader)  # a SafeLoader subclass: no object construction
-    except RecursionError:  # PyYAML composes recursively: a crafted [[[[...]]]] must not become a traceback
-        raise yaml.YAMLError("nested too deeply") from None
+    """A YAML document from configuration text (``--set`` values, pipeline and recipe files): safe constructors
+    only, no aliases, no tags, no base-60 numbers (``core.untrusted.yaml_loads``)."""
+    from .core.untrusted import yaml_loads
+
+    return yaml_loads(text)
 
 
 def load_yaml(path: str | Path) -> dict:
+    """A configuration file: a YAML mapping read through ``core.untrusted.yaml_file`` (a regular file, bounded,
+    no aliases or tags); ``ValueError`` / ``FileNotFoundError`` naming the file."""
+    from .core.untrusted import yaml_file
+
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such configuration file")
-    try:
-        data = loads(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: not valid YAML ({e})") from e
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
-    return data
+    if path.is_dir():
+        raise FileNotFoundError(f"{path}: a folder, not a configuration file")
+    return yaml_file(path)
 
 
 def _resolve(name_or_path: str | Path, folder: Path, kind: str) -> Path:

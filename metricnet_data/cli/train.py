@@ -48,9 +48,12 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
             fail("--data is required: pass the dataset folder(s) to train on")
         if not recorded.is_file():
             fail(f"{out}: no config.yaml, so nothing to resume; start a run with --data")
-        import yaml
+        from ..core.untrusted import yaml_file
 
-        data = [Path(d) for d in (yaml.safe_load(recorded.read_text()) or {}).get("data_roots") or []]
+        roots = yaml_file(recorded, what="run configuration").get("data_roots") or []
+        if not isinstance(roots, list) or not all(isinstance(d, str) for d in roots):
+            fail(f"{recorded}: data_roots must be a list of folder names")
+        data = [Path(d) for d in roots]
         if not data:
             fail(f"{recorded}: records no datasets; pass --data")
     for d in data:

@@ -136,15 +136,14 @@ def check_metric_head(net, path) -> float:
 
 
 def _read_state(path: Path) -> dict:
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    from ..core.untrusted import UntrustedInputError, safetensors_load, torch_load
 
-        return load_file(str(path))
     try:
-        state = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - unpickling refused or not a torch file
-        raise WeightsError(f"{path}: cannot be read as a PyTorch state dict with weights_only=True "
-                           f"({type(e).__name__}: {e}); pass the original .pth or a transformers folder") from e
+        if path.suffix == ".safetensors":
+            return safetensors_load(path)
+        state = torch_load(path, what="PyTorch state dict")
+    except UntrustedInputError as e:
+        raise WeightsError(f"{e}; pass the original .pth or a transformers folder") from None
     for key in ("state_dict", "model"):
         if isinstance(state, dict) and key in state and isinstance(state[key], dict):
             state = state[key]

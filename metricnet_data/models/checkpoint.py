@@ -27,7 +27,7 @@ import shutil
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from ..store.layout import atomic_write_bytes, fsync_dir
 
@@ -117,8 +117,12 @@ def latest_checkpoint(run: str | Path) -> Path:
 
 def read_meta(folder: Path) -> dict:
     p = Path(folder) / "meta.json"
+    from ..core.untrusted import UntrustedInputError, json_file
+
     try:
-        meta = json.loads(p.read_bytes().decode("utf-8"))
+        meta = json_file(p, what="checkpoint meta.json", mapping=False)
+    except UntrustedInputError as e:
+        raise CheckpointError(str(e)) from None
     except FileNotFoundError:
         raise CheckpointError(f"{p}: missing; not a checkpoint written by `metricnet-data train`") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -130,14 +134,15 @@ def read_meta(folder: Path) -> dict:
 
 def tensor_shapes(f: Path) -> dict[str, tuple[int, ...]]:
     """Names and shapes in a safetensors file, from its header only (nothing is loaded)."""
-    from safetensors import safe_open
+    from ..core.untrusted import UntrustedInputError, safetensors_shapes
 
     try:
-        with safe_open(str(f), framework="pt") as h:
-            return {k: tuple(h.get_slice(k).get_shape()) for k in h.keys()}
-    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types for a damaged header
-        raise CheckpointError(f"{f}: not a valid safetensors file ({' '.join(str(e).split())[:200]}); the "
-                              f"checkpoint is damaged or was not written by `metricnet-data train`") from None
+        return safetensors_shapes(f)
+    except FileNotFoundError:
+        raise CheckpointError(f"{f}: missing; the checkpoint is incomplete") from None
+    except UntrustedInputError as e:
+        raise CheckpointError(f"{e}; the checkpoint is damaged or was not written by `metricnet-data train`"
+                              ) from None
 
 
 def weights_file(folder: Path, ema: bool = False) -> Path:
@@ -150,12 +155,13 @@ def weights_file(folder: Path, ema: bool = False) -> Path:
 
 def read_weights(folder: Path, ema: bool = False) -> dict[str, torch.Tensor]:
     f = weights_file(folder, ema)
+    from ..core.untrusted import UntrustedInputError, safetensors_load
+
     tensor_shapes(f)  # a clear error for a damaged header
     try:
-        return load_file(str(f))
-    except Exception as e:  # noqa: BLE001
-        raise CheckpointError(f"{f}: cannot be read ({' '.join(str(e).split())[:200]}); the checkpoint is "
-                              f"damaged") from None
+        return safetensors_load(f)
+    except UntrustedInputError as e:
+        raise CheckpointError(f"{e}; the checkpoint is damaged") from None
 
 
 def read_state(folder: Path) -> dict:
@@ -164,13 +170,27 @@ def read_state(folder: Path) -> dict:
     p = Path(folder) / "state.pt"
     if not p.is_file():
         raise CheckpointError(f"{p}: missing; the checkpoint is incomplete")
+    from ..core.untrusted import plain, torch_load
+
     try:
-        state = torch.load(str(p), map_location="cpu", weights_only=True)
+        state = torch_load(p, what="checkpoint state")
     except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError, TypeError, AttributeError, KeyError,
             OSError, ImportError) as e:
-        raise CheckpointError(f"{p}: not a valid checkpoint state (empty, truncated, or holding objects other than "
-                              f"tensors and plain values; it was not run). Resume from another checkpoint or train "
-                              f"again") from None
+        raise CheckpointError(f"{plain(e, 300)}: not a valid checkpoint state (empty, truncated, or holding objects "
+                              f"other than tensors and plain values; it was not run). Resume from another checkpoint "
+                              f"or train again") from None
     if not isinstance(state, dict):
         raise CheckpointError(f"{p}: not a valid checkpoint state (a {type(state).__name__}, expected a mapping)")
+    if state.get("imported"):
+        return state
+    missing = [k for k, t in STATE_KEYS.items() if not isinstance(state.get(k), t) or isinstance(state.get(k), bool)]
+    if missing:
+        raise CheckpointError(f"{p}: not a valid checkpoint state ({', '.join(missing)} missing or of the wrong "
+                              f"type); resume from another checkpoint or train again")
     return state
+
+
+# what a training state.pt holds (and its type), checked before a resume uses any of it
+STATE_KEYS = {"optimizer": dict, "scheduler": dict, "step": int, "epoch": int, "batch_in_epoch": int,
+              "phi_sum": (int, float), "phi_count": int, "metrics_lines": int, "data_seed": int,
+              "steps_per_epoch": int}

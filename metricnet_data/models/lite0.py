@@ -60,10 +60,12 @@ def load_lite0(path: str | Path | None = None) -> tuple[nn.Module, str]:
     """(Lite0 with ImageNet weights loaded strictly, in eval mode, frozen; the file's sha256)."""
     p = Path(path) if path else lite0_weights_path()
     net = build_lite0()
+    from ..core.untrusted import UntrustedInputError, torch_load
+
     try:
-        state = torch.load(str(p), map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise WeightsError(f"{p}: not a readable PyTorch state dict with weights_only=True ({type(e).__name__})") from e
+        state = torch_load(p, what="PyTorch state dict")
+    except UntrustedInputError as e:
+        raise WeightsError(str(e)) from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise WeightsError(f"{p}: not a state dict of tensors")
     load_strict(net, dict(state), p, "EfficientNet-Lite0 encoder (efficientnet-lite-pytorch key names)")

@@ -86,15 +86,15 @@ def read_released(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     digest = sha256_of(path)
+    from ..core.untrusted import UntrustedInputError, torch_load
+
     try:
-        obj = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle with objects beyond tensors, or not a torch file at all
+        obj = torch_load(path, what="released checkpoint")
+    except UntrustedInputError as e:
         raise ReleasedLayoutError(
-            f"{path}: refused: torch.load(weights_only=True) cannot read it ({type(e).__name__}: "
-            f"{str(e).splitlines()[0] if str(e) else ''}). The released files are plain state dicts of tensors; "
-            "a file that needs arbitrary Python objects to load is not imported. Fix: pass the authors' "
-            "nomad.pth / latest.pth, or re-save your model with torch.save(model.state_dict(), FILE)"
-        ) from e
+            f"refused: {e}. The released files are plain state dicts of tensors; a file that needs arbitrary "
+            "Python objects to load is not imported. Fix: pass the authors' nomad.pth / latest.pth, or re-save "
+            "your model with torch.save(model.state_dict(), FILE)") from None
     if not isinstance(obj, dict):
         raise ReleasedLayoutError(f"{path}: holds a {type(obj).__name__}, not a state dict of tensors; pass the "
                            "state-dict file (torch.save(model.state_dict(), FILE))")
@@ -363,12 +363,12 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
     cfg = json.loads(json.dumps(NOMAD_ORIGINAL_CONFIG))
     if path is None:
         return cfg, "built-in (the released train/config/nomad.yaml and data_config.yaml)"
-    from ..config import loads
+    from ..core.untrusted import yaml_file
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such original config file (--original-config)")
-    given = loads(p.read_text()) or {}
+    given = yaml_file(p, what="original config file (--original-config)")
     if not isinstance(given, dict):
         raise ValueError(f"{p}: not a YAML mapping")
     if "model_type" in given and given["model_type"] != "nomad":

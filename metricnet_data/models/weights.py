@@ -36,17 +36,14 @@ def sha256_of(path: Path) -> str:
 
 
 def _read_tensor_file(path: Path) -> dict[str, torch.Tensor]:
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    from ..core.untrusted import UntrustedInputError, safetensors_load, torch_load
 
-        return load_file(str(path))
     try:
-        obj = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as e:  # unpickling refused or not a torch file
-        raise WeightsError(
-            f"{path}: cannot be read as a PyTorch state dict with weights_only=True ({type(e).__name__}: {e}); "
-            "pass a plain state-dict .pth or a .safetensors file"
-        ) from e
+        if path.suffix == ".safetensors":
+            return safetensors_load(path)
+        obj = torch_load(path, what="PyTorch state dict")
+    except UntrustedInputError as e:
+        raise WeightsError(f"{e}; pass a plain state-dict .pth or a .safetensors file") from None
     for key in ("state_dict", "model"):  # common wrappers
         if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
             obj = obj[key]

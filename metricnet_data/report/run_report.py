@@ -51,9 +51,9 @@ def run_report(run: str | Path, out: str | Path) -> Path:
     page = Page(f"Training run: {run.name}", out)
     cfg = run / "config.yaml"
     if cfg.exists():
-        import yaml
+        from ..core.untrusted import yaml_file
 
-        c = yaml.safe_load(cfg.read_text()) or {}
+        c = yaml_file(cfg, what="run configuration")
         page.p(f"model: {c.get('model', c.get('kind', '?'))}; data: {c.get('data', '?')}")
     if m.empty:
         page.p("No metrics.jsonl in this run yet.")

@@ -57,7 +57,9 @@ def _frame_bytes(row, index: int, key: str, source: str) -> bytes:
 
 def _read_rows(ds: h5py.Dataset, a: int, b: int):
     """Rows a..b-1 of the image array as raw bytes, padding included (fixed-length strings are not stripped)."""
-    block = ds[a:b]
+    from ..core.untrusted import h5_read
+
+    block = h5_read(ds, ds.file.filename, slice(a, b))
     if block.dtype.kind == "S":
         raw = block.view(np.uint8).reshape(len(block), block.dtype.itemsize)
         return [raw[i].tobytes() for i in range(len(block))]
@@ -66,7 +68,9 @@ def _read_rows(ds: h5py.Dataset, a: int, b: int):
 
 def _frames(path: str, source: str, key: str, a: int, b: int, policy) -> Iterator[bytes]:
     """Stream frames a..b-1 from the file (reopened here so nothing stays in memory between trajectories)."""
-    with h5py.File(path, "r") as f:
+    from ..core.untrusted import h5_open
+
+    with h5_open(path) as f:
         ds = f[key]
         for c in range(a, b, _CHUNK):
             for j, row in enumerate(_read_rows(ds, c, min(b, c + _CHUNK))):
@@ -77,10 +81,12 @@ def _frames(path: str, source: str, key: str, a: int, b: int, policy) -> Iterato
 
 
 def _open(source: Source) -> h5py.File:
+    from ..core.untrusted import UntrustedInputError, h5_open
+
     try:
-        return h5py.File(source.path, "r")
-    except OSError as e:
-        raise SourceError(source.key, f"not a readable HDF5 file ({e}); the file may be truncated: download it again")
+        return h5_open(source.path, self_contained=False)
+    except UntrustedInputError as e:
+        raise SourceError(source.key, f"{e.reason}; the file may be truncated: download it again") from None
 
 
 def _check_links(f: h5py.File, source: str) -> None:
@@ -99,13 +105,12 @@ def _check_declared(ds: h5py.Dataset, name: str, n: int | None, file_size: int, 
     if n is not None and ds.shape[:1] != (n,):
         raise SourceError(source, f"{name} declares {ds.shape[0] if ds.shape else 0} rows for {n} images; "
                                   f"the arrays of one trajectory must have one row per frame")
-    declared = int(np.prod(ds.shape, dtype=np.float64)) * ds.dtype.itemsize if ds.shape else ds.dtype.itemsize
-    stored = ds.id.get_storage_size()
-    compressed = bool(ds.compression) or bool(ds._filters)
-    limit = stored * 1000 + 4096 if compressed else stored + 4096
-    if declared > limit or declared > 1000 * file_size + (1 << 20):
-        raise SourceError(source, f"{name} declares {ds.shape} ({declared} bytes) but the file stores only {stored} "
-                                  f"bytes of it ({file_size}-byte file): unwritten or crafted; refused before reading")
+    from ..core.untrusted import UntrustedInputError, h5_check_inflation
+
+    try:
+        h5_check_inflation(ds, name)  # the cap every HDF5 reader applies, our own shards included
+    except UntrustedInputError as e:
+        raise SourceError(source, e.reason) from None
 
 
 def _need(f: h5py.File, key: str, source: str) -> h5py.Dataset:
@@ -124,8 +129,10 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
     rate = float(cfg.get("rate_hz") or 0.0)
     import os
 
+    from ..core.untrusted import UntrustedInputError, h5_errors, h5_read
+
     file_size = os.path.getsize(source.path)
-    with _open(source) as f:
+    with _open(source) as f, h5_errors(source.key, "the file may be truncated: download it again", SourceError):
         try:
             _check_links(f, source.key)
             img = _need(f, keys["image"], source.key)
@@ -135,9 +142,11 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
             _check_declared(img, keys["image"], None, file_size, source.key)
             for k in (keys["position"], keys["yaw"]):
                 _check_declared(_need(f, k, source.key), k, n, file_size, source.key)
-            pos = np.asarray(_need(f, keys["position"], source.key)[()], dtype=np.float64)
-            yaw = np.asarray(_need(f, keys["yaw"], source.key)[()], dtype=np.float64).reshape(-1)
-        except (OSError, KeyError, RuntimeError) as e:
+            pos = np.asarray(h5_read(_need(f, keys["position"], source.key), keys["position"]), dtype=np.float64)
+            yaw = np.asarray(h5_read(_need(f, keys["yaw"], source.key), keys["yaw"]), dtype=np.float64).reshape(-1)
+        except UntrustedInputError as e:
+            raise SourceError(source.key, e.reason) from None
+        except (OSError, KeyError, RuntimeError, TypeError, ValueError) as e:
             raise SourceError(source.key, f"cannot read the arrays ({e}); the file may be truncated")
         if pos.ndim != 2 or pos.shape[1] < 2:
             raise SourceError(source.key, f"{keys['position']} has shape {pos.shape}; expected (T, 2) or (T, 3)")
@@ -152,7 +161,7 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
             if not isinstance(f[k], h5py.Dataset):
                 raise SourceError(source.key, f"{k} is not an array")
             _check_declared(f[k], k, n, file_size, source.key)
-            c = np.asarray(f[k][()]).reshape(n, -1).any(axis=1)
+            c = np.asarray(h5_read(f[k], k)).reshape(n, -1).any(axis=1)
             collision |= c
         target_ok = None
         if coll_keys:
@@ -164,7 +173,7 @@ def read_recon(source: Source, cfg: dict) -> Iterator[Trajectory]:
         for k in cfg.get("extras") or []:
             if k in f and isinstance(f[k], h5py.Dataset) and f[k].shape[:1] == (n,) and f[k].dtype.kind in "biuf":
                 _check_declared(f[k], k, n, file_size, source.key)
-                extras[k.replace("/", "_")] = np.asarray(f[k][()])
+                extras[k.replace("/", "_")] = np.asarray(h5_read(f[k], k))
         first_jpeg = _frame_bytes(_read_rows(img, 0, 1)[0], 0, keys["image"], source.key)
     size = jpeg_size(first_jpeg)
     if size is None:

@@ -69,10 +69,12 @@ def open_shard(path: Path | str) -> h5py.File:
         raise DatasetError(f"{p}: cannot read the shard ({e.strerror or e}); run `metricnet-data verify`") from None
     if not stat.S_ISREG(st.st_mode):
         raise DatasetError(f"{p}: not a regular file; refused")
+    from ..core.untrusted import UntrustedInputError, h5_open
+
     try:
-        f = h5py.File(p, "r")
-    except OSError as e:
-        raise DatasetError(f"{p}: not a readable HDF5 shard ({e}); run `metricnet-data verify`") from None
+        f = h5_open(p, self_contained=False)
+    except UntrustedInputError as e:
+        raise DatasetError(f"{p}: not a readable HDF5 shard ({e.reason}); run `metricnet-data verify`") from None
     key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
     if key not in _CHECKED:
         try:
@@ -101,7 +103,12 @@ def _rows(g: h5py.Group, name: str, where: str, dims: tuple[int, ...] | None = N
                            f"at most {MAX_FRAMES:,}")
     if ds.dtype.kind not in "fiub":
         raise DatasetError(f"{where}: '{name}' holds {ds.dtype}, not numbers")
-    return ds[()]
+    from ..core.untrusted import UntrustedInputError, h5_read
+
+    try:
+        return h5_read(ds, where)  # the inflation cap of every HDF5 reader: a shard is untrusted input too
+    except UntrustedInputError as e:
+        raise DatasetError(f"{e}; run `metricnet-data verify`") from None
 
 
 def read_poses(shard_path: Path, shard_name: str | None = None) -> list[TrajectoryPoses]:
@@ -110,7 +117,10 @@ def read_poses(shard_path: Path, shard_name: str | None = None) -> list[Trajecto
 
     shard_name = shard_name or Path(shard_path).name
     out = []
-    with open_shard(shard_path) as f:
+    from ..core.untrusted import h5_errors
+
+    with open_shard(shard_path) as f, h5_errors(shard_path, "run `metricnet-data verify`",
+                                                lambda w, r: DatasetError(f"{w}: {r}")):
         root = f.get("trajectories")
         if not isinstance(root, h5py.Group):
             raise DatasetError(f"{shard_path}: no 'trajectories' group; not a dataset shard (run `metricnet-data verify`)")
@@ -262,8 +272,14 @@ class ShardReader:
         return [a.tobytes() for a in out]
 
     def array(self, shard: str, traj_id: str, name: str, index=None) -> np.ndarray:
+        from ..core.untrusted import UntrustedInputError, h5_read
+        from .layout import DatasetError
+
         ds = self.group(shard, traj_id)[name]
-        return ds[()] if index is None else ds[index]
+        try:
+            return h5_read(ds, f"{shard}:{traj_id}", () if index is None else index)
+        except UntrustedInputError as e:
+            raise DatasetError(f"{e}; run `metricnet-data verify`") from None
 
     def close(self):
         self._images = OrderedDict()

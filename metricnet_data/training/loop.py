@@ -34,6 +34,8 @@ from typing import Callable
 import torch
 import yaml
 
+from ..core.untrusted import yaml_file
+
 from ..core.labels import PHI_DEFINITION
 from ..models import checkpoint as ckpt
 from ..models.preprocess import preprocessing_record as _preprocessing  # noqa: F401 (its old name)
@@ -132,7 +134,7 @@ def _train(
             raise ValueError(f"{run}: an imported checkpoint has no training state to resume; fine-tune it "
                              f"instead: train {kind} --config {kind}-finetune --set train.init_from={run} "
                              "--data DATASET --out NEW_RUN")
-        old = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else None
+        old = yaml_file(run / "config.yaml", what="run configuration") if (run / "config.yaml").is_file() else None
         if old is not None:
             cfg = old
             tc = cfg["train"]
@@ -212,8 +214,12 @@ def _train(
         meta = ckpt.read_meta(folder)
         model.load_state_dict(ckpt.read_weights(folder), strict=True)
         state = ckpt.read_state(folder)
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
+        try:
+            opt.load_state_dict(state["optimizer"])
+            sched.load_state_dict(state["scheduler"])
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as e:
+            raise ckpt.CheckpointError(f"{folder / 'state.pt'}: its optimizer or scheduler state does not fit this "
+                                       f"model ({type(e).__name__}); resume from another checkpoint") from None
         if ema is not None:
             ema.model.load_state_dict(ckpt.read_weights(folder, ema=True), strict=True)
             ema.steps = int(state["ema_steps"])
