@@ -194,3 +194,60 @@ def test_moved_names_are_still_importable_from_their_old_module(old, new, names)
     a, b = importlib.import_module(old), importlib.import_module(new)
     for n in names:
         assert getattr(a, n) is getattr(b, n), f"{old}.{n} is not {new}.{n}"
+
+
+# calls only metricnet_data/core/untrusted.py may make (every other reader of untrusted input goes through it)
+UNTRUSTED_ONLY = {
+    "torch.load": "core.untrusted.torch_load",
+    "safe_open": "core.untrusted.safetensors_shapes",
+    "safetensors.safe_open": "core.untrusted.safetensors_shapes",
+    "load_file": "core.untrusted.safetensors_load",
+    "safetensors.torch.load_file": "core.untrusted.safetensors_load",
+    "yaml.load": "core.untrusted.yaml_loads / yaml_file",
+    "yaml.safe_load": "core.untrusted.yaml_loads / yaml_file",
+    "yaml.full_load": "core.untrusted.yaml_loads / yaml_file",
+    "yaml.unsafe_load": "core.untrusted.yaml_loads / yaml_file",
+    "yaml.load_all": "core.untrusted.yaml_loads / yaml_file",
+    "yaml.safe_load_all": "core.untrusted.yaml_loads / yaml_file",
+    "h5py.File": "core.untrusted.h5_open (or store.shard_reader.open_shard)",
+    "pickle.load": "the restricted unpickler (sources.gnm)",
+    "pickle.loads": "the restricted unpickler (sources.gnm)",
+}
+# (module file, call): the few calls that are not reads of untrusted input
+UNTRUSTED_ALLOW = {
+    ("metricnet_data/store/shard_writer.py", "h5py.File"),  # creates a new shard ("w")
+}
+
+
+def _dotted(node) -> str | None:
+    parts = []
+    while isinstance(node, ast.Attribute):
+        parts.append(node.attr)
+        node = node.value
+    if isinstance(node, ast.Name):
+        parts.append(node.id)
+        return ".".join(reversed(parts))
+    return None
+
+
+def _guarded_calls(tree) -> list[tuple[int, str]]:
+    return [(n.lineno, name) for n in ast.walk(tree) if isinstance(n, ast.Call)
+            and (name := _dotted(n.func)) in UNTRUSTED_ONLY]
+
+
+def test_untrusted_input_goes_through_one_module():
+    bad = []
+    for m, p in MODULES.items():
+        rel = p.relative_to(ROOT).as_posix()
+        if rel == "metricnet_data/core/untrusted.py":
+            continue
+        for line, name in _guarded_calls(ast.parse(p.read_text())):
+            if (rel, name) not in UNTRUSTED_ALLOW:
+                bad.append(f"{rel}:{line}: {name}(...); use {UNTRUSTED_ONLY[name]}")
+    assert not bad, "untrusted input read outside metricnet_data/core/untrusted.py:\n" + "\n".join(bad)
+
+
+def test_the_untrusted_guard_sees_a_call():
+    # guards the test above: the scan must see these calls, and not a mention in a docstring
+    src = '"""torch.load(x)"""\nimport torch, yaml\nw = torch.load(p, weights_only=True)\ny = yaml.safe_load(t)\n'
+    assert [n for _, n in _guarded_calls(ast.parse(src))] == ["torch.load", "yaml.safe_load"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import bisect
 import os
+import stat as _st
 import struct
 from array import array
 from dataclasses import dataclass
@@ -42,6 +43,42 @@ def _typestore(ros2: bool):
     return _STORES[key]
 
 
+def check_ros2_folder(folder: Path, key: str) -> None:
+    """A ROS2 bag folder checked before rosbags reads it: ``metadata.yaml`` parsed by the untrusted loader (no
+    aliases, bounded), no FIFO, socket, device or link among its files, every storage file it names a regular file
+    inside the folder, and file-compressed storage inflating to at most a small multiple of its bytes (rosbags
+    would write the inflated copy to a temporary folder). ``SourceError`` naming the bag and the reason."""
+    from ..core.untrusted import UntrustedInputError, check_zstd_file, safe_child, yaml_file
+
+    try:
+        for dirpath, dirnames, filenames in os.walk(folder, followlinks=False):
+            for name in dirnames + filenames:
+                f = Path(dirpath) / name
+                st = os.lstat(f)
+                if _st.S_ISLNK(st.st_mode):
+                    raise UntrustedInputError(f, "a symbolic link inside a bag folder; links are not followed")
+                if not (_st.S_ISREG(st.st_mode) or _st.S_ISDIR(st.st_mode)):
+                    raise UntrustedInputError(f, "not a regular file (a FIFO, socket or device) inside a bag folder")
+        meta = folder / "metadata.yaml"
+        if not meta.exists():
+            return  # rosbags names what is missing
+        info = yaml_file(meta, folder, what="ROS2 bag metadata").get("rosbag2_bagfile_information")
+        if not isinstance(info, dict):
+            raise UntrustedInputError(meta, "no rosbag2_bagfile_information mapping")
+        files = info.get("relative_file_paths") or []
+        if not isinstance(files, list) or not all(isinstance(x, str) for x in files):
+            raise UntrustedInputError(meta, "relative_file_paths must be a list of file names")
+        mode = str(info.get("compression_mode") or "").lower()
+        for name in files:
+            f = safe_child(Path(name).name, folder)
+            if f.exists() and mode == "file":
+                check_zstd_file(f)
+    except UntrustedInputError as e:
+        raise SourceError(key, str(e)) from None
+    except OSError as e:
+        raise SourceError(key, f"cannot read the bag folder ({e.strerror or e})") from None
+
+
 class Bag:
     """One bag opened with rosbags' own reader; deserialisers chosen per connection."""
 
@@ -53,6 +90,8 @@ class Bag:
         self._stores: dict[int, object] = {}
 
     def __enter__(self) -> "Bag":
+        if self.ros2 and self.path.is_dir():
+            check_ros2_folder(self.path, self.key)
         try:
             if self.ros2:
                 from rosbags.rosbag2 import Reader
@@ -270,7 +309,12 @@ class Ros1Direct:
         else:
             if self._chunk[0] != entry.chunk_pos:
                 self.reader.bio.seek(chunk.datapos)
-                self._chunk = (entry.chunk_pos, chunk.decompressor(self.r1.read_bytes(self.reader.bio, chunk.datasize)))
+                from ..core.untrusted import decompress
+
+                codec = next((k for k, fn in self.r1.decompressors.items() if fn is chunk.decompressor), "?")
+                stored = self.r1.read_bytes(self.reader.bio, chunk.datasize)
+                # bounded: a chunk inflates to at most a small multiple of its stored bytes (no bz2 bombs)
+                self._chunk = (entry.chunk_pos, decompress(stored, codec, f"chunk at byte {entry.chunk_pos}"))
             data = self._chunk[1]
 
             def get(pos: int, n: int) -> bytes:

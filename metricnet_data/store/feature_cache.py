@@ -14,7 +14,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .layout import DatasetError, DatasetLayout, file_sha256
+from .layout import DatasetError, DatasetLayout, file_sha256, read_manifest_checked
 
 
 FEATURE_VERSION = 1
@@ -142,7 +142,14 @@ class FeatureSpec:
 
 
 def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
-    return Path(root) / "features" / spec.key
+    """``<dataset>/features/<key>``: refused (``DatasetError``) when ``features/`` or the key folder is a link, so a
+    cache is never read or written outside its dataset."""
+    from ..core.untrusted import UntrustedInputError, safe_child
+
+    try:
+        return safe_child(Path("features") / spec.key, Path(root))
+    except UntrustedInputError as e:
+        raise DatasetError(f"{e}; remove the link and rebuild the cache with `metricnet-data features`") from None
 
 
 
@@ -153,7 +160,7 @@ def dataset_manifest(root: Path) -> dict:
         raise DatasetError(f"{root}: no manifest.json (an incomplete dataset cannot be cached; rerun the command "
                            "that writes it)")
     try:
-        return json.loads(layout.manifest.read_text())
+        return read_manifest_checked(layout)
     except (OSError, ValueError) as e:
         raise DatasetError(f"{layout.manifest}: unreadable ({e})") from e
 
@@ -164,7 +171,9 @@ def record_current(out: Path, sh: dict) -> bool:
     if not rec.is_file():
         return False
     try:
-        r = json.loads(rec.read_text())
+        from ..core.untrusted import json_file
+
+        r = json_file(rec, out, what="feature cache record")
     except (OSError, ValueError):
         return False
     if not (isinstance(r, dict) and r.get("shard_sha256") == sh.get("sha256") and (out / "spec.json").is_file()):

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from .. import FORMAT_VERSION, __version__
-from .layout import DatasetError, DatasetLayout, atomic_write_bytes, atomic_write_json
+from .layout import DatasetError, DatasetLayout, atomic_write_bytes, atomic_write_json, read_manifest_checked
 from .segments import LabelConfig, build_segments, group_of, label_statistics, split_map
 from .shard_reader import read_poses
 
@@ -133,7 +133,7 @@ def reindex(root: str | Path, labels: dict) -> dict:
     layout = DatasetLayout(Path(root))
     if not layout.manifest.exists():
         raise DatasetError(f"{layout.manifest}: missing; the dataset is incomplete (rerun the command that writes it)")
-    manifest = json.loads(layout.manifest.read_text())
+    manifest = read_manifest_checked(layout)
     with FolderLock(layout.lock()):
         cfg = dict(manifest["config"])
         cfg["labels"] = {**cfg.get("labels", {}), **labels}

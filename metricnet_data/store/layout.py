@@ -205,8 +205,61 @@ def check_name(name: str, what: str = "dataset name") -> str:
 
 def file_sha256(path: Path) -> str:
     """The sha256 (hex) of a file's bytes, read in 4 MiB chunks."""
+    from ..core.untrusted import open_regular
+
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path) as f:  # never a FIFO or device: a hash of one would never end
         for chunk in iter(lambda: f.read(1 << 22), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+MAX_MANIFEST_BYTES = 256 << 20
+
+
+def manifest_problems(manifest, where) -> list[str]:
+    """What makes a parsed manifest unusable (empty when nothing): its shape, and shard entries that name a file
+    other than one in ``shards/`` (a crafted manifest must not make a reader open a file outside the dataset)."""
+    from pathlib import PurePosixPath
+
+    if not isinstance(manifest, dict):
+        return [f"{where}: holds a JSON {type(manifest).__name__}, expected an object"]
+    problems = []
+    shards = manifest.get("shards", [])
+    if not isinstance(shards, list):
+        problems.append(f"{where}: 'shards' is not a list")
+    else:
+        for i, sh in enumerate(shards):
+            if not isinstance(sh, dict) or not isinstance(sh.get("file"), str):
+                problems.append(f"{where}: shard entry {i} has no 'file' name")
+            elif (PurePosixPath(sh["file"]).name != sh["file"] or Path(sh["file"]).name != sh["file"]
+                  or sh["file"] in (".", "..") or "\\" in sh["file"] or "\0" in sh["file"]):
+                problems.append(f"{where}: shard entry {i} names {sh['file'][:80]!r}, not a file in shards/")
+            else:
+                for k, t in (("sha256", str), ("bytes", int), ("trajectories", int)):
+                    if not isinstance(sh.get(k), t) or isinstance(sh.get(k), bool):
+                        problems.append(f"{where}: shard {sh['file']} has no valid {k!r}")
+    for k in ("index", "totals", "labels", "label_stats"):
+        if k in manifest and not isinstance(manifest[k], dict):
+            problems.append(f"{where}: {k!r} is not an object")
+    if "sources" in manifest and not (isinstance(manifest["sources"], list)
+                                      and all(isinstance(x, dict) for x in manifest["sources"])):
+        problems.append(f"{where}: 'sources' is not a list of objects")
+    return problems
+
+
+def read_manifest_checked(layout: "DatasetLayout") -> dict:
+    """A dataset's manifest.json read as untrusted input (a regular file in the dataset, bounded, strict JSON) and
+    checked (:func:`manifest_problems`); ``DatasetError`` naming the file and the first problem."""
+    from ..core.untrusted import UntrustedInputError, json_file
+
+    if not layout.manifest.exists() and not layout.manifest.is_symlink():
+        raise DatasetError(f"{layout.manifest}: missing; the dataset is incomplete (rerun the command that writes it)")
+    try:
+        m = json_file(layout.manifest, layout.root, cap=MAX_MANIFEST_BYTES, what="dataset manifest", mapping=False)
+    except UntrustedInputError as e:
+        raise DatasetError(f"{e}; run `metricnet-data verify {layout.root}`") from None
+    bad = manifest_problems(m, layout.manifest)
+    if bad:
+        raise DatasetError(f"{bad[0]} (hand-edited or damaged; run `metricnet-data verify {layout.root}`)")
+    return m

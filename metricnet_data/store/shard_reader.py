@@ -58,6 +58,9 @@ def open_shard(path: Path | str) -> h5py.File:
     from .layout import DatasetError
 
     p = Path(path)
+    if p.parent.is_symlink():  # <dataset>/shards itself a link: every shard would be read from elsewhere
+        raise DatasetError(f"{p.parent}: a symbolic link to {p.parent.resolve()}; a dataset's shards/ folder is "
+                           f"never followed through a link; refused")
     if p.is_symlink():
         base = p.parent.parent.resolve()  # <dataset>/shards/part-*.h5
         target = p.resolve()

@@ -16,12 +16,9 @@ def load_manifest(root: str | Path) -> dict:
     layout = DatasetLayout(Path(root))
     if not layout.root.is_dir():
         raise DatasetError(f"{layout.root}: no such dataset folder")
-    if not layout.manifest.exists():
-        raise DatasetError(f"{layout.manifest}: missing; the dataset is incomplete (rerun the command that writes it)")
-    try:
-        return json.loads(layout.manifest.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{layout.manifest}: not valid JSON ({e})") from e
+    from .layout import read_manifest_checked
+
+    return read_manifest_checked(layout)
 
 
 def dataset_stats(root: str | Path) -> dict:

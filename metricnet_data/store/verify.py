@@ -63,33 +63,21 @@ def read_manifest(layout: DatasetLayout, rep: VerifyReport | None = None) -> dic
     problems = []
     manifest = None
     try:
-        manifest = json.loads(layout.manifest.read_bytes().decode("utf-8"))
+        from ..core.untrusted import UntrustedInputError, read_bytes
+
+        manifest = json.loads(read_bytes(layout.manifest, layout.root, 256 << 20, what="manifest").decode("utf-8"))
+    except UntrustedInputError as e:
+        problems.append(str(e))
     except UnicodeDecodeError as e:
         problems.append(f"{layout.manifest}: not UTF-8 text ({e.reason} at byte {e.start}); hand-edited or corrupt")
     except json.JSONDecodeError as e:
         problems.append(f"{layout.manifest}: not valid JSON ({e})")
     except OSError as e:
         problems.append(f"{layout.manifest}: unreadable ({e.strerror or e})")
-    if manifest is not None and not isinstance(manifest, dict):
-        problems.append(f"{layout.manifest}: holds a JSON {type(manifest).__name__}, expected an object")
-        manifest = None
     if manifest is not None:
-        shards = manifest.get("shards", [])
-        if not isinstance(shards, list):
-            problems.append(f"{layout.manifest}: 'shards' is not a list")
-        else:
-            for i, sh in enumerate(shards):
-                if not isinstance(sh, dict) or not isinstance(sh.get("file"), str):
-                    problems.append(f"{layout.manifest}: shard entry {i} has no 'file' name")
-                elif Path(sh["file"]).name != sh["file"] or sh["file"] in (".", ".."):
-                    problems.append(f"{layout.manifest}: shard entry {i} names {sh['file']!r}, not a file in shards/")
-                else:
-                    for k, t in (("sha256", str), ("bytes", int), ("trajectories", int)):
-                        if not isinstance(sh.get(k), t):
-                            problems.append(f"{layout.manifest}: shard {sh['file']} has no valid {k!r}")
-        for k in ("index", "totals", "labels"):
-            if k in manifest and not isinstance(manifest[k], dict):
-                problems.append(f"{layout.manifest}: {k!r} is not an object")
+        from .layout import manifest_problems
+
+        problems.extend(manifest_problems(manifest, layout.manifest))
     if problems:
         for p in problems:
             if rep is not None:
@@ -142,6 +130,12 @@ def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
 
     if True:
         p = layout.shards_dir / sh["file"]
+        if layout.shards_dir.is_symlink():
+            rep.add(f"{layout.shards_dir}: a symbolic link; a dataset's shards are never read through a link")
+            return
+        if p.is_symlink() and not p.resolve().is_relative_to(layout.root.resolve()):
+            rep.add(f"{p}: a link to {p.resolve()}, outside the dataset; not read")
+            return
         if not p.exists():
             rep.add(f"{p}: missing (listed in the manifest)")
             return
@@ -149,18 +143,15 @@ def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
             rep.add(f"{p}: {p.stat().st_size} bytes, the manifest says {sh['bytes']} (truncated or modified)")
         if file_sha256(p) != sh["sha256"]:
             rep.add(f"{p}: sha256 differs from the manifest (corrupted or modified)")
+        from ..core.untrusted import UntrustedInputError, h5_open, h5_read
+
         try:
-            f = h5py.File(p, "r")
-        except OSError as e:
-            rep.add(f"{p}: cannot be opened as HDF5 ({e})")
+            # a regular file, and nothing in it reaching other files: else nothing is read from it
+            f = h5_open(p, self_contained=True)
+        except UntrustedInputError as e:
+            rep.add(f"{e} (a shard holds all its data inside itself)")
             return
         with f:
-            from .h5safe import describe, foreign_objects
-
-            bad = foreign_objects(f)
-            if bad:  # nothing is read from such a shard: its data would come from other files
-                rep.add(f"{p}: {describe(bad)} (a shard holds all its data inside itself)")
-                return
             if "trajectories" not in f or not isinstance(f["trajectories"], h5py.Group):
                 rep.add(f"{p}: no 'trajectories' group")
                 return
@@ -173,7 +164,7 @@ def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
                     if missing:
                         rep.add(f"{where}: missing arrays {missing}")
                         continue
-                    pos, yaw, tim = g["position"][()], g["yaw"][()], g["time"][()]
+                    pos, yaw, tim = (h5_read(g[k], where) for k in ("position", "yaw", "time"))
                     n = len(pos)
                     lengths[(sh["file"], tid)] = n
                     counts["frames"] += n

@@ -38,7 +38,7 @@ from .. import FORMAT_VERSION
 from ..core.geometry import to_local
 from ..core.labels import deltas
 from ..core.normalization import MinMax, to_unit_range
-from ..store.layout import DatasetError, DatasetLayout
+from ..store.layout import DatasetError, DatasetLayout, read_manifest_checked
 from ..store.shard_reader import ShardReader, read_poses
 from .preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
 
@@ -141,7 +141,7 @@ class _SegmentDataset(Dataset):
                 f"running) or is not a metricnet-data dataset; rerun the ingest/synth command that writes it "
                 f"(it resumes), then check it with `metricnet-data verify {root}`")
         try:
-            manifest = json.loads(layout.manifest.read_text())
+            manifest = read_manifest_checked(layout)
         except (OSError, json.JSONDecodeError) as e:
             raise DatasetError(f"{layout.manifest}: unreadable ({e}); run `metricnet-data verify {root}`") from e
         if not isinstance(manifest, dict):

@@ -212,8 +212,10 @@ def observation_spec(roots: list[str]) -> dict:
     specs = []
     for r in roots:
         try:
-            man = json.loads((Path(r) / "manifest.json").read_text())
-        except (OSError, ValueError):
+            from ..store.layout import DatasetLayout, read_manifest_checked
+
+            man = read_manifest_checked(DatasetLayout(Path(r)))
+        except (OSError, ValueError, DatasetError):
             continue
         c = man.get("config") or {}
         if "image_size" in c and "jpeg_quality" in c and "camera" in c:
