@@ -12,7 +12,13 @@ EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE, EXIT_REJECTED = 0, 1, 2, 3
 
 
 def fail(message: str, code: int = EXIT_USAGE):
-    console.print(f"[red]error:[/red] {message}", highlight=False)
+    """Print ``error: message`` (as text: markup and terminal escape sequences in it are shown, not obeyed; long
+    messages cut) and exit with ``code``."""
+    from rich.text import Text
+
+    from ..core.untrusted import plain
+
+    console.print(Text("error: ", style="red") + Text(plain(message, 4000)), highlight=False)
     raise typer.Exit(code)
 
 

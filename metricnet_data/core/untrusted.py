@@ -45,7 +45,7 @@ class UntrustedInputError(ValueError):
 
     def __init__(self, where, reason: str):
         self.where, self.reason = str(where), reason
-        super().__init__(f"{shown(str(where), 300)}: {reason}" if where != "" else reason)
+        super().__init__(f"{plain(str(where), 300)}: {reason}" if where != "" else reason)
 
 
 # ------------------------------------------------------------------------------------------------ text
@@ -361,7 +361,7 @@ def h5_check_inflation(ds, where, rows: int | None = None) -> None:
     if n > cap:
         raise UntrustedInputError(where, f"dataset {ds.name!r} declares {tuple(ds.shape)} x {ds.dtype} = {n:,} bytes "
                                          f"but stores {stored:,}: reading it would inflate past {cap:,} bytes "
-                                         f"(a memory bomb or a damaged file); refused")
+                                         f"(a memory bomb or a damaged file); refused before reading")
 
 
 def h5_read(ds, where, sel=()):
@@ -390,8 +390,9 @@ def check_torch_zip(path) -> None:
     with open_regular(path) as f:
         size = os.fstat(f.fileno()).st_size
         if not zipfile.is_zipfile(f):
-            raise UntrustedInputError(path, "not a PyTorch zip file (torch.save since PyTorch 1.6); the legacy "
-                                            "format is not read, since it allocates what its header declares. "
+            raise UntrustedInputError(path, "not a PyTorch zip file (torch.save since PyTorch 1.6; only those are "
+                                            "read); the legacy format is not, since it allocates what its header "
+                                            "declares. "
                                             "Re-save it with torch.save(state_dict, FILE)")
         try:
             with zipfile.ZipFile(f) as z:
@@ -420,9 +421,9 @@ def torch_load(path, *, what: str = "PyTorch file"):
         return torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - unpickling refused, a damaged archive, or not a torch file
         text = _TORCH_ADVICE.sub("", str(e).split("\n\n")[0]).strip(" .:\n")
-        raise UntrustedInputError(path, f"cannot be read as a {what} of tensors and plain values "
-                                        f"({type(e).__name__}: {plain(text, 160)}); objects beyond tensors and "
-                                        f"plain values are never loaded") from None
+        raise UntrustedInputError(path, f"cannot be read as a {what} of tensors and plain "
+                                        f"values ({type(e).__name__}: {plain(text, 160)}); objects beyond "
+                                        f"tensors and plain values are never loaded") from None
 
 
 _ST_DTYPES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
@@ -436,18 +437,18 @@ def safetensors_header(path) -> dict:
         size = os.fstat(f.fileno()).st_size
         head = f.read(8)
         if len(head) < 8:
-            raise UntrustedInputError(path, "not a safetensors file (shorter than its 8-byte header length)")
+            raise UntrustedInputError(path, "not a valid safetensors file (shorter than its 8-byte header length)")
         n = int.from_bytes(head, "little")
         if n > min(MAX_SAFETENSORS_HEADER, size - 8):
-            raise UntrustedInputError(path, f"not a safetensors file (a header of {n:,} bytes in a {size:,}-byte "
+            raise UntrustedInputError(path, f"not a valid safetensors file (a header of {n:,} bytes in a {size:,}-byte "
                                             f"file)")
         raw = f.read(n)
     try:
         header = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise UntrustedInputError(path, f"not a safetensors file (its header is not JSON: {plain(e, 80)})") from None
+        raise UntrustedInputError(path, f"not a valid safetensors file (its header is not JSON: {plain(e, 80)})") from None
     if not isinstance(header, dict):
-        raise UntrustedInputError(path, "not a safetensors file (its header is not a JSON object)")
+        raise UntrustedInputError(path, "not a valid safetensors file (its header is not a JSON object)")
     body = size - 8 - n
     for k, v in header.items():
         if k == "__metadata__":
@@ -518,7 +519,7 @@ def _yaml_loader():
             if self._nodes > MAX_YAML_NODES:
                 raise yaml.composer.ComposerError(None, None, f"more than {MAX_YAML_NODES:,} values", ev.start_mark)
             if self._depth > MAX_YAML_DEPTH:
-                raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} deep",
+                raise yaml.composer.ComposerError(None, None, f"nested too deeply (more than {MAX_YAML_DEPTH} levels)",
                                                   ev.start_mark)
             try:
                 return super().compose_node(parent, index)

@@ -92,7 +92,8 @@ def read_released(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
         obj = torch_load(path, what="released checkpoint")
     except UntrustedInputError as e:
         raise ReleasedLayoutError(
-            f"refused: {e}. The released files are plain state dicts of tensors; a file that needs arbitrary "
+            f"refused: {e}. The released files are plain state dicts of tensors (read with weights_only=True); "
+            "a file that needs arbitrary "
             "Python objects to load is not imported. Fix: pass the authors' nomad.pth / latest.pth, or re-save "
             "your model with torch.save(model.state_dict(), FILE)") from None
     if not isinstance(obj, dict):

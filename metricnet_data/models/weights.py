@@ -43,7 +43,8 @@ def _read_tensor_file(path: Path) -> dict[str, torch.Tensor]:
             return safetensors_load(path)
         obj = torch_load(path, what="PyTorch state dict")
     except UntrustedInputError as e:
-        raise WeightsError(f"{e}; pass a plain state-dict .pth or a .safetensors file") from None
+        raise WeightsError(f"{e}; pass a plain state-dict .pth (read with weights_only=True) or a .safetensors "
+                           "file") from None
     for key in ("state_dict", "model"):  # common wrappers
         if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
             obj = obj[key]

@@ -289,5 +289,10 @@ def summarise(result: BuildResult) -> list[str]:
 
 
 def print_summary(result: BuildResult) -> None:
-    for line in summarise(result):
-        console.print(line, style="red" if line.startswith(("REJECTED", "FAILED")) else None, highlight=False)
+    from rich.text import Text
+
+    from ..core.untrusted import plain
+
+    for line in summarise(result):  # names and reasons come from input files: printed as text, never as markup
+        console.print(Text(plain(line, 2000), style="red" if line.startswith(("REJECTED", "FAILED")) else ""),
+                      highlight=False)

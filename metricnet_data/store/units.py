@@ -2,6 +2,7 @@
 part) and made durable with its record (``commit_unit``: fsync, rename, sha256, then ``part-NNNNN.json``).
 ``builder.py`` plans and schedules the units; ``ray_units.py`` runs them on Ray."""
 
+
 from __future__ import annotations
 
 import os
@@ -9,6 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.trajectory import SourceError
+from ..core.untrusted import plain
 from .layout import DatasetError, DatasetLayout, atomic_write_json, commit_file, tmp_path_for
 from .shard_writer import ShardWriter
 from .source_files import SOURCE_HASH, ReadFn, Source, file_digest, source_stamp
@@ -86,12 +88,12 @@ def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, 
                 for tid in written:
                     w.remove(tid)
                 summaries = [s for s in summaries if s["traj_id"] not in written]
-                rec.update(status="rejected", reason=e.reason, trajectories=0, frames=0)
+                rec.update(status="rejected", reason=plain(e.reason, MAX_REASON), trajectories=0, frames=0)
             except Exception as e:  # a reader bug or an unexpected format problem: still never silent
                 for tid in written:
                     w.remove(tid)
                 summaries = [s for s in summaries if s["traj_id"] not in written]
-                rec.update(status="rejected", reason=unexpected_reason(e), trajectories=0, frames=0)
+                rec.update(status="rejected", reason=plain(unexpected_reason(e), MAX_REASON), trajectories=0, frames=0)
             if src.path:
                 try:
                     rec[SOURCE_HASH] = rec[SOURCE_HASH].result()[1]
@@ -107,6 +109,9 @@ def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, 
         n_traj = w.count
     return {"index": index, "root": root, "chash": chash, "tmp": str(tmp), "final": str(final), "n_traj": n_traj,
             "records": records, "summaries": summaries}
+
+
+MAX_REASON = 600  # characters of a rejection reason kept in the manifest (crafted inputs make long ones)
 
 
 def unexpected_reason(e: BaseException) -> str:
