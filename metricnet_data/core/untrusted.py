@@ -382,18 +382,20 @@ _TORCH_ADVICE = re.compile(r"weights_only\s*=\s*False|WeightsUnpickler|Check the
 
 
 def check_torch_zip(path) -> None:
-    """A ``.pth`` is a zip of pickled structure and raw tensor storages. Refused before ``torch.load``: a file
-    that is not a zip (the legacy format allocates what its pickle declares), entries that are not stored raw,
-    or whose declared sizes pass :func:`inflate_cap` of the bytes stored."""
+    """A ``.pth`` checked before ``torch.load`` allocates anything: a zip (``torch.save`` since PyTorch 1.6) whose
+    entries declare at most :func:`inflate_cap` of the bytes they store, or a legacy file whose tensors declare at
+    most the file's size of storage (:func:`legacy_torch_storage_bytes`). Refused: ``UntrustedInputError``."""
     import zipfile
 
     with open_regular(path) as f:
         size = os.fstat(f.fileno()).st_size
         if not zipfile.is_zipfile(f):
-            raise UntrustedInputError(path, "not a PyTorch zip file (torch.save since PyTorch 1.6; only those are "
-                                            "read); the legacy format is not, since it allocates what its header "
-                                            "declares. "
-                                            "Re-save it with torch.save(state_dict, FILE)")
+            f.seek(0)
+            declared = legacy_torch_storage_bytes(f, path)
+            if declared > size:
+                raise UntrustedInputError(path, f"its tensors declare {declared:,} bytes of storage in a {size:,}-byte "
+                                                f"file: a memory bomb; refused")
+            return
         try:
             with zipfile.ZipFile(f) as z:
                 infos = z.infolist()
@@ -409,6 +411,73 @@ def check_torch_zip(path) -> None:
     if declared > inflate_cap(size):
         raise UntrustedInputError(path, f"its zip entries declare {declared:,} bytes in a {size:,}-byte file: "
                                         f"a zip bomb; refused")
+
+
+_STORAGE_BYTES = {"DoubleStorage": 8, "FloatStorage": 4, "HalfStorage": 2, "BFloat16Storage": 2, "LongStorage": 8,
+                  "IntStorage": 4, "ShortStorage": 2, "CharStorage": 1, "ByteStorage": 1, "BoolStorage": 1,
+                  "ComplexFloatStorage": 8, "ComplexDoubleStorage": 16}
+
+
+def legacy_torch_storage_bytes(f, path) -> int:
+    """Bytes the storages of a legacy (pre-zip) torch file declare, read from its pickles without running them
+    (``pickletools.genops``): ``torch.load`` allocates each storage at its declared size before reading it, so
+    a small crafted file could otherwise ask for any amount of memory."""
+    import pickletools
+
+    simple = {"BINUNICODE", "SHORT_BINUNICODE", "UNICODE", "BINUNICODE8", "BINSTRING", "SHORT_BINSTRING", "STRING",
+              "BININT", "BININT1", "BININT2", "INT", "LONG", "LONG1", "LONG4", "GLOBAL"}
+    consumes_mark = {"SETITEMS", "APPENDS", "LIST", "DICT", "OBJ", "FROZENSET", "ADDITEMS", "INST", "POP_MARK"}
+    storages: dict[str, int] = {}
+    try:
+        for _ in range(3):  # magic number, protocol version, system info
+            for _op in pickletools.genops(f):
+                pass
+        memo: dict = {}
+        marks: list[list] = []
+        last = None
+        for op, arg, _pos in pickletools.genops(f):
+            name = op.name
+            if name in simple or name == "NONE":
+                last = arg
+                if marks:
+                    marks[-1].append(arg)
+            elif name in ("BINPUT", "LONG_BINPUT", "PUT"):
+                memo[arg] = last
+            elif name == "MEMOIZE":
+                memo[len(memo)] = last
+            elif name in ("BINGET", "LONG_BINGET", "GET"):
+                last = memo.get(arg)
+                if marks:
+                    marks[-1].append(last)
+            elif name == "MARK":
+                marks.append([])
+            elif name == "TUPLE":
+                last = tuple(marks.pop()) if marks else None
+                if marks:
+                    marks[-1].append(last)
+            elif name in consumes_mark:
+                if marks:
+                    marks.pop()
+                last = None
+            elif name in ("BINPERSID", "PERSID"):
+                pid = last
+                if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage"
+                        and isinstance(pid[1], str) and isinstance(pid[4], int)):
+                    raise UntrustedInputError(path, "a legacy torch file whose storages cannot be checked; re-save "
+                                                    "it with torch.save(state_dict, FILE)")
+                kind = pid[1].split(" ")[-1]
+                if kind not in _STORAGE_BYTES:
+                    raise UntrustedInputError(path, f"a legacy torch file with a {plain(kind, 40)} storage; refused")
+                storages[str(pid[2])] = max(storages.get(str(pid[2]), 0), pid[4] * _STORAGE_BYTES[kind])
+                last = None
+            elif marks and name not in ("STOP", "PROTO", "FRAME"):
+                marks[-1].append(None)  # a value the check does not follow (it never names a storage's size)
+                last = None
+    except UntrustedInputError:
+        raise
+    except Exception as e:  # noqa: BLE001 - not a pickle at all
+        raise UntrustedInputError(path, f"not a PyTorch file ({type(e).__name__}: {plain(e, 80)})") from None
+    return sum(storages.values())
 
 
 def torch_load(path, *, what: str = "PyTorch file"):

@@ -78,10 +78,13 @@ class MetricNetConfig:
             from ..store.feature_cache import check_feature_config
 
             check_feature_config(d["features"])
-        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown MetricNet model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
+        from ..core.settings import check_section, defaults_of
+
+        d = check_section(d, defaults_of(cls), "model")  # types, finite numbers, bounds on every size
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
         return cls(
             **known,
             effnet=EfficientNetConfig.from_dict(d.get("effnet")),

@@ -81,6 +81,9 @@ class PolicyConfig:
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown policy model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
+        from ..core.settings import check_section, defaults_of
+
+        d = check_section(d, defaults_of(cls), "model")  # types, finite numbers, bounds on every size
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
         nd = known.get("noise_draws", 1)
         if not isinstance(nd, int) or isinstance(nd, bool) or not 1 <= nd <= 64:
