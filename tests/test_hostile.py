@@ -260,16 +260,17 @@ def test_train_refuses_a_second_writer(tmp_path):
         train("scalenet", [str(tmp_path / "nodata")], run, {"train": {}})
 
 
-def test_out_inside_src(tmp_path):
+def test_out_inside_src_or_equal_to_it_is_refused(tmp_path):
     src = tmp_path / "raw"
     write_recon(src / "a.hdf5", n=20)
-    out = src / "ds"
-    assert ingest("recon", src, out).exit_code == 0
-    r = ingest("recon", src, out)  # its own shards are not sources
-    assert r.exit_code == 0 and r.build.units_run == 0
-    with pytest.raises(ValueError, match="inside the source"):
-        ingest("recon", src, out, force=True)
-    assert verify_dataset(out).ok
+    for out in (src / "ds", src):
+        for force in (False, True):
+            with pytest.raises(ValueError, match="inside the source"):
+                ingest("recon", src, out, force=force)
+        assert not (src / "ds").exists() and not (src / "manifest.json").exists()
+    with pytest.raises(ValueError, match="holds the source"):
+        ingest("recon", src, tmp_path, force=True)
+    assert (src / "a.hdf5").is_file()
 
 
 def test_undecodable_frame_is_rejected_at_ingest(tmp_path):

@@ -110,13 +110,13 @@ def safe_child(path, root) -> Path:
         try:
             st = os.lstat(cur)
         except FileNotFoundError:
-            return cur  # what does not exist yet holds no link
+            return rroot.joinpath(*rel.parts)  # what does not exist yet holds no link
         except OSError as e:
             raise UntrustedInputError(path, f"cannot be read ({e.strerror or e})") from None
         if stat.S_ISLNK(st.st_mode):
             raise UntrustedInputError(path, f"reached through a symbolic link ({cur}); links are not followed, "
                                             f"so nothing outside {root} is read")
-    return cur
+    return rroot.joinpath(*rel.parts)
 
 
 def is_regular(path) -> bool:

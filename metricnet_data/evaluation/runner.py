@@ -70,7 +70,11 @@ def run_unit(unit: Unit, conditions: list[Condition], cfg: LoopConfig, render_si
     return out
 
 
-def _init_worker():
+def _init_worker(parent: int | None = None):
+    if parent is not None:
+        from ..store.builder import die_with_parent
+
+        die_with_parent(parent)  # a killed eval sim leaves no workers behind
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import torch
@@ -117,10 +121,17 @@ def run_benchmark(
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as ex:
-            futs = {ex.submit(run_unit, u, conditions, cfg, render_size, depth_weights): u for u in units}
-            for f in as_completed(futs):
-                take(futs[f], f.result)
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(os.getpid(),)) as ex:
+                futs = {ex.submit(run_unit, u, conditions, cfg, render_size, depth_weights): u for u in units}
+                for f in as_completed(futs):
+                    take(futs[f], f.result)
+        except BrokenProcessPool:
+            raise ValueError("a worker process of the benchmark was killed (out of memory, or kill -9); the runs "
+                               "it held are lost: rerun with fewer --workers") from None
     order = {c: i for i, c in enumerate(conditions)}
     results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
     return results

@@ -106,9 +106,13 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
     cfg = ingest_config(kind, pipeline, overrides, name)
     validate_ingest_config(cfg)  # before any source is read: a bad value is a usage error, nothing written
     out_p, src_p = Path(out).resolve(), Path(src).resolve()
-    if force and (out_p == src_p or src_p in out_p.parents or out_p in src_p.parents):
-        raise ValueError(f"--out {out} lies inside the source {src} (or holds it): --force would delete data the "
-                         f"next run reads as sources. Write the dataset outside SRC")
+    if out_p == src_p or src_p in out_p.parents:
+        raise ValueError(f"--out {out} is the source folder {src} or lies inside the source: the dataset's own "
+                         f"files would mix with the sources (and --force would delete data the next run reads). "
+                         f"Write the dataset outside SRC")
+    if force and out_p in src_p.parents:
+        raise ValueError(f"--out {out} holds the source {src}: --force would delete the sources. Write the "
+                         f"dataset outside SRC")
     root, sources = discover(src, cfg, exclude=[out_p])
     if read is REGISTRY["gnm"][1]:
         split_of: dict[str, str] = {}

@@ -188,8 +188,9 @@ def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> lis
 
     return []
 
-def _die_with_parent(parent: int) -> None:
-    """Pool-worker initializer: the worker ends when the process that started it ends, even by kill -9.
+def die_with_parent(parent: int) -> None:
+    """Pool-worker initializer (every process pool's: ingest, ``features``, ``eval sim``): the worker ends when
+    the process that started it ends, even by kill -9.
 
     Linux: the kernel sends SIGKILL on the parent's death (prctl PR_SET_PDEATHSIG); elsewhere, and as a
     second guard, a daemon thread exits as soon as the parent pid changes (the worker was re-parented)."""
@@ -217,7 +218,7 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _run_one_isolated(parent, i, units, read_fn, cfg, root, chash) -> None:  # pragma: no cover - in a child
-    _die_with_parent(parent)
+    die_with_parent(parent)
     run_unit(i, units[i], read_fn, cfg, root, chash)
 
 
@@ -236,7 +237,7 @@ def _run_pool(todo, units, read_fn, cfg, layout, chash, workers, b) -> None:
     tasks = [todo[k : k + per] for k in range(0, len(todo), per)]
     ctx = mp.get_context("forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork")
     broken = False
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_die_with_parent,
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=die_with_parent,
                              initargs=(os.getpid(),)) as pool:
         futs = {pool.submit(run_units, [(i, units[i]) for i in t], read_fn, cfg, root, chash): len(t) for t in tasks}
         for f in as_completed(futs):

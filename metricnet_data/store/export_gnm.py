@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..progress import bar
-from .layout import DatasetError, DatasetLayout, atomic_write_bytes
+from .layout import DatasetError, DatasetLayout, atomic_write_bytes, check_shard
 from .segments import LabelConfig, trajectory_split
 import pandas as pd
 from .shard_reader import open_shard, read_poses
@@ -72,6 +72,10 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
         raise DatasetError(f"{dest} is an existing file, not a folder; choose a folder for DEST")
     if dest.exists() and any(dest.iterdir()) and not force:
         raise DatasetError(f"{dest} is not empty; pass --force to write into it")
+    src_root = layout.root.resolve()
+    if dest.resolve() == src_root or src_root in dest.resolve().parents or dest.resolve() in src_root.parents:
+        raise DatasetError(f"DEST {dest} is the dataset {root}, lies inside it or holds it; export to a folder "
+                           f"outside the dataset")
     dest.mkdir(parents=True, exist_ok=True)
     dest = dest.resolve()
     labels = LabelConfig.from_dict(manifest.get("labels"))
@@ -85,7 +89,7 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
     n_traj = n_frames = n_cut = 0
     with bar("export gnm", total=manifest["totals"]["trajectories"]) as b:
         for sh in manifest["shards"]:
-            path = layout.shards_dir / sh["file"]
+            path = check_shard(layout, sh)  # never export damaged bytes: the manifest's sha256, once per file
             poses = {tp.traj_id: tp for tp in read_poses(path, sh["file"])}
             with open_shard(path) as f:
                 for tid, tp in poses.items():
@@ -104,8 +108,8 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False) -> dict:
                     images = f["trajectories"][tid]["images"]
                     for i in range(keep):
                         fp = tdir / f"{i}.jpg"
-                        if fp.is_symlink():  # never write through a link left in DEST
-                            fp.unlink()
+                        # never write through a link left in DEST, symbolic or hard: a new file each time
+                        fp.unlink(missing_ok=True)
                         fp.write_bytes(images[i].tobytes())
                     if force:  # frames of an earlier, longer export
                         for old in tdir.glob("*.jpg"):

@@ -14,7 +14,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .layout import DatasetError, DatasetLayout, file_sha256, read_manifest_checked
+from .layout import DatasetError, DatasetLayout, check_file_hash, file_sha256, read_manifest_checked
 
 
 FEATURE_VERSION = 1
@@ -211,15 +211,21 @@ class FeatureStore:
                                    f"(the dataset changed after caching); rebuild with `metricnet-data features "
                                    f"{self.root}`")
             try:
-                rec = json.loads(rec_path.read_text())
+                from ..core.untrusted import json_file
+
+                rec = json_file(rec_path, self.dir, what="feature cache record")
                 file = Path(str(rec["file"])).name  # a bare file name inside the cache folder, never a path
                 if file != rec["file"] or not file.endswith(".npy"):
                     raise ValueError(f"bad file name {rec['file']!r}")
                 for tid, (row, count) in rec["trajectories"].items():
                     self._where[str(tid)] = (file, int(row), int(count))
-            except (OSError, ValueError, KeyError, TypeError) as e:
+                sha, size = rec.get("sha256"), rec.get("bytes")
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
                 raise DatasetError(f"{rec_path}: not a valid feature-cache record ({e}); rebuild with "
                                    f"`metricnet-data features {self.root}`") from None
+            # the bytes the record promises, hashed once per file (train reads the cache, so it checks it)
+            check_file_hash(self.dir / file, sha, size, "feature cache",
+                            f"rebuild it with `metricnet-data features {self.root} --force`")
 
     def _array(self, file: str) -> np.ndarray:
         a = self._arrays.get(file)

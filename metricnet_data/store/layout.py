@@ -263,3 +263,37 @@ def read_manifest_checked(layout: "DatasetLayout") -> dict:
     if bad:
         raise DatasetError(f"{bad[0]} (hand-edited or damaged; run `metricnet-data verify {layout.root}`)")
     return m
+
+
+_HASHED: dict = {}  # (real path, size, mtime_ns) -> sha256 of files hashed in this process
+
+
+def check_file_hash(path: Path, sha256: str, size: int | None, what: str, fix: str) -> None:
+    """``path`` must hold the bytes its record promises (size, then sha256): checked where data is consumed
+    (``export``, ``train``), once per file and process (a file unchanged since, by size and mtime, is not hashed
+    again). ``DatasetError`` naming the file, what differs and ``fix``."""
+    import os
+
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise DatasetError(f"{path}: {what} unreadable ({e.strerror or e}); {fix}") from None
+    if size is not None and st.st_size != size:
+        raise DatasetError(f"{path}: {st.st_size} bytes, its record says {size} ({what} truncated or modified); {fix}")
+    key = (os.path.realpath(path), st.st_size, st.st_mtime_ns)
+    digest = _HASHED.get(key)
+    if digest is None:
+        digest = file_sha256(Path(path))
+        if len(_HASHED) > 65536:
+            _HASHED.clear()
+        _HASHED[key] = digest
+    if digest != sha256:
+        raise DatasetError(f"{path}: sha256 differs from its record ({what} corrupted or modified); {fix}")
+
+
+def check_shard(layout: "DatasetLayout", sh: dict) -> Path:
+    """The path of the manifest's shard ``sh``, after :func:`check_file_hash` found the bytes the manifest lists."""
+    p = layout.shards_dir / sh["file"]
+    check_file_hash(p, sh.get("sha256"), sh.get("bytes"), "shard",
+                    f"run `metricnet-data verify {layout.root}`, then convert the dataset again")
+    return p

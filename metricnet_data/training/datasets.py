@@ -38,7 +38,7 @@ from .. import FORMAT_VERSION
 from ..core.geometry import to_local
 from ..core.labels import deltas
 from ..core.normalization import MinMax, to_unit_range
-from ..store.layout import DatasetError, DatasetLayout, read_manifest_checked
+from ..store.layout import DatasetError, DatasetLayout, check_shard, read_manifest_checked
 from ..store.shard_reader import ShardReader, read_poses
 from .preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
 
@@ -187,10 +187,15 @@ class _SegmentDataset(Dataset):
                 segs = segs[segs["split"] == self.split]
             wanted = set(segs["traj_id"].unique())
             local: dict[str, int] = {}
+            listed = {s["file"]: s for s in manifest.get("shards", []) if isinstance(s, dict)}
             for sh in sorted(set(segs["shard"].unique())):
                 path = layout.shards_dir / sh
                 if not path.is_file():
                     raise DatasetError(f"{path}: shard missing; run `metricnet-data verify {root}`")
+                if sh not in listed:
+                    raise DatasetError(f"{layout.segments}: names shard {sh!r}, which the manifest does not list; "
+                                       f"run `metricnet-data verify {root}`")
+                check_shard(layout, listed[sh])  # the bytes the manifest lists, hashed once per file
                 code = shard_code.setdefault((r, sh), len(self._shards))
                 if code == len(self._shards):
                     self._shards.append(sh)

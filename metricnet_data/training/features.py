@@ -157,10 +157,20 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
                 enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None), spec.layer,
                             spec.is_mirrored)
                 jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
-                with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
-                    for n in pool.map(_encode_shard_job, jobs):
-                        if b is not None:
-                            b.advance(n)
+                from concurrent.futures.process import BrokenProcessPool
+
+                from ..store.builder import die_with_parent
+
+                try:
+                    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn"),
+                                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+                        for n in pool.map(_encode_shard_job, jobs):
+                            if b is not None:
+                                b.advance(n)
+                except BrokenProcessPool:
+                    raise DatasetError(f"{out}: a feature worker process was killed (out of memory, or kill -9); "
+                                       f"the shards it finished are kept: rerun `metricnet-data features` (it "
+                                       f"resumes), with fewer --workers if memory is short") from None
             else:
                 for sh in todo:
                     _encode_shard(root, encoder, out, layout, reader, sh,
