@@ -170,8 +170,13 @@ def sim(
         fail(f"--select must be one of {', '.join(SELECTIONS)}, got {select!r}")
     if not 1 <= policy_samples <= MAX_POLICY_SAMPLES:
         fail(f"--policy-samples must be 1..{MAX_POLICY_SAMPLES} (NoMaD draws 8), got {policy_samples}")
+    from ..core.settings import BOUNDS
+
     if seeds < 1 or (max_steps is not None and max_steps < 1) or workers < 1 or budget_factor <= 0:
         fail("--seeds, --max-steps and --workers must be at least 1, --budget-factor positive")
+    if seeds > BOUNDS["seeds"][1] or workers > BOUNDS["workers"][1] or (limit is not None and limit < 1):
+        fail(f"--seeds must be at most {BOUNDS['seeds'][1]:,}, --workers at most {BOUNDS['workers'][1]:,}, "
+             f"--limit at least 1 (got --seeds {seeds}, --workers {workers}, --limit {limit})")
     if not 0 <= goal_waypoint <= 7:
         fail(f"--goal-waypoint must be a waypoint index 0..7, got {goal_waypoint}")
     conds = _conditions(policy, scale, control, g, depth_source, target_index, metricnav_velocity_tw)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import struct
 import threading
 
 import numpy as np
@@ -51,3 +52,48 @@ def decodes(b: bytes) -> bool:
     import cv2
 
     return len(b) > 4 and decode(b, cv2.IMREAD_REDUCED_COLOR_8) is not None
+
+
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+MAX_FRAME_PIXELS = 8192 * 8192  # what a frame header may declare (every camera here is far smaller); OpenCV's cap
+
+
+def jpeg_size(b: bytes) -> tuple[int, int] | None:
+    """(width, height) read from the first SOF marker, or None when the header is not a readable JPEG."""
+    if not b.startswith(b"\xff\xd8"):
+        return None
+    i, n = 2, len(b)
+    while i + 4 <= n:
+        if b[i] != 0xFF:
+            return None
+        marker = b[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", b[i + 2 : i + 4])
+        if marker in _SOF:
+            if i + 9 > n:
+                return None
+            h, w = struct.unpack(">HH", b[i + 5 : i + 9])
+            return int(w), int(h)
+        if marker == 0xDA:  # start of scan before any SOF
+            return None
+        i += 2 + length
+    return None
+
+
+def frame_size_problem(b: bytes) -> str | None:
+    """Why a frame's JPEG header is unusable (None when it is fine): it declares no size, a zero size, or more
+    than :data:`MAX_FRAME_PIXELS` pixels (which decoding would refuse later, in ``features`` or ``train``)."""
+    size = jpeg_size(b)
+    if size is None:
+        return "no readable JPEG header"
+    w, h = size
+    if w < 1 or h < 1:
+        return f"its JPEG header declares {w}x{h} pixels"
+    if w * h > MAX_FRAME_PIXELS:
+        return f"its JPEG header declares {w}x{h} pixels, more than the {MAX_FRAME_PIXELS:,} a frame may have"
+    return None

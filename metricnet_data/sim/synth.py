@@ -34,6 +34,13 @@ PURPOSES = ("scalenet", "policy", "benchmark")
 SCENE_KINDS = ("procedural", "mp3d", "hm3d")
 BACKENDS = ("embree", "habitat")
 # ---------------------------------------------------------------------------------------------- configuration
+MAX_SYNTH_SIZE = 4096  # pixels per side of a rendered frame
+# keys a synth pipeline may set beyond those pipelines/synth.yaml lists (free-form maps end with "*")
+SYNTH_OPTIONAL_KEYS = {"dataset", "procedural.*", "purposes.*", "execution", "execution.*", "card", "card.*",
+                       "labels.*", "store.*", "render.threads", "trajectories", "per_scene", "camera.*", "depth.*",
+                       "nav.*"}
+
+
 def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = None, *, purpose: str = "scalenet",
                    spacing: float | None = None, image_size: tuple[int, int] | None = None,
                    backend: str = "embree", seed: int = 0) -> dict:
@@ -42,7 +49,14 @@ def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = 
         raise ValueError(f"--purpose must be one of {', '.join(PURPOSES)}, got {purpose!r}")
     if backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if overrides:  # a --set key nobody reads is a typo: refused with a did-you-mean
+        from ..sources.validate import unknown_keys
+
+        unknown_keys(overrides, load_pipeline(pipeline or "synth"), SYNTH_OPTIONAL_KEYS, "synth pipeline")
     cfg = load_pipeline(pipeline or "synth", overrides)
+    from ..core.settings import check_free
+
+    check_free("pipeline", cfg)  # finite numbers, every size and count within its bound
     cfg = copy.deepcopy(cfg)
     cfg["purpose"] = purpose
     cfg["backend"] = backend
@@ -53,9 +67,13 @@ def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = 
         raise ValueError(f"--spacing must be positive, got {cfg['spacing_m']}")
     if image_size is not None:
         cfg["image_size"] = [int(image_size[0]), int(image_size[1])]
-    w, h = cfg.get("image_size", [224, 224])
-    if int(w) < 8 or int(h) < 8:
-        raise ValueError(f"image size must be at least 8x8, got {w}x{h}")
+    size = cfg.get("image_size", [224, 224])
+    if not (isinstance(size, (list, tuple)) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in size)):
+        raise ValueError(f"image_size must be [width, height] in whole pixels, got {size!r}")
+    w, h = size
+    if not (8 <= w <= MAX_SYNTH_SIZE and 8 <= h <= MAX_SYNTH_SIZE):
+        raise ValueError(f"image size must be 8x8 to {MAX_SYNTH_SIZE}x{MAX_SYNTH_SIZE}, got {w}x{h}")
     cfg["image_size"] = [int(w), int(h)]
     nav = dict(cfg.get("nav", {}))
     if purpose == "benchmark":  # plain geodesic shortest paths for the bare robot radius (docs/benchmark.md)

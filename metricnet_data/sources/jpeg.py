@@ -7,7 +7,7 @@ import struct
 
 import numpy as np
 
-from ..core.jpeg import decode, decodes, quiet_stderr  # noqa: F401 (shared with the store; re-exported)
+from ..core.jpeg import decode, decodes, jpeg_size, quiet_stderr  # noqa: F401 (shared with the store; re-exported)
 
 SOI = b"\xff\xd8"
 EOI = b"\xff\xd9"
@@ -31,32 +31,6 @@ def is_complete(b: bytes) -> bool:
     """Starts with SOI and ends with EOI (a cheap test that catches truncated and non-JPEG data)."""
     return len(b) > 4 and b.startswith(SOI) and b.endswith(EOI)
 
-
-def jpeg_size(b: bytes) -> tuple[int, int] | None:
-    """(width, height) read from the first SOF marker, or None when the header is not a readable JPEG."""
-    if not b.startswith(SOI):
-        return None
-    i, n = 2, len(b)
-    while i + 4 <= n:
-        if b[i] != 0xFF:
-            return None
-        marker = b[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", b[i + 2 : i + 4])
-        if marker in _SOF:
-            if i + 9 > n:
-                return None
-            h, w = struct.unpack(">HH", b[i + 5 : i + 9])
-            return int(w), int(h)
-        if marker == 0xDA:  # start of scan before any SOF
-            return None
-        i += 2 + length
-    return None
 
 
 def center_crop(img: np.ndarray, aspect: float) -> np.ndarray:

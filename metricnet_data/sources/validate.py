@@ -85,6 +85,9 @@ def validate_ingest_config(cfg: dict) -> None:
 
     if not isinstance(cfg, dict):
         raise ValueError("the pipeline must be a mapping")
+    from ..core.settings import check_free
+
+    check_free("pipeline", cfg)  # every number finite, every size and count within its bound (core.settings)
     _number(cfg, "rate_hz", 0.0)
     images = cfg.get("images") or {}
     if not isinstance(images, dict):

@@ -27,16 +27,28 @@ class LabelConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "LabelConfig":
+        from ..core.settings import BOUNDS, MAX_LIST, check_section, defaults_of
+
         d = dict(d or {})
         if "strides" in d:
             s = d["strides"]
+            lo, hi = BOUNDS["strides"]
             if isinstance(s, str):  # "1-5" or "1,2,3"
                 if "-" in s:
                     a, b = s.split("-")
-                    s = list(range(int(a), int(b) + 1))
+                    a, b = int(a), int(b)
+                    if not lo <= a <= b <= hi:
+                        raise ValueError(f"labels.strides: a range {s!r} outside {lo:g}..{hi:g}")
+                    s = list(range(a, b + 1))
                 else:
-                    s = [int(x) for x in s.split(",")]
-            d["strides"] = tuple(int(x) for x in s)
+                    s = [int(x) for x in s.split(",")[:MAX_LIST + 1]]
+            if isinstance(s, int) and not isinstance(s, bool):
+                s = [s]
+            d["strides"] = check_section({"strides": s}, {"strides": [1]}, "labels")["strides"]
+        d = {**d, **check_section({k: v for k, v in d.items() if k in cls.__dataclass_fields__ and k != "strides"},
+                                  defaults_of(cls), "labels")}
+        if "strides" in d:
+            d["strides"] = tuple(int(x) for x in d["strides"])
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         cfg = cls(**known)
         if cfg.horizon < 1 or cfg.context < 1 or not cfg.strides or min(cfg.strides) < 1:

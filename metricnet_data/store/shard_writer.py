@@ -8,6 +8,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..core.jpeg import frame_size_problem
 from ..core.trajectory import SourceError, Trajectory
 
 JPEG_SOI = b"\xff\xd8"
@@ -80,6 +81,8 @@ class ShardWriter:
                 b = bytes(jpeg)
                 if check_jpeg and not b.startswith(JPEG_SOI):
                     raise SourceError(traj.source, f"trajectory {traj.traj_id}: frame {written + len(buf)} is not a JPEG")
+                if check_jpeg and (why := frame_size_problem(b)):
+                    raise SourceError(traj.source, f"trajectory {traj.traj_id}: frame {written + len(buf)}: {why}")
                 nbytes += len(b)
                 buf.append(np.frombuffer(b, dtype=np.uint8))
                 if len(buf) >= _FLUSH_FRAMES:

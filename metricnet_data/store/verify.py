@@ -179,8 +179,15 @@ def _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
                         json.loads(g.attrs.get("camera", "{}"))
                     except (TypeError, json.JSONDecodeError):
                         rep.add(f"{where}: camera attribute is not JSON")
+                    from ..core.jpeg import frame_size_problem
+
+                    imgs = g["images"]
+                    for i in (range(n) if decode_images else range(min(n, 1))):  # headers: cheap, always
+                        why = frame_size_problem(np.asarray(imgs[i]).tobytes())
+                        if why:
+                            rep.add(f"{where}: frame {i}: {why}")
+                            break
                     if decode_images:
-                        imgs = g["images"]
                         for i in range(n):
                             buf = np.asarray(imgs[i])
                             if buf.size == 0 or not decodes(buf.tobytes()):
