@@ -374,10 +374,12 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
         raise ValueError(f"{p}: not a YAML mapping")
     if "model_type" in given and given["model_type"] != "nomad":
         raise ValueError(f"{p}: model_type {given['model_type']!r}, expected nomad")
-    for k in cfg:
+    from ..core.settings import check_like
+
+    for k in cfg:  # the keys the import reads, each checked against the built-in's type and bounds
         if k in given:
-            cfg[k] = given[k]
-    if "min" in given.get("action_stats", {}):  # a data_config.yaml passed as well / instead
+            cfg[k] = check_like(k, given[k], NOMAD_ORIGINAL_CONFIG[k], file=p)
+    if isinstance(given.get("action_stats"), dict) and "min" in given["action_stats"]:  # a data_config.yaml passed as well / instead
         cfg["action_stats"] = given["action_stats"]
     return cfg, str(p)
 

@@ -37,8 +37,7 @@ BACKENDS = ("embree", "habitat")
 MAX_SYNTH_SIZE = 4096  # pixels per side of a rendered frame
 # keys a synth pipeline may set beyond those pipelines/synth.yaml lists (free-form maps end with "*")
 SYNTH_OPTIONAL_KEYS = {"dataset", "procedural.*", "purposes.*", "execution", "execution.*", "card", "card.*",
-                       "labels.*", "store.*", "render.threads", "trajectories", "per_scene", "camera.*", "depth.*",
-                       "nav.*"}
+                       "labels.*", "store.*", "render.threads", "trajectories", "per_scene", "nav.seed"}
 
 
 def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = None, *, purpose: str = "scalenet",
