@@ -36,7 +36,7 @@ from fixtures_raw import BagSpec, write_gnm_traj, write_recon, write_ros1_bag, w
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_RSS_MB = 900  # a bomb cell's whole process: Python, the package and what it read
-TIMEOUT_S = 90
+TIMEOUT_S = float(os.environ.get("METRICNET_MATRIX_TIMEOUT_S", "90"))  # per cell: longer is a hang
 runner = CliRunner()
 
 
@@ -152,6 +152,14 @@ def k_shard_bomb(c: Cell):
                 for name, shape in (("position", (8_000_000, 2)), ("yaw", (8_000_000,)), ("time", (8_000_000,))):
                     del g[name]
                     g.create_dataset(name, shape=shape, dtype="f8", chunks=(65536,) + shape[1:])
+    from metricnet_data.store.layout import file_sha256
+
+    def listed(m):  # crafted consistently: the manifest lists the bombs' own bytes, so only the cap can refuse
+        for sh in m["shards"]:
+            p = c.ds / "shards" / sh["file"]
+            sh.update(bytes=p.stat().st_size, sha256=file_sha256(p))
+
+    _manifest(c, listed)
 
 
 # -- raw sources
@@ -160,6 +168,7 @@ def k_recon_compressed_bomb(c: Cell):
     c.good_source, c.subprocess, c.want = "good.hdf5", True, "bomb"
     write_recon(c.src / "bomb.hdf5", n=20)
     with h5py.File(c.src / "bomb.hdf5", "a") as f:  # 200 MB of zeros in ~200 KB of gzip
+        del f["collision/any"]
         ds = f.create_dataset("collision/any", shape=(20, 10_000_000), dtype="u1", chunks=(1, 10_000_000),
                               compression="gzip", compression_opts=9)
         for i in range(20):
@@ -223,7 +232,7 @@ def k_ros1_bz2_bomb(c: Cell):
     st = get_typestore(Stores.ROS1_NOETIC)
     w = Writer(c.src / "bomb.bag")
     w.set_compression(Writer.CompressionFormat.BZ2)
-    w.set_chunk_size(1 << 30)
+    w.chunk_threshold = 1 << 30  # one chunk for all messages
     Img = st.types["sensor_msgs/msg/CompressedImage"]
     Hdr, Time = st.types["std_msgs/msg/Header"], st.types["builtin_interfaces/msg/Time"]
     with w:
