@@ -19,6 +19,7 @@ import torch
 from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
+from metricnet_data.store.layout import file_sha256
 from metricnet_data.core.trajectory import SourceError
 from metricnet_data.sources.gnm import load_plain_pickle
 from metricnet_data.sources.ingest import ingest
@@ -80,6 +81,12 @@ def test_export_names_never_leave_dest(tmp_path):
         for g in f["trajectories"].values():
             g.attrs["dataset"] = str(tmp_path / "outside")
     dest = tmp_path / "dest"
+    r = runner.invoke(app, ["export", "gnm", str(out), str(dest)])
+    assert r.exit_code == 2 and "sha256 differs" in r.output  # export checks the bytes it exports
+    m = json.loads((out / "manifest.json").read_text())  # crafted consistently: the manifest lists the new bytes
+    for sh in m["shards"]:
+        sh.update(bytes=(out / "shards" / sh["file"]).stat().st_size, sha256=file_sha256(out / "shards" / sh["file"]))
+    (out / "manifest.json").write_text(json.dumps(m))
     r = runner.invoke(app, ["export", "gnm", str(out), str(dest)])
     assert r.exit_code == 2 and "not allowed" in r.output
     assert not (tmp_path / "outside").exists()

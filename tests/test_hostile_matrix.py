@@ -269,7 +269,10 @@ def k_ros2_metadata_alias_bomb(c: Cell):
 
 def k_ros2_zstd_bomb(c: Cell):
     """A file-compressed bag whose storage file inflates to 256 MB of zeros from a few KB."""
-    from metricnet_data.core.untrusted import _zstd_module
+    try:
+        from compression import zstd
+    except ImportError:
+        from backports import zstd
 
     c.src = _copy("ros2", c)
     c.good_source, c.subprocess, c.want = "good", True, "bomb"
@@ -277,7 +280,6 @@ def k_ros2_zstd_bomb(c: Cell):
     shutil.copytree(c.src / "good" / "00000001", bag)
     meta = (bag / "metadata.yaml").read_text()
     db = next(bag.glob("*.db3"))
-    zstd = _zstd_module()
     with zstd.open(bag / (db.name + ".zstd"), "wb") as z:
         z.write(db.read_bytes())
         for _ in range(256):

@@ -45,6 +45,10 @@ def _where(key: str, file) -> str:
     return f"{file}: {key}" if file else key
 
 
+def _num(x) -> str:
+    return f"{int(x):,}" if float(x).is_integer() else f"{x:g}"
+
+
 def check_number(key: str, v, *, integer: bool, file=None, bounds: dict | None = None):
     """``v`` as a finite real (or a whole number with ``integer``) within the bound of ``key``'s last name."""
     b = (bounds or BOUNDS).get(key.rsplit(".", 1)[-1])
@@ -60,7 +64,7 @@ def check_number(key: str, v, *, integer: bool, file=None, bounds: dict | None =
     if ok and b is not None:
         ok = b[0] <= v <= b[1]
     if not ok:
-        rng = f" in {b[0]:g}..{b[1]:g}" if b is not None else ""
+        rng = f", at least {_num(b[0])} and at most {_num(b[1])}" if b is not None else ""
         shown = repr(v)
         raise ValueError(f"{_where(key, file)} must be {kind}{rng} (got {shown[:60]}{'...' if len(shown) > 60 else ''})")
     return int(v) if integer else float(v)
