@@ -82,7 +82,7 @@ def test_export_names_never_leave_dest(tmp_path):
             g.attrs["dataset"] = str(tmp_path / "outside")
     dest = tmp_path / "dest"
     r = runner.invoke(app, ["export", "gnm", str(out), str(dest)])
-    assert r.exit_code == 2 and "sha256 differs" in r.output  # export checks the bytes it exports
+    assert r.exit_code == 2 and "modified" in r.output  # export checks the bytes it exports
     m = json.loads((out / "manifest.json").read_text())  # crafted consistently: the manifest lists the new bytes
     for sh in m["shards"]:
         sh.update(bytes=(out / "shards" / sh["file"]).stat().st_size, sha256=file_sha256(out / "shards" / sh["file"]))
