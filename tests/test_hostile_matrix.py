@@ -56,6 +56,7 @@ class Cell:
     good_source: str | None = None  # the source that must still be converted
     subprocess: bool = False  # bombs: measured in a child process
     want: str = ""  # a phrase the message must hold (the danger named)
+    never: list[str] = field(default_factory=list)  # files (relative to the output) that must not appear
 
     @property
     def out(self) -> Path:
@@ -387,6 +388,49 @@ def k_synth_huge_size(c: Cell):
     c.sets = ["image_size=[100000, 100000]"]
 
 
+def _episodes_src(c: Cell, config: str | None):
+    c.src = c.tmp / "bench"
+    (c.tmp / "scenes").mkdir()
+    (c.src / "scene1").mkdir(parents=True)
+    c.extra = ["--scenes", str(c.tmp / "scenes")]
+    if config is not None:
+        (c.src / "scene1" / "scene_config.yaml").write_text(config)
+
+
+def k_episodes_alias_bomb(c: Cell):
+    _episodes_src(c, ALIAS_BOMB)
+
+
+def k_episodes_fifo(c: Cell):
+    _episodes_src(c, None)
+    os.mkfifo(c.src / "scene1" / "scene_config.yaml")
+
+
+def k_episodes_glb_outside(c: Cell):
+    (c.tmp / "secret.glb").write_bytes(b"glTF")
+    _episodes_src(c, f"glb_path: {c.tmp / 'secret.glb'}\nnum_agents: 1\n")
+
+
+def _report(c: Cell, results) -> Path:
+    r = c.tmp / "report"
+    r.mkdir()
+    (r / "results.json").write_text(json.dumps(results))
+    c.src = r
+    return r
+
+
+def k_report_rows_wrong_type(c: Cell):
+    _report(c, {"settings": {}, "results": [5, "x", {"condition": [1]}]})
+
+
+def k_report_linked_plots(c: Cell):
+    r = _report(c, {"settings": {}, "results": []})
+    (c.tmp / "private").mkdir()
+    (c.tmp / "private" / "a.png").write_bytes(b"\x89PNG")
+    (r / "trajectories").symlink_to(c.tmp / "private")
+    c.never = ["trajectories/a.png"]  # nothing is copied out through the link
+
+
 KINDS: dict[str, Callable[[Cell], None]] = {k[2:]: v for k, v in globals().items() if k.startswith("k_")}
 
 
@@ -433,6 +477,14 @@ DOORS: dict[str, tuple[str, Callable[[Cell], list[str]], tuple[str, ...], tuple[
                       "original_config_wrong_shapes"), ()),
     "import scalenet": ("pth", lambda c: ["import", "scalenet", str(c.file), "--out", str(c.out)],
                         ("pth_zip_bomb", "pth_legacy_bomb", "fifo_file"), ()),
+    "import flownav": ("pth", lambda c: ["import", "flownav", str(c.file), "--out", str(c.out)],
+                       ("pth_zip_bomb", "pth_legacy_bomb", "fifo_file"), ()),
+    "import episodes": ("episodes", lambda c: ["import", "episodes", str(c.src), "--out", str(c.out)] + c.extra,
+                        ("episodes_alias_bomb", "episodes_fifo", "episodes_glb_outside"), ()),
+    "export episodes": ("dataset", lambda c: ["export", "episodes", str(c.ds), "--out", str(c.out)],
+                        ("manifest_outside", "manifest_types", "shards_link"), ()),
+    "eval combine": ("report", lambda c: ["eval", "combine", str(c.src), "--out", str(c.out)],
+                     ("report_rows_wrong_type", "report_linked_plots"), ("report_linked_plots",)),
     "train --config/--set/--weights": ("recipe", _train, ("recipe_alias_bomb", "recipe_unknown_key",
                                                           "recipe_float_size", "set_model_scalar", "set_lr_overflow",
                                                           "set_huge_width", "weights_depth_fifo",
@@ -537,6 +589,8 @@ def test_hostile_cell(door, kind, cells_base):
                              f"{sorted(set(before.items()) ^ set(after.items()))[:6]}")
     if code != 0 and c.want:
         assert c.want in flat.lower() or c.want in _rejections(c).lower(), f"{door} x {kind}: not named:\n{flat[-1500:]}"
+    for rel in c.never:
+        assert not (c.out / rel).exists(), f"{door} x {kind}: {rel} read through a link and written"
     if rss is not None:
         assert rss < MAX_RSS_MB, f"{door} x {kind}: peak memory {rss:.0f} MB (at most {MAX_RSS_MB} MB)"
     if c.good_source is not None and code == 3:
