@@ -548,12 +548,22 @@ sys.stdout.write("\\n@@" + json.dumps([r.exit_code, resource.getrusage(resource.
 
 def _in_child(argv: list[str]) -> tuple[int, str, float]:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), METRICNET_PROGRESS="0")
-    p = subprocess.run([sys.executable, "-c", CHILD, json.dumps(argv)], capture_output=True, text=True,
-                       timeout=TIMEOUT_S, env=env)
+    try:
+        p = subprocess.run([sys.executable, "-c", CHILD, json.dumps(argv)], capture_output=True, text=True,
+                           timeout=TIMEOUT_S, env=env)
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"{argv}: still running after {TIMEOUT_S} s (a hang); killed") from None
     text, _, tail = p.stdout.rpartition("\n@@")
     assert tail, f"{argv}: the child died (rc {p.returncode}): {p.stderr[-2000:]}"
     code, rss = json.loads(tail)
     return code, text + p.stderr, rss
+
+
+# kinds that hang an unguarded reader (FIFOs block forever, alias bombs expand without end): run in a child
+# process so that a hang is killed at the timeout instead of leaving a thread behind
+HANGS = ("recon_fifo", "gnm_fifo", "ros2_fifo", "fifo_file", "weights_depth_fifo", "episodes_fifo",
+         "pipeline_alias_bomb", "ros2_metadata_alias_bomb", "original_config_alias_bomb", "recipe_alias_bomb",
+         "episodes_alias_bomb")
 
 
 def _run_cell(door: str, kind: str, tmp: Path):
@@ -564,7 +574,7 @@ def _run_cell(door: str, kind: str, tmp: Path):
     argv = argv_of(c)
     writable = [c.out] + ([c.ds] if door in ("features", "index") and c.ds else [])
     before = _snapshot(tmp, writable)
-    if c.subprocess:
+    if c.subprocess or kind in HANGS:
         code, text, rss = _in_child(argv)
     else:
         (code, text), rss = _in_process(argv), None
