@@ -443,7 +443,8 @@ def _ingest(kind):
 
 
 def _train(c: Cell):
-    return (["train", "scalenet", "--data", str(c.ds), "--out", str(c.out), "--config", str(c.config or "scalenet-tiny"),
+    return (["train", "scalenet", "--data", str(c.ds), "--out", str(c.out),
+             "--config", str(c.config or "scalenet-tiny"),
              "--device", "cpu"] + [x for s in c.sets for x in ("--set", s)] + c.extra)
 
 
@@ -598,7 +599,8 @@ def test_hostile_cell(door, kind, cells_base):
     assert before == after, (f"{door} x {kind}: files outside the output changed: "
                              f"{sorted(set(before.items()) ^ set(after.items()))[:6]}")
     if code != 0 and c.want:
-        assert c.want in flat.lower() or c.want in _rejections(c).lower(), f"{door} x {kind}: not named:\n{flat[-1500:]}"
+        named = c.want in flat.lower() or c.want in _rejections(c).lower()
+        assert named, f"{door} x {kind}: the danger is not named:\n{flat[-1500:]}"
     for rel in c.never:
         assert not (c.out / rel).exists(), f"{door} x {kind}: {rel} read through a link and written"
     if rss is not None:

@@ -23,7 +23,8 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "ff_dim": (1, 65536), "ff_mult": (1, 64), "mha_ff_dim_factor": (1, 64), "mlp_ratio": (1, 64),
     "num_layers": (1, 64), "num_hidden_layers": (1, 64), "mha_num_attention_layers": (1, 64),
     "num_heads": (1, 128), "num_attention_heads": (1, 128), "mha_num_attention_heads": (1, 128),
-    "down_dims": (1, 8192), "width_coefficient": (0.05, 8), "depth_coefficient": (0.05, 8), "time_embed_dim": (1, 8192), "unet_kernel": (1, 31), "unet_groups": (1, 1024),
+    "down_dims": (1, 8192), "width_coefficient": (0.05, 8), "depth_coefficient": (0.05, 8),
+    "time_embed_dim": (1, 8192), "unet_kernel": (1, 31), "unet_groups": (1, 1024),
     "num_steps": (1, 1000), "num_diffusion_iters": (1, 1000), "noise_draws": (1, 64), "patch_size": (1, 256),
     "max_goal_dist": (0, 10_000), "min_dist_cat": (0, 10_000), "max_dist_cat": (0, 10_000),
     # training
@@ -66,7 +67,8 @@ def check_number(key: str, v, *, integer: bool, file=None, bounds: dict | None =
     if not ok:
         rng = f", at least {_num(b[0])} and at most {_num(b[1])}" if b is not None else ""
         shown = repr(v)
-        raise ValueError(f"{_where(key, file)} must be {kind}{rng} (got {shown[:60]}{'...' if len(shown) > 60 else ''})")
+        more = "..." if len(shown) > 60 else ""
+        raise ValueError(f"{_where(key, file)} must be {kind}{rng} (got {shown[:60]}{more})")
     return int(v) if integer else float(v)
 
 

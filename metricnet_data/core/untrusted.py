@@ -515,7 +515,8 @@ def safetensors_header(path) -> dict:
     try:
         header = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise UntrustedInputError(path, f"not a valid safetensors file (its header is not JSON: {plain(e, 80)})") from None
+        raise UntrustedInputError(path, f"not a valid safetensors file (its header is not JSON: {plain(e, 80)})"
+                                  ) from None
     if not isinstance(header, dict):
         raise UntrustedInputError(path, "not a valid safetensors file (its header is not a JSON object)")
     body = size - 8 - n
