@@ -431,6 +431,16 @@ def k_report_linked_plots(c: Cell):
     c.never = ["trajectories/a.png"]  # nothing is copied out through the link
 
 
+def k_seeds_huge(c: Cell):
+    c.ds = _copy("dataset", c)
+    c.extra = ["--seeds", "100000000"]
+
+
+def k_limit_negative(c: Cell):
+    c.ds = _copy("dataset", c)
+    c.extra = ["--limit", "-1"]
+
+
 KINDS: dict[str, Callable[[Cell], None]] = {k[2:]: v for k, v in globals().items() if k.startswith("k_")}
 
 
@@ -484,6 +494,10 @@ DOORS: dict[str, tuple[str, Callable[[Cell], list[str]], tuple[str, ...], tuple[
                         ("episodes_alias_bomb", "episodes_fifo", "episodes_glb_outside"), ()),
     "export episodes": ("dataset", lambda c: ["export", "episodes", str(c.ds), "--out", str(c.out)],
                         ("manifest_outside", "manifest_types", "shards_link"), ()),
+    "eval sim": ("dataset", lambda c: (["eval", "sim", "--episodes", str(c.ds), "--out", str(c.out), "--seeds", "1"]
+                                       + c.extra),
+                 ("manifest_outside", "manifest_types", "shards_link", "shard_bomb", "seeds_huge", "limit_negative"),
+                 ()),
     "eval combine": ("report", lambda c: ["eval", "combine", str(c.src), "--out", str(c.out)],
                      ("report_rows_wrong_type", "report_linked_plots"), ("report_linked_plots",)),
     "train --config/--set/--weights": ("recipe", _train, ("recipe_alias_bomb", "recipe_unknown_key",
