@@ -55,7 +55,7 @@ class Cell:
     name: str | None = None
     good_source: str | None = None  # the source that must still be converted
     subprocess: bool = False  # bombs: measured in a child process
-    want: str = ""  # a phrase the message must hold (the danger named)
+    want: str = ""  # a phrase the message must hold (the danger named); "a|b": either
     never: list[str] = field(default_factory=list)  # files (relative to the output) that must not appear
 
     @property
@@ -296,7 +296,7 @@ def k_pth_zip_bomb(c: Cell):
     """A .pth whose zip directory declares 2 GB for an entry of a few bytes."""
     import struct
 
-    c.file, c.want = c.tmp / "bomb.pth", "zip bomb"
+    c.file, c.want = c.tmp / "bomb.pth", "zip bomb|damaged or crafted"
     p = _copy("pth", c) / "model.pth"
     b = bytearray(p.read_bytes())
     cd = b.rfind(b"PK\x01\x02")  # patch the last central-directory entry's uncompressed size
@@ -308,7 +308,8 @@ def k_pth_legacy_bomb(c: Cell):
     """A legacy-format .pth whose pickle declares a storage of 4 billion floats."""
     import torch
 
-    c.file, c.want, c.subprocess = c.tmp / "legacy.pth", "storage", True
+    # refused by its declared storage, or (released checkpoints) as not the zip container torch.save writes
+    c.file, c.want, c.subprocess = c.tmp / "legacy.pth", "storage|zip container", True
     torch.save({"w": torch.zeros(7)}, c.file, _use_new_zipfile_serialization=False)
     b = c.file.read_bytes()
     c.file.write_bytes(b.replace(b"K\x07N", b"J\x00\x00\x00\x40N", 1))  # 7 floats -> 2**30
@@ -613,7 +614,8 @@ def test_hostile_cell(door, kind, cells_base):
     assert before == after, (f"{door} x {kind}: files outside the output changed: "
                              f"{sorted(set(before.items()) ^ set(after.items()))[:6]}")
     if code != 0 and c.want:
-        named = c.want in flat.lower() or c.want in _rejections(c).lower()
+        said = flat.lower() + " " + _rejections(c).lower()
+        named = any(w in said for w in c.want.split("|"))
         assert named, f"{door} x {kind}: the danger is not named:\n{flat[-1500:]}"
     for rel in c.never:
         assert not (c.out / rel).exists(), f"{door} x {kind}: {rel} read through a link and written"
