@@ -19,6 +19,7 @@ import torch
 from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
+from metricnet_data.store.layout import file_sha256
 from metricnet_data.core.trajectory import SourceError
 from metricnet_data.sources.gnm import load_plain_pickle
 from metricnet_data.sources.ingest import ingest
@@ -80,10 +81,16 @@ def test_export_names_never_leave_dest(tmp_path):
         for g in f["trajectories"].values():
             g.attrs["dataset"] = str(tmp_path / "outside")
     dest = tmp_path / "dest"
-    r = runner.invoke(app, ["export", "gnm", str(out), "--out", str(dest)])  # the export is named by the manifest
-    assert r.exit_code == 0 and (dest / "good").is_dir() and not (tmp_path / "outside").exists()
-    man = json.loads((out / "manifest.json").read_text())
+    r = runner.invoke(app, ["export", "gnm", str(out), "--out", str(dest)])
+    assert r.exit_code == 2 and "modified" in r.output  # export checks the bytes it exports
+    m = json.loads((out / "manifest.json").read_text())  # crafted consistently: the manifest lists the new bytes
+    for sh in m["shards"]:
+        sh.update(bytes=(out / "shards" / sh["file"]).stat().st_size, sha256=file_sha256(out / "shards" / sh["file"]))
     os.chmod(out / "manifest.json", 0o644)
+    (out / "manifest.json").write_text(json.dumps(m))
+    r = runner.invoke(app, ["export", "gnm", str(out), "--out", str(dest)])  # the export is named by the manifest
+    assert r.exit_code == 0 and (dest / "good").is_dir() and not (tmp_path / "outside").exists(), r.output
+    man = json.loads((out / "manifest.json").read_text())
     for crafted in (str(tmp_path / "outside"), "../outside", "1.5"):  # and a manifest naming a path or a non-key
         (out / "manifest.json").write_text(json.dumps({**man, "name": crafted}))
         r = runner.invoke(app, ["export", "gnm", str(out), "--out", str(tmp_path / "dest2")])
@@ -266,16 +273,17 @@ def test_train_refuses_a_second_writer(tmp_path):
         train("scalenet", [str(tmp_path / "nodata")], run, {"train": {}})
 
 
-def test_out_inside_src(tmp_path):
+def test_out_inside_src_or_equal_to_it_is_refused(tmp_path):
     src = tmp_path / "raw"
     write_recon(src / "a.hdf5", n=20)
-    out = src / "ds"
-    assert ingest("recon", src, out).exit_code == 0
-    r = ingest("recon", src, out)  # its own shards are not sources
-    assert r.exit_code == 0 and r.build.units_run == 0
-    with pytest.raises(ValueError, match="inside the source"):
-        ingest("recon", src, out, force=True)
-    assert verify_dataset(out).ok
+    for out in (src / "ds", src):
+        for force in (False, True):
+            with pytest.raises(ValueError, match="inside the source"):
+                ingest("recon", src, out, force=force)
+        assert not (src / "ds").exists() and not (src / "manifest.json").exists()
+    with pytest.raises(ValueError, match="holds the source"):
+        ingest("recon", src, tmp_path, force=True)
+    assert (src / "a.hdf5").is_file()
 
 
 def test_undecodable_frame_is_rejected_at_ingest(tmp_path):

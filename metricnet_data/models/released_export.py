@@ -283,10 +283,10 @@ def nomad_state(folder: Path, meta: dict, weights: str = "ema") -> tuple[dict[st
 
 
 def _read_unused(f: Path) -> dict[str, torch.Tensor]:
-    from safetensors.torch import load_file
+    from ..core.untrusted import safetensors_load
 
     ckpt.tensor_shapes(f)  # a clear error for a damaged header
-    return load_file(str(f))
+    return safetensors_load(f)
 
 
 def export_nomad(run: str | Path, out: str | Path, force: bool = False, weights: str = "ema") -> dict:

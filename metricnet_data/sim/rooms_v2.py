@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from . import textures as tx
+from .floorplan import floor_plan
 from .scene_mesh import Material, MeshBuilder, Scene
 
 GENERATOR = "rooms-v2"
@@ -131,7 +132,6 @@ def _side_doors(walls, axis, c, lo, hi):
 
 def generate(seed: int, p: dict) -> Scene:
     """A ``rooms-v2`` scene from its seed and checked parameters (``procedural.check_params``)."""
-    from .procedural import _layout
 
     rng = np.random.default_rng([int(seed), 0x5CE7E, 2])
     W, D = _u(rng, p["size_m"]), _u(rng, p["size_m"])
@@ -140,7 +140,7 @@ def generate(seed: int, p: dict) -> Scene:
     plan = dict(p, wall_thickness_m=t, min_room_m=_u(rng, p["min_room_m"]),
                 max_room_area_m2=_u(rng, p["max_room_area_m2"]))
     plan["min_room_m"] = max(plan["min_room_m"], 2 * t + 1.2)
-    walls, leaves = _layout(rng, W, D, plan)
+    walls, leaves = floor_plan(rng, W, D, plan)
     dh = min(_u(rng, p["door_height_m"]), H - 0.2)
     b = MeshBuilder()
     pal = _Palette(rng, b, p["texture_px"])
@@ -378,7 +378,7 @@ def _piece(b, pal, rng, name, rect, facing, H):
                     bw = float(rng.uniform(0.02, 0.06))
                     bh = float(rng.uniform(0.5, 0.9)) * gap
                     depth = 0.7 * (sy if along else sx)
-                    col = tx._hsv(rng.uniform(0, 1), rng.uniform(0.3, 0.8), rng.uniform(0.25, 0.8))
+                    col = tx.hsv(rng.uniform(0, 1), rng.uniform(0.3, 0.8), rng.uniform(0.25, 0.8))
                     if along:
                         b.box((x0 + pos, y0 + 0.02, z + th), (x0 + pos + bw, y0 + 0.02 + depth, z + th + bh), col)
                     else:

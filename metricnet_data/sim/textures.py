@@ -38,7 +38,7 @@ def _img(rgb: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
-def _hsv(h, s, v) -> np.ndarray:
+def hsv(h, s, v) -> np.ndarray:
     h = (h % 1.0) * 6.0
     i = int(h)
     f = h - i
@@ -55,7 +55,7 @@ def wood_planks(rng, size: int = SIZE):
     """Parquet / floorboards: planks along u with dark seams, staggered end joints, grain and per-plank tone."""
     n_planks = int(rng.integers(5, 10))
     plank_m = float(rng.uniform(0.09, 0.22))
-    base = _hsv(rng.uniform(0.05, 0.11), rng.uniform(0.35, 0.7), rng.uniform(0.35, 0.85))
+    base = hsv(rng.uniform(0.05, 0.11), rng.uniform(0.35, 0.7), rng.uniform(0.35, 0.85))
     rows = np.arange(size) * n_planks // size  # plank index of each pixel row
     within = (np.arange(size) * n_planks % size) / size  # 0..1 across a plank
     grain = noise(rng, size, 24, 2)[:, 0]  # grain lines run along u: the brightness varies across v
@@ -77,8 +77,8 @@ def tiles(rng, size: int = SIZE):
     tile_m = float(rng.uniform(0.2, 0.6))
     light = rng.uniform() < 0.6
     hue, sat = rng.uniform(0.0, 1.0), rng.uniform(0.0, 0.35)
-    base = _hsv(hue, sat, rng.uniform(0.7, 0.95) if light else rng.uniform(0.25, 0.5))
-    grout = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.15), rng.uniform(0.3, 0.8))
+    base = hsv(hue, sat, rng.uniform(0.7, 0.95) if light else rng.uniform(0.25, 0.5))
+    grout = hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.15), rng.uniform(0.3, 0.8))
     idx = np.arange(size) * n // size
     tone = 0.85 + 0.25 * rng.random((n, n))
     mottle = noise(rng, size, 6, 3)
@@ -93,7 +93,7 @@ def tiles(rng, size: int = SIZE):
 
 def carpet(rng, size: int = SIZE):
     """Carpet: fine fibre noise over a soft blotchy base, sometimes with a border-free geometric pattern."""
-    base = _hsv(rng.uniform(0, 1), rng.uniform(0.15, 0.7), rng.uniform(0.25, 0.75))
+    base = hsv(rng.uniform(0, 1), rng.uniform(0.15, 0.7), rng.uniform(0.25, 0.75))
     fibre = rng.random((size, size))
     blotch = noise(rng, size, 4, 2)
     field = 0.8 + 0.25 * blotch + 0.18 * (fibre - 0.5)
@@ -102,7 +102,7 @@ def carpet(rng, size: int = SIZE):
         k = int(rng.choice([2, 4]))
         u = (np.arange(size) * k % size) / size
         d = np.abs(u[:, None] - 0.5) + np.abs(u[None, :] - 0.5)
-        alt = _hsv(rng.uniform(0, 1), rng.uniform(0.2, 0.7), rng.uniform(0.2, 0.7))
+        alt = hsv(rng.uniform(0, 1), rng.uniform(0.2, 0.7), rng.uniform(0.2, 0.7))
         m = (d > 0.42) & (d < 0.5)
         rgb[m] = alt * field[m][:, None]
     return _img(rgb), float(rng.uniform(0.35, 0.8))
@@ -111,15 +111,15 @@ def carpet(rng, size: int = SIZE):
 def paint(rng, size: int = SIZE, base: np.ndarray | None = None):
     """Painted plaster: a flat colour with faint roller texture and low-frequency unevenness."""
     if base is None:
-        base = _hsv(rng.uniform(0, 1), rng.uniform(0.03, 0.25), rng.uniform(0.6, 0.95))
+        base = hsv(rng.uniform(0, 1), rng.uniform(0.03, 0.25), rng.uniform(0.6, 0.95))
     field = 0.93 + 0.07 * noise(rng, size, 3, 2) + 0.04 * (rng.random((size, size)) - 0.5)
     return _img(_shade(base, field)), float(rng.uniform(0.8, 1.6))
 
 
 def wallpaper(rng, size: int = SIZE):
     """Wallpaper: vertical stripes or a lattice of motifs (dots / diamonds) over a paper texture."""
-    base = _hsv(rng.uniform(0, 1), rng.uniform(0.05, 0.35), rng.uniform(0.55, 0.92))
-    alt = base * rng.uniform(0.6, 0.85) if rng.uniform() < 0.6 else _hsv(rng.uniform(0, 1), rng.uniform(0.1, 0.5),
+    base = hsv(rng.uniform(0, 1), rng.uniform(0.05, 0.35), rng.uniform(0.55, 0.92))
+    alt = base * rng.uniform(0.6, 0.85) if rng.uniform() < 0.6 else hsv(rng.uniform(0, 1), rng.uniform(0.1, 0.5),
                                                                           rng.uniform(0.35, 0.8))
     paper = 0.95 + 0.05 * noise(rng, size, 8, 2)
     rgb = _shade(base, paper)
@@ -147,9 +147,9 @@ def ceiling(rng, size: int = SIZE):
     """Ceilings: plain paint, acoustic tiles in a grid (0.6 m), or wooden boards."""
     kind = int(rng.integers(3))
     if kind == 0:
-        return paint(rng, size, _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.06), rng.uniform(0.85, 0.97)))
+        return paint(rng, size, hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.06), rng.uniform(0.85, 0.97)))
     if kind == 1:
-        base = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.05), rng.uniform(0.8, 0.95))
+        base = hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.05), rng.uniform(0.8, 0.95))
         n = 2
         speck = rng.random((size, size)) < 0.06
         field = 0.95 + 0.05 * noise(rng, size, 8, 1) - 0.2 * speck
@@ -163,7 +163,7 @@ def ceiling(rng, size: int = SIZE):
 
 def wood(rng, size: int = SIZE):
     """Furniture wood: continuous grain without seams (table tops, shelves, legs)."""
-    base = _hsv(rng.uniform(0.04, 0.11), rng.uniform(0.3, 0.75), rng.uniform(0.25, 0.8))
+    base = hsv(rng.uniform(0.04, 0.11), rng.uniform(0.3, 0.75), rng.uniform(0.25, 0.8))
     g = noise(rng, size, 2, 3)
     field = 0.8 + 0.12 * np.sin(g * 40.0) + 0.15 * noise(rng, size, 4, 2)
     return _img(_shade(base, field)), float(rng.uniform(0.4, 0.9))
@@ -171,7 +171,7 @@ def wood(rng, size: int = SIZE):
 
 def fabric(rng, size: int = SIZE):
     """Upholstery: a woven check of two close tones plus fine noise."""
-    base = _hsv(rng.uniform(0, 1), rng.uniform(0.1, 0.75), rng.uniform(0.2, 0.8))
+    base = hsv(rng.uniform(0, 1), rng.uniform(0.1, 0.75), rng.uniform(0.2, 0.8))
     k = int(rng.choice([16, 32]))
     x = np.arange(size) * k // size
     weave = ((x[:, None] + x[None, :]) % 2) * 0.08
@@ -181,7 +181,7 @@ def fabric(rng, size: int = SIZE):
 
 def leaves(rng, size: int = SIZE):
     """Foliage: dark and light greens in blobs."""
-    base = _hsv(rng.uniform(0.22, 0.38), rng.uniform(0.45, 0.85), rng.uniform(0.3, 0.65))
+    base = hsv(rng.uniform(0.22, 0.38), rng.uniform(0.45, 0.85), rng.uniform(0.3, 0.65))
     field = 0.55 + 0.7 * noise(rng, size, 10, 2)
     return _img(_shade(base, field)), float(rng.uniform(0.2, 0.4))
 
@@ -189,13 +189,13 @@ def leaves(rng, size: int = SIZE):
 def plain(rng, size: int = 16, base: np.ndarray | None = None, grain: float = 0.05):
     """A nearly flat colour (metal, plastic, ceramic): small image, faint noise."""
     if base is None:
-        base = _hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.6), rng.uniform(0.2, 0.9))
+        base = hsv(rng.uniform(0, 1), rng.uniform(0.0, 0.6), rng.uniform(0.2, 0.9))
     field = 1.0 - grain + 2 * grain * noise(rng, size, 2, 1)
     return _img(_shade(base, field)), float(rng.uniform(0.3, 1.0))
 
 
 def cardboard(rng, size: int = SIZE):
-    base = _hsv(rng.uniform(0.07, 0.1), rng.uniform(0.4, 0.6), rng.uniform(0.55, 0.75))
+    base = hsv(rng.uniform(0.07, 0.1), rng.uniform(0.4, 0.6), rng.uniform(0.55, 0.75))
     field = 0.9 + 0.1 * noise(rng, size, 6, 2)
     field[:, : max(1, size // 40)] *= 0.8  # a taped seam
     return _img(_shade(base, field)), float(rng.uniform(0.3, 0.5))

@@ -30,8 +30,9 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from ..core.untrusted import yaml_loads
 from ..progress import bar
-from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_bytes, check_name
+from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_bytes, check_name, check_shard
 from .segments import LabelConfig, split_map
 from .shard_reader import open_shard, read_poses
 
@@ -59,7 +60,7 @@ def check_export_name(name: str) -> str:
     except ValueError as e:
         raise DatasetError(str(e)) from None
     try:
-        back = yaml.safe_load(f"{n}: 0")
+        back = yaml_loads(f"{n}: 0", "export name (--name)")  # what their yaml.safe_load reads
     except yaml.YAMLError:
         back = None
     if back != {n: 0}:
@@ -332,7 +333,8 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
     labels = LabelConfig.from_dict(manifest.get("labels"))
     poses = []
     for sh in manifest["shards"]:
-        poses.extend(read_poses(layout.shards_dir / sh["file"], sh["file"]))
+        # never export damaged bytes: each shard is checked against the manifest's sha256, once per file
+        poses.extend(read_poses(check_shard(layout, sh), sh["file"]))
     kinds = sorted({str(tp.attrs.get("dataset", "")) for tp in poses})
     if len(kinds) > 1:
         raise DatasetError(f"{layout.root}: its trajectories name {len(kinds)} datasets ({', '.join(kinds[:5])}); one "

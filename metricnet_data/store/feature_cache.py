@@ -14,7 +14,7 @@ from typing import Iterable
 
 import numpy as np
 
-from .layout import DatasetError, DatasetLayout, file_sha256
+from .layout import DatasetError, DatasetLayout, check_file_hash, file_sha256, read_manifest_checked
 
 
 FEATURE_VERSION = 1
@@ -142,7 +142,14 @@ class FeatureSpec:
 
 
 def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
-    return Path(root) / "features" / spec.key
+    """``<dataset>/features/<key>``: refused (``DatasetError``) when ``features/`` or the key folder is a link, so a
+    cache is never read or written outside its dataset."""
+    from ..core.untrusted import UntrustedInputError, safe_child
+
+    try:
+        return safe_child(Path("features") / spec.key, Path(root))
+    except UntrustedInputError as e:
+        raise DatasetError(f"{e}; remove the link and rebuild the cache with `metricnet-data features`") from None
 
 
 
@@ -153,7 +160,7 @@ def dataset_manifest(root: Path) -> dict:
         raise DatasetError(f"{root}: no manifest.json (an incomplete dataset cannot be cached; rerun the command "
                            "that writes it)")
     try:
-        return json.loads(layout.manifest.read_text())
+        return read_manifest_checked(layout)
     except (OSError, ValueError) as e:
         raise DatasetError(f"{layout.manifest}: unreadable ({e})") from e
 
@@ -164,7 +171,9 @@ def record_current(out: Path, sh: dict) -> bool:
     if not rec.is_file():
         return False
     try:
-        r = json.loads(rec.read_text())
+        from ..core.untrusted import json_file
+
+        r = json_file(rec, out, what="feature cache record")
     except (OSError, ValueError):
         return False
     if not (isinstance(r, dict) and r.get("shard_sha256") == sh.get("sha256") and (out / "spec.json").is_file()):
@@ -202,15 +211,21 @@ class FeatureStore:
                                    f"(the dataset changed after caching); rebuild with `metricnet-data features "
                                    f"{self.root}`")
             try:
-                rec = json.loads(rec_path.read_text())
+                from ..core.untrusted import json_file
+
+                rec = json_file(rec_path, self.dir, what="feature cache record")
                 file = Path(str(rec["file"])).name  # a bare file name inside the cache folder, never a path
                 if file != rec["file"] or not file.endswith(".npy"):
                     raise ValueError(f"bad file name {rec['file']!r}")
                 for tid, (row, count) in rec["trajectories"].items():
                     self._where[str(tid)] = (file, int(row), int(count))
-            except (OSError, ValueError, KeyError, TypeError) as e:
+                sha, size = rec.get("sha256"), rec.get("bytes")
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
                 raise DatasetError(f"{rec_path}: not a valid feature-cache record ({e}); rebuild with "
                                    f"`metricnet-data features {self.root}`") from None
+            # the bytes the record promises, hashed once per file (train reads the cache, so it checks it)
+            check_file_hash(self.dir / file, sha, size, "feature cache",
+                            f"rebuild it with `metricnet-data features {self.root} --force`")
 
     def _array(self, file: str) -> np.ndarray:
         a = self._arrays.get(file)
