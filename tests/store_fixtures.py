@@ -70,3 +70,20 @@ def main() -> None:  # used by the kill -9 test: python -m store_fixtures OUT SL
 
 if __name__ == "__main__":
     main()
+
+
+def relist_shards(root) -> None:
+    """Rewrite a dataset's manifest so that it lists its shards' present bytes and sha256: a crafted dataset made
+    consistent, as an attacker would make it, so that a test reaches the check behind the hash check."""
+    import json
+    from pathlib import Path
+
+    from metricnet_data.store.layout import file_sha256
+
+    man = Path(root) / "manifest.json"
+    m = json.loads(man.read_text())
+    for sh in m["shards"]:
+        p = Path(root) / "shards" / sh["file"]
+        sh.update(bytes=p.stat().st_size, sha256=file_sha256(p))
+    os.chmod(man, 0o644)
+    man.write_text(json.dumps(m))

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from metricnet_data.cli.main import app
 from metricnet_data.models.preprocess import crop_box
 from metricnet_data.store.layout import DatasetError
+from store_fixtures import relist_shards
 from metricnet_data.training.datasets import MetricNetDataset
 
 
@@ -68,6 +69,7 @@ def _craft(src, dst, make):
         g = f["trajectories"][ds.traj_id(k)]
         del g["depth"]
         make(g, n)
+    relist_shards(dst)
     return MetricNetDataset([dst], "all", depth_cells=(3, 4)), k, t
 
 
