@@ -22,6 +22,9 @@ FOREIGN_FLAGS = {
     "--no-sandbox", "--disable-gpu", "--screenshot", "--window-size", "--version", "--upgrade", "--no-deps",
     "--disable-background-networking", "--output_dir",
 }
+# the options of the scripts in benchmarks/ (argparse), which the pages name beside their commands
+BENCHMARK_FLAGS = {m.group(1) for f in sorted((ROOT / "benchmarks").glob("*.py"))
+                   for m in re.finditer(r"add_argument\(\s*[\"'](--[\w-]+)", f.read_text())}
 
 
 def _cli_tree() -> dict[tuple[str, ...], set[str]]:
@@ -103,7 +106,7 @@ def test_every_command_and_flag_a_page_names_exists(page):
 def test_every_flag_a_page_names_is_an_option_of_some_command(page):
     text = _text(page)
     flags = set(re.findall(r"(?<![\w-])(--[a-z][a-z0-9_-]*[a-z0-9])", text))
-    unknown = sorted(f for f in flags if f not in ALL_FLAGS and f not in FOREIGN_FLAGS)
+    unknown = sorted(f for f in flags if f not in ALL_FLAGS and f not in FOREIGN_FLAGS | BENCHMARK_FLAGS)
     assert not unknown, f"{page.name} names options no command has: {unknown}"
 
 
