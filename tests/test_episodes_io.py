@@ -36,14 +36,12 @@ def bench(tmp_path_factory) -> Path:
 
 
 def _zup_glb(scene, path: Path) -> None:
-    """The scene as a z-up .glb (Matterport3D's convention: the file's coordinates are the scene's z-up ones)."""
-    import trimesh
+    """The scene as a z-up .glb with its textures (Matterport3D's convention: the file's coordinates are the
+    scene's z-up ones)."""
+    from metricnet_data.sim.scenes import export_scene
 
-    v = scene.vertices[scene.faces].reshape(-1, 3)
-    vc = np.c_[np.repeat(scene.face_colors, 3, axis=0), np.full((len(v), 1), 255, np.uint8)]
-    m = trimesh.Trimesh(v.astype(np.float32), np.arange(len(v)).reshape(-1, 3), vertex_colors=vc, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(trimesh.Scene(m).export(file_type="glb"))
+    export_scene(scene, path, up="z")
 
 
 def _their_headings(p_h: np.ndarray) -> np.ndarray:
@@ -259,7 +257,24 @@ def test_export_import_round_trip(bench, tmp_path):
         ja = list(ShardReader(back).jpegs(ep.shard, ep.episode_id, range(ep.num_nodes)))
         jb = list(ShardReader(bench).jpegs(o.shard, o.episode_id, range(o.num_nodes)))
         assert ja == jb  # the very same frames
-        assert ep.scene["up"] == "y" and load_scene(ep.scene).digest() == load_scene(o.scene).digest()
+        assert ep.scene["up"] == "y" and _same_surfaces(load_scene(ep.scene), load_scene(o.scene))
+
+
+def _same_surfaces(a, b) -> bool:
+    """The same textured triangles, whatever their order (a .glb holds one primitive per material, so the faces come
+    back grouped by material): corners, UVs and each face's texture image, to float32 precision."""
+    import hashlib
+
+    def table(s):
+        corners = s.vertices[s.faces].reshape(len(s.faces), 9)
+        order = np.lexsort(np.round(corners, 4).T[::-1])
+        img = [hashlib.sha256(m.image.tobytes()).hexdigest() if m.image is not None else "" for m in s.materials]
+        mats = [img[m] if m >= 0 else "" for m in s.face_material] if s.face_material is not None else [""] * len(s.faces)
+        uv = s.face_uv.reshape(len(s.faces), 6) if s.face_uv is not None else np.zeros((len(s.faces), 6))
+        return corners[order], uv[order], [mats[i] for i in order]
+
+    (ca, ua, ma), (cb, ub, mb) = table(a), table(b)
+    return (len(ca) == len(cb) and np.allclose(ca, cb, atol=1e-5) and np.allclose(ua, ub, atol=1e-5) and ma == mb)
 
 
 # ---------------------------------------------------------------------------------------------- hostile input
