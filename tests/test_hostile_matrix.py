@@ -558,7 +558,13 @@ if r.exception is not None and not isinstance(r.exception, SystemExit):
     import traceback
     tb = "Traceback\\n" + "".join(traceback.format_exception(r.exception))
 sys.stdout.write(r.output + tb)
-sys.stdout.write("\\n@@" + json.dumps([r.exit_code, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024]))
+# this process's own peak: VmHWM belongs to the address space made at exec, where ru_maxrss also counts the pages
+# of the forked parent (pytest, gigabytes after a long run) that this process shared before its exec
+try:
+    peak = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) / 1024
+except (OSError, StopIteration):
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+sys.stdout.write("\\n@@" + json.dumps([r.exit_code, peak]))
 """
 
 

@@ -147,4 +147,6 @@ def test_eval_scalenet_refuses_a_hand_edited_checkpoint_naming_it(trained, tmp_p
     if match is None:  # a digest of the wrong type is ignored
         assert res.exit_code == 0, res.output
     else:
-        assert res.exit_code != 0 and match in res.output and "meta.json" in res.output, res.output
+        # a NaN written into the file is refused by the strict JSON reader, before any key is read
+        named = match in res.output or ("NaN" in res.output and "nan" in json.dumps(edit).lower())
+        assert res.exit_code != 0 and named and "meta.json" in res.output, res.output

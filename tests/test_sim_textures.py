@@ -24,7 +24,7 @@ def _world_rays(cam: Camera, x, y, yaw, floor_z=0.0):
 
 # ---------------------------------------------------------------------- data model
 def test_untextured_scenes_are_unchanged():
-    s = generate_scene(3)
+    s = generate_scene(3, generator="rooms-v1")  # the flat-coloured generator
     assert not s.textured and s.face_uv is None and s.materials == []
     b = MeshBuilder()
     b.box([0, 0, 0], [1, 1, 1], (10, 20, 30))
