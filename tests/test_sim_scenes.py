@@ -139,3 +139,13 @@ def test_rooms_v2_parameters_are_bounded_and_vary_per_scene():
     assert max(m.image.shape[0] for m in s.materials if m.image is not None) == 32
     heights = {round(float(generate_scene(k).bounds[1][2]), 2) for k in range(4)}
     assert len(heights) == 4  # wall heights (and the other proportions) are drawn per scene
+
+
+def test_a_door_as_wide_as_its_wall_allows_is_placed():
+    """A door width capped to its wall left an empty range for the door's position, which floating-point rounding
+    made negative: rooms-v2 raised "high - low < 0" for this scene (a scene of the demo's policy data)."""
+    from metricnet_data.sim.procedural import generate_scene
+    from metricnet_data.sim.recording import scene_seed
+
+    s = generate_scene(scene_seed(1, "procedural/scene-0029"), None)
+    assert s.textured and len(s.faces) > 1000

@@ -43,8 +43,10 @@ def floor_plan(rng, W, D, p):
             width = min(uniform(rng, p["door_width_m"]), length - 0.8)
             if width < 0.9:
                 return
+            lo = w.lo + 0.4
+            hi = max(lo, w.hi - 0.4 - width)  # equal in exact arithmetic when the width was capped to the wall
             for _try in range(10):
-                a = float(rng.uniform(w.lo + 0.4, w.hi - 0.4 - width))
+                a = float(rng.uniform(lo, hi))
                 if all(b + 0.5 < a or a + width + 0.5 < c for c, b in w.doors):
                     w.doors.append((a, a + width))
                     break
