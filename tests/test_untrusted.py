@@ -134,3 +134,41 @@ def test_settings_schema_types_bounds_and_unknown_keys():
             check_section(bad, defaults, "model", file="r.yaml")
     with pytest.raises(ValueError, match="r.yaml: model.d_model must be a whole number, at least 1"):
         check_section({"d_model": 10**9}, {"d_model": 384}, "model", file="r.yaml")
+
+
+def test_decompression_inside_rosbags_readers_is_bounded(tmp_path):
+    """ROS2 message-mode zstd frames and ROS1 chunks are inflated inside rosbags' readers: the bag reader bounds
+    them like every other decompression (a 64 MiB message from a few kB is refused, a normal one reads back)."""
+    import bz2
+
+    import rosbags.rosbag1.reader as r1
+    import rosbags.rosbag2.reader as r2
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+    from rosbags.typesys import Stores, get_typestore
+
+    from metricnet_data.core.trajectory import SourceError
+    from metricnet_data.core.untrusted import UntrustedInputError
+    from metricnet_data.sources.bag_io import Bag, bound_rosbags_decompression
+
+    bound_rosbags_decompression()
+    bomb = bz2.compress(bytes(64 << 20))
+    with pytest.raises(UntrustedInputError, match="bomb"):
+        r1.decompressors["bz2"](bomb)
+    assert r1.decompressors["bz2"](bz2.compress(b"odometry" * 100)) == b"odometry" * 100
+
+    path = tmp_path / "bag"
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    w = Writer(path, version=8)
+    w.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    with w:
+        conn = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        small = ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="hello"), "std_msgs/msg/String")
+        w.write(conn, 1, small)
+        w.write(conn, 2, bytes(64 << 20))  # one message of 64 MiB: a few kB once compressed
+    with Bag(str(path), "bag") as bag:
+        got = []
+        with pytest.raises(SourceError, match="bomb"):
+            for _, _, raw in bag.messages(list(bag.topics["/chatter"].connections)):
+                got.append(bytes(raw))
+        assert got == [small]  # the normal message before it read back whole

@@ -43,6 +43,47 @@ def _typestore(ros2: bool):
     return _STORES[key]
 
 
+class _BoundedZstd:
+    """rosbags' zstd module with ``decompress`` bounded: a ROS2 bag in message mode holds one zstd frame per
+    message, which rosbags inflates whole inside its reader; here each frame inflates to at most a small multiple
+    of its stored bytes (``core.untrusted.decompress``), so a crafted frame is refused instead of filling memory."""
+
+    def __init__(self, module):
+        self._module = module
+
+    def decompress(self, data):
+        from ..core.untrusted import decompress
+
+        return decompress(bytes(data), "zstd", "a zstd-compressed message")
+
+    def __getattr__(self, name):  # zstd.open and the rest: rosbags' own (file mode is checked before it reads)
+        return getattr(self._module, name)
+
+
+def _bounded_chunk(codec: str):
+    def inflate(data):
+        from ..core.untrusted import decompress
+
+        return decompress(bytes(data), codec, f"a {codec}-compressed chunk")
+
+    inflate.bounded_codec = codec
+    return inflate
+
+
+def bound_rosbags_decompression() -> None:
+    """Every decompression inside rosbags' readers bounded, once per process: ROS1 chunks (bz2, lz4) and ROS2
+    messages (zstd). rosbags looks these up in module-level tables at run time, so this is the one place where a
+    bag's compressed data can be capped without reimplementing its readers."""
+    import rosbags.rosbag1.reader as r1
+    import rosbags.rosbag2.reader as r2
+
+    for codec, fn in list(r1.decompressors.items()):
+        if codec != "none" and not hasattr(fn, "bounded_codec"):
+            r1.decompressors[codec] = _bounded_chunk(codec)
+    if not isinstance(r2.zstd, _BoundedZstd):
+        r2.zstd = _BoundedZstd(r2.zstd)
+
+
 def check_ros2_folder(folder: Path, key: str) -> None:
     """A ROS2 bag folder checked before rosbags reads it: ``metadata.yaml`` parsed by the untrusted loader (no
     aliases, bounded), no FIFO, socket, device or link among its files, every storage file it names a regular file
@@ -92,6 +133,7 @@ class Bag:
     def __enter__(self) -> "Bag":
         if self.ros2 and self.path.is_dir():
             check_ros2_folder(self.path, self.key)
+        bound_rosbags_decompression()
         try:
             if self.ros2:
                 from rosbags.rosbag2 import Reader
