@@ -490,6 +490,29 @@ def _write_run(out: Path, kind: str, weights: dict, meta: dict, ema: bool, extra
                                 keep=1, extra=extra)
 
 
+
+def _gnm_policy_meta(orig: dict, stats_source: str) -> dict:
+    """The ``action_normalisation`` and ``labels`` records of an imported NoMaD-family policy, from its original
+    training config (the same keys for NoMaD and FlowNav)."""
+    st = orig["action_stats"]
+    amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
+    return {
+        "action_normalisation": {
+            "delta_min": [float(x) for x in st["min"]], "delta_max": [float(x) for x in st["max"]],
+            "source": stats_source,
+            "mapping": "actions = (delta - min) / (max - min) * 2 - 1 per axis; waypoints = cumsum(delta)",
+        },
+        "labels": {
+            "horizon": int(orig["len_traj_pred"]),
+            "waypoints": "the next len_traj_pred positions in the current robot frame (x forward, y left) divided "
+                         "by the dataset's metric_waypoint_spacing x waypoint_spacing (normalize: True)",
+            "distance": f"temporal distance to the goal in frames, classes {orig['distance']['min_dist_cat']}.."
+                        f"{orig['distance']['max_dist_cat']}",
+            "action_mask": f"actions trained for goals {amin} < d < {amax} frames away (action.min/max_dist_cat)",
+            "goal_mask_prob": float(orig["goal_mask_prob"]),
+        },
+    }
+
 def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
     from .preprocess import preprocessing_record
     from .nomad import NoMaD
@@ -508,26 +531,12 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
     weights, report, unused = map_nomad(state, model, path, normaliser=(st["min"], st["max"]))
     report["kept_unused"] = {"file": UNUSED_FILE, "tensors": len(unused),
                              "why": "written back unchanged by `export nomad`"}
-    amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
     meta = {
         "format": 1,
         "kind": "nomad",
         "imported": True,
         "model": model.cfg.to_dict(),
-        "action_normalisation": {
-            "delta_min": [float(x) for x in st["min"]], "delta_max": [float(x) for x in st["max"]],
-            "source": "visualnav-transformer train/vint_train/data/data_config.yaml action_stats",
-            "mapping": "actions = (delta - min) / (max - min) * 2 - 1 per axis; waypoints = cumsum(delta)",
-        },
-        "labels": {
-            "horizon": int(orig["len_traj_pred"]),
-            "waypoints": "the next len_traj_pred positions in the current robot frame (x forward, y left) divided "
-                         "by the dataset's metric_waypoint_spacing x waypoint_spacing (normalize: True)",
-            "distance": f"temporal distance to the goal in frames, classes {orig['distance']['min_dist_cat']}.."
-                        f"{orig['distance']['max_dist_cat']}",
-            "action_mask": f"actions trained for goals {amin} < d < {amax} frames away (action.min/max_dist_cat)",
-            "goal_mask_prob": float(orig["goal_mask_prob"]),
-        },
+        **_gnm_policy_meta(orig, "visualnav-transformer train/vint_train/data/data_config.yaml action_stats"),
         "preprocessing": dict(preprocessing_record("nomad", model.cfg),
                               original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
                                        "(vint_train.data.data_utils / deployment transform_images)"),
@@ -655,26 +664,13 @@ def import_flownav(file: str | Path, out: str | Path) -> Path:
     with torch.device("meta"):  # shapes and names only: every value comes from the file (or the config)
         model = FlowNav(mcfg, tuple(st["min"]), tuple(st["max"]))
     weights, report = map_flownav(state, model, path, normaliser=(st["min"], st["max"]))
-    amin, amax = orig["action"]["min_dist_cat"], orig["action"]["max_dist_cat"]
     meta = {
         "format": 1,
         "kind": "flownav",
         "imported": True,
         "model": model.cfg.to_dict(),
-        "action_normalisation": {
-            "delta_min": [float(x) for x in st["min"]], "delta_max": [float(x) for x in st["max"]],
-            "source": "metricnet/data/data_config.yaml action_stats (flownav/data/data_config.yaml: the same)",
-            "mapping": "actions = (delta - min) / (max - min) * 2 - 1 per axis; waypoints = cumsum(delta)",
-        },
-        "labels": {
-            "horizon": int(orig["len_traj_pred"]),
-            "waypoints": "the next len_traj_pred positions in the current robot frame (x forward, y left) divided "
-                         "by the dataset's metric_waypoint_spacing x waypoint_spacing (normalize: True)",
-            "distance": f"temporal distance to the goal in frames, classes {orig['distance']['min_dist_cat']}.."
-                        f"{orig['distance']['max_dist_cat']}",
-            "action_mask": f"actions trained for goals {amin} < d < {amax} frames away (action.min/max_dist_cat)",
-            "goal_mask_prob": float(orig["goal_mask_prob"]),
-        },
+        **_gnm_policy_meta(orig, "metricnet/data/data_config.yaml action_stats (flownav/data/data_config.yaml: "
+                                 "the same)"),
         "preprocessing": dict(preprocessing_record("flownav", model.cfg),
                               original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
                                        "(metricnet/benchmark/models_utils.py transform_images_nomad); the depth "
