@@ -5,6 +5,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+# bounds of the parameters every generator shares (the floor plan, doors, corridors, furniture counts): (low, high)
+PLAN_BOUNDS = {
+    "size_m": (2.0, 100.0),
+    "wall_height_m": (1.0, 10.0),
+    "wall_thickness_m": (0.02, 1.0),
+    "min_room_m": (1.0, 50.0),
+    "max_room_area_m2": (1.0, 10000.0),
+    "door_width_m": (0.3, 5.0),
+    "door_height_m": (0.5, 10.0),
+    "corridor_probability": (0.0, 1.0),
+    "corridor_width_m": (0.5, 10.0),
+    "furniture_per_room": (0, 50),
+    "clutter_per_room": (0, 50),
+}
+
 
 @dataclass
 class Wall:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.checks import is_real
-from .floorplan import Wall as _Wall, floor_plan as _layout, uniform as _u  # noqa: F401
+from .floorplan import PLAN_BOUNDS, Wall as _Wall, floor_plan as _layout, uniform as _u  # noqa: F401
 from .scene_mesh import MeshBuilder, Scene
 
 
@@ -39,17 +39,7 @@ DEFAULT_PARAMS = {
 # what a procedural scene's parameters may be: (low, high) for each number; a crafted or careless spec outside them
 # could build a scene of millions of objects or tiles (hours, gigabytes), so it is refused before anything is built
 PARAM_BOUNDS = {
-    "size_m": (2.0, 100.0),
-    "wall_height_m": (1.0, 10.0),
-    "wall_thickness_m": (0.02, 1.0),
-    "min_room_m": (1.0, 50.0),
-    "max_room_area_m2": (1.0, 10000.0),
-    "door_width_m": (0.3, 5.0),
-    "door_height_m": (0.5, 10.0),
-    "corridor_probability": (0.0, 1.0),
-    "corridor_width_m": (0.5, 10.0),
-    "furniture_per_room": (0, 50),
-    "clutter_per_room": (0, 50),
+    **PLAN_BOUNDS,
     "tile_m": (0.05, 10.0),
     "wall_panel_m": (0.1, 20.0),
 }

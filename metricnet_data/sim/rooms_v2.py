@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from . import textures as tx
-from .floorplan import floor_plan
+from .floorplan import PLAN_BOUNDS, floor_plan, uniform as _u
 from .scene_mesh import Material, MeshBuilder, Scene
 
 GENERATOR = "rooms-v2"
@@ -48,25 +48,10 @@ DEFAULT_PARAMS = {
 }
 
 PARAM_BOUNDS = {
-    "size_m": (2.0, 100.0),
-    "wall_height_m": (1.0, 10.0),
-    "wall_thickness_m": (0.02, 1.0),
-    "min_room_m": (1.0, 50.0),
-    "max_room_area_m2": (1.0, 10000.0),
-    "door_width_m": (0.3, 5.0),
-    "door_height_m": (0.5, 10.0),
-    "corridor_probability": (0.0, 1.0),
-    "corridor_width_m": (0.5, 10.0),
-    "furniture_per_room": (0, 50),
-    "clutter_per_room": (0, 50),
+    **PLAN_BOUNDS,
     "rug_probability": (0.0, 1.0),
     "texture_px": (8, 512),
 }
-
-
-def _u(rng, lohi) -> float:
-    lo, hi = lohi
-    return float(rng.uniform(lo, hi))
 
 
 class _Palette:
