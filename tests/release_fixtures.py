@@ -26,7 +26,7 @@ def seeded_state(name: str, seed: int = 0) -> dict[str, torch.Tensor]:
         if k.endswith("running_var"):
             t = t.abs() + 0.5
         if k.endswith("positional_encoding.pos_enc"):
-            from metricnet_data.models.metricnet import sinusoidal_table
+            from metricnet_data.models.metricnet.model import sinusoidal_table
 
             t = sinusoidal_table(shape[1], shape[2])[None]  # what the original computes and saves
         out[k] = t.to(getattr(torch, dtype))

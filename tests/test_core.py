@@ -114,8 +114,8 @@ def test_a_numpy_weight_in_a_model_config_is_stored_as_a_plain_float():
 
     import numpy as np
 
-    from metricnet_data.models.metricnet import MetricNetConfig
-    from metricnet_data.models.nomad import PolicyConfig
+    from metricnet_data.models.metricnet.model import MetricNetConfig
+    from metricnet_data.models.nomad.model import PolicyConfig
 
     m = MetricNetConfig.from_dict({"aux_depth": np.float32(0.5)})
     p = PolicyConfig.from_dict({"aux_waypoints": np.int64(1)})

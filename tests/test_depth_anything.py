@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from metricnet_data.evaluation.depth import (
+from metricnet_data.models.encoders.depth import (
     DepthModel,
     build_from_original,
     check_metric_head,
@@ -17,12 +17,12 @@ from metricnet_data.evaluation.depth import (
     metric_config,
     preprocess,
 )
-from metricnet_data.models.backbones import (
+from metricnet_data.models.encoders.backbones import (
     DepthEncoderConfig,
     build_dinov2,
     dav2_position_embeddings,
 )
-from metricnet_data.models.weights import (
+from metricnet_data.models.io.weights import (
     WeightsError,
     load_depth_weights,
     map_depth_anything_keys,

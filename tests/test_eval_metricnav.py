@@ -131,8 +131,8 @@ def _tiny_depth_anything(folder):
 def test_depth_model_from_local_folder_and_bad_files(tmp_path):
     import pytest
 
-    from metricnet_data.evaluation.depth import DepthModel
-    from metricnet_data.models.weights import WeightsError
+    from metricnet_data.models.encoders.depth import DepthModel
+    from metricnet_data.models.io.weights import WeightsError
     from metricnet_data.sim.camera import Camera
 
     dm = DepthModel(_tiny_depth_anything(tmp_path / "da"), input_size=56)

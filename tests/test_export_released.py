@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
-from metricnet_data.models import checkpoint as ckpt
+from metricnet_data.models.io import checkpoint as ckpt
 from release_fixtures import layout_module, layout_of, manifest, write_released
 
 # the paper recipe (train/nomad.yaml) at 32 px: EfficientNet's tensors do not depend on the input size
@@ -126,7 +126,7 @@ def test_export_is_deterministic_atomic_and_needs_force(trained_nomad, tmp_path)
 
 def test_released_architecture_metricnet_exports_and_imports_back(tmp_path):
     """A released-architecture MetricNet whose weights come from no file (seeded init, BatchNorm updated)."""
-    from metricnet_data.models.released import RELEASED_METRICNET, ReleasedMetricNet
+    from metricnet_data.models.io.released import RELEASED_METRICNET, ReleasedMetricNet
 
     torch.manual_seed(0)
     model = ReleasedMetricNet()

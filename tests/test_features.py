@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from dataset_factory import make_dataset
-from metricnet_data.models.lite0 import build_lite0, lite0_weights_path, load_lite0
-from metricnet_data.models.weights import WeightsError, sha256_of
+from metricnet_data.models.encoders.lite0 import build_lite0, lite0_weights_path, load_lite0
+from metricnet_data.models.io.weights import WeightsError, sha256_of
 from metricnet_data.store.verify import verify_dataset
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset
 from metricnet_data.training.features import FeatureStore, FrameEncoder, build_cache, cache_dir
@@ -206,8 +206,8 @@ def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cach
     bytes as the closed loop's on-the-fly encoding, and a policy that reads it."""
     import cv2
 
-    from metricnet_data.models.feature_policy import FeatureNoMaD
-    from metricnet_data.models.nomad import PolicyConfig
+    from metricnet_data.models.nomad.feature_policy import FeatureNoMaD
+    from metricnet_data.models.nomad.model import PolicyConfig
 
     enc16 = FrameEncoder("lite0", SIZE, layer="stride16")
     assert enc16.spec.channels == 112 and enc16.spec.grid() == (6, 8)
@@ -222,7 +222,7 @@ def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cach
     live = enc16.encode_rgb(rgb)
     assert live.shape == (112, 6, 8) and torch.equal(ds[2]["feat"], live)
     # the stride-16 map is the trunk's intermediate: running the rest of the blocks on it gives the trunk
-    from metricnet_data.models.lite0 import lite0_trunk, normalise_lite0
+    from metricnet_data.models.encoders.lite0 import lite0_trunk, normalise_lite0
 
     x = normalise_lite0(torch.from_numpy(np.ascontiguousarray(cv2.resize(rgb, SIZE).transpose(2, 0, 1)))[None])
     y = lite0_trunk(enc16.net, x, "stride16")
@@ -340,9 +340,9 @@ def test_metricnet_fine_tunes_lite0s_last_stages_on_the_stride16_cache(cached, t
     """`model.features.layer: stride16` for MetricNet: the cached stride-16 map goes through Lite0's stages 6-7 and
     head, trained from the pretrained values. At initialisation the tokens are exactly those of the trunk recipe
     (the same network, cut elsewhere); the blocks train; a trained checkpoint loads and predicts from a frame."""
-    from metricnet_data.models.handles import load_scalenet
-    from metricnet_data.models.lite0 import Lite0Head
-    from metricnet_data.models.metricnet import MetricNet
+    from metricnet_data.models.io.handles import load_scalenet
+    from metricnet_data.models.encoders.lite0 import Lite0Head
+    from metricnet_data.models.metricnet.model import MetricNet
 
     net, _ = load_lite0()
     enc16, trunk = FrameEncoder("lite0", SIZE, layer="stride16"), FrameEncoder("lite0", SIZE)

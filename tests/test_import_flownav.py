@@ -184,7 +184,7 @@ def test_imported_flownav_samples_like_the_benchmark(flownav_src, flownav_policy
     emb = torch.cat([(t[:, None] * freq).sin(), (t[:, None] * freq).cos()], dim=-1)  # SinusoidalPosEmb(256)
     p = "noise_pred_net.diffusion_step_encoder."
     want = F.linear(F.mish(F.linear(emb, src[p + "1.weight"], src[p + "1.bias"])), src[p + "3.weight"], src[p + "3.bias"])
-    from metricnet_data.models.unet1d import timestep_embedding
+    from metricnet_data.models.nomad.unet1d import timestep_embedding
 
     with torch.no_grad():
         got = net.time_mlp(timestep_embedding(t * net.time_scale, net.time_embed_dim))
@@ -206,8 +206,8 @@ def test_imported_flownav_samples_like_the_benchmark(flownav_src, flownav_policy
 
 
 def test_paper_flownav_recipe_builds_the_imported_architecture(flownav_files):
-    from metricnet_data.models import checkpoint as ckpt
-    from metricnet_data.models.nomad import PolicyConfig
+    from metricnet_data.models.io import checkpoint as ckpt
+    from metricnet_data.models.nomad.model import PolicyConfig
     from metricnet_data.training.loop import resolve_config
     from metricnet_data.training.model_setup import build_model
 
@@ -225,7 +225,7 @@ def test_paper_flownav_recipe_builds_the_imported_architecture(flownav_files):
 
 
 def test_goal_masked_average_rules():
-    from metricnet_data.models.nomad import goal_masked_context
+    from metricnet_data.models.nomad.model import goal_masked_context
 
     E, C = 8, 4
     ident = lambda seq, src_key_padding_mask: seq  # noqa: E731 - the average alone
@@ -244,7 +244,7 @@ def test_goal_masked_average_rules():
 
 
 def test_existing_flownav_settings_keep_their_meaning():
-    from metricnet_data.models.nomad import PolicyConfig
+    from metricnet_data.models.nomad.model import PolicyConfig
 
     c = PolicyConfig.from_dict({})
     assert c.depth_branch == "mean" and c.flow_time_scale == 100.0 and c.depth_layer is None
@@ -348,7 +348,7 @@ def test_imported_flownav_in_one_closed_loop_episode(flownav_files, tmp_path):
 def test_fine_tune_an_imported_flownav(flownav_files, tmp_path):
     """The depth encoder's weights come from the imported run: no --weights-depth needed."""
     from dataset_factory import make_dataset
-    from metricnet_data.models import checkpoint as ckpt
+    from metricnet_data.models.io import checkpoint as ckpt
 
     data = make_dataset(tmp_path / "ds", n_traj=2, frames=24, test_fraction=0.0, splits=["train", "test"])
     run = tmp_path / "ft"

@@ -54,7 +54,7 @@ def test_manifests_name_their_source():
 
 def test_paper_nomad_recipe_is_the_official_one():
     """Issue 11 item 9: train/nomad.yaml builds the official architecture and trains 100 epochs."""
-    from metricnet_data.models.nomad import NoMaD
+    from metricnet_data.models.nomad.model import NoMaD
     from metricnet_data.training.loop import resolve_config
 
     cfg = resolve_config("nomad")
@@ -74,7 +74,7 @@ def test_paper_nomad_recipe_is_the_official_one():
 
 
 def test_film_without_scale_is_a_shift():
-    from metricnet_data.models.unet1d import FiLMResBlock
+    from metricnet_data.models.nomad.unet1d import FiLMResBlock
 
     torch.manual_seed(0)
     b = FiLMResBlock(4, 8, 6, 3, 2, predict_scale=False)
@@ -123,7 +123,7 @@ def test_import_nomad_tensors_land_where_they_should(nomad_files):
 
 def test_import_metricnet_tensors_land_where_they_should(metricnet_files):
     from metricnet_data.models import load_scalenet
-    from metricnet_data.models.released import ReleasedMetricNet
+    from metricnet_data.models.io.released import ReleasedMetricNet
 
     f, run = metricnet_files
     src = torch.load(str(f), weights_only=True)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from metricnet_data.models import checkpoint as ckpt
-from metricnet_data.models.lite0 import Lite0Encoder, lite0_weights_path, normalise_lite0, read_lite0_state
-from metricnet_data.models.weights import sha256_of
+from metricnet_data.models.io import checkpoint as ckpt
+from metricnet_data.models.encoders.lite0 import Lite0Encoder, lite0_weights_path, normalise_lite0, read_lite0_state
+from metricnet_data.models.io.weights import sha256_of
 from metricnet_data.training.loop import resolve_config, train
 from metricnet_data.training.model_setup import build_model, load_pretrained
 from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
@@ -51,7 +51,7 @@ def test_initial_weights_are_the_wheels():
 
 
 def test_imagenet_inputs_reach_lite0_in_its_own_normalisation():
-    from metricnet_data.models.backbones import IMAGENET_MEAN, IMAGENET_STD
+    from metricnet_data.models.encoders.backbones import IMAGENET_MEAN, IMAGENET_STD
 
     rgb = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (2, 3, 32, 32), dtype=np.uint8))
     imagenet = (rgb.float() / 255 - torch.tensor(IMAGENET_MEAN)[:, None, None]) / torch.tensor(IMAGENET_STD)[:, None, None]

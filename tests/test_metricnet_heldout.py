@@ -128,7 +128,7 @@ def pd_segments(root: Path):
 def test_eval_scalenet_refuses_a_hand_edited_checkpoint_naming_it(trained, tmp_path, edit, match):
     import shutil
 
-    from metricnet_data.models.checkpoint import latest_checkpoint
+    from metricnet_data.models.io.checkpoint import latest_checkpoint
 
     data, run = trained
     bad = tmp_path / "run"

@@ -2,7 +2,7 @@
 
 import torch
 
-from metricnet_data.models.metricnet import (
+from metricnet_data.models.metricnet.model import (
     MetricNet,
     MetricNetConfig,
     WaypointEncoder,

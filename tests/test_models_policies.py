@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from metricnet_data.models import load_policy, load_scalenet
-from metricnet_data.models.nomad import DeltaNormaliser, NoMaD, PolicyConfig
-from metricnet_data.models.flownav import FlowNav
-from metricnet_data.models.unet1d import ConditionalUnet1D
+from metricnet_data.models.nomad.model import DeltaNormaliser, NoMaD, PolicyConfig
+from metricnet_data.models.nomad.flownav import FlowNav
+from metricnet_data.models.nomad.unet1d import ConditionalUnet1D
 from metricnet_data.training.loop import resolve_config, train
 from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
 

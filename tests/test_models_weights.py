@@ -5,8 +5,8 @@ import pickle
 import pytest
 import torch
 
-from metricnet_data.models.backbones import DepthEncoderConfig, EfficientNetConfig, build_dinov2, build_efficientnet
-from metricnet_data.models.weights import (
+from metricnet_data.models.encoders.backbones import DepthEncoderConfig, EfficientNetConfig, build_dinov2, build_efficientnet
+from metricnet_data.models.io.weights import (
     WeightsError,
     load_depth_weights,
     load_effnet_weights,

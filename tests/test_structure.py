@@ -127,7 +127,7 @@ def test_the_walk_sees_the_package():
     # guards the test itself: a walk that found nothing would pass everything below
     g = _graph()
     assert len(MODULES) > 50
-    assert "metricnet_data.models.nomad" in g["metricnet_data.models.flownav"]
+    assert "metricnet_data.models.nomad.model" in g["metricnet_data.models.nomad.flownav"]
     assert "metricnet_data.store.layout" in g["metricnet_data.store.builder"]
     assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
@@ -176,12 +176,12 @@ def test_no_private_names_across_modules():
 
 
 @pytest.mark.parametrize("old, new, names", [
-    ("metricnet_data.training.checkpoint", "metricnet_data.models.checkpoint", ["save_checkpoint", "CheckpointError"]),
+    ("metricnet_data.training.checkpoint", "metricnet_data.models.io.checkpoint", ["save_checkpoint", "CheckpointError"]),
     ("metricnet_data.training.preprocess", "metricnet_data.models.preprocess",
      ["load_frame", "normalise_batch", "crop_box", "PREPROCESS_CONFIG", "IMAGENET_MEAN"]),
     ("metricnet_data.training.features", "metricnet_data.store.feature_cache", ["FeatureSpec", "FeatureStore",
                                                                                   "cache_dir", "verify_caches"]),
-    ("metricnet_data.training.features", "metricnet_data.models.frame_encoder", ["FrameEncoder"]),
+    ("metricnet_data.training.features", "metricnet_data.models.encoders.frame_encoder", ["FrameEncoder"]),
     ("metricnet_data.store.builder", "metricnet_data.store.units", ["convert_unit", "commit_unit", "run_unit"]),
     ("metricnet_data.store.builder", "metricnet_data.store.source_files", ["Source", "file_digest", "open_regular"]),
     ("metricnet_data.sources.jpeg", "metricnet_data.core.jpeg", ["decode", "decodes"]),

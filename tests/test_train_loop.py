@@ -9,7 +9,7 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
-from metricnet_data.models.weights import WeightsError
+from metricnet_data.models.io.weights import WeightsError
 from metricnet_data.training import checkpoint as ckpt
 from metricnet_data.training.loop import epoch_batches, Dist, lr_lambda_factory, resolve_config, train
 from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset

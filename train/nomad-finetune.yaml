@@ -2,7 +2,7 @@
 # datasets with our loaders:
 #   metricnet-data train nomad --config nomad-finetune --set train.init_from=runs/nomad-released \
 #       --data data/mine --out runs/nomad-ft
-# The model configuration and the action normalisation come from the init_from run (models.nomad / released.py
+# The model configuration and the action normalisation come from the init_from run (models.nomad.model / released.py
 # give the official architecture), so the U-Net keeps predicting in the space it was trained in; a model: key
 # here overrides one setting (e.g. dropout). Optimizer, schedule, EMA and step count start fresh.
 kind: nomad

@@ -146,7 +146,7 @@ def sim(
     if metricnav and "metricnav" not in g:
         g.append("metricnav")
     from ..evaluation.closed_loop import BUDGETS, DEPTH_SOURCES, ORACLES
-    from ..evaluation.depth import NO_WEIGHTS
+    from ..models.encoders.depth import NO_WEIGHTS
 
     if depth_source not in DEPTH_SOURCES:
         fail(f"--depth-source must be model or sim, got {depth_source!r}")

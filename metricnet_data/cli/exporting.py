@@ -43,14 +43,14 @@ def nomad(
                                                          "model (the raw trained weights)."),
 ):
     """NoMaD as robodhruv/visualnav-transformer's nomad.pth (plain state dict) + its nomad.yaml settings."""
-    from ..models.released_export import export_nomad
+    from ..models.io.released_export import export_nomad
 
     _say(export_nomad(run, out, force=force, weights=weights), "visualnav-transformer NoMaD")
 
 
 def scalenet(run: Path = _RUN, out: Path = _OUT, force: bool = _FORCE):
     """MetricNet as utn-air/metricnet's latest.pth (_orig_mod. keys) + the benchmark's scale: settings."""
-    from ..models.released_export import export_metricnet
+    from ..models.io.released_export import export_metricnet
 
     _say(export_metricnet(run, out, force=force), "utn-air/metricnet MetricNet")
 

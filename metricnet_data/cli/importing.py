@@ -23,7 +23,7 @@ _OUT = typer.Option(..., "--out", help="Run folder to write (must not hold a run
 
 
 def _done(folder: Path, kind: str) -> None:
-    from ..models import checkpoint as ckpt
+    from ..models.io import checkpoint as ckpt
 
     meta = ckpt.read_meta(folder)
     imp = meta["weights"]["import"]
@@ -45,7 +45,7 @@ def nomad(
              "encoding_size, down_dims, ...; an action_stats block is read too). Default: the released one."),
 ):
     """NoMaD (robodhruv/visualnav-transformer nomad.pth)."""
-    from ..models.released import import_nomad
+    from ..models.io.released import import_nomad
 
     _done(import_nomad(file, out, original_config), "nomad")
 
@@ -54,7 +54,7 @@ def nomad(
 @user_errors
 def scalenet(file: Path = _FILE, out: Path = _OUT):
     """MetricNet (utn-air/metricnet releases latest.pth; keys carry torch.compile's _orig_mod. prefix)."""
-    from ..models.released import import_metricnet
+    from ..models.io.released import import_metricnet
 
     _done(import_metricnet(file, out), "scalenet")
 
@@ -65,7 +65,7 @@ def flownav(file: Path = _FILE, out: Path = _OUT):
     """FlowNav (utn-air/flownav checkpoints as the MetricNet benchmark loads them: NoMaD_ViNT with a DINOv2 depth
     encoder). The run folder is a FlowNav with depth_branch nomad_vint, the same architecture train flownav
     builds from the paper recipe."""
-    from ..models.released import import_flownav
+    from ..models.io.released import import_flownav
 
     _done(import_flownav(file, out), "flownav")
 

@@ -37,9 +37,9 @@ _DEVICE = typer.Option("cpu", "--device", help="cpu or cuda.")
 def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, workers, device):
     import warnings
 
-    from ..models.weights import WeightsError
+    from ..models.io.weights import WeightsError
     from ..progress import console
-    from ..models.checkpoint import CheckpointError
+    from ..models.io.checkpoint import CheckpointError
     from ..training.loop import resolve_config, train
 
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):

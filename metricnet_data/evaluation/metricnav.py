@@ -299,7 +299,7 @@ def make_guidance(
     In the last ``cfg.guided_steps`` steps (None before) it takes the gradient step of the paper on the metric
     (unnormalised) waypoints ``A = phi * A~``: ``A <- A - mu * grad_A(alpha F_goal + beta F_coll)``, and returns
     it in the policy's normalised units, ``mu * grad_A / phi``, which the policy subtracts from its clean estimate
-    (``models.handles`` convention: the returned tensor is subtracted).
+    (``models.io.handles`` convention: the returned tensor is subtracted).
     """
     g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
     use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0  # "metricnav-no-goal": no goal term
@@ -444,7 +444,7 @@ def make_navidiffusor_guidance(cmap: CostMap, cfg: NaviDiffusorConfig):
     waypoints at the fixed scale, ``d cost(scale * A~) / d A~``, ramped along the horizon by linspace(0, 1, H) as
     the released code does (the first waypoint is not moved, the last the most). The released code subtracts it
     from the noisy action deltas; our policies take the correction on the clean waypoint estimate
-    (``models.handles``), the one adaptation.
+    (``models.io.handles``), the one adaptation.
     """
 
     def guidance(wp: torch.Tensor, step_index: int, num_steps: int):

@@ -93,7 +93,7 @@ def run_benchmark_ray(root, episode_ids: list[str], seeds: list[int], conditions
     models = {key: [ray.put(_load_model(key))] for key in _policy_keys(conditions)}  # once per model
     depth_box = None
     if cfg.depth_source == "model" and any(c.guidance != "none" for c in conditions):
-        from .depth import DepthModel
+        from ..models.encoders.depth import DepthModel
 
         depth_box = [ray.put(DepthModel(depth_weights))]
     cpus = cpus_per_task()

@@ -50,7 +50,7 @@ _DEPTH = {}
 
 def _depth_model(weights: str | None):
     if weights not in _DEPTH:
-        from .depth import DepthModel
+        from ..models.encoders.depth import DepthModel
 
         _DEPTH[weights] = DepthModel(weights)
     return _DEPTH[weights]

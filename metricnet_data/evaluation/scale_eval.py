@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..core.checks import is_real
-from ..models.checkpoint import CheckpointError
+from ..models.io.checkpoint import CheckpointError
 from ..store.layout import atomic_write_bytes
 
 
@@ -100,7 +100,7 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
                    say=print) -> tuple[dict, dict]:
     """(figures, predictions) of the run's latest checkpoint on ``roots``' ``split`` segments. Reads the datasets
     (and their feature caches) only: nothing is written into them."""
-    from ..models.handles import load_scalenet
+    from ..models.io.handles import load_scalenet
     from ..store.feature_cache import FeatureSpec, cache_dir
     from ..training.datasets import MetricNetDataset
     from ..training.metrics import predict_scalenet

@@ -45,7 +45,7 @@ def training_observations(run_dirs) -> tuple[ObservationSpec | None, list[str]]:
     """The ObservationSpec the checkpoints in ``run_dirs`` trained on (meta ``observations``), and notes.
 
     None when no checkpoint records synthetic frames (the oracle, or models trained on real data only)."""
-    from ..models import checkpoint as ckpt
+    from ..models.io import checkpoint as ckpt
 
     specs, notes = [], []
     for run in run_dirs:

@@ -15,7 +15,7 @@ def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = N
     import torch
 
     from ..config import TRAIN_DIR
-    from ..models import checkpoint as ckpt
+    from ..models.io import checkpoint as ckpt
     from ..models.preprocess import preprocessing_record
     from ..training import loop
 

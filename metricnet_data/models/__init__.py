@@ -1,6 +1,6 @@
 """Models: MetricNet (the scale network), NoMaD and FlowNav policies, the 1-D U-Net, weight loading.
 
-The sampling API the evaluation builds on (see :mod:`metricnet_data.models.handles` for the exact contract)::
+The sampling API the evaluation builds on (see :mod:`metricnet_data.models.io.handles` for the exact contract)::
 
     from metricnet_data.models import load_policy, load_scalenet
     policy = load_policy("runs/nomad")            # NoMaD or FlowNav run folder (or checkpoint folder)
@@ -10,6 +10,6 @@ The sampling API the evaluation builds on (see :mod:`metricnet_data.models.handl
     phi = scale.predict(frame, wps)                                                                     # (K,) m
 """
 
-from .handles import PolicyHandle, ScaleHandle, load_policy, load_scalenet
+from .io.handles import PolicyHandle, ScaleHandle, load_policy, load_scalenet
 
 __all__ = ["PolicyHandle", "ScaleHandle", "load_policy", "load_scalenet"]

@@ -64,7 +64,7 @@ def check_feature_config(f) -> None:
     if not isinstance(f, dict):
         raise ValueError(f"model.features must be a mapping, got {type(f).__name__}")
     if f.get("encoder", "lite0") != "lite0":
-        raise ValueError(f"feature encoder {f.get('encoder')!r}: only lite0 is cached (models.frame_encoder)")
+        raise ValueError(f"feature encoder {f.get('encoder')!r}: only lite0 is cached (models.encoders.frame_encoder)")
     layer_info(f.get("layer", "trunk"))
     check_input_size(f.get("input_size", [128, 96]))
 
@@ -79,7 +79,7 @@ class FeatureSpec:
     encoder: str = "lite0"
     weights_sha256: str = ""
     input_size: tuple[int, int] = (128, 96)  # (width, height) the 4:3 centre crop is resized to
-    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32; "stride16": 112 at 1/16 (models.lite0)
+    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32; "stride16": 112 at 1/16 (models.encoders.lite0)
     dtype: str = "float16"
     preprocessing: dict = field(default_factory=lambda: {
         "decode": "cv2.imdecode full size, BGR -> RGB, EXIF orientation ignored",

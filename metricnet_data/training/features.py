@@ -18,7 +18,7 @@ the cached features are bit-identical to features computed on the fly by :meth:`
 (tested). It is also no slower (a single frame gains nothing from a second thread).
 
 Where the parts live: the cache's format, reader and check in ``store.feature_cache``, the encoder in
-``models.frame_encoder``; this module builds caches and re-exports both.
+``models.encoders.frame_encoder``; this module builds caches and re-exports both.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.frame_encoder import FrameEncoder
+from ..models.encoders.frame_encoder import FrameEncoder
 from ..store.feature_cache import (  # noqa: F401
     FEATURE_VERSION, FeatureSpec, FeatureStore, cache_dir, dataset_manifest, file_sha256, record_current, verify_caches)
 from ..store.layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, fsync_dir

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from ..config import deep_merge
-from ..models import checkpoint as ckpt
+from ..models.io import checkpoint as ckpt
 
 AUX_PREFIX = "aux_head."
 

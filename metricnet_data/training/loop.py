@@ -37,7 +37,7 @@ import yaml
 from ..core.untrusted import yaml_file
 
 from ..core.labels import PHI_DEFINITION
-from ..models import checkpoint as ckpt
+from ..models.io import checkpoint as ckpt
 from ..models.preprocess import preprocessing_record as _preprocessing  # noqa: F401 (its old name)
 from ..progress import bar as progress_bar
 # the parts of a run, each in its own module; re-exported here, where the CLI, the demo and the tests import them

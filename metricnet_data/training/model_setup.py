@@ -11,10 +11,10 @@ from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 
 def build_model(kind: str, cfg: dict, action_stats: dict | None = None):
     if kind == "scalenet":
-        from ..models.metricnet import MetricNet
+        from ..models.metricnet.model import MetricNet
 
         return MetricNet(cfg["model"])
-    from ..models.policies import build_policy
+    from ..models.nomad.policies import build_policy
 
     st = action_stats or {"delta_min": list(NOMAD_DELTA_MIN), "delta_max": list(NOMAD_DELTA_MAX)}
     return build_policy(kind, cfg["model"], st["delta_min"], st["delta_max"])
@@ -26,7 +26,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
 
     ``init_from``: every weight comes from a run folder next (fine-tuning), so a frozen depth encoder without a
     ``--weights-depth`` file is not random and is not refused."""
-    from ..models.weights import load_depth_weights, load_effnet_weights, warn_random_init
+    from ..models.io.weights import load_depth_weights, load_effnet_weights, warn_random_init
 
     prov: dict = {}
     if kind == "scalenet":
@@ -35,7 +35,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
         enc, depth = None, getattr(model, "depth_encoder", None)
     feats = getattr(model.cfg, "features", None)
     if feats:  # cached frozen Lite0 trunk: the trained stem starts from Lite0's pretrained 1x1 head
-        from ..models.lite0 import Lite0Head, load_lite0, lite0_weights_path
+        from ..models.encoders.lite0 import Lite0Head, load_lite0, lite0_weights_path
 
         net, digest = load_lite0(feats.get("weights"))
         heads = [m for m in model.modules() if isinstance(m, Lite0Head)]
@@ -51,7 +51,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
             raise ValueError("--weights-effnet: this recipe uses cached EfficientNet-Lite0 features "
                              "(model.features), not an EfficientNet-B0 file")
     if getattr(model.cfg, "encoder", "effnet") == "lite0":  # trainable Lite0 image encoders from the wheel
-        from ..models.lite0 import lite0_encoders, read_lite0_state
+        from ..models.encoders.lite0 import lite0_encoders, read_lite0_state
 
         if weights_effnet:
             raise ValueError(f"--weights-effnet {weights_effnet}: this recipe's image encoder is EfficientNet-Lite0 "
@@ -66,7 +66,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
         say(f"EfficientNet-Lite0 weights sha256 {digest} ({', '.join(n for n, _ in encs)}; trained end to end)")
     elif weights_effnet:
         if enc is None:
-            from ..models.backbones import build_efficientnet, replace_batchnorm_with_groupnorm
+            from ..models.encoders.backbones import build_efficientnet, replace_batchnorm_with_groupnorm
 
             # The policies' observation encoder has GroupNorm: load the file into a BatchNorm B0 of the same
             # shape (strict), then keep the affine parameters in the GroupNorms.

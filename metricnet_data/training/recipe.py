@@ -80,11 +80,11 @@ def check_recipe(kind: str, cfg: dict, where: str) -> None:
     model = dict(cfg.get("model") or {})
     try:
         if kind == "scalenet":
-            from ..models.metricnet import MetricNetConfig
+            from ..models.metricnet.model import MetricNetConfig
 
             MetricNetConfig.from_dict(model)
         else:
-            from ..models.nomad import PolicyConfig
+            from ..models.nomad.model import PolicyConfig
 
             PolicyConfig.from_dict(model)
     except (TypeError, ValueError) as e:

@@ -96,7 +96,7 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     mirror = mirror_share(cfg)  # the share of training samples seen in a mirror
     data.pop("mirror", None)
     if kind == "scalenet":
-        from ..models.metricnet import MetricNetConfig
+        from ..models.metricnet.model import MetricNetConfig
 
         cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
         mc = MetricNetConfig.from_dict(cfg["model"])  # validates aux_depth (and the rest) before any data is read

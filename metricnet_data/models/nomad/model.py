@@ -27,15 +27,15 @@ from typing import Callable
 import torch
 from torch import nn
 
-from ..core.checks import is_real
-from .backbones import (
+from ...core.checks import is_real
+from ..encoders.backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
     efficientnet_feature_dim,
     replace_batchnorm_with_groupnorm,
 )
-from .image_encoders import build_image_encoder, check_image_encoder
-from .metricnet import sinusoidal_table
+from ..encoders.image_encoders import build_image_encoder, check_image_encoder
+from ..metricnet.model import sinusoidal_table
 from .unet1d import ConditionalUnet1D
 
 Guidance = Callable[[torch.Tensor, int, int], "torch.Tensor | None"]
@@ -100,7 +100,7 @@ class PolicyConfig:
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown policy model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
-        from ..core.settings import check_section, defaults_of
+        from ...core.settings import check_section, defaults_of
 
         d = check_section(d, defaults_of(cls), "model")  # types, finite numbers, bounds on every size
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
@@ -114,7 +114,7 @@ class PolicyConfig:
             known["aux_waypoints"] = float(aw)  # a NumPy scalar would not survive the checkpoint's JSON
         check_image_encoder(known.get("encoder", "effnet"), known.get("features"))
         if known.get("features"):
-            from ..store.feature_cache import check_feature_config
+            from ...store.feature_cache import check_feature_config
 
             check_feature_config(known["features"])
         if "down_dims" in known:
@@ -298,7 +298,7 @@ class NoMaD(nn.Module):
     def fast_sampling(self, on: bool = True) -> "NoMaD":
         """Sample with the U-Net traced per input signature (``tracing.TracedPerSignature``): the same numbers
         as eager, with less Python overhead a denoising step. Inference handles turn it on; training never does."""
-        from .tracing import TracedPerSignature
+        from ..tracing import TracedPerSignature
 
         self._sample_net = TracedPerSignature(self.noise_net) if on else None
         return self

@@ -74,7 +74,7 @@ def _check_out(out: Path, force: bool, *others: Path) -> None:
 
 
 def _write_pth(out: Path, state: dict[str, torch.Tensor]) -> None:
-    from ..store.layout import atomic_write_bytes
+    from ...store.layout import atomic_write_bytes
 
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -82,7 +82,7 @@ def _write_pth(out: Path, state: dict[str, torch.Tensor]) -> None:
 
 
 def _write_text(out: Path, text: str) -> None:
-    from ..store.layout import atomic_write_bytes
+    from ...store.layout import atomic_write_bytes
 
     atomic_write_bytes(out, text.encode("utf-8"))
 
@@ -225,7 +225,7 @@ def nomad_original_config(meta: dict) -> dict:
 
 def nomad_state(folder: Path, meta: dict, weights: str = "ema") -> tuple[dict[str, torch.Tensor], dict]:
     """(the state dict in visualnav-transformer's layout, report) of a nomad checkpoint folder."""
-    from .nomad import NoMaD
+    from ..nomad.model import NoMaD
 
     m = meta["model"]
     f = ckpt.weights_file(folder, ema=weights == "ema")
@@ -283,7 +283,7 @@ def nomad_state(folder: Path, meta: dict, weights: str = "ema") -> tuple[dict[st
 
 
 def _read_unused(f: Path) -> dict[str, torch.Tensor]:
-    from ..core.untrusted import safetensors_load
+    from ...core.untrusted import safetensors_load
 
     ckpt.tensor_shapes(f)  # a clear error for a damaged header
     return safetensors_load(f)
@@ -344,7 +344,7 @@ def metricnet_refusals(meta: dict) -> list[str]:
 
 
 def metricnet_state(folder: Path, meta: dict) -> tuple[dict[str, torch.Tensor], dict]:
-    from .released_metricnet import ReleasedMetricNet
+    from ..metricnet.released_arch import ReleasedMetricNet
     from .weights import WeightsError, unmap_depth_anything_keys
 
     f = ckpt.weights_file(folder, ema=False)

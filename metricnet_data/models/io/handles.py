@@ -37,7 +37,7 @@ Guidance = Callable[[torch.Tensor, int, int], "torch.Tensor | None"]
 
 
 def _preprocessors():
-    from .preprocess import preprocess_metricnet, preprocess_policy
+    from ..preprocess import preprocess_metricnet, preprocess_policy
 
     return preprocess_metricnet, preprocess_policy
 
@@ -51,8 +51,8 @@ class _FeatureFrames:
     The closed loop passes the same frame in 4 consecutive contexts; each distinct frame is encoded once."""
 
     def __init__(self, spec: dict, what: str):
-        from ..store.feature_cache import FeatureSpec
-        from .frame_encoder import FrameEncoder
+        from ...store.feature_cache import FeatureSpec
+        from ..encoders.frame_encoder import FrameEncoder
 
         want = FeatureSpec.from_dict(spec)
         try:
@@ -83,7 +83,7 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     spec = meta.get("features")
     if not spec:
         return None
-    from ..store.feature_cache import FeatureSpec
+    from ...store.feature_cache import FeatureSpec
 
     try:
         fs = FeatureSpec.from_dict(spec).check()
@@ -185,7 +185,7 @@ class ScaleHandle:
     @torch.no_grad()
     def predict(self, frame: np.ndarray, waypoints_norm: np.ndarray) -> np.ndarray:
         """phi (K,) in metres for K normalised trajectories (any mean step: renormalised to 1) seen from ``frame``."""
-        from .metricnet import MM_PER_M, renormalise_mean_step_torch
+        from ..metricnet.model import MM_PER_M, renormalise_mean_step_torch
 
         prep, _ = _preprocessors()
         size = int(self.meta["preprocessing"]["image_size"])
@@ -205,7 +205,7 @@ class ScaleHandle:
 
     def metric_waypoints(self, frame: np.ndarray, waypoints_norm: np.ndarray) -> np.ndarray:
         """(K, H, 2) metric waypoints: the renormalised trajectories times their predicted phi."""
-        from ..core.labels import renormalise_mean_step
+        from ...core.labels import renormalise_mean_step
 
         wp1, _ = renormalise_mean_step(np.asarray(waypoints_norm, dtype=np.float64))
         return (wp1 * self.predict(frame, waypoints_norm)[:, None, None]).astype(np.float32)
@@ -228,7 +228,7 @@ def _build(kind: str, meta: dict):
         from .released import build_scalenet  # ours, or the released MetricNet architecture (`import scalenet`)
 
         return build_scalenet(meta)
-    from .policies import build_policy
+    from ..nomad.policies import build_policy
 
     st = meta.get("action_normalisation") or {}
     return build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
@@ -237,7 +237,7 @@ def _build(kind: str, meta: dict):
 def _check_feature_entries(meta: dict, folder: Path) -> None:
     """A cached-feature checkpoint records its features twice: the model section's block (which sizes the model)
     and the full spec (which builds the encoder). Both must be valid and agree, or the checkpoint is refused."""
-    from ..store.feature_cache import FeatureSpec, check_feature_config
+    from ...store.feature_cache import FeatureSpec, check_feature_config
 
     model = meta.get("model")
     mf = model.get("features") if isinstance(model, dict) else None

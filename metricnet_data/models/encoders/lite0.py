@@ -23,8 +23,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..store.feature_cache import LAYERS, layer_info  # the cacheable layers (re-exported)
-from .weights import WeightsError, load_strict, sha256_of
+from ...store.feature_cache import LAYERS, layer_info  # the cacheable layers (re-exported)
+from ..io.weights import WeightsError, load_strict, sha256_of
 
 LITE0_NAME = "efficientnet-lite0"
 LITE0_MEAN = 127.0
@@ -63,7 +63,7 @@ def load_lite0(path: str | Path | None = None) -> tuple[nn.Module, str]:
     """(Lite0 with ImageNet weights loaded strictly, in eval mode, frozen; the file's sha256)."""
     p = Path(path) if path else lite0_weights_path()
     net = build_lite0()
-    from ..core.untrusted import UntrustedInputError, torch_load
+    from ...core.untrusted import UntrustedInputError, torch_load
 
     try:
         state = torch_load(p, what="PyTorch state dict")

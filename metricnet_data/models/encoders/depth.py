@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.weights import WeightsError, load_strict, map_depth_anything_keys, sha256_of, to_naming_of
+from ..io.weights import WeightsError, load_strict, map_depth_anything_keys, sha256_of, to_naming_of
 
 SUGGESTED_WEIGHTS = "depth_anything_v2_metric_hypersim_vitb.pth"  # the paper's ViT-B with the metric indoor head
 
@@ -136,7 +136,7 @@ def check_metric_head(net, path) -> float:
 
 
 def _read_state(path: Path) -> dict:
-    from ..core.untrusted import UntrustedInputError, safetensors_load, torch_load
+    from ...core.untrusted import UntrustedInputError, safetensors_load, torch_load
 
     try:
         if path.suffix == ".safetensors":
@@ -172,7 +172,7 @@ def build_from_original(state: dict, path: Path, max_depth: float | None = None)
     if dim not in DAV2_SIZES or not blocks:
         raise WeightsError(f"{path}: a {dim}-wide encoder with {len(blocks)} blocks is no Depth-Anything-V2 model")
     md = _original_max_depth(path) if max_depth is None else float(max_depth)
-    from ..models.backbones import use_depth_anything_positions
+    from .backbones import use_depth_anything_positions
 
     with torch.device("meta"):  # every parameter comes from the file: skip the random initialisation
         net = DepthAnythingForDepthEstimation(metric_config(dim, max(blocks) + 1, md))
@@ -192,7 +192,7 @@ class DepthModel:
             raise FileNotFoundError(NO_WEIGHTS)
         from transformers import DepthAnythingForDepthEstimation
 
-        from ..models.backbones import use_depth_anything_positions
+        from .backbones import use_depth_anything_positions
 
         p = Path(weights)
         if not p.exists():

@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from ..store.layout import atomic_write_bytes, fsync_dir
+from ...store.layout import atomic_write_bytes, fsync_dir
 
 CHECKPOINTS = "checkpoints"
 LAST = "last"
@@ -127,7 +127,7 @@ def latest_checkpoint(run: str | Path) -> Path:
 
 def read_meta(folder: Path) -> dict:
     p = Path(folder) / "meta.json"
-    from ..core.untrusted import UntrustedInputError, json_file
+    from ...core.untrusted import UntrustedInputError, json_file
 
     try:
         meta = json_file(p, what="checkpoint meta.json", mapping=False)
@@ -144,7 +144,7 @@ def read_meta(folder: Path) -> dict:
 
 def tensor_shapes(f: Path) -> dict[str, tuple[int, ...]]:
     """Names and shapes in a safetensors file, from its header only (nothing is loaded)."""
-    from ..core.untrusted import UntrustedInputError, safetensors_shapes
+    from ...core.untrusted import UntrustedInputError, safetensors_shapes
 
     try:
         return safetensors_shapes(f)
@@ -165,7 +165,7 @@ def weights_file(folder: Path, ema: bool = False) -> Path:
 
 def read_weights(folder: Path, ema: bool = False) -> dict[str, torch.Tensor]:
     f = weights_file(folder, ema)
-    from ..core.untrusted import UntrustedInputError, safetensors_load
+    from ...core.untrusted import UntrustedInputError, safetensors_load
 
     tensor_shapes(f)  # a clear error for a damaged header
     try:
@@ -180,7 +180,7 @@ def read_state(folder: Path) -> dict:
     p = Path(folder) / "state.pt"
     if not p.is_file():
         raise CheckpointError(f"{p}: missing; the checkpoint is incomplete")
-    from ..core.untrusted import plain, torch_load
+    from ...core.untrusted import plain, torch_load
 
     try:
         state = torch_load(p, what="checkpoint state")

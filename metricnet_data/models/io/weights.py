@@ -30,13 +30,13 @@ class WeightsError(ValueError):
 
 def sha256_of(path: Path) -> str:
     """The sha256 of a weight file (``store.layout.file_sha256``)."""
-    from ..store.layout import file_sha256
+    from ...store.layout import file_sha256
 
     return file_sha256(Path(path))
 
 
 def _read_tensor_file(path: Path) -> dict[str, torch.Tensor]:
-    from ..core.untrusted import UntrustedInputError, safetensors_load, torch_load
+    from ...core.untrusted import UntrustedInputError, safetensors_load, torch_load
 
     try:
         if path.suffix == ".safetensors":

@@ -1,5 +1,5 @@
 """The frozen frame encoder of a feature cache (``FrameEncoder``: JPEG bytes or RGB frames -> float16 trunk
-features), shared by the cache builder (``training.features``) and the inference handles (``models.handles``)."""
+features), shared by the cache builder (``training.features``) and the inference handles (``models.io.handles``)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import torch
 
-from ..store.feature_cache import FeatureSpec, check_feature_config, check_input_size
-from .preprocess import crop_box
+from ...store.feature_cache import FeatureSpec, check_feature_config, check_input_size
+from ..preprocess import crop_box
 
 
 class FrameEncoder:
@@ -44,7 +44,7 @@ class FrameEncoder:
         spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=(w, h), layer=layer)
         self.mirror = bool(mirror)
         self.spec = spec.mirrored() if mirror else spec
-        from .tracing import TracedPerSignature
+        from ..tracing import TracedPerSignature
 
         self._trunk = TracedPerSignature(_Trunk(self.net, layer).eval())  # the same bits as eager, 1.5x faster a frame
 

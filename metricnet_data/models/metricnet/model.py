@@ -23,8 +23,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from ..core.checks import is_real
-from .backbones import (
+from ...core.checks import is_real
+from ..encoders.backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
     build_dinov2,
@@ -33,7 +33,7 @@ from .backbones import (
     efficientnet_feature_grid,
     set_frozen,
 )
-from .image_encoders import build_image_encoder, check_image_encoder
+from ..encoders.image_encoders import build_image_encoder, check_image_encoder
 
 MM_PER_M = 1000.0
 LOSSES = ("mse_mm", "log_mse", "log_l1")
@@ -81,13 +81,13 @@ class MetricNetConfig:
             d["aux_depth"] = float(aux)  # a NumPy scalar would not survive the checkpoint's JSON
         check_image_encoder(d.get("encoder", "effnet"), d.get("features"))
         if d.get("features"):
-            from ..store.feature_cache import check_feature_config
+            from ...store.feature_cache import check_feature_config
 
             check_feature_config(d["features"])
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
             raise ValueError(f"unknown MetricNet model settings {unknown} (known: {sorted(cls.__dataclass_fields__)})")
-        from ..core.settings import check_section, defaults_of
+        from ...core.settings import check_section, defaults_of
 
         d = check_section(d, defaults_of(cls), "model")  # types, finite numbers, bounds on every size
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d and k not in ("effnet", "depth")}
@@ -104,7 +104,7 @@ class MetricNetConfig:
     def image_grid(self) -> tuple[int, int]:
         """(h, w) of the image tokens (row-major), over the 4:3 crop the frames are cut to."""
         if self.features:
-            from ..store.feature_cache import layer_grid
+            from ...store.feature_cache import layer_grid
 
             return layer_grid(self.features.get("input_size", (128, 96)))  # the 1/32 grid the head ends on
         g = efficientnet_feature_grid(self.image_size)
@@ -186,7 +186,7 @@ class MetricNet(nn.Module):
         self.cfg = cfg
         D = cfg.d_model
         if cfg.features:
-            from .lite0 import HEAD_CHANNELS, Lite0Head
+            from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head
 
             # the encoder is frozen and cached up to features.layer; what follows it (Lite0's 1x1 head on the
             # trunk, or stages 6-7 and the head on stride16) trains from the pretrained values (load_pretrained)

@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .backbones import build_dinov2, dinov2_patch_tokens, set_frozen
-from .nomad import Guidance, NoMaD
+from ..encoders.backbones import build_dinov2, dinov2_patch_tokens, set_frozen
+from .model import Guidance, NoMaD
 
 
 class FlowNav(NoMaD):

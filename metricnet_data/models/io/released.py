@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .released_metricnet import ReleasedMetricNet, ReleasedMetricNetConfig  # noqa: F401 (re-exported)
+from ..metricnet.released_arch import ReleasedMetricNet, ReleasedMetricNetConfig  # noqa: F401 (re-exported)
 from .weights import WeightsError, map_depth_anything_keys, sha256_of
 
 RELEASED_METRICNET = "metricnet-release-v1"  # meta["architecture"] of an imported MetricNet
@@ -151,7 +151,7 @@ def read_released(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     check_torch_zip(path)
     digest = sha256_of(path)
-    from ..core.untrusted import UntrustedInputError, torch_load
+    from ...core.untrusted import UntrustedInputError, torch_load
 
     try:
         obj = torch_load(path, what="released checkpoint")
@@ -360,7 +360,7 @@ def map_nomad(state: dict[str, torch.Tensor], model, path: Path, normaliser=None
     ``provided``: tensors already mapped to our names by the caller (FlowNav's depth branch), with
     ``provided_origin`` (our name -> the file's) to name them in errors.
     """
-    from .metricnet import sinusoidal_table
+    from ..metricnet.model import sinusoidal_table
 
     if "cond_predict_scale" in model.cfg.__dataclass_fields__ and model.cfg.cond_predict_scale:
         raise ReleasedLayoutError(f"{path}: a NoMaD with cond_predict_scale True (FiLM scale) is not imported: the "
@@ -455,7 +455,7 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
     cfg = json.loads(json.dumps(NOMAD_ORIGINAL_CONFIG))
     if path is None:
         return cfg, "built-in (the released train/config/nomad.yaml and data_config.yaml)"
-    from ..core.untrusted import yaml_file
+    from ...core.untrusted import yaml_file
 
     p = Path(path)
     if not p.is_file():
@@ -465,7 +465,7 @@ def _original_config(path: str | Path | None) -> tuple[dict, str]:
         raise ValueError(f"{p}: not a YAML mapping")
     if "model_type" in given and given["model_type"] != "nomad":
         raise ValueError(f"{p}: model_type {given['model_type']!r}, expected nomad")
-    from ..core.settings import check_like
+    from ...core.settings import check_like
 
     for k in cfg:  # the keys the import reads, each checked against the built-in's type and bounds
         if k in given:
@@ -514,8 +514,8 @@ def _gnm_policy_meta(orig: dict, stats_source: str) -> dict:
     }
 
 def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
-    from .preprocess import preprocessing_record
-    from .nomad import NoMaD
+    from ..preprocess import preprocessing_record
+    from ..nomad.model import NoMaD
 
     path = Path(file)
     state, digest = read_released(path)
@@ -550,7 +550,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
 
 
 def import_metricnet(file: str | Path, out: str | Path) -> Path:
-    from .preprocess import preprocessing_record
+    from ..preprocess import preprocessing_record
 
     path = Path(file)
     state, digest = read_released(path)
@@ -650,8 +650,8 @@ def map_flownav(state: dict[str, torch.Tensor], model, path: Path, normaliser=No
 
 
 def import_flownav(file: str | Path, out: str | Path) -> Path:
-    from .flownav import FlowNav
-    from .preprocess import preprocessing_record
+    from ..nomad.flownav import FlowNav
+    from ..preprocess import preprocessing_record
 
     path = Path(file)
     state, digest = read_released(path)
@@ -690,6 +690,6 @@ def build_scalenet(meta: dict) -> nn.Module:
     """The scale model a run folder's meta describes (ours, or the released architecture)."""
     if meta.get("architecture") == RELEASED_METRICNET:
         return ReleasedMetricNet(meta["model"])
-    from .metricnet import MetricNet
+    from ..metricnet.model import MetricNet
 
     return MetricNet(meta["model"])

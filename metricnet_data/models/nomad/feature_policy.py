@@ -25,10 +25,10 @@ import torch
 from torch import nn
 
 from .flownav import FlowNav
-from ..store.feature_cache import layer_grid
-from .lite0 import HEAD_CHANNELS, Lite0Head, layer_info
-from .metricnet import sinusoidal_table
-from .nomad import NoMaD, PolicyConfig, goal_masked_context
+from ...store.feature_cache import layer_grid
+from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head, layer_info
+from ..metricnet.model import sinusoidal_table
+from .model import NoMaD, PolicyConfig, goal_masked_context
 
 
 def feature_grid(cfg: PolicyConfig) -> tuple[int, int]:

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from .backbones import DepthEncoderConfig, build_dinov2, dinov2_patch_tokens
+from ..encoders.backbones import DepthEncoderConfig, build_dinov2, dinov2_patch_tokens
 
 
 @dataclass
@@ -106,7 +106,7 @@ class ReleasedMetricNet(nn.Module):
         super().__init__()
         from efficientnet_pytorch import EfficientNet
 
-        from .metricnet import sinusoidal_table
+        from .model import sinusoidal_table
 
         cfg = cfg if isinstance(cfg, ReleasedMetricNetConfig) else ReleasedMetricNetConfig.from_dict(cfg)
         self.cfg = cfg

@@ -6,7 +6,7 @@ It lives apart from ``nomad.py`` so that NoMaD (the base) never imports its subc
 
 from __future__ import annotations
 
-from .nomad import NoMaD, PolicyConfig
+from .model import NoMaD, PolicyConfig
 
 
 def build_policy(kind: str, cfg: dict | PolicyConfig, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)) -> NoMaD:
