@@ -46,7 +46,6 @@ def eval_pair(work: Path, episodes: int, seeds: int, size: int):
 
     from metricnet_data.cli.main import app
     from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
-    from metricnet_data.evaluation.ray_runner import run_benchmark_ray
     from metricnet_data.evaluation.runner import run_benchmark
 
     bench = work / "bench"
@@ -61,8 +60,9 @@ def eval_pair(work: Path, episodes: int, seeds: int, size: int):
     cfg = LoopConfig(max_steps=200)
     pool, t_pool = _timed(lambda: run_benchmark(bench, ids, list(range(seeds)), conds, cfg, workers=2,
                                                 render_size=size))
-    (ray_, failed), t_ray = _timed(lambda: run_benchmark_ray(bench, ids, list(range(seeds)), conds, cfg,
-                                                             render_size=size))
+    failed: list = []
+    ray_, t_ray = _timed(lambda: run_benchmark(bench, ids, list(range(seeds)), conds, cfg, render_size=size,
+                                               executor="ray", failed=failed))
     same = [(r.episode_id, r.seed, r.steps, r.fraction) for r in pool] == \
            [(r.episode_id, r.seed, r.steps, r.fraction) for r in ray_]
     steps = sum(r.steps for r in pool)

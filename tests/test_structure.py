@@ -22,7 +22,7 @@ PKG = ROOT / "metricnet_data"
 # lowest first; a module may import from its own layer or any lower one, never a higher one
 LAYERS = [
     {"metricnet_data", "core", "config", "progress"},  # foundations: pure math, configuration, console
-    {"store", "ray_executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches), Ray plumbing
+    {"store", "executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches), running tasks locally or on Ray
     {"sources", "sim", "models"},  # dataset readers, the simulator and synthesis, networks and their loading
     {"training"},  # datasets for training, the trainer, fine-tuning, feature-cache building
     {"evaluation", "report"},  # closed-loop evaluation and benchmarks, dataset and run reports

@@ -12,7 +12,7 @@ import typer
 
 from ..progress import console
 from .common import EXIT_REJECTED, user_errors
-from .dataset import export_app
+from .exporting import export_app
 from .importing import import_app
 
 

@@ -1,4 +1,5 @@
-"""``eval sim --executor ray``: the (episode, seed) units of ``runner.run_benchmark`` as Ray tasks.
+"""``eval sim --executor ray``: the (episode, seed) units of ``runner.run_benchmark`` as Ray tasks (run by
+``metricnet_data.executor``).
 
 The driver reads every episode once (its Episode record, its scene rebuilt from the spec, its topomap images at
 the observation size) and loads every model once (policies, MetricNet runs, the depth model), and puts each into
@@ -49,14 +50,16 @@ def _world(episode_box, render_size, robot_radius):
     return hit
 
 
-def run_unit_remote(unit: Unit, episode_box: list, conditions: list[Condition], cfg: LoopConfig, render_size,
+def run_unit_remote(task: tuple[Unit, list], conditions: list[Condition], cfg: LoopConfig, render_size,
                     model_boxes: dict, depth_box: list | None) -> list[EpisodeResult]:
-    """One (episode, seed) on a Ray worker: the local runner's ``run_unit`` with the inputs from the object store."""
+    """One (episode, seed) on a Ray worker: the local runner's ``run_unit`` with the inputs from the object store;
+    ``task`` is (the unit, a box holding the reference to its episode)."""
     import ray
     import torch
 
     from . import closed_loop
 
+    unit, episode_box = task
     torch.set_num_threads(1)
     for key, box in model_boxes.items():
         if key not in closed_loop.MODEL_CACHE:
@@ -67,11 +70,12 @@ def run_unit_remote(unit: Unit, episode_box: list, conditions: list[Condition], 
             for cond in conditions]
 
 
-def run_benchmark_ray(root, episode_ids: list[str], seeds: list[int], conditions: list[Condition], cfg: LoopConfig,
-                      render_size=(96, 96), depth_weights: str | None = None, progress=None
-                      ) -> tuple[list[EpisodeResult], list[dict]]:
-    """(results sorted as ``run_benchmark`` sorts them, failed units {episode_id, seed, reason})."""
-    from ..ray_executor import as_completed, cluster_cpus, connect, cpus_per_task, reason
+def ray_tasks(root, units: list[Unit], conditions: list[Condition], cfg: LoopConfig, render_size,
+              depth_weights: str | None = None) -> tuple:
+    """(task function, tasks, shared arguments) of ``units`` for ``executor.run_tasks(..., executor="ray")``:
+    every episode (its record, its scene rebuilt, its topomap at the observation size) and every model are put
+    into the object store once; each task carries its unit and its episode's reference."""
+    from ..executor import connect
     from ..sim.camera import Camera
     from ..sim.scenes import load_scene
     from ..store.layout import DatasetError
@@ -79,7 +83,8 @@ def run_benchmark_ray(root, episode_ids: list[str], seeds: list[int], conditions
     from .sim_world import observation_size
 
     ray = connect()
-    episodes = {e.episode_id: e for e in load_episodes(root, ids=list(episode_ids), scene_dir=cfg.scene_dir, rejected=[])}
+    episode_ids = list(dict.fromkeys(u.episode_id for u in units))
+    episodes = {e.episode_id: e for e in load_episodes(root, ids=episode_ids, scene_dir=cfg.scene_dir, rejected=[])}
     boxes = {}
     for eid in episode_ids:
         ep = episodes[eid]
@@ -96,22 +101,5 @@ def run_benchmark_ray(root, episode_ids: list[str], seeds: list[int], conditions
         from ..models.encoders.depth import DepthModel
 
         depth_box = [ray.put(DepthModel(depth_weights))]
-    cpus = cpus_per_task()
-    remote = ray.remote(num_cpus=cpus, max_retries=1)(run_unit_remote)  # a lost worker: retried once
-    cond_ref, cfg_ref = ray.put(conditions), ray.put(cfg)
-    units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
-    window = max(2, 4 * cluster_cpus(ray) // cpus)
-    results: list[EpisodeResult] = []
-    failed: list[dict] = []
-    for u, res, err in as_completed(ray, units, lambda u: remote.remote(u, boxes[u.episode_id], cond_ref, cfg_ref,
-                                                                         render_size, models, depth_box), window):
-        if err is not None:
-            failed.append({"episode_id": u.episode_id, "seed": u.seed, "reason": reason(err)})
-        else:
-            results.extend(res)
-        if progress:
-            progress(1)
-    order = {c: i for i, c in enumerate(conditions)}
-    results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
-    failed.sort(key=lambda f: (f["episode_id"], f["seed"]))
-    return results, failed
+    tasks = [(u, boxes[u.episode_id]) for u in units]
+    return run_unit_remote, tasks, (conditions, cfg, render_size, models, depth_box)

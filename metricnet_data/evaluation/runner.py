@@ -9,7 +9,6 @@ depend on the number of workers or the order in which units finish (each unit se
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +56,7 @@ def _depth_model(weights: str | None):
 
 
 def run_unit(unit: Unit, conditions: list[Condition], cfg: LoopConfig, render_size, depth_weights=None):
+    """Every condition on one (episode, seed), the episode's world built once in this process."""
     import torch
 
     torch.set_num_threads(1)
@@ -70,11 +70,8 @@ def run_unit(unit: Unit, conditions: list[Condition], cfg: LoopConfig, render_si
     return out
 
 
-def _init_worker(parent: int | None = None):
-    if parent is not None:
-        from ..store.builder import die_with_parent
-
-        die_with_parent(parent)  # a killed eval sim leaves no workers behind
+def init_worker() -> None:  # pragma: no cover - in a worker
+    """Pool-worker initializer: one thread per worker (the pool holds the parallelism)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import torch
@@ -95,45 +92,43 @@ def run_benchmark(
     depth_weights: str | None = None,
     progress=None,
     failed: list | None = None,
+    executor: str = "local",
 ) -> list[EpisodeResult]:
     """Every condition on every (episode, seed); sorted by (condition order, episode, seed).
 
+    ``executor``: local (this process, or ``workers`` processes) or ray (``evaluation/ray_runner.py``).
     ``failed``: a list to collect the units that raise ({episode_id, seed, reason}: a scene that cannot be rebuilt,
-    say), which are then left out; without it the first such error propagates."""
-    units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
-    results: list[EpisodeResult] = []
+    say), sorted by (episode, seed), which are then left out; without it the first such error propagates."""
+    from ..executor import WorkerLost, reason, run_tasks
 
-    def take(u: Unit, get):
-        try:
-            results.extend(get())
-        except Exception as e:  # noqa: BLE001 - one unit's failure is reported, the others go on
-            if failed is None or isinstance(e, (KeyboardInterrupt, SystemExit)):
-                raise
-            failed.append({"episode_id": u.episode_id, "seed": u.seed,
-                           "reason": f"{type(e).__name__}: {' '.join(str(e).split())[:600]}"})
+    units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
+    if executor == "ray":
+        from .ray_runner import ray_tasks
+
+        fn, tasks, args = ray_tasks(root, units, conditions, cfg, render_size, depth_weights)
+    else:
+        fn, tasks, args = run_unit, units, (conditions, cfg, render_size, depth_weights)
+    results: list[EpisodeResult] = []
+    bad: list[dict] = []
+    for o in run_tasks(fn, tasks, args, executor=executor, workers=workers, initializer=init_worker):
+        u = o.task[0] if isinstance(o.task, tuple) else o.task
+        if isinstance(o.error, WorkerLost):
+            raise ValueError("a worker process of the benchmark was killed (out of memory, or kill -9); the runs "
+                             "it held are lost: rerun with fewer --workers") from None
+        if o.error is not None:
+            if failed is None:
+                raise o.error
+            why = reason(o.error) if executor == "ray" else \
+                f"{type(o.error).__name__}: {' '.join(str(o.error).split())[:600]}"
+            bad.append({"episode_id": u.episode_id, "seed": u.seed, "reason": why})
+        else:
+            results.extend(o.result)
         if progress:
             progress(1)
-
-    if workers <= 1 or len(units) <= 1:
-        for u in units:
-            take(u, lambda u=u: run_unit(u, conditions, cfg, render_size, depth_weights))
-    else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        from concurrent.futures.process import BrokenProcessPool
-
-        try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(os.getpid(),)) as ex:
-                futs = {ex.submit(run_unit, u, conditions, cfg, render_size, depth_weights): u for u in units}
-                for f in as_completed(futs):
-                    take(futs[f], f.result)
-        except BrokenProcessPool:
-            raise ValueError("a worker process of the benchmark was killed (out of memory, or kill -9); the runs "
-                               "it held are lost: rerun with fewer --workers") from None
     order = {c: i for i, c in enumerate(conditions)}
     results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
+    if failed is not None:
+        failed.extend(sorted(bad, key=lambda f: (f["episode_id"], f["seed"])))
     return results
 
 

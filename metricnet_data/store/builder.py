@@ -14,6 +14,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..executor import EXECUTORS, WorkerLost, run_tasks
 from ..progress import bar, console
 from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json
 # what a source is and how it is hashed (source_files.py), and one unit's conversion (units.py); re-exported here,
@@ -171,105 +172,70 @@ class _nullctx:
 
 def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> list[dict]:
     """Run the units ``todo``; returns the units whose task failed (Ray), never retried silently."""
-    if executor not in ("local", "ray"):
+    if executor not in EXECUTORS:
         raise DatasetError(f"unknown executor {executor!r} (local or ray)")
     if not todo:
         return []
-    root = str(layout.root)
     with bar(f"{layout.root.name}: units", total=len(todo)) as b:
         if executor == "ray":  # workers return shard bytes, this process commits them (store/ray_units.py)
             from .ray_units import execute_ray
 
             return execute_ray(todo, units, read_fn, cfg, layout, chash, advance=lambda: b.advance())
-        elif workers <= 1 or len(todo) == 1:
-            run_units([(i, units[i]) for i in todo], read_fn, cfg, root, chash, done=lambda: b.advance())
-        else:
-            _run_pool(todo, units, read_fn, cfg, layout, chash, workers, b)
-
+        _run_local(todo, units, read_fn, cfg, layout, chash, workers, b)
     return []
 
-def die_with_parent(parent: int) -> None:
-    """Pool-worker initializer (every process pool's: ingest, ``features``, ``eval sim``): the worker ends when
-    the process that started it ends, even by kill -9.
 
-    Linux: the kernel sends SIGKILL on the parent's death (prctl PR_SET_PDEATHSIG); elsewhere, and as a
-    second guard, a daemon thread exits as soon as the parent pid changes (the worker was re-parented)."""
-    import signal
-    import threading
-    import time
-
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            if os.getppid() != parent:
-                os._exit(1)
-            time.sleep(0.5)
-
-    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+def convert_batch(batch: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, root: str, chash: str,
+                  done=None) -> int:
+    """One task of the local executor: a short run of units, pipelined by :func:`units.run_units`; their count."""
+    run_units(batch, read_fn, cfg, root, chash, done=done)
+    return len(batch)
 
 
-def _run_one_isolated(parent, i, units, read_fn, cfg, root, chash) -> None:  # pragma: no cover - in a child
-    die_with_parent(parent)
-    run_unit(i, units[i], read_fn, cfg, root, chash)
+def convert_one(item: tuple[int, list[Source]], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> None:
+    run_unit(item[0], item[1], read_fn, cfg, root, chash)
 
 
-def _run_pool(todo, units, read_fn, cfg, layout, chash, workers, b) -> None:
-    """``todo`` over a process pool. A worker killed from outside (the OOM killer, kill -9) breaks the pool:
-    the units still to do are then run one process each, so the one that dies is known; it is recorded as
-    failed (reason named, retried by a rerun) and every other unit still completes."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
+def _run_local(todo, units, read_fn, cfg, layout, chash, workers, b) -> None:
+    """``todo`` in this process, or over a pool of ``workers`` processes. A worker killed from outside (the OOM
+    killer, kill -9) breaks the pool: the units still to do are then run one process each, so the one that dies
+    is known; it is recorded as failed (reason named, retried by a rerun) and every other unit still completes."""
     root = str(layout.root)
-    # each task is a short run of units, pipelined like the one-process path (a worker never waits on
-    # fsync); a few tasks per worker keep the load balanced and the progress bar moving
-    per = max(1, math.ceil(len(todo) / (4 * workers)))
-    tasks = [todo[k : k + per] for k in range(0, len(todo), per)]
-    ctx = mp.get_context("forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork")
+    pooled = workers > 1 and len(todo) > 1
+    if not pooled:
+        batches, args = [[(i, units[i]) for i in todo]], (read_fn, cfg, root, chash, lambda: b.advance())
+    else:
+        # each task is a short run of units, pipelined like the one-process path (a worker never waits on
+        # fsync); a few tasks per worker keep the load balanced and the progress bar moving
+        per = max(1, math.ceil(len(todo) / (4 * workers)))
+        batches = [[(i, units[i]) for i in todo[k : k + per]] for k in range(0, len(todo), per)]
+        args = (read_fn, cfg, root, chash)
+    start = "forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork"
     broken = False
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=die_with_parent,
-                             initargs=(os.getpid(),)) as pool:
-        futs = {pool.submit(run_units, [(i, units[i]) for i in t], read_fn, cfg, root, chash): len(t) for t in tasks}
-        for f in as_completed(futs):
-            try:
-                f.result()
-            except BrokenProcessPool:
-                broken = True
-                continue
-            b.advance(futs[f])
+    for o in run_tasks(convert_batch, batches, args, workers=workers, start=start):
+        if isinstance(o.error, WorkerLost):
+            broken = True
+        elif o.error is not None:
+            raise o.error
+        elif pooled:
+            b.advance(o.result)
     if not broken:
         return
-    left = [i for i in todo if not _record_current(layout, i, units[i], chash)]
-    running: dict[int, object] = {}
-    pending = list(left)
-    while pending or running:
-        while pending and len(running) < workers:
-            i = pending.pop(0)
-            proc = ctx.Process(target=_run_one_isolated, args=(os.getpid(), i, units, read_fn, cfg, root, chash), daemon=True)
-            proc.start()
-            running[i] = proc
-        for i, proc in list(running.items()):
-            proc.join(timeout=0.05)
-            if proc.exitcode is None:
-                continue
-            del running[i]
-            if not _record_current(layout, i, units[i], chash):
-                code = proc.exitcode
-                why = (f"the worker converting it was killed by signal {-code} (SIGKILL usually means the out-of-memory "
-                       f"killer); the other units completed; rerun the command to retry it" if code < 0 else
-                       f"the worker converting it exited with status {code}; rerun the command to retry it")
-                failed_record(layout, i, units[i], chash, why)
-            b.advance()
+    left = [(i, units[i]) for i in todo if not _record_current(layout, i, units[i], chash)]
+    for o in run_tasks(convert_one, left, (read_fn, cfg, root, chash), workers=workers, start=start, isolate=True):
+        i = o.task[0]
+        if not _record_current(layout, i, units[i], chash):
+            err, code = o.error, getattr(o.error, "exitcode", None)
+            if isinstance(err, WorkerLost) and code is not None and code < 0:
+                why = (f"the worker converting it was killed by signal {-code} (SIGKILL usually means the "
+                       f"out-of-memory killer); the other units completed; rerun the command to retry it")
+            elif isinstance(err, WorkerLost):
+                why = f"the worker converting it exited with status {code}; rerun the command to retry it"
+            else:
+                why = (f"the worker converting it failed ({unexpected_reason(err) if err else 'no record written'}); "
+                       "rerun the command to retry it")
+            failed_record(layout, i, units[i], chash, why)
+        b.advance()
 
 
 def summarise(result: BuildResult) -> list[str]:

@@ -1,4 +1,4 @@
-"""The store's units as Ray tasks (``--executor ray`` for ingest and synth; see ``metricnet_data.ray_executor``).
+"""The store's units as Ray tasks (``--executor ray`` for ingest and synth; see ``metricnet_data.executor``).
 
 A worker runs :func:`units.convert_unit` into a temporary folder of its own and returns the record it made
 and the shard's bytes; the driver writes the bytes under the dataset's temporary shard name and runs
@@ -18,8 +18,10 @@ from .units import commit_unit, convert_unit
 from .layout import tmp_path_for
 
 
-def convert_elsewhere(index: int, sources: list, read_fn, cfg: dict, chash: str, threads: int) -> tuple[dict, bytes]:
-    """(the unit's conversion result, the shard file's bytes), made in a temporary folder of this worker."""
+def convert_elsewhere(item: tuple[int, list], read_fn, cfg: dict, chash: str, threads: int) -> tuple[dict, bytes]:
+    """(the unit's conversion result, the shard file's bytes), made in a temporary folder of this worker;
+    ``item`` is (unit index, its sources)."""
+    index, sources = item
     os.environ["METRICNET_RENDER_THREADS"] = str(int(threads))  # synth's renderer: the CPUs this task reserved
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     work = tempfile.mkdtemp(prefix=f"metricnet-unit-{index:05d}-")
@@ -42,23 +44,19 @@ def _commit_here(converted: dict, data: bytes, layout) -> dict:
 
 def execute_ray(todo: list[int], units: list, read_fn, cfg: dict, layout, chash: str, advance) -> list[dict]:
     """Run the units ``todo`` on Ray; returns the failed ones ({unit, sources, reason}), the rest committed."""
-    from ..ray_executor import as_completed, cluster_cpus, connect, cpus_per_task, reason
+    from ..executor import cpus_per_task, reason, run_tasks
 
-    ray = connect()
-    cpus = cpus_per_task()
-    remote = ray.remote(num_cpus=cpus, max_retries=1)(convert_elsewhere)  # a lost worker: retried once
-    cfg_ref = ray.put(cfg)  # once, not once per task
-    window = max(2, 2 * cluster_cpus(ray) // cpus)
     failed: list[dict] = []
     with ThreadPoolExecutor(max_workers=1) as committer:
         commits = []
-        for i, result, err in as_completed(ray, todo, lambda i: remote.remote(i, units[i], read_fn, cfg_ref, chash,
-                                                                               cpus), window):
-            if err is not None:
-                failed.append({"unit": i, "sources": [s.key for s in units[i]], "reason": reason(err)})
+        for o in run_tasks(convert_elsewhere, [(i, units[i]) for i in todo], (read_fn, cfg, chash, cpus_per_task()),
+                           executor="ray", window_per_cpu=2):
+            i = o.task[0]
+            if o.error is not None:
+                failed.append({"unit": i, "sources": [s.key for s in units[i]], "reason": reason(o.error)})
                 advance()
                 continue
-            fut = committer.submit(_commit_here, result[0], result[1], layout)
+            fut = committer.submit(_commit_here, o.result[0], o.result[1], layout)
             fut.add_done_callback(lambda f: advance())
             commits.append(fut)
         for f in commits:

@@ -159,7 +159,7 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
                 jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
                 from concurrent.futures.process import BrokenProcessPool
 
-                from ..store.builder import die_with_parent
+                from ..executor import die_with_parent
 
                 try:
                     with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn"),
