@@ -251,3 +251,11 @@ def test_the_untrusted_guard_sees_a_call():
     # guards the test above: the scan must see these calls, and not a mention in a docstring
     src = '"""torch.load(x)"""\nimport torch, yaml\nw = torch.load(p, weights_only=True)\ny = yaml.safe_load(t)\n'
     assert [n for _, n in _guarded_calls(ast.parse(src))] == ["torch.load", "yaml.safe_load"]
+
+
+def test_command_modules_are_thin():
+    """A command module parses options, calls one library function and prints its result: at most 150 lines
+    (the logic lives in the library, where a Python caller gets the same checks)."""
+    long = {p.name: n for p in sorted((PKG / "cli").glob("*.py")) if p.name != "train.py"
+            for n in [len(p.read_text().splitlines())] if n > 150}
+    assert not long, f"command modules over 150 lines: {long}; move their logic into the library"

@@ -12,7 +12,6 @@ the code of the local runner, so ``results.csv`` is the same; results are sorted
 from __future__ import annotations
 
 from .closed_loop import ORACLES, Condition, EpisodeResult, LoopConfig, run_episode
-from .runner import Unit
 
 _WORLDS: dict = {}
 
@@ -50,7 +49,7 @@ def _world(episode_box, render_size, robot_radius):
     return hit
 
 
-def run_unit_remote(task: tuple[Unit, list], conditions: list[Condition], cfg: LoopConfig, render_size,
+def run_unit_remote(task: tuple, conditions: list[Condition], cfg: LoopConfig, render_size,
                     model_boxes: dict, depth_box: list | None) -> list[EpisodeResult]:
     """One (episode, seed) on a Ray worker: the local runner's ``run_unit`` with the inputs from the object store;
     ``task`` is (the unit, a box holding the reference to its episode)."""
@@ -70,7 +69,7 @@ def run_unit_remote(task: tuple[Unit, list], conditions: list[Condition], cfg: L
             for cond in conditions]
 
 
-def ray_tasks(root, units: list[Unit], conditions: list[Condition], cfg: LoopConfig, render_size,
+def ray_tasks(root, units: list, conditions: list[Condition], cfg: LoopConfig, render_size,
               depth_weights: str | None = None) -> tuple:
     """(task function, tasks, shared arguments) of ``units`` for ``executor.run_tasks(..., executor="ray")``:
     every episode (its record, its scene rebuilt, its topomap at the observation size) and every model are put
