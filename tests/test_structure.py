@@ -22,7 +22,7 @@ PKG = ROOT / "metricnet_data"
 # lowest first; a module may import from its own layer or any lower one, never a higher one
 LAYERS = [
     {"metricnet_data", "core", "config", "progress"},  # foundations: pure math, configuration, console
-    {"store", "executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches), running tasks locally or on Ray
+    {"store", "executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches); the executor
     {"sources", "sim", "models"},  # dataset readers, the simulator and synthesis, networks and their loading
     {"training"},  # datasets for training, the trainer, fine-tuning, feature-cache building
     {"evaluation", "report"},  # closed-loop evaluation and benchmarks, dataset and run reports
@@ -256,6 +256,6 @@ def test_the_untrusted_guard_sees_a_call():
 def test_command_modules_are_thin():
     """A command module parses options, calls one library function and prints its result: at most 150 lines
     (the logic lives in the library, where a Python caller gets the same checks)."""
-    long = {p.name: n for p in sorted((PKG / "cli").glob("*.py")) if p.name != "train.py"
-            for n in [len(p.read_text().splitlines())] if n > 150}
+    lines = {p.name: len(p.read_text().splitlines()) for p in sorted((PKG / "cli").glob("*.py"))}
+    long = {name: n for name, n in lines.items() if n > 150 and name != "train.py"}
     assert not long, f"command modules over 150 lines: {long}; move their logic into the library"
