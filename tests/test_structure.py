@@ -22,7 +22,7 @@ PKG = ROOT / "metricnet_data"
 # lowest first; a module may import from its own layer or any lower one, never a higher one
 LAYERS = [
     {"metricnet_data", "core", "config", "progress"},  # foundations: pure math, configuration, console
-    {"store", "ray_executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches), Ray plumbing
+    {"store", "executor"},  # format v1 on disk (layout, shards, builder, verify, feature caches); the executor
     {"sources", "sim", "models"},  # dataset readers, the simulator and synthesis, networks and their loading
     {"training"},  # datasets for training, the trainer, fine-tuning, feature-cache building
     {"evaluation", "report"},  # closed-loop evaluation and benchmarks, dataset and run reports
@@ -251,3 +251,11 @@ def test_the_untrusted_guard_sees_a_call():
     # guards the test above: the scan must see these calls, and not a mention in a docstring
     src = '"""torch.load(x)"""\nimport torch, yaml\nw = torch.load(p, weights_only=True)\ny = yaml.safe_load(t)\n'
     assert [n for _, n in _guarded_calls(ast.parse(src))] == ["torch.load", "yaml.safe_load"]
+
+
+def test_command_modules_are_thin():
+    """A command module parses options, calls one library function and prints its result: at most 150 lines
+    (the logic lives in the library, where a Python caller gets the same checks)."""
+    lines = {p.name: len(p.read_text().splitlines()) for p in sorted((PKG / "cli").glob("*.py"))}
+    long = {name: n for name, n in lines.items() if n > 150 and name != "train.py"}
+    assert not long, f"command modules over 150 lines: {long}; move their logic into the library"
