@@ -479,8 +479,15 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
             make_untrained_run(kind, runs[kind])
     ids = [e.episode_id for e in load_episodes(bench)][:1]
     rng = np.random.default_rng(0)
-    pool = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(8)]
-    goal = pool[-1]
+    goal = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+
+    def history(state):
+        """The context of the next step: the 3 newest frames of the last one and one new frame (as in the loop,
+        where the handles encode each distinct frame once)."""
+        h = state.setdefault("h", [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(4)])
+        h[:] = h[1:] + [rng.integers(0, 256, (size, size, 3), dtype=np.uint8)]
+        return list(h)
+
     cfg = LoopConfig(max_steps=loop_steps)
     out = []
 
@@ -497,11 +504,10 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
         if f"loop-{kind}" not in names:
             continue
         pol = make_policy(str(runs[kind]))
-        state = {"i": 0}
+        state: dict = {}
 
         def net(pol=pol, state=state):
-            state["i"] += 1  # one new frame a step, the 3 older ones and the goal already encoded (as in the loop)
-            ctx = [pool[(state["i"] + j) % 7] for j in range(4)]
+            ctx = history(state)
             return pol.sample(ctx, goal, cfg.num_samples, None, torch.Generator().manual_seed(0))
 
         out.append(Stage(f"loop-{kind}", "step", 1, 1, net,
@@ -515,11 +521,10 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
         pts = np.concatenate([rng.uniform(0.3, 4.0, (400, 1)), rng.uniform(-2, 2, (400, 1)),
                               rng.uniform(0.0, 1.0, (400, 1))], axis=1)
         cmap = mn.cost_map_from_points(pts, mcfg)
-        state = {"i": 0}
+        state: dict = {}
 
         def net(state=state):
-            state["i"] += 1
-            ctx = [pool[(state["i"] + j) % 7] for j in range(4)]
+            ctx = history(state)
             g = torch.Generator().manual_seed(0)
             first = pol.sample(ctx, goal, k, None, g)
             phi = float(np.median(sc.predict(ctx[-1], first)))
@@ -542,6 +547,9 @@ def main() -> None:
     ap.add_argument("--stages", default=",".join(ALL_STAGES), help="comma-separated: " + ",".join(ALL_STAGES))
     ap.add_argument("--variants", action="store_true",
                     help="also time the training steps with bf16 autocast, channels-last, without / with foreach EMA")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads of the training stages (default: torch's, one per core); 1 on a shared "
+                         "machine, where multi-threaded kernels stall on busy cores")
     ap.add_argument("--reps", type=int, default=None, help="timings per measurement (the best is kept)")
     ap.add_argument("--trajectories", type=int, default=None, help="fixture trajectories (128x96 frames)")
     ap.add_argument("--frames", type=int, default=None, help="frames per fixture trajectory")
@@ -566,6 +574,8 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=UserWarning, module="torch")
     work = a.workdir or Path(tempfile.mkdtemp(prefix="roofline-"))
     work.mkdir(parents=True, exist_ok=True)
+    if a.threads:
+        torch.set_num_threads(a.threads)
     n_all = torch.get_num_threads()
     try:
         peaks = {t: measure_peak(t, q, reps) for t in sorted({1, n_all})}
@@ -602,6 +612,7 @@ def main() -> None:
         reports = []
         for st in stages:
             with threads(st.threads):
+                st.net()  # warm: the loop stages' first call encodes the whole context and the goal
                 flops = count_flops(st.net) / st.per_call
                 t_call = best_time(st.net, reps)
                 t_item = t_call / st.per_call
