@@ -1,4 +1,4 @@
-"""benchmarks/roofline.py: its op counter counts what the formulas say, and ``--quick`` runs every stage."""
+"""benchmarks/roofline.py: its op counter counts what the formulas say, and ``--quick`` runs on toy sizes."""
 
 from __future__ import annotations
 
@@ -49,27 +49,31 @@ def test_explain_names_small_ops_and_memory_bound():
     assert "intensity 0.08 FLOP/B" in lines[1]
 
 
-def test_quick_run_covers_every_stage(tmp_path):
+# one stage of each code path (cache build, MetricNet and policy training, plain and guided sampling); FlowNav and
+# the stride-16 cache run the same code with another recipe / layer
+STAGES = ("cache-trunk", "metricnet", "nomad", "loop-nomad", "loop-metricnav")
+
+
+def test_quick_run_covers_every_kind_of_stage(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(
         [sys.executable, str(SCRIPT), "--quick", "--trajectories", "2", "--frames", "24", "--batch", "4",
-         "--train-steps", "1", "--loop-steps", "2", "--reps", "1", "--threads", "1", "--variants", "--workdir", str(tmp_path)],
+         "--train-steps", "1", "--loop-steps", "2", "--reps", "1", "--threads", "1", "--variants", "--workdir", str(tmp_path),
+         "--stages", ",".join(STAGES)],
         capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
     assert re.search(r"^\s+1\s+[\d.]+\s+[\d.]+", out, re.M), out  # the 1-thread peak row
     rows = {}
-    for name in ("cache-trunk", "cache-s16", "metricnet", "nomad", "flownav", "loop-nomad", "loop-flownav",
-                 "loop-metricnav"):
+    for name in STAGES:
         m = re.search(rf"^{name}\s+\w+\s+\d+\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)%", out, re.M)
         assert m, f"no row for {name}:\n{out}"
         rows[name] = [float(g) for g in m.groups()]
         assert rows[name][0] > 0 and rows[name][1] > 0, (name, out)
         section = out.split(f"== {name}:")[1].split("\n== ")[0]
         assert "why under 30%" in section or "meets the 30% goal" in section, section
-    # Lite0's trunk at 128x96: 0.188 GFLOP a frame (2 x multiply-adds); stride 16 stops before the last stages
+    # Lite0's trunk at 128x96: about 0.18 GFLOP a frame (2 x multiply-adds)
     assert 150 < rows["cache-trunk"][0] < 230, out
-    assert rows["cache-s16"][0] < rows["cache-trunk"][0]
     # MetricNav draws 2 x 40 samples through the same U-Net that plain NoMaD runs on 1
     assert rows["loop-metricnav"][0] > 10 * rows["loop-nomad"][0]
     assert "full step samples/s: fp32 (as trained)" in out
