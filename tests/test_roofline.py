@@ -58,8 +58,8 @@ def test_quick_run_covers_every_kind_of_stage(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(
         [sys.executable, str(SCRIPT), "--quick", "--trajectories", "2", "--frames", "24", "--batch", "4",
-         "--train-steps", "1", "--loop-steps", "2", "--reps", "1", "--threads", "1", "--variants", "--workdir", str(tmp_path),
-         "--stages", ",".join(STAGES)],
+         "--train-steps", "1", "--loop-steps", "2", "--reps", "1", "--threads", "1", "--variants",
+         "--workdir", str(tmp_path), "--stages", ",".join(STAGES)],
         capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
