@@ -57,24 +57,40 @@ class Renderer:
     """Renders RGB and range depth of ``scene`` from robot poses (x, y, yaw) with a ``Camera``."""
 
     def __init__(self, scene: Scene, *, antialias: bool = False, threads: int | None = None, ambient: float = 0.38,
-                 mip: str = "trilinear", texture_kernel: str = "auto"):
+                 mip: str = "trilinear", texture_kernel: str = "auto", ray_kernel: str = "auto"):
         """``mip``: how textured scenes pick texture detail, "trilinear" (two mip levels blended) or "nearest"
         (the nearest level, bilinear within it; faster). ``texture_kernel``: how textured hits are shaded,
         "numba" (the compiled kernel of ``texture_kernel.py``), "numpy" (the vectorised reference sampler, the
-        same bytes, slower) or "auto" (numba where it is importable and compiles, else numpy)."""
+        same bytes, slower) or "auto" (numba where it is importable and compiles, else numpy). ``ray_kernel``:
+        how rays are cast, "packet" (16 at a time, ``embree_packet.py``), "embreex" (one at a time through
+        embreex's ``run``; the same hits, slower) or "auto" (packets where they load, else embreex)."""
         if texture_kernel not in ("auto", "numba", "numpy"):
             raise ValueError(f"texture_kernel must be 'auto', 'numba' or 'numpy', got {texture_kernel!r}")
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
+        if ray_kernel not in ("auto", "packet", "embreex"):
+            raise ValueError(f"ray_kernel must be 'auto', 'packet' or 'embreex', got {ray_kernel!r}")
         self.scene = scene
         self.antialias = bool(antialias)
         self.threads = max(1, int(threads if threads else (os.cpu_count() or 1)))
         self.origin = np.floor(scene.bounds.mean(axis=0))  # float32 precision around the scene centre
-        self._embree = rtcore_scene.EmbreeScene()
-        self._mesh = TriangleMesh(scene=self._embree,
-                                  vertices=(scene.vertices - self.origin).astype(np.float32),
-                                  indices=np.ascontiguousarray(scene.faces, dtype=np.int32))
+        verts = (scene.vertices - self.origin).astype(np.float32)
+        faces = np.ascontiguousarray(scene.faces, dtype=np.int32)
+        self._packets = None
+        self._embree = None
+        if ray_kernel != "embreex":
+            from .embree_packet import PacketScene, available
+
+            ok, why = available()
+            if ok:
+                self._packets = PacketScene(verts, faces)
+            elif ray_kernel == "packet":
+                raise RuntimeError(f"ray_kernel='packet' but packet casting is unavailable ({why})")
+        if self._packets is None:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            self._embree = rtcore_scene.EmbreeScene()
+            self._mesh = TriangleMesh(scene=self._embree, vertices=verts, indices=faces)
+        self.ray_kernel = "packet" if self._packets is not None else "embreex"
         self.lut = shade_faces(scene, ambient)
         self.lum = self.lut.sum(axis=1, dtype=np.int16)  # brightness per face (edge detection)
         self.sampler = TextureSampler(scene, mip=mip) if scene.textured else None
@@ -91,6 +107,17 @@ class Renderer:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+
+    def _intersect(self, origins: np.ndarray, directions: np.ndarray, per_origin: int = 1) -> dict:
+        """Closest hits of float32 rays ``directions`` (N, 3) from ``origins[i // per_origin]`` (scene frame):
+        primID (-1 = miss), tfar (1e37 = miss), u, v, Ng, by packets or embreex (the same values)."""
+        if self._packets is not None:
+            return self._packets.intersect(origins, directions, per_origin)
+        o = np.asarray(origins, dtype=np.float32)
+        if per_origin > 1:
+            o = np.repeat(o, per_origin, axis=0)[:len(directions)]
+        return self._embree.run(np.ascontiguousarray(o), np.ascontiguousarray(directions, dtype=np.float32),
+                                output=1)
 
     def __del__(self):
         try:
@@ -189,7 +216,7 @@ class Renderer:
         """World-frame rays (N, 3) -> (face index or -1, range in metres; inf for a miss). Directions must be unit."""
         o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64) - self.origin, dtype=np.float32)
         d = np.ascontiguousarray(directions, dtype=np.float32)
-        res = self._embree.run(o, d, output=1)
+        res = self._intersect(o, d)
         prim = np.asarray(res["primID"], dtype=np.int64)
         dist = np.where(prim >= 0, np.asarray(res["tfar"], dtype=np.float64), np.inf)
         return prim, dist
@@ -236,9 +263,7 @@ class Renderer:
         rt[:, 0, 0], rt[:, 0, 1], rt[:, 1, 0], rt[:, 1, 1], rt[:, 2, 2] = c, s, -s, c, 1.0
         d_all = np.matmul(dirs[None], rt)
         org = np.stack([poses[f0:f1, 0], poses[f0:f1, 1], fz[f0:f1] + camera.height_m], 1) - self.origin
-        o_all = np.empty((k, P, 3), np.float32)
-        o_all[:] = org.astype(np.float32)[:, None, :]
-        res = self._embree.run(o_all.reshape(-1, 3), d_all.reshape(-1, 3), output=1)
+        res = self._intersect(org.astype(np.float32), d_all.reshape(-1, 3), per_origin=P)
         prim = np.asarray(res["primID"]).reshape(k, P)
         tfar = np.asarray(res["tfar"], dtype=np.float32).reshape(k, P)
         if P == rgb.shape[1]:
@@ -298,15 +323,15 @@ class Renderer:
             if b > a:
                 d[a:b] = d[a:b] @ rt[j]
         ns = d.shape[1]
-        o = np.repeat(org.astype(np.float32)[fr], ns, axis=0)
+        o = org.astype(np.float32)[fr]
         flat = rgb[f0:f1]
         if self.sampler is None:
-            p = np.asarray(self._embree.run(o, d.reshape(-1, 3), output=0)).reshape(-1, ns)
+            p = np.asarray(self._intersect(o, d.reshape(-1, 3), per_origin=ns)["primID"]).reshape(-1, ns)
             p = np.where(ok[pix], p, -1)
             col = self.lut[p].sum(axis=1, dtype=np.uint16) + flat[fr, pix]
         else:
             d = d.reshape(-1, 3)
-            res = self._embree.run(o, d, output=1)
+            res = self._intersect(o, d, per_origin=ns)
             res["primID"] = np.where(ok[pix].reshape(-1), np.asarray(res["primID"]), -1)
             pa = np.repeat(self._pixel_angles(camera)[pix], ns)
             sub = np.empty((len(d), 3), np.uint8)
