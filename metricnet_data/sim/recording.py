@@ -9,6 +9,9 @@ frames, depth, camera, scene and episode attributes.
 from __future__ import annotations
 
 import hashlib
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +57,24 @@ def encode_depth(depth: np.ndarray, kind: str) -> np.ndarray | None:
     raise ValueError(f"depth.store must be float16, uint16_mm or none, got {kind!r}")
 
 
+_ENCODER: list = []
+_ENCODER_LOCK = threading.Lock()
+
+
+def _encoder() -> ThreadPoolExecutor:
+    """The process's frame-encoding thread (one: encoding is a small share of a frame's cost; in a forked
+    worker a new one is started, threads do not survive the fork)."""
+    with _ENCODER_LOCK:
+        if not _ENCODER or _ENCODER[0][0] != os.getpid():
+            _ENCODER[:] = [(os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="frame-encoder"))]
+        return _ENCODER[0][1]
+
+
+def _encode_batch(rgb: np.ndarray, depth: np.ndarray, quality: int, depth_kind) -> tuple[list[bytes], np.ndarray | None]:
+    """JPEGs of a rendered batch (N, H, W, 3) and its depth (N, H, W) encoded as ``depth.store`` says."""
+    return [encode_jpeg(im, quality) for im in rgb], encode_depth(depth, depth_kind)
+
+
 def camera_for(rng, cfg) -> Camera:
     w, h = cfg["image_size"]
     return sample_camera(rng, cfg.get("camera"), width=w, height=h)
@@ -69,15 +90,21 @@ def trajectory_record(source, cfg, k, camera, ep, renderer, spec, *, backend, gr
     speed = float(cfg.get("speed_mps", 0.5))
     batch = int(cfg.get("render", {}).get("batch", 64))
     poses = np.c_[ep.position, ep.yaw]
-    images, depths = [], []
+    encode_depth(np.zeros(0, np.float32), depth_kind)  # an unknown depth.store fails before any rendering
+    # batch i is encoded (JPEG, depth) on the encoder thread while batch i + 1 renders; cv2 and numpy release
+    # the GIL, so the cores never wait on encoding
+    pending = []
     for i in range(0, len(poses), batch):
         rgb, dep = renderer.render_batch(poses[i : i + batch], camera, floor_z=ep.floor_z[i : i + batch])
-        images.extend(encode_jpeg(im, quality) for im in rgb)
-        depths.append(dep)
+        pending.append(_encoder().submit(_encode_batch, rgb, dep, quality, depth_kind))
+    images, depths = [], []
+    for f in pending:
+        jpegs, d = f.result()
+        images.extend(jpegs)
+        depths.append(d)
     extras = {}
-    d = encode_depth(np.concatenate(depths), depth_kind)
-    if d is not None:
-        extras["depth"] = d
+    if depth_kind not in ("none", None, False):
+        extras["depth"] = np.concatenate(depths)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ep.position, axis=0), axis=1))])
     attrs = {
         "scene": spec,

@@ -204,7 +204,56 @@ def read_scene(source, cfg: dict):
         yield from read_scene_habitat(source, cfg)
         return
     ctx = _open_scene(source, cfg)
-    yield from _trajectories(source, cfg, ctx, backend="embree")
+    yield from one_ahead(_trajectories(source, cfg, ctx, backend="embree"))
+
+
+def one_ahead(items):
+    """The items of the iterator ``items`` in order, each produced on a background thread while the caller
+    consumes the one before: the next trajectory renders while the store writes this one (HDF5, compression,
+    checks), so the cores do not wait on the writer. The iterator's exceptions are raised here, in order; when
+    the caller stops early, the thread stops after the item it is producing."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=1)
+    stop = threading.Event()
+    done = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce():
+        try:
+            for item in items:
+                if not put((True, item)):
+                    return
+            put((True, done))
+        except BaseException as e:  # handed to the consumer, raised there
+            put((False, e))
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
+
+    t = threading.Thread(target=produce, name="synth-ahead", daemon=True)
+    t.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        t.join()
 
 
 def _trajectories(source, cfg, ctx, backend: str):
