@@ -90,3 +90,57 @@ def test_cast_reports_misses():
     prim, dist = r.cast(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 10.0]]), np.array([[1.0, 0, 0], [0, 0, 1.0]]))
     assert prim[0] >= 0 and dist[0] == pytest.approx(3.0, abs=1e-5)
     assert prim[1] == -1 and np.isinf(dist[1])
+
+
+def _packets_or_skip():
+    from metricnet_data.sim.embree_packet import available
+
+    ok, why = available()
+    if not ok:
+        pytest.skip(f"packet ray casting unavailable: {why}")
+
+
+@pytest.mark.parametrize("textured", [False, True], ids=["flat", "textured"])
+def test_packet_rays_give_embreex_frames(textured):
+    """16-wide packets and embreex's one-ray run: the same hits, so the same frames and depth, bit for bit."""
+    _packets_or_skip()
+    from sim_textured import textured_room
+
+    scene = textured_room() if textured else box_room(A, B, C)
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.3, 1.0], [-1.5, -0.2, -2.0], [0.5, 0.5, 3.0], [2.2, -0.5, 0.7]])
+    cams = [Camera.fisheye_180(40, 36, height_m=0.5), Camera.pinhole_fov(37, 29, 90.0, height_m=0.8, pitch=0.3)]
+    for aa in (False, True):
+        fast = Renderer(scene, threads=2, antialias=aa, ray_kernel="packet")
+        ref = Renderer(scene, threads=2, antialias=aa, ray_kernel="embreex")
+        assert (fast.ray_kernel, ref.ray_kernel) == ("packet", "embreex")
+        for cam in cams:
+            (a, da), (b, db) = fast.render_batch(poses, cam, floor_z=0.1), ref.render_batch(poses, cam, floor_z=0.1)
+            assert a.tobytes() == b.tobytes() and da.tobytes() == db.tobytes()
+    # every field of every hit, for ray counts that are not a multiple of the packet width
+    rng = np.random.default_rng(0)
+    for n in (1, 15, 16, 17, 333):
+        d = rng.normal(size=(n, 3)).astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        o = rng.uniform(-0.5, 0.5, (n, 3)).astype(np.float32) + np.float32(1.0)
+        o[::7, 2] = 50.0  # above the room, looking up or down: some miss
+        h, g = fast._intersect(o, d), ref._intersect(o, d)
+        hit = g["primID"] >= 0
+        assert np.array_equal(h["primID"], g["primID"]) and np.array_equal(h["tfar"], g["tfar"])
+        for key in ("u", "v", "Ng"):
+            assert np.array_equal(h[key][hit], g[key][hit])
+        assert (~hit).any() or n < 7
+    # one origin for several rays (how frames and anti-aliasing sub-rays are cast)
+    o3 = rng.uniform(-0.5, 0.5, (4, 3)).astype(np.float32)
+    d3 = rng.normal(size=(12, 3)).astype(np.float32)
+    d3 /= np.linalg.norm(d3, axis=1, keepdims=True)
+    assert np.array_equal(fast._intersect(o3, d3, per_origin=3)["tfar"],
+                          ref._intersect(np.repeat(o3, 3, axis=0), d3)["tfar"])
+
+
+def test_ray_kernel_is_checked():
+    with pytest.raises(ValueError, match="ray_kernel"):
+        Renderer(box_room(), ray_kernel="gpu")
+    r = Renderer(box_room(), ray_kernel="embreex")
+    assert r.ray_kernel == "embreex"
+    prim, dist = r.cast(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 10.0]]), np.array([[1.0, 0, 0], [0, 0, 1.0]]))
+    assert prim[0] >= 0 and dist[0] == pytest.approx(3.0, abs=1e-5) and prim[1] == -1 and np.isinf(dist[1])

@@ -234,3 +234,40 @@ def test_generator_is_chosen_by_name_and_recorded(tmp_path):
     assert r.exit_code == 2 and "rooms-v9" in r.output
     r = runner.invoke(app, [*base, "--set", "procedural.texture_px=99999", "--out", str(tmp_path / "y")])
     assert r.exit_code == 2 and "texture_px" in r.output
+
+
+def test_one_ahead_keeps_order_errors_and_stops_early():
+    import threading
+
+    from metricnet_data.sim.synth import one_ahead
+
+    assert list(one_ahead(iter(range(7)))) == list(range(7))
+    assert list(one_ahead(iter([]))) == []
+
+    def failing():
+        yield 1
+        yield 2
+        raise ValueError("third")
+
+    seen = []
+    with pytest.raises(ValueError, match="third"):
+        for x in one_ahead(failing()):
+            seen.append(x)
+    assert seen == [1, 2]  # the items before the error arrive first
+    made, closed = [], threading.Event()
+
+    def endless():
+        try:
+            k = 0
+            while True:
+                made.append(k)
+                yield k
+                k += 1
+        finally:
+            closed.set()
+
+    g = one_ahead(endless())
+    assert [next(g), next(g)] == [0, 1]
+    g.close()  # the caller stops: the producer thread ends and closes the source
+    assert closed.is_set() and len(made) <= 4
+    assert not any(t.name == "synth-ahead" for t in threading.enumerate())
