@@ -11,12 +11,17 @@ ratio (stable on a shared machine), with the compiled (numba) shading kernel and
 sampler; and the start-up cost of the compiled kernel in a new process (compiling, then loading the cache). ``--large``: peak RSS of a 1.26 M-triangle scene with four 2048^2 textures
 written to .glb, loaded and rendered.
 
+Ray casting: frames/s with rays cast 16 at a time (Embree's packet traversal, ``sim/embree_packet.py``) against
+one ray at a time (embreex's ``run``), the same frames, on the untextured (rooms-v1) and the textured (rooms-v2)
+scene of seed 3, and the share of one thread's CPU time spent in the cast.
+
 Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled cameras, JPEG, depth, HDF5 shards,
 segments, manifest) of a few trajectories in one scene, as trajectories/minute and frames/s, and its ratio to
-bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores).
+bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores), wall-clock
+and per CPU-second. ``--pipeline-only``: that comparison alone.
 
     python benchmarks/synth.py [--frames 200] [--trajectories 20] [--size 224] [--workdir DIR]
-                               [--textured-only] [--large]
+                               [--textured-only] [--large] [--pipeline-only]
 
 It prints numbers; it asserts nothing.
 """
@@ -240,6 +245,52 @@ def bare_render(frames: int, sizes, cores: int, seed: int = 3):
     return results, scene, grid
 
 
+def ray_kernels(scene, grid, frames: int, cores: int, size: int = 224):
+    """frames/s with rays cast 16 at a time (Embree packets) against one at a time (embreex's run), the same
+    frames; and the share of a frame's CPU time spent in the cast itself."""
+    import cProfile
+    import pstats
+
+    from metricnet_data.sim.camera import Camera
+    from metricnet_data.sim.embree_packet import available
+    from metricnet_data.sim.render import Renderer
+
+    ok, why = available()
+    if not ok:
+        print(f"\npacket casting unavailable ({why})")
+        return
+    poses = _poses(grid, frames)
+    cams = {"pinhole90": Camera.pinhole_fov(size, size, 90.0, height_m=0.5),
+            "fisheye180": Camera.fisheye_180(size, size, height_m=0.5)}
+    print(f"\nray casting {size}x{size}, {scene.name or 'scene'} ({'textured' if scene.textured else 'untextured'}): "
+          f"packets of 16 vs embreex one ray at a time; frames/s wall-clock (per CPU-second), ratio, cast share "
+          f"of one thread's CPU time")
+    print(f"{'camera':>10} {'aa':>3} {'threads':>7} {'embreex':>15} {'packet':>15} {'ratio':>6} {'(CPU-s)':>7} "
+          f"{'cast share':>10}")
+    for aa in (False, True):
+        for threads in sorted({1, cores}):
+            for name, cam in cams.items():
+                rates = {}
+                for kern in ("embreex", "packet"):
+                    r = Renderer(scene, threads=threads, antialias=aa, ray_kernel=kern)
+                    rates[kern] = _rate(r, poses, cam, repeat=2)
+                    if kern == "packet" and threads == 1:
+                        pr = cProfile.Profile(timer=time.process_time)
+                        pr.enable()
+                        r.render_batch(poses, cam)
+                        pr.disable()
+                        st = pstats.Stats(pr).stats
+                        total = sum(v[2] for v in st.values())
+                        cast = sum(v[2] for k, v in st.items() if k[2] == "intersect16")
+                        share = f"{cast / max(total, 1e-9):10.2f}"
+                    elif threads != 1:
+                        share = f"{'':>10}"
+                    r.close()
+                (w0, c0), (w1, c1) = rates["embreex"], rates["packet"]
+                print(f"{name:>10} {'on' if aa else 'off':>3} {threads:>7} {w0:7.1f} ({c0:5.1f}) {w1:7.1f} ({c1:5.1f}) "
+                      f"{w1 / w0:6.2f} {c1 / c0:7.2f} {share}")
+
+
 def sampled_camera_render(scene, grid, size, frames, cores):
     """Bare rendering with the pipeline's settings: sampled double-sphere cameras, anti-aliasing on."""
     from metricnet_data.sim.camera import sample_camera
@@ -248,9 +299,9 @@ def sampled_camera_render(scene, grid, size, frames, cores):
     poses = _poses(grid, frames, seed=1)
     r = Renderer(scene, threads=cores, antialias=True)
     rng = np.random.default_rng(0)
-    rates = [_rate(r, poses, sample_camera(rng, None, size, size))[0] for _ in range(3)]
+    rates = np.array([_rate(r, poses, sample_camera(rng, None, size, size)) for _ in range(3)])
     r.close()
-    return float(np.median(rates))
+    return float(np.median(rates[:, 0])), float(np.median(rates[:, 1]))
 
 
 def pipeline(workdir: Path, trajectories: int, size: int, workers: int):
@@ -265,6 +316,35 @@ def pipeline(workdir: Path, trajectories: int, size: int, workers: int):
     return wall, frames, res.exit_code
 
 
+def generate_scene_v1(seed: int):
+    """The untextured (lit, flat-shaded) procedural scene of ``seed``: rooms-v1."""
+    from metricnet_data.sim.scenes import generate_scene
+
+    return generate_scene(seed, generator="rooms-v1")
+
+
+def build_navgrids_first(scene):
+    from metricnet_data.sim.navgrid import build_navgrids
+
+    return build_navgrids(scene)[0]
+
+
+def pipeline_vs_bare(scene, grid, work: Path, args, cores: int) -> None:
+    """The pipeline's frames/s and its ratio to bare rendering with the same settings, wall-clock and per
+    CPU-second (the CPU time of this process and its children)."""
+    ref, ref_cpu = sampled_camera_render(scene, grid, args.size, args.frames, cores)
+    c0 = time.process_time()
+    wall, frames, code = pipeline(work, args.trajectories, args.size, 1)
+    cpu = time.process_time() - c0
+    fps = frames / wall
+    print(f"\npipeline ({args.trajectories} trajectories, {frames} frames at {args.size}x{args.size}, "
+          f"0.10 m spacing, sampled double-sphere cameras, AA on, exit {code}): {wall:.1f} s, "
+          f"{args.trajectories / wall * 60:.1f} trajectories/min, {fps:.1f} frames/s ({frames / cpu:.1f} per CPU-s)")
+    print(f"bare rendering with the same settings: {ref:.1f} frames/s ({ref_cpu:.1f} per CPU-s) -> pipeline at {100 * fps / ref:.0f}% of bare rendering wall-clock, "
+          f"{100 * frames / cpu / ref_cpu:.0f}% per CPU-second (includes scene generation, navigable grid, "
+          f"planning, JPEG, depth, shards, index)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200, help="frames per measurement at 224 (x5 at 96)")
@@ -274,6 +354,8 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true")
     ap.add_argument("--textured-only", action="store_true", help="only the textured-vs-untextured table")
     ap.add_argument("--large", action="store_true", help="also the peak memory of a 1.3 M-triangle textured scene")
+    ap.add_argument("--pipeline-only", action="store_true",
+                    help="only the pipeline and bare rendering with the pipeline's settings")
     args = ap.parse_args()
     cores = os.cpu_count() or 1
     work = args.workdir or Path(tempfile.mkdtemp(prefix="synth-bench-"))
@@ -288,7 +370,18 @@ def main() -> None:
             if args.large:
                 large_scene(args.frames, cores, work)
             return
+        if args.pipeline_only:
+            from metricnet_data.sim.navgrid import build_navgrids
+            from metricnet_data.sim.scenes import generate_scene
+
+            scene = generate_scene(3)
+            grid = build_navgrids(scene)[0]
+            pipeline_vs_bare(scene, grid, work, args, cores)
+            return
         results, scene, grid = bare_render(args.frames, (224, 96), cores)
+        flat = generate_scene_v1(3)
+        ray_kernels(flat, build_navgrids_first(flat), args.frames, cores)
+        ray_kernels(scene, grid, args.frames, cores)
         kernel_startup()
         textured_render(scene, grid, args.frames, cores)
         if args.large:
@@ -298,14 +391,7 @@ def main() -> None:
             f, p = results[(size, "fisheye180", False, cores)], results[(size, "pinhole90", False, cores)]
             print(f"{size}x{size} all cores, no AA: fisheye {f:.0f} frames/s, pinhole {p:.0f} frames/s, "
                   f"fisheye/pinhole time ratio {p / f:.2f}")
-        ref = sampled_camera_render(scene, grid, args.size, args.frames, cores)
-        wall, frames, code = pipeline(work, args.trajectories, args.size, 1)
-        fps = frames / wall
-        print(f"\npipeline ({args.trajectories} trajectories, {frames} frames at {args.size}x{args.size}, "
-              f"0.10 m spacing, sampled double-sphere cameras, AA on, exit {code}): {wall:.1f} s, "
-              f"{args.trajectories / wall * 60:.1f} trajectories/min, {fps:.1f} frames/s")
-        print(f"bare rendering with the same settings: {ref:.1f} frames/s -> pipeline at {100 * fps / ref:.0f}% "
-              f"of bare rendering (includes scene generation, navigable grid, planning, JPEG, depth, shards, index)")
+        pipeline_vs_bare(scene, grid, work, args, cores)
     finally:
         if not args.keep and args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -1,7 +1,9 @@
-"""CPU ray-casting renderer (trimesh's embreex binding): one ray per pixel, exact for every camera model.
+"""CPU ray-casting renderer (Embree, as shipped with embreex): one ray per pixel, exact for every camera model.
 
 ``Renderer(scene).render_batch(poses, camera)`` renders many robot poses in one call; rays of several frames go to
-Embree together, and frames are spread over threads (Embree releases the GIL). Colours are the scene's face
+Embree together, and frames are spread over threads (Embree releases the GIL). Rays are cast 16 at a time
+through Embree's packet traversal (``embree_packet.py``, a compiled loop) where it loads, else one at a time
+through embreex's ``run``: the same hits either way (``ray_kernel`` selects). Colours are the scene's face
 colours lit by two fixed directional lights plus ambient (precomputed per face, so shading is one table lookup).
 Depth is *range* along each ray in metres (see ``camera.py``); 0 where there is no measurement.
 
