@@ -24,7 +24,7 @@ from ..core.trajectory import SourceError, Trajectory
 from ..store.builder import Source
 from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
 from .discovery import check_refused, discover, safe_id
-from .jpeg import is_complete, jpeg_size
+from .jpeg import FrameError, is_complete, jpeg_size
 from .motion import clean, traj_suffix
 
 TRAJ_DATA = "traj_data.pkl"
@@ -257,9 +257,10 @@ def _frames(folder: str, root: str, key: str, a: int, b: int, cfg: dict, size=No
         raw = _frame(Path(folder), Path(root), i, key)
         if size is not None and jpeg_size(raw) != size:
             odd.append(i)
-        out = policy.from_jpeg(raw)
-        if out is None:
-            raise SourceError(key, f"frame {i}.jpg does not decode as an image (corrupt)")
+        try:
+            out = policy.from_jpeg(raw)
+        except FrameError as e:
+            raise SourceError(key, f"frame {i}.jpg does not decode as an image (corrupt): {e}") from None
         yield out
     if odd and attrs is not None:
         attrs["mixed_frame_sizes"] = len(odd)

@@ -7,7 +7,7 @@ import struct
 
 import numpy as np
 
-from ..core.jpeg import decode, decodes, jpeg_size, quiet_stderr  # noqa: F401 (shared with the store; re-exported)
+from ..core.jpeg import decode, decodes, jpeg_size, quiet_stderr, structure_problem  # noqa: F401 (shared with the store)
 
 SOI = b"\xff\xd8"
 EOI = b"\xff\xd9"
@@ -71,6 +71,10 @@ def parse_aspect(spec) -> float | None:
     return value
 
 
+class FrameError(ValueError):
+    """A frame the policy cannot take; the text says why (the reader adds the file and the frame)."""
+
+
 class FramePolicy:
     """What happens to each frame: copied as is, or (crop/resize set) decoded once, transformed, encoded once."""
 
@@ -80,8 +84,10 @@ class FramePolicy:
         size = cfg.get("resize")
         self.size = (int(size[0]), int(size[1])) if size else None  # (width, height)
         self.quality = int(cfg.get("quality", 95))
-        # byte-copied frames are decode-checked too (at 1/8 scale), so a frame `verify` would fail never gets in
-        self.decode_check = bool(cfg.get("decode_check", True))
+        # byte-copied frames get the structural check (core.jpeg.structure_problem: whatever libjpeg would refuse,
+        # found at copy speed), so a frame `verify` would fail never gets in; decode_check adds a decode at 1/8
+        # scale (the check `verify` makes), about 20 times the cost
+        self.decode_check = bool(cfg.get("decode_check", False))
         if not 1 <= self.quality <= 100:
             raise ValueError(f"images.quality must be in 1..100 (got {self.quality})")
 
@@ -108,14 +114,20 @@ class FramePolicy:
             raise ValueError("OpenCV could not encode the frame as JPEG")
         return buf.tobytes()
 
-    def from_jpeg(self, b: bytes) -> bytes | None:
-        """A JPEG frame after the policy: the same bytes when copying (after checking they decode, as ``verify``
-        will); None when it does not decode."""
+    def from_jpeg(self, b: bytes) -> bytes:
+        """A JPEG frame after the policy: the same bytes when copying (after the structural check, and with
+        ``decode_check`` a decode at 1/8 scale); decoded, transformed and encoded otherwise. Raises
+        :class:`FrameError` saying why when the frame would not decode."""
         if self.copies:
-            return b if not self.decode_check or decodes(b) else None
+            why = structure_problem(b)
+            if why is not None:
+                raise FrameError(why)
+            if self.decode_check and not decodes(b):
+                raise FrameError("libjpeg refuses to decode it")
+            return b
         img = decode(b)
         if img is None:
-            return None
+            raise FrameError(structure_problem(b) or "libjpeg refuses to decode it")
         return self.encode(img)
 
     def output_size(self, width: int, height: int) -> tuple[int, int]:

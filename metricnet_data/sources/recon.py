@@ -13,7 +13,7 @@ from ..core.trajectory import SourceError, Trajectory
 from ..store.builder import Source
 from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
 from .discovery import check_refused, discover, safe_id
-from .jpeg import jpeg_size, strip_padding
+from .jpeg import FrameError, jpeg_size, strip_padding
 from .motion import clean, traj_suffix
 
 DEFAULT_KEYS = {"image": "images/rgb_left", "position": "jackal/position", "yaw": "jackal/yaw"}
@@ -74,9 +74,10 @@ def _frames(path: str, source: str, key: str, a: int, b: int, policy) -> Iterato
         ds = f[key]
         for c in range(a, b, _CHUNK):
             for j, row in enumerate(_read_rows(ds, c, min(b, c + _CHUNK))):
-                out = policy.from_jpeg(_frame_bytes(row, c + j, key, source))
-                if out is None:
-                    raise SourceError(source, f"frame {c + j} of {key} does not decode as an image")
+                try:
+                    out = policy.from_jpeg(_frame_bytes(row, c + j, key, source))
+                except FrameError as e:
+                    raise SourceError(source, f"frame {c + j} of {key} does not decode as an image: {e}") from None
                 yield out
 
 

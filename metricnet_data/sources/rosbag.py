@@ -24,7 +24,7 @@ from ..core.trajectory import SourceError, Trajectory
 from ..store.builder import Source
 from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
 from .discovery import check_refused, discover, safe_id
-from .jpeg import SOI, is_complete
+from .jpeg import SOI, FrameError, is_complete
 from .motion import MotionConfig, clean, traj_suffix
 # bag access (bag_io.py) and the index-pass planning (bag_plan.py); re-exported here, where tests import them
 from .bag_io import (  # noqa: F401
@@ -67,10 +67,10 @@ def to_jpeg(msg, msgtype: str, policy, where: str, key: str) -> bytes:
         if data.startswith(SOI) or "jpeg" in fmt or "jpg" in fmt:
             if not is_complete(data):
                 raise SourceError(key, f"{where}: compressed image is not a complete JPEG (corrupt or truncated)")
-            out = policy.from_jpeg(data)
-            if out is None:
-                raise SourceError(key, f"{where}: JPEG does not decode")
-            return out
+            try:
+                return policy.from_jpeg(data)
+            except FrameError as e:
+                raise SourceError(key, f"{where}: JPEG does not decode: {e}") from None
         from .jpeg import decode
 
         img = decode(data)

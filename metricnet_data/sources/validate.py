@@ -98,7 +98,7 @@ def validate_ingest_config(cfg: dict) -> None:
                                  and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in size)):
         raise ValueError(f"images.resize must be null or [width, height] in positive pixels (got {size!r})")
     _number(cfg, "images.quality", 1, integer=True)
-    if not isinstance(images.get("decode_check", True), bool):
+    if not isinstance(images.get("decode_check", False), bool):
         raise ValueError(f"images.decode_check must be true or false (got {images['decode_check']!r})")
     FramePolicy(images)  # quality range
     motion = cfg.get("motion") or {}
