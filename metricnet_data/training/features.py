@@ -99,11 +99,11 @@ def _encode_shard(root, encoder, out, layout, reader, sh, advance=None) -> int:
     poses = read_poses(layout.shards_dir / name, name)
     feats, index, row = [], {}, 0
     for tp in poses:
-        for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)):
+        for t, data in enumerate(reader.jpegs(name, tp.traj_id, range(tp.num_frames))):
             try:
                 feats.append(encoder.encode_jpeg(data).numpy())
             except ValueError as e:
-                raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}: {e}; run "
+                raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}, frame {t}: {e}; run "
                                    f"`metricnet-data verify {root}`") from e
             if advance is not None:
                 advance()
