@@ -8,11 +8,15 @@ Inputs are generated on the fly in the real formats (RECON-layout HDF5, ROS1 bag
 with 640x480 JPEG frames (~83 kB each). Prints, for each way, the best wall time of N runs, frames/s, MB/s of
 input, CPU seconds (process + workers + threads) and frames per CPU second, the speed-ups against the naive way
 (OpenCV, a generous baseline; and PIL, as the community's scripts do it), worker scaling, and the peak RSS
-(VmHWM) of a fresh process converting one bag 1x and 10x as long. Two diagnostic rows show where our time goes:
-fsync off, and fsync plus the store's sha256 of every source and shard off. Asserts nothing.
+(VmHWM) of a fresh process converting one bag 1x and 10x as long. Diagnostic rows show where our time goes:
+fsync off; fsync plus the store's sha256 of every source and shard off; and, on the same files, each copied frame
+decoded at 1/8 scale (``images.decode_check=true``) instead of only the structural check ingest makes by default.
+Compressed bags (bz2 and lz4 chunks) are converted with rosbags' decompression bounded, as ingest always reads
+them, and unbounded, to show what the bound costs. Asserts nothing.
 
     python benchmarks/ingest.py                 # full run (a few minutes on 2 cores)
     python benchmarks/ingest.py --quick         # smaller inputs
+    python benchmarks/ingest.py --only recon    # one section: recon, bags, compressed or memory
 """
 
 from __future__ import annotations
@@ -71,8 +75,10 @@ def make_recon(folder: Path, files: int, frames: int) -> int:
     return total
 
 
-def make_bag(path: Path, seconds: float, image_hz: float = 20.0, odom_hz: float = 50.0, seed: int = 0) -> int:
-    """A SCAND-like ROS1 bag: CompressedImage on /image_raw/compressed, Odometry on /odom, /cmd on the side."""
+def make_bag(path: Path, seconds: float, image_hz: float = 20.0, odom_hz: float = 50.0, seed: int = 0,
+             compression: str | None = None) -> int:
+    """A SCAND-like ROS1 bag: CompressedImage on /image_raw/compressed, Odometry on /odom, /cmd on the side;
+    ``compression`` "bz2" or "lz4" compresses its chunks."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -94,7 +100,10 @@ def make_bag(path: Path, seconds: float, image_hz: float = 20.0, odom_hz: float 
     events += [(int(T0 + k * 0.1 * NS) + 7000, 2, k) for k in range(int(seconds * 10))]
     events.sort()
     v3 = T["geometry_msgs/msg/Vector3"]
-    with Writer(path) as w:
+    w = Writer(path)
+    if compression:
+        w.set_compression({"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}[compression])
+    with w:
         ci = w.add_connection("/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=st)
         co = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=st)
         cc = w.add_connection("/cmd", "geometry_msgs/msg/Twist", typestore=st)
@@ -193,10 +202,10 @@ def naive_bag(src: Path, out: Path, lib: str = "cv2", rate: float = 4.0) -> int:
 # ------------------------------------------------------------------------------------------------ ours
 
 
-def ours(kind: str, src: Path, out: Path, workers: int) -> int:
+def ours(kind: str, src: Path, out: Path, workers: int, overrides: dict | None = None) -> int:
     from metricnet_data.sources.ingest import ingest
 
-    res = ingest(kind, src, out, workers=workers, force=True)
+    res = ingest(kind, src, out, workers=workers, force=True, overrides=overrides)
     assert res.exit_code == 0, res.build.rejected
     return int(res.build.manifest["totals"]["frames"])
 
@@ -222,6 +231,30 @@ def ours_compute_only(kind: str, src: Path, out: Path, workers: int) -> int:
         return ours(kind, src, out, workers)
     finally:
         units.file_digest, os.fsync = real_digest, real_fsync
+
+
+def ours_decode_check(kind: str, src: Path, out: Path, workers: int) -> int:
+    """Ours with every copied frame also decoded at 1/8 scale (``images.decode_check=true``)."""
+    return ours(kind, src, out, workers, {"images": {"decode_check": True}})
+
+
+_ROSBAGS_DECOMPRESSORS: dict = {}
+
+
+def ours_unbounded(kind: str, src: Path, out: Path, workers: int) -> int:
+    """Diagnostic: ours with rosbags' own chunk decompression (no bound on what a chunk inflates to)."""
+    import rosbags.rosbag1.reader as r1
+
+    from metricnet_data.sources import bag_io
+
+    real_bound, bounded = bag_io.bound_rosbags_decompression, dict(r1.decompressors)
+    bag_io.bound_rosbags_decompression = lambda: None
+    r1.decompressors.update(_ROSBAGS_DECOMPRESSORS)
+    try:
+        return ours(kind, src, out, workers)
+    finally:
+        bag_io.bound_rosbags_decompression = real_bound
+        r1.decompressors.update(bounded)
 
 
 def timed(fn, *a, repeat: int = 3) -> tuple[float, float, int]:
@@ -290,6 +323,8 @@ def compare(kind: str, src: Path, work: Path, naive_fn, repeat: int) -> list:
                                                               repeat=repeat))
     rows.append(("ours --workers 1, no fsync/sha256",) + timed(ours_compute_only, kind, src, work / f"{kind}_co", 1,
                                                              repeat=repeat))
+    rows.append(("ours --workers 1, decode check on",) + timed(ours_decode_check, kind, src, work / f"{kind}_dc", 1,
+                                                             repeat=repeat))
     return rows
 
 
@@ -302,6 +337,11 @@ def scaling(r: dict) -> None:
     for tag in ("", ", fsync off"):
         a, b = r[f"ours --workers 1{tag}"], r[f"ours --workers 2{tag}"]
         print(f"  workers 2 / workers 1{tag}: x{b['frames_per_s'] / a['frames_per_s']:.2f} wall")
+    o, d = r["ours --workers 1"], r["ours --workers 1, decode check on"]
+    print(f"  structural check (default) / decode check, workers 1, same files: x{o['frames_per_s'] / d['frames_per_s']:.2f} "
+          f"wall, x{o['frames_per_cpu_s'] / d['frames_per_cpu_s']:.2f} CPU; with the decode check ours is "
+          f"x{d['frames_per_s'] / pil['frames_per_s']:.1f} wall, x{d['frames_per_cpu_s'] / pil['frames_per_cpu_s']:.1f} "
+          f"CPU the naive PIL way")
 
 
 def main() -> None:
@@ -310,6 +350,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temporary one)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement; the best wall time is kept")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--only", action="append", choices=("recon", "bags", "compressed", "memory"),
+                    help="run only this section (repeatable; default: all)")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "SRC", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -322,6 +364,10 @@ def main() -> None:
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start (a shared machine makes wall "
           f"times and worker scaling noisy; CPU seconds are steadier)")
     try:
+        import rosbags.rosbag1.reader as r1
+
+        _ROSBAGS_DECOMPRESSORS.update(r1.decompressors)  # rosbags' own, before ingest bounds them
+        sections = set(a.only or ("recon", "bags", "compressed", "memory"))
         # warm-up (imports, typestores, first parquet write) so no measured run pays for them
         make_recon(work / "warm_recon", files=2, frames=16)
         make_bag(work / "warm_bag" / "w.bag", 3.0)
@@ -330,40 +376,60 @@ def main() -> None:
         naive_recon(work / "warm_recon", work / "warm_out3", "pil")
         naive_bag(work / "warm_bag", work / "warm_out4", "pil")
 
-        # RECON format
-        rsrc = work / "recon_in"
-        make_recon(rsrc, files=4 if q else 32, frames=60 if q else 150)
-        rb = folder_bytes(rsrc)
-        results["recon"] = report("RECON format, 640x480 JPEG frames (naive: decode + re-encode q75, file per frame)",
-                                  rb, compare("recon", rsrc, work, naive_recon, a.repeat))
-        scaling(results["recon"])
+        if "recon" in sections:
+            rsrc = work / "recon_in"
+            make_recon(rsrc, files=4 if q else 32, frames=60 if q else 150)
+            rb = folder_bytes(rsrc)
+            results["recon"] = report("RECON format, 640x480 JPEG frames (naive: decode + re-encode q75, file per "
+                                      "frame)", rb, compare("recon", rsrc, work, naive_recon, a.repeat))
+            scaling(results["recon"])
 
-        # bags
-        bsrc = work / "bags_in"
         secs = 15 if q else 40
-        for i in range(4):
-            make_bag(bsrc / f"run_{i}.bag", secs, seed=i)
-        bb = folder_bytes(bsrc)
-        results["bags"] = report("ROS1 bags, 20 Hz CompressedImage 640x480 + 50 Hz odometry, kept at 4 Hz "
-                                 "(naive: whole bag in memory, every message deserialised, q75)",
-                                 bb, compare("scand", bsrc, work, naive_bag, a.repeat))
-        scaling(results["bags"])
+        if "bags" in sections:
+            bsrc = work / "bags_in"
+            for i in range(4):
+                make_bag(bsrc / f"run_{i}.bag", secs, seed=i)
+            bb = folder_bytes(bsrc)
+            results["bags"] = report("ROS1 bags, 20 Hz CompressedImage 640x480 + 50 Hz odometry, kept at 4 Hz "
+                                     "(naive: whole bag in memory, every message deserialised, q75)",
+                                     bb, compare("scand", bsrc, work, naive_bag, a.repeat))
+            scaling(results["bags"])
 
-        # memory: one bag 1x vs 10x as long, each converted in a fresh child process
-        m1, m10 = work / "mem1", work / "mem10"
-        base_s = 10 if q else 20
-        make_bag(m1 / "short.bag", base_s)
-        make_bag(m10 / "long.bag", base_s * 10)
-        mem = {}
-        for mode in ("ours", "naive"):
-            a1 = peak_rss(mode, m1, work / f"mem_out1_{mode}")
-            a10 = peak_rss(mode, m10, work / f"mem_out10_{mode}")
-            mem[mode] = {"1x_mb": round(a1, 1), "10x_mb": round(a10, 1), "ratio": round(a10 / a1, 3)}
-        results["memory"] = mem
-        print(f"\nPeak RSS, one bag of {base_s} s vs {base_s * 10} s ({folder_bytes(m1) / 1e6:.0f} MB vs "
-              f"{folder_bytes(m10) / 1e6:.0f} MB), fresh process each:")
-        for mode, v in mem.items():
-            print(f"  {mode:<6} 1x {v['1x_mb']:7.1f} MB   10x {v['10x_mb']:7.1f} MB   ratio {v['ratio']:.2f}")
+        if "compressed" in sections:
+            results["compressed"] = {}
+            for codec in ("bz2", "lz4"):
+                csrc = work / f"bags_{codec}"
+                for i in range(2):
+                    make_bag(csrc / f"run_{i}.bag", secs, seed=i, compression=codec)
+                cb = folder_bytes(csrc)
+                rows = [("naive, PIL like the scripts",) + timed(naive_bag, csrc, work / f"{codec}_naive", "pil",
+                                                                repeat=a.repeat),
+                        ("ours --workers 1 (bounded)",) + timed(ours, "scand", csrc, work / f"{codec}_ours", 1,
+                                                                 repeat=a.repeat),
+                        ("ours --workers 1, unbounded",) + timed(ours_unbounded, "scand", csrc, work / f"{codec}_ub", 1,
+                                                                  repeat=a.repeat)]
+                r = report(f"ROS1 bags with {codec} chunks (input {cb / 1e6:.0f} MB on disk), kept at 4 Hz", cb, rows)
+                results["compressed"][codec] = r
+                bo, ub = r["ours --workers 1 (bounded)"], r["ours --workers 1, unbounded"]
+                print(f"  the bound costs x{ub['frames_per_s'] / bo['frames_per_s']:.2f} wall, "
+                      f"x{ub['frames_per_cpu_s'] / bo['frames_per_cpu_s']:.2f} CPU (unbounded / bounded)")
+
+        if "memory" in sections:
+            # one bag 1x vs 10x as long, each converted in a fresh child process
+            m1, m10 = work / "mem1", work / "mem10"
+            base_s = 10 if q else 20
+            make_bag(m1 / "short.bag", base_s)
+            make_bag(m10 / "long.bag", base_s * 10)
+            mem = {}
+            for mode in ("ours", "naive"):
+                a1 = peak_rss(mode, m1, work / f"mem_out1_{mode}")
+                a10 = peak_rss(mode, m10, work / f"mem_out10_{mode}")
+                mem[mode] = {"1x_mb": round(a1, 1), "10x_mb": round(a10, 1), "ratio": round(a10 / a1, 3)}
+            results["memory"] = mem
+            print(f"\nPeak RSS, one bag of {base_s} s vs {base_s * 10} s ({folder_bytes(m1) / 1e6:.0f} MB vs "
+                  f"{folder_bytes(m10) / 1e6:.0f} MB), fresh process each:")
+            for mode, v in mem.items():
+                print(f"  {mode:<6} 1x {v['1x_mb']:7.1f} MB   10x {v['10x_mb']:7.1f} MB   ratio {v['ratio']:.2f}")
         results["load_average_end"] = os.getloadavg()
         print(f"load average {os.getloadavg()[0]:.1f} at the end")
         if a.json:
