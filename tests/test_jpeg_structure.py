@@ -151,7 +151,7 @@ def test_the_check_is_bounded_on_hostile_bytes():
     """Long runs of fill bytes, stuffed zeros and restart markers: linear work, an answer, no exception."""
     for body in (b"\xff" * 200_000, b"\xff\x00" * 100_000, b"\xff\xd0" * 100_000, bytes(200_000)):
         assert structure_problem(b"\xff\xd8" + body) is not None
-        assert structure_problem(B[:-2] + body + b"\xff\xd9") is None or True  # any answer, no exception
+        assert structure_problem(B[:-2] + body + b"\xff\xd9") is None  # fill, stuffing, restarts: entropy data
 
 
 def _corrupt_frame(path, index: int) -> None:
