@@ -40,7 +40,7 @@ def main() -> None:
     from typer.testing import CliRunner
 
     from metricnet_data.cli.main import app
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
     from metricnet_data.evaluation.untrained_runs import make_untrained_run

@@ -45,7 +45,7 @@ def eval_pair(work: Path, episodes: int, seeds: int, size: int):
     from typer.testing import CliRunner
 
     from metricnet_data.cli.main import app
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.ray_runner import run_benchmark_ray
     from metricnet_data.evaluation.runner import run_benchmark
 

@@ -44,7 +44,7 @@ def test_episodes_load(bench):
 
 
 def test_oracle_position_reaches_goals_and_beats_constant_velocity(bench):
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.runner import run_benchmark
 
     from metricnet_data.evaluation.episodes import load_episodes
@@ -103,7 +103,8 @@ class FixedScale:
 
 
 def test_metricnav_runs_end_to_end_with_sim_depth(bench):
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.closed_loop import run_episode
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.controllers import NetworkScale
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.metricnav import MetricNavConfig
@@ -139,7 +140,7 @@ def test_metricnav_runs_end_to_end_with_sim_depth(bench):
 
 
 def test_exploration_scores_distance(bench):
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.runner import run_benchmark
 
     from metricnet_data.evaluation.episodes import load_episodes
@@ -185,7 +186,7 @@ def test_cli_eval_sim_writes_report(bench, tmp_path):
     assert len(timing["runs"]) == len(df) and all(r["seconds"] > 0 for r in timing["runs"])
     assert set(timing["steps_per_second_per_worker"]) == {"navigation"}
     # 2 worker processes give the same numbers as one process
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.runner import run_benchmark
 
     eps = sorted(df["episode"].unique())

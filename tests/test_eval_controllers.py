@@ -124,7 +124,8 @@ class _NarrowL:
 
 
 def test_velocity_control_cuts_the_corner_position_control_does_not():
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.closed_loop import run_episode
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.episodes import Episode
 
     pts = np.array([(x, 0.0) for x in np.arange(0, 4.0, 0.25)] + [(4.0, y) for y in np.arange(0.0, 3.8, 0.25)])
@@ -166,7 +167,8 @@ def test_context_frames_are_spaced_like_the_waypoints_as_in_training(control):
     """Training's context frames are t - c * stride: spaced like the waypoints. The loop keeps that: under position
     control (1 m a step at 0.25 m per waypoint) a frame at every waypoint passed; under velocity control
     (0.05 m a step) frames picked 0.25 m apart from the history. ``context="steps"`` is the ablation."""
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.closed_loop import run_episode
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.episodes import Episode
 
     pts = np.array([(x, 0.0) for x in np.arange(0, 12.0, 0.25)])

@@ -56,7 +56,8 @@ def test_the_expert_oracle_plans_chords_that_clear_the_footprint_and_reaches_eve
     (oracle policy, oracle scale, position control) reaches every goal."""
     from test_eval_closed_loop import make_benchmark
 
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, planned_path_ahead, true_path_ahead
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
+    from metricnet_data.evaluation.experts import planned_path_ahead, true_path_ahead
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
     from metricnet_data.evaluation.sim_world import SimWorld
@@ -102,7 +103,8 @@ class StillPolicy:
 
 
 def test_a_robot_that_never_moves_scores_zero(bench):
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.closed_loop import run_episode
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.controllers import ConstantScale
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.sim_world import SimWorld
@@ -137,7 +139,7 @@ def test_metricnav_goal_direction_uses_waypoint_5():
 
 # ------------------------------------------------------------------------------------------- 4. T_W
 def test_paper_target_index_rule():
-    from metricnet_data.evaluation.closed_loop import paper_target_index
+    from metricnet_data.evaluation.conditions import paper_target_index
 
     assert paper_target_index("metricnav", "velocity") == 1
     assert paper_target_index("metricnav", "position") == 3
@@ -182,7 +184,7 @@ def test_depth_model_is_the_default_and_missing_weights_say_what_to_pass(bench, 
     from typer.testing import CliRunner
 
     from metricnet_data.cli.main import app
-    from metricnet_data.evaluation.closed_loop import LoopConfig
+    from metricnet_data.evaluation.conditions import LoopConfig
 
     assert LoopConfig().depth_source == "model"
     res = CliRunner().invoke(app, ["eval", "sim", "--episodes", str(bench), "--policy", "oracle", "--guidance",
@@ -245,7 +247,8 @@ class RecordingPolicy:
 
 
 def test_navidiffusor_is_one_guided_sample_metricnav_no_goal_keeps_the_old_variant(bench):
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, run_episode
+    from metricnet_data.evaluation.closed_loop import run_episode
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.controllers import ConstantScale
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.sim_world import SimWorld
@@ -266,7 +269,7 @@ def test_navidiffusor_is_one_guided_sample_metricnav_no_goal_keeps_the_old_varia
 
 # ------------------------------------------------------------------------------------------- 8. budget
 def test_time_budget_lets_both_controllers_finish_the_longest_episode():
-    from metricnet_data.evaluation.closed_loop import LoopConfig
+    from metricnet_data.evaluation.conditions import LoopConfig
     from metricnet_data.evaluation.controllers import ControlConfig, execute_position, execute_velocity
 
     cfg = LoopConfig()
@@ -288,7 +291,7 @@ def test_time_budget_lets_both_controllers_finish_the_longest_episode():
 
 # ------------------------------------------------------------------------------------------- 10. constant scale
 def test_constant_scale_multiplies_the_raw_output_renorm_is_an_option():
-    from metricnet_data.evaluation.closed_loop import LoopConfig, make_scale
+    from metricnet_data.evaluation.conditions import LoopConfig, make_scale
     from metricnet_data.evaluation.controllers import ScaleContext, apply_scale
 
     raw = np.stack([np.arange(1, 9) * 2.0, np.zeros(8)], 1)[None]  # mean step 2
@@ -302,7 +305,7 @@ def test_constant_scale_multiplies_the_raw_output_renorm_is_an_option():
 
 # ------------------------------------------------------------------------------------------- 6. the paper's table
 def _row(kind, guidance, control, scale="scalenet:runs/s", depth=None, tw=None, frac=0.5, mode="navigation"):
-    from metricnet_data.evaluation.closed_loop import paper_target_index
+    from metricnet_data.evaluation.conditions import paper_target_index
 
     return {"episode": "e", "seed": 0, "policy": f"runs/{kind}", "policy_kind": kind, "scale": scale,
             "control": control, "guidance": guidance, "mode": mode, "fraction": frac, "distance": 3.0 * frac,

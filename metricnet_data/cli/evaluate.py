@@ -39,14 +39,16 @@ from typing import List, Optional
 
 import typer
 
+from ..core.robot import METRICNAV_VELOCITY_TARGET_INDEX, RATE_HZ, TARGET_INDEX, V_MAX, W_MAX
 from .common import fail, user_errors
 
 eval_app = typer.Typer(help="Closed-loop evaluation in simulation (navigation / exploration, MetricNav).",
                        no_args_is_help=True)
 
 
-def _conditions(policies, scales, controls, guidance, depth="model", target_index=3, metricnav_velocity_tw=1):
-    from ..evaluation.closed_loop import GUIDANCE, ORACLES, Condition, paper_target_index
+def _conditions(policies, scales, controls, guidance, depth="model", target_index=TARGET_INDEX,
+                metricnav_velocity_tw=METRICNAV_VELOCITY_TARGET_INDEX):
+    from ..evaluation.conditions import GUIDANCE, ORACLES, Condition, paper_target_index
 
     out = []
     for t in (target_index, metricnav_velocity_tw):
@@ -90,8 +92,9 @@ def sim(
     weights_depth: Optional[Path] = typer.Option(None, "--weights-depth",
                                                  help="Depth-Anything-V2 metric weights: a transformers folder, e.g. "
                                                       "Depth-Anything-V2-Metric-Indoor-Base-hf, or a state-dict file."),
-    target_index: int = typer.Option(3, "--target-index", help="T_W: the last executed waypoint (0-based; the paper: 3)."),
-    metricnav_velocity_tw: int = typer.Option(1, "--metricnav-velocity-target-index",
+    target_index: int = typer.Option(TARGET_INDEX, "--target-index",
+                                     help="T_W: the last executed waypoint (0-based; the paper: 3)."),
+    metricnav_velocity_tw: int = typer.Option(METRICNAV_VELOCITY_TARGET_INDEX, "--metricnav-velocity-target-index",
                                               help="T_W of MetricNav under velocity control (the paper: 1)."),
     goal_waypoint: int = typer.Option(5, "--goal-waypoint",
                                       help="MetricNav: 0-based index of waypoint N for the goal direction (5)."),
@@ -123,9 +126,9 @@ def sim(
     select: str = typer.Option("first", "--select",
                                help="Which of the --policy-samples samples a plain policy executes: first (NoMaD's "
                                     "deployment), medoid (the one nearest the others) or mean (waypoint-wise)."),
-    v_max: float = typer.Option(0.2, "--v-max", help="m/s"),
-    w_max: float = typer.Option(0.4, "--w-max", help="rad/s"),
-    rate: float = typer.Option(4.0, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
+    v_max: float = typer.Option(V_MAX, "--v-max", help="m/s"),
+    w_max: float = typer.Option(W_MAX, "--w-max", help="rad/s"),
+    rate: float = typer.Option(RATE_HZ, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
     plots: int = typer.Option(3, "--trajectory-plots", help="Top-down trajectory plots for the first N episodes."),
     out: Path = typer.Option(..., "--out", help="Report folder."),
     executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "
@@ -134,7 +137,7 @@ def sim(
     """Run every policy x guidance x scale x controller on the same episodes and seeds; write one report."""
     from dataclasses import replace
 
-    from ..evaluation.closed_loop import LoopConfig
+    from ..evaluation.conditions import LoopConfig
     from ..evaluation.controllers import ControlConfig
     from ..evaluation.episodes import load_episodes
     from ..evaluation.metricnav import MetricNavConfig
@@ -145,7 +148,7 @@ def sim(
     g = list(guidance) or (["metricnav"] if metricnav else ["none"])
     if metricnav and "metricnav" not in g:
         g.append("metricnav")
-    from ..evaluation.closed_loop import BUDGETS, DEPTH_SOURCES, ORACLES
+    from ..evaluation.conditions import BUDGETS, DEPTH_SOURCES, ORACLES
     from ..models.encoders.depth import NO_WEIGHTS
 
     if depth_source not in DEPTH_SOURCES:
@@ -164,7 +167,7 @@ def sim(
         fail(f"--executor must be local or ray, got {executor!r}")
     if context not in ("distance", "steps"):
         fail(f"--context must be distance or steps, got {context!r}")
-    from ..evaluation.closed_loop import MAX_POLICY_SAMPLES, SELECTIONS
+    from ..evaluation.conditions import MAX_POLICY_SAMPLES, SELECTIONS
 
     if select not in SELECTIONS:
         fail(f"--select must be one of {', '.join(SELECTIONS)}, got {select!r}")
@@ -223,7 +226,7 @@ def sim(
         max_steps=max_steps,
         num_samples=policy_samples,
         select=select,
-        control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max, target_index=target_index),
+        control=ControlConfig(rate_hz=rate, v_max=v_max, w_max=w_max),  # T_W: each condition's
         metricnav=MetricNavConfig(num_samples=samples, goal_waypoint=goal_waypoint),
         depth_source=depth_source,
         context=context,
@@ -304,9 +307,9 @@ def _trajectory_figures(out: Path, root: Path, eps, results, size, cfg) -> list[
             safe += "-" + hashlib.sha256(ep.episode_id.encode()).hexdigest()[:8]
         name = f"trajectories/{safe}.png"
         try:
-            world = SimWorld(ep, render_size=size, robot_radius=cfg.robot_radius)
+            world = SimWorld(ep, render_size=size)
             trajectory_plot(world.occupancy(), ep.positions, paths, f"episode {ep.episode_id[:80]} (seed 0)",
-                            Path(out) / name)
+                            Path(out) / name, robot_radius=world.robot_radius)
         except (ValueError, OSError, MemoryError) as e:
             console.print(f"[yellow]warning:[/yellow] no trajectory plot for episode {ep.episode_id[:80]!r}: {e}",
                           highlight=False)

@@ -10,13 +10,14 @@ velocity control).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
 
 from ..core.geometry import to_world, wrap_angle
 from ..core.labels import phi_from_waypoints
+from ..core.robot import CONSTANT_PHI, RATE_HZ, TARGET_INDEX, V_MAX, W_MAX
 
 CollisionFn = Callable[[float, float], bool]
 """``collides(x, y) -> bool``: whether the robot's footprint centred at world (x, y) hits an obstacle.
@@ -39,12 +40,14 @@ def first_hit(collides: CollisionFn, points: np.ndarray) -> int:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """Robot limits and control period. Defaults: NoMaD's deployment (0.2 m/s, 0.4 rad/s at 4 Hz)."""
+    """Robot limits and control period. Defaults: NoMaD's deployment (0.2 m/s, 0.4 rad/s at 4 Hz, ``core.robot``).
 
-    rate_hz: float = 4.0
-    v_max: float = 0.2
-    w_max: float = 0.4
-    target_index: int = 3  # T_W
+    ``target_index`` is T_W; the closed loop sets it to each condition's (``conditions.Condition.tw``)."""
+
+    rate_hz: float = RATE_HZ
+    v_max: float = V_MAX
+    w_max: float = W_MAX
+    target_index: int = TARGET_INDEX  # T_W
     check_step: float = 0.02  # metres between collision checks along a translation
     check_angle: float = 0.2  # radians between collision checks along an in-place rotation
 
@@ -208,7 +211,7 @@ class ConstantScale:
     (``renormalise=False``, the default, ``--scale constant``). ``--scale constant-renorm`` first rescales the
     output to mean step 1, as MetricNet's scale is applied, so the two scales differ only in phi."""
 
-    phi: float = 0.05
+    phi: float = CONSTANT_PHI
     name: str = "constant"
     renormalise: bool = False
 
@@ -263,11 +266,3 @@ def apply_scale(scale, waypoints_norm: np.ndarray, ctx: "ScaleContext") -> np.nd
     phi = np.asarray(scale(wp, ctx), dtype=np.float64)
     return metric_waypoints(wp, phi, bool(getattr(scale, "renormalise", True)))
 
-
-@dataclass
-class ControllerSpec:
-    """One controller/scale combination as a picklable record (for worker processes)."""
-
-    control: str = "position"
-    scale: str = "oracle"  # "constant", "oracle", "scalenet:RUN"
-    cfg: ControlConfig = field(default_factory=ControlConfig)

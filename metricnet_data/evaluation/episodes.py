@@ -152,6 +152,7 @@ def check_scene_spec(scene, scene_dir: Path | None = None):
 def _episode(tp, lay, scene_dir) -> Episode:
     from ..sim.camera import Camera
     from ..sim.navgrid import check_nav
+    from .sim_world import episode_robot_radius
 
     attrs = {k: _maybe_json(v) for k, v in tp.attrs.items()}
     pos = _finite(tp.position, "position")
@@ -181,6 +182,7 @@ def _episode(tp, lay, scene_dir) -> Episode:
     for k in ("nav", "navgrid", "nav_cfg"):
         if isinstance(attrs.get(k), dict):
             check_nav(attrs[k])
+    episode_robot_radius(attrs)  # the disc it is scored with: a radius the grid supports, one record of it
     return Episode(episode_id=tp.traj_id, shard=tp.shard, positions=pos[:, :2].copy(), yaw=yaw, camera=cam,
                    scene=scene, start=_start_pose(attrs, pos, yaw), attrs=attrs, root=lay.root)
 

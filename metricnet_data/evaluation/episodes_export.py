@@ -16,7 +16,8 @@ keeps it unrotated, which habitat-sim accepts as ``scene_id``.
 
 ``info`` carries their keys (image_width, image_height, camera_height, fisheye_xi, fisheye_alpha, focal_length,
 max_distance_between_images_in_topomap) plus ours (principal_point_offset, focal_length_y, pitch, max_fov_deg,
-camera_model, metricnet_episode_id), which their benchmark ignores. Their benchmark renders 640x480 with the
+camera_model, metricnet_episode_id, metricnet_robot_radius_m: the radius the episode was planned for, so
+``import episodes`` scores it with the same disc), which their benchmark ignores. Their benchmark renders 640x480 with the
 principal point at [H/2, W/2] and fx = fy; an episode whose camera differs is still written (its frames and
 poses are right) and counted in ``not_reproducible`` with the reason.
 """
@@ -31,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..sources.habitat_episodes import RADIUS_INFO
 from ..store.layout import DatasetError
+from .sim_world import episode_robot_radius
 
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member times: the same episodes give the same bytes
 THEIR_SIZE = (640, 480)  # what their HabitatEnvMultiAgent renders (its defaults; benchmark.py passes no size)
@@ -201,6 +204,7 @@ def export_episodes(dataset: str | Path, out: str | Path, scene_dir: str | Path 
             try:
                 cam = Camera.from_dict(ep.camera)
                 info, why = habitat_info(cam, ep.attrs.get("spacing_m", ep.spacing), ep.episode_id)
+                info[RADIUS_INFO] = episode_robot_radius(ep.attrs)
                 _episode_files(ep, folder / f"{n:04d}", info)
             except (ValueError, TypeError, DatasetError, EpisodeRejected) as e:
                 shutil.rmtree(folder / f"{n:04d}", ignore_errors=True)

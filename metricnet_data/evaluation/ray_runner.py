@@ -10,7 +10,8 @@ the code of the local runner, so ``results.csv`` is the same; results are sorted
 
 from __future__ import annotations
 
-from .closed_loop import ORACLES, Condition, EpisodeResult, LoopConfig, run_episode
+from .closed_loop import run_episode
+from .conditions import ORACLES, Condition, EpisodeResult, LoopConfig
 from .runner import Unit
 
 _WORLDS: dict = {}
@@ -32,17 +33,17 @@ def _load_model(key: tuple[str, str]):
     return load_policy(key[1]) if key[0] == "policy" else load_scalenet(key[1])
 
 
-def _world(episode_box, render_size, robot_radius):
+def _world(episode_box, render_size):
     import ray
 
     ref = episode_box[0]
-    key = (ref.hex(), render_size, robot_radius)
+    key = (ref.hex(), render_size)
     hit = _WORLDS.get(key)
     if hit is None:
         from .sim_world import SimWorld
 
         ep, scene, topomap = ray.get(ref)
-        world = SimWorld(ep, render_size=render_size, robot_radius=robot_radius, scene=scene)
+        world = SimWorld(ep, render_size=render_size, scene=scene)  # the episode's own robot radius
         if len(_WORLDS) >= 2:
             _WORLDS.clear()
         hit = _WORLDS[key] = (ep, world, topomap)
@@ -55,13 +56,13 @@ def run_unit_remote(unit: Unit, episode_box: list, conditions: list[Condition], 
     import ray
     import torch
 
-    from . import closed_loop
+    from . import conditions
 
     torch.set_num_threads(1)
     for key, box in model_boxes.items():
-        if key not in closed_loop.MODEL_CACHE:
-            closed_loop.MODEL_CACHE[key] = ray.get(box[0])
-    ep, world, topomap = _world(episode_box, render_size, cfg.robot_radius)
+        if key not in conditions.MODEL_CACHE:
+            conditions.MODEL_CACHE[key] = ray.get(box[0])
+    ep, world, topomap = _world(episode_box, render_size)
     dm = ray.get(depth_box[0]) if depth_box else None
     return [run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm)
             for cond in conditions]

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..core.robot import METRICNAV_VELOCITY_TARGET_INDEX, TARGET_INDEX
 from ..store.layout import atomic_write_bytes, atomic_write_json
-from .closed_loop import ORACLES
+from .conditions import ORACLES, paper_target_index
 
 KEY = ["policy", "guidance", "scale", "control", "target_index", "depth", "plan", "mode", "episode", "seed"]
 PROTOCOL = 2  # rows of the paper's benchmark protocol (docs/benchmark.md); rows of protocol 1 are read compatibly
@@ -61,8 +62,8 @@ def normalise_rows(df: pd.DataFrame) -> pd.DataFrame:
         df["depth"] = np.nan
     df["depth"] = df["depth"].where(df["depth"].notna(), np.where(df["guidance"] == "none", "none", "sim"))
     if "target_index" not in df:
-        df["target_index"] = 3
-    df["target_index"] = df["target_index"].fillna(3).astype(int)
+        df["target_index"] = TARGET_INDEX
+    df["target_index"] = df["target_index"].fillna(TARGET_INDEX).astype(int)
     if "policy_kind" not in df:
         df["policy_kind"] = ""
     kinds = df["policy_kind"].fillna("").astype(str)
@@ -98,8 +99,6 @@ def method_label(row) -> str:
     """The method's name: NoMaD, FlowNav, NaviDiffusor (NoMaD + its guidance), MetricNav (NoMaD + ours), ...
 
     Guided methods on the simulator's depth say "sim depth"; a T_W other than the paper's for that cell says so."""
-    from .closed_loop import paper_target_index
-
     pol = _policy_name(row)
     g = row["guidance"]
     if g == "none":
@@ -114,7 +113,7 @@ def method_label(row) -> str:
         name = f"{pol} + {g}"
     if g != "none" and str(row.get("depth", "")) == "sim":
         name += " (sim depth)"
-    tw = int(row.get("target_index", 3))
+    tw = int(row.get("target_index", TARGET_INDEX))
     if tw != paper_target_index(g, row["control"]):
         name += f" T_W={tw}"
     return name + plan_suffix(row.get("plan"), g)
@@ -166,11 +165,9 @@ def _columns(d: pd.DataFrame) -> pd.Series:
 
 def paper_cell(row) -> str | None:
     """Which column of the paper's table a row fills (MetricNet scale, the paper's T_W), or None."""
-    from .closed_loop import paper_target_index
-
     if not str(row["scale"]).startswith("scalenet"):
         return None
-    if int(row.get("target_index", 3)) != paper_target_index(row["guidance"], row["control"]):
+    if int(row.get("target_index", TARGET_INDEX)) != paper_target_index(row["guidance"], row["control"]):
         return None
     kind, g = str(row.get("policy_kind", "")), row["guidance"]
     if g == "none":
@@ -428,9 +425,10 @@ def boxplots(df: pd.DataFrame, path: Path) -> bool:
     return True
 
 
-def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray], title: str, path: Path) -> None:
-    """Top-down view: clearance map (obstacles black, the robot radius contour red), topomap nodes, one line per
-    condition, x at collisions.
+def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray], title: str, path: Path, *,
+                    robot_radius: float) -> None:
+    """Top-down view: clearance map (obstacles black, the ``robot_radius`` contour red: the episode's), topomap
+    nodes, one line per condition, x at collisions.
 
     ``occupancy``: None or ``(clearance (H, W) metres or blocked bool, origin (x0, y0), resolution)`` with rows
     along y, columns along x (image layout, origin at cell (0, 0)).
@@ -449,9 +447,7 @@ def trajectory_plot(occupancy, topomap: np.ndarray, paths: dict[str, np.ndarray]
         ext = (x0, x0 + w * res, y0, y0 + h * res)
         ax.imshow(clear, cmap="gray", origin="lower", vmin=0, vmax=1.0, extent=ext, interpolation="nearest")
         if grid.dtype != bool:
-            from .closed_loop import ROBOT_RADIUS
-
-            ax.contour(np.asarray(grid), levels=[ROBOT_RADIUS], colors="tab:red", linewidths=0.4, origin="lower",
+            ax.contour(np.asarray(grid), levels=[float(robot_radius)], colors="tab:red", linewidths=0.4, origin="lower",
                        extent=ext)
     tm = np.asarray(topomap)
     ax.plot(tm[:, 0], tm[:, 1], ".", color="tab:green", ms=3, label="topomap")
@@ -515,7 +511,8 @@ def write_report(out: Path, rows: list[dict], settings: dict, trajectory_figs: l
         tables[f"{mode} (paper layout)"] = {r: {c: (None if not np.isfinite(v) else float(v)) for c, v in vals.items()}
                                             for r, vals in pt.to_dict(orient="index").items()}
         what = "Goal reached (fraction of the topomap)" if mode == "navigation" else "Distance before collision (m)"
-        title = f"{what}, the paper's layout: MetricNet scale, T_W = 3 (MetricNav under velocity control: T_W = 1)"
+        title = (f"{what}, the paper's layout: MetricNet scale, T_W = {TARGET_INDEX} (MetricNav under velocity "
+                 f"control: T_W = {METRICNAV_VELOCITY_TARGET_INDEX})")
         md_parts.append(f"## {mode.capitalize()}\n\n" + table_markdown(pt, mode, title) + "\n" + note + "\n")
         html_parts.append(f"<h2>{mode.capitalize()}</h2>" + table_html(pt, mode, title)
                           + f"<p><small>{html.escape(note)}</small></p>")

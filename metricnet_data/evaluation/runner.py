@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import Condition, EpisodeResult, LoopConfig, run_episode
+from .closed_loop import run_episode
+from .conditions import Condition, EpisodeResult, LoopConfig
 
 
 @dataclass
@@ -38,7 +39,7 @@ def _episode_and_world(root: str, episode_id: str, cfg: LoopConfig, render_size)
         if len(_WORLDS) >= 2:
             _WORLDS.clear()
         ep = load_episodes(root, ids=[episode_id], scene_dir=cfg.scene_dir, rejected=[])[0]  # others: the CLI says
-        world = SimWorld(ep, render_size=render_size, robot_radius=cfg.robot_radius)
+        world = SimWorld(ep, render_size=render_size)  # the episode's own robot radius
         topomap = ep.images(size=(world.camera.width, world.camera.height))
         hit = (ep, world, topomap)
         _WORLDS[key] = hit

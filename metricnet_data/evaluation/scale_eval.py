@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..core.checks import is_real
+from ..core.robot import CONSTANT_PHI
 from ..models.io.checkpoint import CheckpointError
 from ..store.layout import atomic_write_bytes
 
@@ -113,7 +114,7 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
     h = load_scalenet(run)
     meta, where = h.meta, h.checkpoint / "meta.json"
     mean_phi = _checkpoint_number(meta, "train_mean_phi", where)
-    constant_phi = _checkpoint_number(meta, "constant_phi", where, 0.05)
+    constant_phi = _checkpoint_number(meta, "constant_phi", where, CONSTANT_PHI)
     for w in trained_overlap(meta, roots, split):
         say(f"warning: {w}")
     spec = None

@@ -1,4 +1,8 @@
-"""The simulator behind the closed loop: an episode's scene, its renderer, camera and navigable grid."""
+"""The simulator behind the closed loop: an episode's scene, its renderer, camera and navigable grid.
+
+The world scores the disc the episode was planned for (``episode_robot_radius``): a benchmark planned with
+``--set nav.robot_radius_m=0.25`` is run with a 0.25 m robot, an imported Habitat episode with its navmesh's.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.checks import is_real
 from ..store.layout import DatasetError
 
 
@@ -95,15 +100,39 @@ def _nav_cfg(attrs: dict) -> dict | None:
     return None
 
 
+def episode_robot_radius(attrs: dict) -> float:
+    """The robot radius (m) a benchmark episode was planned for, from its trajectory attributes.
+
+    ``episode.robot_radius_m`` (what ``synth --purpose benchmark`` and ``import episodes`` record), else the
+    ``robot_radius_m`` of the navigation settings it was planned with, else ``core.robot.ROBOT_RADIUS_M`` (the
+    navigation defaults'). ValueError, naming the value, when it is not a radius the grid supports or the two
+    records disagree (a crafted episode)."""
+    from ..sim.navgrid import NAV_BOUNDS, check_nav
+
+    nav = _nav_cfg(attrs)
+    radius = check_nav(nav)["robot_radius_m"]
+    ep = attrs.get("episode")
+    if isinstance(ep, dict) and "robot_radius_m" in ep:
+        v = ep["robot_radius_m"]
+        lo, hi = NAV_BOUNDS["robot_radius_m"]
+        if not is_real(v, lo, hi):
+            raise ValueError(f"episode.robot_radius_m = {v!r}: must be a number in [{lo}, {hi}] metres")
+        if isinstance(nav, dict) and "robot_radius_m" in nav and float(v) != radius:
+            raise ValueError(f"episode.robot_radius_m = {v!r} but its nav.robot_radius_m = {radius!r}: which robot "
+                             "was it planned for?")
+        radius = float(v)
+    return float(radius)
+
+
 class SimWorld:
     """``render(x, y, yaw)`` and ``collides(x, y)`` for one episode; ``occupancy()`` for plots.
 
-    Collisions are the navigable grid's: a disc of ``robot_radius`` whose centre is closer than that to the mesh
-    cross-sections (walls, furniture between the floor clearance and the robot's height) or off the floor.
+    Collisions are the navigable grid's: a disc of ``robot_radius`` (the episode's, ``episode_robot_radius``) whose
+    centre is closer than that to the mesh cross-sections (walls, furniture between the floor clearance and the
+    robot's height) or off the floor.
     """
 
-    def __init__(self, episode, render_size: int | tuple[int, int] | None = (96, 96), robot_radius: float = 0.17,
-                 scene=None):
+    def __init__(self, episode, render_size: int | tuple[int, int] | None = (96, 96), scene=None):
         from ..sim.camera import Camera
         from ..sim.navgrid import build_navgrids
         from ..sim.render import Renderer
@@ -126,7 +155,7 @@ class SimWorld:
         self.native_camera = cam
         size = observation_size(cam, render_size)
         self.camera = resize_camera(cam, *size) if size else cam
-        self.robot_radius = float(robot_radius)
+        self.robot_radius = episode_robot_radius(episode.attrs)
 
     @staticmethod
     def _grid_for(grids, episode):

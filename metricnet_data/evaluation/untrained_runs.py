@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
+
 
 def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = None, seed: int = 0) -> Path:
     """Write ``out`` as a run folder of ``kind`` (nomad, flownav, scalenet) from ``recipe`` (default: the CPU one)."""
@@ -41,7 +43,7 @@ def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = N
         spec = FrameEncoder.from_config(f).spec
         meta["features"] = dict(spec.to_dict(), key=spec.key)
     if kind != "scalenet":
-        meta["action_normalisation"] = {"delta_min": [-2.5, -4.0], "delta_max": [5.0, 4.0]}
+        meta["action_normalisation"] = {"delta_min": list(NOMAD_DELTA_MIN), "delta_max": list(NOMAD_DELTA_MAX)}
     state = model.state_dict()
     ckpt.save_checkpoint(out, 0, state, meta, {}, ema_weights=state if kind != "scalenet" else None, keep=1)
     return out

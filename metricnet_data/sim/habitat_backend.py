@@ -207,7 +207,7 @@ class HabitatRenderer:
 
 def read_scene_habitat(source, cfg):
     """Like ``synth.read_scene`` but with habitat-sim for rendering and navigation."""
-    from .navgrid import Episode, path_yaw, resample_path
+    from .navgrid import DEFAULT_NAV, Episode, path_yaw, resample_path
     from .recording import camera_for, scene_seed, trajectory_record
 
     hs = require_habitat()
@@ -215,7 +215,8 @@ def read_scene_habitat(source, cfg):
         raise SourceError(source.key, "--backend habitat needs scene files (mp3d/hm3d); procedural scenes are "
                                       "generated for the embree backend (write them with export_glb first)")
     nav = dict(cfg.get("nav", {}))
-    radius = float(nav.get("robot_radius_m", 0.17)) + float(nav.get("margin_m", 0.05))
+    radius = (float(nav.get("robot_radius_m", DEFAULT_NAV["robot_radius_m"]))
+              + float(nav.get("margin_m", DEFAULT_NAV["margin_m"])))
     nav["habitat_navmesh_radius_m"] = effective_navmesh_radius(radius)
     up = str(cfg.get("scene_up") or "z")  # synthesize resolves null to the layout's default (z for mp3d, hm3d)
     seed = int(cfg.get("seed", 0))

@@ -35,11 +35,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.checks import is_real
+from ..core.robot import ROBOT_RADIUS_M
 from .scenes import Scene
 
 DEFAULT_NAV = {
     "cell_m": 0.05,
-    "robot_radius_m": 0.17,
+    "robot_radius_m": ROBOT_RADIUS_M,
     "margin_m": 0.05,
     "floor_clearance_m": 0.05,  # surfaces lower than this above the floor are walkable (rugs, thresholds)
     "obstacle_top_m": 1.1,  # the robot (and its camera) occupies the floor up to this height
@@ -179,7 +180,7 @@ class NavGrid:
         d = np.where(on_floor, d, 0.0).reshape(xy.shape[:-1])
         return float(d) if d.ndim == 0 else d
 
-    def collides(self, x, y, radius: float = 0.17) -> np.ndarray | bool:
+    def collides(self, x, y, radius: float = ROBOT_RADIUS_M) -> np.ndarray | bool:
         """True where a disc of ``radius`` centred at (x, y) touches an obstacle (or leaves the floor)."""
         c = self.clearance(x, y)
         return (c < radius) if isinstance(c, np.ndarray) else bool(c < radius)

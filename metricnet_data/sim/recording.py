@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.robot import ROBOT_RADIUS_M
 from ..core.trajectory import Trajectory
 from .camera import DEPTH_CONVENTION, Camera, sample_camera
 
-ROBOT = "sim-disc-r0.17"
+ROBOT = f"sim-disc-r{ROBOT_RADIUS_M:g}"
 
 
 def scene_seed(seed: int, key: str) -> int:
@@ -100,7 +101,7 @@ def trajectory_record(source, cfg, k, camera, ep, renderer, spec, *, backend, gr
             "goal": attrs["goal"],
             "floor_z": float(ep.level_z),
             "camera": camera.to_dict(),
-            "robot_radius_m": float(grid_cfg.get("robot_radius_m", 0.17)),
+            "robot_radius_m": float(grid_cfg.get("robot_radius_m", ROBOT_RADIUS_M)),
             "nav": grid_cfg,
             "topomap_spacing_m": spacing,
             "geodesic_m": attrs["geodesic_m"],

@@ -67,7 +67,10 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # their evaluator's defaults for an episode without ``info`` (benchmark/evaluator.py)
 DEFAULT_INFO = {"camera_height": 0.5, "fisheye_xi": 1.0, "fisheye_alpha": 0.0, "focal_length": 364.8,
                 "max_distance_between_images_in_topomap": 0.25}
-NAVMESH_AGENT_RADIUS_M = 0.3  # what their environment recomputes the navmesh with
+# their environment recomputes the navmesh for an agent of this radius and keeps the agent's centre on it
+# (habitat-sim's step filter): the robot their episodes are planned for and scored with
+NAVMESH_AGENT_RADIUS_M = 0.3
+RADIUS_INFO = "metricnet_robot_radius_m"  # ``export episodes`` records ours here (their benchmark ignores it)
 SPEED_MPS = 0.5  # time stamps: arc length / speed, as synth writes them
 
 
@@ -468,7 +471,7 @@ def discover_episodes(src: str | Path, scene_dir: str | Path, scene_up: str = "z
 def read_episode(source: Source, cfg: dict):
     """The ``read_fn`` for ``build_dataset``: one episode folder -> one benchmark-episode Trajectory."""
     from ..sim.habitat_frame import from_habitat, yaw_from_habitat_quaternion
-    from ..sim.navgrid import BENCHMARK_NAV
+    from ..sim.navgrid import BENCHMARK_NAV, NAV_BOUNDS
 
     check_refused(source)
     key = source.key
@@ -504,7 +507,10 @@ def read_episode(source: Source, cfg: dict):
     spec = {"kind": "mesh", "path": source.params["mesh"], "up": source.params["up"]}
     start = [float(xy[0, 0]), float(xy[0, 1]), float(yaw[0])]
     goal = [float(xy[-1, 0]), float(xy[-1, 1]), float(yaw[-1])]
-    nav = dict(BENCHMARK_NAV)
+    radius = NAVMESH_AGENT_RADIUS_M
+    if info is not None and RADIUS_INFO in info:
+        radius = _real(info, RADIUS_INFO, key, *NAV_BOUNDS["robot_radius_m"])
+    nav = dict(BENCHMARK_NAV, robot_radius_m=radius)
     attrs = {
         "scene": spec,
         "purpose": "benchmark",
@@ -515,11 +521,10 @@ def read_episode(source: Source, cfg: dict):
         "start": start,
         "goal": goal,
         "episode": {"scene": spec, "start": start, "goal": goal, "floor_z": level, "camera": camera,
-                    "nav": nav, "topomap_spacing_m": spacing, "path_length_m": round(float(arc[-1]), 6),
+                    "robot_radius_m": radius, "nav": nav, "topomap_spacing_m": spacing, "path_length_m": round(float(arc[-1]), 6),
                     "backend": "habitat"},
         "imported": {"format": FORMAT, "scene": source.params["scene"], "agent": int(source.params["agent"]),
                      "glb_path": source.params["glb_path"], "info": info is not None,
-                     "navmesh_agent_radius_m": NAVMESH_AGENT_RADIUS_M,
                      "frame": "ours (x, y, z) = Habitat (x, -z, y); yaw = Habitat angle about +y + pi/2"},
     }
     if info is not None and "metricnet_episode_id" in info:

@@ -37,6 +37,7 @@ import yaml
 from ..core.untrusted import yaml_file
 
 from ..core.labels import PHI_DEFINITION
+from ..core.robot import CONSTANT_PHI
 from ..models.io import checkpoint as ckpt
 from ..models.preprocess import preprocessing_record as _preprocessing  # noqa: F401 (its old name)
 from ..progress import bar as progress_bar
@@ -321,7 +322,7 @@ def _train(
 
     workers = int(tc.get("workers") or 0)
     eval_bs = int(tc["eval_batch_size"] or tc["batch_size"])
-    constant_phi = float((cfg.get("baselines") or {}).get("constant_phi", 0.05))
+    constant_phi = float((cfg.get("baselines") or {}).get("constant_phi", CONSTANT_PHI))
     history: list[dict] = []
     model.train()
     last_folder = None

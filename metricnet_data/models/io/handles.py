@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from . import checkpoint as ckpt
 
 Guidance = Callable[[torch.Tensor, int, int], "torch.Tensor | None"]
@@ -231,7 +232,7 @@ def _build(kind: str, meta: dict):
     from ..nomad.policies import build_policy
 
     st = meta.get("action_normalisation") or {}
-    return build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
+    return build_policy(kind, meta["model"], st.get("delta_min", NOMAD_DELTA_MIN), st.get("delta_max", NOMAD_DELTA_MAX))
 
 
 def _check_feature_entries(meta: dict, folder: Path) -> None:

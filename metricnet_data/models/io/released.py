@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from ..metricnet.released_arch import ReleasedMetricNet, ReleasedMetricNetConfig  # noqa: F401 (re-exported)
 from .weights import WeightsError, map_depth_anything_keys, sha256_of
 
@@ -74,7 +75,7 @@ NOMAD_ORIGINAL_CONFIG = {
     "alpha": 1e-4,
     "distance": {"min_dist_cat": 0, "max_dist_cat": 20},
     "action": {"min_dist_cat": 3, "max_dist_cat": 20},
-    "action_stats": {"min": [-2.5, -4.0], "max": [5.0, 4.0]},
+    "action_stats": {"min": list(NOMAD_DELTA_MIN), "max": list(NOMAD_DELTA_MAX)},
     "obs_encoder": "efficientnet-b0",
 }
 

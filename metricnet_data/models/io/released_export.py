@@ -34,6 +34,7 @@ from pathlib import Path
 
 import torch
 
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from . import checkpoint as ckpt
 from .released import (
     COMPILE_PREFIX,
@@ -233,7 +234,7 @@ def nomad_state(folder: Path, meta: dict, weights: str = "ema") -> tuple[dict[st
     state = ckpt.read_weights(folder, ema=weights == "ema")
     st = meta.get("action_normalisation") or {}
     with torch.device("meta"):
-        model = NoMaD(m, tuple(st.get("delta_min", (-2.5, -4.0))), tuple(st.get("delta_max", (5.0, 4.0))))
+        model = NoMaD(m, tuple(st.get("delta_min", NOMAD_DELTA_MIN)), tuple(st.get("delta_max", NOMAD_DELTA_MAX)))
     _check_against_model(model, state, f)
     out: dict[str, torch.Tensor] = {}
     dropped = []

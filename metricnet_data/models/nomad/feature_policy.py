@@ -24,6 +24,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from .flownav import FlowNav
 from ...store.feature_cache import layer_grid
 from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head, layer_info
@@ -87,7 +88,7 @@ class FeatureGoalEncoder(nn.Module):
 class _FeatureEncoderMixin:
     """Swaps the image encoder of NoMaD / FlowNav for :class:`FeatureGoalEncoder`."""
 
-    def __init__(self, cfg=None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
+    def __init__(self, cfg=None, delta_min=NOMAD_DELTA_MIN, delta_max=NOMAD_DELTA_MAX):
         super().__init__(cfg, delta_min, delta_max)
         self.encoder = FeatureGoalEncoder(self.cfg, extra_tokens=self._extra_tokens())
 

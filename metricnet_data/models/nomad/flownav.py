@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from ..encoders.backbones import build_dinov2, dinov2_patch_tokens, set_frozen
 from .model import Guidance, NoMaD
 
@@ -36,7 +37,7 @@ from .model import Guidance, NoMaD
 class FlowNav(NoMaD):
     kind = "flownav"
 
-    def __init__(self, cfg=None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
+    def __init__(self, cfg=None, delta_min=NOMAD_DELTA_MIN, delta_max=NOMAD_DELTA_MAX):
         super().__init__(cfg, delta_min, delta_max)
         c = self.cfg
         if not c.use_depth:  # no depth token (no depth weights): NoMaD's encoder with flow matching

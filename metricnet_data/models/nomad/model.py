@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from ...core.checks import is_real
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from ..encoders.backbones import (
     DepthEncoderConfig,
     EfficientNetConfig,
@@ -159,7 +160,7 @@ def check_depth_branch(known: dict) -> None:
 class DeltaNormaliser(nn.Module):
     """Per-axis min/max of the normalised deltas; maps deltas <-> [-1, 1] and actions <-> waypoints (torch)."""
 
-    def __init__(self, dmin=(-2.5, -4.0), dmax=(5.0, 4.0)):
+    def __init__(self, dmin=NOMAD_DELTA_MIN, dmax=NOMAD_DELTA_MAX):
         super().__init__()
         self.register_buffer("dmin", torch.tensor(dmin, dtype=torch.float32))
         self.register_buffer("dmax", torch.tensor(dmax, dtype=torch.float32))
@@ -272,7 +273,7 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 class NoMaD(nn.Module):
     kind = "nomad"
 
-    def __init__(self, cfg: PolicyConfig | dict | None = None, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)):
+    def __init__(self, cfg: PolicyConfig | dict | None = None, delta_min=NOMAD_DELTA_MIN, delta_max=NOMAD_DELTA_MAX):
         super().__init__()
         cfg = cfg if isinstance(cfg, PolicyConfig) else PolicyConfig.from_dict(cfg)
         self.cfg = cfg

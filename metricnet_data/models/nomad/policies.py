@@ -6,10 +6,11 @@ It lives apart from ``nomad.py`` so that NoMaD (the base) never imports its subc
 
 from __future__ import annotations
 
+from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from .model import NoMaD, PolicyConfig
 
 
-def build_policy(kind: str, cfg: dict | PolicyConfig, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)) -> NoMaD:
+def build_policy(kind: str, cfg: dict | PolicyConfig, delta_min=NOMAD_DELTA_MIN, delta_max=NOMAD_DELTA_MAX) -> NoMaD:
     features = (cfg.features if isinstance(cfg, PolicyConfig) else (cfg or {}).get("features"))
     if features and kind in ("nomad", "flownav"):
         from .feature_policy import FeatureFlowNav, FeatureNoMaD
