@@ -251,3 +251,138 @@ def test_the_untrusted_guard_sees_a_call():
     # guards the test above: the scan must see these calls, and not a mention in a docstring
     src = '"""torch.load(x)"""\nimport torch, yaml\nw = torch.load(p, weights_only=True)\ny = yaml.safe_load(t)\n'
     assert [n for _, n in _guarded_calls(ast.parse(src))] == ["torch.load", "yaml.safe_load"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# One home per parameter: the robot radius and T_W live in core/robot.py, NoMaD's fallback action statistics in
+# core/normalization.py; everywhere else reads them from there
+PARAMETER_HOMES = {
+    "the robot radius": "metricnet_data/core/robot.py",
+    "T_W": "metricnet_data/core/robot.py",
+    "the action statistics": "metricnet_data/core/normalization.py",
+}
+_RADIUS_NAME = ("robot_radius", "robot_radius_m")
+_TW_NAME = ("target_index", "tw", "metricnav_velocity", "metricnav_velocity_tw", "metricnav_velocity_target_index")
+
+
+def _number(node):
+    """The value of a numeric literal (a negated one too), else None; bools are not numbers here."""
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        v = _number(node.operand)
+        return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
+    if isinstance(node, ast.Constant) and type(node.value) in (int, float):
+        return node.value
+    return None
+
+
+def _param_of(name) -> str | None:
+    """Which parameter a name or key (``robot_radius``, ``target_index``, ``cfg.tw``, ...) stands for."""
+    if isinstance(name, ast.Attribute):
+        name = name.attr
+    elif isinstance(name, ast.Name):
+        name = name.id
+    elif isinstance(name, ast.Subscript) and isinstance(name.slice, ast.Constant):
+        name = name.slice.value
+    elif isinstance(name, ast.Constant):
+        name = name.value
+    if not isinstance(name, str):
+        return None
+    if name in _RADIUS_NAME:
+        return "the robot radius"
+    if name in _TW_NAME:
+        return "T_W"
+    return None
+
+
+def parameter_literals(tree) -> list[tuple[int, str]]:
+    """(line, parameter) for each numeric literal that sets the robot radius, T_W or the action statistics: the
+    radius's value anywhere, the statistics' (min, max) pairs anywhere, and any number bound to a radius or T_W
+    name (a default, a field, an assignment, a keyword, a ``.get(key, N)`` fallback, a dict entry, a method call
+    on ``x["target_index"]``)."""
+    from metricnet_data.core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
+    from metricnet_data.core.robot import ROBOT_RADIUS_M
+
+    stats = {tuple(NOMAD_DELTA_MIN), tuple(NOMAD_DELTA_MAX)}
+    out = []
+
+    def bound(target, value, line):
+        p = _param_of(target)
+        if p is not None and _number(value) is not None:
+            out.append((line, p))
+
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Constant) and type(n.value) is float and n.value == ROBOT_RADIUS_M:
+            out.append((n.lineno, "the robot radius"))
+        elif isinstance(n, (ast.Tuple, ast.List)) and n.elts:
+            vals = tuple(_number(e) for e in n.elts)
+            if None not in vals and vals in stats:
+                out.append((n.lineno, "the action statistics"))
+        elif isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            a = n.args
+            pos = a.posonlyargs + a.args
+            for arg, d in zip(pos[len(pos) - len(a.defaults):], a.defaults):
+                bound(ast.Name(arg.arg), d, d.lineno)
+            for arg, d in zip(a.kwonlyargs, a.kw_defaults):
+                if d is not None:
+                    bound(ast.Name(arg.arg), d, d.lineno)
+        elif isinstance(n, ast.AnnAssign) and n.value is not None:
+            bound(n.target, n.value, n.lineno)
+        elif isinstance(n, ast.Assign):
+            for t in n.targets:
+                bound(t, n.value, n.lineno)
+        elif isinstance(n, ast.Dict):
+            for k, v in zip(n.keys, n.values):
+                if k is not None:
+                    bound(k, v, v.lineno)
+        elif isinstance(n, ast.Call):
+            for kw in n.keywords:
+                if kw.arg is not None:
+                    bound(ast.Name(kw.arg), kw.value, kw.value.lineno)
+            f = n.func
+            if isinstance(f, ast.Attribute) and f.attr == "get" and len(n.args) == 2:
+                bound(n.args[0], n.args[1], n.lineno)  # mapping.get("target_index", 3)
+            elif isinstance(f, ast.Attribute) and isinstance(f.value, ast.Subscript) and n.args:
+                bound(f.value, n.args[0], n.lineno)  # df["target_index"].fillna(3)
+            if n.args:  # a command-line option's default: typer.Option(3, "--target-index")
+                for flag in n.args[1:]:
+                    if isinstance(flag, ast.Constant) and isinstance(flag.value, str) and flag.value.startswith("--"):
+                        bound(ast.Constant(flag.value[2:].replace("-", "_")), n.args[0], n.lineno)
+    return sorted(set(out))
+
+
+def test_no_parameter_literal_outside_its_home():
+    bad = []
+    for m, p in MODULES.items():
+        rel = p.relative_to(ROOT).as_posix()
+        for line, what in parameter_literals(ast.parse(p.read_text())):
+            if PARAMETER_HOMES[what] != rel:
+                bad.append(f"{rel}:{line}: a numeric literal for {what}; read it from {PARAMETER_HOMES[what]}")
+    assert not bad, "parameters typed outside their home:\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("src, what", [
+    ("def f(x, robot_radius=0.2): ...", "the robot radius"),
+    ("r = 0.17", "the robot radius"),
+    ("class C:\n    robot_radius_m: float = 0.25", "the robot radius"),
+    ("nav = {'robot_radius_m': 0.3}", "the robot radius"),
+    ("w = World(ep, robot_radius=0.25)", "the robot radius"),
+    ("def f(g, c, default=3, metricnav_velocity=1): ...\ndef g(*, target_index=3): ...", "T_W"),
+    ("@dataclass\nclass R:\n    target_index: int = 3", "T_W"),
+    ("tw = int(row.get('target_index', 3))", "T_W"),
+    ("df['target_index'] = df['target_index'].fillna(3)", "T_W"),
+    ("cfg = ControlConfig(target_index=1)", "T_W"),
+    ("tw: int = typer.Option(3, '--target-index', help='T_W')", "T_W"),
+    ("m: int = typer.Option(1, '--metricnav-velocity-target-index')", "T_W"),
+    ("def b(kind, cfg, delta_min=(-2.5, -4.0), delta_max=(5.0, 4.0)): ...", "the action statistics"),
+    ("meta = {'delta_min': [-2.5, -4.0]}", "the action statistics"),
+])
+def test_the_parameter_guard_sees_a_planted_literal(src, what):
+    # guards the test above: each of these, planted in a module, is found (and a docstring's mention is not)
+    found = parameter_literals(ast.parse('"""robot_radius=0.17, target_index=3"""\n' + src))
+    assert what in {w for _, w in found}, (src, found)
+
+
+def test_the_parameter_guard_leaves_other_numbers_alone():
+    src = ("reach_radius = 0.5\ngoal_offset = 3\ndef f(x, horizon=8, window=12): ...\nt = (0.0, 1.0)\n"
+           "g = d.get('margin_m', 0.05)\nr = ROBOT_RADIUS_M\ndef h(target_index=TARGET_INDEX): ...\n")
+    assert parameter_literals(ast.parse(src)) == []

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.robot import ROBOT_RADIUS_M
 from .camera import Camera
 from .navgrid import NavGrid, build_navgrids
 from .render import Renderer
@@ -51,5 +52,5 @@ class World:
     def clearance(self, x, y):
         return self.grid.clearance(x, y)
 
-    def collides(self, x, y, radius: float = 0.17):
+    def collides(self, x, y, radius: float = ROBOT_RADIUS_M):
         return self.grid.collides(x, y, radius)
