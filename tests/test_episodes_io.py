@@ -136,8 +136,9 @@ def test_import_their_layout_runs_in_eval_sim(theirs, tmp_path):
     import cv2
 
     from metricnet_data.evaluation.episodes import load_episodes
-    from metricnet_data.evaluation.sim_world import ObservationSpec, SimWorld
+    from metricnet_data.evaluation.sim_world import ObservationSpec, SimWorld, episode_robot_radius
     from metricnet_data.sim.camera import Camera
+    from metricnet_data.sources.habitat_episodes import NAVMESH_AGENT_RADIUS_M
 
     bdir, sdir, made = theirs
     out = tmp_path / "imported"
@@ -146,6 +147,8 @@ def test_import_their_layout_runs_in_eval_sim(theirs, tmp_path):
     eps = load_episodes(out, scene_dir=sdir)
     assert [e.episode_id for e in eps] == [f"{name}_0000" for _, name in made]
     for (src, name), ep in zip(made, eps):
+        # their episodes are planned on a navmesh for a 0.3 m agent, and scored with that disc
+        assert episode_robot_radius(ep.attrs) == NAVMESH_AGENT_RADIUS_M == 0.3
         assert ep.scene["up"] == "z" and ep.scene["path"] == str((sdir / name / f"{name.split('-')[1]}.basis.glb"))
         assert np.abs(ep.positions - src.positions).max() < 1e-9
         d = np.diff(src.positions, axis=0)
@@ -165,6 +168,7 @@ def test_import_their_layout_runs_in_eval_sim(theirs, tmp_path):
         if ep is not eps[0]:
             continue
         world = SimWorld(ep, render_size=ObservationSpec(size=None, antialias=True, jpeg_quality=0))
+        assert world.robot_radius == 0.3
         rgb, _ = world.render(*ep.positions[0], ep.yaw[0])
         _, valid = scam.rays()  # synth cut the view at 180 degrees
         err = np.abs(rgb.astype(int) - png)[valid].mean()
@@ -211,7 +215,9 @@ def test_import_without_info_and_mp3d_names(theirs, tmp_path):
 def test_export_import_round_trip(bench, tmp_path):
     import cv2
 
+    from metricnet_data.core.robot import ROBOT_RADIUS_M
     from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.sim_world import episode_robot_radius
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.scenes import load_scene
     from metricnet_data.store.shard_reader import ShardReader
@@ -247,6 +253,7 @@ def test_export_import_round_trip(bench, tmp_path):
     for ep in got:
         o = orig[ep.attrs["imported"]["episode_id"]]
         assert np.abs(ep.positions - o.positions).max() < 1e-9
+        assert episode_robot_radius(ep.attrs) == episode_robot_radius(o.attrs) == ROBOT_RADIUS_M  # it comes back
         assert np.abs(np.angle(np.exp(1j * (ep.yaw - o.yaw)))).max() < 1e-9
         assert abs(ep.attrs["floor_z"] - o.attrs["floor_z"]) < 1e-9
         a, b = Camera.from_dict(ep.camera), Camera.from_dict(o.camera)
