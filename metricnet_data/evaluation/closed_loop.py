@@ -9,7 +9,8 @@ One episode = one topomap, one seed, one condition (policy x scale x controller 
   the closest reached node (exploration mode passes no goal);
 * the policy's normalised waypoints are made metric by the scale (MetricNet and the oracle: renormalised to mean
   step 1, then times phi; the constant scale: the raw output times v_max / f, the paper's tuned-scale equation),
-  then executed by the controller up to waypoint T_W, checking the disc footprint (the radius the episode was planned for) along the motion;
+  then executed by the controller up to waypoint T_W, checking the disc footprint along the motion (the radius the
+  episode was planned for: ``sim_world.episode_robot_radius``);
 * the score freezes at the first collision;
 * the budget (``LoopConfig.budget``): by default simulated *time*, ``budget_factor`` x the episode's path length
   / v_max, with each position-control step taking its rotate-translate time (turn at w_max, drive at v_max) and
@@ -34,7 +35,8 @@ from typing import Protocol
 
 import numpy as np
 
-from .conditions import GUIDANCE, MAX_POLICY_SAMPLES, SELECTIONS, Condition, EpisodeResult, LoopConfig, make_policy, make_scale
+from .conditions import (GUIDANCE, MAX_POLICY_SAMPLES, SELECTIONS, Condition, EpisodeResult, LoopConfig, make_policy,
+                         make_scale)
 from .controllers import ScaleContext, apply_scale, execute
 from .experts import ExpertConfig, planned_path_ahead, true_path_ahead
 
@@ -321,8 +323,8 @@ def run_episode(
         ahead = true_path_ahead(nodes, loc.progress, pose, spacing, 8, cfg.window)
         if getattr(policy, "privileged", False):
             grid = getattr(world, "grid", None) if getattr(policy, "planner", False) else None
-            planned = None if grid is None else planned_path_ahead(grid, nodes, loc.progress, pose, spacing, 8, cfg.window,
-                                                                    expert)
+            planned = None if grid is None else planned_path_ahead(
+                grid, nodes, loc.progress, pose, spacing, 8, cfg.window, expert)
             policy.observe(ahead if planned is None else planned)
         sctx = ScaleContext(frame=rgb, true_path_ahead=ahead)
         metric = plan_step(
