@@ -56,12 +56,12 @@ def run_unit_remote(unit: Unit, episode_box: list, conditions: list[Condition], 
     import ray
     import torch
 
-    from . import conditions
+    from .conditions import MODEL_CACHE
 
     torch.set_num_threads(1)
     for key, box in model_boxes.items():
-        if key not in conditions.MODEL_CACHE:
-            conditions.MODEL_CACHE[key] = ray.get(box[0])
+        if key not in MODEL_CACHE:
+            MODEL_CACHE[key] = ray.get(box[0])
     ep, world, topomap = _world(episode_box, render_size)
     dm = ray.get(depth_box[0]) if depth_box else None
     return [run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm)
