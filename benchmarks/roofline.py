@@ -460,7 +460,7 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
 
     from metricnet_data.cli.main import app
     from metricnet_data.evaluation import metricnav as mn
-    from metricnet_data.evaluation.closed_loop import Condition, LoopConfig, make_policy
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig, make_policy
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
     from metricnet_data.evaluation.untrained_runs import make_untrained_run

@@ -38,6 +38,7 @@ from typing import List, Optional
 
 import typer
 
+from ..core.robot import METRICNAV_VELOCITY_TARGET_INDEX, RATE_HZ, TARGET_INDEX, V_MAX, W_MAX
 from ..evaluation.benchmark import EvalSimSpec, run_eval_sim
 from .common import user_errors
 from .eval_scalenet import scalenet
@@ -65,8 +66,8 @@ def sim(
     weights_depth: Optional[Path] = typer.Option(None, "--weights-depth",
                                                  help="Depth-Anything-V2 metric weights: a transformers folder, e.g. "
                                                       "Depth-Anything-V2-Metric-Indoor-Base-hf, or a state-dict file."),
-    target_index: int = typer.Option(3, "--target-index", help="T_W: the last executed waypoint (0-based; the paper: 3)."),
-    metricnav_velocity_tw: int = typer.Option(1, "--metricnav-velocity-target-index",
+    target_index: int = typer.Option(TARGET_INDEX, "--target-index", help="T_W: the last executed waypoint (0-based; the paper: 3)."),
+    metricnav_velocity_tw: int = typer.Option(METRICNAV_VELOCITY_TARGET_INDEX, "--metricnav-velocity-target-index",
                                               help="T_W of MetricNav under velocity control (the paper: 1)."),
     goal_waypoint: int = typer.Option(5, "--goal-waypoint",
                                       help="MetricNav: 0-based index of waypoint N for the goal direction (5)."),
@@ -98,9 +99,9 @@ def sim(
     select: str = typer.Option("first", "--select",
                                help="Which of the --policy-samples samples a plain policy executes: first (NoMaD's "
                                     "deployment), medoid (the one nearest the others) or mean (waypoint-wise)."),
-    v_max: float = typer.Option(0.2, "--v-max", help="m/s"),
-    w_max: float = typer.Option(0.4, "--w-max", help="rad/s"),
-    rate: float = typer.Option(4.0, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
+    v_max: float = typer.Option(V_MAX, "--v-max", help="m/s"),
+    w_max: float = typer.Option(W_MAX, "--w-max", help="rad/s"),
+    rate: float = typer.Option(RATE_HZ, "--rate", help="Control frequency f (Hz); constant scale = v_max / f."),
     plots: int = typer.Option(3, "--trajectory-plots", help="Top-down trajectory plots for the first N episodes."),
     out: Path = typer.Option(..., "--out", help="Report folder."),
     executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "

@@ -17,6 +17,8 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from ..core.robot import METRICNAV_VELOCITY_TARGET_INDEX, RATE_HZ, TARGET_INDEX, V_MAX, W_MAX
+
 EXIT_OK, EXIT_REJECTED = 0, 3
 MODES = ("navigation", "exploration")
 CONTEXTS = ("distance", "steps")
@@ -40,8 +42,8 @@ class EvalSimSpec:
     guidance: list[str] = field(default_factory=list)
     depth_source: str = "model"
     weights_depth: Path | None = None
-    target_index: int = 3
-    metricnav_velocity_tw: int = 1
+    target_index: int = TARGET_INDEX
+    metricnav_velocity_tw: int = METRICNAV_VELOCITY_TARGET_INDEX
     goal_waypoint: int = 5
     budget: str = "time"
     budget_factor: float = 2.0
@@ -58,9 +60,9 @@ class EvalSimSpec:
     scene_dir: Path | None = None
     policy_samples: int = 1
     select: str = "first"
-    v_max: float = 0.2
-    w_max: float = 0.4
-    rate: float = 4.0
+    v_max: float = V_MAX
+    w_max: float = W_MAX
+    rate: float = RATE_HZ
     plots: int = 3
     executor: str = "local"
 
@@ -83,9 +85,10 @@ def fail(message: str):
     raise EvalSpecError(message)
 
 
-def conditions(policies, scales, controls, guidance, depth="model", target_index=3, metricnav_velocity_tw=1):
+def conditions(policies, scales, controls, guidance, depth="model", target_index=TARGET_INDEX,
+               metricnav_velocity_tw=METRICNAV_VELOCITY_TARGET_INDEX):
     """The grid policy x guidance x scale x controller as Conditions, each value checked."""
-    from .closed_loop import GUIDANCE, ORACLES, Condition, paper_target_index
+    from .conditions import GUIDANCE, ORACLES, Condition, paper_target_index
 
     out = []
     for t in (target_index, metricnav_velocity_tw):
@@ -114,7 +117,7 @@ def check(spec: EvalSimSpec) -> list:
     """Every check of the options that needs no episode; returns the conditions of the grid."""
     from ..core.settings import BOUNDS
     from ..models.encoders.depth import NO_WEIGHTS
-    from .closed_loop import BUDGETS, DEPTH_SOURCES, MAX_POLICY_SAMPLES, SELECTIONS
+    from .conditions import BUDGETS, DEPTH_SOURCES, MAX_POLICY_SAMPLES, SELECTIONS
 
     s, g = spec, spec.guidances()
     if s.depth_source not in DEPTH_SOURCES:
@@ -158,7 +161,7 @@ def observations(spec: EvalSimSpec, camera: dict | None, conds: list):
     """The ObservationSpec of the run: the checkpoints' training frames unless ``--render-size`` overrides them
     (a warning then), the shorter side ``render_size`` with the episode camera's aspect kept."""
     from ..progress import console
-    from .closed_loop import ORACLES
+    from .conditions import ORACLES
     from .sim_world import ObservationSpec, training_observations
 
     runs = sorted({c.policy for c in conds if c.policy not in ORACLES}
@@ -184,7 +187,7 @@ def observations(spec: EvalSimSpec, camera: dict | None, conds: list):
 
 def loop_config(spec: EvalSimSpec):
     """The LoopConfig every mode runs under (``mode`` set per mode)."""
-    from .closed_loop import LoopConfig
+    from .conditions import LoopConfig
     from .controllers import ControlConfig
     from .metricnav import MetricNavConfig
 
@@ -194,7 +197,7 @@ def loop_config(spec: EvalSimSpec):
         max_steps=spec.max_steps,
         num_samples=spec.policy_samples,
         select=spec.select,
-        control=ControlConfig(rate_hz=spec.rate, v_max=spec.v_max, w_max=spec.w_max, target_index=spec.target_index),
+        control=ControlConfig(rate_hz=spec.rate, v_max=spec.v_max, w_max=spec.w_max),  # T_W: each condition's
         metricnav=MetricNavConfig(num_samples=spec.samples, goal_waypoint=spec.goal_waypoint),
         depth_source=spec.depth_source,
         context=spec.context,
@@ -292,9 +295,9 @@ def trajectory_figures(out: Path, eps, results, size, cfg) -> list[str]:
             safe += "-" + hashlib.sha256(ep.episode_id.encode()).hexdigest()[:8]
         name = f"trajectories/{safe}.png"
         try:
-            world = SimWorld(ep, render_size=size, robot_radius=cfg.robot_radius)
+            world = SimWorld(ep, render_size=size)
             trajectory_plot(world.occupancy(), ep.positions, paths, f"episode {ep.episode_id[:80]} (seed 0)",
-                            Path(out) / name)
+                            Path(out) / name, robot_radius=world.robot_radius)
         except (ValueError, OSError, MemoryError) as e:
             console.print(f"[yellow]warning:[/yellow] no trajectory plot for episode {ep.episode_id[:80]!r}: {e}",
                           highlight=False)
