@@ -33,7 +33,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 from dataset_factory import make_dataset  # noqa: E402
 
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset  # noqa: E402
-from metricnet_data.training.features import FrameEncoder, build_cache  # noqa: E402
+from metricnet_data.models.encoders.frame_encoder import FrameEncoder  # noqa: E402
+from metricnet_data.training.features import build_cache  # noqa: E402
 
 
 def _rate(fn, idx) -> float:

@@ -11,7 +11,10 @@ from metricnet_data.models.encoders.lite0 import build_lite0, lite0_weights_path
 from metricnet_data.models.io.weights import WeightsError, sha256_of
 from metricnet_data.store.verify import verify_dataset
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset
-from metricnet_data.training.features import FeatureStore, FrameEncoder, build_cache, cache_dir
+from metricnet_data.models.encoders.frame_encoder import FrameEncoder
+from metricnet_data.store.dataset import open_dataset
+from metricnet_data.store.feature_cache import cache_dir
+from metricnet_data.training.features import build_cache
 from metricnet_data.training.loop import Dist, epoch_batches, resolve_config, train
 
 SIZE = (128, 96)
@@ -123,7 +126,7 @@ def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
     build_cache(cached, encoder)  # repaired by a rerun
     assert verify_dataset(cached, decode_images=False).ok
     with pytest.raises(Exception, match="feature cache"):
-        FeatureStore(cached, other.spec)
+        open_dataset(cached).feature_store(other.spec)
 
 
 def test_frozen_random_depth_encoder_is_refused(tmp_path):
@@ -171,10 +174,10 @@ def test_damaged_or_stale_cache_is_refused_naming_the_fix(cached, encoder):
     r["file"] = "../../manifest.json"  # a record pointing outside the cache folder
     rec.write_text(json.dumps(r))
     with pytest.raises(DatasetError, match="rebuild"):
-        FeatureStore(work, encoder.spec)
+        open_dataset(work).feature_store(encoder.spec)
     assert any("record" in p for p in verify_dataset(work, decode_images=False).problems)
     build_cache(work, encoder, force=True)  # the fix the messages name
-    store = FeatureStore(work, encoder.spec)
+    store = open_dataset(work).feature_store(encoder.spec)
     tid = next(iter(store._where))
     count = store._where[tid][2]
     with pytest.raises(DatasetError, match="not in its"):

@@ -563,7 +563,7 @@ def test_crafted_checkpoint_feature_entry(entry, reason):
     """A checkpoint's meta.json 'features' entry sizes and builds the frame encoder of every eval step: a crafted
     one is refused before anything is built or allocated, with the checkpoint named."""
     from metricnet_data.models.io import handles
-    from metricnet_data.store.feature_cache import FeatureSpec
+    from metricnet_data.models.encoders.frame_encoder import FeatureSpec
 
     spec = dict(FeatureSpec(weights_sha256="0" * 64).to_dict(), **entry)
     with pytest.raises(ValueError, match=reason) as e:
@@ -581,7 +581,7 @@ def test_checkpoint_feature_entries_must_agree(tmp_path, edit, reason):
     """The model section's features block sizes the model, the features spec builds the encoder: a checkpoint whose
     two entries disagree, or whose block is crafted, is refused naming meta.json before anything is built."""
     from metricnet_data.models.io import handles
-    from metricnet_data.store.feature_cache import FeatureSpec
+    from metricnet_data.models.encoders.frame_encoder import FeatureSpec
 
     run = tmp_path / "run"
     folder = _fake_checkpoint(run)

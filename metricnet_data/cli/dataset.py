@@ -111,7 +111,8 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
              workers: int = typer.Option(1, "--workers", min=1,
                                          help="Processes encoding shards in parallel (same bytes as one).")):
     """Encode every frame once with a frozen encoder and cache the features beside the shards (resumable)."""
-    from ..training.features import FrameEncoder, build_cache
+    from ..models.encoders.frame_encoder import FrameEncoder
+    from ..training.features import build_cache
 
     try:
         w, h = (int(v) for v in input_size.lower().split("x"))

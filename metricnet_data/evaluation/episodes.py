@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core.checks import is_real
-from ..store.layout import DatasetError, DatasetLayout
+from ..store.dataset import open_dataset
+from ..store.layout import DatasetError
 
 DEFAULT_SEEDS = 5
 
@@ -149,7 +150,7 @@ def check_scene_spec(scene, scene_dir: Path | None = None):
     raise ValueError(f"unknown scene spec kind {kind!r} (procedural or mesh)")
 
 
-def _episode(tp, lay, scene_dir) -> Episode:
+def _episode(tp, root: Path, scene_dir) -> Episode:
     from ..sim.camera import Camera
     from ..sim.navgrid import check_nav
 
@@ -182,7 +183,7 @@ def _episode(tp, lay, scene_dir) -> Episode:
         if isinstance(attrs.get(k), dict):
             check_nav(attrs[k])
     return Episode(episode_id=tp.traj_id, shard=tp.shard, positions=pos[:, :2].copy(), yaw=yaw, camera=cam,
-                   scene=scene, start=_start_pose(attrs, pos, yaw), attrs=attrs, root=lay.root)
+                   scene=scene, start=_start_pose(attrs, pos, yaw), attrs=attrs, root=root)
 
 
 def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | None = None,
@@ -193,19 +194,15 @@ def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | N
     spec (a mesh only inside ``scene_dir``) and the navigation settings. A bad one raises ``EpisodeRejected``
     naming the file, the episode and the reason, or, when a ``rejected`` list is given, is appended to it and
     left out (the caller reports it)."""
-    from ..store.shard_reader import read_poses
-
-    lay = DatasetLayout(Path(root))
-    if not lay.root.is_dir():
-        raise FileNotFoundError(f"{lay.root}: no such dataset folder (pass the folder `synth --purpose benchmark` wrote)")
-    if not lay.manifest.is_file():
-        raise DatasetError(
-            f"{lay.root}: no manifest.json, so the dataset is incomplete; rerun `metricnet-data synth --purpose "
-            f"benchmark --out {lay.root}` to finish it"
-        )
-    shards = sorted(lay.shards_dir.glob("part-*.h5"))
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such dataset folder (pass the folder `synth --purpose benchmark` wrote)")
+    # the shards the manifest lists, never a leftover file beside them (which `verify` flags)
+    ds = open_dataset(root, any_version=True, incomplete=f"rerun `metricnet-data synth --purpose benchmark --out "
+                                                         f"{root}` to finish it")
+    shards = sorted(ds.shard_names)
     if not shards:
-        raise DatasetError(f"{lay.root}: no shards under {lay.shards_dir}")
+        raise DatasetError(f"{root}: its manifest lists no shards")
 
     refused_ids: set = set()
 
@@ -217,9 +214,10 @@ def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | N
             refused_ids.add(tid)
 
     eps: list[Episode] = []
-    for sp in shards:
+    for name in shards:
+        sp = ds.shard_path(name)
         try:
-            poses = read_poses(sp)
+            poses = ds.poses(name)
         except DatasetError as e:
             reject(EpisodeRejected(str(e)))
             continue
@@ -227,7 +225,7 @@ def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | N
             if ids and tp.traj_id not in ids:
                 continue
             try:
-                eps.append(_episode(tp, lay, scene_dir))
+                eps.append(_episode(tp, ds.root, scene_dir))
             except (ValueError, TypeError, KeyError, IndexError, OverflowError, RecursionError) as e:
                 reject(EpisodeRejected(f"{sp}: episode {tp.traj_id!r}: {e}"), tp.traj_id)
     eps.sort(key=lambda e: e.episode_id)
@@ -235,12 +233,12 @@ def load_episodes(root: Path | str, limit: int | None = None, ids: list[str] | N
         want = set(ids)
         missing = want - {e.episode_id for e in eps} - refused_ids
         if missing:
-            raise DatasetError(f"{lay.root}: no episode(s) {', '.join(sorted(missing))}")
+            raise DatasetError(f"{root}: no episode(s) {', '.join(sorted(missing))}")
     if limit is not None:
         eps = eps[: int(limit)]
     if not eps:
         why = f" ({len(rejected)} rejected; the first: {rejected[0]})" if rejected else ""
-        raise DatasetError(f"{lay.root}: the dataset holds no episode that can be evaluated{why}")
+        raise DatasetError(f"{root}: the dataset holds no episode that can be evaluated{why}")
     return eps
 
 

@@ -10,7 +10,6 @@ and writes only into ``--out``; a dataset (or a re-split copy) the run trained o
 
 from __future__ import annotations
 
-import hashlib
 import json
 from contextlib import nullcontext
 from pathlib import Path
@@ -20,7 +19,7 @@ import torch
 
 from ..core.checks import is_real
 from ..models.io.checkpoint import CheckpointError
-from ..store.layout import atomic_write_bytes
+from ..store.layout import DatasetError, atomic_write_bytes
 
 
 def _checkpoint_number(meta: dict, key: str, where: Path, default=None) -> float:
@@ -37,7 +36,7 @@ def trained_overlap(meta: dict, roots: list[Path], split: str) -> list[str]:
     A dataset is recognised by its shards' digests (so a re-split, relabelled or moved copy is still the same
     data), then compared group by group with the training split the run recorded; checkpoints from before the
     groups were recorded fall back to the manifest's digest (the whole dataset is flagged)."""
-    from ..training.run_data import content_digest, split_groups
+    from ..store.dataset import open_dataset
 
     ds = meta.get("datasets")
     cards = [c for c in ds if isinstance(c, dict)] if isinstance(ds, list) else []
@@ -47,22 +46,21 @@ def trained_overlap(meta: dict, roots: list[Path], split: str) -> list[str]:
                    "a dataset it trained on cannot be recognised (only the unchanged dataset is)")
     for r in roots:
         try:
-            raw = (Path(r) / "manifest.json").read_bytes()
-            man = json.loads(raw)
-        except (OSError, ValueError):
+            ds = open_dataset(r, any_version=True)
+        except (OSError, ValueError, DatasetError):
             continue
-        digest = content_digest(man)
+        digest = ds.content_digest
         for c in cards:
             groups = c.get("train_groups")
             if c.get("content_sha256") == digest and isinstance(groups, list):
-                seen = set(split_groups(man, None if split == "all" else split)) & {str(g) for g in groups}
+                seen = set(ds.split_groups(None if split == "all" else split)) & {str(g) for g in groups}
                 if seen:
                     why = (" (the dataset was re-split after training?)" if split == "test" else
                            f" (--split {split} includes its training side; --split test scores its held-out groups)")
                     out.append(f"{r}: {len(seen)} of the groups (scenes or recordings) scored here are ones this run "
                                f"trained on, e.g. {sorted(seen)[0]}{why}; these figures are not held out")
                 break
-            if c.get("manifest_sha256") == hashlib.sha256(raw).hexdigest() and split != "test":
+            if c.get("manifest_sha256") == ds.manifest_sha256 and split != "test":
                 out.append(f"{r}: a dataset this run trained on: with --split {split} the segments scored include "
                            "training segments (use --split test, or a dataset of other scenes)")
                 break
@@ -101,7 +99,8 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
     """(figures, predictions) of the run's latest checkpoint on ``roots``' ``split`` segments. Reads the datasets
     (and their feature caches) only: nothing is written into them."""
     from ..models.io.handles import load_scalenet
-    from ..store.feature_cache import FeatureSpec, cache_dir
+    from ..models.encoders.frame_encoder import FeatureSpec
+    from ..store.feature_cache import cache_dir
     from ..training.datasets import MetricNetDataset
     from ..training.metrics import predict_scalenet
     from ..training.run_data import make_loader

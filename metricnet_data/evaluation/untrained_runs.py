@@ -36,7 +36,7 @@ def make_untrained_run(kind: str, out: Path | str, recipe: str | Path | None = N
     }
     f = (cfg.get("model") or {}).get("features")
     if f:  # a cached-feature recipe: the handles encode frames with the same frozen encoder
-        from ..training.features import FrameEncoder
+        from ..models.encoders.frame_encoder import FrameEncoder
 
         spec = FrameEncoder.from_config(f).spec
         meta["features"] = dict(spec.to_dict(), key=spec.key)

@@ -6,11 +6,10 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pandas as pd
 
 from ..config import MANIFESTS_DIR, load_pipeline, load_yaml
 from ..store.builder import BuildResult, build_dataset
-from ..store.layout import DatasetLayout
+from ..store.dataset import open_dataset
 from . import REGISTRY
 from .gnm import read_splits, splits_digest
 
@@ -65,26 +64,23 @@ class IngestResult:
                 f"community's hand-typed metric_waypoint_spacing: {hand}")
 
 
-def recorded_warnings(root: str | Path, manifest: dict | None) -> list[tuple[str, str]]:
-    """Warnings the readers recorded on trajectories (e.g. most steps backwards), one per source."""
-    from ..store.shard_reader import read_poses
-
+def recorded_warnings(root: str | Path) -> list[tuple[str, str]]:
+    """Warnings the readers recorded on trajectories (e.g. most steps backwards) of the complete dataset
+    ``root``, one per source."""
     out: dict[str, str] = {}
-    layout = DatasetLayout(Path(root))
-    for shard in (manifest or {}).get("shards", []):
-        for tp in read_poses(layout.shards_dir / shard["file"], shard["file"]):
-            w = tp.attrs.get("warning")
-            if w:
-                out.setdefault(str(tp.attrs.get("source", tp.traj_id)), str(w))
+    for tp in open_dataset(root, any_version=True).all_poses():
+        w = tp.attrs.get("warning")
+        if w:
+            out.setdefault(str(tp.attrs.get("source", tp.traj_id)), str(w))
     return sorted(out.items())
 
 
 def measured_spacing(root: str | Path) -> tuple[float | None, int]:
     """Mean step length between consecutive kept frames over the whole dataset (from trajectories.parquet)."""
-    p = DatasetLayout(Path(root)).trajectories
-    if not p.exists():
+    ds = open_dataset(root, any_version=True)
+    if not ds.has_trajectories:
         return None, 0
-    t = pd.read_parquet(p)
+    t = ds.trajectories()
     if not len(t):
         return None, 0
     steps = int((t["frames"] - 1).clip(lower=0).sum())
@@ -138,5 +134,5 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
                            num_shards=num_shards, shard_index=shard_index, executor=executor, input_root=str(root))
     spacing, steps = measured_spacing(out) if result.complete else (None, 0)
     hand = cfg.get("card", {}).get("metric_waypoint_spacing")
-    warnings = notes + (recorded_warnings(out, result.manifest) if result.complete else [])
+    warnings = notes + (recorded_warnings(out) if result.complete else [])
     return IngestResult(result, spacing, None if hand is None else float(hand), steps, warnings)

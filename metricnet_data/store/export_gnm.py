@@ -32,9 +32,10 @@ import yaml
 
 from ..core.untrusted import yaml_loads
 from ..progress import bar
-from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_bytes, check_name, check_shard
+from .dataset import open_dataset
+from .layout import DatasetError, FolderLock, atomic_write_bytes, check_name
 from .segments import LabelConfig, split_map
-from .shard_reader import open_shard, read_poses
+from .shard_reader import open_shard
 
 RECORDS = ".metricnet-export"
 SHARED_SPLITS = "splits"
@@ -291,20 +292,8 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
     same dataset folder wrote it; then files of the earlier export that this one does not rewrite (frames,
     trajectories, split folders) and the loaders' caches in its split folders are removed. Nothing else in DEST
     is touched, except ``data_config.yaml``, rewritten with every export in DEST."""
-    from .verify import read_manifest
-
-    layout = DatasetLayout(Path(root))
-    if not layout.manifest.exists():
-        raise DatasetError(f"{layout.manifest}: missing; only complete datasets can be exported")
-    problems: list = []
-
-    class _R:
-        def add(self, m):
-            problems.append(m)
-
-    manifest = read_manifest(layout, _R())
-    if manifest is None:
-        raise DatasetError("; ".join(problems))
+    ds = open_dataset(root, any_version=True, incomplete="only complete datasets can be exported")
+    layout, manifest = ds.layout, ds.manifest
     if name is None:
         name = manifest.get("name")
         if not isinstance(name, str):
@@ -331,10 +320,8 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
                                f"another --out or --name")
     # ---- what: the poses of every trajectory (no images), the frames kept, the splits
     labels = LabelConfig.from_dict(manifest.get("labels"))
-    poses = []
-    for sh in manifest["shards"]:
-        # never export damaged bytes: each shard is checked against the manifest's sha256, once per file
-        poses.extend(read_poses(check_shard(layout, sh), sh["file"]))
+    # never export damaged bytes: each shard is checked against the manifest's sha256, once per file
+    poses = ds.all_poses(checked=True)
     kinds = sorted({str(tp.attrs.get("dataset", "")) for tp in poses})
     if len(kinds) > 1:
         raise DatasetError(f"{layout.root}: its trajectories name {len(kinds)} datasets ({', '.join(kinds[:5])}); one "
@@ -377,7 +364,7 @@ def export_gnm(root: str | Path, dest: str | Path, force: bool = False, *, name:
     lock = FolderLock(out.target(out.folder(rec_dir) / ".lock"))
     try:
         with lock:
-            return _write(layout, manifest, out, name, src, sfolders, consumers, force, plan)
+            return _write(ds, out, name, src, sfolders, consumers, force, plan)
     finally:
         if not had_records and rec_dir.is_dir() and not any(rec_dir.iterdir()):  # refused before any record
             rec_dir.rmdir()
@@ -408,7 +395,8 @@ def _owner_check(dest_r: Path, name: str, src: Path, sfolders, force: bool) -> t
     return others, mine
 
 
-def _write(layout, manifest, out: _Dest, name, src, sfolders, consumers, force, plan) -> dict:
+def _write(ds, out: _Dest, name, src, sfolders, consumers, force, plan) -> dict:
+    manifest = ds.manifest
     dest_r = out.root
     others, mine = _owner_check(dest_r, name, src, sfolders, force)
     old_folders = list(mine["split_folders"]) if mine else []
@@ -428,7 +416,7 @@ def _write(layout, manifest, out: _Dest, name, src, sfolders, consumers, force, 
         by_shard.setdefault(tp.shard, []).append(tp)
     with bar("export gnm", total=len(exported)) as b:
         for shard, tps in by_shard.items():
-            with open_shard(layout.shards_dir / shard) as f:
+            with open_shard(ds.shard_path(shard)) as f:
                 for tp in tps:
                     k = keep[tp.traj_id]
                     tdir = out.folder(data_dir / tp.traj_id)

@@ -1,147 +1,32 @@
-"""The frozen-encoder feature cache on disk: its ``FeatureSpec`` (what a cached feature is a function of, and the
-key naming its folder ``DATASET/features/<key>/``), read-only access (``FeatureStore``) and ``verify_caches``
-(what ``metricnet-data verify`` checks). ``training.features`` builds the caches; see its docstring for the
-layout and the guarantees."""
+"""The frozen-encoder feature cache on disk: the folder ``DATASET/features/<key>/`` (``cache_key`` names it from
+its spec), read-only access (``FeatureStore``) and ``verify_caches`` (what ``metricnet-data verify`` checks).
+
+What a cached feature is a function of (``FeatureSpec``: encoder, weights, layer, input size, preprocessing) is
+the encoder's concept and lives beside it, in ``models.encoders.frame_encoder``; this module only needs a spec's
+``key``, and ``channels`` and ``grid()`` for the shape of its arrays. ``training.features`` builds the caches;
+see its docstring for the layout and the guarantees. A dataset's caches are reached through
+``store.dataset.Dataset.feature_store``."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-import re
-from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
-from .layout import DatasetError, DatasetLayout, check_file_hash, file_sha256, read_manifest_checked
+from .layout import DatasetError, check_file_hash, file_sha256
 
 
-FEATURE_VERSION = 1
+def cache_key(spec: dict) -> str:
+    """The folder name of the cache of a spec (its ``to_dict()``): the first 16 hex digits of the sha256 of its
+    canonical JSON, so another encoder, weight file, input size or preprocessing is another cache."""
+    blob = json.dumps(spec, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
-# the cacheable Lite0 layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the input
-# of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid (8x6 cells
-# at 128x96 instead of 4x3), which the policies need to see where things are (docs/experiments.md); "stage6" stops
-# after stage 6 (block 14): 192 channels at 1/32, the input of Lite0's last block (a MetricNet that fine-tunes it)
-LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16), "stage6": (15, 192, 32)}
-
-
-def layer_info(layer: str) -> tuple[int, int, int]:
-    """(blocks, channels, stride) of a feature layer name; ValueError names the choices."""
-    if not isinstance(layer, str) or layer not in LAYERS:
-        raise ValueError(f"feature layer {layer!r}: use one of {', '.join(LAYERS)}")
-    return LAYERS[layer]
-
-
-def layer_grid(input_size, layer: str = "trunk") -> tuple[int, int]:
-    """(h, w) cells of a layer's map for a (width, height) input (the stride's ceiling division)."""
-    w, h = (int(v) for v in input_size)
-    s = layer_info(layer)[2]
-    return (h + s - 1) // s, (w + s - 1) // s
-
-
-MAX_INPUT_WIDTH = 1024  # pixels; a feature input is 4:3 with both sides multiples of 32 (FeatureSpec.check)
-
-
-def check_input_size(size) -> tuple[int, int]:
-    """(width, height) of a feature input, or ValueError: two whole numbers, 4:3 (the frames' crop), both multiples
-    of 32 (Lite0's padding is fixed for them), at most MAX_INPUT_WIDTH wide. Every frame is resized to it, so a
-    crafted size in a checkpoint or a recipe must not reach an allocation."""
-    if isinstance(size, (str, bytes)) or not isinstance(size, (list, tuple)) or len(size) != 2 or not all(
-            isinstance(v, int) and not isinstance(v, bool) for v in size):
-        raise ValueError(f"feature input size {size!r}: two whole numbers (width, height), e.g. [128, 96]")
-    w, h = int(size[0]), int(size[1])
-    if w % 32 or h % 32 or w < 32 or h < 32 or w * 3 != h * 4 or w > MAX_INPUT_WIDTH:
-        raise ValueError(f"feature input size {w}x{h}: must be 4:3 (the frames' crop), at most {MAX_INPUT_WIDTH} "
-                         "wide, with both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
-    return w, h
-
-
-def check_feature_config(f) -> None:
-    """A recipe's (or a checkpoint model section's) ``features`` block: ValueError unless its encoder, layer and
-    input size are ones the cache can make."""
-    if not isinstance(f, dict):
-        raise ValueError(f"model.features must be a mapping, got {type(f).__name__}")
-    if f.get("encoder", "lite0") != "lite0":
-        raise ValueError(f"feature encoder {f.get('encoder')!r}: only lite0 is cached (models.encoders.frame_encoder)")
-    layer_info(f.get("layer", "trunk"))
-    check_input_size(f.get("input_size", [128, 96]))
-
-
-MIRROR = "horizontal: the 4:3 crop flipped left-right before the resize"
-
-
-@dataclass(frozen=True)
-class FeatureSpec:
-    """What a cached feature is a function of (besides the JPEG bytes)."""
-
-    encoder: str = "lite0"
-    weights_sha256: str = ""
-    input_size: tuple[int, int] = (128, 96)  # (width, height) the 4:3 centre crop is resized to
-    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32; "stride16": 112 at 1/16 (models.encoders.lite0)
-    dtype: str = "float16"
-    preprocessing: dict = field(default_factory=lambda: {
-        "decode": "cv2.imdecode full size, BGR -> RGB, EXIF orientation ignored",
-        "crop": "4:3 centre crop (preprocess.crop_box)",
-        "resize": "cv2 INTER_AREA when shrinking more than 2x, else INTER_LINEAR; none at equal size",
-        "normalise": "(x - 127) / 128 (TensorFlow Lite preprocessing)",
-        "batch": "one frame at a time",
-    })
-    version: int = FEATURE_VERSION
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["input_size"] = [int(v) for v in self.input_size]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FeatureSpec":
-        d = dict(d)
-        d.pop("key", None)
-        size = d.get("input_size", (128, 96))
-        d["input_size"] = tuple(size) if isinstance(size, (list, tuple)) else size  # values checked by check()
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
-
-    @property
-    def key(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
-
-    def mirrored(self) -> "FeatureSpec":
-        """The spec of the same frames flipped left-right before encoding (the policies' mirror augmentation):
-        another cache key, recorded in the preprocessing (absent from plain specs, so their keys do not change)."""
-        return replace(self, preprocessing=dict(self.preprocessing, mirror=MIRROR))
-
-    @property
-    def is_mirrored(self) -> bool:
-        return self.preprocessing.get("mirror") == MIRROR
-
-    @property
-    def channels(self) -> int:
-        return layer_info(self.layer)[1]
-
-    def grid(self) -> tuple[int, int]:
-        """(h, w) of the feature map."""
-        return layer_grid(self.input_size, self.layer)
-
-    def check(self) -> "FeatureSpec":
-        """Itself, or ValueError saying what is wrong: a known layer and encoder, an input size ``check_input_size``
-        accepts (a spec read from a checkpoint sizes the frames every step encodes: a crafted 10^5-pixel side
-        would exhaust memory), a sha256 digest, a preprocessing mapping of strings, a float dtype."""
-        check_feature_config({"encoder": self.encoder, "layer": self.layer, "input_size": self.input_size})
-        if not (isinstance(self.weights_sha256, str) and (self.weights_sha256 == "" or re.fullmatch(
-                "[0-9a-f]{64}", self.weights_sha256))):
-            raise ValueError(f"feature weights_sha256 {self.weights_sha256!r}: a sha256 hex digest")
-        if not isinstance(self.preprocessing, dict) or not all(
-                isinstance(k, str) and isinstance(v, str) for k, v in self.preprocessing.items()):
-            raise ValueError("feature preprocessing: a mapping of names to descriptions")
-        if self.dtype not in ("float16", "float32"):
-            raise ValueError(f"feature dtype {self.dtype!r}: use float16 or float32")
-        return self
-
-
-def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
+def cache_dir(root: str | Path, spec) -> Path:
     """``<dataset>/features/<key>``: refused (``DatasetError``) when ``features/`` or the key folder is a link, so a
     cache is never read or written outside its dataset."""
     from ..core.untrusted import UntrustedInputError, safe_child
@@ -152,17 +37,6 @@ def cache_dir(root: str | Path, spec: FeatureSpec) -> Path:
         raise DatasetError(f"{e}; remove the link and rebuild the cache with `metricnet-data features`") from None
 
 
-
-
-def dataset_manifest(root: Path) -> dict:
-    layout = DatasetLayout(root)
-    if not layout.manifest.is_file():
-        raise DatasetError(f"{root}: no manifest.json (an incomplete dataset cannot be cached; rerun the command "
-                           "that writes it)")
-    try:
-        return read_manifest_checked(layout)
-    except (OSError, ValueError) as e:
-        raise DatasetError(f"{layout.manifest}: unreadable ({e})") from e
 
 
 def record_current(out: Path, sh: dict) -> bool:
@@ -190,9 +64,10 @@ def record_current(out: Path, sh: dict) -> bool:
 class FeatureStore:
     """Read-only access to one dataset's cache: ``frames(traj_id, frame_indices) -> float16 (n, C, h, w)``."""
 
-    def __init__(self, root: str | Path, spec: FeatureSpec):
-        self.root = Path(root)
-        self.dir = cache_dir(root, spec)
+    def __init__(self, dataset, spec):
+        """``dataset``: a ``store.dataset.Dataset``; ``spec``: a ``models.encoders.frame_encoder.FeatureSpec``."""
+        self.root = Path(dataset.root)
+        self.dir = cache_dir(self.root, spec)
         self.spec = spec
         self._arrays: dict[str, np.ndarray] = {}
         self._where: dict[str, tuple[str, int]] = {}
@@ -203,8 +78,7 @@ class FeatureStore:
                             " --mirror" if spec.is_mirrored else ""])
             raise DatasetError(f"{self.root}: no {spec.encoder} feature cache {spec.key} (build it with "
                                f"`metricnet-data features {self.root}{opts}`, or let `train` build it)")
-        manifest = dataset_manifest(self.root)
-        for sh in manifest.get("shards", []):
+        for sh in dataset.shards:
             rec_path = self.dir / (Path(sh["file"]).stem + ".json")
             if not record_current(self.dir, sh):
                 raise DatasetError(f"{rec_path}: missing or made from other shard bytes than {sh['file']} has now "
@@ -265,25 +139,28 @@ class FeatureStore:
         return st
 
 
-def verify_caches(root: str | Path) -> list[str]:
-    """Problems of every feature cache of the dataset ``root`` (missing, truncated or modified files)."""
+def verify_caches(dataset) -> list[str]:
+    """Problems of every feature cache of ``dataset`` (a ``store.dataset.Dataset``): a folder name that is not
+    its spec's key, records made from other shard bytes, missing, truncated or modified feature files."""
     problems = []
+    root = dataset.root
     base = Path(root) / "features"
     if not base.is_dir():
         return problems
+    shard_sha = {Path(sh["file"]).stem: sh.get("sha256") for sh in dataset.shards}
     for d in sorted(p for p in base.iterdir() if p.is_dir()):
         spec_path = d / "spec.json"
         try:
-            spec = FeatureSpec.from_dict(json.loads(spec_path.read_text()))
+            spec = json.loads(spec_path.read_text())
+            if not isinstance(spec, dict):
+                raise TypeError(f"a JSON {type(spec).__name__}")
+            spec.pop("key", None)  # the builder records the key beside the spec it is the digest of
+            key = cache_key(spec)
         except (OSError, ValueError, TypeError) as e:
             problems.append(f"{spec_path}: unreadable feature-cache spec ({type(e).__name__})")
             continue
-        if spec.key != d.name:
-            problems.append(f"{d}: the folder name does not match its spec's key {spec.key} (spec edited?)")
-        try:
-            shard_sha = {Path(sh["file"]).stem: sh.get("sha256") for sh in dataset_manifest(Path(root)).get("shards", [])}
-        except DatasetError:
-            shard_sha = {}
+        if key != d.name:
+            problems.append(f"{d}: the folder name does not match its spec's key {key} (spec edited?)")
         for rec_path in sorted(d.glob("part-*.json")):
             try:
                 rec = json.loads(rec_path.read_text())

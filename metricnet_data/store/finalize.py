@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from .. import FORMAT_VERSION, __version__
-from .layout import DatasetError, DatasetLayout, atomic_write_bytes, atomic_write_json, read_manifest_checked
+from .layout import DatasetError, DatasetLayout, atomic_write_bytes, atomic_write_json
 from .segments import LabelConfig, build_segments, group_of, label_statistics, split_map
 from .shard_reader import read_poses
 
@@ -130,10 +130,10 @@ def reindex(root: str | Path, labels: dict) -> dict:
     """Rebuild segments.parquet (and the manifest's label parts) with other labelling parameters."""
     from .layout import FolderLock
 
+    from .dataset import open_dataset
+
     layout = DatasetLayout(Path(root))
-    if not layout.manifest.exists():
-        raise DatasetError(f"{layout.manifest}: missing; the dataset is incomplete (rerun the command that writes it)")
-    manifest = read_manifest_checked(layout)
+    manifest = open_dataset(root, any_version=True).manifest
     with FolderLock(layout.lock()):
         cfg = dict(manifest["config"])
         cfg["labels"] = {**cfg.get("labels", {}), **labels}

@@ -250,7 +250,8 @@ def manifest_problems(manifest, where) -> list[str]:
 
 def read_manifest_checked(layout: "DatasetLayout") -> dict:
     """A dataset's manifest.json read as untrusted input (a regular file in the dataset, bounded, strict JSON) and
-    checked (:func:`manifest_problems`); ``DatasetError`` naming the file and the first problem."""
+    checked (:func:`manifest_problems`); ``DatasetError`` naming the file and the first problem (all of them in
+    its ``problems``). Read through ``store.dataset.open_dataset``."""
     from ..core.untrusted import UntrustedInputError, json_file
 
     if not layout.manifest.exists() and not layout.manifest.is_symlink():
@@ -258,10 +259,14 @@ def read_manifest_checked(layout: "DatasetLayout") -> dict:
     try:
         m = json_file(layout.manifest, layout.root, cap=MAX_MANIFEST_BYTES, what="dataset manifest", mapping=False)
     except UntrustedInputError as e:
-        raise DatasetError(f"{e}; run `metricnet-data verify {layout.root}`") from None
+        err = DatasetError(f"{e}; run `metricnet-data verify {layout.root}`")
+        err.problems = [str(e)]
+        raise err from None
     bad = manifest_problems(m, layout.manifest)
     if bad:
-        raise DatasetError(f"{bad[0]} (hand-edited or damaged; run `metricnet-data verify {layout.root}`)")
+        err = DatasetError(f"{bad[0]} (hand-edited or damaged; run `metricnet-data verify {layout.root}`)")
+        err.problems = bad  # every problem, for `verify`
+        raise err
     return m
 
 

@@ -7,25 +7,15 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from .layout import DatasetError, DatasetLayout
-
-
-def load_manifest(root: str | Path) -> dict:
-    layout = DatasetLayout(Path(root))
-    if not layout.root.is_dir():
-        raise DatasetError(f"{layout.root}: no such dataset folder")
-    from .layout import read_manifest_checked
-
-    return read_manifest_checked(layout)
+from .dataset import open_dataset
 
 
 def dataset_stats(root: str | Path) -> dict:
-    layout = DatasetLayout(Path(root))
-    m = load_manifest(root)
-    segs = pd.read_parquet(layout.segments)
-    trajs = pd.read_parquet(layout.trajectories)
+    ds = open_dataset(root, any_version=True)
+    m = ds.manifest
+    segs = ds.segments()
+    trajs = ds.trajectories()
     cams = Counter()
     if len(trajs):
         for c in trajs["camera"]:

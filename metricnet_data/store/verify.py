@@ -10,7 +10,8 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from .layout import DatasetLayout, file_sha256
+from .dataset import Dataset, open_dataset
+from .layout import DatasetError, DatasetLayout, file_sha256
 from .segments import SEGMENT_COLUMNS
 
 REQUIRED_ATTRS = ("dataset", "source", "camera", "robot", "environment", "rate_hz")
@@ -42,11 +43,11 @@ def verify_dataset(root: str | Path, decode_images: bool = True, max_problems: i
     if not layout.manifest.exists():
         rep.add(f"{layout.manifest}: missing (the dataset is incomplete; rerun the command that writes it)")
         return rep
-    manifest = read_manifest(layout, rep)
-    if manifest is None:
+    ds = read_dataset(layout.root, rep)
+    if ds is None:
         return rep
     try:
-        _verify(layout, manifest, rep, decode_images, max_problems)
+        _verify(ds, rep, decode_images, max_problems)
     except _Stop:
         pass
     except Exception as e:  # noqa: BLE001 - a malformed manifest or index: reported, never a traceback
@@ -58,35 +59,20 @@ class _Stop(Exception):
     pass
 
 
-def read_manifest(layout: DatasetLayout, rep: VerifyReport | None = None) -> dict | None:
-    """The manifest if its structure is usable; else None, with the problems added to ``rep``."""
-    problems = []
-    manifest = None
+def read_dataset(root: Path, rep: VerifyReport | None = None) -> Dataset | None:
+    """The dataset if its manifest is usable (any format version: ``verify`` reports another one); else None,
+    with every problem of the manifest added to ``rep``."""
     try:
-        from ..core.untrusted import UntrustedInputError, read_bytes
-
-        manifest = json.loads(read_bytes(layout.manifest, layout.root, 256 << 20, what="manifest").decode("utf-8"))
-    except UntrustedInputError as e:
-        problems.append(str(e))
-    except UnicodeDecodeError as e:
-        problems.append(f"{layout.manifest}: not UTF-8 text ({e.reason} at byte {e.start}); hand-edited or corrupt")
-    except json.JSONDecodeError as e:
-        problems.append(f"{layout.manifest}: not valid JSON ({e})")
-    except OSError as e:
-        problems.append(f"{layout.manifest}: unreadable ({e.strerror or e})")
-    if manifest is not None:
-        from .layout import manifest_problems
-
-        problems.extend(manifest_problems(manifest, layout.manifest))
-    if problems:
-        for p in problems:
-            if rep is not None:
+        return open_dataset(root, any_version=True)
+    except DatasetError as e:
+        if rep is not None:
+            for p in getattr(e, "problems", None) or [str(e)]:
                 rep.add(p)
         return None
-    return manifest
 
 
-def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_images: bool, max_problems: int) -> None:
+def _verify(ds: Dataset, rep: VerifyReport, decode_images: bool, max_problems: int) -> None:
+    layout, manifest = ds.layout, ds.manifest
     if manifest.get("format_version") != 1:
         rep.add(f"{layout.manifest}: format_version {manifest.get('format_version')!r}, expected 1")
     # index files
@@ -98,13 +84,13 @@ def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_ima
             rep.add(f"{path}: sha256 differs from the manifest (modified after writing)")
     lengths: dict[tuple[str, str], int] = {}
     counts = {"images": 0, "frames": 0}
-    listed = {sh["file"] for sh in manifest.get("shards", [])}
+    listed = set(ds.shard_names)
     if layout.shards_dir.is_dir():
         for extra in sorted(x.name for x in layout.shards_dir.glob("part-*.h5")):
             if extra not in listed:
                 rep.add(f"{layout.shards_dir / extra}: a shard the manifest does not list (left from another run, or "
                         f"added by hand); remove it or rebuild the dataset")
-    for sh in manifest.get("shards", []):
+    for sh in ds.shards:
         try:
             _verify_shard(layout, sh, rep, decode_images, max_problems, lengths, counts)
         except _Stop:
@@ -117,9 +103,7 @@ def _verify(layout: DatasetLayout, manifest: dict, rep: VerifyReport, decode_ima
         _verify_segments(layout, manifest, rep, lengths)
     except Exception as e:  # noqa: BLE001
         rep.add(f"{layout.segments}: could not be checked ({type(e).__name__}: {' '.join(str(e).split())[:200]})")
-    from .feature_cache import verify_caches  # frozen-encoder feature caches beside the shards
-
-    for problem in verify_caches(layout.root):
+    for problem in ds.feature_cache_problems():  # frozen-encoder feature caches beside the shards
         rep.add(problem)
     rep.checked = {"shards": len(manifest.get("shards", [])), "trajectories": len(lengths), "frames": frames,
                    "images_decoded": images_checked}

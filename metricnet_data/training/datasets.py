@@ -24,22 +24,20 @@ Typical training use::
 from __future__ import annotations
 
 import copy
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
 import numpy as np
-import pandas as pd
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from .. import FORMAT_VERSION
 from ..core.geometry import to_local
 from ..core.labels import deltas
 from ..core.normalization import MinMax, to_unit_range
-from ..store.layout import DatasetError, DatasetLayout, check_shard, read_manifest_checked
-from ..store.shard_reader import ShardReader, read_poses
+from ..store.dataset import open_dataset
+from ..store.layout import DatasetError
+from ..store.shard_reader import ShardReader
 from .preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
 
 SPLITS = ("train", "test", "all")
@@ -94,16 +92,14 @@ class _SegmentDataset(Dataset):
         self.epoch = 0
         self.uint8_images = bool(uint8_images)  # images uint8 (normalised later on the device) or float32
         self._frame = load_frame_uint8 if uint8_images else load_frame
-        self.manifests: list[dict] = []
+        self.datasets: list = []  # a store.dataset.Dataset per root
         self._load()
         self._readers: list[ShardReader] | None = None
         # frozen-encoder features instead of images (training.features): one read-only store per dataset
         self.features = features
         self._stores = None
         if features is not None:
-            from .features import FeatureStore
-
-            self._stores = [FeatureStore(root, features) for root in self.roots]
+            self._stores = [ds.feature_store(features) for ds in self.datasets]
         # the mirror augmentation: with probability `mirror` a training sample is seen in a mirror (every frame
         # flipped left-right, the waypoints' y negated); exact for centred cameras (the synthetic ones)
         if not 0.0 <= float(mirror) <= 1.0:
@@ -111,9 +107,7 @@ class _SegmentDataset(Dataset):
         self.mirror = float(mirror)
         self._mirror_stores = None
         if features is not None and self.mirror > 0:
-            from .features import FeatureStore
-
-            self._mirror_stores = [FeatureStore(root, features.mirrored()) for root in self.roots]
+            self._mirror_stores = [ds.feature_store(features.mirrored()) for ds in self.datasets]
 
     def decode(self, k: int, frame: int, data: bytes, size: int) -> torch.Tensor:
         """One preprocessed frame; an undecodable JPEG names the dataset, shard, trajectory and frame."""
@@ -131,26 +125,14 @@ class _SegmentDataset(Dataset):
         return torch.from_numpy(np.ascontiguousarray(arr))
 
     # ---- index ----------------------------------------------------------------------------------------
-    def _open_manifest(self, root: str) -> dict:
-        layout = DatasetLayout(Path(root))
-        if not layout.root.is_dir():
-            raise DatasetError(f"{root}: no such dataset folder")
-        if not layout.manifest.is_file():
-            raise DatasetError(
-                f"{root}: no manifest.json, so this dataset is incomplete (its writer was interrupted or is still "
-                f"running) or is not a metricnet-data dataset; rerun the ingest/synth command that writes it "
-                f"(it resumes), then check it with `metricnet-data verify {root}`")
-        try:
-            manifest = read_manifest_checked(layout)
-        except (OSError, json.JSONDecodeError) as e:
-            raise DatasetError(f"{layout.manifest}: unreadable ({e}); run `metricnet-data verify {root}`") from e
-        if not isinstance(manifest, dict):
-            raise DatasetError(f"{layout.manifest}: not a manifest (a JSON {type(manifest).__name__}); run "
-                               f"`metricnet-data verify {root}`")
-        if manifest.get("format_version") != FORMAT_VERSION:
-            raise DatasetError(f"{layout.manifest}: format version {manifest.get('format_version')!r}, this tool "
-                               f"reads {FORMAT_VERSION}; convert it again with this version")
-        labels = manifest.get("labels", {})
+    @property
+    def manifests(self) -> list[dict]:
+        """Each dataset's checked manifest, in the order of ``roots``."""
+        return [ds.manifest for ds in self.datasets]
+
+    def _open(self, root: str):
+        ds = open_dataset(root)
+        labels = ds.labels
         if int(labels.get("horizon", -1)) != self.horizon:
             raise DatasetError(
                 f"{root}: its segments were labelled with horizon {labels.get('horizon')}, the loader asks for "
@@ -160,18 +142,8 @@ class _SegmentDataset(Dataset):
             raise DatasetError(
                 f"{root}: its segments guarantee {labels.get('context')} context frames, the loader needs "
                 f"{self.context}; rebuild the index (`metricnet-data index {root} --context {self.context}`)")
-        if not layout.segments.is_file():
-            raise DatasetError(f"{layout.segments}: missing although the manifest exists; run `metricnet-data "
-                               f"index {root}` to rebuild it")
-        import hashlib
-
-        for key, path in (("segments", layout.segments), ("trajectories", layout.trajectories)):
-            want = ((manifest.get("index") or {}).get(key) or {}).get("sha256")
-            if want and path.is_file() and hashlib.sha256(path.read_bytes()).hexdigest() != want:
-                raise DatasetError(f"{path}: its sha256 differs from the one in the manifest (changed after the "
-                                   f"dataset was written); rebuild it with `metricnet-data index {root}` or convert "
-                                   f"the dataset again, then `metricnet-data verify {root}`")
-        return manifest
+        ds.check_index()
+        return ds
 
     def _load(self) -> None:
         pos, yaw, traj_len, traj_root, traj_shard, traj_ids = [], [], [], [], [], []
@@ -179,27 +151,26 @@ class _SegmentDataset(Dataset):
         self._shards: list[str] = []
         shard_code: dict[tuple[int, str], int] = {}
         for r, root in enumerate(self.roots):
-            manifest = self._open_manifest(root)
-            self.manifests.append(manifest)
-            layout = DatasetLayout(Path(root))
-            segs = pd.read_parquet(layout.segments, columns=["traj_id", "shard", "t", "stride", "phi_gt", "split"])
+            ds = self._open(root)
+            self.datasets.append(ds)
+            segs = ds.segments(columns=["traj_id", "shard", "t", "stride", "phi_gt", "split"])
             if self.split != "all":
                 segs = segs[segs["split"] == self.split]
             wanted = set(segs["traj_id"].unique())
             local: dict[str, int] = {}
-            listed = {s["file"]: s for s in manifest.get("shards", []) if isinstance(s, dict)}
+            listed = set(ds.shard_names)
             for sh in sorted(set(segs["shard"].unique())):
-                path = layout.shards_dir / sh
+                if sh not in listed:
+                    raise DatasetError(f"{root}: segments.parquet names shard {str(sh)[:80]!r}, which the manifest "
+                                       f"does not list; run `metricnet-data verify {root}`")
+                path = ds.shard_path(sh)
                 if not path.is_file():
                     raise DatasetError(f"{path}: shard missing; run `metricnet-data verify {root}`")
-                if sh not in listed:
-                    raise DatasetError(f"{layout.segments}: names shard {sh!r}, which the manifest does not list; "
-                                       f"run `metricnet-data verify {root}`")
-                check_shard(layout, listed[sh])  # the bytes the manifest lists, hashed once per file
+                ds.checked_shard_path(sh)  # the bytes the manifest lists, hashed once per file
                 code = shard_code.setdefault((r, sh), len(self._shards))
                 if code == len(self._shards):
                     self._shards.append(sh)
-                for tp in read_poses(path, sh):
+                for tp in ds.poses(sh):
                     if tp.traj_id not in wanted or tp.traj_id in local:
                         continue
                     local[tp.traj_id] = len(traj_ids)
@@ -313,7 +284,7 @@ class _SegmentDataset(Dataset):
     def _reader(self, r: int) -> ShardReader:
         if self._readers is None:  # at most ~48 shard files open per process across all datasets
             per_root = max(8, 48 // len(self.roots))
-            self._readers = [ShardReader(Path(root), max_open=per_root) for root in self.roots]
+            self._readers = [ds.reader(max_open=per_root) for ds in self.datasets]
         return self._readers[r]
 
     def jpegs(self, k: int, frames: Sequence[int]) -> list[bytes]:

@@ -17,13 +17,13 @@ than for larger batches and for another thread count, and one frame at a time is
 the cached features are bit-identical to features computed on the fly by :meth:`FrameEncoder.encode_rgb`
 (tested). It is also no slower (a single frame gains nothing from a second thread).
 
-Where the parts live: the cache's format, reader and check in ``store.feature_cache``, the encoder in
-``models.encoders.frame_encoder``; this module builds caches and re-exports both.
+Where the parts live: what a feature is a function of (``FeatureSpec``) and the encoder in
+``models.encoders.frame_encoder``, the cache's folder, reader and check in ``store.feature_cache`` (reached
+through ``store.dataset.Dataset.feature_store``); this module builds caches.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from ..models.encoders.frame_encoder import FrameEncoder
-from ..store.feature_cache import (  # noqa: F401
-    FEATURE_VERSION, FeatureSpec, FeatureStore, cache_dir, dataset_manifest, file_sha256, record_current, verify_caches)
-from ..store.layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, fsync_dir
+from ..store.dataset import Dataset, open_dataset
+from ..store.feature_cache import cache_dir, record_current
+from ..store.layout import DatasetError, FolderLock, atomic_write_json, file_sha256, fsync_dir
 
 
 def feature_config(model_cfg: dict) -> dict | None:
@@ -49,15 +49,15 @@ def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: boo
     ``force`` re-encodes every shard (a damaged cache that ``verify`` reports). ``workers`` > 1 encodes shards in
     that many processes, each one frame at a time on one thread: the same bytes as one process (tested)."""
     root = Path(root)
-    manifest = dataset_manifest(root)
+    ds = open_dataset(root, any_version=True, incomplete="an incomplete dataset cannot be cached; rerun the "
+                                                          "command that writes it")
     spec = encoder.spec
     out = cache_dir(root, spec)
     out.mkdir(parents=True, exist_ok=True)
-    layout = DatasetLayout(root)
     if force:
-        for sh in manifest.get("shards", []):
+        for sh in ds.shards:
             (out / (Path(sh["file"]).stem + ".json")).unlink(missing_ok=True)
-    todo = [sh for sh in manifest.get("shards", []) if not record_current(out, sh)]
+    todo = [sh for sh in ds.shards if not record_current(out, sh)]
     if not todo:
         return out
     threads = torch.get_num_threads()
@@ -65,7 +65,7 @@ def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: boo
     # when the cores are shared: 24 frames/s on 1 thread vs 0.3 on 2 under load, measured)
     torch.set_num_threads(1)
     try:
-        return _build(root, encoder, out, layout, spec, todo, say, max(1, int(workers)))
+        return _build(ds, encoder, out, spec, todo, say, max(1, int(workers)))
     finally:
         torch.set_num_threads(threads)
 
@@ -75,36 +75,32 @@ _WORKER_ENCODERS: dict = {}
 
 def _encode_shard_job(job) -> int:
     """One shard in a worker process (its own encoder and reader); returns the frames encoded."""
-    root, enc_args, out, sh = job
+    ds, enc_args, out, sh = job
     torch.set_num_threads(1)
     if enc_args not in _WORKER_ENCODERS:
         _WORKER_ENCODERS[enc_args] = FrameEncoder(*enc_args)
-    from ..store.shard_reader import ShardReader
-
-    reader = ShardReader(root, max_open=1)
+    reader = ds.reader(max_open=1)
     try:
-        return _encode_shard(Path(root), _WORKER_ENCODERS[enc_args], Path(out), DatasetLayout(root), reader, sh)
+        return _encode_shard(ds, _WORKER_ENCODERS[enc_args], Path(out), reader, sh)
     finally:
         reader.close() if hasattr(reader, "close") else None
 
 
-def _encode_shard(root, encoder, out, layout, reader, sh, advance=None) -> int:
+def _encode_shard(ds: Dataset, encoder, out, reader, sh, advance=None) -> int:
     """Encode one shard's frames and write its features and record (atomically); returns the frames encoded."""
-    from ..store.shard_reader import read_poses
-
     name = sh["file"]
     record = out / (Path(name).stem + ".json")
     if record_current(out, sh):
         return 0
-    poses = read_poses(layout.shards_dir / name, name)
+    poses = ds.poses(name)
     feats, index, row = [], {}, 0
     for tp in poses:
         for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)):
             try:
                 feats.append(encoder.encode_jpeg(data).numpy())
             except ValueError as e:
-                raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}: {e}; run "
-                                   f"`metricnet-data verify {root}`") from e
+                raise DatasetError(f"{ds.shard_path(name)}: trajectory {tp.traj_id}: {e}; run "
+                                   f"`metricnet-data verify {ds.root}`") from e
             if advance is not None:
                 advance()
         index[tp.traj_id] = [row, tp.num_frames]
@@ -124,11 +120,12 @@ def _encode_shard(root, encoder, out, layout, reader, sh, advance=None) -> int:
     return row
 
 
-def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
+def _build(ds: Dataset, encoder, out, spec, todo, say, workers: int = 1):
     from ..progress import bar
-    from ..store.shard_reader import ShardReader
 
     import time
+
+    root = ds.root
 
     lock = FolderLock(out / ".lock")
     for waited in range(7200):  # another process building the same cache (a second rank, a second user): wait
@@ -144,7 +141,7 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
     try:
         todo = [sh for sh in todo if not record_current(out, sh)]  # what the other process did not do
         atomic_write_json(out / "spec.json", dict(spec.to_dict(), key=spec.key))
-        reader = ShardReader(root, max_open=2)
+        reader = ds.reader(max_open=2)
         total = sum(int(sh.get("frames", 0)) for sh in todo)
         if say:
             say(f"caching {spec.encoder} features of {root} ({total} frames) in {out}"
@@ -156,7 +153,7 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
 
                 enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None), spec.layer,
                             spec.is_mirrored)
-                jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
+                jobs = [(ds, enc_args, str(out), sh) for sh in todo]
                 from concurrent.futures.process import BrokenProcessPool
 
                 from ..store.builder import die_with_parent
@@ -173,7 +170,7 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
                                        f"resumes), with fewer --workers if memory is short") from None
             else:
                 for sh in todo:
-                    _encode_shard(root, encoder, out, layout, reader, sh,
+                    _encode_shard(ds, encoder, out, reader, sh,
                                   advance=(b.advance if b is not None else None))
         reader.close() if hasattr(reader, "close") else None
     finally:

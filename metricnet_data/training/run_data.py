@@ -4,10 +4,8 @@ about its data (action normalisation, phi labels, observation spec)."""
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -71,7 +69,8 @@ def mirror_share(cfg: dict) -> float:
 
 def prepare_features(roots: list[str], cfg: dict, say=print):
     """The FeatureSpec of a cached-feature recipe after caching every dataset (None for image recipes)."""
-    from .features import FrameEncoder, build_cache, feature_config
+    from ..models.encoders.frame_encoder import FrameEncoder
+    from .features import build_cache, feature_config
 
     f = feature_config(cfg.get("model") or {})
     if not f:
@@ -167,38 +166,23 @@ def label_phis(ds) -> np.ndarray | None:
     return None
 
 
-def content_digest(manifest: dict) -> str:
-    """sha256 over a dataset's shard digests: the same data whatever its split, labels or folder."""
-    import hashlib
-
-    shas = sorted(str(sh.get("sha256")) for sh in manifest.get("shards") or [] if isinstance(sh, dict))
-    return hashlib.sha256("\n".join(shas).encode()).hexdigest()
-
-
-def split_groups(manifest: dict, side: str | None = None) -> list[str]:
-    """The groups (scenes, recordings) on one side of a manifest's split (both sides when ``side`` is None)."""
-    out = set()
-    for per_source in ((manifest.get("split") or {}).get("groups") or {}).values():
-        if isinstance(per_source, dict):
-            for k, names in per_source.items():
-                if (side is None or k == side) and isinstance(names, list):
-                    out.update(str(n) for n in names)
-    return sorted(out)
-
-
 def dataset_cards(roots: list[str]) -> list[dict]:
+    """What a checkpoint records of each training dataset: its name, format and labels, the manifest's sha256,
+    and what ``eval scalenet`` needs to tell a re-split or moved copy of it (the content digest) and the groups it
+    trained on. A folder that does not open as a dataset is recorded by its path alone."""
+    from ..store.dataset import open_dataset
+
     cards = []
     for r in roots:
-        m = Path(r) / "manifest.json"
         card = {"path": str(r)}
         try:
-            man = json.loads(m.read_text())
+            ds = open_dataset(r, any_version=True)
+            man = ds.manifest
             card.update({k: man.get(k) for k in ("name", "format_version", "labels") if k in man})
-            card["manifest_sha256"] = __import__("hashlib").sha256(m.read_bytes()).hexdigest()
-            # what `eval scalenet` needs to tell a re-split or moved copy of this dataset, and its trained groups
-            card["content_sha256"] = content_digest(man)
-            card["train_groups"] = split_groups(man, "train")
-        except (OSError, ValueError, TypeError, AttributeError):
+            card["manifest_sha256"] = ds.manifest_sha256
+            card["content_sha256"] = ds.content_digest
+            card["train_groups"] = ds.split_groups("train")
+        except (OSError, ValueError, DatasetError):
             pass
         cards.append(card)
     return cards
@@ -212,9 +196,9 @@ def observation_spec(roots: list[str]) -> dict:
     specs = []
     for r in roots:
         try:
-            from ..store.layout import DatasetLayout, read_manifest_checked
+            from ..store.dataset import open_dataset
 
-            man = read_manifest_checked(DatasetLayout(Path(r)))
+            man = open_dataset(r, any_version=True).manifest
         except (OSError, ValueError, DatasetError):
             continue
         c = man.get("config") or {}

@@ -1,21 +1,132 @@
-"""The frozen frame encoder of a feature cache (``FrameEncoder``: JPEG bytes or RGB frames -> float16 trunk
-features), shared by the cache builder (``training.features``) and the inference handles (``models.io.handles``)."""
+"""The frozen frame encoder of a feature cache and what its features are a function of.
+
+``FeatureSpec`` records the encoder, its weights, the layer (``lite0.LAYERS``), the input size and the
+preprocessing; its ``key`` names the cache folder (``store.feature_cache.cache_key``). ``check_feature_config``
+and ``check_input_size`` are the checks of a recipe's (or a checkpoint model section's) ``features`` block.
+``FrameEncoder`` (JPEG bytes or RGB frames -> float16 features) is shared by the cache builder
+(``training.features``) and the inference handles (``models.io.handles``)."""
 
 from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, field, replace
 
 import cv2
 import numpy as np
 import torch
 
-from ...store.feature_cache import FeatureSpec, check_feature_config, check_input_size
+from ...store.feature_cache import cache_key
 from ..preprocess import crop_box
+from .lite0 import layer_grid, layer_info
+
+FEATURE_VERSION = 1
+
+MAX_INPUT_WIDTH = 1024  # pixels; a feature input is 4:3 with both sides multiples of 32 (FeatureSpec.check)
+
+
+def check_input_size(size) -> tuple[int, int]:
+    """(width, height) of a feature input, or ValueError: two whole numbers, 4:3 (the frames' crop), both multiples
+    of 32 (Lite0's padding is fixed for them), at most MAX_INPUT_WIDTH wide. Every frame is resized to it, so a
+    crafted size in a checkpoint or a recipe must not reach an allocation."""
+    if isinstance(size, (str, bytes)) or not isinstance(size, (list, tuple)) or len(size) != 2 or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in size):
+        raise ValueError(f"feature input size {size!r}: two whole numbers (width, height), e.g. [128, 96]")
+    w, h = int(size[0]), int(size[1])
+    if w % 32 or h % 32 or w < 32 or h < 32 or w * 3 != h * 4 or w > MAX_INPUT_WIDTH:
+        raise ValueError(f"feature input size {w}x{h}: must be 4:3 (the frames' crop), at most {MAX_INPUT_WIDTH} "
+                         "wide, with both sides multiples of 32 (Lite0's padding is fixed for them): 128x96, 256x192, ...")
+    return w, h
+
+
+def check_feature_config(f) -> None:
+    """A recipe's (or a checkpoint model section's) ``features`` block: ValueError unless its encoder, layer and
+    input size are ones the cache can make."""
+    if not isinstance(f, dict):
+        raise ValueError(f"model.features must be a mapping, got {type(f).__name__}")
+    if f.get("encoder", "lite0") != "lite0":
+        raise ValueError(f"feature encoder {f.get('encoder')!r}: only lite0 is cached (models.encoders.frame_encoder)")
+    layer_info(f.get("layer", "trunk"))
+    check_input_size(f.get("input_size", [128, 96]))
+
+
+MIRROR = "horizontal: the 4:3 crop flipped left-right before the resize"
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """What a cached feature is a function of (besides the JPEG bytes)."""
+
+    encoder: str = "lite0"
+    weights_sha256: str = ""
+    input_size: tuple[int, int] = (128, 96)  # (width, height) the 4:3 centre crop is resized to
+    layer: str = "trunk"  # Lite0 stem + MBConv blocks: 320 channels at 1/32; "stride16": 112 at 1/16 (models.encoders.lite0)
+    dtype: str = "float16"
+    preprocessing: dict = field(default_factory=lambda: {
+        "decode": "cv2.imdecode full size, BGR -> RGB, EXIF orientation ignored",
+        "crop": "4:3 centre crop (preprocess.crop_box)",
+        "resize": "cv2 INTER_AREA when shrinking more than 2x, else INTER_LINEAR; none at equal size",
+        "normalise": "(x - 127) / 128 (TensorFlow Lite preprocessing)",
+        "batch": "one frame at a time",
+    })
+    version: int = FEATURE_VERSION
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["input_size"] = [int(v) for v in self.input_size]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeatureSpec":
+        d = dict(d)
+        d.pop("key", None)
+        size = d.get("input_size", (128, 96))
+        d["input_size"] = tuple(size) if isinstance(size, (list, tuple)) else size  # values checked by check()
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+    @property
+    def key(self) -> str:
+        return cache_key(self.to_dict())
+
+    def mirrored(self) -> "FeatureSpec":
+        """The spec of the same frames flipped left-right before encoding (the policies' mirror augmentation):
+        another cache key, recorded in the preprocessing (absent from plain specs, so their keys do not change)."""
+        return replace(self, preprocessing=dict(self.preprocessing, mirror=MIRROR))
+
+    @property
+    def is_mirrored(self) -> bool:
+        return self.preprocessing.get("mirror") == MIRROR
+
+    @property
+    def channels(self) -> int:
+        return layer_info(self.layer)[1]
+
+    def grid(self) -> tuple[int, int]:
+        """(h, w) of the feature map."""
+        return layer_grid(self.input_size, self.layer)
+
+    def check(self) -> "FeatureSpec":
+        """Itself, or ValueError saying what is wrong: a known layer and encoder, an input size ``check_input_size``
+        accepts (a spec read from a checkpoint sizes the frames every step encodes: a crafted 10^5-pixel side
+        would exhaust memory), a sha256 digest, a preprocessing mapping of strings, a float dtype."""
+        check_feature_config({"encoder": self.encoder, "layer": self.layer, "input_size": self.input_size})
+        if not (isinstance(self.weights_sha256, str) and (self.weights_sha256 == "" or re.fullmatch(
+                "[0-9a-f]{64}", self.weights_sha256))):
+            raise ValueError(f"feature weights_sha256 {self.weights_sha256!r}: a sha256 hex digest")
+        if not isinstance(self.preprocessing, dict) or not all(
+                isinstance(k, str) and isinstance(v, str) for k, v in self.preprocessing.items()):
+            raise ValueError("feature preprocessing: a mapping of names to descriptions")
+        if self.dtype not in ("float16", "float32"):
+            raise ValueError(f"feature dtype {self.dtype!r}: use float16 or float32")
+        return self
+
+
 
 
 class FrameEncoder:
     """The frozen encoder of a FeatureSpec: JPEG bytes or RGB frames -> float16 (C, h, w) features.
 
     ``layer``: ``trunk`` (320 channels at 1/32), ``stride16`` (112 at 1/16) or ``stage6`` (192 at 1/32), see
-    store.feature_cache.LAYERS."""
+    lite0.LAYERS."""
 
     @classmethod
     def from_config(cls, f: dict) -> "FrameEncoder":
@@ -35,7 +146,7 @@ class FrameEncoder:
             raise ValueError(f"feature encoder {encoder!r}: only 'lite0' (EfficientNet-Lite0, installed with the "
                              "package) can be cached")
         w, h = check_input_size(input_size)
-        from .lite0 import layer_info, load_lite0
+        from .lite0 import load_lite0
 
         layer_info(layer)  # clear errors before the weights load
         self.net, digest = load_lite0(weights)

@@ -23,7 +23,6 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ...store.feature_cache import LAYERS, layer_info  # the cacheable layers (re-exported)
 from ..io.weights import WeightsError, load_strict, sha256_of
 
 LITE0_NAME = "efficientnet-lite0"
@@ -31,6 +30,26 @@ LITE0_MEAN = 127.0
 LITE0_STD = 128.0
 TRUNK_CHANNELS = 320
 HEAD_CHANNELS = 1280
+
+# the cacheable Lite0 layers: name -> (MBConv blocks run, channels, stride). "trunk" is every block (the input
+# of Lite0's head); "stride16" stops after stage 5 (block 10): 112 channels at 1/16, a 4x finer grid (8x6 cells
+# at 128x96 instead of 4x3), which the policies need to see where things are (docs/experiments.md); "stage6" stops
+# after stage 6 (block 14): 192 channels at 1/32, the input of Lite0's last block (a MetricNet that fine-tunes it)
+LAYERS = {"trunk": (16, 320, 32), "stride16": (11, 112, 16), "stage6": (15, 192, 32)}
+
+
+def layer_info(layer: str) -> tuple[int, int, int]:
+    """(blocks, channels, stride) of a feature layer name; ValueError names the choices."""
+    if not isinstance(layer, str) or layer not in LAYERS:
+        raise ValueError(f"feature layer {layer!r}: use one of {', '.join(LAYERS)}")
+    return LAYERS[layer]
+
+
+def layer_grid(input_size, layer: str = "trunk") -> tuple[int, int]:
+    """(h, w) cells of a layer's map for a (width, height) input (the stride's ceiling division)."""
+    w, h = (int(v) for v in input_size)
+    s = layer_info(layer)[2]
+    return (h + s - 1) // s, (w + s - 1) // s
 
 
 def lite0_weights_path() -> Path:

@@ -51,8 +51,7 @@ class _FeatureFrames:
     The closed loop passes the same frame in 4 consecutive contexts; each distinct frame is encoded once."""
 
     def __init__(self, spec: dict, what: str):
-        from ...store.feature_cache import FeatureSpec
-        from ..encoders.frame_encoder import FrameEncoder
+        from ..encoders.frame_encoder import FeatureSpec, FrameEncoder
 
         want = FeatureSpec.from_dict(spec)
         try:
@@ -83,7 +82,7 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     spec = meta.get("features")
     if not spec:
         return None
-    from ...store.feature_cache import FeatureSpec
+    from ..encoders.frame_encoder import FeatureSpec
 
     try:
         fs = FeatureSpec.from_dict(spec).check()
@@ -237,7 +236,7 @@ def _build(kind: str, meta: dict):
 def _check_feature_entries(meta: dict, folder: Path) -> None:
     """A cached-feature checkpoint records its features twice: the model section's block (which sizes the model)
     and the full spec (which builds the encoder). Both must be valid and agree, or the checkpoint is refused."""
-    from ...store.feature_cache import FeatureSpec, check_feature_config
+    from ..encoders.frame_encoder import FeatureSpec, check_feature_config
 
     model = meta.get("model")
     mf = model.get("features") if isinstance(model, dict) else None

@@ -81,7 +81,7 @@ class MetricNetConfig:
             d["aux_depth"] = float(aux)  # a NumPy scalar would not survive the checkpoint's JSON
         check_image_encoder(d.get("encoder", "effnet"), d.get("features"))
         if d.get("features"):
-            from ...store.feature_cache import check_feature_config
+            from ..encoders.frame_encoder import check_feature_config
 
             check_feature_config(d["features"])
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
@@ -104,7 +104,7 @@ class MetricNetConfig:
     def image_grid(self) -> tuple[int, int]:
         """(h, w) of the image tokens (row-major), over the 4:3 crop the frames are cut to."""
         if self.features:
-            from ...store.feature_cache import layer_grid
+            from ..encoders.lite0 import layer_grid
 
             return layer_grid(self.features.get("input_size", (128, 96)))  # the 1/32 grid the head ends on
         g = efficientnet_feature_grid(self.image_size)

@@ -25,8 +25,7 @@ import torch
 from torch import nn
 
 from .flownav import FlowNav
-from ...store.feature_cache import layer_grid
-from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head, layer_info
+from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head, layer_grid, layer_info
 from ..metricnet.model import sinusoidal_table
 from .model import NoMaD, PolicyConfig, goal_masked_context
 

@@ -114,7 +114,7 @@ class PolicyConfig:
             known["aux_waypoints"] = float(aw)  # a NumPy scalar would not survive the checkpoint's JSON
         check_image_encoder(known.get("encoder", "effnet"), known.get("features"))
         if known.get("features"):
-            from ...store.feature_cache import check_feature_config
+            from ..encoders.frame_encoder import check_feature_config
 
             check_feature_config(known["features"])
         if "down_dims" in known:
