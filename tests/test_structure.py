@@ -248,3 +248,111 @@ def test_the_untrusted_guard_sees_a_call():
     # guards the test above: the scan must see these calls, and not a mention in a docstring
     src = '"""torch.load(x)"""\nimport torch, yaml\nw = torch.load(p, weights_only=True)\ny = yaml.safe_load(t)\n'
     assert [n for _, n in _guarded_calls(ast.parse(src))] == ["torch.load", "yaml.safe_load"]
+
+
+# the dataset contracts (store/dataset.py): only `store` makes a shard's path or reads a manifest; every other
+# package asks `store.open_dataset(root)`, whose shard list is the manifest's
+STORE = "metricnet_data/store/"
+MANIFEST_READERS = {"read_manifest_checked", "manifest_problems", "read_dataset"}
+READ_CALLS = {"read_text", "read_bytes", "open", "json_file", "load", "loads", "open_regular"}
+
+
+def _scopes(tree):
+    """The module body and each function, as (node, nodes inside it but not inside a nested function)."""
+    def own(scope):
+        out, todo = [], list(ast.iter_child_nodes(scope))
+        while todo:
+            n = todo.pop()
+            out.append(n)
+            if not isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                todo.extend(ast.iter_child_nodes(n))
+        return out
+
+    yield tree, own(tree)
+    for n in ast.walk(tree):
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            yield n, own(n)
+
+
+def _shard_paths(tree) -> list[tuple[int, str]]:
+    """Where a module makes a shard's path itself: a ``part-*.h5`` name, ``<root> / "shards"``, the layout's
+    ``shards_dir`` / ``shard`` / ``shard_record``, or ``DatasetLayout`` imported."""
+    bad = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Constant) and isinstance(n.value, str) and "part-" in n.value and ".h5" in n.value:
+            bad.append((n.lineno, f"the shard file name {n.value!r}"))
+        elif isinstance(n, ast.JoinedStr) and any(isinstance(v, ast.Constant) and "part-" in str(v.value)
+                                                  for v in n.values):
+            bad.append((n.lineno, "a shard file name built in an f-string"))
+        elif (isinstance(n, ast.BinOp) and isinstance(n.op, ast.Div) and isinstance(n.right, ast.Constant)
+              and n.right.value == "shards"):
+            bad.append((n.lineno, '<root> / "shards"'))
+        elif isinstance(n, ast.Attribute) and n.attr in ("shards_dir", "shard_record"):
+            bad.append((n.lineno, f".{n.attr}"))
+        elif isinstance(n, (ast.ImportFrom, ast.Import)) and any(a.name == "DatasetLayout" for a in n.names):
+            bad.append((n.lineno, "DatasetLayout imported"))
+    return bad
+
+
+def _manifest_reads(tree) -> list[tuple[int, str]]:
+    """Where a module reads a manifest itself: a store manifest reader imported, or a function (or the module
+    body) that names ``manifest.json`` and reads a file."""
+    bad = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.ImportFrom) and any(a.name in MANIFEST_READERS for a in n.names):
+            bad.append((n.lineno, "a manifest reader of store imported: "
+                        + ", ".join(a.name for a in n.names if a.name in MANIFEST_READERS)))
+    for scope, nodes in _scopes(tree):
+        named = [n for n in nodes if isinstance(n, ast.Constant) and n.value == "manifest.json"]
+        reads = [n for n in nodes if isinstance(n, ast.Call) and (
+            (isinstance(n.func, ast.Attribute) and n.func.attr in READ_CALLS)
+            or (isinstance(n.func, ast.Name) and n.func.id in READ_CALLS))]
+        if named and reads:
+            bad.append((named[0].lineno, "manifest.json read"))
+    return bad
+
+
+def test_only_store_makes_shard_paths():
+    bad = [f"{p.relative_to(ROOT).as_posix()}:{line}: {what}" for m, p in MODULES.items()
+           if not p.relative_to(ROOT).as_posix().startswith(STORE)
+           for line, what in _shard_paths(ast.parse(p.read_text()))]
+    assert not bad, ("a shard path made outside store (a dataset's shards are the manifest's: use "
+                     "store.open_dataset(root) and its shard_names / shard_path / poses / reader):\n" + "\n".join(bad))
+
+
+def test_only_store_reads_a_manifest():
+    bad = [f"{p.relative_to(ROOT).as_posix()}:{line}: {what}" for m, p in MODULES.items()
+           if not p.relative_to(ROOT).as_posix().startswith(STORE)
+           for line, what in _manifest_reads(ast.parse(p.read_text()))]
+    assert not bad, ("a manifest read outside store (use store.open_dataset(root): its manifest, content_digest, "
+                     "split_groups, manifest_sha256):\n" + "\n".join(bad))
+
+
+def test_the_dataset_guards_see_a_violation():
+    # guards the two tests above: each planted violation is seen, and the ways store offers pass
+    planted = '''
+from pathlib import Path
+import json
+from metricnet_data.store.layout import DatasetLayout, read_manifest_checked
+
+def shards(root):
+    return sorted((Path(root) / "shards").glob("part-*.h5")) + [DatasetLayout(root).shards_dir / f"part-{0:05d}.h5"]
+
+def cards(root):
+    m = Path(root) / "manifest.json"
+    return json.loads(m.read_text())
+'''
+    seen = [what for _, what in _shard_paths(ast.parse(planted))]
+    assert sum("part-" in w for w in seen) == 1 and "a shard file name built in an f-string" in seen
+    assert '<root> / "shards"' in seen and ".shards_dir" in seen and "DatasetLayout imported" in seen
+    reads = [what for _, what in _manifest_reads(ast.parse(planted))]
+    assert reads == ["a manifest reader of store imported: read_manifest_checked", "manifest.json read"]
+    fine = '''
+from metricnet_data.store.dataset import is_dataset, open_dataset
+
+def cards(root, out):
+    ds = open_dataset(root)
+    done = (out / "manifest.json").exists()  # a marker, not a read
+    return ds.content_digest, [tp.traj_id for name in ds.shard_names for tp in ds.poses(name)], done
+'''
+    assert not _shard_paths(ast.parse(fine)) and not _manifest_reads(ast.parse(fine))
