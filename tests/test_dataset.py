@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from dataset_factory import make_dataset
-from metricnet_data.store.dataset import is_dataset, open_dataset
+from metricnet_data.store.dataset import open_dataset
 from metricnet_data.store.layout import DatasetError
 
 
@@ -38,7 +38,6 @@ def test_the_handle_holds_what_the_manifest_lists(root):
     reader = ds.reader()
     assert reader.jpeg(tp.shard, tp.traj_id, 0)[:2] == b"\xff\xd8"
     reader.close()
-    assert is_dataset(root) and not is_dataset(root / "shards")
 
 
 def test_a_shard_the_manifest_does_not_list_is_never_opened(root, tmp_path):

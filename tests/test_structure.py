@@ -348,7 +348,7 @@ def cards(root):
     reads = [what for _, what in _manifest_reads(ast.parse(planted))]
     assert reads == ["a manifest reader of store imported: read_manifest_checked", "manifest.json read"]
     fine = '''
-from metricnet_data.store.dataset import is_dataset, open_dataset
+from metricnet_data.store.dataset import open_dataset
 
 def cards(root, out):
     ds = open_dataset(root)

@@ -28,12 +28,6 @@ from .layout import DatasetError, DatasetLayout, check_shard, file_sha256, read_
 from .shard_reader import ShardReader, TrajectoryPoses, read_poses
 
 
-def is_dataset(root: str | Path) -> bool:
-    """Whether ``root`` is a folder with a manifest (a complete dataset; nothing is read or checked)."""
-    layout = DatasetLayout(Path(root))
-    return layout.root.is_dir() and layout.manifest.is_file()
-
-
 def open_dataset(root: str | Path, *, any_version: bool = False, incomplete: str | None = None) -> "Dataset":
     """The complete dataset at ``root``, its manifest read and checked.
 

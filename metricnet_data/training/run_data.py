@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
+from ..store.dataset import open_dataset
 from ..store.layout import DatasetError
 from .distributed import Dist
 
@@ -170,8 +171,6 @@ def dataset_cards(roots: list[str]) -> list[dict]:
     """What a checkpoint records of each training dataset: its name, format and labels, the manifest's sha256,
     and what ``eval scalenet`` needs to tell a re-split or moved copy of it (the content digest) and the groups it
     trained on. A folder that does not open as a dataset is recorded by its path alone."""
-    from ..store.dataset import open_dataset
-
     cards = []
     for r in roots:
         card = {"path": str(r)}
@@ -196,12 +195,9 @@ def observation_spec(roots: list[str]) -> dict:
     specs = []
     for r in roots:
         try:
-            from ..store.dataset import open_dataset
-
-            man = open_dataset(r, any_version=True).manifest
+            c = open_dataset(r, any_version=True).config
         except (OSError, ValueError, DatasetError):
             continue
-        c = man.get("config") or {}
         if "image_size" in c and "jpeg_quality" in c and "camera" in c:
             specs.append({"synthetic": True, "image_size": [int(v) for v in c["image_size"]],
                           "antialias": bool((c.get("render") or {}).get("antialias", True)),
