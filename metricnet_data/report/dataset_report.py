@@ -44,10 +44,10 @@ def _hfov(camera: dict):
 
 
 def dataset_report(root: str | Path, out: str | Path, samples: int = 6, seed: int = 0) -> Path:
-    ds = open_dataset(root, any_version=True)
+    data = open_dataset(root, any_version=True)
     s = dataset_stats(root)
-    segs = ds.segments()
-    trajs = ds.trajectories()
+    segs = data.segments()
+    trajs = data.trajectories()
     page = Page(f"Dataset report: {s['name']}", out)
     t = s["totals"]
     page.p(f"{t['trajectories']} trajectories, {t['frames']} frames, {t['segments']} segments in {t['shards']} shards; "
@@ -102,11 +102,11 @@ def dataset_report(root: str | Path, out: str | Path, samples: int = 6, seed: in
 
     page.h2("Sample frames and their future waypoints")
     rng = np.random.default_rng(seed)
-    reader = ds.reader()
+    reader = data.reader()
     picks = segs.iloc[rng.choice(len(segs), size=min(samples, len(segs)), replace=False)] if len(segs) else segs
     poses = {}
     for sh in picks["shard"].unique():
-        poses.update({(sh, tp.traj_id): tp for tp in ds.poses(sh)})
+        poses.update({(sh, tp.traj_id): tp for tp in data.poses(sh)})
     H = int(s["labels"]["horizon"])
     fig, axes = plt.subplots(len(picks), 3, figsize=(11, 3.0 * max(1, len(picks))), squeeze=False)
     for row, (_, seg) in zip(axes, picks.iterrows()):
@@ -139,7 +139,7 @@ def dataset_report(root: str | Path, out: str | Path, samples: int = 6, seed: in
     fig, ax = plt.subplots(figsize=(7, 7))
     shown = 0
     for sh in list(trajs["shard"].unique())[:20] if len(trajs) else []:
-        for tp in ds.poses(sh):
+        for tp in data.poses(sh):
             ax.plot(tp.position[:, 0], tp.position[:, 1], lw=0.8)
             shown += 1
             if shown >= 60:
