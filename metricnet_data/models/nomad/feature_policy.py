@@ -26,8 +26,7 @@ from torch import nn
 
 from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from .flownav import FlowNav
-from ...store.feature_cache import layer_grid
-from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head, layer_info
+from ..encoders.lite0 import HEAD_CHANNELS, Lite0Head, layer_grid, layer_info
 from ..metricnet.model import sinusoidal_table
 from .model import NoMaD, PolicyConfig, goal_masked_context
 
