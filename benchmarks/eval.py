@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -43,7 +44,8 @@ def main() -> None:
     from metricnet_data.evaluation.closed_loop import Condition, LoopConfig
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
-    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test support: untrained run folders
+    from untrained_runs import make_untrained_run
 
     torch.set_num_threads(1)
     work = a.workdir or Path(tempfile.mkdtemp(prefix="eval-bench-"))

@@ -42,7 +42,7 @@ from metricnet_data.core.geometry import to_local  # noqa: E402
 from metricnet_data.core.labels import deltas  # noqa: E402
 from metricnet_data.core.normalization import to_unit_range  # noqa: E402
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset  # noqa: E402
-from metricnet_data.training.preprocess import IMAGENET_MEAN, IMAGENET_STD, normalise_on_device  # noqa: E402
+from metricnet_data.models.preprocess import IMAGENET_MEAN, IMAGENET_STD, normalise_on_device  # noqa: E402
 
 BATCH = 32
 
@@ -185,7 +185,7 @@ def best(runs: list[dict]) -> dict:
 
 def per_frame(gnm: Path, n: int = 100, repeats: int = 3) -> dict:
     """Per-frame preprocessing cost, ours vs naive, timed frame by frame in alternation (robust to other load)."""
-    from metricnet_data.training.preprocess import load_frame
+    from metricnet_data.models.preprocess import load_frame
 
     paths = sorted((gnm).glob("*/*/*.jpg"))[:n]
     acc: dict[str, float] = {}

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 import metricnet_data.training.loop as loop
-from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 SCALE_MODEL = {"image_size": 32, "depth": {"pretrain_image_size": 32}}
 POLICY_MODEL = {"num_layers": 1, "encoding": 32, "depth_image_size": 32}

@@ -236,7 +236,7 @@ def test_cli_errors_name_the_problem(tmp_path):
 
 @pytest.fixture(scope="module")
 def small_runs(tmp_path_factory):
-    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+    from untrained_runs import make_untrained_run
 
     d = tmp_path_factory.mktemp("runs")
     return make_untrained_run("nomad", d / "nomad"), make_untrained_run("scalenet", d / "scalenet")
@@ -283,7 +283,7 @@ def test_flownav_run_folder_in_the_loop_with_metricnav(bench, tmp_path):
     from typer.testing import CliRunner
 
     from metricnet_data.cli.main import app
-    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+    from untrained_runs import make_untrained_run
 
     flownav = make_untrained_run("flownav", tmp_path / "flownav")
     out = tmp_path / "rep"

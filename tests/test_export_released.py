@@ -49,7 +49,7 @@ def _strict_load_their_layout(state: dict, name: str) -> None:
 def trained_nomad(tmp_path_factory):
     """Two training steps of the paper NoMaD recipe (EMA and raw weights differ after the second)."""
     from metricnet_data.training.loop import resolve_config, train
-    from metricnet_data.training.toy import ToyPolicyDataset
+    from toy_data import ToyPolicyDataset
 
     d = tmp_path_factory.mktemp("trained")
     cfg = resolve_config("nomad", "nomad", NOMAD_RUN)
@@ -126,7 +126,7 @@ def test_export_is_deterministic_atomic_and_needs_force(trained_nomad, tmp_path)
 
 def test_released_architecture_metricnet_exports_and_imports_back(tmp_path):
     """A released-architecture MetricNet whose weights come from no file (seeded init, BatchNorm updated)."""
-    from metricnet_data.models.io.released import RELEASED_METRICNET, ReleasedMetricNet
+    from metricnet_data.models.metricnet.released_arch import RELEASED_METRICNET, ReleasedMetricNet
 
     torch.manual_seed(0)
     model = ReleasedMetricNet()

@@ -127,7 +127,7 @@ def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
 
 
 def test_frozen_random_depth_encoder_is_refused(tmp_path):
-    from metricnet_data.training.toy import ToyScaleDataset
+    from toy_data import ToyScaleDataset
 
     cfg = resolve_config("scalenet", "scalenet-tiny", {"model": {"image_size": 32, "use_depth": True,
                                                                  "depth": {"pretrain_image_size": 32}},

@@ -27,7 +27,7 @@ from metricnet_data.store.builder import Source, build_dataset
 from metricnet_data.store.export_gnm import export_gnm
 from metricnet_data.store.layout import DatasetError, FolderLock
 from metricnet_data.store.verify import verify_dataset
-from metricnet_data.training import checkpoint as ckpt
+from metricnet_data.models.io import checkpoint as ckpt
 
 from fixtures_raw import jpeg, write_gnm_traj, write_recon
 from store_fixtures import TOY_CFG, toy_read, toy_sources

@@ -12,7 +12,7 @@ from metricnet_data.models.encoders.lite0 import Lite0Encoder, lite0_weights_pat
 from metricnet_data.models.io.weights import sha256_of
 from metricnet_data.training.loop import resolve_config, train
 from metricnet_data.training.model_setup import build_model, load_pretrained
-from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 QUIET = dict(say=lambda m: None)
 RUN = {"epochs": 1, "batch_size": 4, "amp": False, "compile": False, "workers": 0, "warmup_epochs": 0,

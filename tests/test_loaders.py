@@ -17,7 +17,7 @@ from metricnet_data.core.normalization import MinMax, from_unit_range
 from metricnet_data.store.layout import DatasetError
 from metricnet_data.store.shard_reader import ShardReader
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset, make_weighted_sampler
-from metricnet_data.training.preprocess import (IMAGENET_MEAN, IMAGENET_STD, PREPROCESS_CONFIG, crop_box,
+from metricnet_data.models.preprocess import (IMAGENET_MEAN, IMAGENET_STD, PREPROCESS_CONFIG, crop_box,
                                                 crop_resize, decode_jpeg, denormalise, jpeg_size, load_frame, normalise,
                                                 preprocess_metricnet, preprocess_policy, reduction_factor)
 
@@ -324,7 +324,7 @@ def test_shard_reader_bounds_open_files(roots):
 
 def test_uint8_images_normalised_on_device_equal_the_float_samples(roots):
     """What `train` uses: uint8 images from the workers, normalised after the device transfer."""
-    from metricnet_data.training.preprocess import normalise_batch
+    from metricnet_data.models.preprocess import normalise_batch
 
     for cls, keys in ((MetricNetDataset, ("image",)), (PolicyDataset, ("obs", "goal"))):
         f, u = cls(roots), cls(roots, uint8_images=True)

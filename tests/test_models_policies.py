@@ -9,7 +9,7 @@ from metricnet_data.models.nomad.model import DeltaNormaliser, NoMaD, PolicyConf
 from metricnet_data.models.nomad.flownav import FlowNav
 from metricnet_data.models.nomad.unet1d import ConditionalUnet1D
 from metricnet_data.training.loop import resolve_config, train
-from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 TINY_POLICY = {
     "image_size": 32, "encoding": 32, "num_layers": 1, "num_heads": 2, "ff_mult": 2, "down_dims": [16, 32, 64],

@@ -99,7 +99,7 @@ def bench(tmp_path_factory):
 
 
 def test_eval_on_ray_gives_the_local_results(bench, tmp_path):
-    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+    from untrained_runs import make_untrained_run
 
     nomad = make_untrained_run("nomad", tmp_path / "nomad")
     scalenet = make_untrained_run("scalenet", tmp_path / "scalenet")

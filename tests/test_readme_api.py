@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from metricnet_data.training.loop import resolve_config, train
-from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+from toy_data import ToyPolicyDataset, ToyScaleDataset
 from test_models_policies import TINY_POLICY, TINY_TRAIN
 
 README = Path(__file__).resolve().parents[1] / "README.md"

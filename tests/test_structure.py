@@ -176,9 +176,6 @@ def test_no_private_names_across_modules():
 
 
 @pytest.mark.parametrize("old, new, names", [
-    ("metricnet_data.training.checkpoint", "metricnet_data.models.io.checkpoint", ["save_checkpoint", "CheckpointError"]),
-    ("metricnet_data.training.preprocess", "metricnet_data.models.preprocess",
-     ["load_frame", "normalise_batch", "crop_box", "PREPROCESS_CONFIG", "IMAGENET_MEAN"]),
     ("metricnet_data.training.features", "metricnet_data.store.feature_cache", ["FeatureSpec", "FeatureStore",
                                                                                   "cache_dir", "verify_caches"]),
     ("metricnet_data.training.features", "metricnet_data.models.encoders.frame_encoder", ["FrameEncoder"]),
@@ -251,3 +248,64 @@ def test_the_untrusted_guard_sees_a_call():
     # guards the test above: the scan must see these calls, and not a mention in a docstring
     src = '"""torch.load(x)"""\nimport torch, yaml\nw = torch.load(p, weights_only=True)\ny = yaml.safe_load(t)\n'
     assert [n for _, n in _guarded_calls(ast.parse(src))] == ["torch.load", "yaml.safe_load"]
+
+
+# the modules that may compare a model kind string: the registry of model kinds and its training side
+KIND_REGISTRY = {"metricnet_data/models/kinds.py", "metricnet_data/training/kinds.py"}
+
+
+def _model_kind_names() -> set[str]:
+    from metricnet_data.models.kinds import KINDS
+
+    return set(KINDS)
+
+
+def _mentions_kind(node) -> bool:
+    """``kind``, ``x.kind``, ``x["kind"]``, ``x.get("kind")`` and names ending in ``_kind``."""
+    if isinstance(node, ast.Name):
+        return node.id == "kind" or node.id.endswith("_kind")
+    if isinstance(node, ast.Attribute):
+        return node.attr == "kind" or node.attr.endswith("_kind")
+    if isinstance(node, ast.Subscript):
+        return isinstance(node.slice, ast.Constant) and node.slice.value == "kind"
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get":
+        return bool(node.args) and isinstance(node.args[0], ast.Constant) and node.args[0].value == "kind"
+    return False
+
+
+def _names_a_kind(node, names: set[str]) -> bool:
+    if isinstance(node, ast.Constant):
+        return node.value in names
+    if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+        return any(_names_a_kind(e, names) for e in node.elts)
+    return False
+
+
+def kind_branches(tree, names: set[str]) -> list[int]:
+    """Lines comparing a model kind (``kind == "scalenet"``, ``meta["kind"] in ("nomad", ...)``) to a kind string."""
+    out = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Compare):
+            sides = [n.left, *n.comparators]
+            if any(_mentions_kind(s) for s in sides) and any(_names_a_kind(s, names) for s in sides):
+                out.append(n.lineno)
+    return out
+
+
+def test_no_model_kind_branch_outside_the_registry():
+    """What a model kind needs is in its registry entry (models/kinds.py, training/kinds.py): no other module
+    compares a kind string."""
+    names = _model_kind_names()
+    bad = [f"{p.relative_to(ROOT)}:{line}" for m, p in MODULES.items()
+           if str(p.relative_to(ROOT)) not in KIND_REGISTRY
+           for line in kind_branches(ast.parse(p.read_text()), names)]
+    assert not bad, "model-kind branches outside the kinds registry (add a field to the kind's entry):\n" + \
+        "\n".join(bad)
+
+
+@pytest.mark.parametrize("src", ['if kind == "scalenet":\n    pass', 'x = 1 if meta["kind"] != "nomad" else 2',
+                                 'ok = h.kind in ("nomad", "flownav")', 'ok = "flownav" == meta.get("kind")',
+                                 'ok = policy_kind == "nomad"'])
+def test_the_kind_branch_guard_sees_a_planted_branch(src):
+    assert kind_branches(ast.parse(src), _model_kind_names()) == [1]
+    assert not kind_branches(ast.parse('if kind == "room":\n    pass'), _model_kind_names())

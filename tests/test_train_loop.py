@@ -10,9 +10,9 @@ import yaml
 from safetensors.torch import load_file
 
 from metricnet_data.models.io.weights import WeightsError
-from metricnet_data.training import checkpoint as ckpt
+from metricnet_data.models.io import checkpoint as ckpt
 from metricnet_data.training.loop import epoch_batches, Dist, lr_lambda_factory, resolve_config, train
-from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 QUIET = dict(say=lambda m: None)
 SCALE_MODEL = {"image_size": 32, "use_depth": True, "depth": {"pretrain_image_size": 32, "allow_random_frozen": True}}

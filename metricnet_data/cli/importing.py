@@ -26,7 +26,7 @@ def _done(folder: Path, kind: str) -> None:
     from ..models.io import checkpoint as ckpt
 
     meta = ckpt.read_meta(folder)
-    imp = meta["weights"]["import"]
+    imp = meta.weights["import"]
     console.print(f"imported {kind}: {imp['mapped']} tensors from {imp['file']} (sha256 {imp['sha256']})",
                   highlight=False)
     for name, why in (imp.get("dropped") or {}).items():

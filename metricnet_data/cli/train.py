@@ -68,10 +68,7 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
         if workers < 0:
             fail(f"--workers must be 0 (load in the main process) or more, got {workers}")
         overrides.setdefault("train", {})["workers"] = int(workers)
-    if overrides:
-        check_recipe_keys(kind, config, overrides)
     cfg = resolve_config(kind, config, overrides)
-    check_train_values(cfg)
 
     def say(msg: str) -> None:
         console.print(msg, highlight=False)
@@ -91,47 +88,6 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
         _end_process_group()
     if res.checkpoint is not None:
         say(f"done: {res.step} steps; last checkpoint {res.checkpoint}")
-
-
-def check_recipe_keys(kind: str, config, overrides: dict) -> None:
-    """``--set`` keys must exist in the recipe (or in the training defaults); a typo is an error with a did-you-mean."""
-    from ..config import TRAIN_DIR, load_yaml
-    from ..sources.validate import unknown_keys
-    from ..training.loop import resolve_config
-
-    base = resolve_config(kind, config, {})
-    for f in sorted(TRAIN_DIR.glob(f"{kind}*.yaml")):  # keys any recipe of this model sets are known too
-        try:
-            other = load_yaml(f)
-        except (OSError, ValueError):
-            continue
-        for sec in ("model", "data", "train"):
-            if isinstance(other.get(sec), dict):
-                base.setdefault(sec, {})
-                for k, v in other[sec].items():
-                    base[sec].setdefault(k, v)
-    # the feature block's optional settings (models/feature_policy.py), which a recipe may leave at their defaults
-    optional = {"model.features.layer", "model.features.goal_fusion", "model.features.head", "model.features.weights",
-                "data.mirror"}
-    optional.update({"model.aux_depth"} if kind == "scalenet" else {"model.noise_draws", "model.aux_waypoints"})
-    if not base.get("model"):
-        optional.add("model.*")
-    unknown_keys(overrides, base, optional, f"{kind} recipe")
-
-
-def check_train_values(cfg: dict) -> None:
-    tc = cfg.get("train") or {}
-    for k in ("epochs", "batch_size"):
-        v = tc.get(k)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            fail(f"train.{k} must be a whole number of at least 1 (got {v!r})")
-    v = tc.get("eval_batch_size")
-    if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
-        fail(f"train.eval_batch_size must be null or at least 1 (got {v!r})")
-    for k in ("lr", "weight_decay"):
-        v = tc.get(k)
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
-            fail(f"train.{k} must be a number >= 0 (got {v!r})")
 
 
 def _end_process_group() -> None:
@@ -162,11 +118,10 @@ def _command(kind: str, doc: str):
     return cmd
 
 
-train_app.command("scalenet")(
-    _command("scalenet", "MetricNet: the metric scale phi of normalised trajectories (train/scalenet.yaml).")
-)
-train_app.command("nomad")(_command("nomad", "NoMaD: goal-masked diffusion policy (train/nomad.yaml)."))
-train_app.command("flownav")(_command("flownav", "FlowNav: flow-matching policy with a depth token (train/flownav.yaml)."))
+for _name, _doc in (("scalenet", "MetricNet: the metric scale phi of normalised trajectories (train/scalenet.yaml)."),
+                   ("nomad", "NoMaD: goal-masked diffusion policy (train/nomad.yaml)."),
+                   ("flownav", "FlowNav: flow-matching policy with a depth token (train/flownav.yaml).")):
+    train_app.command(_name)(_command(_name, _doc))
 
 
 def register(app: typer.Typer) -> None:

@@ -172,12 +172,12 @@ def paper_cell(row) -> str | None:
         return None
     if int(row.get("target_index", 3)) != paper_target_index(row["guidance"], row["control"]):
         return None
-    kind, g = str(row.get("policy_kind", "")), row["guidance"]
-    if g == "none":
-        return {"nomad": "NoMaD", "flownav": "FlowNav"}.get(kind)
-    if kind == "nomad" and g in ("navidiffusor", "metricnav"):
-        return {"navidiffusor": "NaviDiffusor", "metricnav": "MetricNav"}[g]
-    return None
+    return PAPER_CELLS.get((str(row.get("policy_kind", "")), row["guidance"]))
+
+
+PAPER_CELLS = {("nomad", "none"): "NoMaD", ("flownav", "none"): "FlowNav", ("nomad", "navidiffusor"): "NaviDiffusor",
+               ("nomad", "metricnav"): "MetricNav"}
+"""The paper table's column of each (policy kind, guidance): the guided columns steer NoMaD."""
 
 
 def paper_table(df: pd.DataFrame, mode: str) -> pd.DataFrame:

@@ -50,10 +50,9 @@ def training_observations(run_dirs) -> tuple[ObservationSpec | None, list[str]]:
     specs, notes = [], []
     for run in run_dirs:
         try:
-            meta = ckpt.read_meta(ckpt.latest_checkpoint(run))
+            o = ckpt.read_meta(ckpt.latest_checkpoint(run)).observations or {}
         except Exception:  # an unreadable run folder fails later with its own message
             continue
-        o = meta.get("observations") or {}
         if o.get("synthetic"):
             specs.append((str(run), ObservationSpec(tuple(int(v) for v in o["image_size"]), bool(o["antialias"]),
                                                     int(o["jpeg_quality"]))))

@@ -211,17 +211,3 @@ def normalise_batch(batch: dict) -> dict:
         if torch.is_tensor(v) and v.dtype == torch.uint8:
             batch[k] = normalise_on_device(v)
     return batch
-
-
-def preprocessing_record(kind: str, mcfg) -> dict:
-    """The ``preprocessing`` block a checkpoint records: the function that prepares this kind's inputs (named by
-    its historical path, ``metricnet_data.training.preprocess``) and the sizes the model config fixes."""
-    base = dict(PREPROCESS_CONFIG)
-    fn = "preprocess_metricnet" if kind == "scalenet" else "preprocess_policy"
-    d = dict(base, function=f"metricnet_data.training.preprocess.{fn}", image_size=int(mcfg.image_size))
-    if kind != "scalenet":
-        d["context"] = int(mcfg.context)
-        d["obs_layout"] = "context frames oldest first stacked on channels (3*context, S, S)"
-    if kind == "flownav":
-        d["depth_image_size"] = int(mcfg.depth_image_size)
-    return d

@@ -15,6 +15,7 @@ import torch
 
 from ..config import deep_merge
 from ..models.io import checkpoint as ckpt
+from .kinds import TRAINING, training_of
 
 AUX_PREFIX = "aux_head."
 
@@ -27,22 +28,23 @@ def resolve_init(kind: str, cfg: dict) -> tuple[dict, Path | None]:
     if str(src).startswith("<"):
         raise ValueError(f"train.init_from is {src}: pass the run folder to start from, e.g. "
                          "--set train.init_from=runs/nomad-released (made by `metricnet-data import nomad`)")
-    if kind == "scalenet":
-        raise ValueError("train.init_from: fine-tuning from a run folder is for the policies (nomad, flownav)")
+    if not training_of(kind).fine_tunes:
+        able = ", ".join(k for k, t in TRAINING.items() if t.fine_tunes)
+        raise ValueError(f"train.init_from: fine-tuning from a run folder is for the policies ({able})")
     folder = ckpt.latest_checkpoint(src)
     meta = ckpt.read_meta(folder)
-    if meta.get("kind") != kind:
-        raise ValueError(f"train.init_from {src}: a {meta.get('kind')!r} run, this is a {kind} run; pass a {kind} run")
+    if meta.kind != kind:
+        raise ValueError(f"train.init_from {src}: a {meta.kind!r} run, this is a {kind} run; pass a {kind} run")
     cfg = dict(cfg)
-    cfg["model"] = deep_merge(meta["model"], cfg.get("model") or {})
+    cfg["model"] = deep_merge(meta.model, cfg.get("model") or {})
     data = dict(cfg.get("data") or {})
     loader = dict(data.get("loader") or {})
-    st = meta.get("action_normalisation") or {}
+    st = meta.action_normalisation or {}
     if "action_stats" not in loader and "delta_min" in st:
         loader["action_stats"] = {"min": list(st["delta_min"]), "max": list(st["delta_max"])}
     data["loader"] = loader
     cfg["data"] = data
-    cfg["init"] = {"from": str(folder), "source_weights": meta.get("weights", {})}
+    cfg["init"] = {"from": str(folder), "source_weights": meta.weights}
     return cfg, folder
 
 
@@ -60,4 +62,4 @@ def load_init(model: torch.nn.Module, folder: Path, prov: dict) -> dict:
         raise ValueError(f"train.init_from {folder}: its weights do not fit the model of this recipe "
                          f"({str(e).splitlines()[0]}); drop the conflicting model: keys from the recipe") from e
     meta = ckpt.read_meta(folder)
-    return dict(prov, init_from={"checkpoint": str(folder), "weights": meta.get("weights", {})})
+    return dict(prov, init_from={"checkpoint": str(folder), "weights": meta.weights})

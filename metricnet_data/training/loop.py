@@ -38,13 +38,13 @@ from ..core.untrusted import yaml_file
 
 from ..core.labels import PHI_DEFINITION
 from ..models.io import checkpoint as ckpt
-from ..models.preprocess import preprocessing_record as _preprocessing  # noqa: F401 (its old name)
 from ..progress import bar as progress_bar
 # the parts of a run, each in its own module; re-exported here, where the CLI, the demo and the tests import them
 from .distributed import Dist, init_distributed  # noqa: F401
+from .kinds import training_of
 from .metrics import evaluate_policy, evaluate_scalenet, to_device  # noqa: F401
 from .model_setup import build_model, load_pretrained, lr_lambda_factory  # noqa: F401
-from .recipe import DEFAULT_RECIPES, KINDS, TRAIN_DEFAULTS, resolve_config  # noqa: F401
+from .recipe import KINDS, TRAIN_DEFAULTS, Recipe, resolve_config  # noqa: F401
 from .rng import rng_state, seed_everything, set_rng_state  # noqa: F401
 from .run_data import (  # noqa: F401
     action_stats_of, build_datasets, dataset_cards, epoch_batches, label_phis, make_loader, observation_spec,
@@ -110,8 +110,8 @@ def _train(
     say: Callable[[str], None] = print,
 ) -> RunResult:
     """Train ``kind`` on the datasets ``data`` into the run folder ``out`` with the resolved recipe ``cfg``."""
-    if kind not in KINDS:
-        raise ValueError(f"unknown model kind {kind!r}; choose one of {', '.join(KINDS)}")
+    tk = training_of(kind)
+    mk = tk.model
     run = Path(out)
     tc = cfg["train"]
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -127,10 +127,12 @@ def _train(
     if not resume:
         from .finetune import resolve_init
 
+        Recipe.from_dict(kind, cfg, "the recipe given to train()")  # the checks the command line applies
+
         cfg, init_folder = resolve_init(kind, cfg)  # train.init_from: fine-tune from a run folder
         tc = cfg["train"]
     if resume:  # every rank resumes exactly the recorded recipe (not only the rank that writes the run)
-        if ckpt.read_meta(ckpt.latest_checkpoint(run)).get("imported"):  # fails early with a clear message
+        if ckpt.read_meta(ckpt.latest_checkpoint(run)).imported:  # fails early with a clear message
             raise ValueError(f"{run}: an imported checkpoint has no training state to resume; fine-tune it "
                              f"instead: train {kind} --config {kind}-finetune --set train.init_from={run} "
                              "--data DATASET --out NEW_RUN")
@@ -171,7 +173,7 @@ def _train(
         fspec = getattr(datasets[0], "features", None)
     if len(train_ds) == 0:
         raise ValueError(f"{', '.join(map(str, data))}: no training segments for {kind}")
-    action_stats = None if kind == "scalenet" else action_stats_of(train_ds)
+    action_stats = action_stats_of(train_ds) if tk.normalises_actions else None
 
     # -- model
     torch.manual_seed(seed)  # the same initial weights on every rank
@@ -183,9 +185,9 @@ def _train(
 
         prov = load_init(model, init_folder, prov)
         say(f"starting from the weights of {init_folder}")
-    phis = label_phis(train_ds) if kind == "scalenet" else None
+    phis = label_phis(train_ds) if tk.tracks_phi else None
     train_mean_phi = float(phis.mean()) if phis is not None and phis.size else None
-    if kind == "scalenet" and train_mean_phi is not None and tc["init_head_bias_to_mean"] and not resume:
+    if tk.tracks_phi and train_mean_phi is not None and tc["init_head_bias_to_mean"] and not resume:
         model.set_output_bias_mm(train_mean_phi * 1000.0)
 
     params = [p for p in model.parameters() if p.requires_grad]
@@ -202,7 +204,7 @@ def _train(
     warm = int(round(float(tc["warmup_epochs"]) * steps_per_epoch))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_factory(total, warm, float(tc["min_lr_ratio"])))
     ema = None
-    if kind != "scalenet":
+    if mk.ema:
         from .ema import EMA
 
         ema = EMA(model, power=float(model.cfg.ema_power), max_decay=float(model.cfg.ema_max_decay))
@@ -229,7 +231,7 @@ def _train(
         if state.get("train_mean_phi") is not None:
             train_mean_phi = float(state["train_mean_phi"])
         metrics_lines = int(state["metrics_lines"])
-        prov = meta.get("weights", {})
+        prov = meta.weights
         ranks = state.get("rng_ranks")
         if dist.world > 1 and ranks is not None and len(ranks) == dist.world:
             set_rng_state(ranks[dist.rank], gen)  # each rank continues its own random streams
@@ -251,37 +253,15 @@ def _train(
     use_amp = on_cuda and bool(tc["amp"])
     amp_ctx = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if use_amp else contextlib.nullcontext
     if on_cuda and bool(tc["compile"]):
-        if kind == "scalenet":
-            model.compile()
-        else:
-            model.encoder.compile()
-            model.noise_net.compile()
+        mk.compile(model)
 
     wp_noise = float(tc.get("waypoint_noise") or 0.0)
-    aux_depth = float(getattr(model.cfg, "aux_depth", 0.0) or 0.0) if kind == "scalenet" else 0.0
+    aux_depth = float(getattr(model.cfg, "aux_depth", 0.0) or 0.0)
 
     def batch_loss(net, batch, train: bool = True):
         """(loss, logged parts) of one device batch through ``net`` (the model, or its DDP wrapper)."""
         with amp_ctx():
-            if kind == "scalenet":
-                x = batch["feat"] if "feat" in batch else batch["image"]  # cached features or images
-                wp = batch["waypoints"]
-                if train and wp_noise > 0:  # drawn from the run's generator: resumable, deterministic
-                    sig = torch.rand(wp.shape[0], 1, 1, generator=gen, device=wp.device) * wp_noise
-                    wp = wp + sig * torch.randn(wp.shape, generator=gen, device=wp.device)
-                if aux_depth and train:
-                    if "depth_cells" not in batch:
-                        raise ValueError("model.aux_depth needs depth targets in the training samples "
-                                         "(MetricNetDataset(depth_cells=...), which build_datasets makes)")
-                    phi, dpred = net(x, wp, return_depth=True)
-                    dl = model.depth_loss(dpred, batch["depth_cells"], batch["depth_mask"])
-                    return model.loss(phi, batch["phi"]) + aux_depth * dl, {"depth_loss": float(dl.detach())}
-                return model.loss(net(x, wp), batch["phi"]), {}
-            outd = net(batch, gen=gen, train=True)
-            parts = {"dist_loss": float(outd["dist_loss"]), "action_loss": float(outd["action_loss"])}
-            if "aux_loss" in outd:
-                parts["aux_loss"] = float(outd["aux_loss"])
-            return outd["loss"], parts
+            return mk.loss(net, model, batch, gen, train, waypoint_noise=wp_noise)
 
     fwd = model
     if dist.world > 1:
@@ -301,23 +281,19 @@ def _train(
 
         writer = SummaryWriter(str(run / "tb"), purge_step=step if resume else None)
 
-    meta_base = {
-        "format": 1,
-        "kind": kind,
-        "model": model.cfg.to_dict(),
-        "recipe": cfg,
-        "datasets": dataset_cards([str(d) for d in data]),
-        "labels": {"horizon": int(model.cfg.horizon), "phi_definition": PHI_DEFINITION,
-                   "waypoints": "local frame of the current pose (x forward, y left), divided by phi_gt (mean step 1)"},
-        "preprocessing": _preprocessing(kind, model.cfg),
-        "weights": prov,
-        "observations": observation_spec([str(d) for d in data]),
-    }
-    if fspec is not None:
-        meta_base["features"] = dict(fspec.to_dict(), key=fspec.key)
-    if action_stats is not None:
-        meta_base["action_normalisation"] = dict(
-            action_stats, mapping="actions = (delta - min) / (max - min) * 2 - 1 per axis; waypoints = cumsum(delta)")
+    meta_base = dict(
+        kind=kind,
+        model=model.cfg.to_dict(),
+        recipe=cfg,
+        datasets=dataset_cards([str(d) for d in data]),
+        labels={"horizon": int(model.cfg.horizon), "phi_definition": PHI_DEFINITION,
+                "waypoints": "local frame of the current pose (x forward, y left), divided by phi_gt (mean step 1)"},
+        preprocessing=mk.preprocessing(model.cfg),
+        weights=prov,
+        observations=observation_spec([str(d) for d in data]),
+        features=None if fspec is None else dict(fspec.to_dict(), key=fspec.key),
+        **mk.meta_fields(action_stats),
+    )
 
     workers = int(tc.get("workers") or 0)
     eval_bs = int(tc["eval_batch_size"] or tc["batch_size"])
@@ -343,8 +319,8 @@ def _train(
         nonlocal last_folder
         # the wall-clock epoch time stays in metrics.jsonl: a checkpoint's bytes depend on the inputs and seed only
         last = None if epoch_metrics is None else {k: v for k, v in epoch_metrics.items() if k != "epoch_seconds"}
-        meta = dict(meta_base, step=step, epoch=epoch_next, train_mean_phi=train_mean_phi,
-                    constant_phi=constant_phi, last_metrics=last)
+        meta = ckpt.CheckpointMeta(**meta_base, step=step, epoch=epoch_next, train_mean_phi=train_mean_phi,
+                                   constant_phi=constant_phi, last_metrics=last)
         state = {
             "optimizer": opt.state_dict(),
             "scheduler": sched.state_dict(),
@@ -391,14 +367,14 @@ def _train(
                     ema.update(model)
                 step += 1
                 batch_in_epoch += 1
-                if kind == "scalenet" and train_mean_phi is None and epoch == 0:
+                if tk.tracks_phi and train_mean_phi is None and epoch == 0:
                     s_phi, n_phi = _reduce(dist, [float(batch["phi"].double().sum()), batch["phi"].numel()], dev)
                     mean_acc[0] += s_phi
                     mean_acc[1] += int(n_phi)
                 lv = float(loss.detach())
                 run_loss += lv
                 run_n += 1
-                if kind == "scalenet":  # the auxiliary depth loss, when there is one (the policies log theirs at test)
+                if tk.logs_train_parts:  # MetricNet's auxiliary depth loss (the policies log theirs at test)
                     for k, v in parts.items():
                         part_sums[k] = part_sums.get(k, 0.0) + v
                 if writer is not None and (step % max(1, int(tc["log_every_steps"])) == 0 or step == 1):
@@ -413,7 +389,7 @@ def _train(
                 if on_step is not None:
                     on_step(step)
         # -- end of epoch: test metrics, then checkpoint
-        if kind == "scalenet" and train_mean_phi is None and mean_acc[1]:
+        if tk.tracks_phi and train_mean_phi is None and mean_acc[1]:
             train_mean_phi = mean_acc[0] / mean_acc[1]
         dt = time.time() - t_epoch
         keys = sorted(part_sums)
@@ -429,11 +405,8 @@ def _train(
             if tc["eval_max_batches"]:
                 tb = tb[: int(tc["eval_max_batches"])]
             tl = make_loader(test_ds, tb, workers, seed, 10_000 + epoch, on_cuda)
-            if kind == "scalenet":
-                m.update(evaluate_scalenet(model, tl, dev, train_mean_phi or 0.0, constant_phi, amp_ctx,
-                                            predictions=run / "predictions.csv"))
-            else:
-                m.update(evaluate_policy(ema.model, tl, dev, seed + 99, amp_ctx))
+            m.update(tk.evaluate(model, ema.model if ema is not None else None, tl, dev, seed, train_mean_phi,
+                                 constant_phi, amp_ctx, run))
         if dist.main:
             with open(run / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(m, sort_keys=True) + "\n")
@@ -441,7 +414,7 @@ def _train(
             for k, v in m.items():
                 if isinstance(v, (int, float)) and k not in ("epoch", "step"):
                     writer.add_scalar(f"epoch/{k}", v, step)
-            say(_epoch_line(kind, m))
+            say(_epoch_line(m))
         history.append(m)
         epoch += 1
         batch_in_epoch = 0
@@ -471,8 +444,8 @@ def _truncate_lines(path: Path, keep: int) -> None:
         path.write_text("".join(lines[:keep]))
 
 
-def _epoch_line(kind: str, m: dict) -> str:
-    if kind == "scalenet" and "mae_m" in m:
+def _epoch_line(m: dict) -> str:
+    if "mae_m" in m:
         aux = f" (depth aux {m['train_depth_loss']:.3g})" if "train_depth_loss" in m else ""
         return (f"epoch {m['epoch']} step {m['step']}: loss {m['train_loss']:.4g}{aux}, test MAE {m['mae_m']:.4f} m "
                 f"(rel {m['rel_err']:.3f}); mean-phi baseline {m['baseline_mean_mae_m']:.4f} m, "

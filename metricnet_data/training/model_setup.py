@@ -6,18 +6,13 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from ..core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
+from ..models.kinds import kind_of
+from .kinds import training_of
 
 
 def build_model(kind: str, cfg: dict, action_stats: dict | None = None):
-    if kind == "scalenet":
-        from ..models.metricnet.model import MetricNet
-
-        return MetricNet(cfg["model"])
-    from ..models.nomad.policies import build_policy
-
-    st = action_stats or {"delta_min": list(NOMAD_DELTA_MIN), "delta_max": list(NOMAD_DELTA_MAX)}
-    return build_policy(kind, cfg["model"], st["delta_min"], st["delta_max"])
+    """The network of the recipe ``cfg`` (its ``model`` section) for ``kind``, from the kinds registry."""
+    return kind_of(kind).build(cfg["model"], action_stats)
 
 
 def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth: str | None, say=print,
@@ -29,10 +24,8 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
     from ..models.io.weights import load_depth_weights, load_effnet_weights, warn_random_init
 
     prov: dict = {}
-    if kind == "scalenet":
-        enc, depth = model.image_encoder, model.depth_encoder
-    else:
-        enc, depth = None, getattr(model, "depth_encoder", None)
+    tk = training_of(kind)
+    enc, depth = tk.encoders(model)
     feats = getattr(model.cfg, "features", None)
     if feats:  # cached frozen Lite0 trunk: the trained stem starts from Lite0's pretrained 1x1 head
         from ..models.encoders.lite0 import Lite0Head, load_lite0, lite0_weights_path
@@ -78,7 +71,7 @@ def load_pretrained(model, kind: str, weights_effnet: str | None, weights_depth:
             digest = load_effnet_weights(enc, weights_effnet)
         prov["effnet"] = {"file": str(weights_effnet), "sha256": digest}
         say(f"EfficientNet weights {weights_effnet} sha256 {digest}")
-    elif kind == "scalenet" and not feats and getattr(model.cfg, "encoder", "effnet") != "lite0":
+    elif tk.random_b0_warning and not feats and getattr(model.cfg, "encoder", "effnet") != "lite0":
         warn_random_init("MetricNet image encoder (EfficientNet-B0)", "--weights-effnet")
     if weights_depth:
         if depth is None:

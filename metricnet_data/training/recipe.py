@@ -1,17 +1,22 @@
-"""Training recipes: the model kinds, the defaults of a recipe's ``train`` section and ``resolve_config`` (a recipe
-file or name plus overrides to the full configuration a run records)."""
+"""Training recipes: the defaults of a recipe's ``train`` section, the one recipe check (:func:`check_recipe`, which
+``train()`` applies as the command line does) and :func:`resolve_recipe` / :func:`resolve_config` (a recipe file
+or name plus ``--set`` overrides to the full configuration a run records).
+
+A recipe is a mapping with the sections ``kind``, ``model`` (the model kind's config), ``data``, ``train`` and
+``baselines``. The default recipe of a kind is ``train/<kind>.yaml`` (the paper's settings).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..config import deep_merge, load_recipe
+from ..config import TRAIN_DIR, deep_merge, load_recipe, load_yaml
+from ..models.kinds import kind_of
+from .kinds import TRAINING, training_of
 
-
-KINDS = ("scalenet", "nomad", "flownav")
-
-
-DEFAULT_RECIPES = {"scalenet": "scalenet", "nomad": "nomad", "flownav": "flownav"}
+KINDS = tuple(TRAINING)
+"""The kinds a recipe trains."""
 
 
 TRAIN_DEFAULTS = {
@@ -40,21 +45,56 @@ TRAIN_DEFAULTS = {
 }
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """A resolved, checked recipe: the kind and its sections (``train`` with every default filled in)."""
+
+    kind: str
+    model: dict = field(default_factory=dict)
+    data: dict = field(default_factory=dict)
+    train: dict = field(default_factory=dict)
+    baselines: dict | None = None
+
+    def to_dict(self) -> dict:
+        """The configuration a run records in config.yaml and the loop reads."""
+        d = {"kind": self.kind, "model": self.model, "data": self.data, "train": self.train}
+        if self.baselines is not None:
+            d["baselines"] = self.baselines
+        return d
+
+    @classmethod
+    def from_dict(cls, kind: str, cfg: dict, where: str = "recipe") -> "Recipe":
+        """A configuration mapping (resolved, or a recipe file's) checked by :func:`check_recipe`."""
+        check_recipe(kind, cfg, where)
+        train = deep_merge(TRAIN_DEFAULTS, cfg.get("train") or {})
+        check_train_values(train, where)
+        return cls(kind, dict(cfg.get("model") or {}), dict(cfg.get("data") or {}), train, cfg.get("baselines"))
+
+
 def resolve_config(kind: str, config: str | Path | None = None, overrides: dict | None = None) -> dict:
-    if kind not in KINDS:
-        raise ValueError(f"unknown model kind {kind!r}; choose one of {', '.join(KINDS)}")
-    name = config or DEFAULT_RECIPES[kind]
-    cfg = load_recipe(name)
-    cfg = deep_merge(cfg, overrides or {})
+    """The recipe ``config`` (a file or a name in ``train/``; default: the kind's paper recipe) with ``overrides``
+    merged on top and checked (:func:`check_recipe`; ``--set`` keys must exist in some recipe of the kind), as the
+    mapping a run records in config.yaml (``train`` with every default filled in)."""
+    training_of(kind)
+    name = config or kind
+    raw = load_recipe(name)
+    if overrides:
+        check_override_keys(kind, raw, overrides)
+    cfg = deep_merge(raw, overrides or {})
     got = cfg.get("kind", kind)
     if got != kind:
         raise ValueError(f"recipe {config} is for {got!r}, not {kind!r}; pass a {kind} recipe with --config")
-    check_recipe(kind, cfg, f"recipe {name}" + (" with --set" if overrides else ""))
+    Recipe.from_dict(kind, cfg, f"recipe {name}" + (" with --set" if overrides else ""))
     cfg["kind"] = kind
     cfg["train"] = deep_merge(TRAIN_DEFAULTS, cfg.get("train") or {})
     cfg.setdefault("model", {})
     cfg.setdefault("data", {})
     return cfg
+
+
+def resolve_recipe(kind: str, config: str | Path | None = None, overrides: dict | None = None) -> Recipe:
+    """:func:`resolve_config` as a :class:`Recipe`."""
+    return Recipe.from_dict(kind, resolve_config(kind, config, overrides))
 
 
 RECIPE_SECTIONS = ("kind", "model", "data", "train", "baselines")
@@ -79,13 +119,63 @@ def check_recipe(kind: str, cfg: dict, where: str) -> None:
     check_free("baselines", cfg.get("baselines") or {}, file=where)
     model = dict(cfg.get("model") or {})
     try:
-        if kind == "scalenet":
-            from ..models.metricnet.model import MetricNetConfig
-
-            MetricNetConfig.from_dict(model)
-        else:
-            from ..models.nomad.model import PolicyConfig
-
-            PolicyConfig.from_dict(model)
+        kind_of(kind).check_config(model)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: {e}") from None
+    for key, why in unused_settings(cfg).items():
+        raise ValueError(f"{where}: {key} does nothing here ({why}); drop it from the recipe")
+
+
+def unused_settings(cfg: dict) -> dict[str, str]:
+    """The settings of a recipe that change nothing in its run, each with the reason."""
+    model = cfg.get("model") or {}
+    out = {}
+    if model.get("features") and "image_size" in model:
+        out["model.image_size"] = ("the model reads cached encoder features, sized by model.features.input_size, "
+                                   "not images")
+    return out
+
+
+def check_train_values(tc: dict, where: str) -> None:
+    """The ``train`` section's values that a run cannot start with; ``ValueError`` naming the key."""
+    for k in ("epochs", "batch_size"):
+        v = tc.get(k)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{where}: train.{k} must be a whole number of at least 1 (got {v!r})")
+    v = tc.get("eval_batch_size")
+    if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
+        raise ValueError(f"{where}: train.eval_batch_size must be null or at least 1 (got {v!r})")
+    for k in ("lr", "weight_decay"):
+        v = tc.get(k)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+            raise ValueError(f"{where}: train.{k} must be a number >= 0 (got {v!r})")
+
+
+def check_override_keys(kind: str, recipe: dict, overrides: dict) -> None:
+    """``--set`` keys must exist in the recipe, in any recipe of this kind or in the training defaults; a typo is
+    an error with a did-you-mean."""
+    from ..sources.validate import unknown_keys
+
+    base = deep_merge(recipe, {"train": deep_merge(TRAIN_DEFAULTS, recipe.get("train") or {})})
+    if isinstance(base.get("model"), dict):  # every setting the kind's model config has
+        base["model"] = deep_merge(kind_of(kind).config.from_dict({}).to_dict(), base["model"])
+    for f in sorted(TRAIN_DIR.glob(f"{kind}*.yaml")):  # keys any recipe of this model sets are known too
+        try:
+            other = load_yaml(f)
+        except (OSError, ValueError):
+            continue
+        for sec in ("model", "data", "train"):
+            if isinstance(other.get(sec), dict):
+                base.setdefault(sec, {})
+                if not isinstance(base[sec], dict):
+                    continue
+                for k, v in other[sec].items():
+                    base[sec].setdefault(k, v)
+    # the feature block's optional settings (models/nomad/feature_policy.py), which a recipe may leave at their
+    # defaults, and the kind's own optional model settings
+    optional = {"model.features.layer", "model.features.goal_fusion", "model.features.head", "model.features.weights",
+                "data.mirror"}
+    optional.update(f"model.{k}" for k in kind_of(kind).optional_model_keys)
+    if not base.get("model"):
+        optional.add("model.*")
+    unknown_keys(overrides, base, optional, f"{kind} recipe")

@@ -95,28 +95,20 @@ def build_datasets(kind: str, roots: list[str], cfg: dict, features=None):
     extra = data.pop("loader", {}) or {}
     mirror = mirror_share(cfg)  # the share of training samples seen in a mirror
     data.pop("mirror", None)
-    if kind == "scalenet":
-        from ..models.metricnet.model import MetricNetConfig
+    from .kinds import training_of
 
-        cls, kw = dsmod.MetricNetDataset, dict(image_size=int(cfg["model"].get("image_size", 224)))
-        mc = MetricNetConfig.from_dict(cfg["model"])  # validates aux_depth (and the rest) before any data is read
-        if mc.aux_depth > 0:  # the renderer's depth per image cell (training only)
-            kw["depth_cells"] = mc.image_grid
-    else:
-        m = cfg["model"]
-        cls, kw = dsmod.PolicyDataset, dict(image_size=int(m.get("image_size", 96)), context=int(m.get("context", 4)),
-                                            max_goal_dist=int(m.get("max_goal_dist", 20)))
+    tk = training_of(kind)
+    cls, kw = tk.dataset_args(cfg)
     kw["uint8_images"] = True  # images cross the worker queues as uint8 and are normalised on the device
     kw["features"] = features
     kw.update(extra)
     if mirror > 0:
         train = cls(roots, "train", weights, mirror=mirror, **kw)
-        if kind != "scalenet":
-            kw["action_stats"] = train.action_stats  # the test split normalises as the training split does
+        kw = tk.after_mirrored_train(train, kw)
     else:
         train = cls(roots, "train", weights, **kw)
     try:
-        test = cls(roots, "test", None, **{k: v for k, v in kw.items() if k != "depth_cells"})  # phi only
+        test = cls(roots, "test", None, **tk.test_kwargs(kw))
     except DatasetError as e:
         if "no test segments" not in str(e):
             raise

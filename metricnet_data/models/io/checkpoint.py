@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import torch
@@ -49,7 +50,7 @@ def save_checkpoint(
     run: Path,
     step: int,
     weights: dict[str, torch.Tensor],
-    meta: dict,
+    meta: "CheckpointMeta | dict",
     state: dict,
     ema_weights: dict[str, torch.Tensor] | None = None,
     keep: int = 3,
@@ -67,6 +68,9 @@ def save_checkpoint(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    if not isinstance(meta, CheckpointMeta):
+        meta = CheckpointMeta.from_dict(meta, str(final / "meta.json"))
+    meta = meta.to_dict()
     meta_json = json.dumps(meta, sort_keys=True, default=str)
     save_file(_contiguous_cpu(weights), str(tmp / "model.safetensors"), metadata={"meta": meta_json})
     if ema_weights is not None:
@@ -125,7 +129,95 @@ def latest_checkpoint(run: str | Path) -> Path:
     return folder
 
 
-def read_meta(folder: Path) -> dict:
+OLD_PREPROCESS_MODULE = "metricnet_data.training.preprocess."
+"""Where checkpoints written before the preprocessing functions lived in ``models`` name them; read as
+``metricnet_data.models.preprocess.``."""
+PREPROCESS_MODULE = "metricnet_data.models.preprocess."
+
+_TRAINED = ("recipe", "datasets", "labels", "observations")  # a trained run's sections (absent in imported ones)
+_PROGRESS = ("train_mean_phi", "constant_phi", "last_metrics")  # written with every trained checkpoint, even null
+
+
+@dataclass
+class CheckpointMeta:
+    """A checkpoint's ``meta.json``: the kind and model config, the recipe, the data it saw, its preprocessing,
+    the provenance of its weights and its progress. Written by the training loop and the importers, read by the
+    handles, fine-tuning, resume and the scale evaluation. ``extra`` holds the keys an importer records on top
+    (``imported``, ``architecture``, the released policies' label records, ...)."""
+
+    kind: str
+    model: dict
+    preprocessing: dict
+    weights: dict = field(default_factory=dict)
+    format: int = 1
+    step: int = 0
+    epoch: int = 0
+    recipe: dict | None = None
+    datasets: list | None = None
+    labels: dict | None = None
+    observations: dict | None = None
+    features: dict | None = None
+    action_normalisation: dict | None = None
+    train_mean_phi: float | None = None
+    constant_phi: float | None = None
+    last_metrics: dict | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def trained(self) -> bool:
+        """Written by the training loop (an imported or untrained run folder has no recipe)."""
+        return self.recipe is not None
+
+    @property
+    def imported(self) -> bool:
+        return bool(self.extra.get("imported"))
+
+    @property
+    def architecture(self) -> str | None:
+        return self.extra.get("architecture")
+
+    @property
+    def preprocess_function(self) -> str:
+        return str(self.preprocessing.get("function", ""))
+
+    def to_dict(self) -> dict:
+        """The JSON object ``meta.json`` holds (the keys as the loop and the importers have always written them)."""
+        d = {"format": self.format, "kind": self.kind, "model": self.model}
+        for k in _TRAINED:
+            if getattr(self, k) is not None:
+                d[k] = getattr(self, k)
+        d.update(preprocessing=self.preprocessing, weights=self.weights)
+        for k in ("features", "action_normalisation"):
+            if getattr(self, k) is not None:
+                d[k] = getattr(self, k)
+        d.update(self.extra)
+        d.update(step=self.step, epoch=self.epoch)
+        if self.trained:
+            d.update({k: getattr(self, k) for k in _PROGRESS})
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "meta.json") -> "CheckpointMeta":
+        """A meta.json object, checked for the fields every reader relies on; ``CheckpointError`` naming ``where``.
+        The preprocessing function's former module path is read as its home in ``models.preprocess``."""
+        for k, typ in (("kind", str), ("model", dict)):
+            if not isinstance(d.get(k), typ):
+                raise CheckpointError(f"{where}: {k} must be a {typ.__name__}, got {type(d.get(k)).__name__}; "
+                                      "the checkpoint is damaged or from another tool")
+        pre = d.get("preprocessing")
+        pre = dict(pre) if isinstance(pre, dict) else {}
+        fn = pre.get("function")
+        if isinstance(fn, str) and fn.startswith(OLD_PREPROCESS_MODULE):
+            pre["function"] = PREPROCESS_MODULE + fn[len(OLD_PREPROCESS_MODULE):]
+        known = {f.name for f in fields(cls)} - {"extra"}
+        kw = {k: v for k, v in d.items() if k in known}
+        kw["preprocessing"] = pre
+        if not isinstance(kw.get("weights", {}), dict):
+            kw["weights"] = {}
+        return cls(**kw, extra={k: v for k, v in d.items() if k not in known})
+
+
+def read_meta(folder: Path) -> CheckpointMeta:
     p = Path(folder) / "meta.json"
     from ...core.untrusted import UntrustedInputError, json_file
 
@@ -139,7 +231,7 @@ def read_meta(folder: Path) -> dict:
         raise CheckpointError(f"{p}: not valid JSON ({e}); the checkpoint is damaged") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{p}: holds a JSON {type(meta).__name__}, expected an object; the checkpoint is damaged")
-    return meta
+    return CheckpointMeta.from_dict(meta, str(p))
 
 
 def tensor_shapes(f: Path) -> dict[str, tuple[int, ...]]:

@@ -4,7 +4,7 @@
 ``load_scalenet(run_dir, device="cpu") -> ScaleHandle`` read ``run_dir/last`` (or a checkpoint folder given
 directly), rebuild the model from the checkpoint's ``meta.json`` and load its weights (policies: the EMA weights).
 Images are preprocessed exactly as in training, with the sizes the checkpoint records
-(``metricnet_data.training.preprocess.preprocess_policy`` / ``preprocess_metricnet``).
+(``metricnet_data.models.preprocess.preprocess_policy`` / ``preprocess_metricnet``).
 
 Sampling and guidance (``PolicyHandle.sample``):
 
@@ -223,17 +223,6 @@ def _check_sizes(model: torch.nn.Module, shapes: dict, f: Path) -> None:
             f"or hand-edited")
 
 
-def _build(kind: str, meta: dict):
-    if kind == "scalenet":
-        from .released import build_scalenet  # ours, or the released MetricNet architecture (`import scalenet`)
-
-        return build_scalenet(meta)
-    from ..nomad.policies import build_policy
-
-    st = meta.get("action_normalisation") or {}
-    return build_policy(kind, meta["model"], st.get("delta_min", (-2.5, -4.0)), st.get("delta_max", (5.0, 4.0)))
-
-
 def _check_feature_entries(meta: dict, folder: Path) -> None:
     """A cached-feature checkpoint records its features twice: the model section's block (which sizes the model)
     and the full spec (which builds the encoder). Both must be valid and agree, or the checkpoint is refused."""
@@ -261,40 +250,67 @@ def _check_feature_entries(meta: dict, folder: Path) -> None:
                                    "the checkpoint is damaged or hand-edited")
 
 
-def _load(run_dir, device, kinds: tuple[str, ...]):
+def _load(run_dir, device, role: str | None):
+    from ..kinds import kind_of_meta
+
     folder = ckpt.latest_checkpoint(run_dir)
-    meta = ckpt.read_meta(folder)
-    kind = meta.get("kind")
-    if kind not in kinds:
-        raise ValueError(f"{folder}: a {kind!r} checkpoint, expected {' or '.join(kinds)}")
+    meta = ckpt.read_meta(folder).to_dict()
+    try:
+        mk = kind_of_meta(meta)
+    except ValueError as e:
+        raise ckpt.CheckpointError(f"{folder / 'meta.json'}: {e}") from None
+    if role is not None and mk.role != role:
+        raise ValueError(f"{folder}: a {mk.name!r} checkpoint, expected {' or '.join(ROLES[role])}")
     _check_feature_entries(meta, folder)
     dev = torch.device(device)
-    f = ckpt.weights_file(folder, ema=kind != "scalenet")
+    f = ckpt.weights_file(folder, ema=mk.ema)
     shapes = ckpt.tensor_shapes(f)
     try:  # first on the meta device: sizes are checked against the file before anything is allocated
         with torch.device("meta"):
-            probe = _build(kind, meta)
+            probe = mk.build_from_meta(meta)
     except Exception as e:  # noqa: BLE001 - any bad value in meta.json's model section
-        raise ckpt.CheckpointError(f"{folder / 'meta.json'}: its model section cannot build a {kind} model "
+        raise ckpt.CheckpointError(f"{folder / 'meta.json'}: its model section cannot build a {mk.name} model "
                                    f"({type(e).__name__}: {' '.join(str(e).split())[:200]}); the checkpoint is "
                                    f"damaged") from None
     _check_sizes(probe, shapes, f)
     del probe
-    model = _build(kind, meta)
-    state = ckpt.read_weights(folder, ema=kind != "scalenet")
+    model = mk.build_from_meta(meta)
+    state = ckpt.read_weights(folder, ema=mk.ema)
     model.load_state_dict(state, strict=True)
     model.to(dev).eval()
     return model, meta, dev, folder
 
 
+def _role_kinds() -> dict[str, tuple[str, ...]]:
+    from ..kinds import KINDS
+
+    return {r: tuple(n for n, k in KINDS.items() if k.role == r) for r in ("policy", "scale")}
+
+
+ROLES = _role_kinds()
+"""The kind strings of each role (``policy``: the NoMaD family; ``scale``: MetricNet)."""
+
+
 def load_policy(run_dir: str | Path, device: str = "cpu", fast: bool = True) -> PolicyHandle:
     """``fast``: sample with the traced U-Net (bit-identical to eager; ``METRICNET_TRACE=0`` turns it off)."""
-    model, meta, dev, folder = _load(run_dir, device, ("nomad", "flownav"))
+    model, meta, dev, folder = _load(run_dir, device, "policy")
     if fast and hasattr(model, "fast_sampling"):
         model.fast_sampling()
     return PolicyHandle(model, meta, dev, folder)
 
 
 def load_scalenet(run_dir: str | Path, device: str = "cpu") -> ScaleHandle:
-    model, meta, dev, folder = _load(run_dir, device, ("scalenet",))
+    model, meta, dev, folder = _load(run_dir, device, "scale")
     return ScaleHandle(model, meta, dev, folder)
+
+
+def load_handle(run_dir: str | Path, device: str = "cpu") -> "PolicyHandle | ScaleHandle":
+    """The handle of whatever kind the run folder holds (a policy's or MetricNet's)."""
+    model, meta, dev, folder = _load(run_dir, device, None)
+    from ..kinds import kind_of_meta
+
+    return HANDLES[kind_of_meta(meta).role](model, meta, dev, folder)
+
+
+HANDLES = {"policy": PolicyHandle, "scale": ScaleHandle}
+"""The load handle of each role."""

@@ -38,10 +38,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..metricnet.released_arch import ReleasedMetricNet, ReleasedMetricNetConfig  # noqa: F401 (re-exported)
+from ..kinds import kind_of
+from ..metricnet.released_arch import RELEASED_METRICNET, ReleasedMetricNet, ReleasedMetricNetConfig
 from .weights import WeightsError, map_depth_anything_keys, sha256_of
 
-RELEASED_METRICNET = "metricnet-release-v1"  # meta["architecture"] of an imported MetricNet
 
 NOMAD_SOURCE = {
     "repository": "https://github.com/robodhruv/visualnav-transformer",
@@ -514,7 +514,6 @@ def _gnm_policy_meta(orig: dict, stats_source: str) -> dict:
     }
 
 def import_nomad(file: str | Path, out: str | Path, original_config: str | Path | None = None) -> Path:
-    from ..preprocess import preprocessing_record
     from ..nomad.model import NoMaD
 
     path = Path(file)
@@ -537,7 +536,7 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
         "imported": True,
         "model": model.cfg.to_dict(),
         **_gnm_policy_meta(orig, "visualnav-transformer train/vint_train/data/data_config.yaml action_stats"),
-        "preprocessing": dict(preprocessing_record("nomad", model.cfg),
+        "preprocessing": dict(kind_of("nomad").preprocessing(model.cfg),
                               original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
                                        "(vint_train.data.data_utils / deployment transform_images)"),
         "weights": {"import": {"file": str(path.resolve()), "sha256": digest, "format": "visualnav-transformer "
@@ -550,7 +549,6 @@ def import_nomad(file: str | Path, out: str | Path, original_config: str | Path 
 
 
 def import_metricnet(file: str | Path, out: str | Path) -> Path:
-    from ..preprocess import preprocessing_record
 
     path = Path(file)
     state, digest = read_released(path)
@@ -567,7 +565,7 @@ def import_metricnet(file: str | Path, out: str | Path) -> Path:
                    "phi_definition": "mean distance between consecutive waypoints (origin included) in metres; "
                                      "the model outputs millimetres (the loss compares with phi * 1000)",
                    "waypoints": "len_traj_pred 8 positions in the current robot frame divided by phi (mean step 1)"},
-        "preprocessing": dict(preprocessing_record("scalenet", model.cfg),
+        "preprocessing": dict(kind_of("scalenet").preprocessing(model.cfg),
                               original="4:3 centre crop, PIL resize to 224 x 224, ToTensor, ImageNet mean/std "
                                        "(metricnet/data/utils.py resize_and_aspect_crop + train.py transform)"),
         "weights": {"import": {"file": str(path.resolve()), "sha256": digest,
@@ -651,7 +649,6 @@ def map_flownav(state: dict[str, torch.Tensor], model, path: Path, normaliser=No
 
 def import_flownav(file: str | Path, out: str | Path) -> Path:
     from ..nomad.flownav import FlowNav
-    from ..preprocess import preprocessing_record
 
     path = Path(file)
     state, digest = read_released(path)
@@ -671,7 +668,7 @@ def import_flownav(file: str | Path, out: str | Path) -> Path:
         "model": model.cfg.to_dict(),
         **_gnm_policy_meta(orig, "metricnet/data/data_config.yaml action_stats (flownav/data/data_config.yaml: "
                                  "the same)"),
-        "preprocessing": dict(preprocessing_record("flownav", model.cfg),
+        "preprocessing": dict(kind_of("flownav").preprocessing(model.cfg),
                               original="4:3 centre crop, PIL resize to image_size, ToTensor, ImageNet mean/std "
                                        "(metricnet/benchmark/models_utils.py transform_images_nomad); the depth "
                                        "encoder reads the normalised current frame zero-padded by 1 px"),
@@ -684,12 +681,3 @@ def import_flownav(file: str | Path, out: str | Path) -> Path:
         "epoch": 0,
     }
     return _write_run(Path(out), "flownav", weights, meta, ema=True)
-
-
-def build_scalenet(meta: dict) -> nn.Module:
-    """The scale model a run folder's meta describes (ours, or the released architecture)."""
-    if meta.get("architecture") == RELEASED_METRICNET:
-        return ReleasedMetricNet(meta["model"])
-    from ..metricnet.model import MetricNet
-
-    return MetricNet(meta["model"])

@@ -35,13 +35,13 @@ from pathlib import Path
 import torch
 
 from . import checkpoint as ckpt
+from ..metricnet.released_arch import RELEASED_METRICNET
 from .released import (
     COMPILE_PREFIX,
     NOMAD_ORIGINAL_CONFIG,
     NOMAD_POS_ENC,
     NOMAD_SOURCE,
     METRICNET_SOURCE,
-    RELEASED_METRICNET,
     UNUSED_FILE,
     released_nomad_name,
 )
@@ -94,7 +94,7 @@ def yaml_path(out: Path) -> Path:
 
 def _read_run(run: Path, kinds: tuple[str, ...], command: str) -> tuple[Path, dict]:
     folder = ckpt.latest_checkpoint(run)
-    meta = ckpt.read_meta(folder)
+    meta = ckpt.read_meta(folder).to_dict()
     kind = meta.get("kind")
     if kind not in kinds:
         other = {"nomad": "export nomad", "scalenet": "export scalenet"}.get(kind)

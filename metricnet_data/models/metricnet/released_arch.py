@@ -12,6 +12,8 @@ from torch import nn
 
 from ..encoders.backbones import DepthEncoderConfig, build_dinov2, dinov2_patch_tokens
 
+RELEASED_METRICNET = "metricnet-release-v1"  # meta["architecture"] of an imported MetricNet
+
 
 @dataclass
 class ReleasedMetricNetConfig:

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..core.labels import deltas, renormalise_mean_step
-from ..core.normalization import MinMax, to_unit_range
+from metricnet_data.core.labels import deltas, renormalise_mean_step
+from metricnet_data.core.normalization import MinMax, to_unit_range
 
 
 def _curve(curv: float, speed_var: float, horizon: int) -> np.ndarray:
