@@ -221,7 +221,7 @@ def test_paper_flownav_recipe_builds_the_imported_architecture(flownav_files):
     built = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     assert built == imported
     meta = ckpt.read_meta(folder)
-    assert PolicyConfig.from_dict(cfg["model"]).to_dict() == PolicyConfig.from_dict(meta["model"]).to_dict()
+    assert PolicyConfig.from_dict(cfg["model"]).to_dict() == PolicyConfig.from_dict(meta.model).to_dict()
 
 
 def test_goal_masked_average_rules():
@@ -359,7 +359,7 @@ def test_fine_tune_an_imported_flownav(flownav_files, tmp_path):
                                  "--workers", "0"])
     assert r.exit_code == 0, r.output
     meta = ckpt.read_meta(ckpt.latest_checkpoint(run))
-    assert meta["model"]["depth_branch"] == "nomad_vint" and meta["model"]["flow_time_scale"] == 1.0
-    assert meta["weights"]["init_from"]["weights"]["import"]["sha256"]
+    assert meta.model["depth_branch"] == "nomad_vint" and meta.model["flow_time_scale"] == 1.0
+    assert meta.weights["init_from"]["weights"]["import"]["sha256"]
     r = CliRunner().invoke(app, ["train", "flownav", "--data", str(data), "--out", str(flownav_files[1]), "--resume"])
     assert r.exit_code == 2 and "flownav-finetune" in " ".join(r.output.split())

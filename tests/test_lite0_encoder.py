@@ -70,8 +70,8 @@ def test_a_training_step_trains_lite0_and_the_run_loads_back(tmp_path, kind):
     train(kind, [], tmp_path / "run", _cfg(kind), datasets=(data, None), **QUIET)
     folder = ckpt.latest_checkpoint(tmp_path / "run")
     meta = ckpt.read_meta(folder)
-    assert meta["model"]["encoder"] == "lite0"
-    lite = meta["weights"]["lite0"]
+    assert meta.model["encoder"] == "lite0"
+    lite = meta.weights["lite0"]
     assert lite["sha256"] == sha256_of(lite0_weights_path()) and lite["trained"] is True
     w = ckpt.read_weights(folder)
     wheel, _, _ = read_lite0_state()

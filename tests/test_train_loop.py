@@ -88,9 +88,11 @@ def test_run_folder_layout_and_checkpoint_contents(tmp_path):
     state = torch.load(folder / "state.pt", weights_only=True)
     assert {"optimizer", "scheduler", "rng", "step", "epoch", "data_seed"} <= set(state)
     meta = ckpt.read_meta(folder)
-    assert meta["kind"] == "nomad" and meta["preprocessing"]["image_size"] == 32
-    assert meta["action_normalisation"]["delta_min"] == pytest.approx(list(ToyPolicyDataset(32, 32).action_stats.min))
-    assert "phi_definition" in meta["labels"]
+    assert meta.kind == "nomad" and meta.preprocessing["image_size"] == 32
+    assert meta.preprocess_function == "metricnet_data.models.preprocess.preprocess_policy"
+    assert meta.action_normalisation["delta_min"] == pytest.approx(list(ToyPolicyDataset(32, 32).action_stats.min))
+    assert "phi_definition" in meta.labels
+    assert json.loads((folder / "meta.json").read_text()) == meta.to_dict()  # the typed meta is the whole file
     assert "normaliser.dmin" in load_file(str(folder / "ema.safetensors"))
     with pytest.raises(ValueError, match="--resume"):
         train("nomad", [], run, cfg, datasets=(ToyPolicyDataset(32, 32), None), **QUIET)
@@ -221,3 +223,47 @@ def test_policy_goal_draws_change_with_the_epoch(tmp_path):
     assert first != again
     ds.set_epoch(0)
     assert [ds.plan(i).distance for i in range(len(ds))] == first
+
+
+def test_a_checkpoint_naming_the_former_preprocess_module_still_loads(tmp_path):
+    """Run folders record the preprocessing function by its path; the path checkpoints used to write
+    (``metricnet_data.training.preprocess.*``) reads as the function's home in ``models.preprocess``."""
+    from untrained_runs import make_untrained_run
+
+    from metricnet_data.config import TRAIN_DIR
+    from metricnet_data.models import load_policy
+
+    run = make_untrained_run("nomad", tmp_path / "run", recipe=TRAIN_DIR / "nomad-tiny.yaml")
+    folder = ckpt.latest_checkpoint(run)
+    raw = json.loads((folder / "meta.json").read_text())
+    assert raw["preprocessing"]["function"] == "metricnet_data.models.preprocess.preprocess_policy"
+    raw["preprocessing"]["function"] = "metricnet_data.training.preprocess.preprocess_policy"
+    (folder / "meta.json").write_text(json.dumps(raw))
+    h = load_policy(run)
+    assert h.meta["preprocessing"]["function"] == "metricnet_data.models.preprocess.preprocess_policy"
+    assert ckpt.read_meta(folder).preprocess_function == "metricnet_data.models.preprocess.preprocess_policy"
+    import metricnet_data.models.preprocess as pre
+
+    assert callable(getattr(pre, h.meta["preprocessing"]["function"].rsplit(".", 1)[1]))
+
+
+def test_train_from_python_checks_the_recipe(tmp_path):
+    """``train()`` applies the recipe checks the command line applies: a bad value or a setting that does nothing is
+    refused before anything is written."""
+    cfg = resolve_config("nomad", "nomad-tiny", {"model": POLICY_MODEL})
+    data = (ToyPolicyDataset(32, 32), None)
+    with pytest.raises(ValueError, match="train.epochs must be a whole number"):
+        train("nomad", [], tmp_path / "a", dict(cfg, train=dict(cfg["train"], epochs=0)), datasets=data, **QUIET)
+    with pytest.raises(ValueError, match="unknown section"):
+        train("nomad", [], tmp_path / "b", dict(cfg, optimiser={}), datasets=data, **QUIET)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_setting_that_does_nothing_is_refused():
+    """model.image_size does nothing when the model reads cached features: a recipe that sets it is told so."""
+    resolve_config("nomad", "nomad-cpu")  # the CPU recipe itself sets none
+    with pytest.raises(ValueError, match="model.image_size does nothing"):
+        resolve_config("nomad", "nomad-cpu", {"model": {"image_size": 128}})
+    with pytest.raises(ValueError, match="model.image_size does nothing"):
+        resolve_config("scalenet", "scalenet-cpu", {"model": {"image_size": 64}})
+    assert resolve_config("nomad", "nomad-tiny", {"model": {"image_size": 64}})["model"]["image_size"] == 64

@@ -5,7 +5,6 @@
 # matching with 10 Euler steps as the paper. See docs/experiments.md and models/feature_policy.py.
 kind: flownav
 model:
-  image_size: 128              # unused with features
   context: 4
   encoding: 128
   num_layers: 2

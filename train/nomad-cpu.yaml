@@ -4,7 +4,6 @@
 # pixel level, a smaller transformer and U-Net. See docs/experiments.md and models/feature_policy.py.
 kind: nomad
 model:
-  image_size: 128              # unused with features
   context: 4
   encoding: 128
   num_layers: 2

@@ -6,7 +6,6 @@
 # log-phi loss (errors relative to the scale). See docs/experiments.md.
 kind: scalenet
 model:
-  image_size: 128              # unused with features (the feature input size is below)
   d_model: 128
   num_layers: 2
   num_heads: 4

@@ -87,9 +87,11 @@ class Interrupted(Exception):
 # ----------------------------------------------------------------------------------------------- the loop
 def train(kind: str, data: list[str], out: str | Path, cfg: dict, *args, **kw) -> RunResult:
     """Train ``kind`` on the datasets ``data`` into the run folder ``out`` (see :func:`_train`), holding the run
-    folder's lock (the ingest lock, :class:`FolderLock`): a second training into the same ``--out`` is refused."""
+    folder's lock (the ingest lock, :class:`FolderLock`): a second training into the same ``--out`` is refused.
+    ``cfg`` is checked first (:class:`Recipe`), as the command line checks it."""
     from ..store.layout import FolderLock
 
+    Recipe.from_dict(kind, cfg, "the recipe given to train()")  # the checks the command line applies
     if int(os.environ.get("RANK", "0") or 0) != 0:  # ranks > 0 never write the run folder
         return _train(kind, data, out, cfg, *args, **kw)
     with FolderLock(Path(out) / ".lock"):
@@ -127,7 +129,6 @@ def _train(
     if not resume:
         from .finetune import resolve_init
 
-        Recipe.from_dict(kind, cfg, "the recipe given to train()")  # the checks the command line applies
 
         cfg, init_folder = resolve_init(kind, cfg)  # train.init_from: fine-tune from a run folder
         tc = cfg["train"]
