@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 from dataset_factory import make_dataset
 from metricnet_data.cli.main import app
 
-SMALL = ["--set", "train.epochs=1", "--set", "train.batch_size=16", "--set", "model.image_size=32"]
+SMALL = ["--set", "train.epochs=1", "--set", "train.batch_size=16"]
 
 
 def test_train_scalenet_cli_then_resume_without_data(tmp_path):

@@ -40,7 +40,7 @@ from ..core.labels import deltas
 from ..core.normalization import MinMax, to_unit_range
 from ..store.layout import DatasetError, DatasetLayout, check_shard, read_manifest_checked
 from ..store.shard_reader import ShardReader, read_poses
-from .preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
+from ..models.preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
 
 SPLITS = ("train", "test", "all")
 
