@@ -307,7 +307,8 @@ class Trunk(torch.nn.Module):
 
 def cache_stage(name: str, layer: str, root: Path) -> Stage:
     from metricnet_data.models.tracing import TracedPerSignature
-    from metricnet_data.training.features import FrameEncoder, build_cache
+    from metricnet_data.models.encoders.frame_encoder import FrameEncoder
+    from metricnet_data.training.features import build_cache
 
     enc = FrameEncoder("lite0", (128, 96), layer=layer)
     trunk = TracedPerSignature(Trunk(enc.net, layer).eval())
@@ -463,7 +464,7 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
     from metricnet_data.evaluation.conditions import Condition, LoopConfig, make_policy
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
-    from metricnet_data.evaluation.untrained_runs import make_untrained_run
+    from untrained_runs import make_untrained_run
     from metricnet_data.models import load_scalenet
 
     bench = work / "bench"

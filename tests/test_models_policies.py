@@ -9,7 +9,7 @@ from metricnet_data.models.nomad.model import DeltaNormaliser, NoMaD, PolicyConf
 from metricnet_data.models.nomad.flownav import FlowNav
 from metricnet_data.models.nomad.unet1d import ConditionalUnet1D
 from metricnet_data.training.loop import resolve_config, train
-from metricnet_data.training.toy import ToyPolicyDataset, ToyScaleDataset
+from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 TINY_POLICY = {
     "image_size": 32, "encoding": 32, "num_layers": 1, "num_heads": 2, "ff_mult": 2, "down_dims": [16, 32, 64],
@@ -148,7 +148,7 @@ def test_fine_tuning_may_add_or_drop_the_auxiliary_head(monkeypatch, tmp_path):
     for src, dst in ((plain, aux), (aux, plain)):
         dst_before = {k: v.clone() for k, v in dst.state_dict().items()}
         monkeypatch.setattr(finetune.ckpt, "read_weights", lambda folder, ema=True, s=src: s.state_dict())
-        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: {"weights": {}})
+        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: ckpt.CheckpointMeta("nomad", {}, {}))
         finetune.load_init(dst, tmp_path, {})
         for k, v in dst.state_dict().items():
             want = dst_before[k] if k.startswith("aux_head.") else src.state_dict()[k]

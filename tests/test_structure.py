@@ -176,9 +176,6 @@ def test_no_private_names_across_modules():
 
 
 @pytest.mark.parametrize("old, new, names", [
-    ("metricnet_data.training.checkpoint", "metricnet_data.models.io.checkpoint", ["save_checkpoint", "CheckpointError"]),
-    ("metricnet_data.training.preprocess", "metricnet_data.models.preprocess",
-     ["load_frame", "normalise_batch", "crop_box", "PREPROCESS_CONFIG", "IMAGENET_MEAN"]),
     ("metricnet_data.store.builder", "metricnet_data.store.units", ["convert_unit", "commit_unit", "run_unit"]),
     ("metricnet_data.store.builder", "metricnet_data.store.source_files", ["Source", "file_digest", "open_regular"]),
     ("metricnet_data.sources.jpeg", "metricnet_data.core.jpeg", ["decode", "decodes"]),
@@ -254,7 +251,7 @@ def test_command_modules_are_thin():
     """A command module parses options, calls one library function and prints its result: at most 150 lines
     (the logic lives in the library, where a Python caller gets the same checks)."""
     lines = {p.name: len(p.read_text().splitlines()) for p in sorted((PKG / "cli").glob("*.py"))}
-    long = {name: n for name, n in lines.items() if n > 150 and name != "train.py"}
+    long = {name: n for name, n in lines.items() if n > 150}
     assert not long, f"command modules over 150 lines: {long}; move their logic into the library"
 
 
@@ -499,3 +496,64 @@ def cards(root, out):
     return ds.content_digest, [tp.traj_id for name in ds.shard_names for tp in ds.poses(name)], done
 '''
     assert not _shard_paths(ast.parse(fine)) and not _manifest_reads(ast.parse(fine))
+
+
+# the modules that may compare a model kind string: the registry of model kinds and its training side
+KIND_REGISTRY = {"metricnet_data/models/kinds.py", "metricnet_data/training/kinds.py"}
+
+
+def _model_kind_names() -> set[str]:
+    from metricnet_data.models.kinds import KINDS
+
+    return set(KINDS)
+
+
+def _mentions_kind(node) -> bool:
+    """``kind``, ``x.kind``, ``x["kind"]``, ``x.get("kind")`` and names ending in ``_kind``."""
+    if isinstance(node, ast.Name):
+        return node.id == "kind" or node.id.endswith("_kind")
+    if isinstance(node, ast.Attribute):
+        return node.attr == "kind" or node.attr.endswith("_kind")
+    if isinstance(node, ast.Subscript):
+        return isinstance(node.slice, ast.Constant) and node.slice.value == "kind"
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get":
+        return bool(node.args) and isinstance(node.args[0], ast.Constant) and node.args[0].value == "kind"
+    return False
+
+
+def _names_a_kind(node, names: set[str]) -> bool:
+    if isinstance(node, ast.Constant):
+        return node.value in names
+    if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+        return any(_names_a_kind(e, names) for e in node.elts)
+    return False
+
+
+def kind_branches(tree, names: set[str]) -> list[int]:
+    """Lines comparing a model kind (``kind == "scalenet"``, ``meta["kind"] in ("nomad", ...)``) to a kind string."""
+    out = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Compare):
+            sides = [n.left, *n.comparators]
+            if any(_mentions_kind(s) for s in sides) and any(_names_a_kind(s, names) for s in sides):
+                out.append(n.lineno)
+    return out
+
+
+def test_no_model_kind_branch_outside_the_registry():
+    """What a model kind needs is in its registry entry (models/kinds.py, training/kinds.py): no other module
+    compares a kind string."""
+    names = _model_kind_names()
+    bad = [f"{p.relative_to(ROOT)}:{line}" for m, p in MODULES.items()
+           if str(p.relative_to(ROOT)) not in KIND_REGISTRY
+           for line in kind_branches(ast.parse(p.read_text()), names)]
+    assert not bad, "model-kind branches outside the kinds registry (add a field to the kind's entry):\n" + \
+        "\n".join(bad)
+
+
+@pytest.mark.parametrize("src", ['if kind == "scalenet":\n    pass', 'x = 1 if meta["kind"] != "nomad" else 2',
+                                 'ok = h.kind in ("nomad", "flownav")', 'ok = "flownav" == meta.get("kind")',
+                                 'ok = policy_kind == "nomad"'])
+def test_the_kind_branch_guard_sees_a_planted_branch(src):
+    assert kind_branches(ast.parse(src), _model_kind_names()) == [1]
+    assert not kind_branches(ast.parse('if kind == "room":\n    pass'), _model_kind_names())

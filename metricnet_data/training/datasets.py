@@ -38,7 +38,7 @@ from ..core.normalization import MinMax, to_unit_range
 from ..store.dataset import open_dataset
 from ..store.layout import DatasetError
 from ..store.shard_reader import ShardReader
-from .preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
+from ..models.preprocess import PREPROCESS_CONFIG, load_frame, load_frame_uint8
 
 SPLITS = ("train", "test", "all")
 
