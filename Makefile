@@ -1,4 +1,6 @@
 # Two entry points: `make demo` (the whole mission end to end on procedural scenes) and `make test`.
+# `make test` runs every test not marked `slow`; `make test-slow` runs those (the end-to-end demo, the held-out
+# MetricNet training, the Ray executor, the roofline run); `make test-all` runs both, as CI does.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -7,14 +9,17 @@ DEMO_OUT ?= demo-out
 # ordinary Linux box PyPI's torch is a multi-GB CUDA build: `make demo TORCH_INDEX=https://download.pytorch.org/whl/cpu`
 TORCH_INDEX ?=
 
-.PHONY: demo test env clean-demo reference-renderer
+.PHONY: demo test test-slow test-all env clean-demo reference-renderer
+# --no-compile: pip skips byte-compiling the tens of thousands of .py files of torch, transformers, ray and the
+# rest at install time; Python compiles each module on its first import instead (and caches it)
+PIP_INSTALL := $(BIN)/pip install -q --no-compile
 
 env: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(BIN)/pip install -q -e '.[dev]'
+	$(PIP_INSTALL) torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(PIP_INSTALL) -e '.[dev]'
 	touch $@
 
 demo: env
@@ -29,6 +34,12 @@ reference-renderer: env
 	  ($(BIN)/pip install -q pyrender && $(BIN)/pip install -q pyopengl==3.1.7) >/dev/null 2>&1 || echo "pyrender not installed: reference-renderer tests will skip"
 
 test: env reference-renderer
+	$(BIN)/python -m pytest -m "not slow"
+
+test-slow: env reference-renderer
+	$(BIN)/python -m pytest -m slow
+
+test-all: env reference-renderer
 	$(BIN)/python -m pytest
 
 clean-demo:

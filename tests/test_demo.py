@@ -3,11 +3,14 @@
 import html
 import json
 
+import pytest
+
 from metricnet_data.demo import run_demo
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # every stage end to end: `make test-slow`
 def test_quick_demo_runs_every_stage_and_resumes(tmp_path):
     out = tmp_path / "demo"
     assert run_demo(out, workers=1, quick=True) == 0

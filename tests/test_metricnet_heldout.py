@@ -15,6 +15,8 @@ from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
 
+pytestmark = pytest.mark.slow  # trains MetricNet on synthesised scenes: `make test-slow`
+
 
 def _ok(res):
     assert res.exit_code == 0, res.output

@@ -14,6 +14,7 @@ from fixtures_raw import shard_hashes, write_recon
 from metricnet_data.cli.main import app
 
 ray = pytest.importorskip("ray")
+pytestmark = pytest.mark.slow  # a Ray runtime per module: `make test-slow`
 HERE = Path(__file__).parent
 SMALL = dict(image_size=(32, 24), per_scene=1)
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,6 +55,7 @@ def test_explain_names_small_ops_and_memory_bound():
 STAGES = ("cache-trunk", "metricnet", "nomad", "loop-nomad", "loop-metricnav")
 
 
+@pytest.mark.slow  # measures the peak and every stage: `make test-slow`
 def test_quick_run_covers_every_kind_of_stage(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(
