@@ -32,7 +32,7 @@ def main() -> None:
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.navgrid import build_navgrids
     from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.scenes import generate_scene
+    from metricnet_data.sim.procedural import generate_scene
     from synth import _poses, textured_version
 
     why = reference.available()

@@ -322,9 +322,9 @@ def cache_stage(name: str, layer: str, root: Path) -> Stage:
             return trunk(x)
 
     def real():
-        from metricnet_data.store.feature_cache import dataset_manifest
+        from metricnet_data.store.dataset import open_dataset
 
-        frames = sum(int(s.get("frames", 0)) for s in dataset_manifest(root).get("shards", []))
+        frames = sum(int(s.get("frames", 0)) for s in open_dataset(root).manifest.get("shards", []))
         t = time.perf_counter()
         build_cache(root, enc, progress=False, force=True)
         return frames, time.perf_counter() - t, {}

@@ -125,7 +125,9 @@ def large_scene(frames: int, cores: int, workdir: Path, size: int = 224):
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.navgrid import build_navgrids
     from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.scenes import export_glb, generate_scene, load_scene
+    from metricnet_data.sim.gltf import export_glb
+    from metricnet_data.sim.procedural import generate_scene
+    from metricnet_data.sim.scenes import load_scene
 
     def rss():
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -221,7 +223,7 @@ def bare_render(frames: int, sizes, cores: int, seed: int = 3):
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.navgrid import build_navgrids
     from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.scenes import generate_scene
+    from metricnet_data.sim.procedural import generate_scene
 
     scene = generate_scene(seed)
     grid = build_navgrids(scene)[0]
@@ -318,7 +320,7 @@ def pipeline(workdir: Path, trajectories: int, size: int, workers: int):
 
 def generate_scene_v1(seed: int):
     """The untextured (lit, flat-shaded) procedural scene of ``seed``: rooms-v1."""
-    from metricnet_data.sim.scenes import generate_scene
+    from metricnet_data.sim.procedural import generate_scene
 
     return generate_scene(seed, generator="rooms-v1")
 
@@ -362,7 +364,7 @@ def main() -> None:
     try:
         if args.textured_only:
             from metricnet_data.sim.navgrid import build_navgrids
-            from metricnet_data.sim.scenes import generate_scene
+            from metricnet_data.sim.procedural import generate_scene
 
             scene = generate_scene(3)
             kernel_startup()
@@ -372,7 +374,7 @@ def main() -> None:
             return
         if args.pipeline_only:
             from metricnet_data.sim.navgrid import build_navgrids
-            from metricnet_data.sim.scenes import generate_scene
+            from metricnet_data.sim.procedural import generate_scene
 
             scene = generate_scene(3)
             grid = build_navgrids(scene)[0]

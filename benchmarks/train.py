@@ -40,8 +40,10 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from dataset_factory import make_dataset  # noqa: E402
 
-from metricnet_data.training.loop import (  # noqa: E402
-    action_stats_of, build_datasets, build_model, make_loader, resolve_config, to_device)
+from metricnet_data.training.run_data import action_stats_of, build_datasets, make_loader
+from metricnet_data.training.model_setup import build_model
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.metrics import to_device
 
 ALL = "scalenet-cpu,nomad-cpu,flownav-cpu,scalenet,nomad,flownav"
 

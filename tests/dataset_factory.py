@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from metricnet_data.core.trajectory import Trajectory
-from metricnet_data.store.builder import Source, build_dataset
+from metricnet_data.store.source_files import Source
+from metricnet_data.store.builder import build_dataset
 
 RATE_HZ = 4.0
 

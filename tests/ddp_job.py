@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 import metricnet_data.training.loop as loop
+from metricnet_data.training.recipe import resolve_config
 from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 SCALE_MODEL = {"image_size": 32, "depth": {"pretrain_image_size": 32}}
@@ -60,9 +61,9 @@ def model_kind(kind: str) -> str:
 def config(kind: str, **train):
     base = {"batch_size": 2 * B, "epochs": 1, "deterministic": True, "workers": 0}
     if kind.endswith("-features"):  # the CPU recipes: cached, frozen Lite0 features, trained 1x1 head / reductions
-        return loop.resolve_config(model_kind(kind), f"{model_kind(kind)}-cpu", {"train": dict(base, **train)})
+        return resolve_config(model_kind(kind), f"{model_kind(kind)}-cpu", {"train": dict(base, **train)})
     model = SCALE_MODEL if kind == "scalenet" else POLICY_MODEL
-    return loop.resolve_config(kind, f"{kind}-tiny", {"model": model, "train": dict(base, **train)})
+    return resolve_config(kind, f"{kind}-tiny", {"model": model, "train": dict(base, **train)})
 
 
 def run(out: Path, tag: str, kind: str, n: int, resume: bool = False, stop_at: int | None = None,

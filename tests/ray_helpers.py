@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 from dataset_factory import read_fixture
-from metricnet_data.store.builder import Source
+from metricnet_data.store.source_files import Source
 
 DEFAULTS = {"seed": 0, "size": [32, 24], "name": "fx", "split": "train", "noise": 8.0, "quality": 90}
 

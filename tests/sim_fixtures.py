@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from metricnet_data.sim.scenes import Scene, _BOX_CORNERS, _BOX_FACES
+from metricnet_data.sim.scene_mesh import BOX_CORNERS, BOX_FACES, Scene
 
 WALL_COLORS = {  # by the inward normal of the wall
     "+x": (200, 40, 40),  # the wall at x = -a (seen when looking back)
@@ -19,8 +19,8 @@ WALL_COLORS = {  # by the inward normal of the wall
 def box_room(a: float = 3.0, b: float = 2.0, c: float = 2.5) -> Scene:
     """The inside of the box [-a, a] x [-b, b] x [0, c] (normals pointing in), one colour per wall."""
     lo, hi = np.array([-a, -b, 0.0]), np.array([a, b, c])
-    v = lo + _BOX_CORNERS * (hi - lo)
-    f = _BOX_FACES[:, ::-1].copy()  # inward
+    v = lo + BOX_CORNERS * (hi - lo)
+    f = BOX_FACES[:, ::-1].copy()  # inward
     tri = v[f]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     cols = []

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from metricnet_data.core.trajectory import SourceError, Trajectory
-from metricnet_data.store.builder import Source
+from metricnet_data.store.source_files import Source
 
 
 def jpeg(value: int, w: int = 32, h: int = 24) -> bytes:

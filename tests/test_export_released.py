@@ -48,7 +48,8 @@ def _strict_load_their_layout(state: dict, name: str) -> None:
 @pytest.fixture(scope="module")
 def trained_nomad(tmp_path_factory):
     """Two training steps of the paper NoMaD recipe (EMA and raw weights differ after the second)."""
-    from metricnet_data.training.loop import resolve_config, train
+    from metricnet_data.training.recipe import resolve_config
+    from metricnet_data.training.loop import train
     from toy_data import ToyPolicyDataset
 
     d = tmp_path_factory.mktemp("trained")
@@ -156,7 +157,7 @@ def _fake_run(path, meta):
     ({"groupnorm_eps": None}, "groupnorm_eps"),
 ])
 def test_runs_that_are_not_their_nomad_are_refused(tmp_path, model, needle):
-    from metricnet_data.training.loop import resolve_config
+    from metricnet_data.training.recipe import resolve_config
 
     m = dict(resolve_config("nomad")["model"], **model)
     run = _fake_run(tmp_path / "run", {"kind": "nomad", "model": m})
@@ -167,7 +168,7 @@ def test_runs_that_are_not_their_nomad_are_refused(tmp_path, model, needle):
 
 
 def test_other_kinds_are_refused_with_the_reason(tmp_path):
-    from metricnet_data.training.loop import resolve_config
+    from metricnet_data.training.recipe import resolve_config
 
     ours = _fake_run(tmp_path / "ours", {"kind": "scalenet", "model": resolve_config("scalenet")["model"]})
     r = _cli("export", "scalenet", ours, "--out", tmp_path / "x.pth")

@@ -15,7 +15,10 @@ from metricnet_data.models.encoders.frame_encoder import FrameEncoder
 from metricnet_data.store.dataset import open_dataset
 from metricnet_data.store.feature_cache import cache_dir
 from metricnet_data.training.features import build_cache
-from metricnet_data.training.loop import Dist, epoch_batches, resolve_config, train
+from metricnet_data.training.distributed import Dist
+from metricnet_data.training.run_data import epoch_batches
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.loop import train
 
 SIZE = (128, 96)
 

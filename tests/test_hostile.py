@@ -23,7 +23,8 @@ from metricnet_data.store.layout import file_sha256
 from metricnet_data.core.trajectory import SourceError
 from metricnet_data.sources.gnm import load_plain_pickle
 from metricnet_data.sources.ingest import ingest
-from metricnet_data.store.builder import Source, build_dataset
+from metricnet_data.store.source_files import Source
+from metricnet_data.store.builder import build_dataset
 from metricnet_data.store.export_gnm import export_gnm
 from metricnet_data.store.layout import DatasetError, FolderLock
 from metricnet_data.store.verify import verify_dataset

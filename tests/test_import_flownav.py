@@ -208,7 +208,7 @@ def test_imported_flownav_samples_like_the_benchmark(flownav_src, flownav_policy
 def test_paper_flownav_recipe_builds_the_imported_architecture(flownav_files):
     from metricnet_data.models.io import checkpoint as ckpt
     from metricnet_data.models.nomad.model import PolicyConfig
-    from metricnet_data.training.loop import resolve_config
+    from metricnet_data.training.recipe import resolve_config
     from metricnet_data.training.model_setup import build_model
 
     _, run, _ = flownav_files

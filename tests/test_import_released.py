@@ -55,7 +55,7 @@ def test_manifests_name_their_source():
 def test_paper_nomad_recipe_is_the_official_one():
     """Issue 11 item 9: train/nomad.yaml builds the official architecture and trains 100 epochs."""
     from metricnet_data.models.nomad.model import NoMaD
-    from metricnet_data.training.loop import resolve_config
+    from metricnet_data.training.recipe import resolve_config
 
     cfg = resolve_config("nomad")
     assert cfg["train"]["epochs"] == 100
@@ -123,7 +123,7 @@ def test_import_nomad_tensors_land_where_they_should(nomad_files):
 
 def test_import_metricnet_tensors_land_where_they_should(metricnet_files):
     from metricnet_data.models import load_scalenet
-    from metricnet_data.models.io.released import ReleasedMetricNet
+    from metricnet_data.models.metricnet.released_arch import ReleasedMetricNet
 
     f, run = metricnet_files
     src = torch.load(str(f), weights_only=True)

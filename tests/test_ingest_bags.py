@@ -10,10 +10,11 @@ import pytest
 from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
-from metricnet_data.sources import rosbag
+from metricnet_data.sources import bag_io, bag_plan, rosbag
 from metricnet_data.sources.ingest import ingest
-from metricnet_data.sources.jpeg import FramePolicy, jpeg_size
-from metricnet_data.sources.rosbag import resample
+from metricnet_data.sources.jpeg import FramePolicy
+from metricnet_data.core.jpeg import jpeg_size
+from metricnet_data.sources.bag_plan import resample
 from metricnet_data.store.verify import verify_dataset
 
 from fixtures_raw import (BagSpec, expected_bag_frames, frame_image, image_stamps, jpeg, read_dataset, write_ros1_bag,
@@ -162,7 +163,7 @@ def test_raw_encodings_honour_step(encoding):
 
     m = Msg()
     m.encoding, m.step, m.data = encoding, step, rows.reshape(-1)
-    b = rosbag.to_jpeg(m, rosbag.RAW, FramePolicy({"quality": 95}), "frame", "x.bag")
+    b = rosbag.to_jpeg(m, bag_io.RAW, FramePolicy({"quality": 95}), "frame", "x.bag")
     want = img if encoding != "mono8" else np.ascontiguousarray(img[:, :, 0])
     assert b == cv2.imencode(".jpg", want, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
 
@@ -227,13 +228,13 @@ def test_only_kept_images_deserialised(tmp_path, monkeypatch):
     spec = BagSpec(duration_s=6.0, extra_topics=True)
     write_ros1_bag(tmp_path / "raw" / "a.bag", spec)
     calls = {}
-    orig = rosbag.Bag.deserialize
+    orig = bag_io.Bag.deserialize
 
     def counting(self, raw, conn):
         calls[conn.topic] = calls.get(conn.topic, 0) + 1
         return orig(self, raw, conn)
 
-    monkeypatch.setattr(rosbag.Bag, "deserialize", counting)
+    monkeypatch.setattr(bag_io.Bag, "deserialize", counting)
     ingest("scand", tmp_path / "raw", tmp_path / "ds")
     idx, _, _ = expected_bag_frames(spec, 4.0)
     assert calls[spec.image_topic] == len(idx) + 1  # kept frames, plus the first one read once for its size
@@ -259,7 +260,7 @@ def test_odometry_fields_match_rosbags(ros2):
         m = _odom_msg(st, 1_700_000_000_123_456_789, np.array([1.5, -2.25]), 0.7, ros2)
         m.header.frame_id, m.child_frame_id = frame, "b" * (7 - len(frame) % 7)
         raw = bytes(st.serialize_cdr(m, m.__msgtype__) if ros2 else st.serialize_ros1(m, m.__msgtype__))
-        assert rosbag.odometry_fields(raw, ros2) == rosbag._odometry_decoded(
+        assert bag_plan.odometry_fields(raw, ros2) == bag_plan.odometry_decoded(
             st.deserialize_cdr(raw, m.__msgtype__) if ros2 else st.deserialize_ros1(raw, m.__msgtype__))
 
 

@@ -9,7 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
-from metricnet_data.sources.jpeg import jpeg_size, strip_padding
+from metricnet_data.core.jpeg import jpeg_size
+from metricnet_data.sources.jpeg import strip_padding
 from metricnet_data.sources.ingest import ingest
 from metricnet_data.store.verify import verify_dataset
 

@@ -10,7 +10,8 @@ import torch
 from metricnet_data.models.io import checkpoint as ckpt
 from metricnet_data.models.encoders.lite0 import Lite0Encoder, lite0_weights_path, normalise_lite0, read_lite0_state
 from metricnet_data.models.io.weights import sha256_of
-from metricnet_data.training.loop import resolve_config, train
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.loop import train
 from metricnet_data.training.model_setup import build_model, load_pretrained
 from toy_data import ToyPolicyDataset, ToyScaleDataset
 

@@ -8,7 +8,8 @@ from metricnet_data.models import load_policy, load_scalenet
 from metricnet_data.models.nomad.model import DeltaNormaliser, NoMaD, PolicyConfig
 from metricnet_data.models.nomad.flownav import FlowNav
 from metricnet_data.models.nomad.unet1d import ConditionalUnet1D
-from metricnet_data.training.loop import resolve_config, train
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.loop import train
 from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 TINY_POLICY = {

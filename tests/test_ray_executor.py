@@ -78,7 +78,8 @@ def test_synth_on_ray_gives_the_local_bytes_and_resumes(tmp_path):
 
 
 def test_a_failed_task_is_recorded_and_the_rest_goes_on(tmp_path):
-    from metricnet_data.store.builder import Source, build_dataset, summarise
+    from metricnet_data.store.source_files import Source
+    from metricnet_data.store.builder import build_dataset, summarise
     from ray_helpers import read_or_die
 
     sources = [Source(key=k, params={"index": i, "frames": 12, "die": k == "b"}) for i, k in enumerate("abc")]

@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from metricnet_data.training.loop import resolve_config, train
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.loop import train
 from toy_data import ToyPolicyDataset, ToyScaleDataset
 from test_models_policies import TINY_POLICY, TINY_TRAIN
 

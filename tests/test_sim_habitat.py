@@ -30,7 +30,8 @@ def test_habitat_backend_agrees_with_embree_on_the_same_scene(tmp_path, model):
 
     from metricnet_data.sim.camera import Camera
     from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.scenes import export_scene, generate_scene, load_scene
+    from metricnet_data.sim.scenes import export_scene, load_scene
+    from metricnet_data.sim.procedural import generate_scene
     from metricnet_data.sim.synth import synthesize
     from metricnet_data.store.verify import verify_dataset
 
@@ -242,7 +243,9 @@ def test_habitat_backend_code_path_with_a_stand_in(tmp_path, monkeypatch):
     import h5py
     import numpy as np
 
-    from metricnet_data.sim.scenes import export_glb, generate_scene, load_scene
+    from metricnet_data.sim.gltf import export_glb
+    from metricnet_data.sim.procedural import generate_scene
+    from metricnet_data.sim.scenes import load_scene
     from metricnet_data.sim.synth import synthesize
     from metricnet_data.store.verify import verify_dataset
 

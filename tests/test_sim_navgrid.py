@@ -5,7 +5,9 @@ import pytest
 
 from metricnet_data.sim.navgrid import PathError, build_navgrids, mesh_sections, plan_episode, resample_path
 from metricnet_data.sim.render import Renderer
-from metricnet_data.sim.scenes import Scene, _Builder, generate_scene
+from metricnet_data.sim.scene_mesh import Scene
+from metricnet_data.sim.scene_mesh import MeshBuilder
+from metricnet_data.sim.procedural import generate_scene
 from sim_fixtures import box_room
 
 RADIUS = 0.17
@@ -40,7 +42,7 @@ def test_box_room_grid_and_clearance():
 
 
 def _room_with_things() -> Scene:
-    b = _Builder()
+    b = MeshBuilder()
     room = box_room(4.0, 3.0, 2.5)
     b.add(room.vertices, room.faces, room.face_colors)
     b.box((1.0, 1.0, 0.0), (2.0, 2.0, 0.8), (90, 60, 30))  # a cabinet

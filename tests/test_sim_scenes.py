@@ -2,7 +2,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from metricnet_data.sim.scenes import export_glb, find_scene_files, generate_scene, load_scene
+from metricnet_data.sim.gltf import export_glb
+from metricnet_data.sim.scenes import find_scene_files, load_scene
+from metricnet_data.sim.procedural import generate_scene
 
 
 def test_procedural_scene_is_seeded_and_varied():

@@ -8,8 +8,11 @@ from typer.testing import CliRunner
 
 from metricnet_data.cli.main import app
 from metricnet_data.sim.camera import Camera
-from metricnet_data.sim.scenes import export_glb, export_procedural, export_scene, generate_scene
-from metricnet_data.sim.synth import encode_depth, synthesize
+from metricnet_data.sim.gltf import export_glb
+from metricnet_data.sim.scenes import export_procedural, export_scene
+from metricnet_data.sim.procedural import generate_scene
+from metricnet_data.sim.recording import encode_depth
+from metricnet_data.sim.synth import synthesize
 
 SMALL = dict(image_size=(32, 24), per_scene=1)
 

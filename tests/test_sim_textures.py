@@ -10,7 +10,9 @@ from sim_textured import checker, glb, gradient, png, quad_doc, textured_room
 from metricnet_data.sim.camera import Camera
 from metricnet_data.sim.render import Renderer
 from metricnet_data.sim.scene_mesh import CLAMP_TO_EDGE, MIRRORED_REPEAT, REPEAT, Material, MeshBuilder, Scene
-from metricnet_data.sim.scenes import export_glb, generate_scene, load_scene
+from metricnet_data.sim.gltf import export_glb
+from metricnet_data.sim.procedural import generate_scene
+from metricnet_data.sim.scenes import load_scene
 from metricnet_data.sim.texture import TextureSampler
 
 

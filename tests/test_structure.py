@@ -6,7 +6,9 @@ graph, counting imports inside functions too: a lazy import still ties the two m
 - any circle between modules,
 - any import from a package to one in a higher layer (``LAYERS`` below, the rule of CONTRIBUTING.md),
 - a package or top-level module that no layer names (place a new one explicitly),
-- a private name (``_x``) imported from, or read off, another module: shared helpers are public.
+- a private name (``_x``) imported from, or read off, another module: shared helpers are public,
+- a name a module imports and never uses (a re-export), or a caller importing a name through a module that does
+  not define it: each name is imported from where it lives.
 """
 
 from __future__ import annotations
@@ -175,19 +177,107 @@ def test_no_private_names_across_modules():
     assert not bad, "private names used outside their module (make them public where they live):\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("old, new, names", [
-    ("metricnet_data.store.builder", "metricnet_data.store.units", ["convert_unit", "commit_unit", "run_unit"]),
-    ("metricnet_data.store.builder", "metricnet_data.store.source_files", ["Source", "file_digest", "open_regular"]),
-    ("metricnet_data.sources.jpeg", "metricnet_data.core.jpeg", ["decode", "decodes"]),
-    ("metricnet_data.sources.validate", "metricnet_data.store.layout", ["check_name"]),
-    ("metricnet_data.sim.synth", "metricnet_data.sim.recording", ["encode_depth", "encode_jpeg", "ROBOT"]),
-])
-def test_moved_names_are_still_importable_from_their_old_module(old, new, names):
-    import importlib
+# the public entry points a module offers without defining them: the models package's loading API
+# (docs/CONTRIBUTING.md, "Foundation API"); a module that declares ``__all__`` offers what it lists
+PUBLIC_API = {"metricnet_data.models"}
 
-    a, b = importlib.import_module(old), importlib.import_module(new)
-    for n in names:
-        assert getattr(a, n) is getattr(b, n), f"{old}.{n} is not {new}.{n}"
+
+def _top_statements(body):
+    """The module-level statements of ``body``, those under a top-level ``if`` / ``try`` / ``with`` included."""
+    for s in body:
+        yield s
+        if isinstance(s, (ast.If, ast.Try, ast.With)):
+            for part in (s.body, getattr(s, "orelse", []), getattr(s, "finalbody", []),
+                         *[h.body for h in getattr(s, "handlers", [])]):
+                yield from _top_statements(part)
+
+
+def _declared_all(tree) -> set[str]:
+    for s in _top_statements(tree.body):
+        if isinstance(s, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in s.targets):
+            return {e.value for e in ast.walk(s.value) if isinstance(e, ast.Constant) and isinstance(e.value, str)}
+    return set()
+
+
+def _reexports(tree) -> list[tuple[int, str]]:
+    """(line, name) of each name a module imports at its top level and never reads itself: a name it imports
+    only for others to import from it. ``__future__`` imports and names listed in ``__all__`` are not counted."""
+    read = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | _declared_all(tree)
+    out = []
+    for s in _top_statements(tree.body):
+        if isinstance(s, ast.Import):
+            out += [(s.lineno, a.asname or a.name.split(".")[0]) for a in s.names]
+        elif isinstance(s, ast.ImportFrom) and s.module != "__future__":
+            out += [(s.lineno, a.asname or a.name) for a in s.names if a.name != "*"]
+    return [(line, name) for line, name in out if name not in read]
+
+
+def _defined(tree) -> set[str]:
+    """The names a module defines itself at its top level (functions, classes, assignments; not imports)."""
+    names = set()
+    for s in _top_statements(tree.body):
+        if isinstance(s, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(s.name)
+        elif isinstance(s, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            for t in (s.targets if isinstance(s, ast.Assign) else [s.target]):
+                names.update(n.id for n in ast.walk(t) if isinstance(n, ast.Name))
+    return names | _declared_all(tree)
+
+
+def _imported_from_elsewhere(mod: str, path: Path, defined: dict[str, set[str]]) -> list[tuple[int, str, str]]:
+    """(line, name, module) of each ``from module import name`` in ``mod`` whose module does not define the name
+    (it imports it from its real home): the caller should import it from that home."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        t = _target(mod, path, node)
+        if t not in defined or t in PUBLIC_API:
+            continue
+        out += [(node.lineno, a.name, t) for a in node.names
+                if a.name != "*" and f"{t}.{a.name}" not in MODULES and a.name not in defined[t]]
+    return out
+
+
+def _callers() -> dict[str, Path]:
+    """The package's modules and the test and benchmark files that import from it (by a dotted name)."""
+    out = dict(MODULES)
+    for folder in ("tests", "benchmarks"):
+        for p in sorted((ROOT / folder).rglob("*.py")):
+            out[".".join(p.relative_to(ROOT).with_suffix("").parts)] = p
+    return out
+
+
+def test_no_module_reexports_a_name():
+    bad = []
+    for m, p in MODULES.items():
+        if m in PUBLIC_API:
+            continue
+        bad += [f"{p.relative_to(ROOT)}:{line}: imports {name} and never uses it"
+                for line, name in _reexports(ast.parse(p.read_text(), filename=str(p)))]
+    assert not bad, ("a module imports names only for others to import from it (import each name from the "
+                     "module that defines it, and delete the import here):\n" + "\n".join(bad))
+
+
+def test_callers_import_each_name_from_where_it_lives():
+    defined = {m: _defined(ast.parse(p.read_text(), filename=str(p))) for m, p in MODULES.items()}
+    bad = [f"{p.relative_to(ROOT)}:{line}: imports {name} from {t}, which does not define it"
+           for m, p in _callers().items() for line, name, t in _imported_from_elsewhere(m, p, defined)]
+    assert not bad, "names imported through a module that only imports them:\n" + "\n".join(bad)
+
+
+def test_the_reexport_guards_see_a_planted_violation(tmp_path):
+    planted = ast.parse("from __future__ import annotations\nimport json\nfrom .a import used, shown\n"
+                        "__all__ = ['listed']\nfrom .b import listed\n\ndef f():\n    return used\n")
+    assert [name for _, name in _reexports(planted)] == ["json", "shown"]
+    assert _reexports(ast.parse("import numpy as np\nx = np.zeros(1)\n")) == []
+    caller = tmp_path / "caller.py"
+    caller.write_text("from metricnet_data.training.loop import train, resolve_config\n")
+    defined = {"metricnet_data.training.loop": _defined(ast.parse((PKG / "training" / "loop.py").read_text()))}
+    assert _imported_from_elsewhere("caller", caller, defined) == [
+        (1, "resolve_config", "metricnet_data.training.loop")]
+    caller.write_text("from metricnet_data.models import load_policy\n")
+    assert _imported_from_elsewhere("caller", caller, {"metricnet_data.models": set()}) == []
 
 
 # calls only metricnet_data/core/untrusted.py may make (every other reader of untrusted input goes through it)

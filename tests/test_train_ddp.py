@@ -15,6 +15,8 @@ import torch
 
 from ddp_job import B, config, datasets
 from metricnet_data.training import loop
+from metricnet_data.training.model_setup import build_model
+from metricnet_data.training.run_data import action_stats_of
 
 HERE = Path(__file__).parent
 
@@ -48,8 +50,8 @@ def test_ranks_stay_identical_and_read_their_own_share(job, kind):
     # and they did train: the weights moved away from the initial ones
     torch.manual_seed(0)
     mk = kind.split("-")[0]
-    init = loop.build_model(mk, config(kind), None if mk == "scalenet" else
-                            loop.action_stats_of(datasets(kind, 6 * B)[0])).state_dict()
+    init = build_model(mk, config(kind), None if mk == "scalenet" else
+                            action_stats_of(datasets(kind, 6 * B)[0])).state_dict()
     assert any(not torch.equal(init[k], v) for k, v in r0["state"].items() if v.is_floating_point())
 
 

@@ -11,7 +11,11 @@ from safetensors.torch import load_file
 
 from metricnet_data.models.io.weights import WeightsError
 from metricnet_data.models.io import checkpoint as ckpt
-from metricnet_data.training.loop import epoch_batches, Dist, lr_lambda_factory, resolve_config, train
+from metricnet_data.training.run_data import epoch_batches
+from metricnet_data.training.distributed import Dist
+from metricnet_data.training.model_setup import lr_lambda_factory
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.loop import train
 from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 QUIET = dict(say=lambda m: None)
@@ -52,7 +56,7 @@ def test_policy_losses_fall(tmp_path, kind):
 def test_distance_accuracy_counts_rounded_clamped_predictions():
     from torch.utils.data import default_collate
 
-    from metricnet_data.training.loop import build_model
+    from metricnet_data.training.model_setup import build_model
     from metricnet_data.training.metrics import evaluate_policy
 
     cfg = resolve_config("nomad", "nomad-tiny", {"model": POLICY_MODEL})

@@ -40,7 +40,8 @@ def _run(kind, data, out, config, sets, resume, weights_effnet, weights_depth, w
     from ..models.io.weights import WeightsError
     from ..progress import console
     from ..models.io.checkpoint import CheckpointError
-    from ..training.loop import resolve_config, train
+    from ..training.recipe import resolve_config
+    from ..training.loop import train
 
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
         fail(f"--device must be cpu or cuda, got {device!r}")

@@ -107,7 +107,8 @@ def habitat_info(camera, spacing: float, episode_id: str) -> tuple[dict, list[st
 
 def _scene_file(spec: dict, folder: Path, name: str) -> str:
     """The path their scene_config.yaml names (absolute): the mesh itself (z-up), or a stage config (y-up)."""
-    from ..sim.scenes import export_glb, load_scene
+    from ..sim.gltf import export_glb
+    from ..sim.scenes import load_scene
 
     if spec.get("kind") == "procedural":
         mesh = folder / f"{name}.glb"

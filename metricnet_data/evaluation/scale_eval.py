@@ -15,7 +15,6 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..core.checks import is_real
 from ..core.robot import CONSTANT_PHI

@@ -12,7 +12,8 @@ import pandas as pd
 from ..core.labels import local_waypoints
 from ..store.dataset import open_dataset
 from ..store.summary import dataset_stats
-from .html import Page, plt
+from .html import Page
+import matplotlib.pyplot as plt  # noqa: E402 (after .html, which selects the Agg backend)
 
 
 def _project_ground(camera: dict, wp: np.ndarray):

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .html import Page, plt
+from .html import Page
+import matplotlib.pyplot as plt  # noqa: E402 (after .html, which selects the Agg backend)
 
 
 def load_metrics(run: Path) -> pd.DataFrame:

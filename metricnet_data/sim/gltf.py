@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene_mesh import CLAMP_TO_EDGE, MIRRORED_REPEAT, REPEAT, WRAP_MODES, Material, Scene
+from .scene_mesh import CLAMP_TO_EDGE, REPEAT, WRAP_MODES, Material, Scene
 
 # z-up <-> y-up (glTF / Habitat)
 ZUP_FROM_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

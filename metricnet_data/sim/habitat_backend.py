@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.trajectory import SourceError
-from .habitat_frame import from_habitat, habitat_principal_point, to_habitat  # noqa: F401 (re-exported)
+from .habitat_frame import from_habitat, habitat_principal_point, to_habitat
 
 INSTALL_HINT = ("habitat-sim is not installed (it has no PyPI wheel): install its headless build with conda, e.g. "
                 "`conda install habitat-sim withbullet headless -c conda-forge -c aihabitat` (a host without a GPU "

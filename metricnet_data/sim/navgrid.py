@@ -36,7 +36,7 @@ import numpy as np
 
 from ..core.checks import is_real
 from ..core.robot import ROBOT_RADIUS_M
-from .scenes import Scene
+from .scene_mesh import Scene
 
 DEFAULT_NAV = {
     "cell_m": 0.05,

@@ -7,12 +7,10 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from ..core.checks import is_real
-from .floorplan import PLAN_BOUNDS, Wall as _Wall, floor_plan as _layout, uniform as _u  # noqa: F401
+from .floorplan import PLAN_BOUNDS, floor_plan, uniform
 from .scene_mesh import MeshBuilder, Scene
 
 
@@ -124,10 +122,10 @@ def _rooms_v1(seed: int, params: dict | None = None) -> Scene:
     """A ``rooms-v1`` scene: BSP rooms and corridors with doorways, furniture, clutter, tiled floors."""
     p = check_params(params)
     rng = np.random.default_rng([int(seed), 0x5CE7E])
-    W, D = _u(rng, p["size_m"]), _u(rng, p["size_m"])
-    H = _u(rng, p["wall_height_m"])
+    W, D = uniform(rng, p["size_m"]), uniform(rng, p["size_m"])
+    H = uniform(rng, p["wall_height_m"])
     t = p["wall_thickness_m"]
-    walls, leaves = _layout(rng, W, D, p)
+    walls, leaves = floor_plan(rng, W, D, p)
     b = MeshBuilder()
 
     # floors: per region tiles in two shades of a material colour, jittered per tile
@@ -135,7 +133,7 @@ def _rooms_v1(seed: int, params: dict | None = None) -> Scene:
         hue = rng.choice([0.07, 0.09, 0.11, 0.58, 0.0, 0.3]) + rng.uniform(-0.02, 0.02)
         base = _hsv(hue, rng.uniform(0.1, 0.55), rng.uniform(0.35, 0.8))
         alt = base * rng.uniform(0.7, 0.95)
-        tile = _u(rng, p["tile_m"])
+        tile = uniform(rng, p["tile_m"])
         jitter = float(rng.uniform(0.0, 0.12))
         key = int(rng.integers(1 << 30))
 
@@ -155,7 +153,7 @@ def _rooms_v1(seed: int, params: dict | None = None) -> Scene:
     dh = min(p["door_height_m"], H - 0.2)
     for w in walls:
         wall_col = _hsv(rng.uniform(0, 1), rng.uniform(0.05, 0.45), rng.uniform(0.55, 0.95))
-        panel = _u(rng, p["wall_panel_m"])
+        panel = uniform(rng, p["wall_panel_m"])
         pieces = []
         a = w.lo - t / 2
         for (d0, d1) in w.doors:

@@ -30,7 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .camera import Camera
-from .scenes import Scene
+from .scene_mesh import Scene
 from .texture import TextureSampler, compiled_kernel, footprint_log2, pixel_angles
 
 BACKGROUND = (0, 0, 0)

@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from . import textures as tx
-from .floorplan import PLAN_BOUNDS, floor_plan, uniform as _u
+from .floorplan import PLAN_BOUNDS, floor_plan, uniform
 from .scene_mesh import Material, MeshBuilder, Scene
 
 GENERATOR = "rooms-v2"
@@ -119,14 +119,14 @@ def generate(seed: int, p: dict) -> Scene:
     """A ``rooms-v2`` scene from its seed and checked parameters (``procedural.check_params``)."""
 
     rng = np.random.default_rng([int(seed), 0x5CE7E, 2])
-    W, D = _u(rng, p["size_m"]), _u(rng, p["size_m"])
-    H = _u(rng, p["wall_height_m"])
-    t = _u(rng, p["wall_thickness_m"])
-    plan = dict(p, wall_thickness_m=t, min_room_m=_u(rng, p["min_room_m"]),
-                max_room_area_m2=_u(rng, p["max_room_area_m2"]))
+    W, D = uniform(rng, p["size_m"]), uniform(rng, p["size_m"])
+    H = uniform(rng, p["wall_height_m"])
+    t = uniform(rng, p["wall_thickness_m"])
+    plan = dict(p, wall_thickness_m=t, min_room_m=uniform(rng, p["min_room_m"]),
+                max_room_area_m2=uniform(rng, p["max_room_area_m2"]))
     plan["min_room_m"] = max(plan["min_room_m"], 2 * t + 1.2)
     walls, leaves = floor_plan(rng, W, D, plan)
-    dh = min(_u(rng, p["door_height_m"]), H - 0.2)
+    dh = min(uniform(rng, p["door_height_m"]), H - 0.2)
     b = MeshBuilder()
     pal = _Palette(rng, b, p["texture_px"])
 
@@ -249,8 +249,8 @@ def _furnish(b, pal, rng, p, inner, kind, zones, H):
     for _ in range(n_furn):
         for _try in range(15):
             name, _, ra, rb = _FURNITURE[int(rng.choice(len(_FURNITURE), p=weights / weights.sum()))]
-            sa = _u(rng, ra)
-            sb = _u(rng, rb) if rb is not None else sa
+            sa = uniform(rng, ra)
+            sb = uniform(rng, rb) if rb is not None else sa
             sx, sy = (sa, sb) if rng.uniform() < 0.5 else (sb, sa)
             if sx > w - 1.0 or sy > d - 1.0:
                 continue

@@ -19,16 +19,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import numpy as np
-
-# the parts: the scene type (scene_mesh.py), the generator (procedural.py), glTF I/O (gltf.py); re-exported here
 from .gltf import ZUP_FROM_YUP, export_glb, load_glb, load_glb_bytes
-from .procedural import (DEFAULT_GENERATOR, DEFAULT_PARAMS, GENERATOR, GENERATORS, SPEC_GENERATOR,  # noqa: F401
-                         generate_scene)
-from .scene_mesh import BOX_CORNERS, BOX_FACES, Material, MeshBuilder, Scene  # noqa: F401
-
-# their names before the split (tests build meshes with them)
-_BOX_CORNERS, _BOX_FACES, _Builder, _ZUP_FROM_YUP, _load_glb = BOX_CORNERS, BOX_FACES, MeshBuilder, ZUP_FROM_YUP, load_glb
+from .procedural import DEFAULT_GENERATOR, GENERATORS, SPEC_GENERATOR, generate_scene
+from .scene_mesh import Scene
 
 
 def export_scene(scene: Scene, path: str | Path | None = None, up: str = "y", ktx2: bool = False) -> bytes:

@@ -28,7 +28,7 @@ import numpy as np
 from ..config import load_pipeline
 from ..core.trajectory import SourceError
 from .navgrid import BENCHMARK_NAV, PATH_COSTS, PathError, build_navgrids, check_floor, plan_episode
-from .recording import ROBOT, camera_for, encode_depth, encode_jpeg, scene_seed, trajectory_record  # noqa: F401 (re-exported)
+from .recording import camera_for, scene_seed, trajectory_record
 
 PURPOSES = ("scalenet", "policy", "benchmark")
 SCENE_KINDS = ("procedural", "mp3d", "hm3d")
@@ -107,7 +107,7 @@ def resolve_config(pipeline: str | Path | None = None, overrides: dict | None = 
 # ---------------------------------------------------------------------------------------------- sources
 def procedural_sources(trajectories: int, per_scene: int, seed: int, params: dict | None = None,
                        generator: str | None = None):
-    from ..store.builder import Source
+    from ..store.source_files import Source
     from .procedural import DEFAULT_GENERATOR, check_params
 
     if trajectories < 1 or per_scene < 1:
@@ -126,7 +126,7 @@ def procedural_sources(trajectories: int, per_scene: int, seed: int, params: dic
 
 
 def mesh_sources(kind: str, scene_dir: str | Path, trajectories: int | None, per_scene: int):
-    from ..store.builder import Source
+    from ..store.source_files import Source
     from .scenes import find_scene_files
 
     found = find_scene_files(kind, scene_dir)

@@ -16,7 +16,8 @@ from ..core.robot import ROBOT_RADIUS_M
 from .camera import Camera
 from .navgrid import NavGrid, build_navgrids
 from .render import Renderer
-from .scenes import Scene, load_scene
+from .scene_mesh import Scene
+from .scenes import load_scene
 
 
 @dataclass

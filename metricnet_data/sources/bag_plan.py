@@ -14,7 +14,7 @@ import numpy as np
 
 from ..core.geometry import wrap_angle, yaw_from_quaternion
 from ..core.trajectory import SourceError
-from .jpeg import jpeg_size
+from ..core.jpeg import jpeg_size
 from .motion import split_ranges
 from .bag_io import IMAGE_TYPES, ODOMETRY, RAW, Bag, MessageIndex
 

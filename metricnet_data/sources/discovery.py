@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.trajectory import SourceError
-from ..store.builder import Source
+from ..store.source_files import Source
 
 REFUSED = "refused"
 

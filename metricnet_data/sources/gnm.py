@@ -21,10 +21,11 @@ from typing import Iterator
 import numpy as np
 
 from ..core.trajectory import SourceError, Trajectory
-from ..store.builder import Source
+from ..store.source_files import Source
 from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
 from .discovery import check_refused, discover, safe_id
-from .jpeg import FrameError, is_complete, jpeg_size
+from .jpeg import FrameError, is_complete
+from ..core.jpeg import jpeg_size
 from .motion import clean, traj_suffix
 
 TRAJ_DATA = "traj_data.pkl"
@@ -151,7 +152,7 @@ def _check_plain(obj, budget: int = 1 << 30) -> None:
 
 def load_plain_pickle(path: str | Path, key: str) -> object:
     """Unpickle a file that must hold plain data; SourceError naming the file otherwise."""
-    from ..store.builder import open_regular
+    from ..store.source_files import open_regular
 
     p = Path(path)
     try:
@@ -229,7 +230,7 @@ def _array(obj: dict, key: str, source: str) -> np.ndarray:
 
 
 def _frame(folder: Path, root: Path, i: int, key: str) -> bytes:
-    from ..store.builder import open_regular
+    from ..store.source_files import open_regular
 
     f = folder / f"{i}.jpg"
     if f.is_symlink():

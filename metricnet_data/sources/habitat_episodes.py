@@ -46,7 +46,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from ..core.trajectory import SourceError, Trajectory
-from ..store.builder import Source, is_regular, open_regular
+from ..store.source_files import Source, is_regular, open_regular
 from .discovery import REFUSED, check_refused, safe_id
 
 SCENE_CONFIG = "scene_config.yaml"

@@ -93,7 +93,8 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
     discover, read, _ = REGISTRY.get(kind, (None, None, None))
     if discover is None:
         raise ValueError(f"unknown source kind {kind!r} (known: {', '.join(sorted(REGISTRY))})")
-    from .validate import OPTIONAL_KEYS, check_name, unknown_keys, validate_ingest_config
+    from .validate import OPTIONAL_KEYS, unknown_keys, validate_ingest_config
+    from ..store.layout import check_name
 
     if name is not None:
         check_name(name, "--name")

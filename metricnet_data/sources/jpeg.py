@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import math
-import struct
 
 import numpy as np
 
-from ..core.jpeg import decode, decodes, jpeg_size, quiet_stderr, structure_problem  # noqa: F401 (shared with the store)
+from ..core.jpeg import decode, decodes, structure_problem
 
 SOI = b"\xff\xd8"
 EOI = b"\xff\xd9"

@@ -10,10 +10,11 @@ import h5py
 import numpy as np
 
 from ..core.trajectory import SourceError, Trajectory
-from ..store.builder import Source
+from ..store.source_files import Source
 from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
 from .discovery import check_refused, discover, safe_id
-from .jpeg import FrameError, jpeg_size, strip_padding
+from .jpeg import FrameError, strip_padding
+from ..core.jpeg import jpeg_size
 from .motion import clean, traj_suffix
 
 DEFAULT_KEYS = {"image": "images/rgb_left", "position": "jackal/position", "yaw": "jackal/yaw"}
@@ -93,11 +94,11 @@ def _open(source: Source) -> h5py.File:
 def _check_links(f: h5py.File, source: str) -> None:
     """Only hard links inside the file, and no dataset stored outside it (external raw storage, virtual sources):
     either would let a crafted file copy any local file into the shard."""
-    from ..store.h5safe import describe, foreign_objects
+    from ..core.untrusted import describe_foreign, foreign_objects
 
     bad = foreign_objects(f)
     if bad:
-        raise SourceError(source, describe(bad) + "; RECON files hold all their data inside the file, so this one "
+        raise SourceError(source, describe_foreign(bad) + "; RECON files hold all their data inside the file, so this one "
                                                   "is crafted or damaged and nothing from it was read")
 
 

@@ -21,20 +21,13 @@ from typing import Iterator
 import numpy as np
 
 from ..core.trajectory import SourceError, Trajectory
-from ..store.builder import Source
+from ..store.source_files import Source
 from .common import camera_for, card, dataset_name, frame_policy, motion_config, trajectory_attrs
 from .discovery import check_refused, discover, safe_id
 from .jpeg import SOI, FrameError, is_complete
 from .motion import MotionConfig, clean, traj_suffix
-# bag access (bag_io.py) and the index-pass planning (bag_plan.py); re-exported here, where tests import them
-from .bag_io import (  # noqa: F401
-    COMPRESSED, IMAGE_TYPES, ODOMETRY, RAW, RAW_ENCODINGS, Bag, MessageIndex, Ros1Direct, header_stamp_ns,
-)
-from .bag_plan import (  # noqa: F401
-    BagConfig, Plan, odometry_decoded, odometry_fields, parse_angle, plan_bag, read_odometry, resample,
-)
-
-_odometry_decoded = odometry_decoded  # its name before the split (tests compare with it)
+from .bag_io import COMPRESSED, RAW_ENCODINGS, Bag, MessageIndex, header_stamp_ns
+from .bag_plan import BagConfig, plan_bag
 
 log = logging.getLogger("metricnet_data.sources")
 
@@ -71,7 +64,7 @@ def to_jpeg(msg, msgtype: str, policy, where: str, key: str) -> bytes:
                 return policy.from_jpeg(data)
             except FrameError as e:
                 raise SourceError(key, f"{where}: JPEG does not decode: {e}") from None
-        from .jpeg import decode
+        from ..core.jpeg import decode
 
         img = decode(data)
         if img is None:

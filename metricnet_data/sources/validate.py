@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import difflib
 
-from ..store.layout import check_name  # noqa: F401 (re-exported: ingest imports it from here)
+from ..store.layout import check_name
 
 # keys a reader understands beyond those its pipeline file lists (free-form maps end with "*")
 OPTIONAL_KEYS = {

@@ -17,14 +17,8 @@ from pathlib import Path
 from ..executor import EXECUTORS, WorkerLost, run_tasks
 from ..progress import bar, console
 from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json
-# what a source is and how it is hashed (source_files.py), and one unit's conversion (units.py); re-exported here,
-# where readers and tests import them from
-from .source_files import (  # noqa: F401
-    SOURCE_HASH, ReadFn, Source, config_hash, file_digest, is_regular, open_regular, source_stamp, tree_files,
-)
-from .units import (  # noqa: F401
-    FAILED, commit_unit, convert_unit, failed_record, plan_units, run_unit, run_units, unexpected_reason,
-)
+from .source_files import ReadFn, Source, config_hash, source_stamp
+from .units import FAILED, failed_record, plan_units, run_unit, run_units, unexpected_reason
 
 EXIT_OK, EXIT_USAGE, EXIT_REJECTED = 0, 2, 3
 

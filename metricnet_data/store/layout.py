@@ -190,7 +190,7 @@ class FolderLock:
         self.release()
 
 
-# a name that becomes one folder of a dataset path (ingest --name, export gnm); sources.validate re-exports it
+# a name that becomes one folder of a dataset path (ingest --name, export gnm); ingest validation checks it too
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 
 

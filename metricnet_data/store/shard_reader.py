@@ -51,10 +51,10 @@ def open_shard(path: Path | str) -> h5py.File:
 
     Refused (``DatasetError`` naming the file): a link whose target lies outside the dataset folder, a non-regular
     file, an unreadable HDF5 file, and one with external or soft links, external raw storage or virtual datasets
-    (``store.h5safe``), which would make a reader copy bytes from other local files."""
+    (``core.untrusted.foreign_objects``), which would make a reader copy bytes from other local files."""
     import stat
 
-    from .h5safe import describe, foreign_objects
+    from ..core.untrusted import describe_foreign, foreign_objects
     from .layout import DatasetError
 
     p = Path(path)
@@ -87,7 +87,7 @@ def open_shard(path: Path | str) -> h5py.File:
             raise DatasetError(f"{p}: damaged HDF5 structure ({type(e).__name__}: {e}); run `metricnet-data verify`") from None
         if bad:
             f.close()
-            raise DatasetError(f"{p}: {describe(bad)}; a shard holds all its data inside itself, so this one is "
+            raise DatasetError(f"{p}: {describe_foreign(bad)}; a shard holds all its data inside itself, so this one is "
                                "crafted or damaged and nothing was read from it")
         if len(_CHECKED) > 4096:
             _CHECKED.clear()

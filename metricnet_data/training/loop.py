@@ -16,7 +16,7 @@ N-th sample of the epoch's permutation and ``batch_size`` stays the global batch
 This module is the loop itself (``train``: steps, checkpoints, resume, logs). Its parts: ``recipe`` (kinds,
 defaults, ``resolve_config``), ``run_data`` (batches, loaders, datasets, data statistics), ``model_setup``
 (model, pretrained files, LR schedule), ``rng`` (checkpointed random state), ``metrics`` (test-split metrics
-and baselines), ``distributed`` (``Dist``, DDP); their names are re-exported here.
+and baselines), ``distributed`` (``Dist``, DDP).
 """
 
 from __future__ import annotations
@@ -40,14 +40,13 @@ from ..core.labels import PHI_DEFINITION
 from ..core.robot import CONSTANT_PHI
 from ..models.io import checkpoint as ckpt
 from ..progress import bar as progress_bar
-# the parts of a run, each in its own module; re-exported here, where the CLI, the demo and the tests import them
-from .distributed import Dist, init_distributed  # noqa: F401
+from .distributed import Dist, init_distributed
 from .kinds import training_of
-from .metrics import evaluate_policy, evaluate_scalenet, to_device  # noqa: F401
-from .model_setup import build_model, load_pretrained, lr_lambda_factory  # noqa: F401
-from .recipe import KINDS, TRAIN_DEFAULTS, Recipe, resolve_config  # noqa: F401
-from .rng import rng_state, seed_everything, set_rng_state  # noqa: F401
-from .run_data import (  # noqa: F401
+from .metrics import to_device
+from .model_setup import build_model, load_pretrained, lr_lambda_factory
+from .recipe import Recipe
+from .rng import rng_state, seed_everything, set_rng_state
+from .run_data import (
     action_stats_of, build_datasets, dataset_cards, epoch_batches, label_phis, make_loader, observation_spec,
     prepare_features,
 )

@@ -40,7 +40,7 @@ from torch import nn
 
 from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from ..kinds import kind_of
-from ..metricnet.released_arch import RELEASED_METRICNET, ReleasedMetricNet, ReleasedMetricNetConfig
+from ..metricnet.released_arch import RELEASED_METRICNET, ReleasedMetricNet
 from .weights import WeightsError, map_depth_anything_keys, sha256_of
 
 
