@@ -108,7 +108,8 @@ def test_every_pose_collision_free(policy_set):
 
 
 def test_benchmark_episodes(tmp_path):
-    from metricnet_data.sim.world import World
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.sim_world import SimWorld
 
     root = tmp_path / "bench"
     res = synthesize(root, trajectories=1, purpose="benchmark", seed=2, **SMALL)
@@ -121,9 +122,11 @@ def test_benchmark_episodes(tmp_path):
     np.testing.assert_allclose(ep["start"], [*arrays["position"][0], arrays["yaw"][0]])
     np.testing.assert_allclose(ep["goal"][:2], arrays["position"][-1])
     assert n == len(arrays["position"]) >= 30
-    world = World.from_episode(ep, threads=1)
+    # the closed loop's world re-creates the scene, the floor and the camera the episode was recorded with
+    world = SimWorld(load_episodes(root)[0], render_size=None)
+    assert world.camera == Camera.from_dict(ep["camera"])
     assert not world.collides(*ep["start"][:2])
-    rgb, depth = world.render(*ep["start"], Camera.from_dict(ep["camera"]))
+    rgb, depth = world.render(*ep["start"])
     np.testing.assert_allclose(depth, arrays["depth"][0].astype(np.float32), rtol=2e-3, atol=2e-3)
 
 

@@ -180,9 +180,6 @@ def _episode(tp, root: Path, scene_dir) -> Episode:
     ep = attrs.get("episode")
     if isinstance(ep, dict) and "nav" in ep:
         check_nav(ep["nav"])
-    for k in ("nav", "navgrid", "nav_cfg"):
-        if isinstance(attrs.get(k), dict):
-            check_nav(attrs[k])
     episode_robot_radius(attrs)  # the disc it is scored with: a radius the grid supports, one record of it
     return Episode(episode_id=tp.traj_id, shard=tp.shard, positions=pos[:, :2].copy(), yaw=yaw, camera=cam,
                    scene=scene, start=_start_pose(attrs, pos, yaw), attrs=attrs, root=root)

@@ -88,14 +88,11 @@ def observation_size(camera, render_size) -> tuple[int, int] | None:
 
 
 def _nav_cfg(attrs: dict) -> dict | None:
-    """The navigation settings the episode was planned with (``synth`` records them under ``episode.nav``)."""
+    """The navigation settings the episode was planned with (``synth --purpose benchmark`` and ``import
+    episodes`` record them under ``episode.nav``); None: the navigation defaults."""
     ep = attrs.get("episode")
     if isinstance(ep, dict) and isinstance(ep.get("nav"), dict):
         return ep["nav"]
-    for k in ("nav", "navgrid", "nav_cfg"):
-        v = attrs.get(k)
-        if isinstance(v, dict):
-            return v
     return None
 
 

@@ -23,7 +23,6 @@ On textured scenes the sub-rays sample the textures too.
 
 from __future__ import annotations
 
-import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -36,11 +35,6 @@ from .texture import TextureSampler, compiled_kernel, footprint_log2, pixel_angl
 BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
 _AA_THRESHOLD = 48  # difference of R+G+B (0..765) between neighbours that marks a visible edge
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def shade_faces(scene: Scene, ambient: float = 0.38) -> np.ndarray:
