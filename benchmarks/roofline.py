@@ -465,7 +465,7 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
     from untrained_runs import make_untrained_run
-    from metricnet_data.models import load_scalenet
+    from metricnet_data.models import load_metricnet
 
     bench = work / "bench"
     if not (bench / "manifest.json").exists():
@@ -516,7 +516,7 @@ def loop_stages(names: list[str], work: Path, size: int, loop_steps: int) -> lis
                          note=f"{kind}-cpu, {pol.num_steps} steps, {cfg.num_samples} sample, 1 new frame"))
     if "loop-metricnav" in names:
         pol = make_policy(str(runs["nomad"]))
-        sc = load_scalenet(str(runs["scalenet"]))
+        sc = load_metricnet(str(runs["scalenet"]))
         mcfg = cfg.metricnav
         k = mcfg.num_samples
         pts = np.concatenate([rng.uniform(0.3, 4.0, (400, 1)), rng.uniform(-2, 2, (400, 1)),

@@ -111,7 +111,7 @@ def test_depth_less_trajectories_are_looked_up_once(synth, tmp_path, monkeypatch
 
 
 def test_training_with_the_depth_target_and_inference_without(synth, tmp_path):
-    from metricnet_data.models import load_scalenet
+    from metricnet_data.models import load_metricnet
 
     _ok(CliRunner().invoke(app, ["features", str(synth)]))
     run = tmp_path / "run"
@@ -121,7 +121,7 @@ def test_training_with_the_depth_target_and_inference_without(synth, tmp_path):
     assert "depth aux" in res.output
     last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
     assert np.isfinite(last["train_depth_loss"]) and last["train_depth_loss"] > 0
-    h = load_scalenet(run)  # strict: the depth head is part of the weights
+    h = load_metricnet(run)  # strict: the depth head is part of the weights
     assert h.model.depth_head is not None and h.meta["model"]["aux_depth"] == 0.5
     ds = MetricNetDataset([synth], "all", features=None)
     wp = torch.from_numpy(ds.normalised_waypoints(0)[None].astype(np.float32))

@@ -244,7 +244,7 @@ def small_runs(tmp_path_factory):
 
 
 def test_trained_run_folders_in_the_loop_with_metricnav(bench, small_runs, tmp_path):
-    """The real inference path: PolicyHandle (DDPM with the guidance callback) and ScaleHandle, via the CLI."""
+    """The real inference path: PolicyHandle (DDPM with the guidance callback) and MetricNetHandle, via the CLI."""
     import torch
     from typer.testing import CliRunner
 

@@ -346,7 +346,7 @@ def test_metricnet_fine_tunes_lite0s_last_stages_on_the_stride16_cache(cached, t
     """`model.features.layer: stride16` for MetricNet: the cached stride-16 map goes through Lite0's stages 6-7 and
     head, trained from the pretrained values. At initialisation the tokens are exactly those of the trunk recipe
     (the same network, cut elsewhere); the blocks train; a trained checkpoint loads and predicts from a frame."""
-    from metricnet_data.models.io.handles import load_scalenet
+    from metricnet_data.models.io.handles import load_metricnet
     from metricnet_data.models.encoders.lite0 import Lite0Head
     from metricnet_data.models.metricnet.model import MetricNet
 
@@ -378,7 +378,7 @@ def test_metricnet_fine_tunes_lite0s_last_stages_on_the_stride16_cache(cached, t
         "train": {"epochs": 1, "batch_size": 16}, "model": {"d_model": 32, "ff_dim": 64, "features": {"layer": "stride16"}}})
     run = tmp_path / "run"
     train("scalenet", [str(cached)], str(run), cfg, say=lambda *_: None)
-    h = load_scalenet(run)
+    h = load_metricnet(run)
     assert h.meta["features"]["layer"] == "stride16"
     start = Lite0Head(net, "stride16").state_dict()
     moved = h.model.feature_head.state_dict()

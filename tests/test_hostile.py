@@ -435,10 +435,10 @@ def test_crafted_checkpoints(tmp_path, monkeypatch):
     monkeypatch.setattr(handles, "_build", lambda kind, meta: torch.nn.Linear(meta["model"]["n"], 1, bias=False))
     (folder / "meta.json").write_text(json.dumps({"kind": "scalenet", "model": {"n": 10**12}}))
     with pytest.raises(ckpt.CheckpointError, match="does not match"):
-        handles.load_scalenet(run)
+        handles.load_metricnet(run)
     (folder / "model.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00garbage!")
     with pytest.raises(ckpt.CheckpointError, match="not a valid safetensors"):
-        handles.load_scalenet(run)
+        handles.load_metricnet(run)
 
 
 def test_dataloader_worker_traceback_is_cut():
@@ -592,7 +592,7 @@ def test_checkpoint_feature_entries_must_agree(tmp_path, edit, reason):
     edit(meta)
     (folder / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError, match=reason) as e:
-        handles.load_scalenet(run)
+        handles.load_metricnet(run)
     assert "meta.json" in str(e.value)
 
 

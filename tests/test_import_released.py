@@ -122,12 +122,12 @@ def test_import_nomad_tensors_land_where_they_should(nomad_files):
 
 
 def test_import_metricnet_tensors_land_where_they_should(metricnet_files):
-    from metricnet_data.models import load_scalenet
+    from metricnet_data.models import load_metricnet
     from metricnet_data.models.metricnet.released_arch import ReleasedMetricNet
 
     f, run = metricnet_files
     src = torch.load(str(f), weights_only=True)
-    h = load_scalenet(run)
+    h = load_metricnet(run)
     assert isinstance(h.model, ReleasedMetricNet)
     ours = h.model.state_dict()
     for k in ("img_proj.0.dw.weight", "depth_project.2.in2.1.bn.running_var", "waypoint_encoder.7.weight",

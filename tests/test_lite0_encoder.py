@@ -65,7 +65,7 @@ def test_imagenet_inputs_reach_lite0_in_its_own_normalisation():
 
 @pytest.mark.parametrize("kind", ["nomad", "flownav", "scalenet"])
 def test_a_training_step_trains_lite0_and_the_run_loads_back(tmp_path, kind):
-    from metricnet_data.models import load_policy, load_scalenet
+    from metricnet_data.models import load_metricnet, load_policy
 
     data = ToyScaleDataset(4, 32, seed=0) if kind == "scalenet" else ToyPolicyDataset(4, 32, seed=0)
     train(kind, [], tmp_path / "run", _cfg(kind), datasets=(data, None), **QUIET)
@@ -81,7 +81,7 @@ def test_a_training_step_trains_lite0_and_the_run_loads_back(tmp_path, kind):
     assert len(trained) >= 100
     changed = [k for k, v in trained.items() if v.is_floating_point() and not torch.equal(v, wheel[k])]
     assert "_conv_stem.weight" in changed and any(k.startswith("_blocks.15.") for k in changed)
-    handle = load_scalenet(tmp_path / "run") if kind == "scalenet" else load_policy(tmp_path / "run")
+    handle = load_metricnet(tmp_path / "run") if kind == "scalenet" else load_policy(tmp_path / "run")
     enc = handle.model.image_encoder if kind == "scalenet" else handle.model.encoder.obs_encoder
     assert isinstance(enc, Lite0Encoder)
     ref = w if kind == "scalenet" else ckpt.read_weights(folder, ema=True)

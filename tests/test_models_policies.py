@@ -1,10 +1,10 @@
-"""NoMaD / FlowNav building blocks and the sampling API (load_policy / load_scalenet)."""
+"""NoMaD / FlowNav building blocks and the sampling API (load_policy / load_metricnet)."""
 
 import numpy as np
 import pytest
 import torch
 
-from metricnet_data.models import load_policy, load_scalenet
+from metricnet_data.models import load_metricnet, load_policy
 from metricnet_data.models.nomad.model import DeltaNormaliser, NoMaD, PolicyConfig
 from metricnet_data.models.nomad.flownav import FlowNav
 from metricnet_data.models.nomad.unet1d import ConditionalUnet1D
@@ -256,8 +256,8 @@ def test_traced_sampler_falls_back_to_eager_when_the_trace_differs(monkeypatch):
     assert y.requires_grad and len(ts._traced) == 2
 
 
-def test_scalenet_handle(runs):
-    sc = load_scalenet(runs["scalenet"])
+def test_metricnet_handle(runs):
+    sc = load_metricnet(runs["scalenet"])
     frame = _frames(1)[0]
     wp = np.cumsum(np.random.default_rng(0).uniform(0.2, 1.0, (3, 8, 2)), axis=1)
     phi = sc.predict(frame, wp)

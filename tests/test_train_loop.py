@@ -23,7 +23,7 @@ SCALE_MODEL = {"image_size": 32, "use_depth": True, "depth": {"pretrain_image_si
 POLICY_MODEL = {"num_layers": 1, "encoding": 32, "depth_image_size": 32}
 
 
-def test_scalenet_learns_phi_and_beats_the_baselines(tmp_path):
+def test_metricnet_learns_phi_and_beats_the_baselines(tmp_path):
     cfg = resolve_config("scalenet", "scalenet-tiny",
                          {"model": SCALE_MODEL, "train": {"epochs": 4, "batch_size": 16, "lr": 3e-3}})
     data = (ToyScaleDataset(192, 32, seed=0), ToyScaleDataset(64, 32, seed=1))

@@ -1,6 +1,6 @@
 """Run folders holding randomly initialised models (the CPU recipes), for smoke tests and throughput figures.
 
-They load through ``models.load_policy`` / ``models.load_scalenet`` exactly like trained runs, so the closed loop
+They load through ``models.load_policy`` / ``models.load_metricnet`` exactly like trained runs, so the closed loop
 and its benchmark exercise the real inference path (preprocessing, encoders, denoising with guidance) without a
 training run. Scores obtained with them mean nothing.
 """

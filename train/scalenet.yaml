@@ -1,4 +1,4 @@
-# MetricNet (ScaleNet) with the paper's settings (specs/method.md). Override any key with --set a.b=value.
+# MetricNet (`scalenet`) with the paper's settings (specs/method.md). Override any key with --set a.b=value.
 kind: scalenet
 model:
   image_size: 224            # 4:3 centre crop -> 224 x 224, ImageNet normalisation

@@ -26,7 +26,7 @@ def scalenet(
 ):
     """Score MetricNet on datasets (e.g. scenes it never trained on): MAE and relative error against the mean-phi and
     constant baselines, overall, on turning and on straight segments, per stride, with the scatter."""
-    from ..evaluation.scale_eval import check_out_folder, score_scalenet, write_scale_report
+    from ..evaluation.scale_eval import check_out_folder, score_metricnet, write_scale_report
     from ..progress import console
 
     if split not in ("all", "train", "test"):
@@ -35,7 +35,7 @@ def scalenet(
     for d in data:
         if not (Path(d) / "manifest.json").is_file():
             fail(f"--data {d}: not a dataset folder (no manifest.json)")
-    fig, pred = score_scalenet(run, list(data), split, batch_size, workers, say=console.print)
+    fig, pred = score_metricnet(run, list(data), split, batch_size, workers, say=console.print)
     page = write_scale_report(out, fig, pred)
     t, st = fig["turning"], fig["straight"]
     ratio = fig["mae_over_mean_baseline"]

@@ -239,8 +239,8 @@ def make_scale(spec: str, cfg: LoopConfig):
         run = spec.split(":", 1)[1]
         key = ("scale", run)
         if key not in MODEL_CACHE:
-            from ..models import load_scalenet
+            from ..models import load_metricnet
 
-            MODEL_CACHE[key] = load_scalenet(run)
+            MODEL_CACHE[key] = load_metricnet(run)
         return NetworkScale(MODEL_CACHE[key])
     raise ValueError(f"unknown scale {spec!r}: use constant, constant:PHI, constant-renorm[:PHI], oracle or scalenet:RUN")

@@ -28,9 +28,9 @@ def _policy_keys(conditions: list[Condition]) -> list[tuple[str, str]]:
 
 
 def _load_model(key: tuple[str, str]):
-    from ..models import load_policy, load_scalenet
+    from ..models import load_metricnet, load_policy
 
-    return load_policy(key[1]) if key[0] == "policy" else load_scalenet(key[1])
+    return load_policy(key[1]) if key[0] == "policy" else load_metricnet(key[1])
 
 
 def _world(episode_box, render_size):

@@ -94,22 +94,22 @@ def check_out_folder(out: Path) -> None:
         raise ValueError(f"--out {out}: cannot create the folder ({e.strerror or e})") from None
 
 
-def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size: int = 256, workers: int = 0,
+def score_metricnet(run: Path, roots: list[Path], split: str = "all", batch_size: int = 256, workers: int = 0,
                    say=print) -> tuple[dict, dict]:
     """(figures, predictions) of the run's latest checkpoint on ``roots``' ``split`` segments. Reads the datasets
     (and their feature caches) only: nothing is written into them."""
-    from ..models.io.handles import load_scalenet
+    from ..models.io.handles import load_metricnet
     from ..models.encoders.frame_encoder import FeatureSpec
     from ..store.feature_cache import cache_dir
     from ..training.datasets import MetricNetDataset
-    from ..training.metrics import predict_scalenet
+    from ..training.metrics import predict_metricnet
     from ..training.run_data import make_loader
     from ..core.scale_metrics import scale_figures
 
     if batch_size < 1 or batch_size > 65536:
         raise ValueError(f"--batch-size must be in 1..65536 (got {batch_size})")
     roots = list({Path(r).resolve(): Path(r) for r in roots}.values())  # a folder given twice is scored once
-    h = load_scalenet(run)
+    h = load_metricnet(run)
     meta, where = h.meta, h.checkpoint / "meta.json"
     mean_phi = _checkpoint_number(meta, "train_mean_phi", where)
     constant_phi = _checkpoint_number(meta, "constant_phi", where, CONSTANT_PHI)
@@ -142,7 +142,7 @@ def score_scalenet(run: Path, roots: list[Path], split: str = "all", batch_size:
     order = list(range(len(ds)))
     batches = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
     loader = make_loader(ds, batches, workers, 0, 0, False)
-    pred = predict_scalenet(h.model, loader, h.device, nullcontext)
+    pred = predict_metricnet(h.model, loader, h.device, nullcontext)
     bad = ~np.isfinite(pred["phi_pred"])
     if bad.any():
         raise ValueError(f"{h.checkpoint}: {int(bad.sum())} of {bad.size} predictions on {', '.join(map(str, roots))} "

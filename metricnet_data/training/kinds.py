@@ -66,9 +66,9 @@ class MetricNetTraining(KindTraining):
 
     def evaluate(self, model, ema_model, loader, device, seed: int, train_mean_phi, constant_phi: float, amp_ctx,
                  run: Path) -> dict:
-        from .metrics import evaluate_scalenet
+        from .metrics import evaluate_metricnet
 
-        return evaluate_scalenet(model, loader, device, train_mean_phi or 0.0, constant_phi, amp_ctx,
+        return evaluate_metricnet(model, loader, device, train_mean_phi or 0.0, constant_phi, amp_ctx,
                                  predictions=run / "predictions.csv")
 
 

@@ -18,7 +18,7 @@ def to_device(batch: dict, device) -> dict:
 
 
 @torch.no_grad()
-def predict_scalenet(model, loader, device, amp_ctx) -> dict:
+def predict_metricnet(model, loader, device, amp_ctx) -> dict:
     """Numpy arrays over every sample of ``loader``: phi_true, phi_pred (metres), heading_deg (the heading change
     over the horizon, core.scale_metrics) and stride."""
     import numpy as np
@@ -49,13 +49,13 @@ def write_scale_predictions(path: Path, pred: dict) -> None:
     atomic_write_bytes(path, ("phi_true,phi_pred,stride,heading_deg\n" + rows).encode())
 
 
-def evaluate_scalenet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx,
+def evaluate_metricnet(model, loader, device, train_mean_phi: float, constant_phi: float, amp_ctx,
                       predictions: Path | None = None) -> dict:
     """The test split's figures: MAE and relative error with the mean-phi and constant-phi baselines, and the
     same on turning and straight segments (``turning_rel_err``, ...; core.scale_metrics)."""
     from ..core.scale_metrics import flat_metrics, scale_figures
 
-    pred = predict_scalenet(model, loader, device, amp_ctx)
+    pred = predict_metricnet(model, loader, device, amp_ctx)
     if not pred["phi_true"].size:
         return {}
     if predictions is not None:  # the test split's predictions, for the run report's scatter plot

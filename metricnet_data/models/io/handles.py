@@ -1,7 +1,7 @@
 """Inference handles over a trained run folder: the sampling API the evaluation builds on.
 
 ``load_policy(run_dir, device="cpu") -> PolicyHandle`` (NoMaD or FlowNav) and
-``load_scalenet(run_dir, device="cpu") -> ScaleHandle`` read ``run_dir/last`` (or a checkpoint folder given
+``load_metricnet(run_dir, device="cpu") -> MetricNetHandle`` read ``run_dir/last`` (or a checkpoint folder given
 directly), rebuild the model from the checkpoint's ``meta.json`` and load its weights (policies: the EMA weights).
 Images are preprocessed exactly as in training, with the sizes the checkpoint records
 (``metricnet_data.models.preprocess.preprocess_policy`` / ``preprocess_metricnet``).
@@ -175,7 +175,7 @@ class PolicyHandle:
 
 
 @dataclass
-class ScaleHandle:
+class MetricNetHandle:
     model: torch.nn.Module
     meta: dict
     device: torch.device
@@ -298,12 +298,12 @@ def load_policy(run_dir: str | Path, device: str = "cpu", fast: bool = True) -> 
     return PolicyHandle(model, meta, dev, folder)
 
 
-def load_scalenet(run_dir: str | Path, device: str = "cpu") -> ScaleHandle:
+def load_metricnet(run_dir: str | Path, device: str = "cpu") -> MetricNetHandle:
     model, meta, dev, folder = _load(run_dir, device, "scale")
-    return ScaleHandle(model, meta, dev, folder)
+    return MetricNetHandle(model, meta, dev, folder)
 
 
-def load_handle(run_dir: str | Path, device: str = "cpu") -> "PolicyHandle | ScaleHandle":
+def load_handle(run_dir: str | Path, device: str = "cpu") -> "PolicyHandle | MetricNetHandle":
     """The handle of whatever kind the run folder holds (a policy's or MetricNet's)."""
     model, meta, dev, folder = _load(run_dir, device, None)
     from ..kinds import kind_of_meta
@@ -311,5 +311,5 @@ def load_handle(run_dir: str | Path, device: str = "cpu") -> "PolicyHandle | Sca
     return HANDLES[kind_of_meta(meta).role](model, meta, dev, folder)
 
 
-HANDLES = {"policy": PolicyHandle, "scale": ScaleHandle}
+HANDLES = {"policy": PolicyHandle, "scale": MetricNetHandle}
 """The load handle of each role."""

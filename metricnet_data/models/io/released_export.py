@@ -21,7 +21,7 @@ The inverse of ``released.py``. The written ``.pth`` is what the original code l
   ``consume_prefix_in_state_dict_if_present`` and loads with ``strict=True``); the DINOv2 encoder under
   Depth-Anything-V2's names (q/k/v joined into ``attn.qkv``), BatchNorm statistics included. Only runs of the
   released architecture export (``import scalenet``); our own MetricNet (``train scalenet``) is a different
-  network (see :data:`SCALENET_DIFFERENCES`). There is no EMA in their MetricNet training, nor in ours.
+  network (see :data:`METRICNET_DIFFERENCES`). There is no EMA in their MetricNet training, nor in ours.
 
 Both refuse an existing output without ``force`` and write atomically (temporary file, fsync, rename).
 """
@@ -50,7 +50,7 @@ from .released import (
 NOMAD_TEMPLATE = "vision_encoder.sa_layer."
 AUX_PREFIX = "aux_head."  # the CPU recipes' training-only waypoint head: sampling never calls it
 
-SCALENET_DIFFERENCES = (
+METRICNET_DIFFERENCES = (
     "our MetricNet (train scalenet) projects the EfficientNet tokens with a Linear + LayerNorm residual MLP "
     "(image_proj) where the released one uses a convolutional residual block with squeeze-excite and BatchNorm "
     "(img_proj), projects the depth tokens with one LayerNorm residual MLP where it uses n_lin_res_blocks "
@@ -333,7 +333,7 @@ DEPTH_VITS = {"hidden_size": 384, "num_hidden_layers": 12, "num_attention_heads"
 
 def metricnet_refusals(meta: dict) -> list[str]:
     if meta.get("architecture") != RELEASED_METRICNET:
-        return [f"it is our MetricNet (train scalenet), not the released architecture: {SCALENET_DIFFERENCES}. "
+        return [f"it is our MetricNet (train scalenet), not the released architecture: {METRICNET_DIFFERENCES}. "
                 "Runs imported with `import scalenet` (architecture metricnet-release-v1) export"]
     m = meta["model"]
     why = [f"model.{k} is {m.get(k)!r}; their MetricNet fixes it at {v}" for k, v in RELEASED_FIXED.items()

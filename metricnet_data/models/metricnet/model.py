@@ -1,4 +1,4 @@
-"""MetricNet (ScaleNet in the CLI): predicts the metric scale phi of a normalised trajectory from the current frame.
+"""MetricNet (`scalenet` in the CLI): predicts the metric scale phi of a normalised trajectory from the current frame.
 
 Architecture (``specs/method.md``; the defaults below are the paper's):
 
