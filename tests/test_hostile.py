@@ -432,7 +432,9 @@ def test_crafted_checkpoints(tmp_path, monkeypatch):
         ckpt.latest_checkpoint(run)
     (run / "last").write_text("checkpoints/step-00000001\n")
     # meta.json claims a huge model: refused from the file's header before anything is allocated
-    monkeypatch.setattr(handles, "_build", lambda kind, meta: torch.nn.Linear(meta["model"]["n"], 1, bias=False))
+    from metricnet_data.models.kinds import MetricNetKind
+
+    monkeypatch.setattr(MetricNetKind, "build", lambda self, model, stats=None: torch.nn.Linear(model["n"], 1, bias=False))
     (folder / "meta.json").write_text(json.dumps({"kind": "scalenet", "model": {"n": 10**12}}))
     with pytest.raises(ckpt.CheckpointError, match="does not match"):
         handles.load_metricnet(run)

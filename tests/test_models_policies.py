@@ -149,7 +149,7 @@ def test_fine_tuning_may_add_or_drop_the_auxiliary_head(monkeypatch, tmp_path):
     for src, dst in ((plain, aux), (aux, plain)):
         dst_before = {k: v.clone() for k, v in dst.state_dict().items()}
         monkeypatch.setattr(finetune.ckpt, "read_weights", lambda folder, ema=True, s=src: s.state_dict())
-        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: ckpt.CheckpointMeta("nomad", {}, {}))
+        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: finetune.ckpt.CheckpointMeta("nomad", {}, {}))
         finetune.load_init(dst, tmp_path, {})
         for k, v in dst.state_dict().items():
             want = dst_before[k] if k.startswith("aux_head.") else src.state_dict()[k]
