@@ -12,10 +12,12 @@ input size or preprocessing version is another cache, never a stale one. Each sh
 temporary name, fsynced and renamed, and its record is written after it: a killed build leaves whole shards or
 nothing, and a rerun encodes only the shards without a record. ``metricnet-data verify`` re-hashes every cache.
 
-Frames are encoded one at a time on one intra-op thread: on CPU, oneDNN picks other kernels for a batch of one
-than for larger batches and for another thread count, and one frame at a time is what the closed loop does, so
-the cached features are bit-identical to features computed on the fly by :meth:`FrameEncoder.encode_rgb`
-(tested). It is also no slower (a single frame gains nothing from a second thread).
+Frames are encoded in batches by the frozen encoder's runtime (``models.encoders.runtime``: ONNX Runtime when
+installed), the batches spread over every core with threads, each runtime call on one intra-op thread. The
+batches are cut by a rule of the input size alone and each call is deterministic, so the same command gives the
+same bytes on any number of threads or ``workers``; the cached features equal those that
+:meth:`FrameEncoder.encode_rgb` computes on the fly within one float16 ulp per value (tested; bit for bit with
+ONNX Runtime, whose output does not depend on the batch).
 
 Where the parts live: the cache's format, reader and check in ``store.feature_cache``, the encoder in
 ``models.encoders.frame_encoder``; this module builds caches and re-exports both.
@@ -31,6 +33,7 @@ import numpy as np
 import torch
 
 from ..models.encoders.frame_encoder import FrameEncoder
+from ..models.encoders.runtime import available_threads
 from ..store.feature_cache import (  # noqa: F401
     FEATURE_VERSION, FeatureSpec, FeatureStore, cache_dir, dataset_manifest, file_sha256, record_current, verify_caches)
 from ..store.layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json, fsync_dir
@@ -46,8 +49,9 @@ def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: boo
                 workers: int = 1) -> Path:
     """Encode every frame of the dataset ``root`` not yet cached; returns the cache folder. Resumable.
 
-    ``force`` re-encodes every shard (a damaged cache that ``verify`` reports). ``workers`` > 1 encodes shards in
-    that many processes, each one frame at a time on one thread: the same bytes as one process (tested)."""
+    ``force`` re-encodes every shard (a damaged cache that ``verify`` reports). One process encodes on every
+    core with threads; ``workers`` > 1 encodes shards in that many processes, the cores shared out between them:
+    the same bytes either way (tested)."""
     root = Path(root)
     manifest = dataset_manifest(root)
     spec = encoder.spec
@@ -61,8 +65,8 @@ def build_cache(root: str | Path, encoder: FrameEncoder, say=None, progress: boo
     if not todo:
         return out
     threads = torch.get_num_threads()
-    # one frame at a time is latency-bound: intra-op threads only add synchronisation (and collapse to a crawl
-    # when the cores are shared: 24 frames/s on 1 thread vs 0.3 on 2 under load, measured)
+    # parallelism comes from concurrent batches, each on one intra-op thread (torch's setting matters to the torch
+    # fallback: intra-op threads collapse to a crawl when the cores are shared, 24 frames/s on 1 thread vs 0.3 on 2)
     torch.set_num_threads(1)
     try:
         return _build(root, encoder, out, layout, spec, todo, say, max(1, int(workers)))
@@ -75,7 +79,7 @@ _WORKER_ENCODERS: dict = {}
 
 def _encode_shard_job(job) -> int:
     """One shard in a worker process (its own encoder and reader); returns the frames encoded."""
-    root, enc_args, out, sh = job
+    root, enc_args, out, sh, threads = job
     torch.set_num_threads(1)
     if enc_args not in _WORKER_ENCODERS:
         _WORKER_ENCODERS[enc_args] = FrameEncoder(*enc_args)
@@ -83,12 +87,13 @@ def _encode_shard_job(job) -> int:
 
     reader = ShardReader(root, max_open=1)
     try:
-        return _encode_shard(Path(root), _WORKER_ENCODERS[enc_args], Path(out), DatasetLayout(root), reader, sh)
+        return _encode_shard(Path(root), _WORKER_ENCODERS[enc_args], Path(out), DatasetLayout(root), reader, sh,
+                             threads=threads)
     finally:
         reader.close() if hasattr(reader, "close") else None
 
 
-def _encode_shard(root, encoder, out, layout, reader, sh, advance=None) -> int:
+def _encode_shard(root, encoder, out, layout, reader, sh, advance=None, threads: int = 1) -> int:
     """Encode one shard's frames and write its features and record (atomically); returns the frames encoded."""
     from ..store.shard_reader import read_poses
 
@@ -97,19 +102,28 @@ def _encode_shard(root, encoder, out, layout, reader, sh, advance=None) -> int:
     if record_current(out, sh):
         return 0
     poses = read_poses(layout.shards_dir / name, name)
-    feats, index, row = [], {}, 0
+    from ..models.encoders.frame_encoder import FrameDecodeError
+
+    index, starts, row = {}, [], 0
     for tp in poses:
-        for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)):
-            try:
-                feats.append(encoder.encode_jpeg(data).numpy())
-            except ValueError as e:
-                raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}: {e}; run "
-                                   f"`metricnet-data verify {root}`") from e
-            if advance is not None:
-                advance()
         index[tp.traj_id] = [row, tp.num_frames]
+        starts.append(row)
         row += tp.num_frames
-    arr = np.stack(feats) if feats else np.zeros((0, 0), dtype=np.float16)
+    jpegs = (data for tp in poses for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)))
+    feats = []
+    try:
+        for batch in encoder.encode_jpeg_stream(jpegs, threads):
+            feats.append(batch)
+            if advance is not None:
+                advance(len(batch))
+    except FrameDecodeError as e:
+        tp = poses[int(np.searchsorted(starts, e.index, side="right")) - 1]
+        raise DatasetError(f"{layout.shards_dir / name}: trajectory {tp.traj_id}: {e}; run "
+                           f"`metricnet-data verify {root}`") from e
+    arr = np.concatenate(feats) if feats else np.zeros((0, 0), dtype=np.float16)
+    if feats and len(arr) != row:
+        raise DatasetError(f"{layout.shards_dir / name}: {len(arr)} frames read, its trajectories list {row}; run "
+                           f"`metricnet-data verify {root}`")
     final = out / (Path(name).stem + ".npy")
     tmp = final.with_name(final.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as f:
@@ -156,7 +170,8 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
 
                 enc_args = (spec.encoder, tuple(spec.input_size), getattr(encoder, "weights_file", None), spec.layer,
                             spec.is_mirrored)
-                jobs = [(str(root), enc_args, str(out), sh) for sh in todo]
+                per = max(1, available_threads() // min(workers, len(todo)))  # the cores shared out
+                jobs = [(str(root), enc_args, str(out), sh, per) for sh in todo]
                 from concurrent.futures.process import BrokenProcessPool
 
                 from ..store.builder import die_with_parent
@@ -174,7 +189,7 @@ def _build(root, encoder, out, layout, spec, todo, say, workers: int = 1):
             else:
                 for sh in todo:
                     _encode_shard(root, encoder, out, layout, reader, sh,
-                                  advance=(b.advance if b is not None else None))
+                                  advance=(b.advance if b is not None else None), threads=available_threads())
         reader.close() if hasattr(reader, "close") else None
     finally:
         lock.release()

@@ -3,6 +3,8 @@ features), shared by the cache builder (``training.features``) and the inference
 
 from __future__ import annotations
 
+from typing import Iterable, Iterator
+
 import cv2
 import numpy as np
 import torch
@@ -44,13 +46,16 @@ class FrameEncoder:
         spec = FeatureSpec(encoder=encoder, weights_sha256=digest, input_size=(w, h), layer=layer)
         self.mirror = bool(mirror)
         self.spec = spec.mirrored() if mirror else spec
-        from ..tracing import TracedPerSignature
+        from .runtime import shared_runtime
 
-        self._trunk = TracedPerSignature(_Trunk(self.net, layer).eval())  # the same bits as eager, 1.5x faster a frame
+        # Lite0 in the inference runtime (runtime.py: ONNX Runtime when installed, else torch eager, traced)
+        self.runtime = shared_runtime((digest, layer), _Trunk(self.net, layer).eval(), (h, w))
 
-    def _prepare(self, rgb: np.ndarray) -> torch.Tensor:
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"expected an RGB uint8 image HxWx3, got {rgb.dtype} {rgb.shape}")
+    def _prepare(self, rgb: np.ndarray) -> np.ndarray:
+        """RGB uint8 HxWx3 -> uint8 (3, h, w): the 4:3 centre crop (mirrored if the spec says so), resized."""
+        if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected an RGB uint8 image HxWx3, got {getattr(rgb, 'dtype', type(rgb).__name__)} "
+                             f"{getattr(rgb, 'shape', '')}")
         x0, y0, w, h = crop_box(rgb.shape[1], rgb.shape[0])
         crop = rgb[y0:y0 + h, x0:x0 + w]
         if self.mirror:
@@ -59,36 +64,88 @@ class FrameEncoder:
         if (w, h) != (tw, th):
             interp = cv2.INTER_AREA if (w > 2 * tw or h > 2 * th) else cv2.INTER_LINEAR
             crop = cv2.resize(crop, (tw, th), interpolation=interp)
-        from .lite0 import normalise_lite0
+        return crop.transpose(2, 0, 1)
 
-        return normalise_lite0(torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1)))[None])
+    def _encode(self, frames: list[np.ndarray]) -> np.ndarray:
+        """Prepared uint8 (3, h, w) frames -> float16 (n, C, h', w'), Lite0's normalisation (x - 127) / 128."""
+        from .lite0 import LITE0_MEAN, LITE0_STD
 
-    @torch.no_grad()
+        x = (np.stack(frames).astype(np.float32) - np.float32(LITE0_MEAN)) / np.float32(LITE0_STD)
+        return self.runtime.run(x).astype(np.float16)
+
     def encode_rgb(self, rgb: np.ndarray) -> torch.Tensor:
         """One RGB uint8 frame -> float16 (C, h, w) (what the closed loop calls)."""
-        x = self._prepare(rgb)
-        threads = torch.get_num_threads()
-        if threads == 1:
-            return self._trunk(x)[0].to(torch.float16)
-        # always on one intra-op thread: the kernels (and so the bits) depend on the thread count
-        torch.set_num_threads(1)
-        try:
-            return self._trunk(x)[0].to(torch.float16)
-        finally:
-            torch.set_num_threads(threads)
+        return torch.from_numpy(self._encode([self._prepare(rgb)])[0])
 
-    def encode_jpeg(self, data: bytes) -> torch.Tensor:
+    def encode_rgbs(self, frames: list[np.ndarray]) -> torch.Tensor:
+        """RGB uint8 frames -> float16 (n, C, h, w), in one runtime call (equal to ``encode_rgb`` of each within
+        the runtime's tolerance; bit for bit with ONNX Runtime, whose output does not depend on the batch)."""
+        if not len(frames):
+            return torch.zeros((0, self.spec.channels, *self.spec.grid()), dtype=torch.float16)
+        return torch.from_numpy(self._encode([self._prepare(f) for f in frames]))
+
+    def decode(self, data: bytes) -> np.ndarray:
+        """JPEG bytes -> RGB uint8 HxWx3, as the cache's spec says (EXIF orientation ignored); ValueError if it
+        does not decode."""
         try:
             img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         except cv2.error:  # more pixels than OPENCV_IO_MAX_IMAGE_PIXELS allows (metricnet_data/__init__.py)
             img = None
         if img is None:
             raise ValueError(f"not a decodable JPEG ({len(data)} bytes)")
-        return self.encode_rgb(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+    def encode_jpeg(self, data: bytes) -> torch.Tensor:
+        return self.encode_rgb(self.decode(data))
+
+    def batch_frames(self) -> int:
+        """Frames per runtime call in a cache build: 32 at 128x96, fewer for larger inputs (about 1.2 M input
+        pixels a call), never depending on the thread count, so a build's batches are the same on any machine."""
+        w, h = self.spec.input_size
+        return max(1, (32 * 128 * 96) // (w * h))
+
+    def encode_jpeg_stream(self, datas: Iterable[bytes], threads: int = 1) -> Iterator[np.ndarray]:
+        """JPEG bytes -> float16 (b, C, h, w) arrays in order, ``batch_frames()`` frames each (the last fewer),
+        decoded and encoded on ``threads`` threads (one when the runtime cannot be called concurrently). A frame
+        that does not decode raises :class:`FrameDecodeError` with its position in ``datas``."""
+        from .runtime import map_ordered
+
+        def job(item):
+            start, chunk = item
+            frames = []
+            for i, data in enumerate(chunk):
+                try:
+                    frames.append(self._prepare(self.decode(data)))
+                except ValueError as e:
+                    raise FrameDecodeError(start + i, str(e)) from None
+            return self._encode(frames)
+
+        threads = threads if getattr(self.runtime, "concurrent", False) else 1
+        yield from map_ordered(job, _chunks(datas, self.batch_frames()), threads)
+
+
+class FrameDecodeError(ValueError):
+    """A frame of a batch that does not decode; ``index`` is its position in the frames given."""
+
+    def __init__(self, index: int, reason: str):
+        super().__init__(reason)
+        self.index = int(index)
+
+
+def _chunks(items: Iterable, size: int) -> Iterator[tuple[int, list]]:
+    chunk, start, n = [], 0, 0
+    for it in items:
+        chunk.append(it)
+        n += 1
+        if len(chunk) == size:
+            yield start, chunk
+            chunk, start = [], n
+    if chunk:
+        yield start, chunk
 
 
 class _Trunk(torch.nn.Module):
-    """Lite0 up to a cached layer, as one module (what ``TracedPerSignature`` traces)."""
+    """Lite0 up to a cached layer, as one module (what the runtime exports or traces)."""
 
     def __init__(self, net: torch.nn.Module, layer: str):
         super().__init__()
