@@ -2,8 +2,9 @@
 
 Builds a dataset of 128x96 frames with the test fixture factory, then measures:
 
-- cache build: frames/s through ``build_cache`` (JPEG decode + Lite0 trunk, one frame at a time, one thread);
-- one frame's encoding, traced (the default) against eager (``METRICNET_TRACE=0``), trunk and stride-16 layers;
+- cache build: frames/s through ``build_cache`` (JPEG decode + Lite0 trunk in the encoder's runtime, batched, on
+  every core; ``benchmarks/encoder_runtimes.py`` compares the runtimes);
+- one frame's encoding (the closed loop's call), trunk and stride-16 layers;
 - MetricNet samples/s with cached features (``MetricNetDataset(features=...)``: a memory-mapped read per sample)
   against the naive way of using a frozen encoder: decode the sample's JPEG and run the encoder every time
   (what training without a cache does at every epoch);
@@ -17,7 +18,6 @@ Prints numbers; asserts nothing.
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile
@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from dataset_factory import make_dataset  # noqa: E402
 
 from metricnet_data.training.datasets import MetricNetDataset, PolicyDataset  # noqa: E402
+from metricnet_data.models.encoders.runtime import available_threads  # noqa: E402
 from metricnet_data.training.features import FrameEncoder, build_cache  # noqa: E402
 
 
@@ -62,18 +63,13 @@ def main() -> None:
         build_cache(root, enc, progress=False)
         dt = time.perf_counter() - t
         print(f"cache build: {n_frames} frames in {dt:.1f} s = {n_frames / dt:.0f} frames/s (Lite0 trunk at 128x96, "
-              f"1 thread)")
+              f"{enc.runtime.name}, {available_threads()} threads)")
         frame = np.random.default_rng(1).integers(0, 256, (96, 128, 3), dtype=np.uint8)
         for layer in ("trunk", "stride16"):
             e = FrameEncoder("lite0", (128, 96), layer=layer)
-            rates = {}
-            for mode in ("1", "0"):  # traced (the default) and eager (METRICNET_TRACE=0): the same bytes
-                os.environ["METRICNET_TRACE"] = mode
-                e.encode_rgb(frame)  # the trace is made on the first call: set-up, not throughput
-                rates[mode] = _rate(lambda i, e=e: e.encode_rgb(frame), np.arange(60))
-            os.environ.pop("METRICNET_TRACE", None)
-            print(f"encode one frame ({layer}): traced {rates['1']:.0f} frames/s, eager {rates['0']:.0f} frames/s, "
-                  f"ratio {rates['1'] / rates['0']:.2f}x")
+            e.encode_rgb(frame)  # set-up, not throughput
+            r = _rate(lambda i, e=e: e.encode_rgb(frame), np.arange(60))
+            print(f"encode one frame ({layer}, {e.runtime.name}, 1 thread): {r:.0f} frames/s")
         rng = np.random.default_rng(0)
         for name, cls, kw, per in (("MetricNet", MetricNetDataset, {}, 1),
                                    ("policy", PolicyDataset, {"context": 4}, 5)):

@@ -45,40 +45,142 @@ def test_lite0_weights_load_strictly_from_the_wheel(tmp_path):
         load_lite0(tmp_path / "lite0-missing.pth")
 
 
-def test_cached_features_are_bit_identical_to_on_the_fly(cached, encoder):
-    from metricnet_data.store.shard_reader import ShardReader
+def _ulps(a, b) -> float:
+    from metricnet_data.models.encoders.runtime import float16_ulps
 
-    ds = MetricNetDataset([cached], "all", features=encoder.spec)
-    reader = ShardReader(cached)
-    k, t, _s, _phi = ds.segment(5)
-    jpeg = ds.jpegs(k, [t])[0]
-    live = encoder.encode_jpeg(jpeg)
-    assert live.dtype == torch.float16 and live.shape == (320, 3, 4)
-    assert torch.equal(ds[5]["feat"], live)
-    # the closed loop's path (an RGB frame) gives the same bytes
+    return float(float16_ulps(np.asarray(a, np.float32), np.asarray(b, np.float32)).max())
+
+
+def test_cached_features_equal_on_the_fly_within_one_float16_ulp(cached, encoder):
+    """The cache (batches on every core) and the closed loop's frame-by-frame encoding agree within one float16
+    ulp per value: a policy trained on the cache sees at deployment the features it was trained on."""
     import cv2
 
-    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    assert torch.equal(encoder.encode_rgb(rgb), live)
-    del reader
+    ds = MetricNetDataset([cached], "all", features=encoder.spec)
+    for i in (0, 5, 17):
+        k, t, _s, _phi = ds.segment(i)
+        jpeg = ds.jpegs(k, [t])[0]
+        live = encoder.encode_jpeg(jpeg)
+        assert live.dtype == torch.float16 and live.shape == (320, 3, 4)
+        assert _ulps(ds[i]["feat"], live) <= 1.0
+        # the closed loop's path (an RGB frame), one at a time and batched
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        assert _ulps(encoder.encode_rgb(rgb), live) <= 1.0
+        assert _ulps(encoder.encode_rgbs([rgb, rgb[::-1].copy()])[0], live) <= 1.0
     pol = PolicyDataset([cached], "all", features=encoder.spec, context=4, horizon=8)
     s = pol[3]
     assert s["obs_feat"].shape == (4, 320, 3, 4) and s["goal_feat"].shape == (320, 3, 4)
 
 
+def test_float16_ulps_counts_steps_of_the_larger_value():
+    from metricnet_data.models.encoders.runtime import float16_ulps
+
+    one = np.float32(1.0)
+    assert float16_ulps([one], [one]).tolist() == [0.0]
+    assert float16_ulps([one], [one + np.float32(2.0 ** -10)]).tolist() == [1.0]  # the next float16 above 1
+    assert float16_ulps([8.0], [8.0 + 3 * 2.0 ** -7]).tolist() == [3.0]  # float16's step at 8 is 2^-7
+    # near zero the step is that of the floor 2^-4 (2^-14), not float16's subnormal 2^-24
+    assert float16_ulps([0.0], [2.0 ** -14]).tolist() == [1.0]
+    assert float16_ulps([1e-7], [-1e-7]).max() < 1.0
+    with pytest.raises(ValueError, match="shapes"):
+        float16_ulps(np.zeros(2), np.zeros(3))
+
+
 @pytest.mark.parametrize("layer", ["trunk", "stride16"])
-def test_the_traced_trunk_gives_the_eager_bits(monkeypatch, layer):
-    """encode_rgb runs Lite0 traced (tracing.TracedPerSignature); its features equal the eager module's on frames
-    it was not traced with, so caches and closed loops built either way hold the same bytes."""
+def test_the_runtime_matches_torch_eager_within_one_float16_ulp(monkeypatch, layer):
+    """The inference runtime (ONNX Runtime) against the frozen module in torch eager, on frames it was not checked
+    with: within one float16 ulp per value; a frame's features do not depend on the batch it is encoded in. The
+    torch fallback (``METRICNET_ENCODER_RUNTIME=torch``) runs traced and gives the eager bits."""
+    from metricnet_data.models.encoders.frame_encoder import _Trunk
+    from metricnet_data.models.encoders.lite0 import normalise_lite0
+    from metricnet_data.models.encoders.runtime import OnnxRuntime, TorchRuntime
+
     enc = FrameEncoder("lite0", SIZE, layer=layer)
+    assert isinstance(enc.runtime, OnnxRuntime)
     rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:96, 0:128]
     frames = [rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(3)]
     frames.append(np.full((96, 128, 3), 17, np.uint8))
-    traced = [enc.encode_rgb(f) for f in frames]
-    assert [v is not False for v in enc._trunk._traced.values()] == [True]  # one signature, traced
-    monkeypatch.setenv("METRICNET_TRACE", "0")
-    for f, t in zip(frames, traced):
-        assert torch.equal(enc.encode_rgb(f), t)
+    frames.append(np.stack([xx * 2, yy * 2, (xx + yy) % 256], -1).astype(np.uint8))
+    eager = _Trunk(enc.net, layer).eval()
+    torch.set_num_threads(1)
+    with torch.no_grad():
+        ref = [eager(normalise_lite0(torch.from_numpy(f.transpose(2, 0, 1).copy())[None]))[0] for f in frames]
+    live = [enc.encode_rgb(f) for f in frames]
+    batched = enc.encode_rgbs(frames)
+    for r, v, b in zip(ref, live, batched):
+        assert _ulps(v, r) <= 1.0
+        assert _ulps(b, v) <= 1.0
+    monkeypatch.setenv("METRICNET_ENCODER_RUNTIME", "torch")
+    fallback = FrameEncoder("lite0", SIZE, layer=layer)
+    assert isinstance(fallback.runtime, TorchRuntime)
+    got = [fallback.encode_rgb(f) for f in frames]
+    assert [v is not False for v in fallback.runtime._fn._traced.values()] == [True]  # one signature, traced
+    for r, g in zip(ref, got):
+        assert torch.equal(g, r.to(torch.float16))
+
+
+def test_a_missing_or_failing_runtime_falls_back_to_torch_with_one_note(monkeypatch, capsys):
+    """Without onnxruntime (or openvino) the encoder runs in torch, saying so once; a runtime whose output leaves
+    the tolerance is refused the same way; an unknown METRICNET_ENCODER_RUNTIME names the choices."""
+    from metricnet_data.models.encoders import runtime as rt
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3, padding=1), torch.nn.ReLU6()).eval()
+    monkeypatch.setattr(rt, "_NOTED", set())
+    monkeypatch.setattr(rt, "_installed", lambda name: False)
+    r = rt.make_runtime(net, (32, 32))
+    r2 = rt.make_runtime(net, (32, 32))
+    assert isinstance(r, rt.TorchRuntime) and isinstance(r2, rt.TorchRuntime)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "onnxruntime is not installed" in err and "torch" in err
+    monkeypatch.setattr(rt, "_installed", lambda name: name == "onnxruntime")
+
+    class Off(rt.OnnxRuntime):
+        def run(self, x):
+            return super().run(x) + 0.5
+
+    monkeypatch.setattr(rt, "OnnxRuntime", Off)
+    r = rt.make_runtime(net, (32, 32))
+    assert isinstance(r, rt.TorchRuntime)
+    assert "float16 ulps" in capsys.readouterr().err
+    monkeypatch.setenv(rt.RUNTIME_ENV, "tensorrt")
+    with pytest.raises(ValueError, match="onnxruntime"):
+        rt.make_runtime(net, (32, 32))
+
+
+def test_map_ordered_keeps_the_order_and_bounds_the_lookahead():
+    import threading
+    import time
+
+    from metricnet_data.models.encoders.runtime import map_ordered
+
+    taken = []
+
+    def items():
+        for i in range(40):
+            taken.append(i)
+            yield i
+
+    def slow(i):
+        time.sleep(0.002 * (i % 3))
+        return i * i, threading.get_ident()
+
+    out = []
+    for v, _tid in map_ordered(slow, items(), 2):
+        assert len(taken) - len(out) <= 5  # at most 2 x threads ahead (+ the one in hand)
+        out.append(v)
+    assert out == [i * i for i in range(40)]
+
+    def bad(i):
+        if i == 7:
+            raise ValueError("seven")
+        return i
+
+    got = []
+    with pytest.raises(ValueError, match="seven"):
+        for v in map_ordered(bad, range(20), 2):
+            got.append(v)
+    assert got == list(range(7))
 
 
 def test_parallel_cache_build_gives_the_same_bytes(cached, encoder, tmp_path):
@@ -98,6 +200,30 @@ def test_parallel_cache_build_gives_the_same_bytes(cached, encoder, tmp_path):
     assert len(names) >= 4 and names == sorted(p.name for p in two.glob("part-*"))
     for n in names:
         assert (one / n).read_bytes() == (two / n).read_bytes(), n
+    res = CliRunner().invoke(app, ["features", str(work), "--force"])  # the same command again: the same bytes
+    assert res.exit_code == 0, res.output
+    for n in names:
+        assert (one / n).read_bytes() == (two / n).read_bytes(), n
+
+
+def test_an_undecodable_frame_in_a_cache_build_names_shard_and_trajectory(tmp_path):
+    import h5py
+
+    from typer.testing import CliRunner
+
+    from metricnet_data.cli.main import app
+
+    root = make_dataset(tmp_path / "ds", n_traj=3, frames=30, image_size=(80, 60))
+    shard = sorted((root / "shards").glob("*.h5"))[0]
+    with h5py.File(shard, "r+") as f:
+        tids = sorted(f["trajectories"])
+        img = f["trajectories"][tids[-1]]["images"]
+        raw = img[4].copy()
+        raw[:] = 0  # no JPEG markers at all
+        img[4] = raw
+    res = CliRunner().invoke(app, ["features", str(root)])
+    assert res.exit_code == 2, res.output
+    assert f"trajectory {tids[-1]}" in res.output and shard.name in res.output and "Traceback" not in res.output
 
 
 def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
@@ -201,9 +327,9 @@ def test_an_undecodable_frame_in_training_names_shard_trajectory_and_frame(tmp_p
         ds[0]
 
 
-def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cached, tmp_path):
-    """`features --layer stride16`: Lite0 stopped after stage 5 (112 channels at 1/16), another cache key, the same
-    bytes as the closed loop's on-the-fly encoding, and a policy that reads it."""
+def test_the_stride16_layer_caches_a_finer_grid_equal_to_on_the_fly(cached, tmp_path):
+    """`features --layer stride16`: Lite0 stopped after stage 5 (112 channels at 1/16), another cache key, the
+    closed loop's on-the-fly encoding within one float16 ulp, and a policy that reads it."""
     import cv2
 
     from metricnet_data.models.nomad.feature_policy import FeatureNoMaD
@@ -220,7 +346,7 @@ def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cach
     jpeg = ds.jpegs(k, [t])[0]
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     live = enc16.encode_rgb(rgb)
-    assert live.shape == (112, 6, 8) and torch.equal(ds[2]["feat"], live)
+    assert live.shape == (112, 6, 8) and _ulps(ds[2]["feat"], live) <= 1.0
     # the stride-16 map is the trunk's intermediate: running the rest of the blocks on it gives the trunk
     from metricnet_data.models.encoders.lite0 import lite0_trunk, normalise_lite0
 
@@ -251,8 +377,8 @@ def test_the_stride16_layer_caches_a_finer_grid_bit_identical_to_on_the_fly(cach
 
 def test_mirrored_samples_flip_every_frame_and_the_path(cached):
     """`data.mirror`: a mirrored policy sample reads the mirrored cache (frames flipped left-right before encoding,
-    bit-identical to encoding the flipped frame) and negates the path's lateral axis; its other draws are the
-    plain sample's."""
+    equal to encoding the flipped frame within one float16 ulp) and negates the path's lateral axis; its other
+    draws are the plain sample's."""
     import cv2
 
     from metricnet_data.store.layout import DatasetError
@@ -280,7 +406,7 @@ def test_mirrored_samples_flip_every_frame_and_the_path(cached):
     k, t = ds1.plan(7).traj, ds1.plan(7).t
     jpeg = ds1.jpegs(k, [t])[0]
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    assert torch.equal(ds1.feats(k, [t], True)[0], plain.encode_rgb(np.ascontiguousarray(rgb[:, ::-1])))
+    assert _ulps(ds1.feats(k, [t], True)[0], plain.encode_rgb(np.ascontiguousarray(rgb[:, ::-1]))) <= 1.0
     # the lateral range holds both signs, so a mirrored path normalises inside [-1, 1]
     assert ds1.action_stats.min[1] == -ds1.action_stats.max[1]
     assert float(ds1[7]["actions"].abs().max()) <= 1.0 + 1e-6

@@ -1,8 +1,9 @@
 """Inference-time tracing that keeps the numbers: a module traced once per input signature, checked bit-equal.
 
 The closed loop calls small modules on batches of one: the U-Net ``num_steps`` times a plan on K 8-step sequences,
-Lite0's trunk once a frame on one 128x96 image. At those sizes much of an eager call is Python dispatch over the
-modules, which a TorchScript trace removes (``benchmarks/eval.py`` and ``benchmarks/features.py`` print the ratio).
+and, where no inference runtime is installed, Lite0's trunk once a frame on one 128x96 image (the torch fallback of
+``models.encoders.runtime``). At those sizes much of an eager call is Python dispatch over the modules, which a
+TorchScript trace removes (``benchmarks/eval.py`` and ``benchmarks/encoder_runtimes.py`` print the ratio).
 The trace runs the same kernels in the same order, so its output is the eager output; each signature's trace is
 kept only if that holds bit for bit on the inputs it was traced with, over its first calls (the profiling
 executor re-optimises a graph on its early runs). Otherwise that signature stays eager, as it does whenever
