@@ -109,7 +109,9 @@ def features(dataset: List[Path] = typer.Argument(..., help="Dataset folders (fo
                                          help="Also cache the frames flipped left-right (the policies' data.mirror)."),
              force: bool = typer.Option(False, "--force", help="Re-encode every shard (a damaged cache)."),
              workers: int = typer.Option(1, "--workers", min=1,
-                                         help="Processes encoding shards in parallel (same bytes as one).")):
+                                         help="Processes encoding shards in parallel, the cores shared out "
+                                              "between them (one process already encodes on every core with "
+                                              "threads); the same bytes either way.")):
     """Encode every frame once with a frozen encoder and cache the features beside the shards (resumable)."""
     from ..training.features import FrameEncoder, build_cache
 
