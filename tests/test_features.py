@@ -213,17 +213,22 @@ def test_an_undecodable_frame_in_a_cache_build_names_shard_and_trajectory(tmp_pa
 
     from metricnet_data.cli.main import app
 
-    root = make_dataset(tmp_path / "ds", n_traj=3, frames=30, image_size=(80, 60))
+    from metricnet_data.store.shard_reader import read_poses
+
+    root = make_dataset(tmp_path / "ds", n_traj=3, frames=30, image_size=(80, 60), sources_per_shard=3)
     shard = sorted((root / "shards").glob("*.h5"))[0]
+    tids = [tp.traj_id for tp in read_poses(shard, shard.name)]
+    assert len(tids) == 3  # the bad frame is in the shard's last trajectory: its rows start after the others'
     with h5py.File(shard, "r+") as f:
-        tids = sorted(f["trajectories"])
         img = f["trajectories"][tids[-1]]["images"]
         raw = img[4].copy()
-        raw[:] = 0  # no JPEG markers at all
+        raw[2:-2] = 0  # the start and end markers kept (the reader's structural check passes), nothing between
         img[4] = raw
     res = CliRunner().invoke(app, ["features", str(root)])
     assert res.exit_code == 2, res.output
-    assert f"trajectory {tids[-1]}" in res.output and shard.name in res.output and "Traceback" not in res.output
+    said = " ".join(res.output.split())  # the console wraps long lines
+    assert f"trajectory {tids[-1]}: not a decodable JPEG" in said and shard.name in said
+    assert "Traceback" not in res.output
 
 
 def test_cache_is_keyed_resumable_and_verified(cached, encoder, tmp_path):
