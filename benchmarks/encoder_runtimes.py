@@ -11,7 +11,7 @@ and OpenVINO (each skipped with a note when not installed). Each is measured
 
 and compared with eager on natural frames (scikit-image's photographs, cropped and resized as the cache does) and
 noise: the largest distance in float16 ulps per value (``runtime.float16_ulps``: the ulp of the larger value,
-at least that of 2^-4), the largest absolute difference, and whether a frame's output depends on the batch.
+at least that of 1/4), the largest absolute difference, and whether a frame's output depends on the batch.
 Then the cache build end to end (``build_cache``: decode, crop, resize, encode, write) on a made dataset, with the
 runtime the package picks against the torch fallback one frame at a time on 1 and on N worker processes.
 
@@ -256,7 +256,7 @@ def main() -> None:
     if base:
         print("ratio to torch eager one frame at a time on 1 thread: "
               + ", ".join(f"{lab} {r / base:.1f}x" for lab, r in rows[1:]))
-    print(f"tolerance: {rt.TOLERANCE_ULPS:g} float16 ulp per value (runtime.float16_ulps, floor 2^-4)")
+    print(f"tolerance: {rt.TOLERANCE_ULPS:g} float16 ulp per value (runtime.float16_ulps, floor 1/4)")
     if not a.no_cache_build:
         print(f"cache build end to end (decode + crop + resize + encode + write, Lite0 trunk at {W}x{H}, 960 frames):")
         rows = cache_build(n_thr)

@@ -79,8 +79,9 @@ def test_float16_ulps_counts_steps_of_the_larger_value():
     assert float16_ulps([one], [one]).tolist() == [0.0]
     assert float16_ulps([one], [one + np.float32(2.0 ** -10)]).tolist() == [1.0]  # the next float16 above 1
     assert float16_ulps([8.0], [8.0 + 3 * 2.0 ** -7]).tolist() == [3.0]  # float16's step at 8 is 2^-7
-    # near zero the step is that of the floor 2^-4 (2^-14), not float16's subnormal 2^-24
-    assert float16_ulps([0.0], [2.0 ** -14]).tolist() == [1.0]
+    # near zero the step is that of the floor 1/4 (2^-12), not float16's subnormal 2^-24
+    assert float16_ulps([0.0], [2.0 ** -12]).tolist() == [1.0]
+    assert float16_ulps([0.3125], [0.3125 + 2.0 ** -11]).tolist() == [2.0]  # above the floor: its own step, 2^-12
     assert float16_ulps([1e-7], [-1e-7]).max() < 1.0
     with pytest.raises(ValueError, match="shapes"):
         float16_ulps(np.zeros(2), np.zeros(3))
