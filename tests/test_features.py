@@ -210,7 +210,7 @@ def test_parallel_cache_build_gives_the_same_bytes(cached, encoder, tmp_path):
         assert (one / n).read_bytes() == (two / n).read_bytes(), n
 
 
-def test_an_undecodable_frame_in_a_cache_build_names_shard_and_trajectory(tmp_path):
+def test_an_undecodable_frame_in_a_cache_build_names_shard_trajectory_and_frame(tmp_path):
     import h5py
 
     from typer.testing import CliRunner
@@ -231,7 +231,7 @@ def test_an_undecodable_frame_in_a_cache_build_names_shard_and_trajectory(tmp_pa
     res = CliRunner().invoke(app, ["features", str(root)])
     assert res.exit_code == 2, res.output
     said = " ".join(res.output.split())  # the console wraps long lines
-    assert f"trajectory {tids[-1]}: not a decodable JPEG" in said and shard.name in said
+    assert f"trajectory {tids[-1]}, frame 4: not a decodable JPEG" in said and shard.name in said
     assert "Traceback" not in res.output
 
 
