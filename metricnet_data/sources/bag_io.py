@@ -5,6 +5,7 @@ ROS2 bag folders and bare ``.mcap`` / ``.db3`` files (through ``rosbags``), one 
 from __future__ import annotations
 
 import bisect
+from collections import OrderedDict
 import os
 import stat as _st
 import struct
@@ -286,6 +287,40 @@ class Bag:
                                             f"({type(e).__name__}: {e}); the file may be truncated")
         return out
 
+    def stamps_with(self, index: "MessageIndex", conns: list, ks, others: list,
+                    out: np.ndarray) -> Iterator[tuple[object, int, bytes]]:
+        """Every message on ``others`` (as ``all_raw``), filling ``out`` with the header stamps of the messages at
+        positions ``ks`` of ``index`` (as ``stamps``) by the time the last is yielded: ROS1 reads both in one pass in
+        time order, so each compressed chunk is decompressed once for the two."""
+        import heapq
+
+        d = self._direct()
+        if d is None:
+            out[:] = self.stamps(index, conns, ks)
+            yield from self.messages(others)
+            return
+        kept = ((index.entries[int(k)], j) for j, k in enumerate(ks))
+        mine = ((e, -1 - i) for i, e in enumerate(d.entries(others)))
+        for entry, j in heapq.merge(kept, mine, key=lambda x: x[0].time):
+            try:
+                if j < 0:
+                    conn, raw = d.read(entry)
+                    yield conn, entry.time, raw
+                    continue
+                raw = d.read(entry, limit=12)[1]
+                out[j] = header_stamp_ns(raw, False)
+            except SourceError:
+                raise
+            except ValueError as e:
+                if j >= 0:
+                    raise SourceError(self.key, f"message {int(ks[j])} on {conns[0].topic} is truncated")
+                raise SourceError(self.key, f"bag data is corrupt at message {-1 - j} of {others[0].topic} "
+                                            f"({type(e).__name__}: {e}); the file may be truncated")
+            except Exception as e:
+                where = f"message {int(ks[j])} of {conns[0].topic}" if j >= 0 else f"message {-1 - j} of {others[0].topic}"
+                raise SourceError(self.key, f"bag data is corrupt at {where} ({type(e).__name__}: {e}); "
+                                            f"the file may be truncated")
+
     def all_raw(self, conns: list) -> Iterator[tuple[object, int, bytes]]:
         """Every message on ``conns`` (ROS1: one small read per record, other topics' data never read)."""
         d = self._direct()
@@ -306,10 +341,13 @@ class MessageIndex:
 
 class Ros1Direct:
     """Reads single ROS1 message records at index entries (rosbags parsed the index). Uncompressed chunks are read
-    with one ``pread`` per record, only the bytes asked for; compressed chunks are decompressed once each (the
-    last one is cached)."""
+    with one ``pread`` per record, only the bytes asked for; compressed chunks are decompressed once each while
+    they are among the last few used (at most ``CACHE_CHUNKS`` chunks and ``CACHE_BYTES`` bytes besides the one in
+    use), so reads in time order that step back across a chunk boundary do not inflate a chunk again."""
 
     _MSGDATA, _CONNECTION = 0x02, 0x07
+    CACHE_CHUNKS = 4
+    CACHE_BYTES = 64 << 20
 
     def __init__(self, reader):
         from rosbags.rosbag1 import reader as r1
@@ -318,7 +356,8 @@ class Ros1Direct:
         self.r1 = r1
         self.identity = r1.decompressors["none"]
         self.conns = {c.id: c for c in reader.connections}
-        self._chunk: tuple[int | None, bytes] = (None, b"")
+        self._chunks: "OrderedDict[int, bytes]" = OrderedDict()
+        self.inflated = 0  # chunks decompressed so far
         _ = reader.indexes, reader.chunks  # fail early (AttributeError) on another layout
         self.fd = reader.bio.fileno()
 
@@ -341,6 +380,25 @@ class Ros1Direct:
             pos += n
         return out
 
+    def _inflated(self, pos: int, chunk) -> bytes:
+        data = self._chunks.get(pos)
+        if data is not None:
+            self._chunks.move_to_end(pos)
+            return data
+        from ..core.untrusted import decompress
+
+        self.reader.bio.seek(chunk.datapos)
+        codec = next((k for k, fn in self.r1.decompressors.items() if fn is chunk.decompressor), "?")
+        stored = self.r1.read_bytes(self.reader.bio, chunk.datasize)
+        # bounded: a chunk inflates to at most a small multiple of its stored bytes (no bz2 bombs)
+        data = decompress(stored, codec, f"chunk at byte {pos}")
+        self.inflated += 1
+        self._chunks[pos] = data
+        while len(self._chunks) > 1 and (len(self._chunks) > self.CACHE_CHUNKS
+                                         or sum(map(len, self._chunks.values())) - len(data) > self.CACHE_BYTES):
+            self._chunks.popitem(last=False)
+        return data
+
     def read(self, entry, limit: int | None = None) -> tuple[object, bytes]:
         chunk = self.reader.chunks[entry.chunk_pos]
         if chunk.decompressor is self.identity:
@@ -349,15 +407,7 @@ class Ros1Direct:
             def get(pos: int, n: int) -> bytes:
                 return os.pread(fd, n, base + pos)
         else:
-            if self._chunk[0] != entry.chunk_pos:
-                self.reader.bio.seek(chunk.datapos)
-                from ..core.untrusted import decompress
-
-                codec = next((k for k, fn in self.r1.decompressors.items() if fn is chunk.decompressor), "?")
-                stored = self.r1.read_bytes(self.reader.bio, chunk.datasize)
-                # bounded: a chunk inflates to at most a small multiple of its stored bytes (no bz2 bombs)
-                self._chunk = (entry.chunk_pos, decompress(stored, codec, f"chunk at byte {entry.chunk_pos}"))
-            data = self._chunk[1]
+            data = self._inflated(entry.chunk_pos, chunk)
 
             def get(pos: int, n: int) -> bytes:
                 return data[pos : pos + n]

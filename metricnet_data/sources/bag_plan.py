@@ -136,8 +136,11 @@ def odometry_decoded(m) -> tuple[int, float, float, float, float, float, float]:
             float(q.z), float(q.w))
 
 
-def read_odometry(bag: Bag, oconns: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+def read_odometry(bag: Bag, oconns: list, rows: Iterator | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """Every odometry sample: (header stamp ns, receive ns, x, y, yaw); undecodable samples are counted.
+    ``rows`` gives the (connection, receive time, raw) messages when another read yields them (default: all of
+    ``oconns``).
 
     The fields are read straight from the serialised message; the first message of each connection is also
     deserialised with rosbags and must agree, otherwise that connection is deserialised message by message."""
@@ -145,7 +148,7 @@ def read_odometry(bag: Bag, oconns: list) -> tuple[np.ndarray, np.ndarray, np.nd
     vals = array("d")  # x, y, qx, qy, qz, qw per sample
     fast: dict[int, bool] = {}
     bad = 0
-    for conn, t, raw in bag.all_raw(oconns):
+    for conn, t, raw in (bag.all_raw(oconns) if rows is None else rows):
         try:
             if conn.id not in fast:
                 ref = odometry_decoded(bag.deserialize(raw, conn))
@@ -175,21 +178,23 @@ def plan_bag(bag: Bag, cfg: dict, bc: BagConfig) -> Plan:
     """Index pass: odometry read in full, image frames chosen from the message index, stamps of the kept only."""
     topic, msgtype, iconns = bag.choose(bc.image_topics, "image", IMAGE_TYPES)
     otopic, _, oconns = bag.choose(bc.odom_topics, "odometry", (ODOMETRY,))
-    otime, orecv, oxa, oya, oyaw, bad_odom = read_odometry(bag, oconns)
     index = bag.index(iconns)
     recv = index.recv
+    if not len(recv):
+        raise SourceError(bag.key, f"{topic} has no readable messages")
+    # frames kept: the image nearest to each tick of the pipeline's rate, on the index's receive clock
+    rate = float(cfg.get("rate_hz") or 0.0)
+    keep = resample((recv - recv[0]).astype(np.float64) * 1e-9, rate)
+    # one pass reads the odometry and the kept images' stamps (ROS1: each compressed chunk decompressed once)
+    stamps = np.empty(len(keep), dtype=np.int64)
+    otime, orecv, oxa, oya, oyaw, bad_odom = read_odometry(bag, oconns, bag.stamps_with(index, iconns, keep, oconns,
+                                                                                        stamps))
     notes: dict = {"image_topic": topic, "odometry_topic": otopic, "image_messages": int(len(recv)),
                    "odometry_messages": int(len(otime))}
     if bad_odom:
         notes["odometry_undecodable"] = bad_odom
-    if not len(recv):
-        raise SourceError(bag.key, f"{topic} has no readable messages")
     if len(otime) < 2:
         raise SourceError(bag.key, f"{otopic} has {len(otime)} readable odometry messages; at least 2 are needed")
-    # frames kept: the image nearest to each tick of the pipeline's rate, on the index's receive clock
-    rate = float(cfg.get("rate_hz") or 0.0)
-    keep = resample((recv - recv[0]).astype(np.float64) * 1e-9, rate)
-    stamps = bag.stamps(index, iconns, keep)
     use_receive = bc.time_source == "receive"
     if not use_receive and (not stamps.any() or not otime.any()):
         use_receive = True
