@@ -268,3 +268,39 @@ def test_resample_nearest_tick():
     np.testing.assert_array_equal(resample(s, 4.0), np.arange(0, 60, 5))
     s2 = np.array([0.0, 0.5, 1.0])  # slower than the rate: every frame, once
     np.testing.assert_array_equal(resample(s2, 4.0), [0, 1, 2])
+
+
+def test_plan_pass_inflates_each_compressed_chunk_once(tmp_path, monkeypatch):
+    """The index pass reads the odometry and the kept images' stamps together: every bz2 chunk is decompressed once
+    (the first kept image, read again for its size, may add one)."""
+    from rosbags.rosbag1 import Reader
+
+    from metricnet_data.core import untrusted
+    from metricnet_data.sources.bag_io import Bag
+    from metricnet_data.sources.bag_plan import BagConfig, plan_bag
+
+    from rosbags.rosbag1 import Writer
+
+    real_init = Writer.__init__
+
+    def small_chunks(self, *a, **k):
+        real_init(self, *a, **k)
+        self.chunk_threshold = 32 << 10  # many chunks from a short bag
+
+    monkeypatch.setattr(Writer, "__init__", small_chunks)
+    spec = BagSpec(duration_s=6.0)
+    path = tmp_path / "c.bag"
+    write_ros1_bag(path, spec, compression="bz2")
+    with Reader(path) as r:
+        chunks = len(r.chunks)
+    assert chunks >= 3
+    seen = []
+    real = untrusted.decompress
+    monkeypatch.setattr(untrusted, "decompress", lambda data, codec, what, *a, **k:
+                        (seen.append(what), real(data, codec, what, *a, **k))[1])
+    cfg = {"rate_hz": 4.0, "bag": {"image_topics": [spec.image_topic], "odom_topics": [spec.odom_topic]}}
+    with Bag(str(path), "c.bag") as bag:
+        plan = plan_bag(bag, cfg, BagConfig.from_cfg(cfg))
+    assert len(plan.keep) > 0
+    inflated = [w for w in seen if "chunk" in w]
+    assert chunks <= len(inflated) <= chunks + 1
