@@ -23,7 +23,8 @@ from metricnet_data.store.layout import file_sha256
 from metricnet_data.core.trajectory import SourceError
 from metricnet_data.sources.gnm import load_plain_pickle
 from metricnet_data.sources.ingest import ingest
-from metricnet_data.store.builder import Source, build_dataset
+from metricnet_data.store.source_files import Source
+from metricnet_data.store.builder import build_dataset
 from metricnet_data.store.export_gnm import export_gnm
 from metricnet_data.store.layout import DatasetError, FolderLock
 from metricnet_data.store.verify import verify_dataset
@@ -431,13 +432,15 @@ def test_crafted_checkpoints(tmp_path, monkeypatch):
         ckpt.latest_checkpoint(run)
     (run / "last").write_text("checkpoints/step-00000001\n")
     # meta.json claims a huge model: refused from the file's header before anything is allocated
-    monkeypatch.setattr(handles, "_build", lambda kind, meta: torch.nn.Linear(meta["model"]["n"], 1, bias=False))
+    from metricnet_data.models.kinds import MetricNetKind
+
+    monkeypatch.setattr(MetricNetKind, "build", lambda self, model, stats=None: torch.nn.Linear(model["n"], 1, bias=False))
     (folder / "meta.json").write_text(json.dumps({"kind": "scalenet", "model": {"n": 10**12}}))
     with pytest.raises(ckpt.CheckpointError, match="does not match"):
-        handles.load_scalenet(run)
+        handles.load_metricnet(run)
     (folder / "model.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00garbage!")
     with pytest.raises(ckpt.CheckpointError, match="not a valid safetensors"):
-        handles.load_scalenet(run)
+        handles.load_metricnet(run)
 
 
 def test_dataloader_worker_traceback_is_cut():
@@ -591,7 +594,7 @@ def test_checkpoint_feature_entries_must_agree(tmp_path, edit, reason):
     edit(meta)
     (folder / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError, match=reason) as e:
-        handles.load_scalenet(run)
+        handles.load_metricnet(run)
     assert "meta.json" in str(e.value)
 
 

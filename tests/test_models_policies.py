@@ -1,14 +1,15 @@
-"""NoMaD / FlowNav building blocks and the sampling API (load_policy / load_scalenet)."""
+"""NoMaD / FlowNav building blocks and the sampling API (load_policy / load_metricnet)."""
 
 import numpy as np
 import pytest
 import torch
 
-from metricnet_data.models import load_policy, load_scalenet
+from metricnet_data.models import load_metricnet, load_policy
 from metricnet_data.models.nomad.model import DeltaNormaliser, NoMaD, PolicyConfig
 from metricnet_data.models.nomad.flownav import FlowNav
 from metricnet_data.models.nomad.unet1d import ConditionalUnet1D
-from metricnet_data.training.loop import resolve_config, train
+from metricnet_data.training.recipe import resolve_config
+from metricnet_data.training.loop import train
 from toy_data import ToyPolicyDataset, ToyScaleDataset
 
 TINY_POLICY = {
@@ -148,7 +149,7 @@ def test_fine_tuning_may_add_or_drop_the_auxiliary_head(monkeypatch, tmp_path):
     for src, dst in ((plain, aux), (aux, plain)):
         dst_before = {k: v.clone() for k, v in dst.state_dict().items()}
         monkeypatch.setattr(finetune.ckpt, "read_weights", lambda folder, ema=True, s=src: s.state_dict())
-        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: ckpt.CheckpointMeta("nomad", {}, {}))
+        monkeypatch.setattr(finetune.ckpt, "read_meta", lambda folder: finetune.ckpt.CheckpointMeta("nomad", {}, {}))
         finetune.load_init(dst, tmp_path, {})
         for k, v in dst.state_dict().items():
             want = dst_before[k] if k.startswith("aux_head.") else src.state_dict()[k]
@@ -255,8 +256,8 @@ def test_traced_sampler_falls_back_to_eager_when_the_trace_differs(monkeypatch):
     assert y.requires_grad and len(ts._traced) == 2
 
 
-def test_scalenet_handle(runs):
-    sc = load_scalenet(runs["scalenet"])
+def test_metricnet_handle(runs):
+    sc = load_metricnet(runs["scalenet"])
     frame = _frames(1)[0]
     wp = np.cumsum(np.random.default_rng(0).uniform(0.2, 1.0, (3, 8, 2)), axis=1)
     phi = sc.predict(frame, wp)

@@ -8,13 +8,14 @@ import logging
 import re
 import struct
 from array import array
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.geometry import wrap_angle, yaw_from_quaternion
 from ..core.trajectory import SourceError
-from .jpeg import jpeg_size
+from ..core.jpeg import jpeg_size
 from .motion import split_ranges
 from .bag_io import IMAGE_TYPES, ODOMETRY, RAW, Bag, MessageIndex
 
