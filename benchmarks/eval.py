@@ -9,12 +9,15 @@ on the same episodes and seeds:
 - a small NoMaD + small MetricNet, position control;
 - MetricNav (K = 40 samples twice, sim depth, cost map, guidance) with the small NoMaD + MetricNet;
 - the NoMaD condition again with 2 worker processes (aggregate steps/s);
-- the NoMaD condition again with the eager U-Net (``METRICNET_TRACE=0``, the naive way): the traced one's ratio.
+- the NoMaD condition again with the eager U-Net (``METRICNET_TRACE=0``, the naive way): the traced one's ratio;
+- lockstep (``LoopConfig.batch_runs``): plain NoMaD and MetricNav K = 40 again, on ``--lockstep-episodes``
+  episodes x ``--lockstep-seeds`` seeds, batch 1 and in lockstep (all those runs one group), their ratio, and how
+  far apart the two modes' final positions are (the batched matmuls' rounding).
 
 Prints steps/s (one core per worker: torch threads = 1) and the share of rendering, planning (policy, scale,
 MetricNav) and control (kinematics + collision checks). It prints numbers; it asserts nothing.
 
-    python benchmarks/eval.py [--episodes 3 --steps 60 --workdir DIR --keep]
+    python benchmarks/eval.py [--episodes 3 --steps 60 --lockstep-seeds 4 --workdir DIR --keep]
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -35,6 +40,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--lockstep-seeds", type=int, default=4, help="seeds of the lockstep rows (x every episode)")
+    ap.add_argument("--skip-base", action="store_true", help="only the lockstep rows")
     a = ap.parse_args()
 
     import torch
@@ -79,26 +86,49 @@ def main() -> None:
          {"_eager": True}),
     ]
     print(f"{'condition':44s} {'steps':>6s} {'wall s':>7s} {'steps/s':>8s} {'per worker':>10s}  render/plan/control")
-    per_worker = {}
-    for name, conds, workers, kw in cases:
+    per_worker, finals = {}, {}
+
+    def row(name, conds, workers, kw, seeds=(0,)):
         kw = dict(kw)
         if kw.pop("_eager", False):
             os.environ["METRICNET_TRACE"] = "0"  # read at every call: the loaded models need no reload
         cfg = LoopConfig(max_steps=a.steps, **kw)
         t = time.perf_counter()
-        res = run_benchmark(bench, ids, [0], conds, cfg, workers=workers, render_size=size)
+        res = run_benchmark(bench, ids, list(seeds), conds, cfg, workers=workers, render_size=size)
         wall = time.perf_counter() - t
+        os.environ.pop("METRICNET_TRACE", None)
         steps = sum(r.steps for r in res)
         busy = sum(r.seconds for r in res)
         tm = {k: sum(r.timings.get(k, 0.0) for r in res) for k in ("render", "plan", "control")}
         tot = max(sum(tm.values()), 1e-9)
         share = "/".join(f"{100 * v / tot:.0f}%" for v in tm.values())
         per_worker[name] = steps / max(busy, 1e-9)
-        print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {per_worker[name]:10.1f}  {share}")
-    os.environ.pop("METRICNET_TRACE", None)
-    fast, slow = per_worker["small NoMaD/constant/velocity"], per_worker["small NoMaD/constant/velocity, eager U-Net"]
-    print(f"traced U-Net sampling vs eager (the same numbers): {fast / slow:.2f}x steps/s per worker (the traced run "
-          "pays its one-off traces, about 0.5 s a batch size: below about 100 steps that cost dominates)")
+        finals[name] = res
+        print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {per_worker[name]:10.1f}  {share}", flush=True)
+
+    if not a.skip_base:
+        for name, conds, workers, kw in cases:
+            row(name, conds, workers, kw)
+        fast = per_worker["small NoMaD/constant/velocity"]
+        slow = per_worker["small NoMaD/constant/velocity, eager U-Net"]
+        print(f"traced U-Net sampling vs eager (the same numbers): {fast / slow:.2f}x steps/s per worker (the traced "
+              "run pays its one-off traces, about 0.5 s a batch size: below about 100 steps that cost dominates)")
+    seeds = list(range(a.lockstep_seeds))
+    g = len(ids) * len(seeds)
+    print(f"lockstep: {len(ids)} episodes x {len(seeds)} seeds = {g} runs a condition, one group (batch_runs {g})")
+    lock = [("small NoMaD/constant/velocity", [Condition(str(nomad), "constant", "velocity")]),
+            ("MetricNav K=40 (sim depth)", [Condition(str(nomad), f"scalenet:{scalenet}", "position", "metricnav",
+                                                      depth="sim")])]
+    for name, conds in lock:
+        row(f"{name}, batch 1", conds, 1, {}, seeds)
+        row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
+    for name, _ in lock:
+        one, many = finals[f"{name}, batch 1"], finals[f"{name}, lockstep"]
+        gap = max(float(np.abs(x.path[-1][:2] - y.path[-1][:2]).max()) for x, y in zip(one, many))
+        same = sum(x.steps == y.steps and x.fraction == y.fraction for x, y in zip(one, many))
+        print(f"{name}: lockstep {per_worker[name + ', lockstep'] / per_worker[name + ', batch 1']:.2f}x steps/s "
+              f"per worker over batch 1; final positions at most {gap:.3g} m apart, {same}/{len(one)} runs with the "
+              "same steps and score")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:

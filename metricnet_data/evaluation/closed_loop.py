@@ -123,9 +123,64 @@ def plan_step(
     depth_model=None,
     seed: int = 0,
 ) -> np.ndarray:
-    """Metric waypoints (8, 2) to execute for this step."""
+    """Metric waypoints (8, 2) to execute for this step (the policy sampled at batch 1)."""
+    return _alone(_plan(policy, scale, context, goal, frame_depth, camera, cond, cfg, sctx, generator, depth_model,
+                        seed), policy)
+
+
+class _Waits:
+    """Seconds a run spent suspended in lockstep, waiting on other runs' work (not its own time)."""
+
+    __slots__ = ("off",)
+
+    def __init__(self):
+        self.off = 0.0
+
+
+def _sample(policy, waits: _Waits | None, context, goal, k: int, guidance, generator):
+    """The policy's samples. A policy that batches (``sample_batch``) is asked through the driver: the generator
+    yields the request and receives (samples, its share of the batched call's seconds); any other is called."""
+    if not hasattr(policy, "sample_batch"):
+        return np.asarray(policy.sample(context, goal, k, guidance, generator), dtype=np.float64)
+    from ..models.io.handles import SampleRequest
+
+    t = time.perf_counter()
+    out, share = yield SampleRequest(context, goal, int(k), guidance, generator)
+    if waits is not None:
+        waits.off += time.perf_counter() - t - share
+    return np.asarray(out, dtype=np.float64)
+
+
+def _alone(gen, policy):
+    """Drive a planning or episode generator with batch-1 calls of ``policy.sample``; its return value."""
+    try:
+        req = next(gen)
+        while True:
+            t = time.perf_counter()
+            out = policy.sample(req.context, req.goal, req.num_samples, req.guidance, req.generator)
+            req = gen.send((out, time.perf_counter() - t))
+    except StopIteration as e:
+        return e.value
+
+
+def _plan(
+    policy,
+    scale,
+    context: list[np.ndarray],
+    goal: np.ndarray | None,
+    frame_depth: np.ndarray | None,
+    camera,
+    cond: Condition,
+    cfg: LoopConfig,
+    sctx: ScaleContext,
+    generator,
+    depth_model=None,
+    seed: int = 0,
+    waits: _Waits | None = None,
+):
+    """``plan_step`` as a generator: it yields the policy's sample requests (see ``_sample``)."""
     if cond.guidance == "none":
-        wp = np.asarray(policy.sample(context, goal, cfg.num_samples, None, generator), dtype=np.float64)
+        wp = yield from _sample(policy, waits, context, goal, cfg.num_samples, None, generator)
         return apply_scale(scale, select_plan(wp, cfg.select), sctx)[0]
     if cond.guidance not in GUIDANCE:
         raise ValueError(f"unknown guidance {cond.guidance!r}: use {', '.join(GUIDANCE)}")
@@ -140,18 +195,18 @@ def plan_step(
         ncfg = cfg.navidiffusor
         pts = mn.points_from_depth(depth, camera, max_depth=ncfg.max_depth)
         guidance = mn.make_navidiffusor_guidance(mn.navidiffusor_cost_map(pts, ncfg, seed=seed), ncfg)
-        wp = np.asarray(policy.sample(context, goal, ncfg.num_samples, guidance, generator), dtype=np.float64)
+        wp = yield from _sample(policy, waits, context, goal, ncfg.num_samples, guidance, generator)
         return apply_scale(scale, wp[:1], sctx)[0]
     mcfg = cfg.metricnav if cond.guidance == "metricnav" else replace(cfg.metricnav, variant="metricnav-no-goal")
     k = mcfg.num_samples
-    first = np.asarray(policy.sample(context, goal, k, None, generator), dtype=np.float64)
+    first = yield from _sample(policy, waits, context, goal, k, None, generator)
     phi_first = np.asarray(scale(first, sctx), dtype=np.float64)
     phi = float(np.median(phi_first))
     goal_dir = mn.goal_direction(first, mcfg, seed=seed) if mcfg.variant == "metricnav" else None
     pts = mn.points_from_depth(depth, camera, max_depth=mcfg.max_depth)
     cmap = mn.cost_map_from_points(pts, mcfg, seed=seed)
     guidance = mn.make_guidance(cmap, goal_dir, phi, mcfg)
-    guided = np.asarray(policy.sample(context, goal, k, guidance, generator), dtype=np.float64)
+    guided = yield from _sample(policy, waits, context, goal, k, guidance, generator)
     metric = apply_scale(scale, guided, sctx)
     best, _ = mn.select(metric, cmap, goal_dir, mcfg)
     return metric[best]
@@ -264,11 +319,70 @@ def run_episode(
     """One episode, one seed, one condition. Deterministic for the same (episode, seed, condition).
 
     Collisions are ``world.collides``: a ``SimWorld`` checks the disc of the radius the episode was planned for
-    (``sim_world.episode_robot_radius``), and the expert oracle plans for the same disc."""
+    (``sim_world.episode_robot_radius``), and the expert oracle plans for the same disc. The policy runs at
+    batch 1; ``run_lockstep`` runs several episodes with batched policy calls."""
+    policy = policy if policy is not None else make_policy(cond.policy)  # loaded once per process (cached)
+    return _alone(episode_steps(episode, world, topomap, cond, cfg, seed, camera, policy, scale, depth_model), policy)
+
+
+def run_lockstep(jobs: list[tuple]) -> list[EpisodeResult]:
+    """Several episodes advanced together: ``jobs`` holds the arguments of ``run_episode`` (episode, world,
+    topomap, cond, cfg, seed[, camera, policy, scale, depth_model]) a run. Each round, every live run plans
+    until it needs the policy; the requests to one policy become one ``sample_batch`` call (runs x samples),
+    served in job order; finished runs drop out. Each run keeps its own generator (its noise), so its result is
+    the one ``run_episode`` gives it alone, up to the rounding of the batched matmuls; the batch composition
+    (which runs share a call) follows from ``jobs`` alone. A run's ``seconds`` and plan time count its own work
+    plus its share (by samples) of each batched call. Results in job order."""
+    gens, pols, out, pending = [], [], [None] * len(jobs), {}
+    for i, job in enumerate(jobs):
+        job = list(job) + [None] * (10 - len(job))
+        ep, world, topomap, cond, cfg, seed, camera, policy, scale, dm = job
+        policy = policy if policy is not None else make_policy(cond.policy)
+        gens.append(episode_steps(ep, world, topomap, cond, cfg, seed, camera, policy, scale, dm))
+        pols.append(policy)
+
+    def advance(i: int, value) -> None:
+        try:
+            pending[i] = next(gens[i]) if value is None else gens[i].send(value)
+        except StopIteration as e:
+            out[i] = e.value
+
+    for i in range(len(jobs)):
+        advance(i, None)
+    while pending:
+        groups: dict = {}
+        for i in sorted(pending):
+            groups.setdefault(id(pols[i]), []).append(i)
+        for idx in groups.values():
+            reqs = [pending.pop(i) for i in idx]
+            t = time.perf_counter()
+            res = pols[idx[0]].sample_batch(reqs)
+            dt = time.perf_counter() - t
+            total = sum(r.num_samples for r in reqs)
+            for i, r, o in zip(idx, reqs, res):
+                advance(i, (o, dt * r.num_samples / total))
+    return out
+
+
+def episode_steps(
+    episode,
+    world: World,
+    topomap: list[np.ndarray],
+    cond: Condition,
+    cfg: LoopConfig,
+    seed: int,
+    camera=None,
+    policy=None,
+    scale=None,
+    depth_model=None,
+):
+    """``run_episode`` as a generator: it yields a ``SampleRequest`` whenever it needs a batching policy's samples
+    and is sent back (samples, seconds of the call it had a share in); its return value is the EpisodeResult."""
     from .episodes import episode_seed
 
     policy = policy if policy is not None else make_policy(cond.policy)  # loaded once per process (cached)
     scale = scale if scale is not None else make_scale(cond.scale, cfg)
+    waits = _Waits()
     t0 = time.perf_counter()  # the episode's time: model loading is set-up, not closed-loop work
     rng_seed = episode_seed(episode.episode_id, seed)
     gen = _as_generator(rng_seed)
@@ -327,11 +441,11 @@ def run_episode(
                 grid, nodes, loc.progress, pose, spacing, 8, cfg.window, expert)
             policy.observe(ahead if planned is None else planned)
         sctx = ScaleContext(frame=rgb, true_path_ahead=ahead)
-        metric = plan_step(
-            policy, scale, ctx_frames, goal, depth, camera, cond, cfg, sctx, gen, depth_model, seed=rng_seed % 100003
-        )
+        off = waits.off
+        metric = yield from _plan(policy, scale, ctx_frames, goal, depth, camera, cond, cfg, sctx, gen, depth_model,
+                                  rng_seed % 100003, waits)
         t_c = clock()
-        tm["plan"] += t_c - t_b
+        tm["plan"] += t_c - t_b - (waits.off - off)
         motion = execute(cond.control, pose, metric, ctl, collides)
         tm["control"] += clock() - t_c
         if by_distance:
@@ -368,7 +482,7 @@ def run_episode(
         success=bool(loc.done),
         collision_step=collision_step,
         path=np.asarray(poses) if cfg.record_path else None,
-        seconds=time.perf_counter() - t0,
+        seconds=time.perf_counter() - t0 - waits.off,
         timings=tm,
         start_index=start_index,
         target_index=tw,

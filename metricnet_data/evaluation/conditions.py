@@ -108,6 +108,9 @@ class LoopConfig:
     # where mesh scenes may be read from (``eval sim --scene-dir``): a benchmark episode names its scene file, and a
     # crafted one could name any file; None: procedural scenes only
     scene_dir: str | None = None
+    # lockstep: runs of groups of this many consecutive (episode, seed) units, x conditions, advance together, each
+    # step one batched policy call over the live runs (``runner``); 1: every run alone, its policy at batch 1
+    batch_runs: int = 1
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -11,8 +11,8 @@ the code of the local runner, so ``results.csv`` is the same; results are sorted
 
 from __future__ import annotations
 
-from .closed_loop import run_episode
 from .conditions import ORACLES, Condition, EpisodeResult, LoopConfig
+from .runner import run_units
 
 _WORLDS: dict = {}
 
@@ -33,7 +33,7 @@ def _load_model(key: tuple[str, str]):
     return load_policy(key[1]) if key[0] == "policy" else load_scalenet(key[1])
 
 
-def _world(episode_box, render_size):
+def _world(episode_box, render_size, keep: int = 2):
     import ray
 
     ref = episode_box[0]
@@ -44,7 +44,7 @@ def _world(episode_box, render_size):
 
         ep, scene, topomap = ray.get(ref)
         world = SimWorld(ep, render_size=render_size, scene=scene)  # the episode's own robot radius
-        if len(_WORLDS) >= 2:
+        if len(_WORLDS) >= keep:
             _WORLDS.clear()
         hit = _WORLDS[key] = (ep, world, topomap)
     return hit
@@ -52,29 +52,29 @@ def _world(episode_box, render_size):
 
 def run_unit_remote(task: tuple, conditions: list[Condition], cfg: LoopConfig, render_size,
                     model_boxes: dict, depth_box: list | None) -> list[EpisodeResult]:
-    """One (episode, seed) on a Ray worker: the local runner's ``run_unit`` with the inputs from the object store;
-    ``task`` is (the unit, a box holding the reference to its episode)."""
+    """A group of (episode, seed) units on a Ray worker: the local runner's ``run_units`` with the inputs from the
+    object store; ``task`` is (the units, a box holding the reference to each unit's episode)."""
     import ray
     import torch
 
     from .conditions import MODEL_CACHE
 
-    unit, episode_box = task
+    group, episode_boxes = task
     torch.set_num_threads(1)
     for key, box in model_boxes.items():
         if key not in MODEL_CACHE:
             MODEL_CACHE[key] = ray.get(box[0])
-    ep, world, topomap = _world(episode_box, render_size)
+    keep = max(2, len({u.episode_id for u in group}))
+    placed = [(u, *_world(b, render_size, keep)) for u, b in zip(group, episode_boxes)]
     dm = ray.get(depth_box[0]) if depth_box else None
-    return [run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm)
-            for cond in conditions]
+    return run_units(placed, conditions, cfg, dm)
 
 
-def ray_tasks(root, units: list, conditions: list[Condition], cfg: LoopConfig, render_size,
+def ray_tasks(root, groups: list, conditions: list[Condition], cfg: LoopConfig, render_size,
               depth_weights: str | None = None) -> tuple:
-    """(task function, tasks, shared arguments) of ``units`` for ``executor.run_tasks(..., executor="ray")``:
+    """(task function, tasks, shared arguments) of the unit ``groups`` for ``executor.run_tasks(..., executor="ray")``:
     every episode (its record, its scene rebuilt, its topomap at the observation size) and every model are put
-    into the object store once; each task carries its unit and its episode's reference."""
+    into the object store once; each task carries its units and their episodes' references."""
     from ..executor import connect
     from ..sim.camera import Camera
     from ..sim.scenes import load_scene
@@ -83,7 +83,7 @@ def ray_tasks(root, units: list, conditions: list[Condition], cfg: LoopConfig, r
     from .sim_world import observation_size
 
     ray = connect()
-    episode_ids = list(dict.fromkeys(u.episode_id for u in units))
+    episode_ids = list(dict.fromkeys(u.episode_id for g in groups for u in g))
     episodes = {e.episode_id: e for e in load_episodes(root, ids=episode_ids, scene_dir=cfg.scene_dir, rejected=[])}
     boxes = {}
     for eid in episode_ids:
@@ -101,5 +101,5 @@ def ray_tasks(root, units: list, conditions: list[Condition], cfg: LoopConfig, r
         from ..models.encoders.depth import DepthModel
 
         depth_box = [ray.put(DepthModel(depth_weights))]
-    tasks = [(u, boxes[u.episode_id]) for u in units]
+    tasks = [(g, [boxes[u.episode_id] for u in g]) for g in groups]
     return run_unit_remote, tasks, (conditions, cfg, render_size, models, depth_box)

@@ -4,6 +4,12 @@ The unit of work is one (episode, seed): a worker builds the episode's world onc
 grid) and runs every condition on it, so all conditions see exactly the same episodes and seeds. Results do not
 depend on the number of workers or the order in which units finish (each unit seeds its own generator from
 (episode id, seed); results are sorted before writing).
+
+Lockstep (``LoopConfig.batch_runs`` = G > 1): the units, in their canonical order (episodes as given, then
+seeds), are cut into groups of G consecutive units; a worker runs a group's units x conditions together
+(``closed_loop.run_lockstep``), each step one batched call of each policy over its live runs. The groups follow
+from the unit list and G alone, never from the worker count, so the results are the same bytes for any
+``--workers``. With G = 1 each unit runs on its own and its policy at batch 1.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import run_episode
+from .closed_loop import run_episode, run_lockstep
 from .conditions import Condition, EpisodeResult, LoopConfig
 
 
@@ -28,14 +34,14 @@ class Unit:
 _WORLDS: dict = {}
 
 
-def _episode_and_world(root: str, episode_id: str, cfg: LoopConfig, render_size):
+def _episode_and_world(root: str, episode_id: str, cfg: LoopConfig, render_size, keep: int = 2):
     key = (root, episode_id, render_size)
     hit = _WORLDS.get(key)
     if hit is None:
         from .episodes import load_episodes
         from .sim_world import SimWorld
 
-        if len(_WORLDS) >= 2:
+        if len(_WORLDS) >= keep:  # a lockstep group keeps all of its episodes' worlds
             _WORLDS.clear()
         ep = load_episodes(root, ids=[episode_id], scene_dir=cfg.scene_dir, rejected=[])[0]  # others: the CLI says
         world = SimWorld(ep, render_size=render_size)  # the episode's own robot radius
@@ -56,19 +62,35 @@ def _depth_model(weights: str | None):
     return _DEPTH[weights]
 
 
-def run_unit(unit: Unit, conditions: list[Condition], cfg: LoopConfig, render_size, depth_weights=None):
-    """Every condition on one (episode, seed), the episode's world built once in this process."""
+def needs_depth_model(conditions: list[Condition], cfg: LoopConfig) -> bool:
+    return any(c.guidance != "none" and (c.depth or cfg.depth_source) == "model" for c in conditions)
+
+
+def run_units(placed: list[tuple], conditions: list[Condition], cfg: LoopConfig, depth_model=None):
+    """Every condition on every (unit, episode, world, topomap) of ``placed``: one by one (``batch_runs`` 1) or
+    all of them in lockstep. Results by unit, then condition."""
+    if cfg.batch_runs <= 1 or len(placed) * len(conditions) == 1:
+        return [run_episode(ep, world, topomap, cond, cfg, u.seed, camera=world.camera, depth_model=depth_model)
+                for u, ep, world, topomap in placed for cond in conditions]
+    return run_lockstep([(ep, world, topomap, cond, cfg, u.seed, world.camera, None, None, depth_model)
+                         for u, ep, world, topomap in placed for cond in conditions])
+
+
+def run_group(group: list[Unit], conditions: list[Condition], cfg: LoopConfig, render_size, depth_weights=None):
+    """Every condition on a group of (episode, seed) units, each episode's world built once in this process."""
     import torch
 
     torch.set_num_threads(1)
-    ep, world, topomap = _episode_and_world(unit.root, unit.episode_id, cfg, render_size)
-    dm = None
-    if any(c.guidance != "none" and (c.depth or cfg.depth_source) == "model" for c in conditions):
-        dm = _depth_model(depth_weights)
-    out = []
-    for cond in conditions:
-        out.append(run_episode(ep, world, topomap, cond, cfg, unit.seed, camera=world.camera, depth_model=dm))
-    return out
+    keep = max(2, len({u.episode_id for u in group}))
+    placed = [(u, *_episode_and_world(u.root, u.episode_id, cfg, render_size, keep)) for u in group]
+    dm = _depth_model(depth_weights) if needs_depth_model(conditions, cfg) else None
+    return run_units(placed, conditions, cfg, dm)
+
+
+def groups(units: list[Unit], size: int) -> list[list[Unit]]:
+    """Consecutive groups of ``size`` units (the last one shorter): the lockstep batches' rule."""
+    g = max(1, int(size))
+    return [units[i:i + g] for i in range(0, len(units), g)]
 
 
 def init_worker() -> None:  # pragma: no cover - in a worker
@@ -97,22 +119,26 @@ def run_benchmark(
 ) -> list[EpisodeResult]:
     """Every condition on every (episode, seed); sorted by (condition order, episode, seed).
 
+    ``cfg.batch_runs`` > 1 runs groups of that many consecutive units in lockstep (see the module's text); a unit
+    that raises fails its whole group.
+
     ``executor``: local (this process, or ``workers`` processes) or ray (``evaluation/ray_runner.py``).
     ``failed``: a list to collect the units that raise ({episode_id, seed, reason}: a scene that cannot be rebuilt,
     say), sorted by (episode, seed), which are then left out; without it the first such error propagates."""
     from ..executor import WorkerLost, reason, run_tasks
 
     units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
+    batches = groups(units, cfg.batch_runs)
     if executor == "ray":
         from .ray_runner import ray_tasks
 
-        fn, tasks, args = ray_tasks(root, units, conditions, cfg, render_size, depth_weights)
+        fn, tasks, args = ray_tasks(root, batches, conditions, cfg, render_size, depth_weights)
     else:
-        fn, tasks, args = run_unit, units, (conditions, cfg, render_size, depth_weights)
+        fn, tasks, args = run_group, batches, (conditions, cfg, render_size, depth_weights)
     results: list[EpisodeResult] = []
     bad: list[dict] = []
     for o in run_tasks(fn, tasks, args, executor=executor, workers=workers, initializer=init_worker):
-        u = o.task[0] if isinstance(o.task, tuple) else o.task
+        group = o.task[0] if isinstance(o.task, tuple) else o.task
         if isinstance(o.error, WorkerLost):
             raise ValueError("a worker process of the benchmark was killed (out of memory, or kill -9); the runs "
                              "it held are lost: rerun with fewer --workers") from None
@@ -121,11 +147,11 @@ def run_benchmark(
                 raise o.error
             why = reason(o.error) if executor == "ray" else \
                 f"{type(o.error).__name__}: {' '.join(str(o.error).split())[:600]}"
-            bad.append({"episode_id": u.episode_id, "seed": u.seed, "reason": why})
+            bad.extend({"episode_id": u.episode_id, "seed": u.seed, "reason": why} for u in group)
         else:
             results.extend(o.result)
         if progress:
-            progress(1)
+            progress(len(group))
     order = {c: i for i, c in enumerate(conditions)}
     results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
     if failed is not None:

@@ -63,19 +63,47 @@ class _FeatureFrames:
                 f"{what}: trained on {want.encoder} features {want.key} (weights sha256 {want.weights_sha256[:12]}...), "
                 f"but the installed encoder gives {self.encoder.spec.key} (weights sha256 "
                 f"{self.encoder.spec.weights_sha256[:12]}...); install the weights it was trained with")
-        self._memo: dict = {}
+        from collections import OrderedDict
 
-    def __call__(self, frame: np.ndarray) -> torch.Tensor:
+        self._memo: OrderedDict = OrderedDict()  # least recently used first
+        self.capacity = 17
+
+    @staticmethod
+    def _key(frame: np.ndarray) -> bytes:
         import hashlib
 
-        key = hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest() + bytes(
+        return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest() + bytes(
             str(frame.shape), "ascii")
+
+    def _keep(self, key: bytes, f: torch.Tensor) -> torch.Tensor:
+        self._memo[key] = f
+        while len(self._memo) > self.capacity:
+            self._memo.popitem(last=False)
+        return f
+
+    def __call__(self, frame: np.ndarray) -> torch.Tensor:
+        key = self._key(frame)
         f = self._memo.get(key)
         if f is None:
-            if len(self._memo) > 16:
-                self._memo.clear()
-            f = self._memo[key] = self.encoder.encode_rgb(frame)
+            return self._keep(key, self.encoder.encode_rgb(frame))
+        self._memo.move_to_end(key)
         return f
+
+    def prefetch(self, frames: list[np.ndarray]) -> None:
+        """Encode the frames not yet memoised in one runtime call (the memo grows to hold all of ``frames``).
+        With ONNX Runtime (its output does not depend on the batch) each feature is the one ``__call__`` gives; the
+        torch fallback agrees within its tolerance."""
+        self.capacity = max(self.capacity, len(frames) + 1)
+        todo: dict = {}
+        for f in frames:
+            k = self._key(f)
+            if k in self._memo:
+                self._memo.move_to_end(k)
+            elif k not in todo:
+                todo[k] = f
+        if todo:
+            for k, feat in zip(todo, self.encoder.encode_rgbs(list(todo.values()))):
+                self._keep(k, feat)
 
 
 def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
@@ -100,6 +128,17 @@ def _check_frame(frame, what: str) -> np.ndarray:
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
         raise ValueError(f"{what}: expected an RGB uint8 image HxWx3, got dtype {a.dtype} shape {a.shape}")
     return a
+
+
+@dataclass
+class SampleRequest:
+    """One run's call of ``PolicyHandle.sample``, for ``PolicyHandle.sample_batch``."""
+
+    context: list
+    goal: "np.ndarray | None"
+    num_samples: int
+    guidance: "Guidance | None" = None
+    generator: "torch.Generator | None" = None
 
 
 @dataclass
@@ -164,6 +203,32 @@ class PolicyHandle:
         actions = self.model.sample_actions(ctx, int(num_samples), guidance=guidance, generator=generator)
         wp = self.model.normaliser.actions_to_waypoints(actions.float())
         return wp.cpu().numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def sample_batch(self, requests: list[SampleRequest]) -> list[np.ndarray]:
+        """``sample`` for several runs at once: one context pass over every run's observation, then every
+        denoising step one network call over runs x samples. Each request keeps its own sample count, guidance
+        and generator (its noise), so its result is the one ``sample`` gives it alone, up to the float rounding
+        of the batched matmuls. Returns one (K_r, 8, 2) float32 array a request, in order."""
+        if not requests:
+            return []
+        enc = _feature_frames(self.meta, str(self.checkpoint))
+        if enc is not None:  # every run's new frames through the frozen encoder in one call
+            enc.prefetch([_check_frame(f, "context frame") for r in requests for f in r.context]
+                         + [_check_frame(r.goal, "goal image") for r in requests if r.goal is not None])
+        parts = [self._inputs(r.context, r.goal) for r in requests]
+        obs = torch.cat([p[0] for p in parts])
+        g = torch.cat([p[1] for p in parts])
+        mask = torch.cat([p[2] for p in parts])
+        ctx = self.model.context(obs, g, mask)
+        acts = self.model.sample_actions_batch(ctx, [int(r.num_samples) for r in requests],
+                                               [r.guidance for r in requests], [r.generator for r in requests])
+        wp = self.model.normaliser.actions_to_waypoints(torch.cat(acts).float()).cpu().numpy().astype(np.float32)
+        out, a = [], 0
+        for r in requests:
+            out.append(wp[a:a + int(r.num_samples)])
+            a += int(r.num_samples)
+        return out
 
     @torch.no_grad()
     def predict_distance(self, context: list[np.ndarray], goal: np.ndarray) -> float:

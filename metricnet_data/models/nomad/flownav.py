@@ -31,7 +31,7 @@ from torch import nn
 
 from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from ..encoders.backbones import build_dinov2, dinov2_patch_tokens, set_frozen
-from .model import Guidance, NoMaD
+from .model import Guidance, NoMaD, _spans
 
 
 class FlowNav(NoMaD):
@@ -124,19 +124,38 @@ class FlowNav(NoMaD):
         waypoints of x1, and the step uses the velocity that points at the corrected x1'
         (x_{i+1} = x + dt v + dt / (1 - t_i) (x1' - x1); exact at the last step).
         """
+        return self.sample_actions_batch(ctx, [int(num_samples)], [guidance], [generator])[0]
+
+    @torch.no_grad()
+    def sample_actions_batch(
+        self,
+        ctx: torch.Tensor,
+        counts: list[int],
+        guidances: list,
+        generators: list,
+    ) -> list[torch.Tensor]:
+        """``sample_actions`` for R contexts (R, E) in one network call a step, each run with its own sample
+        count, initial noise (``generators[r]``) and guidance. Returns R tensors (counts[r], H, 2)."""
         n = self.cfg.num_steps
         dev = ctx.device
-        cond = ctx.expand(num_samples, -1)
-        x = torch.randn((num_samples, self.cfg.horizon, 2), generator=generator, device="cpu").to(dev)
+        spans = _spans(counts)
+        total = spans[-1][1]
+        cond = torch.cat([ctx[r:r + 1].expand(k, -1) for r, k in enumerate(counts)])
+        x = torch.cat([torch.randn((k, self.cfg.horizon, 2), generator=g, device="cpu")
+                       for k, g in zip(counts, generators)]).to(dev)
         dt = 1.0 / n
         net = self._denoiser()
         for i in range(n):
             t = i / n
-            v = net(x, torch.full((num_samples,), t, device=dev), cond).float()
+            v = net(x, torch.full((total,), t, device=dev), cond).float()
             nxt = x + dt * v
             x1 = x + (1 - t) * v
-            corrected = self._apply_guidance(x1, guidance, i, n, clip=False)
-            if corrected is not None:
-                nxt = nxt + dt / (1 - t) * (corrected - x1)
+            if any(g is not None for g in guidances):
+                parts = []
+                for (a, b), guidance in zip(spans, guidances):
+                    corrected = self._apply_guidance(x1[a:b], guidance, i, n, clip=False)
+                    parts.append(nxt[a:b] if corrected is None else nxt[a:b] + dt / (1 - t) * (corrected - x1[a:b]))
+                nxt = torch.cat(parts) if len(parts) > 1 else parts[0]
             x = nxt
-        return x.clamp(-1.0, 1.0)
+        x = x.clamp(-1.0, 1.0)
+        return [x[a:b] for a, b in spans]

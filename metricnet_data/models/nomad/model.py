@@ -263,6 +263,19 @@ def distance_head(E: int) -> nn.Module:
     return nn.Sequential(nn.Linear(E, E // 4), nn.ReLU(), nn.Linear(E // 4, E // 16), nn.ReLU(), nn.Linear(E // 16, 1))
 
 
+def _spans(counts: list[int]) -> list[tuple[int, int]]:
+    """(start, end) rows of each run in a batch of runs x samples."""
+    out, a = [], 0
+    for k in counts:
+        if int(k) < 1:
+            raise ValueError(f"each run draws at least one sample (got {k})")
+        out.append((a, a + int(k)))
+        a += int(k)
+    if not out:
+        raise ValueError("no runs to sample for")
+    return out
+
+
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of per-sample values (B, ...) over the samples where mask (B,) is 1; 0 when none is."""
     v = values.reshape(values.shape[0], -1).mean(dim=1)
@@ -421,25 +434,47 @@ class NoMaD(nn.Module):
         with the waypoints of x0, and the step's posterior mean is recomputed with the corrected x0
         (x_{t-1} += c0_t * (x0' - x0), c0_t the DDPM posterior coefficient of x0; exact at the last step).
         """
+        return self.sample_actions_batch(ctx, [int(num_samples)], [guidance], [generator])[0]
+
+    @torch.no_grad()
+    def sample_actions_batch(
+        self,
+        ctx: torch.Tensor,
+        counts: list[int],
+        guidances: list,
+        generators: list,
+    ) -> list[torch.Tensor]:
+        """``sample_actions`` for R contexts (R, E) in one network call a step: run r draws ``counts[r]``
+        samples with its own ``generators[r]`` (its initial noise and every DDPM step's noise) and its own
+        ``guidances[r]``, so its samples do not depend on the other runs in the batch (up to the rounding of
+        the batched network call). Returns R tensors (counts[r], H, 2)."""
         sched = self.scheduler
         sched.set_timesteps(self.cfg.num_steps)
         dev = ctx.device
-        cond = ctx.expand(num_samples, -1)
-        x = torch.randn((num_samples, self.cfg.horizon, 2), generator=generator, device="cpu").to(dev)
+        spans = _spans(counts)
+        total = spans[-1][1]
+        cond = torch.cat([ctx[r:r + 1].expand(k, -1) for r, k in enumerate(counts)])
+        x = torch.cat([torch.randn((k, self.cfg.horizon, 2), generator=g, device="cpu")
+                       for k, g in zip(counts, generators)]).to(dev)
         n = len(sched.timesteps)
         net = self._denoiser()
         for i, t in enumerate(sched.timesteps):
-            eps = net(x, t.to(dev).expand(num_samples), cond).float()
-            out = sched.step(eps.cpu(), int(t), x.cpu(), generator=generator)
-            prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
-            corrected = self._apply_guidance(x0, guidance, i, n)
-            if corrected is not None:
-                tt = int(t)
-                prev_t = int(sched.previous_timestep(tt))
-                a_t = sched.alphas_cumprod[tt]
-                a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else torch.tensor(1.0)
-                c0 = (a_prev.sqrt() * (1 - a_t / a_prev) / (1 - a_t)).item()
-                prev = prev + c0 * (corrected - x0)
-            x = prev
-        return x.clamp(-1.0, 1.0)
+            eps = net(x, t.to(dev).expand(total), cond).float().cpu()
+            xc = x.cpu()
+            parts = []
+            for (a, b), guidance, generator in zip(spans, guidances, generators):
+                out = sched.step(eps[a:b], int(t), xc[a:b], generator=generator)
+                prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
+                corrected = self._apply_guidance(x0, guidance, i, n)
+                if corrected is not None:
+                    tt = int(t)
+                    prev_t = int(sched.previous_timestep(tt))
+                    a_t = sched.alphas_cumprod[tt]
+                    a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else torch.tensor(1.0)
+                    c0 = (a_prev.sqrt() * (1 - a_t / a_prev) / (1 - a_t)).item()
+                    prev = prev + c0 * (corrected - x0)
+                parts.append(prev)
+            x = torch.cat(parts) if len(parts) > 1 else parts[0]
+        x = x.clamp(-1.0, 1.0)
+        return [x[a:b] for a, b in spans]
 
