@@ -105,7 +105,13 @@ def sim(
     plots: int = typer.Option(3, "--trajectory-plots", help="Top-down trajectory plots for the first N episodes."),
     out: Path = typer.Option(..., "--out", help="Report folder."),
     executor: str = typer.Option("local", "--executor", help="local (--workers processes) or ray (a task per "
-                                 "episode x seed on the Ray runtime RAY_ADDRESS names, or a local one)."),
+                                 "group of --batch-runs (episode, seed) units on the Ray runtime RAY_ADDRESS names, "
+                                 "or a local one)."),
+    batch_runs: int = typer.Option(8, "--batch-runs",
+                                   help="Lockstep: groups of N consecutive (episode, seed) units run together, x "
+                                        "every condition, each step one batched call of each policy over the live "
+                                        "runs (the groups do not depend on --workers, so neither do the results). "
+                                        "1: every run alone, its policy at batch 1."),
 ):
     """Run every policy x guidance x scale x controller on the same episodes and seeds; write one report."""
     spec = EvalSimSpec(**{k: v for k, v in locals().items() if k != "out"})

@@ -65,6 +65,7 @@ class EvalSimSpec:
     rate: float = RATE_HZ
     plots: int = 3
     executor: str = "local"
+    batch_runs: int = 8
 
     def __post_init__(self) -> None:
         self.episodes = Path(self.episodes)
@@ -117,7 +118,7 @@ def check(spec: EvalSimSpec) -> list:
     """Every check of the options that needs no episode; returns the conditions of the grid."""
     from ..core.settings import BOUNDS
     from ..models.encoders.depth import NO_WEIGHTS
-    from .conditions import BUDGETS, DEPTH_SOURCES, MAX_POLICY_SAMPLES, SELECTIONS
+    from .conditions import BUDGETS, DEPTH_SOURCES, MAX_BATCH_RUNS, MAX_POLICY_SAMPLES, SELECTIONS
 
     s, g = spec, spec.guidances()
     if s.depth_source not in DEPTH_SOURCES:
@@ -140,6 +141,8 @@ def check(spec: EvalSimSpec) -> list:
         fail(f"--select must be one of {', '.join(SELECTIONS)}, got {s.select!r}")
     if not 1 <= s.policy_samples <= MAX_POLICY_SAMPLES:
         fail(f"--policy-samples must be 1..{MAX_POLICY_SAMPLES} (NoMaD draws 8), got {s.policy_samples}")
+    if not 1 <= s.batch_runs <= MAX_BATCH_RUNS:
+        fail(f"--batch-runs must be 1..{MAX_BATCH_RUNS} (1: every run alone at batch 1), got {s.batch_runs}")
     if s.seeds < 1 or (s.max_steps is not None and s.max_steps < 1) or s.workers < 1 or s.budget_factor <= 0:
         fail("--seeds, --max-steps and --workers must be at least 1, --budget-factor positive")
     if s.seeds > BOUNDS["seeds"][1] or s.workers > BOUNDS["workers"][1] or (s.limit is not None and s.limit < 1):
@@ -202,6 +205,7 @@ def loop_config(spec: EvalSimSpec):
         depth_source=spec.depth_source,
         context=spec.context,
         scene_dir=str(spec.scene_dir.resolve()) if spec.scene_dir is not None else None,
+        batch_runs=spec.batch_runs,
     )
 
 

@@ -30,6 +30,7 @@ SELECTIONS = ("first", "medoid", "mean")
 GUIDANCE = ("none", "metricnav", "navidiffusor", "metricnav-no-goal")
 DEPTH_SOURCES = ("model", "sim")
 BUDGETS = ("time", "steps")
+MAX_BATCH_RUNS = 64  # --batch-runs: a lockstep group holds this many (episode, seed) units' worlds at once
 MAX_POLICY_SAMPLES = 256  # --policy-samples: NoMaD draws 8, MetricNav 40; the medoid's distances grow as K^2
 
 
