@@ -78,10 +78,21 @@ def test_lockstep_runs_each_episode_as_it_runs_alone(bench):
 def test_sample_batch_keeps_each_runs_noise(nomad, monkeypatch):
     import torch
 
+    monkeypatch.setenv("METRICNET_TRACE", "0")  # eager: the same numbers as the traced U-Net, no tracing cost
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the closed loop's setting
+    try:
+        _check_sample_batch(nomad)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _check_sample_batch(nomad):
+    import torch
+
     from metricnet_data.models import load_policy
     from metricnet_data.models.io.handles import SampleRequest
 
-    monkeypatch.setenv("METRICNET_TRACE", "0")  # eager: the same numbers as the traced U-Net, no tracing cost
     h = load_policy(nomad)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(6)]
