@@ -30,6 +30,7 @@ SELECTIONS = ("first", "medoid", "mean")
 GUIDANCE = ("none", "metricnav", "navidiffusor", "metricnav-no-goal")
 DEPTH_SOURCES = ("model", "sim")
 BUDGETS = ("time", "steps")
+MAX_BATCH_RUNS = 64  # --batch-runs: a lockstep group holds this many (episode, seed) units' worlds at once
 MAX_POLICY_SAMPLES = 256  # --policy-samples: NoMaD draws 8, MetricNav 40; the medoid's distances grow as K^2
 
 
@@ -108,6 +109,9 @@ class LoopConfig:
     # where mesh scenes may be read from (``eval sim --scene-dir``): a benchmark episode names its scene file, and a
     # crafted one could name any file; None: procedural scenes only
     scene_dir: str | None = None
+    # lockstep: runs of groups of this many consecutive (episode, seed) units, x conditions, advance together, each
+    # step one batched policy call over the live runs (``runner``); 1: every run alone, its policy at batch 1
+    batch_runs: int = 1
 
     def to_dict(self) -> dict:
         return asdict(self)
