@@ -9,6 +9,10 @@ from torch import nn
 
 
 class EMA:
+    """The averaged copy of a model. ``update`` runs as a few fused multi-tensor ops (``torch._foreach_*``) over
+    every trained parameter at once: per element the same ``e * d + p * (1 - d)`` as one ``mul_``/``add_`` pair
+    per tensor, so the averaged weights are the same bytes, at a fraction of the per-tensor dispatch cost."""
+
     def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999, min_decay: float = 0.0):
         self.model = copy.deepcopy(model).eval()
         for p in self.model.parameters():
@@ -23,11 +27,20 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
+        avg, new, frozen, frozen_src = [], [], [], []
         for e, p in zip(self.model.parameters(), model.parameters()):
             if p.requires_grad:
-                e.mul_(d).add_(p.detach().to(e.dtype), alpha=1.0 - d)
+                avg.append(e)
+                new.append(p.detach() if p.dtype == e.dtype else p.detach().to(e.dtype))
             else:
-                e.copy_(p.detach())
-        for e, b in zip(self.model.buffers(), model.buffers()):
-            e.copy_(b)
+                frozen.append(e)
+                frozen_src.append(p.detach())
+        if avg:
+            torch._foreach_mul_(avg, d)
+            torch._foreach_add_(avg, new, alpha=1.0 - d)
+        if frozen:
+            torch._foreach_copy_(frozen, frozen_src)
+        bufs = list(self.model.buffers())
+        if bufs:
+            torch._foreach_copy_(bufs, [b.detach() for b in model.buffers()])
         self.steps += 1
