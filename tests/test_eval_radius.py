@@ -101,4 +101,4 @@ def test_an_episode_without_a_recorded_radius_runs_at_the_default():
 
     assert episode_robot_radius({}) == ROBOT_RADIUS_M
     assert episode_robot_radius({"episode": {"nav": {"margin_m": 0.0}}}) == ROBOT_RADIUS_M
-    assert episode_robot_radius({"nav": {"robot_radius_m": 0.2}}) == 0.2
+    assert episode_robot_radius({"episode": {"nav": {"robot_radius_m": 0.2}}}) == 0.2
