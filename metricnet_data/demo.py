@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .progress import console
 
-# Sizes chosen so the demo finishes in about 20 minutes on 2 cores (docs/results.md has the measured times; torch's
+# Sizes chosen so the demo finishes in 20-25 minutes on 2 cores (docs/results.md has the measured times; torch's
 # speed varies up to 2x between CPUs of one nominal type); `--scale` multiplies the data sizes. Synthetic data is
 # cheap (about 100 frames/s), so the models see many distinct scenes: generalisation to unseen scenes is what the
 # closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.
