@@ -95,5 +95,7 @@ def test_lite0_settings_that_do_not_fit_are_refused(tmp_path):
               datasets=(ToyPolicyDataset(4, 32), None), **QUIET)
     with pytest.raises(ValueError, match="model.encoder 'lite1'"):
         build_model("nomad", _cfg("nomad", {"encoder": "lite1"}))
+    both = _cfg("scalenet")  # a config that names the image encoder and cached features (a recipe file could)
+    both["model"]["features"] = dict(both["model"].get("features") or {}, encoder="lite0", input_size=[128, 96])
     with pytest.raises(ValueError, match="set one of them"):
-        build_model("scalenet", _cfg("scalenet", {"features": {"encoder": "lite0", "input_size": [128, 96]}}))
+        build_model("scalenet", both)

@@ -493,3 +493,13 @@ def episode_steps(
         budget=cfg.budget_key(),
         plan=_plan_key(cond, cfg),
     )
+
+
+def run_units(placed: list[tuple], conditions: list[Condition], cfg: LoopConfig, depth_model=None):
+    """Every condition on every (unit, episode, world, topomap) of ``placed``: one by one (``batch_runs`` 1) or
+    all of them in lockstep. Results by unit, then condition."""
+    if cfg.batch_runs <= 1 or len(placed) * len(conditions) == 1:
+        return [run_episode(ep, world, topomap, cond, cfg, u.seed, camera=world.camera, depth_model=depth_model)
+                for u, ep, world, topomap in placed for cond in conditions]
+    return run_lockstep([(ep, world, topomap, cond, cfg, u.seed, world.camera, None, None, depth_model)
+                         for u, ep, world, topomap in placed for cond in conditions])

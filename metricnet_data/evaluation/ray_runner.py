@@ -12,7 +12,7 @@ the code of the local runner, so ``results.csv`` is the same; results are sorted
 from __future__ import annotations
 
 from .conditions import ORACLES, Condition, EpisodeResult, LoopConfig
-from .runner import run_units
+from .closed_loop import run_units
 
 _WORLDS: dict = {}
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import run_episode, run_lockstep
+from .closed_loop import run_units
 from .conditions import Condition, EpisodeResult, LoopConfig
 
 
@@ -66,16 +66,6 @@ def needs_depth_model(conditions: list[Condition], cfg: LoopConfig) -> bool:
     return any(c.guidance != "none" and (c.depth or cfg.depth_source) == "model" for c in conditions)
 
 
-def run_units(placed: list[tuple], conditions: list[Condition], cfg: LoopConfig, depth_model=None):
-    """Every condition on every (unit, episode, world, topomap) of ``placed``: one by one (``batch_runs`` 1) or
-    all of them in lockstep. Results by unit, then condition."""
-    if cfg.batch_runs <= 1 or len(placed) * len(conditions) == 1:
-        return [run_episode(ep, world, topomap, cond, cfg, u.seed, camera=world.camera, depth_model=depth_model)
-                for u, ep, world, topomap in placed for cond in conditions]
-    return run_lockstep([(ep, world, topomap, cond, cfg, u.seed, world.camera, None, None, depth_model)
-                         for u, ep, world, topomap in placed for cond in conditions])
-
-
 def run_group(group: list[Unit], conditions: list[Condition], cfg: LoopConfig, render_size, depth_weights=None):
     """Every condition on a group of (episode, seed) units, each episode's world built once in this process."""
     import torch
@@ -119,8 +109,9 @@ def run_benchmark(
 ) -> list[EpisodeResult]:
     """Every condition on every (episode, seed); sorted by (condition order, episode, seed).
 
-    ``cfg.batch_runs`` > 1 runs groups of that many consecutive units in lockstep (see the module's text); a unit
-    that raises fails its whole group.
+    ``cfg.batch_runs`` > 1 runs groups of that many consecutive units in lockstep (see the module's text); when a
+    unit of a group raises, each unit of that group is run again on its own, so the failure is named by its unit
+    and the others complete (deterministically: which groups are split depends only on which units fail).
 
     ``executor``: local (this process, or ``workers`` processes) or ray (``evaluation/ray_runner.py``).
     ``failed``: a list to collect the units that raise ({episode_id, seed, reason}: a scene that cannot be rebuilt,
@@ -128,30 +119,39 @@ def run_benchmark(
     from ..executor import WorkerLost, reason, run_tasks
 
     units = [Unit(str(root), e, int(s)) for e in episode_ids for s in seeds]
-    batches = groups(units, cfg.batch_runs)
-    if executor == "ray":
-        from .ray_runner import ray_tasks
 
-        fn, tasks, args = ray_tasks(root, batches, conditions, cfg, render_size, depth_weights)
-    else:
-        fn, tasks, args = run_group, batches, (conditions, cfg, render_size, depth_weights)
+    def tasks_of(batches):
+        if executor == "ray":
+            from .ray_runner import ray_tasks
+
+            return ray_tasks(root, batches, conditions, cfg, render_size, depth_weights)
+        return run_group, batches, (conditions, cfg, render_size, depth_weights)
+
     results: list[EpisodeResult] = []
     bad: list[dict] = []
-    for o in run_tasks(fn, tasks, args, executor=executor, workers=workers, initializer=init_worker):
-        group = o.task[0] if isinstance(o.task, tuple) else o.task
-        if isinstance(o.error, WorkerLost):
-            raise ValueError("a worker process of the benchmark was killed (out of memory, or kill -9); the runs "
-                             "it held are lost: rerun with fewer --workers") from None
-        if o.error is not None:
-            if failed is None:
-                raise o.error
-            why = reason(o.error) if executor == "ray" else \
-                f"{type(o.error).__name__}: {' '.join(str(o.error).split())[:600]}"
-            bad.extend({"episode_id": u.episode_id, "seed": u.seed, "reason": why} for u in group)
-        else:
-            results.extend(o.result)
-        if progress:
-            progress(len(group))
+    batches = groups(units, cfg.batch_runs)
+    while batches:
+        retry: list[list[Unit]] = []
+        fn, tasks, args = tasks_of(batches)
+        for o in run_tasks(fn, tasks, args, executor=executor, workers=workers, initializer=init_worker):
+            group = o.task[0] if isinstance(o.task, tuple) else o.task
+            if isinstance(o.error, WorkerLost):
+                raise ValueError("a worker process of the benchmark was killed (out of memory, or kill -9); the "
+                                 "runs it held are lost: rerun with fewer --workers") from None
+            if o.error is not None and len(group) > 1:
+                retry.extend([u] for u in group)  # a group with a failing unit: each of its units again, alone
+                continue
+            if o.error is not None:
+                if failed is None:
+                    raise o.error
+                why = reason(o.error) if executor == "ray" else \
+                    f"{type(o.error).__name__}: {' '.join(str(o.error).split())[:600]}"
+                bad.extend({"episode_id": u.episode_id, "seed": u.seed, "reason": why} for u in group)
+            else:
+                results.extend(o.result)
+            if progress:
+                progress(len(group))
+        batches = sorted(retry, key=lambda g: units.index(g[0]))
     order = {c: i for i, c in enumerate(conditions)}
     results.sort(key=lambda r: (order[r.condition], r.episode_id, r.seed))
     if failed is not None:

@@ -263,7 +263,7 @@ def distance_head(E: int) -> nn.Module:
     return nn.Sequential(nn.Linear(E, E // 4), nn.ReLU(), nn.Linear(E // 4, E // 16), nn.ReLU(), nn.Linear(E // 16, 1))
 
 
-def _spans(counts: list[int]) -> list[tuple[int, int]]:
+def sample_spans(counts: list[int]) -> list[tuple[int, int]]:
     """(start, end) rows of each run in a batch of runs x samples."""
     out, a = [], 0
     for k in counts:
@@ -451,7 +451,7 @@ class NoMaD(nn.Module):
         sched = self.scheduler
         sched.set_timesteps(self.cfg.num_steps)
         dev = ctx.device
-        spans = _spans(counts)
+        spans = sample_spans(counts)
         total = spans[-1][1]
         cond = torch.cat([ctx[r:r + 1].expand(k, -1) for r, k in enumerate(counts)])
         x = torch.cat([torch.randn((k, self.cfg.horizon, 2), generator=g, device="cpu")
