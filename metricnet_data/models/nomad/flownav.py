@@ -31,7 +31,7 @@ from torch import nn
 
 from ...core.normalization import NOMAD_DELTA_MAX, NOMAD_DELTA_MIN
 from ..encoders.backbones import build_dinov2, dinov2_patch_tokens, set_frozen
-from .model import Guidance, NoMaD, sample_spans
+from .model import Guidance, NoMaD, batch_start
 
 
 class FlowNav(NoMaD):
@@ -138,11 +138,7 @@ class FlowNav(NoMaD):
         count, initial noise (``generators[r]``) and guidance. Returns R tensors (counts[r], H, 2)."""
         n = self.cfg.num_steps
         dev = ctx.device
-        spans = sample_spans(counts)
-        total = spans[-1][1]
-        cond = torch.cat([ctx[r:r + 1].expand(k, -1) for r, k in enumerate(counts)])
-        x = torch.cat([torch.randn((k, self.cfg.horizon, 2), generator=g, device="cpu")
-                       for k, g in zip(counts, generators)]).to(dev)
+        spans, total, cond, x = batch_start(ctx, counts, generators, self.cfg.horizon)
         dt = 1.0 / n
         net = self._denoiser()
         for i in range(n):

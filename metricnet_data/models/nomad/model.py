@@ -263,6 +263,17 @@ def distance_head(E: int) -> nn.Module:
     return nn.Sequential(nn.Linear(E, E // 4), nn.ReLU(), nn.Linear(E // 4, E // 16), nn.ReLU(), nn.Linear(E // 16, 1))
 
 
+def batch_start(ctx: torch.Tensor, counts: list[int], generators: list, horizon: int):
+    """The start of a batched sampling over R runs: each run's row span, the total rows, each row's context
+    (run r's context repeated counts[r] times) and the initial noise, drawn per run from its own generator on the
+    CPU (so a run's noise does not depend on the batch) and moved to the context's device."""
+    spans = sample_spans(counts)
+    cond = torch.cat([ctx[r:r + 1].expand(k, -1) for r, k in enumerate(counts)])
+    x = torch.cat([torch.randn((k, horizon, 2), generator=g, device="cpu")
+                   for k, g in zip(counts, generators)]).to(ctx.device)
+    return spans, spans[-1][1], cond, x
+
+
 def sample_spans(counts: list[int]) -> list[tuple[int, int]]:
     """(start, end) rows of each run in a batch of runs x samples."""
     out, a = [], 0
@@ -451,11 +462,7 @@ class NoMaD(nn.Module):
         sched = self.scheduler
         sched.set_timesteps(self.cfg.num_steps)
         dev = ctx.device
-        spans = sample_spans(counts)
-        total = spans[-1][1]
-        cond = torch.cat([ctx[r:r + 1].expand(k, -1) for r, k in enumerate(counts)])
-        x = torch.cat([torch.randn((k, self.cfg.horizon, 2), generator=g, device="cpu")
-                       for k, g in zip(counts, generators)]).to(dev)
+        spans, total, cond, x = batch_start(ctx, counts, generators, self.cfg.horizon)
         n = len(sched.timesteps)
         net = self._denoiser()
         for i, t in enumerate(sched.timesteps):
