@@ -9,6 +9,10 @@ DEMO_OUT ?= demo-out
 # ordinary Linux box PyPI's torch is a multi-GB CUDA build: `make demo TORCH_INDEX=https://download.pytorch.org/whl/cpu`
 TORCH_INDEX ?=
 
+# one pytest-xdist worker per core; each test file runs whole on one worker, so a module's shared fixture is built
+# once (`make test PYTEST_PARALLEL=` runs in one process)
+PYTEST_PARALLEL ?= -n auto --dist loadfile
+
 .PHONY: demo test test-slow test-all env clean-demo reference-renderer
 # --no-compile: pip skips byte-compiling the tens of thousands of .py files of torch, transformers, ray and the
 # rest at install time; Python compiles each module on its first import instead (and caches it)
@@ -34,13 +38,13 @@ reference-renderer: env
 	  ($(BIN)/pip install -q pyrender && $(BIN)/pip install -q pyopengl==3.1.7) >/dev/null 2>&1 || echo "pyrender not installed: reference-renderer tests will skip"
 
 test: env reference-renderer
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest $(PYTEST_PARALLEL) -m "not slow"
 
 test-slow: env reference-renderer
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m pytest $(PYTEST_PARALLEL) -m slow
 
 test-all: env reference-renderer
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(PYTEST_PARALLEL)
 
 clean-demo:
 	rm -rf $(DEMO_OUT)
