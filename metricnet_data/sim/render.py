@@ -1,9 +1,10 @@
 """CPU ray-casting renderer (Embree, as shipped with embreex): one ray per pixel, exact for every camera model.
 
 ``Renderer(scene).render_batch(poses, camera)`` renders many robot poses in one call; rays of several frames go to
-Embree together, and frames are spread over threads (Embree releases the GIL). Rays are cast 16 at a time
-through Embree's packet traversal (``embree_packet.py``, a compiled loop) where it loads, else one at a time
-through embreex's ``run``: the same hits either way (``ray_kernel`` selects). Colours are the scene's face
+Embree together, and frames are spread over threads (Embree releases the GIL). Rays are cast 16 at a time,
+each packet a 4 x 4 block of pixels (``tile_order``), through Embree's packet traversal (``embree_packet.py``, a
+compiled loop) where it loads, else one at a time through embreex's ``run``: the same hits either way
+(``ray_kernel`` selects). Colours are the scene's face
 colours lit by two fixed directional lights plus ambient (precomputed per face, so shading is one table lookup).
 Depth is *range* along each ray in metres (see ``camera.py``); 0 where there is no measurement.
 
@@ -34,7 +35,19 @@ from .texture import TextureSampler, compiled_kernel, footprint_log2, pixel_angl
 
 BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
+_TILE = 4  # pixels a side of the block of rays cast as one 16-ray packet
 _AA_THRESHOLD = 48  # difference of R+G+B (0..765) between neighbours that marks a visible edge
+
+
+def tile_order(valid: np.ndarray, tile: int = _TILE) -> np.ndarray:
+    """Flat indices of the True pixels of the (H, W) mask ``valid``, ordered tile by tile (``tile`` x ``tile``
+    blocks in row-major order, row-major within a block). A packet of 16 consecutive rays then spans a 4 x 4
+    block of nearby directions instead of a 16 x 1 strip of a row, so its rays traverse the same BVH nodes;
+    which hit each ray finds does not depend on the order."""
+    h, w = valid.shape
+    yy, xx = np.nonzero(valid)
+    order = np.lexsort((xx % tile, yy % tile, xx // tile, yy // tile))
+    return (yy[order] * w + xx[order]).astype(np.int64)
 
 
 def shade_faces(scene: Scene, ambient: float = 0.38) -> np.ndarray:
@@ -123,14 +136,15 @@ class Renderer:
 
     # ------------------------------------------------------------------ rays
     def _camera_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """(P, 3) float32 robot-frame directions of the valid pixels and their flat pixel indices."""
+        """(P, 3) float32 robot-frame directions of the valid pixels and their flat pixel indices, in tile order
+        (``tile_order``: each run of 16 rays, one packet, covers a 4 x 4 block of pixels)."""
         import json
 
         key = json.dumps(camera.to_dict(), sort_keys=True)
         hit = self._ray_cache.get(key)
         if hit is None:
             d, valid = camera.rays()
-            idx = np.flatnonzero(valid.ravel())
+            idx = tile_order(valid)
             dr = (d.reshape(-1, 3)[idx] @ camera.robot_from_camera().T).astype(np.float32)
             hit = (dr, idx)
             if len(self._ray_cache) > 32:
@@ -262,7 +276,8 @@ class Renderer:
         res = self._intersect(org.astype(np.float32), d_all.reshape(-1, 3), per_origin=P)
         prim = np.asarray(res["primID"]).reshape(k, P)
         tfar = np.asarray(res["tfar"], dtype=np.float32).reshape(k, P)
-        if P == rgb.shape[1]:
+        identity = P == rgb.shape[1] and bool(idx[-1] == P - 1) and bool((np.diff(idx) == 1).all())
+        if identity:
             pf = prim
             depth[f0:f1] = tfar
         else:  # scatter the 4-byte face ids once, then gather colours for whole frames (cheaper than RGB scatter)
@@ -273,7 +288,7 @@ class Renderer:
             for j in range(k):
                 np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
         else:
-            full = P == rgb.shape[1]
+            full = identity
             if not full:
                 rgb[f0:f1] = BACKGROUND
             self._shade_rays(res, d_all.reshape(-1, 3), self._tiled_pixel_angles(camera, idx, k),

@@ -196,6 +196,24 @@ def _real_floors(where, up: str, grids: list, renderer) -> list:
     return kept
 
 
+def preload_renderer() -> None:
+    """Import the rendering and planning stack and load its compiled kernels (packet ray casting, texture
+    shading) in this process: worker processes forked from it start with them loaded, instead of each one
+    importing the modules and loading the kernels from numba's cache again (or, on a fresh install, each
+    compiling them)."""
+    import cv2  # noqa: F401  (JPEG encoding)
+    from scipy import ndimage  # noqa: F401
+    from scipy.spatial import cKDTree  # noqa: F401
+    from skimage.graph import MCP_Geometric  # noqa: F401
+
+    from . import navgrid, render, scenes  # noqa: F401
+    from .embree_packet import available
+    from .texture import compiled_kernel
+
+    available()
+    compiled_kernel()
+
+
 def read_scene(source, cfg: dict):
     """The ``read_fn`` for ``build_dataset``: every trajectory of one scene (a Source)."""
     if cfg.get("backend", "embree") == "habitat":
@@ -327,6 +345,8 @@ def synthesize(out: str | Path, *, scenes: str = "procedural", scene_dir: str | 
     threads = render.pop("threads", None) or max(1, (os.cpu_count() or 1) // max(1, min(workers, len(sources))))
     cfg["render"] = render
     cfg.setdefault("execution", {})["render_threads"] = int(threads)
+    if backend == "embree" and executor == "local" and workers > 1 and len(sources) > 1:
+        preload_renderer()
     previous = os.environ.get("METRICNET_RENDER_THREADS")
     os.environ["METRICNET_RENDER_THREADS"] = str(int(threads))  # read by read_scene in (forked) workers
     try:
