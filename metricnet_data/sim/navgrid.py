@@ -143,6 +143,7 @@ class NavGrid:
     occupied: np.ndarray | None = None  # (nx, ny) bool: cells holding an obstacle (clearance 0 inside)
     cfg: dict = field(default_factory=dict)
     _tree: object = None
+    _buckets: object = None
 
     # ------------------------------------------------------------------ queries
     @property
@@ -167,10 +168,26 @@ class NavGrid:
             self._tree = cKDTree(pts)
         return self._tree
 
+    def nearest_obstacle(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) distance (m) from each point of ``xy`` (N, 2) to the nearest obstacle point: the compiled bucket
+        search of ``clearance_kernel`` where it loads, else the k-d tree (the same numbers)."""
+        if self._buckets is None:
+            self._buckets = False
+            try:
+                from . import clearance_kernel
+            except ImportError:  # no numba: the k-d tree
+                clearance_kernel = None
+            if clearance_kernel is not None and clearance_kernel.available():
+                pts = self.obstacle_points if len(self.obstacle_points) else np.array([[1e9, 1e9]])
+                self._buckets = clearance_kernel.Buckets(pts, self.origin, self.cell)
+        if self._buckets is False:
+            return self.tree().query(np.asarray(xy, dtype=np.float64).reshape(-1, 2))[0]
+        return self._buckets.distances(xy)
+
     def clearance(self, x, y) -> np.ndarray | float:
         """Distance (m) from (x, y) to the nearest obstacle of this floor; 0 off the floor or inside an obstacle."""
         xy = np.stack(np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float)), -1)
-        d, _ = self.tree().query(xy.reshape(-1, 2))
+        d = self.nearest_obstacle(xy.reshape(-1, 2))
         ij = self.to_cell(xy.reshape(-1, 2))
         inside = self._inside(ij)
         on_floor = np.zeros(len(ij), bool)
@@ -410,7 +427,7 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
         clear = np.zeros((nx, ny))
         if cand.any():
             cx_, cy_ = np.nonzero(cand)
-            d, _ = g.tree().query(np.stack([origin[0] + cx_ * res, origin[1] + cy_ * res], 1))
+            d = g.nearest_obstacle(np.stack([origin[0] + cx_ * res, origin[1] + cy_ * res], 1))
             clear[cx_, cy_] = d
         g.cell_clearance = clear
         g.free = cand & (clear > c["robot_radius_m"] + c["margin_m"])

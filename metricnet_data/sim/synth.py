@@ -198,7 +198,7 @@ def _real_floors(where, up: str, grids: list, renderer) -> list:
 
 def preload_renderer() -> None:
     """Import the rendering and planning stack and load its compiled kernels (packet ray casting, texture
-    shading) in this process: worker processes forked from it start with them loaded, instead of each one
+    shading, obstacle distances) in this process: worker processes forked from it start with them loaded, instead of each one
     importing the modules and loading the kernels from numba's cache again (or, on a fresh install, each
     compiling them)."""
     import cv2  # noqa: F401  (JPEG encoding)
@@ -212,6 +212,11 @@ def preload_renderer() -> None:
 
     available()
     compiled_kernel()
+    try:
+        from .clearance_kernel import available as clearance_available
+    except ImportError:  # no numba: grids use the k-d tree
+        return
+    clearance_available()
 
 
 def read_scene(source, cfg: dict):

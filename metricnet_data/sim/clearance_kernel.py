@@ -1,0 +1,142 @@
+"""Exact nearest-obstacle distances on a navigation grid: a compiled (numba) search over points bucketed by cell.
+
+A ``NavGrid``'s clearance is the Euclidean distance from a point to the nearest of its obstacle points (mesh
+cross-sections sampled every centimetre, plus floor-edge cells): hundreds of thousands of points, queried at every
+candidate cell of the grid. ``Buckets`` sorts the points by the grid cell they fall in (CSR offsets over a box of
+cells that holds every point); ``distances`` searches square rings of cells around each query, nearest ring first,
+and stops once a ring's cells cannot hold a point nearer than the best found. The distance of a point pair is
+computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
+root of the smallest sum), so the results are the same numbers, bit for bit, as a k-d tree query of the same points.
+
+Queries more than a cell outside the box of buckets, and every query where numba is unavailable (``available()``
+says whether the compiled search loads), are answered by a ``cKDTree`` of the same points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+
+def _jit(fn):
+    try:
+        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
+    except RuntimeError:  # no writable cache location: compile in memory
+        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
+
+
+@_jit
+def _search(qx, qy, px, py, start, first, ox, oy, cell, nx, ny, out):
+    """out[k] = distance from (qx[k], qy[k]) to the nearest point (px, py); points of bucket (i, j) (cell centre
+    (ox + i * cell, oy + j * cell)) are px[start[i * ny + j] : start[i * ny + j + 1]]; first[i * ny + j] is the
+    chessboard distance from bucket (i, j) to the nearest non-empty one. Queries are finite
+    (``Buckets.distances`` checks); a non-finite one would get NaN."""
+    for k in range(qx.shape[0]):
+        x = qx[k]
+        y = qy[k]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            out[k] = np.nan
+            continue
+        ci = int(math.floor((x - ox) / cell + 0.5))
+        cj = int(math.floor((y - oy) / cell + 0.5))
+        # ring r (the cells r steps away in x or y) first meets the box at r0 and leaves it after ``far``; inside
+        # the box, the rings before the nearest non-empty bucket (``first``) are skipped
+        r = max(max(0, max(-ci, ci - (nx - 1))), max(-cj, cj - (ny - 1)))
+        if r == 0:
+            r = first[ci * ny + cj]
+        far = max(max(ci, nx - 1 - ci), max(cj, ny - 1 - cj))
+        best = np.inf
+        while r <= far:
+            # the query and every point lie within half a cell of their buckets' centres, so the points of ring r
+            # are at least r - 1 cells away along x or y (less a rounding margin)
+            lim = (r - 1.000001) * cell
+            if lim > 0 and lim * lim > best:
+                break
+            for i in range(max(ci - r, 0), min(ci + r, nx - 1) + 1):
+                if i == ci - r or i == ci + r:  # a whole row of the ring
+                    j0, j1, step = max(cj - r, 0), min(cj + r, ny - 1), 1
+                else:  # its two ends
+                    j0, j1, step = cj - r, cj + r, max(2 * r, 1)
+                j = j0
+                while j <= j1:
+                    if 0 <= j < ny:
+                        b = i * ny + j
+                        for m in range(start[b], start[b + 1]):
+                            dx = x - px[m]
+                            dy = y - py[m]
+                            d2 = dx * dx + dy * dy
+                            if d2 < best:
+                                best = d2
+                    j += step
+            r += 1
+        out[k] = math.sqrt(best)
+
+
+class Buckets:
+    """Obstacle points (K, 2) sorted into grid cells of size ``cell`` centred on ``origin + (i, j) * cell``."""
+
+    def __init__(self, points: np.ndarray, origin: np.ndarray, cell: float):
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        self.cell = float(cell)
+        self._tree = None
+        self.empty = len(pts) == 0
+        if self.empty:
+            pts = np.array([[1e9, 1e9]])
+        ij = np.floor((pts - np.asarray(origin, dtype=np.float64)) / self.cell + 0.5).astype(np.int64)
+        lo = ij.min(axis=0)
+        self.nx, self.ny = (ij.max(axis=0) - lo + 1).tolist()
+        self.ox = float(origin[0] + lo[0] * self.cell)
+        self.oy = float(origin[1] + lo[1] * self.cell)
+        key = (ij[:, 0] - lo[0]) * self.ny + (ij[:, 1] - lo[1])
+        order = np.argsort(key, kind="stable")
+        self.px = np.ascontiguousarray(pts[order, 0])
+        self.py = np.ascontiguousarray(pts[order, 1])
+        self.start = np.searchsorted(key[order], np.arange(self.nx * self.ny + 1)).astype(np.int64)
+        empty = (np.diff(self.start) == 0).reshape(self.nx, self.ny)
+        self.first = ndimage.distance_transform_cdt(empty, metric="chessboard").astype(np.int64).reshape(-1)
+
+    def distances(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) distance from each of the points ``xy`` (N, 2) to the nearest obstacle point."""
+        q = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(q).all():  # as a k-d tree query refuses them
+            raise ValueError("'x' must be finite, check for nan or inf values")
+        out = np.empty(len(q), np.float64)
+        # queries more than a cell outside the box of buckets would scan rings of empty cells: a k-d tree
+        # answers those (the same distances)
+        lo = np.array([self.ox, self.oy]) - self.cell
+        hi = np.array([self.ox + self.nx * self.cell, self.oy + self.ny * self.cell])
+        outside = ((q < lo) | (q > hi)).any(axis=1)
+        if outside.any():
+            if self._tree is None:
+                from scipy.spatial import cKDTree
+
+                self._tree = cKDTree(np.c_[self.px, self.py])
+            out[outside] = self._tree.query(q[outside])[0]
+            q = q[~outside]
+        if len(q):
+            inside = out if not outside.any() else np.empty(len(q), np.float64)
+            _search(np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]), self.px, self.py, self.start,
+                    self.first, self.ox, self.oy, self.cell, self.nx, self.ny, inside)
+            if outside.any():
+                out[~outside] = inside
+        return out
+
+
+_OK: list = []
+
+
+def available() -> bool:
+    """True where the compiled search loads (compiled once, then from numba's cache)."""
+    if not _OK:
+        try:
+            Buckets(np.zeros((1, 2)), np.zeros(2), 1.0).distances(np.zeros((1, 2)))
+            _OK.append(True)
+        except Exception:  # a broken numba / LLVM install: the k-d tree answers instead
+            _OK.append(False)
+    return _OK[0]
+
+
+__all__ = ["Buckets", "available"]
