@@ -15,13 +15,17 @@ Ray casting: frames/s with rays cast 16 at a time (Embree's packet traversal, ``
 one ray at a time (embreex's ``run``), the same frames, on the untextured (rooms-v1) and the textured (rooms-v2)
 scene of seed 3, and the share of one thread's CPU time spent in the cast.
 
+Ray order: cast-only frames/s with each 16-ray packet a 4 x 4 block of pixels (what the renderer casts) against a
+16 x 1 strip of a row. Obstacle distances: the clearance of every candidate cell of a navigation grid by the
+compiled bucket search against a scipy k-d tree, and whether they agree bit for bit. ``--kernels-only``: these two.
+
 Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled cameras, JPEG, depth, HDF5 shards,
 segments, manifest) of a few trajectories in one scene, as trajectories/minute and frames/s, and its ratio to
 bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores), wall-clock
 and per CPU-second. ``--pipeline-only``: that comparison alone.
 
     python benchmarks/synth.py [--frames 200] [--trajectories 20] [--size 224] [--workdir DIR]
-                               [--textured-only] [--large] [--pipeline-only]
+                               [--textured-only] [--large] [--pipeline-only] [--kernels-only]
 
 It prints numbers; it asserts nothing.
 """
@@ -293,6 +297,69 @@ def ray_kernels(scene, grid, frames: int, cores: int, size: int = 224):
                       f"{w1 / w0:6.2f} {c1 / c0:7.2f} {share}")
 
 
+def ray_order(scene, grid, frames: int, size: int, repeat: int = 5) -> None:
+    """Cast-only frames/s (one thread) with each 16-ray packet a 4 x 4 block of pixels (``render.tile_order``,
+    what the renderer casts) against a 16 x 1 strip of a row, the same rays, interleaved, best of ``repeat``."""
+    from metricnet_data.sim.camera import sample_camera
+    from metricnet_data.sim.render import Renderer, tile_order
+
+    r = Renderer(scene, threads=1)
+    cam = sample_camera(np.random.default_rng(0), None, size, size)
+    d, valid = cam.rays()
+    rot = cam.robot_from_camera().T
+    orders = {"4x4 blocks": tile_order(valid), "row strips": np.flatnonzero(valid.ravel())}
+    poses = _poses(grid, frames, seed=2)
+    org = (np.c_[poses[:, :2], np.full(len(poses), cam.height_m)] - r.origin).astype(np.float32)
+    best = {k: np.inf for k in orders}
+    per = 5
+    for _ in range(repeat):
+        for name, idx in orders.items():
+            dirs = np.tile((d.reshape(-1, 3)[idx] @ rot).astype(np.float32), (per, 1))
+            c0 = time.process_time()
+            for j in range(0, len(org), per):
+                r._intersect(org[j:j + per], dirs[:len(org[j:j + per]) * len(idx)], per_origin=len(idx))
+            best[name] = min(best[name], time.process_time() - c0)
+    r.close()
+    a, b = best["4x4 blocks"], best["row strips"]
+    print(f"\nray order, {size}x{size} sampled double-sphere camera, {scene.name or 'scene'}, cast only, one thread: "
+          f"4x4 blocks {len(poses) / a:.0f} frames per CPU-s, row strips {len(poses) / b:.0f}; ratio {b / a:.2f}")
+
+
+def obstacle_distances(seeds, repeat: int = 3) -> None:
+    """Clearance of every candidate cell of a navigation grid (what ``build_navgrids`` computes): the compiled
+    bucket search (``sim/clearance_kernel.py``) against a scipy k-d tree of the same points (built and queried),
+    interleaved, best of ``repeat``; the results are compared bit for bit."""
+    from scipy.spatial import cKDTree
+
+    from metricnet_data.sim.clearance_kernel import Buckets, available
+    from metricnet_data.sim.navgrid import build_navgrids
+    from metricnet_data.sim.procedural import generate_scene
+
+    if not available():
+        print("\nobstacle distances: the compiled search is unavailable (numba)")
+        return
+    tb = tk = 0.0
+    same = True
+    cells = 0
+    for seed in seeds:
+        g = build_navgrids(generate_scene(seed))[0]
+        cx, cy = np.nonzero(~g.occupied)
+        q = np.stack([g.origin[0] + cx * g.cell, g.origin[1] + cy * g.cell], 1)
+        cells += len(q)
+        bb = bk = np.inf
+        for _ in range(repeat):
+            c0 = time.process_time()
+            d1 = Buckets(g.obstacle_points, g.origin, g.cell).distances(q)
+            bb = min(bb, time.process_time() - c0)
+            c0 = time.process_time()
+            d2 = cKDTree(g.obstacle_points).query(q)[0]
+            bk = min(bk, time.process_time() - c0)
+        same &= bool(np.array_equal(d1, d2))
+        tb, tk = tb + bb, tk + bk
+    print(f"\nobstacle distances of {cells} grid cells in {len(seeds)} procedural scenes: bucket search {tb:.2f} CPU-s, "
+          f"k-d tree {tk:.2f} CPU-s, ratio {tk / tb:.2f}; identical: {same}")
+
+
 def sampled_camera_render(scene, grid, size, frames, cores):
     """Bare rendering with the pipeline's settings: sampled double-sphere cameras, anti-aliasing on."""
     from metricnet_data.sim.camera import sample_camera
@@ -356,6 +423,8 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true")
     ap.add_argument("--textured-only", action="store_true", help="only the textured-vs-untextured table")
     ap.add_argument("--large", action="store_true", help="also the peak memory of a 1.3 M-triangle textured scene")
+    ap.add_argument("--kernels-only", action="store_true",
+                    help="only the ray-order and obstacle-distance comparisons")
     ap.add_argument("--pipeline-only", action="store_true",
                     help="only the pipeline and bare rendering with the pipeline's settings")
     args = ap.parse_args()
@@ -372,6 +441,16 @@ def main() -> None:
             if args.large:
                 large_scene(args.frames, cores, work)
             return
+        if args.kernels_only:
+            from metricnet_data.sim.navgrid import build_navgrids
+            from metricnet_data.sim.procedural import generate_scene
+
+            scene = generate_scene(3)
+            grid = build_navgrids(scene)[0]
+            for size in (224, 128):
+                ray_order(scene, grid, args.frames // 2, size)
+            obstacle_distances((3, 4, 5))
+            return
         if args.pipeline_only:
             from metricnet_data.sim.navgrid import build_navgrids
             from metricnet_data.sim.procedural import generate_scene
@@ -384,6 +463,9 @@ def main() -> None:
         flat = generate_scene_v1(3)
         ray_kernels(flat, build_navgrids_first(flat), args.frames, cores)
         ray_kernels(scene, grid, args.frames, cores)
+        for size in (224, 128):
+            ray_order(scene, grid, args.frames // 2, size)
+        obstacle_distances((3, 4, 5))
         kernel_startup()
         textured_render(scene, grid, args.frames, cores)
         if args.large:
