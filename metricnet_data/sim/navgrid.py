@@ -9,7 +9,9 @@ How a grid is built (one per floor level):
    furniture sides), rasterised.
 3. ``clearance(x, y)``: the distance from (x, y) to the nearest obstacle: the cross-section segments (sampled every
    centimetre, so exact to ~5 mm) and the boundary of the cells without floor or with a column obstacle. A cell is
-   navigable for the robot centre when its clearance exceeds ``robot_radius_m + margin_m``.
+   navigable for the robot centre when its clearance exceeds ``robot_radius_m + margin_m``. The distances come
+   from a compiled search of the points bucketed by cell (``clearance_kernel.py``), the same numbers as a k-d
+   tree's, which answers instead where numba is missing.
 4. Connected components (8-connected) of navigable cells; start/goal pairs are drawn inside one component at
    least ``min_geodesic_m`` apart (geodesic distance on the grid). Paths are minimum-cost paths over the navigable
    cells, smoothed over ``smoothing_m`` (0: not smoothed), resampled every ``spacing`` metres, and checked: every
