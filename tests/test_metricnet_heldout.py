@@ -111,7 +111,8 @@ def test_eval_scalenet_scores_a_dataset_with_turning_and_straight_figures(traine
     assert json.loads((tmp_path / "two" / "metrics.json").read_text())["samples"] == fig["samples"]
     shutil.rmtree(copy / "features")
     res = CliRunner().invoke(app, ["eval", "scalenet", str(run), "--data", str(copy), "--out", str(tmp_path / "nc")])
-    assert res.exit_code != 0 and f"metricnet-data features {copy}" in res.output, res.output
+    # the console wraps long lines (the folder's path may be long): compare the words
+    assert res.exit_code != 0 and f"metricnet-data features {copy}" in " ".join(res.output.split()), res.output
     assert not (copy / "features").exists()
 
 
