@@ -10,6 +10,10 @@ executor re-optimises a graph on its early runs). Otherwise that signature stays
 autograd is on, the module is training, an input is not a tensor, or tracing fails (torch has deprecated
 ``torch.jit.trace``: when a release drops it, these paths run eager, only slower). ``METRICNET_TRACE=0`` turns it
 off everywhere.
+
+``dynamic_batch=True`` keys the traces by the inputs' shapes without their first axis: one trace serves every
+batch size (the closed loop's row count changes whenever a run ends), and each new full shape is checked bit for
+bit against eager on its first call before the trace is used for it (a failed check: that shape runs eager).
 """
 
 from __future__ import annotations
@@ -30,23 +34,49 @@ class TracedPerSignature:
 
     CHECK_CALLS = 3
     MAX_SIGNATURES = 8
+    MAX_SHAPES = 256  # dynamic_batch: full shapes checked per trace (then the record restarts)
 
-    def __init__(self, module: nn.Module):
+    def __init__(self, module: nn.Module, dynamic_batch: bool = False):
         self.module = module
+        self.dynamic_batch = bool(dynamic_batch)
         self._traced: dict = {}
+        self._shapes: dict = {}  # dynamic_batch: key -> {full shapes: whether the trace matched eager there}
 
     def __call__(self, *args):
         m = self.module
         if (torch.is_grad_enabled() or m.training or not tracing_enabled()
                 or not all(isinstance(a, torch.Tensor) for a in args)):
             return m(*args)
-        key = tuple((tuple(a.shape), a.dtype, a.device) for a in args)
+        dims = (lambda a: tuple(a.shape)[1:]) if self.dynamic_batch else (lambda a: tuple(a.shape))
+        key = tuple((dims(a), a.ndim, a.dtype, a.device) for a in args)
         fn = self._traced.get(key)
         if fn is None:
             if len(self._traced) >= self.MAX_SIGNATURES:
                 self._traced.clear()
+                self._shapes.clear()
             fn = self._traced[key] = self._trace(args)
-        return fn(*args) if fn is not False else m(*args)
+            if fn is not False and self.dynamic_batch:
+                self._shapes[key] = {tuple(tuple(a.shape) for a in args): True}
+        if fn is False:
+            return m(*args)
+        if self.dynamic_batch:
+            seen = self._shapes.setdefault(key, {})
+            full = tuple(tuple(a.shape) for a in args)
+            ok = seen.get(full)
+            if ok is None:  # a new batch size: the trace must give eager's bits there too
+                if len(seen) >= self.MAX_SHAPES:
+                    seen.clear()
+                ref = m(*args)
+                try:
+                    out = fn(*args)
+                    ok = bool(torch.equal(out, ref))
+                except Exception:  # noqa: BLE001 - the trace does not run at this shape: eager
+                    ok = False
+                seen[full] = ok
+                return ref
+            if not ok:
+                return m(*args)
+        return fn(*args)
 
     def _trace(self, args):
         import warnings

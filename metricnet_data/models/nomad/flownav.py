@@ -140,10 +140,9 @@ class FlowNav(NoMaD):
         dev = ctx.device
         spans, total, cond, x = batch_start(ctx, counts, generators, self.cfg.horizon)
         dt = 1.0 / n
-        net = self._denoiser()
         for i in range(n):
             t = i / n
-            v = net(x, torch.full((total,), t, device=dev), cond).float()
+            v = self._denoise(x, torch.tensor(t, dtype=torch.float32), ctx, cond, counts).float()
             nxt = x + dt * v
             x1 = x + (1 - t) * v
             if any(g is not None for g in guidances):

@@ -274,6 +274,40 @@ def batch_start(ctx: torch.Tensor, counts: list[int], generators: list, horizon:
     return spans, spans[-1][1], cond, x
 
 
+def _vectorised_ddpm(sched) -> bool:
+    """Whether ``_ddpm_step`` reproduces ``sched.step`` (NoMaD's settings: epsilon prediction, clipped x0, the
+    fixed-small variance, no thresholding)."""
+    c = sched.config
+    return (c.prediction_type == "epsilon" and bool(c.clip_sample) and not c.thresholding
+            and c.variance_type == "fixed_small")
+
+
+def _ddpm_step(sched, eps: torch.Tensor, t: int, x: torch.Tensor, spans: list, generators: list):
+    """diffusers' ``DDPMScheduler.step`` on every row at once: the same elementwise arithmetic with the same
+    scalar tensors, so each row gets the bits a per-run call gives it; the variance noise is drawn per run from
+    its own generator, in run order (one draw a step, as the per-run call draws). Returns (prev, x0)."""
+    from diffusers.utils.torch_utils import randn_tensor
+
+    prev_t = sched.previous_timestep(t)
+    alpha_prod_t = sched.alphas_cumprod[t]
+    alpha_prod_t_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else sched.one
+    beta_prod_t = 1 - alpha_prod_t
+    beta_prod_t_prev = 1 - alpha_prod_t_prev
+    current_alpha_t = alpha_prod_t / alpha_prod_t_prev
+    current_beta_t = 1 - current_alpha_t
+    x0 = (x - beta_prod_t ** (0.5) * eps) / alpha_prod_t ** (0.5)
+    r = sched.config.clip_sample_range
+    x0 = x0.clamp(-r, r)
+    x0_coeff = (alpha_prod_t_prev ** (0.5) * current_beta_t) / beta_prod_t
+    x_coeff = current_alpha_t ** (0.5) * beta_prod_t_prev / beta_prod_t
+    prev = x0_coeff * x0 + x_coeff * x
+    if t > 0:
+        noise = torch.cat([randn_tensor(eps[a:b].shape, generator=g, device=eps.device, dtype=eps.dtype)
+                           for (a, b), g in zip(spans, generators)])
+        prev = prev + (sched._get_variance(t) ** 0.5) * noise
+    return prev, x0
+
+
 def sample_spans(counts: list[int]) -> list[tuple[int, int]]:
     """(start, end) rows of each run in a batch of runs x samples."""
     out, a = [], 0
@@ -318,18 +352,52 @@ class NoMaD(nn.Module):
                          if cfg.aux_waypoints > 0 else None)
         self.normaliser = DeltaNormaliser(delta_min, delta_max)
         self._build_sampler()
-        self._sample_net = None  # set by fast_sampling(): the traced U-Net sampling uses (not a submodule)
+        self._fast = False  # fast_sampling(): the U-Net's sampling form, traced
+        self._sample_net = None  # (sampling form, plain U-Net), both traced: plain objects, not submodules
+        self._sample_key = None
 
     def fast_sampling(self, on: bool = True) -> "NoMaD":
-        """Sample with the U-Net traced per input signature (``tracing.TracedPerSignature``): the same numbers
-        as eager, with less Python overhead a denoising step. Inference handles turn it on; training never does."""
-        from ..tracing import TracedPerSignature
-
-        self._sample_net = TracedPerSignature(self.noise_net) if on else None
+        """Sample with the U-Net's sampling form (``unet1d.SamplingUnet1D``: dense convolutions, the time MLP once
+        a step, the FiLM projections once per run), traced (``tracing.TracedPerSignature``, one trace for every
+        batch size): the function of the eager U-Net from the same weights, within float32 rounding (about 1e-6),
+        2-3x faster on the closed loop's rows. ``METRICNET_FAST_UNET=0`` samples with the plain U-Net, traced per
+        signature (its eager numbers, bit for bit). Inference handles turn it on; training never does. The
+        sampling form is a snapshot of the weights, rebuilt whenever a parameter changes (its version counter)."""
+        self._fast = bool(on)
+        self._sample_net = None
+        self._sample_key = None
         return self
 
-    def _denoiser(self):
-        return self._sample_net if self._sample_net is not None else self.noise_net
+    def _sampling_unet(self):
+        """(the traced sampling form or None, the traced plain U-Net or None) for the current weights."""
+        if not getattr(self, "_fast", False):
+            return None, None
+        from ..tracing import TracedPerSignature
+        from .unet1d import SamplingUnet1D
+
+        params = list(self.noise_net.parameters())
+        key = tuple((id(p), p._version) for p in params) + tuple(id(b) for b in self.noise_net.buffers())
+        if self._sample_key != key:
+            self._sample_net = (TracedPerSignature(SamplingUnet1D(self.noise_net, self.cfg.horizon).eval(),
+                                                   dynamic_batch=True),
+                                TracedPerSignature(self.noise_net))
+            self._sample_key = key
+        import os
+
+        if os.environ.get("METRICNET_FAST_UNET", "1") == "0":
+            return None, self._sample_net[1]
+        return self._sample_net
+
+    def _denoise(self, x: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor, cond: torch.Tensor,
+                 counts: list[int]) -> torch.Tensor:
+        """The U-Net's output on every row x (B, H, 2) at the one time ``t`` (0-d), row b conditioned on run r's
+        context ``ctx[r]`` (``cond`` = the contexts repeated ``counts[r]`` times)."""
+        form, plain = self._sampling_unet()
+        if form is not None and x.shape[1] == self.cfg.horizon:
+            rows = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts)).to(x.device)
+            return form(x, t.reshape(1).to(x.device, torch.float32), ctx, rows)
+        net = plain if plain is not None else self.noise_net
+        return net(x, t.to(x.device).expand(x.shape[0]), cond)
 
     # --- hooks FlowNav overrides -------------------------------------------------------------------------
     def _extra_tokens(self) -> int:
@@ -464,14 +532,19 @@ class NoMaD(nn.Module):
         dev = ctx.device
         spans, total, cond, x = batch_start(ctx, counts, generators, self.cfg.horizon)
         n = len(sched.timesteps)
-        net = self._denoiser()
+        step_all = _vectorised_ddpm(sched)
         for i, t in enumerate(sched.timesteps):
-            eps = net(x, t.to(dev).expand(total), cond).float().cpu()
+            eps = self._denoise(x, t, ctx, cond, counts).float().cpu()
             xc = x.cpu()
+            if step_all:  # one elementwise step over every row, each run's noise from its own generator
+                prev_all, x0_all = _ddpm_step(sched, eps, int(t), xc, spans, generators)
             parts = []
             for (a, b), guidance, generator in zip(spans, guidances, generators):
-                out = sched.step(eps[a:b], int(t), xc[a:b], generator=generator)
-                prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
+                if step_all:
+                    prev, x0 = prev_all[a:b].to(dev), x0_all[a:b].to(dev)
+                else:
+                    out = sched.step(eps[a:b], int(t), xc[a:b], generator=generator)
+                    prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
                 corrected = self._apply_guidance(x0, guidance, i, n)
                 if corrected is not None:
                     tt = int(t)
