@@ -221,20 +221,71 @@ def test_policy_sampling_api(runs, kind):
 
 
 @pytest.mark.parametrize("kind", ["nomad", "flownav"])
-def test_traced_sampling_gives_the_eager_numbers_and_leaves_the_model_alone(runs, kind):
+def test_fast_sampling_gives_the_eager_numbers_within_rounding_and_leaves_the_model_alone(runs, kind, monkeypatch):
+    from metricnet_data.models.nomad.unet1d import SamplingUnet1D
     from metricnet_data.models.tracing import TracedPerSignature as TracedSampler
 
     fast, eager = load_policy(runs[kind]), load_policy(runs[kind], fast=False)
-    assert isinstance(fast.model._sample_net, TracedSampler) and eager.model._sample_net is None
     assert fast.model.state_dict().keys() == eager.model.state_dict().keys()  # not a submodule
     ctx, goal = _frames(), _frames(1, seed=1)[0]
-    for k in (1, 3, 1):  # one trace per batch size, reused
+    for k in (1, 3, 1):
         for g in (goal, None):
             a = fast.sample(ctx, g, k, generator=torch.Generator().manual_seed(k))
             b = eager.sample(ctx, g, k, generator=torch.Generator().manual_seed(k))
-            np.testing.assert_array_equal(a, b)
-    traced = [v for v in fast.model._sample_net._traced.values()]
-    assert len(traced) == 2 and all(v is not False for v in traced)  # K = 1 and K = 3, both traced
+            np.testing.assert_allclose(a, b, rtol=0, atol=2e-5 * max(1.0, float(np.abs(b).max())))
+            assert not np.array_equal(a, eager.sample(ctx, g, k, generator=torch.Generator().manual_seed(k + 7)))
+    form, plain = fast.model._sample_net
+    assert isinstance(form, TracedSampler) and isinstance(form.module, SamplingUnet1D) and eager.model._sample_net is None
+    traced = list(form._traced.values())
+    assert len(traced) == 1 and traced[0] is not False  # one trace for K = 1 and K = 3
+    assert all(next(iter(form._shapes.values())).values())  # each batch size checked against eager
+    monkeypatch.setenv("METRICNET_FAST_UNET", "0")  # the plain U-Net, traced: eager's bits
+    for k in (1, 3):
+        a = fast.sample(ctx, goal, k, generator=torch.Generator().manual_seed(k))
+        b = eager.sample(ctx, goal, k, generator=torch.Generator().manual_seed(k))
+        np.testing.assert_array_equal(a, b)
+
+
+def test_sampling_form_follows_the_weights(runs):
+    """The sampling form is a copy of the convolution weights: changing a parameter rebuilds it."""
+    pol = load_policy(runs["nomad"])
+    ctx, goal = _frames(), _frames(1, seed=1)[0]
+    a = pol.sample(ctx, goal, 2, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        pol.model.noise_net.final[1].weight.mul_(3.0)
+    b = pol.sample(ctx, goal, 2, generator=torch.Generator().manual_seed(0))
+    eager = load_policy(runs["nomad"], fast=False)
+    with torch.no_grad():
+        eager.model.noise_net.final[1].weight.mul_(3.0)
+    c = eager.sample(ctx, goal, 2, generator=torch.Generator().manual_seed(0))
+    assert not np.allclose(a, b)
+    np.testing.assert_allclose(b, c, rtol=0, atol=2e-5 * max(1.0, float(np.abs(c).max())))
+
+
+@pytest.mark.parametrize("predict_scale", [True, False])
+def test_sampling_unet_matches_the_unet(predict_scale):
+    from metricnet_data.models.nomad.unet1d import SamplingUnet1D, fast_mish
+
+    x = torch.linspace(-30, 30, 2001)
+    np.testing.assert_allclose(fast_mish(x).numpy(), torch.nn.functional.mish(x).numpy(), rtol=0, atol=2e-6)
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(input_dim=2, cond_dim=16, down_dims=(16, 32, 64), time_embed_dim=16, groups=4,
+                            cond_predict_scale=predict_scale).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn_like(p))  # non-zero biases and norms everywhere
+    form = SamplingUnet1D(net, 8).eval()
+    ctx = torch.randn(3, 16)
+    rows = torch.tensor([0, 0, 1, 2, 2, 2])
+    x = torch.randn(6, 8, 2)
+    with torch.no_grad():
+        ref = net(x, torch.full((6,), 4.0), ctx[rows])
+        out = form(x, torch.tensor([4.0]), ctx, rows)
+        other = form(x, torch.tensor([5.0]), ctx, rows)
+    np.testing.assert_allclose(out.numpy(), ref.numpy(), rtol=0, atol=1e-5)
+    assert not torch.allclose(out, other)  # the time reaches the output
+    with pytest.raises(ValueError, match="length 8"):
+        form(torch.randn(2, 4, 2), torch.tensor([4.0]), ctx, rows[:2])
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::torch.jit.TracerWarning")

@@ -183,7 +183,8 @@ class DenseConv1d(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B = x.shape[0]
-        return torch.addmm(self.bias, x.reshape(B, -1), self.matrix).view(B, self.cout, self.out_length)
+        # a product then a sum, not addmm: TorchScript's optimiser splits addmm so, and a trace must give eager's bits
+        return torch.add(torch.mm(x.reshape(B, -1), self.matrix), self.bias).view(B, self.cout, self.out_length)
 
 
 class SamplingUnet1D(nn.Module):
