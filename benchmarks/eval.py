@@ -12,7 +12,10 @@ on the same episodes and seeds:
 - the NoMaD condition again with the eager U-Net (``METRICNET_TRACE=0``, the naive way): the traced one's ratio;
 - lockstep (``LoopConfig.batch_runs``): plain NoMaD and MetricNav K = 40 again, on ``--lockstep-episodes``
   episodes x ``--lockstep-seeds`` seeds, batch 1 and in lockstep (all those runs one group), their ratio, and how
-  far apart the two modes' final positions are (the batched matmuls' rounding).
+  far apart the two modes' final positions are (the batched matmuls' rounding);
+- the lockstep rows again with the plain U-Net (``METRICNET_FAST_UNET=0``: traced per batch size, no sampling
+  form), interleaved with the sampling form ``--repeats`` times (best of each): the sampling form's ratio and how
+  far apart the final positions are.
 
 Prints steps/s (one core per worker: torch threads = 1) and the share of rendering, planning (policy, scale,
 MetricNav) and control (kinematics + collision checks). It prints numbers; it asserts nothing.
@@ -42,6 +45,7 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true")
     ap.add_argument("--lockstep-seeds", type=int, default=4, help="seeds of the lockstep rows (x every episode)")
     ap.add_argument("--skip-base", action="store_true", help="only the lockstep rows")
+    ap.add_argument("--repeats", type=int, default=2, help="sampling form vs plain U-Net: interleaved repeats")
     a = ap.parse_args()
 
     import torch
@@ -92,17 +96,20 @@ def main() -> None:
         kw = dict(kw)
         if kw.pop("_eager", False):
             os.environ["METRICNET_TRACE"] = "0"  # read at every call: the loaded models need no reload
+        if kw.pop("_plain", False):
+            os.environ["METRICNET_FAST_UNET"] = "0"  # the plain U-Net, traced per batch size
         cfg = LoopConfig(max_steps=a.steps, **kw)
         t = time.perf_counter()
         res = run_benchmark(bench, ids, list(seeds), conds, cfg, workers=workers, render_size=size)
         wall = time.perf_counter() - t
         os.environ.pop("METRICNET_TRACE", None)
+        os.environ.pop("METRICNET_FAST_UNET", None)
         steps = sum(r.steps for r in res)
         busy = sum(r.seconds for r in res)
         tm = {k: sum(r.timings.get(k, 0.0) for r in res) for k in ("render", "plan", "control")}
         tot = max(sum(tm.values()), 1e-9)
         share = "/".join(f"{100 * v / tot:.0f}%" for v in tm.values())
-        per_worker[name] = steps / max(busy, 1e-9)
+        per_worker[name] = max(per_worker.get(name, 0.0), steps / max(busy, 1e-9))  # best of the repeats
         finals[name] = res
         print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {per_worker[name]:10.1f}  {share}", flush=True)
 
@@ -129,6 +136,18 @@ def main() -> None:
         print(f"{name}: lockstep {per_worker[name + ', lockstep'] / per_worker[name + ', batch 1']:.2f}x steps/s "
               f"per worker over batch 1; final positions at most {gap:.3g} m apart, {same}/{len(one)} runs with the "
               "same steps and score")
+    print(f"sampling form vs plain U-Net, lockstep, {a.repeats} interleaved repeats (best of each):")
+    for _ in range(a.repeats):
+        for name, conds in lock:
+            row(f"{name}, lockstep, plain U-Net", conds, 1, {"batch_runs": g, "_plain": True}, seeds)
+            row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
+    for name, _ in lock:
+        one, many = finals[f"{name}, lockstep, plain U-Net"], finals[f"{name}, lockstep"]
+        gap = max(float(np.abs(x.path[-1][:2] - y.path[-1][:2]).max()) for x, y in zip(one, many))
+        same = sum(x.steps == y.steps and x.fraction == y.fraction for x, y in zip(one, many))
+        print(f"{name}: sampling form {per_worker[name + ', lockstep'] / per_worker[name + ', lockstep, plain U-Net']:.2f}x "
+              f"steps/s per worker over the plain U-Net; final positions at most {gap:.3g} m apart, {same}/{len(one)} "
+              "runs with the same steps and score")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:

@@ -102,18 +102,32 @@ def _expert_cost(grid, cfg: ExpertConfig) -> np.ndarray:
     return cost
 
 
+def _expert_mcp(grid, cfg: ExpertConfig, cost: np.ndarray):
+    """The minimum-cost-path search over the expert's cost, built once per grid and settings: building it walks
+    the whole grid, and ``find_costs`` resets its state on every call, so one object serves every plan."""
+    from skimage.graph import MCP_Geometric
+
+    key = (cfg.robot_radius, cfg.prefer_m, cfg.weight)
+    cached = getattr(grid, "_expert_mcp_cache", None)
+    if cached is not None and cached[0] == key and cached[1] is cost:
+        return cached[2]
+    m = MCP_Geometric(cost, fully_connected=True)
+    grid._expert_mcp_cache = (key, cost, m)
+    return m
+
+
 def _free_cell_near(grid, cost: np.ndarray, xy: np.ndarray, reach: int = 3):
+    """The finite-cost cell within ``reach`` cells of ``xy``'s cell nearest to ``xy`` (ties: the first in row-major
+    order of the offsets), or None."""
     ij = grid.to_cell(xy)
-    best, best_d = None, math.inf
-    for di in range(-reach, reach + 1):
-        for dj in range(-reach, reach + 1):
-            c = ij + np.array([di, dj])
-            if not grid._inside(c) or not np.isfinite(cost[c[0], c[1]]):
-                continue
-            d = float(np.linalg.norm(grid.to_world(c) - xy))
-            if d < best_d:
-                best, best_d = c, d
-    return best
+    off = np.arange(-reach, reach + 1)
+    cells = ij + np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
+    cells = cells[grid._inside(cells)]
+    cells = cells[np.isfinite(cost[cells[:, 0], cells[:, 1]])]
+    if not len(cells):
+        return None
+    d = np.linalg.norm(grid.to_world(cells) - np.asarray(xy, dtype=np.float64), axis=1)
+    return cells[int(np.argmin(d))]
 
 
 def planned_path_ahead(
@@ -123,8 +137,6 @@ def planned_path_ahead(
     """The expert's path ahead in the robot frame, (horizon, 2) metres ``spacing`` apart, planned on ``grid`` (a
     ``sim.navgrid.NavGrid``) from the robot's pose; None when no plan exists (the caller falls back to the
     topomap polyline)."""
-    from skimage.graph import MCP_Geometric
-
     nodes = np.asarray(nodes, dtype=np.float64)
     p = np.asarray(pose[:2], dtype=np.float64)
     n = len(nodes)
@@ -136,7 +148,7 @@ def planned_path_ahead(
     g = _free_cell_near(grid, cost, nodes[target])
     if s is None or g is None:
         return None
-    m = MCP_Geometric(cost, fully_connected=True)
+    m = _expert_mcp(grid, cfg, cost)
     cum, _ = m.find_costs([tuple(int(v) for v in s)], [tuple(int(v) for v in g)])
     if not np.isfinite(cum[g[0], g[1]]):
         return None
