@@ -356,7 +356,9 @@ ROLES = _role_kinds()
 
 
 def load_policy(run_dir: str | Path, device: str = "cpu", fast: bool = True) -> PolicyHandle:
-    """``fast``: sample with the traced U-Net (bit-identical to eager; ``METRICNET_TRACE=0`` turns it off)."""
+    """``fast``: sample with the U-Net's traced sampling form (``NoMaD.fast_sampling``: eager's numbers within float32
+    rounding; ``METRICNET_FAST_UNET=0``: the plain U-Net, traced, bit-identical to eager; ``METRICNET_TRACE=0``: no
+    tracing)."""
     model, meta, dev, folder = _load(run_dir, device, "policy")
     if fast and hasattr(model, "fast_sampling"):
         model.fast_sampling()
