@@ -1,25 +1,27 @@
 """Training throughput: samples/s of each model's training step, of its data loader, and whether the loader keeps up.
 
-Builds a format-v1 dataset with the test fixture factory (JPEG frames, strides 1-5, written through the store),
-then for each recipe (``train/*-cpu.yaml`` and the paper recipes ``train/{scalenet,nomad,flownav}.yaml``):
+Builds a format-v1 dataset with the test fixture factory (JPEG frames, strides 1-5, written through the store; the
+CPU recipes' frozen Lite0 features cached as training caches them), then for each recipe (``train/*-cpu.yaml`` and
+the paper recipes ``train/{scalenet,nomad,flownav}.yaml``):
 
-- **step**: forward + backward + AdamW step on one batch held in memory (the model alone), samples/s;
+- **step**: forward + backward + AdamW step on one batch held in memory (the model alone), samples/s, in fp32 and
+  with the recipe's precision (``train.autocast: bf16`` on CPU, bf16 autocast on CUDA), interleaved, the best of
+  ``--repeats`` repeats of ``--steps`` steps each, and their ratio;
 - **loader**: the recipe's torch ``Dataset`` (``MetricNetDataset`` / ``PolicyDataset``) through a ``DataLoader``
-  with ``--workers`` processes, samples/s (loading alone);
-- **pipelined**: the real thing, loader workers feeding the training step, samples/s, and the starvation
-  ``1 - pipelined / step`` (0 when the loader never makes the step wait);
-- the target ratio ``loader / step`` (issue: at least 2x on this CPU).
+  with ``--workers`` processes, samples/s (loading alone): sample by sample with the default collation (``per
+  sample``) and through the batched fetch training uses (``get_batch``), interleaved, best of the repeats;
+- **pipelined**: the real thing, the training loader feeding the step at the recipe's precision, samples/s, and
+  the starvation ``1 - pipelined / step`` (0 when the loader never makes the step wait).
 
-On a machine with CUDA (``--device cuda``) the same rows are measured on the GPU with bf16 autocast, and for
-MetricNet at the paper's batch 1024 the share of wall time the GPU is busy (CUDA events around each step's
-device work over the step's wall time, data loading included).
+On a machine with CUDA (``--device cuda``) the same rows are measured on the GPU, and the share of wall time the
+GPU is busy (CUDA events around each step's device work over the step's wall time, data loading included).
 
-On 2 CPU cores the loader workers and the training step share the cores; the pipelined row is the honest one.
-Paper recipes run at ``--paper-batch`` on CPU (samples/s barely depends on the batch there). It prints numbers;
-it asserts nothing.
+With ``--workers 0`` the loader and the step take turns on one core; with workers they share the cores. The
+pipelined row is the honest one. Paper recipes run at ``--paper-batch`` on CPU (samples/s barely depends on the
+batch there). It prints numbers, and the load average they ran under; it asserts nothing.
 
     python benchmarks/train.py [--recipes scalenet-cpu,nomad-cpu,flownav-cpu,scalenet,nomad,flownav]
-                               [--workers 2 --steps 6 --device cpu --workdir DIR --keep]
+                               [--workers 0 --steps 20 --repeats 5 --device cpu --workdir DIR --keep]
 """
 
 from __future__ import annotations
@@ -40,23 +42,24 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from dataset_factory import make_dataset  # noqa: E402
 
-from metricnet_data.training.run_data import action_stats_of, build_datasets, make_loader
+from metricnet_data.training.loop import _autocast_context
+from metricnet_data.training.run_data import action_stats_of, build_datasets, make_loader, prepare_features
 from metricnet_data.training.model_setup import build_model
 from metricnet_data.training.recipe import resolve_config
 from metricnet_data.training.metrics import to_device
+from metricnet_data.training.kinds import training_of
 
 ALL = "scalenet-cpu,nomad-cpu,flownav-cpu,scalenet,nomad,flownav"
 
 
 
 
-def _step_fn(kind: str, model, opt, gen, amp):
-    def step(batch):
+def _step_fn(kind: str, model, opt, gen, waypoint_noise: float):
+    mk = training_of(kind).model
+
+    def step(batch, amp):
         with amp():
-            if kind == "scalenet":
-                loss = model.loss(model(batch["image"], batch["waypoints"]), batch["phi"])
-            else:
-                loss = model(batch, gen=gen, train=True)["loss"]
+            loss, _ = mk.loss(model, model, batch, gen, True, waypoint_noise=waypoint_noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -65,7 +68,20 @@ def _step_fn(kind: str, model, opt, gen, amp):
     return step
 
 
+def _best_rates(runs: dict, repeats: int, items: int) -> dict:
+    """Items/s of each callable in ``runs`` (each does ``items`` items), interleaved, the best of ``repeats``."""
+    best = {k: float("inf") for k in runs}
+    for _ in range(repeats):
+        for k, f in runs.items():
+            t0 = time.perf_counter()
+            f()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return {k: items / v for k, v in best.items()}
+
+
 def bench_recipe(name: str, root: Path, a) -> dict:
+    import contextlib
+
     cfg = resolve_config(name.split("-")[0], name)
     kind = cfg["kind"]
     paper = not name.endswith("-cpu")
@@ -74,52 +90,63 @@ def bench_recipe(name: str, root: Path, a) -> dict:
     batch = int(cfg["train"]["batch_size"])
     if not on_cuda:
         batch = min(batch, a.paper_batch if paper else batch)
-    train_ds, _ = build_datasets(kind, [str(root)], cfg)
+    fspec = prepare_features([str(root)], cfg, say=lambda m: None)
+    train_ds, _ = build_datasets(kind, [str(root)], cfg, fspec)
     stats = None if kind == "scalenet" else action_stats_of(train_ds)
     torch.manual_seed(0)
     model = build_model(kind, cfg, stats).to(dev).train()
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=1e-4)
+    opt = torch.optim.AdamW(params, lr=1e-4, fused=True)
     gen = torch.Generator(device=dev).manual_seed(0)
-    import contextlib
-
-    amp = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if on_cuda else contextlib.nullcontext
-    step = _step_fn(kind, model, opt, gen, amp)
+    amp = _autocast_context(dev, cfg["train"], say=print)
+    precision = "bf16" if amp is not contextlib.nullcontext else "fp32"
+    step = _step_fn(kind, model, opt, gen, float(cfg["train"].get("waypoint_noise") or 0.0))
     n = len(train_ds)
-    nb = a.steps + 1
+    nb = a.steps
     g = torch.Generator().manual_seed(1)
     order = torch.randperm(n, generator=g).tolist()
-    while len(order) < nb * batch:
+    while len(order) < (nb + 1) * batch:
         order += order
-    batches = [order[i * batch:(i + 1) * batch] for i in range(nb)]
+    batches = [order[i * batch:(i + 1) * batch] for i in range(nb + 1)]
 
-    # loader alone
-    t0 = time.perf_counter()
-    first = None
-    for i, b in enumerate(make_loader(train_ds, batches, a.workers, 0, 0, on_cuda)):
-        if i == 0:
-            first, t0 = b, time.perf_counter()
-    loader_sps = (nb - 1) * batch / (time.perf_counter() - t0)
+    # the loader alone: sample by sample (default collation) and the batched fetch, interleaved
+    from torch.utils.data import DataLoader
 
-    # the step alone, on one batch held on the device
-    b = to_device(first, dev)
-    step(b)  # warm-up
-    if on_cuda:
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(a.steps):
-        step(b)
-    if on_cuda:
-        torch.cuda.synchronize()
-    step_sps = a.steps * batch / (time.perf_counter() - t0)
+    def drain(loader):
+        for _ in loader:
+            pass
 
-    # pipelined: loader workers feeding the step (GPU busy share measured with CUDA events)
+    def per_sample():
+        drain(DataLoader(train_ds, batch_sampler=batches[1:], num_workers=a.workers))
+
+    def batched():
+        drain(make_loader(train_ds, batches[1:], a.workers, 0, 0, on_cuda))
+
+    loads = _best_rates({"per_sample": per_sample, "batched": batched}, a.repeats, nb * batch)
+
+    # the step alone, on one batch held on the device: fp32 and the recipe's precision, interleaved
+    b = to_device(next(iter(make_loader(train_ds, batches[:1], 0, 0, 0, on_cuda))), dev)
+
+    def steps(ctx):
+        def f():
+            for _ in range(nb):
+                step(b, ctx)
+            if on_cuda:
+                torch.cuda.synchronize()
+        return f
+
+    ctxs = {"fp32": contextlib.nullcontext, precision: amp}
+    for c in ctxs.values():  # warm-up
+        step(b, c)
+    rates = _best_rates({k: steps(c) for k, c in ctxs.items()}, a.repeats, nb * batch)
+
+    # pipelined: the training loader feeding the step at the recipe's precision (GPU busy share from CUDA events)
     busy = 0.0
     t0 = None
     for i, bb in enumerate(make_loader(train_ds, batches, a.workers, 0, 1, on_cuda)):
         bb = to_device(bb, dev)
         if i == 0:
-            step(bb)
+            step(bb, amp)
             if on_cuda:
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
@@ -127,24 +154,26 @@ def bench_recipe(name: str, root: Path, a) -> dict:
         if on_cuda:
             s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
             s.record()
-            step(bb)
+            step(bb, amp)
             e.record()
             e.synchronize()
             busy += s.elapsed_time(e) / 1000.0
         else:
-            step(bb)
+            step(bb, amp)
     wall = time.perf_counter() - t0
-    pipe_sps = (nb - 1) * batch / wall
-    return {"recipe": name, "kind": kind, "batch": batch, "image": int(cfg["model"].get("image_size", 0)),
-            "params_m": sum(p.numel() for p in model.parameters()) / 1e6, "step": step_sps, "loader": loader_sps,
+    pipe_sps = nb * batch / wall
+    return {"recipe": name, "kind": kind, "batch": batch, "precision": precision,
+            "params_m": sum(p.numel() for p in model.parameters()) / 1e6, "step_fp32": rates["fp32"],
+            "step": rates[precision], "loader_per_sample": loads["per_sample"], "loader": loads["batched"],
             "pipelined": pipe_sps, "gpu_busy": (busy / wall) if on_cuda else None}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipes", default=ALL)
-    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    ap.add_argument("--steps", type=int, default=6, help="timed batches per measurement")
+    ap.add_argument("--workers", type=int, default=0, help="loader processes (0: the CPU recipes' train.workers)")
+    ap.add_argument("--steps", type=int, default=20, help="timed batches per measurement")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats; the best counts")
     ap.add_argument("--paper-batch", type=int, default=16, help="batch of the paper recipes on CPU")
     ap.add_argument("--trajectories", type=int, default=8)
     ap.add_argument("--frames", type=int, default=200)
@@ -163,18 +192,21 @@ def main() -> None:
                      sources_per_shard=1, test_fraction=0.2)
     print(f"dataset {root}: {a.trajectories} trajectories x {a.frames} frames at {w}x{h}; device {a.device}; "
           f"loader workers {a.workers}; torch threads {torch.get_num_threads()}; cores {os.cpu_count()}")
-    hdr = (f"{'recipe':<14}{'batch':>6}{'img':>5}{'Mparams':>9}{'step/s':>10}{'loader/s':>10}{'pipe/s':>9}"
-           f"{'loader/step':>12}{'starve':>8}{'gpu busy':>9}")
-    print("samples/s (step: model alone; loader: data alone; pipe: both together)")
+    print(f"load average {os.getloadavg()[0]:.2f}; step: model alone (fp32, and the recipe's precision); loader: "
+          "data alone (sample by sample with the default collation, and the batched fetch); pipe: the training "
+          "loader feeding the step at the recipe's precision (samples/s)")
+    hdr = (f"{'recipe':<14}{'batch':>6}{'Mparams':>9}{'prec':>6}{'step fp32':>10}{'step':>9}{'x':>6}"
+           f"{'ld/sample':>10}{'ld batch':>9}{'x':>6}{'pipe/s':>9}{'starve':>8}{'gpu busy':>9}")
     print(hdr)
     try:
         for name in a.recipes.split(","):
             r = bench_recipe(name.strip(), root, a)
             starve = max(0.0, 1.0 - r["pipelined"] / r["step"])
             busy = f"{100 * r['gpu_busy']:.0f}%" if r["gpu_busy"] is not None else "-"
-            print(f"{r['recipe']:<14}{r['batch']:>6}{r['image']:>5}{r['params_m']:>9.2f}{r['step']:>10.1f}"
-                  f"{r['loader']:>10.1f}{r['pipelined']:>9.1f}{r['loader'] / r['step']:>11.1f}x{100 * starve:>7.0f}%"
-                  f"{busy:>9}", flush=True)
+            print(f"{r['recipe']:<14}{r['batch']:>6}{r['params_m']:>9.2f}{r['precision']:>6}{r['step_fp32']:>10.1f}"
+                  f"{r['step']:>9.1f}{r['step'] / r['step_fp32']:>5.2f}x{r['loader_per_sample']:>10.0f}"
+                  f"{r['loader']:>9.0f}{r['loader'] / r['loader_per_sample']:>5.1f}x{r['pipelined']:>9.1f}"
+                  f"{100 * starve:>7.0f}%{busy:>9}", flush=True)
     finally:
         if not a.keep and a.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

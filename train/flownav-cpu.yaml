@@ -36,3 +36,6 @@ train:
   keep_checkpoints: 2
   eval_batch_size: 256
   workers: 0
+  # the forward in bf16 where the CPU has it natively (AVX-512 BF16, AMX; fp32 elsewhere): faster steps, the
+  # same held-out figures within their seed-to-seed spread (benchmarks/train.py)
+  autocast: bf16

@@ -31,6 +31,9 @@ train:
   keep_checkpoints: 2
   eval_batch_size: 256
   workers: 0
+  # the forward in bf16 where the CPU has it natively (AVX-512 BF16, AMX; fp32 elsewhere): faster steps, the
+  # same held-out figures within their seed-to-seed spread (benchmarks/train.py)
+  autocast: bf16
   # noise on the input waypoints, sigma ~ U(0, 0.1) per sample: the closed loop feeds a policy's (or the expert's)
   # waypoints, not recorded paths; measured on the demo benchmark (oracle policy, position control, 8 unseen
   # episodes): 0.95 of the topomap with it, 0.76 without (docs/experiments.md)

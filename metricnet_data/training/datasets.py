@@ -124,6 +124,41 @@ class _SegmentDataset(Dataset):
         arr = stores[int(self._traj_root[k])].frames(self.traj_id(k), frames)
         return torch.from_numpy(np.ascontiguousarray(arr))
 
+    def feats_of(self, wanted: Sequence[tuple[int, int, bool]]) -> torch.Tensor:
+        """Cached float16 features (n, C, h, w) of the frames ``wanted``, each (trajectory number, frame, mirrored),
+        in that order: one store read per trajectory (and mirror), each frame read once."""
+        groups: dict[tuple[bool, int], list[int]] = {}
+        for j, (k, _f, m) in enumerate(wanted):
+            groups.setdefault((bool(m), int(k)), []).append(j)
+        out = None
+        for (m, k), js in groups.items():
+            frames = np.asarray([wanted[j][1] for j in js], dtype=np.int64)
+            uniq, inv = np.unique(frames, return_inverse=True)
+            stores = self._mirror_stores if m else self._stores
+            arr = stores[int(self._traj_root[k])].frames(self.traj_id(k), uniq)
+            if out is None:
+                out = np.empty((len(wanted), *arr.shape[1:]), dtype=arr.dtype)
+            out[js] = arr[inv.reshape(-1)]
+        return torch.from_numpy(out)
+
+    def batch_waypoints(self, idx: np.ndarray) -> np.ndarray:
+        """``metric_waypoints`` of the samples ``idx`` (B, H, 2), the same float64 values sample by sample."""
+        k, t, s = self._seg_traj[idx], self._seg_t[idx].astype(np.int64), self._seg_stride[idx].astype(np.int64)
+        now = self._traj_start[k] + t
+        pts = self._pos[now[:, None] + s[:, None] * np.arange(1, self.horizon + 1)]
+        # the same scalar cos/sin of each yaw as to_local, then the same element-wise arithmetic
+        yaw = [float(y) for y in self._yaw[now]]
+        c = np.asarray([np.cos(y) for y in yaw], dtype=np.float64)[:, None]
+        sn = np.asarray([np.sin(y) for y in yaw], dtype=np.float64)[:, None]
+        d = np.asarray(pts, dtype=np.float64) - np.asarray(self._pos[now], dtype=np.float64)[:, None]
+        return np.stack([c * d[..., 0] + sn * d[..., 1], -sn * d[..., 0] + c * d[..., 1]], axis=-1)
+
+    def get_batch(self, indices: Sequence[int]) -> dict:
+        """The samples ``indices`` as one batch, equal to the default collation of ``self[i]`` for each i."""
+        from torch.utils.data import default_collate
+
+        return default_collate([self[int(i)] for i in indices])
+
     # ---- index ----------------------------------------------------------------------------------------
     @property
     def manifests(self) -> list[dict]:
@@ -438,6 +473,34 @@ class MetricNetDataset(_SegmentDataset):
         }
 
 
+    def get_batch(self, indices: Sequence[int]) -> dict:
+        """The samples ``indices`` as one batch, equal to the default collation of ``self[i]`` for each i (cached
+        features: vectorised, one feature read per trajectory)."""
+        if self.features is None:
+            return super().get_batch(indices)
+        idx = np.asarray([int(i) for i in indices], dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
+            bad = idx[(idx < 0) | (idx >= len(self))][0]
+            raise IndexError(f"sample {bad} out of range (dataset has {len(self)})")
+        k, t = self._seg_traj[idx], self._seg_t[idx]
+        phi = self._seg_phi[idx]
+        mirror = [self.mirrored(int(i)) for i in idx]
+        wp = self.batch_waypoints(idx) / phi[:, None, None]
+        wp[np.asarray(mirror, dtype=bool), :, 1] *= -1.0  # the same path in the mirrored room: the same scale
+        out = {"feat": self.feats_of([(int(a), int(b), m) for a, b, m in zip(k, t, mirror)])}
+        if self.depth_cells is not None:
+            cells = [self.depth_target(int(a), int(b), m) for a, b, m in zip(k, t, mirror)]
+            out.update(depth_cells=torch.from_numpy(np.stack([c[0] for c in cells])),
+                       depth_mask=torch.from_numpy(np.stack([c[1] for c in cells])))
+        out.update(
+            waypoints=torch.from_numpy(wp.astype(np.float32)),
+            phi=torch.from_numpy(phi.astype(np.float32)),
+            stride=torch.from_numpy(self._seg_stride[idx].astype(np.int64)),
+            dataset_index=torch.from_numpy(self._seg_root[idx].astype(np.int64)),
+        )
+        return out
+
+
 class PolicyDataset(_SegmentDataset):
     """Policy samples as NoMaD trains: context frames, a goal frame (or a negative), normalised actions.
 
@@ -578,6 +641,38 @@ class PolicyDataset(_SegmentDataset):
             "goal_is_negative": torch.tensor(p.negative, dtype=torch.bool),
             "stride": torch.tensor(p.stride, dtype=torch.int64),
             "dataset_index": torch.tensor(int(self._seg_root[i]), dtype=torch.int64),
+        }
+
+
+    def get_batch(self, indices: Sequence[int]) -> dict:
+        """The samples ``indices`` as one batch, equal to the default collation of ``self[i]`` for each i (cached
+        features: the per-sample draws of :meth:`plan`, then vectorised labels and one feature read per
+        trajectory)."""
+        if self.features is None:
+            return super().get_batch(indices)
+        plans = [self.plan(int(i)) for i in indices]
+        idx = np.asarray([p.index for p in plans], dtype=np.int64)
+        C = self.context
+        wanted = [(p.traj, f, p.mirror) for p in plans for f in p.context_frames]
+        wanted += [(p.goal_traj, p.goal_frame, p.mirror) for p in plans]
+        fe = self.feats_of(wanted)
+        B = len(plans)
+        obs = fe[: B * C].reshape(B, C, *fe.shape[1:])
+        goal = fe[B * C:]
+        wp = self.batch_waypoints(idx) / self._seg_phi[idx][:, None, None]
+        wp[np.asarray([p.mirror for p in plans], dtype=bool), :, 1] *= -1.0
+        actions = to_unit_range(deltas(wp), self.action_stats)
+        return {
+            "obs_feat": obs,
+            "goal_feat": goal,
+            "actions": torch.from_numpy(actions.astype(np.float32)),
+            "waypoints": torch.from_numpy(wp.astype(np.float32)),
+            "distance": torch.tensor([p.distance for p in plans], dtype=torch.int64),
+            "action_mask": torch.tensor([1.0 if p.action_mask else 0.0 for p in plans], dtype=torch.float32),
+            "phi": torch.from_numpy(self._seg_phi[idx].astype(np.float32)),
+            "goal_is_negative": torch.tensor([p.negative for p in plans], dtype=torch.bool),
+            "stride": torch.tensor([p.stride for p in plans], dtype=torch.int64),
+            "dataset_index": torch.from_numpy(self._seg_root[idx].astype(np.int64)),
         }
 
 

@@ -9,7 +9,8 @@ loader workers the loaders' own per-sample randomness, if any, is seeded per epo
 
 Learning rate: AdamW, linear warm-up over ``warmup_epochs`` then cosine decay to ``min_lr_ratio * lr``, stepped
 once per optimiser step. On CUDA: bf16 autocast and ``torch.compile`` (switch off with ``amp: false`` /
-``compile: false``). Multi-GPU: ``torchrun --nproc_per_node N -m metricnet_data.cli.main train scalenet ...``;
+``compile: false``). On CPU: bf16 autocast of the forward with ``autocast: bf16`` on a CPU with native bf16
+(the CPU recipes; fp32 weights, optimiser and EMA). Multi-GPU: ``torchrun --nproc_per_node N -m metricnet_data.cli.main train scalenet ...``;
 the ``WORLD_SIZE``/``RANK``/``LOCAL_RANK`` variables switch on DistributedDataParallel, each rank takes every
 N-th sample of the epoch's permutation and ``batch_size`` stays the global batch; rank 0 alone writes the run.
 
@@ -248,11 +249,8 @@ def _train(
             _truncate_lines(run / "metrics.jsonl", metrics_lines)
         say(f"resuming {run} at epoch {epoch} step {step} from {folder.name}")
 
-    # -- device tricks (CUDA only)
-    import contextlib
-
-    use_amp = on_cuda and bool(tc["amp"])
-    amp_ctx = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if use_amp else contextlib.nullcontext
+    # -- precision (CUDA: train.amp; CPU: train.autocast) and compilation (CUDA only)
+    amp_ctx = _autocast_context(dev, tc, say if dist.main else (lambda _m: None))
     if on_cuda and bool(tc["compile"]):
         mk.compile(model)
 
@@ -426,6 +424,23 @@ def _train(
     if last_folder is None and dist.main:
         last_folder = ckpt.latest_checkpoint(run)
     return RunResult(run=run, checkpoint=last_folder, metrics=history, step=step)
+
+
+def _autocast_context(dev: torch.device, tc: dict, say: Callable[[str], None]) -> Callable:
+    """The context the forward passes run in: bf16 autocast on CUDA with ``train.amp``, on CPU with
+    ``train.autocast: bf16`` where the CPU has native bf16 (elsewhere fp32, with a note: emulated bf16 is
+    slower than fp32); otherwise no autocast."""
+    from .recipe import cpu_has_native_bf16
+
+    if dev.type == "cuda":
+        if bool(tc["amp"]):
+            return lambda: torch.autocast("cuda", dtype=torch.bfloat16)
+        return nullcontext
+    if dev.type == "cpu" and tc.get("autocast", "none") == "bf16":
+        if cpu_has_native_bf16():
+            return lambda: torch.autocast("cpu", dtype=torch.bfloat16)
+        say("note: train.autocast is bf16, but this CPU has no native bf16 (AVX-512 BF16 or AMX): training in fp32")
+    return nullcontext
 
 
 def _reduce(dist: Dist, values: list, device) -> list:

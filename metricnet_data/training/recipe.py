@@ -33,6 +33,10 @@ TRAIN_DEFAULTS = {
     "deterministic": False,
     "amp": True,  # bf16 autocast, CUDA only
     "compile": True,  # torch.compile, CUDA only
+    # CPU: "bf16" runs the forward (and the test-split forward) under torch.autocast("cpu", bfloat16) on a CPU
+    # with native bf16 (AVX-512 BF16 or AMX; elsewhere the run stays fp32 and says so); "none": fp32 throughout.
+    # The weights, the optimiser and the EMA stay fp32 either way.
+    "autocast": "none",
     "log_every_steps": 10,
     "eval_batch_size": None,
     "eval_max_batches": None,
@@ -97,6 +101,22 @@ def resolve_recipe(kind: str, config: str | Path | None = None, overrides: dict 
     return Recipe.from_dict(kind, resolve_config(kind, config, overrides))
 
 
+AUTOCAST = ("none", "bf16")
+"""The values of ``train.autocast``."""
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX tiles), where bf16 autocast pays."""
+    import torch
+
+    cpu = getattr(torch, "cpu", None)
+    for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+        f = getattr(cpu, probe, None)
+        if f is not None and f():
+            return True
+    return False
+
+
 RECIPE_SECTIONS = ("kind", "model", "data", "train", "baselines")
 TRAIN_EXTRA = {"init_from": "", "ddp_find_unused": False, "sync_batchnorm": False}  # read when present
 
@@ -145,6 +165,9 @@ def check_train_values(tc: dict, where: str) -> None:
     v = tc.get("eval_batch_size")
     if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
         raise ValueError(f"{where}: train.eval_batch_size must be null or at least 1 (got {v!r})")
+    v = tc.get("autocast")
+    if v not in AUTOCAST:
+        raise ValueError(f"{where}: train.autocast must be one of {', '.join(AUTOCAST)} (got {v!r})")
     for k in ("lr", "weight_decay"):
         v = tc.get(k)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:

@@ -45,13 +45,37 @@ def epoch_batches(n: int, batch: int, seed: int, epoch: int, dist: Dist, shuffle
     return [order[i : i + b] for i in range(0, len(order) - b + 1, b)]  # drop the incomplete batch
 
 
+class BatchedView(torch.utils.data.Dataset):
+    """A dataset with ``get_batch(indices)`` (training.datasets) as the DataLoader's batch fetch: each batch is
+    built at once (``__getitems__``) instead of sample by sample and collated."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        return self.ds[i]
+
+    def __getitems__(self, indices):
+        return self.ds.get_batch(indices)
+
+
+def _ready_batch(batch):
+    """The collation of a batch :class:`BatchedView` already built."""
+    return batch
+
+
 def make_loader(ds, batches: list[list[int]], workers: int, seed: int, epoch: int, pin: bool):
     from torch.utils.data import DataLoader
 
     g = torch.Generator().manual_seed(int(seed) * 7919 + int(epoch))
+    batched = hasattr(ds, "get_batch")
     return DataLoader(
-        ds,
+        BatchedView(ds) if batched else ds,
         batch_sampler=batches,
+        collate_fn=_ready_batch if batched else None,
         num_workers=int(workers),
         generator=g,
         pin_memory=pin,
