@@ -365,8 +365,12 @@ def train_stage(name: str, recipe: str, root: Path, batch: int | None, steps: in
         batches += batches
     batches = batches[: steps + 1]
     held = to_device(next(iter(make_loader(train_ds, batches[:1], 0, 0, 0, False))), torch.device("cpu"))
+    from metricnet_data.training.loop import _autocast_context
 
-    def loss_of(b, amp=contextlib.nullcontext):
+    as_trained = _autocast_context(torch.device("cpu"), cfg["train"], say=lambda _m: None)  # train.autocast
+    bf16 = as_trained is not contextlib.nullcontext
+
+    def loss_of(b, amp=as_trained):
         with amp():
             if kind == "scalenet":
                 wp = b["waypoints"]
@@ -376,13 +380,13 @@ def train_stage(name: str, recipe: str, root: Path, batch: int | None, steps: in
                 return model.loss(model(b["feat"], wp), b["phi"])
             return model(b, gen=gen, train=True)["loss"]
 
-    def fwd_bwd(b=held, amp=contextlib.nullcontext):
+    def fwd_bwd(b=held, amp=as_trained):
         loss = loss_of(b, amp)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         return loss
 
-    def full(b=held, amp=contextlib.nullcontext, use_ema=True):
+    def full(b=held, amp=as_trained, use_ema=True):
         loss = fwd_bwd(b, amp)
         opt.step()
         sched.step()
@@ -410,7 +414,8 @@ def train_stage(name: str, recipe: str, root: Path, batch: int | None, steps: in
         return n * bs, wall, {"loading": t_load / wall}
 
     st = Stage(name, "sample", torch.get_num_threads(), bs, fwd_bwd, real,
-               note=f"{recipe}, batch {bs}, forward + backward")
+               note=f"{recipe}, batch {bs}, forward + backward, {'bf16 autocast' if bf16 else 'fp32'}")
+    st.extra["bf16"] = bf16  # its fraction of peak is against the bf16 GEMM peak
     # the step's parts, each on the held batch: what the non-network share is made of
     t_fb = best_time(fwd_bwd, 3)
 
@@ -422,17 +427,19 @@ def train_stage(name: str, recipe: str, root: Path, batch: int | None, steps: in
     if ema is not None:
         st.extra["parts"]["EMA"] = best_time(lambda: ema.update(model), 3)
     if variants:
-        st.extra["variants"] = train_variants(kind, model, ema, full, held, steps)
+        st.extra["variants"] = train_variants(kind, model, ema, full, held, steps, bf16)
     return st
 
 
-def train_variants(kind, model, ema, full, held, steps) -> dict:
+def train_variants(kind, model, ema, full, held, steps, bf16: bool = False) -> dict:
     """samples/s of the full step (fwd + bwd + optimizer + EMA) on the held batch under candidate changes."""
     bs = held["phi"].shape[0] if "phi" in held else next(v for v in held.values() if torch.is_tensor(v)).shape[0]
     out = {}
     reps = max(3, steps)
-    out["fp32 (as trained)"] = bs / best_time(full, reps)
-    if native_bf16():
+    out[("bf16 autocast" if bf16 else "fp32") + " (as trained)"] = bs / best_time(full, reps)
+    if bf16:
+        out["fp32"] = bs / best_time(lambda: full(held, contextlib.nullcontext), reps)
+    elif native_bf16():
         amp = lambda: torch.autocast("cpu", dtype=torch.bfloat16)  # noqa: E731
         out["bf16 autocast"] = bs / best_time(lambda: full(held, amp), reps)
     cl = {k: (v.contiguous(memory_format=torch.channels_last) if torch.is_tensor(v) and v.ndim == 4 else v)
@@ -589,7 +596,7 @@ def main() -> None:
             print(f"{'':<10}{p.threads:>8}{p.gemm:>11.1f}{p.conv:>11.1f}{bf:>11}{p.bandwidth:>11.1f}"
                   f"{p.balance:>8.1f}F/B")
         print("(GFLOP/s; the fraction of peak below is against the better of fp32 GEMM and conv at the stage's "
-              "thread count)")
+              "thread count, or the bf16 GEMM for a training step under bf16 autocast)")
 
         from dataset_factory import make_dataset
 
@@ -618,7 +625,8 @@ def main() -> None:
                 t_call = best_time(st.net, reps)
                 t_item = t_call / st.per_call
                 gf = flops / t_item / 1e9
-                frac = gf / peaks[st.threads].flops
+                pk = peaks[st.threads]
+                frac = gf / (pk.gemm_bf16 if st.extra.get("bf16") and pk.gemm_bf16 else pk.flops)
                 items, wall, shares = st.real() if st.real else (0, 0.0, {})
                 not_net = max(0.0, 1.0 - items * t_item / wall) if wall else float("nan")
             print(f"{st.name:<16}{st.unit:>7}{st.threads:>4}{flops / 1e6:>12.2f}{1e3 * t_item:>12.3f}{gf:>9.2f}"
@@ -632,7 +640,7 @@ def main() -> None:
                 print("the step's parts on a held batch (ms): " + ", ".join(
                     f"{k} {1e3 * v:.1f}" for k, v in st.extra["parts"].items()))
             if "variants" in st.extra:
-                base = st.extra["variants"]["fp32 (as trained)"]
+                base = next(iter(st.extra["variants"].values()))
                 print("full step samples/s: " + "; ".join(f"{k} {v:.0f} ({v / base:.2f}x)"
                                                            for k, v in st.extra["variants"].items()))
             if frac < TARGET:

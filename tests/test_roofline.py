@@ -78,4 +78,4 @@ def test_quick_run_covers_every_kind_of_stage(tmp_path):
     assert 150 < rows["cache-trunk"][0] < 230, out
     # MetricNav draws 2 x 40 samples through the same U-Net that plain NoMaD runs on 1
     assert rows["loop-metricnav"][0] > 10 * rows["loop-nomad"][0]
-    assert "full step samples/s: fp32 (as trained)" in out
+    assert re.search(r"full step samples/s: (fp32|bf16 autocast) \(as trained\)", out), out
