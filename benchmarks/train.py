@@ -10,8 +10,9 @@ the paper recipes ``train/{scalenet,nomad,flownav}.yaml``):
 - **loader**: the recipe's torch ``Dataset`` (``MetricNetDataset`` / ``PolicyDataset``) through a ``DataLoader``
   with ``--workers`` processes, samples/s (loading alone): sample by sample with the default collation (``per
   sample``) and through the batched fetch training uses (``get_batch``), interleaved, best of the repeats;
-- **pipelined**: the real thing, the training loader feeding the step at the recipe's precision, samples/s, and
-  the starvation ``1 - pipelined / step`` (0 when the loader never makes the step wait).
+- **pipelined**: the real thing, the training loader feeding the step at the recipe's precision, samples/s, the
+  starvation ``1 - pipelined / step`` (0 when the loader never makes the step wait), and its ratio to the plain
+  way (sample-by-sample loading with the default collation feeding an fp32 step), interleaved, best of the repeats.
 
 On a machine with CUDA (``--device cuda``) the same rows are measured on the GPU, and the share of wall time the
 GPU is busy (CUDA events around each step's device work over the step's wall time, data loading included).
@@ -140,32 +141,37 @@ def bench_recipe(name: str, root: Path, a) -> dict:
         step(b, c)
     rates = _best_rates({k: steps(c) for k, c in ctxs.items()}, a.repeats, nb * batch)
 
-    # pipelined: the training loader feeding the step at the recipe's precision (GPU busy share from CUDA events)
-    busy = 0.0
-    t0 = None
-    for i, bb in enumerate(make_loader(train_ds, batches, a.workers, 0, 1, on_cuda)):
-        bb = to_device(bb, dev)
-        if i == 0:
-            step(bb, amp)
-            if on_cuda:
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            continue
-        if on_cuda:
-            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            s.record()
-            step(bb, amp)
-            e.record()
-            e.synchronize()
-            busy += s.elapsed_time(e) / 1000.0
-        else:
-            step(bb, amp)
-    wall = time.perf_counter() - t0
-    pipe_sps = nb * batch / wall
+    # pipelined: the training loader feeding the step at the recipe's precision (GPU busy share from CUDA events),
+    # and the plain way (sample by sample, default collation, fp32), interleaved, the best of the repeats
+    busy = {}
+
+    def pipeline(loader_of, ctx, key):
+        def f():
+            busy[key] = 0.0
+            for bb in loader_of():
+                bb = to_device(bb, dev)
+                if on_cuda:
+                    s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                    s.record()
+                    step(bb, ctx)
+                    e.record()
+                    e.synchronize()
+                    busy[key] += s.elapsed_time(e) / 1000.0
+                else:
+                    step(bb, ctx)
+        return f
+
+    plain = pipeline(lambda: DataLoader(train_ds, batch_sampler=batches[1:], num_workers=a.workers),
+                     contextlib.nullcontext, "plain")
+    fast = pipeline(lambda: make_loader(train_ds, batches[1:], a.workers, 0, 1, on_cuda), amp, "fast")
+    pipes = _best_rates({"plain": plain, "fast": fast}, a.repeats, nb * batch)
+    pipe_sps = pipes["fast"]
+    wall = nb * batch / pipe_sps
     return {"recipe": name, "kind": kind, "batch": batch, "precision": precision,
             "params_m": sum(p.numel() for p in model.parameters()) / 1e6, "step_fp32": rates["fp32"],
             "step": rates[precision], "loader_per_sample": loads["per_sample"], "loader": loads["batched"],
-            "pipelined": pipe_sps, "gpu_busy": (busy / wall) if on_cuda else None}
+            "pipelined": pipe_sps, "pipelined_plain": pipes["plain"],
+            "gpu_busy": (busy["fast"] / wall) if on_cuda else None}
 
 
 def main() -> None:
@@ -194,9 +200,10 @@ def main() -> None:
           f"loader workers {a.workers}; torch threads {torch.get_num_threads()}; cores {os.cpu_count()}")
     print(f"load average {os.getloadavg()[0]:.2f}; step: model alone (fp32, and the recipe's precision); loader: "
           "data alone (sample by sample with the default collation, and the batched fetch); pipe: the training "
-          "loader feeding the step at the recipe's precision (samples/s)")
+          "loader feeding the step at the recipe's precision, and the plain way: sample-by-sample loading, fp32 (samples/s)")
     hdr = (f"{'recipe':<14}{'batch':>6}{'Mparams':>9}{'prec':>6}{'step fp32':>10}{'step':>9}{'x':>6}"
-           f"{'ld/sample':>10}{'ld batch':>9}{'x':>6}{'pipe/s':>9}{'starve':>8}{'gpu busy':>9}")
+           f"{'ld/sample':>10}{'ld batch':>9}{'x':>6}{'pipe plain':>11}{'pipe/s':>9}{'x':>6}{'starve':>8}"
+           f"{'gpu busy':>9}")
     print(hdr)
     try:
         for name in a.recipes.split(","):
@@ -205,7 +212,8 @@ def main() -> None:
             busy = f"{100 * r['gpu_busy']:.0f}%" if r["gpu_busy"] is not None else "-"
             print(f"{r['recipe']:<14}{r['batch']:>6}{r['params_m']:>9.2f}{r['precision']:>6}{r['step_fp32']:>10.1f}"
                   f"{r['step']:>9.1f}{r['step'] / r['step_fp32']:>5.2f}x{r['loader_per_sample']:>10.0f}"
-                  f"{r['loader']:>9.0f}{r['loader'] / r['loader_per_sample']:>5.1f}x{r['pipelined']:>9.1f}"
+                  f"{r['loader']:>9.0f}{r['loader'] / r['loader_per_sample']:>5.1f}x{r['pipelined_plain']:>11.1f}"
+                  f"{r['pipelined']:>9.1f}{r['pipelined'] / r['pipelined_plain']:>5.2f}x"
                   f"{100 * starve:>7.0f}%{busy:>9}", flush=True)
     finally:
         if not a.keep and a.workdir is None:
