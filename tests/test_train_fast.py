@@ -82,6 +82,10 @@ def test_autocast_is_a_checked_recipe_setting():
     assert resolve_config("nomad", "nomad")["train"]["autocast"] == "none"
 
 
+def _weights(run) -> dict:
+    return load_file(str(ckpt.latest_checkpoint(run) / "model.safetensors"))
+
+
 def _run(root, out, kind: str, autocast: str) -> bytes:
     over = {"train": {"epochs": 1, "batch_size": 8, "autocast": autocast, "deterministic": True,
                       "eval_max_batches": 1},
@@ -97,8 +101,9 @@ def test_a_bf16_run_repeats_exactly_and_differs_from_fp32(small, tmp_path):
     root = small
     a = _run(root, tmp_path / "a", "nomad", "bf16")
     assert a == _run(root, tmp_path / "b", "nomad", "bf16")
-    assert a != _run(root, tmp_path / "c", "nomad", "none")  # the forward did run in bf16
-    w = load_file(str(ckpt.latest_checkpoint(tmp_path / "a") / "model.safetensors"))
+    _run(root, tmp_path / "c", "nomad", "none")
+    w, w32 = _weights(tmp_path / "a"), _weights(tmp_path / "c")
+    assert sorted(w) == sorted(w32) and not all(torch.equal(w[k], w32[k]) for k in w)  # the forward ran in bf16
     assert all(v.dtype == torch.float32 for v in w.values() if v.is_floating_point())  # fp32 weights
 
 
@@ -114,5 +119,5 @@ def test_without_native_bf16_the_run_stays_fp32_and_says_so(small, tmp_path, mon
     over["train"]["autocast"] = "none"
     train("scalenet", [str(root)], str(tmp_path / "b"), resolve_config("scalenet", "scalenet-cpu", over),
           say=lambda m: None)
-    a, b = (load_file(str(ckpt.latest_checkpoint(tmp_path / r) / "model.safetensors")) for r in "ab")
+    a, b = _weights(tmp_path / "a"), _weights(tmp_path / "b")
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)  # fp32: the weights of autocast none
