@@ -365,9 +365,9 @@ def train_stage(name: str, recipe: str, root: Path, batch: int | None, steps: in
         batches += batches
     batches = batches[: steps + 1]
     held = to_device(next(iter(make_loader(train_ds, batches[:1], 0, 0, 0, False))), torch.device("cpu"))
-    from metricnet_data.training.loop import _autocast_context
+    from metricnet_data.training.loop import autocast_context
 
-    as_trained = _autocast_context(torch.device("cpu"), cfg["train"], say=lambda _m: None)  # train.autocast
+    as_trained = autocast_context(torch.device("cpu"), cfg["train"], say=lambda _m: None)  # train.autocast
     bf16 = as_trained is not contextlib.nullcontext
 
     def loss_of(b, amp=as_trained):

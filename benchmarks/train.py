@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from dataset_factory import make_dataset  # noqa: E402
 
-from metricnet_data.training.loop import _autocast_context
+from metricnet_data.training.loop import autocast_context
 from metricnet_data.training.run_data import action_stats_of, build_datasets, make_loader, prepare_features
 from metricnet_data.training.model_setup import build_model
 from metricnet_data.training.recipe import resolve_config
@@ -99,7 +99,7 @@ def bench_recipe(name: str, root: Path, a) -> dict:
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4, fused=True)
     gen = torch.Generator(device=dev).manual_seed(0)
-    amp = _autocast_context(dev, cfg["train"], say=print)
+    amp = autocast_context(dev, cfg["train"], say=print)
     precision = "bf16" if amp is not contextlib.nullcontext else "fp32"
     step = _step_fn(kind, model, opt, gen, float(cfg["train"].get("waypoint_noise") or 0.0))
     n = len(train_ds)
@@ -200,7 +200,8 @@ def main() -> None:
           f"loader workers {a.workers}; torch threads {torch.get_num_threads()}; cores {os.cpu_count()}")
     print(f"load average {os.getloadavg()[0]:.2f}; step: model alone (fp32, and the recipe's precision); loader: "
           "data alone (sample by sample with the default collation, and the batched fetch); pipe: the training "
-          "loader feeding the step at the recipe's precision, and the plain way: sample-by-sample loading, fp32 (samples/s)")
+          "loader feeding the step at the recipe's precision, and the plain way: sample-by-sample loading, "
+          "fp32 (samples/s)")
     hdr = (f"{'recipe':<14}{'batch':>6}{'Mparams':>9}{'prec':>6}{'step fp32':>10}{'step':>9}{'x':>6}"
            f"{'ld/sample':>10}{'ld batch':>9}{'x':>6}{'pipe plain':>11}{'pipe/s':>9}{'x':>6}{'starve':>8}"
            f"{'gpu busy':>9}")

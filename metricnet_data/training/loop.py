@@ -10,9 +10,10 @@ loader workers the loaders' own per-sample randomness, if any, is seeded per epo
 Learning rate: AdamW, linear warm-up over ``warmup_epochs`` then cosine decay to ``min_lr_ratio * lr``, stepped
 once per optimiser step. On CUDA: bf16 autocast and ``torch.compile`` (switch off with ``amp: false`` /
 ``compile: false``). On CPU: bf16 autocast of the forward with ``autocast: bf16`` on a CPU with native bf16
-(the CPU recipes; fp32 weights, optimiser and EMA). Multi-GPU: ``torchrun --nproc_per_node N -m metricnet_data.cli.main train scalenet ...``;
-the ``WORLD_SIZE``/``RANK``/``LOCAL_RANK`` variables switch on DistributedDataParallel, each rank takes every
-N-th sample of the epoch's permutation and ``batch_size`` stays the global batch; rank 0 alone writes the run.
+(the CPU recipes; fp32 weights, optimiser and EMA). Multi-GPU:
+``torchrun --nproc_per_node N -m metricnet_data.cli.main train scalenet ...``; the ``WORLD_SIZE``/``RANK``/
+``LOCAL_RANK`` variables switch on DistributedDataParallel, each rank takes every N-th sample of the epoch's
+permutation and ``batch_size`` stays the global batch; rank 0 alone writes the run.
 
 This module is the loop itself (``train``: steps, checkpoints, resume, logs). Its parts: ``recipe`` (kinds,
 defaults, ``resolve_config``), ``run_data`` (batches, loaders, datasets, data statistics), ``model_setup``
@@ -250,7 +251,7 @@ def _train(
         say(f"resuming {run} at epoch {epoch} step {step} from {folder.name}")
 
     # -- precision (CUDA: train.amp; CPU: train.autocast) and compilation (CUDA only)
-    amp_ctx = _autocast_context(dev, tc, say if dist.main else (lambda _m: None))
+    amp_ctx = autocast_context(dev, tc, say if dist.main else (lambda _m: None))
     if on_cuda and bool(tc["compile"]):
         mk.compile(model)
 
@@ -426,7 +427,7 @@ def _train(
     return RunResult(run=run, checkpoint=last_folder, metrics=history, step=step)
 
 
-def _autocast_context(dev: torch.device, tc: dict, say: Callable[[str], None]) -> Callable:
+def autocast_context(dev: torch.device, tc: dict, say: Callable[[str], None]) -> Callable:
     """The context the forward passes run in: bf16 autocast on CUDA with ``train.amp``, on CPU with
     ``train.autocast: bf16`` where the CPU has native bf16 (elsewhere fp32, with a note: emulated bf16 is
     slower than fp32); otherwise no autocast."""
