@@ -20,11 +20,11 @@ from pathlib import Path
 
 from .progress import console
 
-# Sizes chosen so the demo finishes in 20-25 minutes on 2 cores (docs/results.md has the measured times; torch's
-# speed varies up to 2x between CPUs of one nominal type); `--scale` multiplies the data sizes. Synthetic data is
-# cheap (about 100 frames/s), so the models see many distinct scenes: generalisation to unseen scenes is what the
-# closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features.
-PROFILE = {
+# `metricnet-data demo --profile small`: the sizes for a slow machine (about 15 minutes on 2 cores without AVX-512;
+# docs/results.md). Synthetic data is cheap, so the models see many distinct scenes: generalisation to unseen scenes
+# is what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features; `--scale`
+# multiplies the data sizes.
+SMALL = {
     "image_size": "128x96",
     "scalenet_trajectories": 120,
     "policy_trajectories": 120,
@@ -38,31 +38,37 @@ PROFILE = {
     "metricnav_samples": 8,
     # the closed loop keeps improving with training long after the held-out action loss stops falling (about 8
     # epochs): on 8 unseen episodes x 2 seeds, NoMaD's mean goal fraction 0.15 at 8 epochs, 0.18 at 16, 0.24 at 32
-    # (docs/experiments.md); 12 is what the demo's 15 minutes hold
+    # (docs/experiments.md)
     "nomad_epochs": 12,
+    "nomad_warmup_epochs": 1.0,  # the recipe's
     # MetricNet's held-out quality is the same after 1 epoch as after 3 (0.659 vs 0.662 of the mean-phi baseline on
     # 30 unseen scenes; the closed-loop harness 0.95 vs 0.92): the 2 epochs' core time goes to the policies
     "scalenet_epochs": 1,
     "scalenet_strides": "1-5",
 }
-# `metricnet-data demo --profile full`: about 75 minutes on 2 cores (docs/results.md). 16 unseen episodes x 3 seeds,
-# 2x the MetricNet data and 4x the policy data
-FULL = dict(PROFILE, scalenet_trajectories=240, policy_trajectories=480, per_scene=2, bench_trajectories=16,
-            bench_max_geodesic_m=20.0, seeds=3, guided_seeds=3, metricnav_samples=8, nomad_epochs=10,
-            scalenet_epochs=4)
+# The default: 2x SMALL's MetricNet data and 4x its policy data (the scenes are what the models generalise from:
+# each doubling of MetricNet's scenes takes about 0.05 off its held-out ratio, docs/cpu-recipes.md), 16 benchmark
+# episodes x 3 seeds = 48 runs a cell, guided columns included (at 16 runs a cell the paper's ordering is within
+# the noise). The policies take as many optimiser steps as SMALL's 12 epochs (3 epochs of 4x the data), MetricNet
+# one epoch. Sized for 15 minutes on 2 quiet cores (docs/results.md has the measured time).
+PROFILE = dict(SMALL, scalenet_trajectories=240, policy_trajectories=480, bench_trajectories=16, seeds=3,
+               guided_seeds=3, nomad_epochs=3, nomad_warmup_epochs=0.25)
+# `metricnet-data demo --profile full`: the default's data trained longer (10 policy epochs, 4 MetricNet epochs) and
+# benchmark episodes up to 20 m (about 75 minutes on 2 cores, docs/results.md).
+FULL = dict(PROFILE, bench_max_geodesic_m=20.0, nomad_epochs=10, nomad_warmup_epochs=1.0, scalenet_epochs=4)
 # A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
-QUICK = dict(PROFILE, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
-             bench_trajectories=2, bench_per_scene=1, seeds=1, guided_seeds=1, max_steps=15, metricnav_samples=4, nomad_epochs=1,
-             scalenet_epochs=1)
-PROFILES = {"default": PROFILE, "full": FULL, "quick": QUICK}
+QUICK = dict(SMALL, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
+             bench_trajectories=2, bench_per_scene=1, seeds=1, guided_seeds=1, max_steps=15, metricnav_samples=4,
+             nomad_epochs=1, scalenet_epochs=1)
+PROFILES = {"default": PROFILE, "small": SMALL, "full": FULL, "quick": QUICK}
 
 # What a demo run shows and what it does not (the README's "Limitations" says the same).
 SHOWS = ("This run exercises every stage (synthetic data, feature caches, MetricNet, NoMaD and FlowNav training, "
          "closed-loop evaluation, reports) on a CPU without a download.")
 DOES_NOT_SHOW = ("It is not a reproduction of the paper's numbers: CPU recipes trained for minutes on procedural "
                  "scenes give a MetricNet whose scale works (the oracle harness) and policies that rarely reach a "
-                 "goal, and at 16 runs a cell the table's differences are mostly noise; see the README's "
-                 "Limitations.")
+                 "goal, and at 48 runs a cell only differences of about 0.06 or more stand out of the noise; see the "
+                 "README's Limitations.")
 
 
 @dataclass
@@ -92,6 +98,8 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     ev_guided = ["--seeds", p["guided_seeds"], *steps, "--workers", workers]
     sc = f"scalenet:{r / 'scalenet'}"
     train = lambda kind, epochs: ["train", kind, "--config", f"{kind}-cpu", "--set", f"train.epochs={epochs}"]  # noqa: E731
+    # the policies' warm-up in epochs: with 4x the data a quarter epoch is the same number of steps as SMALL's one
+    warmup = ["--set", f"train.warmup_epochs={p['nomad_warmup_epochs']:g}"]
     return [
         Stage("synth MetricNet data (0.10 m spacing)",
               synth + ["--purpose", "scalenet", "--trajectories", n("scalenet_trajectories"), "--per-scene", p["per_scene"],
@@ -115,10 +123,10 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
               train("scalenet", p["scalenet_epochs"]) + ["--data", d / "sim-scalenet", "--out", r / "scalenet"],
               r / "scalenet" / "DONE", group="train"),
         Stage("train NoMaD (CPU recipe, Lite0 features)",
-              train("nomad", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "nomad"], r / "nomad" / "DONE",
+              train("nomad", p["nomad_epochs"]) + warmup + ["--data", d / "sim-policy", "--out", r / "nomad"], r / "nomad" / "DONE",
               group="train"),
         Stage("train FlowNav (CPU recipe, Lite0 features)",
-              train("flownav", p["nomad_epochs"]) + ["--data", d / "sim-policy", "--out", r / "flownav"],
+              train("flownav", p["nomad_epochs"]) + warmup + ["--data", d / "sim-policy", "--out", r / "flownav"],
               r / "flownav" / "DONE", group="train"),
         Stage("eval: oracle policy with oracle / constant / MetricNet scale (the harness, and the scale alone)",
               ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
