@@ -13,6 +13,10 @@ on the same episodes and seeds:
 - lockstep (``LoopConfig.batch_runs``): plain NoMaD and MetricNav K = 40 again, on ``--lockstep-episodes``
   episodes x ``--lockstep-seeds`` seeds, batch 1 and in lockstep (all those runs one group), their ratio, and how
   far apart the two modes' final positions are (the batched matmuls' rounding);
+- the lockstep rows again with MetricNet per run (each run's ``predict`` at its own batch, the naive way),
+  interleaved with the batched prediction (one ``predict_batch`` over the group) ``--repeats`` times (best of
+  each): the batched prediction's ratio and how far apart the final positions are; the same for the harness
+  (oracle policy + MetricNet, position control) in lockstep;
 - the lockstep rows again with the plain U-Net (``METRICNET_FAST_UNET=0``: traced per batch size, no sampling
   form), interleaved with the sampling form ``--repeats`` times (best of each): the sampling form's ratio and how
   far apart the final positions are.
@@ -36,6 +40,16 @@ from pathlib import Path
 import numpy as np
 
 
+class _PerRun:
+    """A MetricNet handle with ``predict`` only: the closed loop then asks it run by run, at each run's own batch."""
+
+    def __init__(self, handle):
+        self.handle = handle
+
+    def predict(self, frame, waypoints_norm):
+        return self.handle.predict(frame, waypoints_norm)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=3)
@@ -52,7 +66,7 @@ def main() -> None:
     from typer.testing import CliRunner
 
     from metricnet_data.cli.main import app
-    from metricnet_data.evaluation.conditions import Condition, LoopConfig
+    from metricnet_data.evaluation.conditions import MODEL_CACHE, Condition, LoopConfig, make_scale
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test support: untrained run folders
@@ -74,6 +88,7 @@ def main() -> None:
     if not (scalenet / "last").exists():
         make_untrained_run("scalenet", scalenet)
     ids = [e.episode_id for e in load_episodes(bench)]
+    make_scale(f"scalenet:{scalenet}", LoopConfig())  # loads the handle into this process's MODEL_CACHE
     size = a.size  # shorter side; the episode camera is square here
     print(f"benchmark: {len(ids)} episodes, {a.size}x{a.size} frames, max {a.steps} steps, 1 seed")
     cases = [
@@ -98,10 +113,16 @@ def main() -> None:
             os.environ["METRICNET_TRACE"] = "0"  # read at every call: the loaded models need no reload
         if kw.pop("_plain", False):
             os.environ["METRICNET_FAST_UNET"] = "0"  # the plain U-Net, traced per batch size
+        per_run = kw.pop("_per_run", False)
+        key = ("scale", str(scalenet))
+        batched = MODEL_CACHE[key]
+        if per_run:  # the naive way: a handle without predict_batch, so every run calls predict on its own
+            MODEL_CACHE[key] = _PerRun(batched)
         cfg = LoopConfig(max_steps=a.steps, **kw)
         t = time.perf_counter()
         res = run_benchmark(bench, ids, list(seeds), conds, cfg, workers=workers, render_size=size)
         wall = time.perf_counter() - t
+        MODEL_CACHE[key] = batched
         os.environ.pop("METRICNET_TRACE", None)
         os.environ.pop("METRICNET_FAST_UNET", None)
         steps = sum(r.steps for r in res)
@@ -136,6 +157,22 @@ def main() -> None:
         print(f"{name}: lockstep {per_worker[name + ', lockstep'] / per_worker[name + ', batch 1']:.2f}x steps/s "
               f"per worker over batch 1; final positions at most {gap:.3g} m apart, {same}/{len(one)} runs with the "
               "same steps and score")
+    print(f"MetricNet batched over the group vs per run, lockstep, {a.repeats} interleaved repeats (best of each):")
+    scaled = [lock[1], ("harness: oracle/MetricNet/position", [Condition("oracle", f"scalenet:{scalenet}",
+                                                                         "position")])]
+    for _ in range(a.repeats):
+        for name, conds in scaled:
+            row(f"{name}, lockstep, MetricNet per run", conds, 1, {"batch_runs": g, "_per_run": True}, seeds)
+            row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
+    for name, _ in scaled:
+        one, many = finals[f"{name}, lockstep, MetricNet per run"], finals[f"{name}, lockstep"]
+        gap = max(float(np.abs(x.path[-1][:2] - y.path[-1][:2]).max()) for x, y in zip(one, many))
+        dscore = max(abs(x.fraction - y.fraction) for x, y in zip(one, many))
+        same = sum(x.steps == y.steps and x.fraction == y.fraction for x, y in zip(one, many))
+        ratio = per_worker[name + ', lockstep'] / per_worker[name + ', lockstep, MetricNet per run']
+        print(f"{name}: batched MetricNet {ratio:.2f}x steps/s per worker over MetricNet per run; final positions at "
+              f"most {gap:.3g} m apart, scores at most {dscore:.3g} apart, {same}/{len(one)} runs with the same "
+              "steps and score")
     print(f"sampling form vs plain U-Net, lockstep, {a.repeats} interleaved repeats (best of each):")
     for _ in range(a.repeats):
         for name, conds in lock:

@@ -128,3 +128,71 @@ def test_lockstep_report_does_not_depend_on_workers(bench, nomad, tmp_path, monk
     assert out[1] == out[2]
     doc = json.loads(out[1])
     assert doc["settings"]["loop"]["batch_runs"] == 3 and len(doc["results"]) == 4
+
+
+class _Scaling:
+    """A MetricNet handle whose phi depends on the frame and each trajectory: a misrouted frame or trajectory
+    changes the results. It records the requests of each batched call."""
+
+    def __init__(self):
+        self.batches: list[int] = []
+
+    def predict(self, frame, waypoints_norm):
+        wp = np.asarray(waypoints_norm, dtype=np.float64)
+        return (0.05 + 0.1 * float(np.mean(frame)) / 255.0 + 0.01 * np.abs(wp[:, -1, 1])).astype(np.float32)
+
+    def predict_batch(self, requests):
+        self.batches.append(len(requests))
+        return [self.predict(r.frame, r.waypoints_norm) for r in requests]
+
+
+@pytest.mark.parametrize("guidance", ["none", "metricnav"])
+def test_lockstep_batches_metricnet_over_the_runs(bench, guidance):
+    from metricnet_data.evaluation.closed_loop import run_episode, run_lockstep
+    from metricnet_data.evaluation.conditions import Condition, LoopConfig
+    from metricnet_data.evaluation.controllers import NetworkScale
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.sim_world import SimWorld
+
+    cfg = LoopConfig(max_steps=6)
+    cond = Condition("fake", "scalenet:fake", "position", guidance, depth="sim")
+    jobs = []
+    for ep in load_episodes(bench):
+        world = SimWorld(ep, render_size=32)
+        topo = ep.images(size=(world.camera.width, world.camera.height))
+        for seed in (0, 1):
+            jobs.append((ep, world, topo, cond, cfg, seed, world.camera))
+    h = _Scaling()
+    together = run_lockstep([(*j, _Batching(), NetworkScale(h)) for j in jobs])
+    assert max(h.batches) == len(jobs)  # one predict_batch call served every live run
+    alone = [run_episode(*j[:6], camera=j[6], policy=_Batching(), scale=NetworkScale(_Scaling())) for j in jobs]
+    assert [_key(r) for r in together] == [_key(r) for r in alone]
+    assert len({r.path.tobytes() for r in together}) == len(jobs)
+
+
+def test_predict_batch_matches_predict(tmp_path):
+    import torch
+
+    from metricnet_data.models import load_metricnet
+    from metricnet_data.models.io.handles import PredictRequest
+    from untrained_runs import make_untrained_run
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the closed loop's setting
+    try:
+        h = load_metricnet(make_untrained_run("scalenet", tmp_path / "scalenet"))
+        rng = np.random.default_rng(0)
+        frames = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(3)]
+        wps = [np.cumsum(rng.normal(0.5, 0.4, (k, 8, 2)), axis=1).astype(np.float32) for k in (5, 1, 7, 3)]
+        reqs = [PredictRequest(frames[0], wps[0]), PredictRequest(frames[1], wps[1]),
+                PredictRequest(frames[2], wps[2]), PredictRequest(frames[0], wps[3])]  # a frame asked twice
+        batched = h.predict_batch(reqs)
+        for r, b in zip(reqs, batched):
+            alone = h.predict(r.frame, r.waypoints_norm)
+            assert b.shape == alone.shape == (len(r.waypoints_norm),) and b.dtype == np.float32
+            np.testing.assert_allclose(b, alone, rtol=1e-4)  # the batched matmuls' rounding at most
+        assert np.array_equal(h.predict_batch(reqs[:1])[0], h.predict(frames[0], wps[0]))
+        other = h.predict_batch([PredictRequest(frames[1], wps[0])])[0]
+        assert not np.allclose(other, batched[0], rtol=1e-3)  # another frame, another phi: the check can fail
+    finally:
+        torch.set_num_threads(threads)

@@ -30,14 +30,14 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 
 from .conditions import (GUIDANCE, MAX_POLICY_SAMPLES, SELECTIONS, Condition, EpisodeResult, LoopConfig, make_policy,
                          make_scale)
-from .controllers import ScaleContext, apply_scale, execute
+from .controllers import NetworkScale, ScaleContext, execute, metric_waypoints
 from .experts import ExpertConfig, planned_path_ahead, true_path_ahead
 
 
@@ -151,13 +151,47 @@ def _sample(policy, waits: _Waits | None, context, goal, k: int, guidance, gener
     return np.asarray(out, dtype=np.float64)
 
 
+@dataclass
+class _ScaleRequest:
+    """A run's MetricNet prediction, yielded to the driver: ``handle.predict`` alone, one ``predict_batch`` call
+    per handle in lockstep."""
+
+    handle: object
+    request: object  # models.io.handles.PredictRequest
+
+
+def _phi(scale, waits: _Waits | None, waypoints: np.ndarray, sctx: ScaleContext):
+    """phi (K,) float64 of ``scale`` for normalised waypoints (K, H, 2). MetricNet (``NetworkScale`` over a handle
+    with ``predict_batch``) is asked through the driver, like a batching policy; any other scale is called."""
+    if not (isinstance(scale, NetworkScale) and hasattr(scale.handle, "predict_batch")):
+        return np.asarray(scale(waypoints, sctx), dtype=np.float64)
+    from ..models.io.handles import PredictRequest
+
+    t = time.perf_counter()
+    out, share = yield _ScaleRequest(scale.handle, PredictRequest(sctx.frame, np.asarray(waypoints, np.float32)))
+    if waits is not None:
+        waits.off += time.perf_counter() - t - share
+    return np.maximum(np.asarray(out, dtype=np.float64).reshape(-1), scale.min_phi)  # NetworkScale's own floor
+
+
+def _scaled(scale, waits: _Waits | None, waypoints: np.ndarray, sctx: ScaleContext):
+    """``apply_scale`` as a generator (see ``_phi``): metric waypoints (K, H, 2)."""
+    wp = np.asarray(waypoints, dtype=np.float64)
+    phi = yield from _phi(scale, waits, wp, sctx)
+    return metric_waypoints(wp, phi, bool(getattr(scale, "renormalise", True)))
+
+
 def _alone(gen, policy):
-    """Drive a planning or episode generator with batch-1 calls of ``policy.sample``; its return value."""
+    """Drive a planning or episode generator at batch 1 (``policy.sample``, the scale's ``handle.predict``);
+    its return value."""
     try:
         req = next(gen)
         while True:
             t = time.perf_counter()
-            out = policy.sample(req.context, req.goal, req.num_samples, req.guidance, req.generator)
+            if isinstance(req, _ScaleRequest):
+                out = req.handle.predict(req.request.frame, req.request.waypoints_norm)
+            else:
+                out = policy.sample(req.context, req.goal, req.num_samples, req.guidance, req.generator)
             req = gen.send((out, time.perf_counter() - t))
     except StopIteration as e:
         return e.value
@@ -178,10 +212,11 @@ def _plan(
     seed: int = 0,
     waits: _Waits | None = None,
 ):
-    """``plan_step`` as a generator: it yields the policy's sample requests (see ``_sample``)."""
+    """``plan_step`` as a generator: it yields the policy's sample requests (see ``_sample``) and MetricNet's
+    prediction requests (see ``_phi``)."""
     if cond.guidance == "none":
         wp = yield from _sample(policy, waits, context, goal, cfg.num_samples, None, generator)
-        return apply_scale(scale, select_plan(wp, cfg.select), sctx)[0]
+        return (yield from _scaled(scale, waits, select_plan(wp, cfg.select), sctx))[0]
     if cond.guidance not in GUIDANCE:
         raise ValueError(f"unknown guidance {cond.guidance!r}: use {', '.join(GUIDANCE)}")
     from . import metricnav as mn
@@ -196,18 +231,18 @@ def _plan(
         pts = mn.points_from_depth(depth, camera, max_depth=ncfg.max_depth)
         guidance = mn.make_navidiffusor_guidance(mn.navidiffusor_cost_map(pts, ncfg, seed=seed), ncfg)
         wp = yield from _sample(policy, waits, context, goal, ncfg.num_samples, guidance, generator)
-        return apply_scale(scale, wp[:1], sctx)[0]
+        return (yield from _scaled(scale, waits, wp[:1], sctx))[0]
     mcfg = cfg.metricnav if cond.guidance == "metricnav" else replace(cfg.metricnav, variant="metricnav-no-goal")
     k = mcfg.num_samples
     first = yield from _sample(policy, waits, context, goal, k, None, generator)
-    phi_first = np.asarray(scale(first, sctx), dtype=np.float64)
+    phi_first = yield from _phi(scale, waits, first, sctx)
     phi = float(np.median(phi_first))
     goal_dir = mn.goal_direction(first, mcfg, seed=seed) if mcfg.variant == "metricnav" else None
     pts = mn.points_from_depth(depth, camera, max_depth=mcfg.max_depth)
     cmap = mn.cost_map_from_points(pts, mcfg, seed=seed)
     guidance = mn.make_guidance(cmap, goal_dir, phi, mcfg)
     guided = yield from _sample(policy, waits, context, goal, k, guidance, generator)
-    metric = apply_scale(scale, guided, sctx)
+    metric = yield from _scaled(scale, waits, guided, sctx)
     best, _ = mn.select(metric, cmap, goal_dir, mcfg)
     return metric[best]
 
@@ -328,11 +363,12 @@ def run_episode(
 def run_lockstep(jobs: list[tuple]) -> list[EpisodeResult]:
     """Several episodes advanced together: ``jobs`` holds the arguments of ``run_episode`` (episode, world,
     topomap, cond, cfg, seed[, camera, policy, scale, depth_model]) a run. Each round, every live run plans
-    until it needs the policy; the requests to one policy become one ``sample_batch`` call (runs x samples),
-    served in job order; finished runs drop out. Each run keeps its own generator (its noise), so its result is
-    the one ``run_episode`` gives it alone, up to the rounding of the batched matmuls; the batch composition
-    (which runs share a call) follows from ``jobs`` alone. A run's ``seconds`` and plan time count its own work
-    plus its share (by samples) of each batched call. Results in job order."""
+    until it needs a network: the requests to one policy become one ``sample_batch`` call (runs x samples), the
+    requests to one MetricNet one ``predict_batch`` call (every run's frame, runs x trajectories: MetricNav's K
+    samples of every run), served in job order; finished runs drop out. Each run keeps its own generator (its
+    noise), so its result is the one ``run_episode`` gives it alone, up to the rounding of the batched matmuls; the
+    batch composition (which runs share a call) follows from ``jobs`` alone. A run's ``seconds`` and plan time
+    count its own work plus its share (by samples or trajectories) of each batched call. Results in job order."""
     gens, pols, out, pending = [], [], [None] * len(jobs), {}
     for i, job in enumerate(jobs):
         job = list(job) + [None] * (10 - len(job))
@@ -352,15 +388,22 @@ def run_lockstep(jobs: list[tuple]) -> list[EpisodeResult]:
     while pending:
         groups: dict = {}
         for i in sorted(pending):
-            groups.setdefault(id(pols[i]), []).append(i)
-        for idx in groups.values():
+            r = pending[i]
+            key = ("scale", id(r.handle)) if isinstance(r, _ScaleRequest) else ("policy", id(pols[i]))
+            groups.setdefault(key, []).append(i)
+        for (what, _), idx in groups.items():
             reqs = [pending.pop(i) for i in idx]
             t = time.perf_counter()
-            res = pols[idx[0]].sample_batch(reqs)
+            if what == "scale":
+                res = reqs[0].handle.predict_batch([r.request for r in reqs])
+                sizes = [len(r.request.waypoints_norm) for r in reqs]
+            else:
+                res = pols[idx[0]].sample_batch(reqs)
+                sizes = [r.num_samples for r in reqs]
             dt = time.perf_counter() - t
-            total = sum(r.num_samples for r in reqs)
-            for i, r, o in zip(idx, reqs, res):
-                advance(i, (o, dt * r.num_samples / total))
+            total = max(sum(sizes), 1)
+            for i, n, o in zip(idx, sizes, res):
+                advance(i, (o, dt * n / total))
     return out
 
 

@@ -240,32 +240,66 @@ class PolicyHandle:
 
 
 @dataclass
+class PredictRequest:
+    """One run's call of ``MetricNetHandle.predict``, for ``MetricNetHandle.predict_batch``."""
+
+    frame: np.ndarray
+    waypoints_norm: np.ndarray
+
+
+@dataclass
 class MetricNetHandle:
     model: torch.nn.Module
     meta: dict
     device: torch.device
     checkpoint: Path
 
-    @torch.no_grad()
     def predict(self, frame: np.ndarray, waypoints_norm: np.ndarray) -> np.ndarray:
         """phi (K,) in metres for K normalised trajectories (any mean step: renormalised to 1) seen from ``frame``."""
+        return self.predict_batch([PredictRequest(frame, waypoints_norm)])[0]
+
+    @torch.no_grad()
+    def predict_batch(self, requests: list[PredictRequest]) -> list[np.ndarray]:
+        """``predict`` for several frames at once: every distinct frame through the image encoder in one call
+        (a cached-feature checkpoint: the frozen encoder's runtime, then the trained head, batched over the
+        frames), then one transformer pass over every request's trajectories, each row beside its own frame's
+        tokens. A single request gives ``predict``'s numbers bit for bit; several agree with their ``predict``
+        calls up to the rounding of the batched matmuls. Returns one (K_r,) float32 array a request, in order."""
         from ..metricnet.model import MM_PER_M, renormalise_mean_step_torch
 
-        prep, _ = _preprocessors()
-        size = int(self.meta["preprocessing"]["image_size"])
+        if not requests:
+            return []
+        frames = [_check_frame(r.frame, "frame") for r in requests]
+        wps = []
+        for r in requests:
+            wp = torch.as_tensor(np.asarray(r.waypoints_norm, dtype=np.float32))
+            if wp.ndim == 2:
+                wp = wp[None]
+            if wp.ndim != 3 or wp.shape[-1] != 2:
+                raise ValueError(f"waypoints_norm: expected (K, H, 2), got {tuple(wp.shape)}")
+            wps.append(wp)
+        # one encoder row per distinct frame (a run's MetricNav step asks twice about the same frame)
+        slot: dict = {}
+        rows = [slot.setdefault(_FeatureFrames._key(f), len(slot)) for f in frames]
+        distinct = list({_FeatureFrames._key(f): f for f in frames}.values())
         enc = _feature_frames(self.meta, str(self.checkpoint))
         if enc is not None:
-            img = enc(_check_frame(frame, "frame"))[None].float().to(self.device)
+            if len(distinct) > 1:
+                enc.prefetch(distinct)
+            img = torch.stack([enc(f) for f in distinct]).float().to(self.device)
         else:
-            img = prep(_check_frame(frame, "frame"), size)[None].to(self.device)
-        wp = torch.as_tensor(np.asarray(waypoints_norm, dtype=np.float32))
-        if wp.ndim == 2:
-            wp = wp[None]
-        if wp.ndim != 3 or wp.shape[-1] != 2:
-            raise ValueError(f"waypoints_norm: expected (K, H, 2), got {tuple(wp.shape)}")
-        wp1, _ = renormalise_mean_step_torch(wp)
-        mm = self.model(img, wp1.to(self.device))
-        return (mm.float().cpu().numpy() / MM_PER_M).astype(np.float32)
+            prep, _ = _preprocessors()
+            size = int(self.meta["preprocessing"]["image_size"])
+            img = torch.stack([prep(f, size) for f in distinct]).to(self.device)
+        tokens = self.model.frame_tokens(img)
+        counts = [int(w.shape[0]) for w in wps]
+        if len(distinct) > 1 or len(requests) > 1:
+            which = torch.repeat_interleave(torch.as_tensor(rows), torch.as_tensor(counts))
+            tokens = tokens[which]
+        wp1, _ = renormalise_mean_step_torch(torch.cat(wps))
+        mm = self.model.forward_tokens(tokens, wp1.to(self.device))
+        phi = (mm.float().cpu().numpy() / MM_PER_M).astype(np.float32)
+        return list(np.split(phi, np.cumsum(counts)[:-1]))
 
     def metric_waypoints(self, frame: np.ndarray, waypoints_norm: np.ndarray) -> np.ndarray:
         """(K, H, 2) metric waypoints: the renormalised trajectories times their predicted phi."""
