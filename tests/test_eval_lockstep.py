@@ -23,6 +23,13 @@ def nomad(tmp_path_factory) -> Path:
     return make_untrained_run("nomad", tmp_path_factory.mktemp("runs") / "nomad")
 
 
+@pytest.fixture(scope="module")
+def scalenet(tmp_path_factory) -> Path:
+    from untrained_runs import make_untrained_run
+
+    return make_untrained_run("scalenet", tmp_path_factory.mktemp("runs") / "scalenet")
+
+
 class _Batching:
     """A batching policy whose samples depend on the frames, the goal and the generator: misrouted requests or a
     shared noise stream change the results."""
@@ -115,19 +122,19 @@ def _check_sample_batch(nomad):
 
 
 @pytest.mark.slow  # two spawned workers
-def test_lockstep_report_does_not_depend_on_workers(bench, nomad, tmp_path, monkeypatch):
+def test_lockstep_report_does_not_depend_on_workers(bench, nomad, scalenet, tmp_path, monkeypatch):
     from metricnet_data.evaluation.benchmark import EvalSimSpec, run_eval_sim
 
     monkeypatch.setenv("METRICNET_TRACE", "0")  # the workers inherit it: no tracing cost
     out = {}
     for w in (1, 2):
-        spec = EvalSimSpec(episodes=str(bench), policy=[str(nomad)], scale=["constant"], control=["velocity"],
-                           seeds=2, max_steps=5, render_size=32, plots=0, workers=w, batch_runs=3)
+        spec = EvalSimSpec(episodes=str(bench), policy=[str(nomad)], scale=["constant", f"scalenet:{scalenet}"],
+                           control=["velocity"], seeds=2, max_steps=5, render_size=32, plots=0, workers=w, batch_runs=3)
         assert run_eval_sim(spec, tmp_path / f"w{w}") == 0
         out[w] = (tmp_path / f"w{w}" / "results.json").read_bytes()
     assert out[1] == out[2]
     doc = json.loads(out[1])
-    assert doc["settings"]["loop"]["batch_runs"] == 3 and len(doc["results"]) == 4
+    assert doc["settings"]["loop"]["batch_runs"] == 3 and len(doc["results"]) == 8
 
 
 class _Scaling:
