@@ -203,10 +203,17 @@ def _cyl(b, cx, cy, z0, z1, r, mat, sections: int = 12, metres: float = 0.5) -> 
     a = k * (2 * math.pi / sections)
     ring = np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], 1)
     n = sections + 1
-    v = np.concatenate([np.c_[ring, np.full(n, z0)], np.c_[ring, np.full(n, z1)], [[cx, cy, z0], [cx, cy, z1]]])
+    v = np.empty((2 * n + 2, 3))
+    v[:n, :2] = ring
+    v[n:2 * n, :2] = ring
+    v[:n, 2] = z0
+    v[n:2 * n, 2] = z1
+    v[2 * n:] = ((cx, cy, z0), (cx, cy, z1))
     u_side = a * r / metres
-    uv = np.concatenate([np.c_[u_side, np.full(n, (z1 - z0) / metres)], np.c_[u_side, np.zeros(n)],
-                         [[0.0, 0.0], [0.0, 0.0]]])
+    uv = np.zeros((2 * n + 2, 2))
+    uv[:n, 0] = u_side
+    uv[:n, 1] = (z1 - z0) / metres
+    uv[n:2 * n, 0] = u_side
     i, j = k[:-1], k[1:]
     side = np.concatenate([np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1)])
     b.add(v, side, None, uv=uv, material=mat)
@@ -234,6 +241,7 @@ _FURNITURE = (
     ("plant", 2, (0.3, 0.6), None),
     ("lamp", 1, (0.3, 0.45), None),
 )
+_FURNITURE_P = np.array([f[1] for f in _FURNITURE], np.float64) / sum(float(f[1]) for f in _FURNITURE)
 _AGAINST_WALL = {"shelf", "sofa", "bed", "cabinet", "lamp", "plant"}
 
 
@@ -245,10 +253,9 @@ def _furnish(b, pal, rng, p, inner, kind, zones, H):
     area = w * d
     placed, used = [], 0.0
     n_furn = 0 if kind == "corridor" else int(rng.integers(p["furniture_per_room"][0], p["furniture_per_room"][1] + 1))
-    weights = np.array([f[1] for f in _FURNITURE], np.float64)
     for _ in range(n_furn):
         for _try in range(15):
-            name, _, ra, rb = _FURNITURE[int(rng.choice(len(_FURNITURE), p=weights / weights.sum()))]
+            name, _, ra, rb = _FURNITURE[int(rng.choice(len(_FURNITURE), p=_FURNITURE_P))]
             sa = uniform(rng, ra)
             sb = uniform(rng, rb) if rb is not None else sa
             sx, sy = (sa, sb) if rng.uniform() < 0.5 else (sb, sa)

@@ -205,9 +205,11 @@ class MeshBuilder:
         self.faces: list[np.ndarray] = []
         self.colors: list[np.ndarray] = []
         self.uvs: list[np.ndarray | None] = []  # per piece: (f, 3, 2) corner UVs or None
-        self.mats: list[int] = []  # per piece: material index or -1
+        self.mats: list[np.ndarray] = []  # per piece: (f,) int32 material index per face (-1 = none)
         self.materials: list[Material] = []
         self._mat_color: list[np.ndarray] = []
+        self._quads: list[tuple] = []  # textured quads not yet turned into arrays (``_flush_quads``)
+        self._any_textured = False
         self.n = 0
 
     def material(self, m: Material) -> int:
@@ -230,11 +232,13 @@ class MeshBuilder:
         c = np.broadcast_to(c, (len(f), 3)) if len(c) == 1 else c
         if material >= len(self.materials) or material < -1:
             raise ValueError(f"material index {material} out of range ({len(self.materials)} registered)")
+        self._flush_quads()
         self.verts.append(v)
         self.faces.append(f + self.n)
         self.colors.append(np.clip(np.rint(c), 0, 255).astype(np.uint8))
         self.uvs.append(None if uv is None else np.asarray(uv, dtype=np.float32)[f])
-        self.mats.append(int(material))
+        self.mats.append(np.full(len(f), int(material), np.int32))
+        self._any_textured |= uv is not None or material >= 0
         self.n += len(v)
 
     def textured_quad(self, origin, u_edge, v_edge, material: int, tile_m=1.0, uv_offset=(0.0, 0.0),
@@ -242,13 +246,62 @@ class MeshBuilder:
         """A one-sided parallelogram textured like a picture: ``origin`` is the image's top-left corner,
         ``u_edge`` runs to the right and ``v_edge`` down as seen from the front (the front normal is
         ``v_edge x u_edge``; triangles wind counter-clockwise seen from there). UVs are in metres: one texture
-        repeat per ``tile_m`` metres (a number or (along u, along v)), starting at ``uv_offset``."""
-        o, eu, ev = (np.asarray(a, dtype=np.float64) for a in (origin, u_edge, v_edge))
-        su, sv = np.broadcast_to(np.asarray(tile_m, dtype=np.float64), (2,))
-        v = np.stack([o, o + eu, o + eu + ev, o + ev])
-        lu, lv = np.linalg.norm(eu) / su, np.linalg.norm(ev) / sv
-        uv = np.array([[0.0, 0.0], [lu, 0.0], [lu, lv], [0.0, lv]]) + np.asarray(uv_offset, dtype=np.float64)
-        self.add(v, np.array([[0, 2, 1], [0, 3, 2]], np.int64), color, uv=uv, material=material)
+        repeat per ``tile_m`` metres (a number or (along u, along v)), starting at ``uv_offset``.
+
+        Quads are collected as numbers and turned into arrays together (``_flush_quads``): the same vertices,
+        UVs and colours as drawing each through ``add``."""
+        if color is None:
+            if material < 0:
+                raise ValueError("a piece without a material needs a colour")
+        else:
+            color = np.asarray(color, dtype=np.float64).reshape(3)
+        if material >= len(self.materials) or material < -1:
+            raise ValueError(f"material index {material} out of range ({len(self.materials)} registered)")
+        o, eu, ev = (np.asarray(a, dtype=np.float64).reshape(3).tolist() for a in (origin, u_edge, v_edge))
+        t = np.asarray(tile_m, dtype=np.float64)
+        su, sv = (float(t), float(t)) if t.ndim == 0 else t.reshape(2).tolist()
+        off = np.asarray(uv_offset, dtype=np.float64).reshape(2).tolist()
+        self._quads.append((o, eu, ev, su, sv, off, int(material), color))
+        self.n += 4
+
+    _QUAD_FACES = np.array([[0, 2, 1], [0, 3, 2]], np.int64)
+
+    def _flush_quads(self) -> None:
+        """The collected quads as one piece: for each, vertices (o, o + eu, o + eu + ev, o + ev), UVs
+        (0, 0), (lu, 0), (lu, lv), (0, lv) plus the offset with lu = |eu| / tile_u, lv = |ev| / tile_v."""
+        q = self._quads
+        if not q:
+            return
+        k = len(q)
+        o = np.array([e[0] for e in q], np.float64)
+        eu = np.array([e[1] for e in q], np.float64)
+        ev = np.array([e[2] for e in q], np.float64)
+        tile = np.array([(e[3], e[4]) for e in q], np.float64)
+        off = np.array([e[5] for e in q], np.float64)
+        mats = np.array([e[6] for e in q], np.int32)
+        ou = o + eu
+        v = np.stack([o, ou, ou + ev, o + ev], 1).reshape(-1, 3)
+        # one norm per edge vector, as np.linalg.norm computes it for a single vector (a dot product)
+        lu = np.sqrt(np.array([np.dot(x, x) for x in eu])) / tile[:, 0]
+        lv = np.sqrt(np.array([np.dot(x, x) for x in ev])) / tile[:, 1]
+        uv = np.zeros((k, 4, 2), np.float64)
+        uv[:, 1, 0] = lu
+        uv[:, 2, 0] = lu
+        uv[:, 2, 1] = lv
+        uv[:, 3, 1] = lv
+        uv = (uv + off[:, None, :]).astype(np.float32)
+        uv = uv[:, self._QUAD_FACES].reshape(-1, 3, 2)
+        base = self.n - 4 * k + 4 * np.arange(k, dtype=np.int64)
+        f = (base[:, None, None] + self._QUAD_FACES[None]).reshape(-1, 3)
+        col = np.array([self._mat_color[m] if c is None else c for (*_, m, c) in q], np.float64)
+        col = np.repeat(np.clip(np.rint(col), 0, 255).astype(np.uint8), 2, axis=0)
+        self._quads = []
+        self.verts.append(v)
+        self.faces.append(f)
+        self.colors.append(col)
+        self.uvs.append(uv)
+        self.mats.append(np.repeat(mats, 2))
+        self._any_textured = True
 
     def textured_box(self, lo, hi, material: int, yaw: float = 0.0, tile_m=1.0, color=None) -> None:
         """An axis-aligned box (turned by ``yaw`` about its centre), each face a ``textured_quad`` seen from
@@ -321,12 +374,13 @@ class MeshBuilder:
         self.add(v, f, np.concatenate([col, col]))
 
     def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self._flush_quads()
         v = np.concatenate(self.verts).astype(np.float32).astype(np.float64)  # float32-exact: glb round trip
         return v, np.concatenate(self.faces), np.concatenate(self.colors)
 
     @property
     def textured(self) -> bool:
-        return any(u is not None for u in self.uvs) or any(m >= 0 for m in self.mats)
+        return self._any_textured or bool(self._quads)
 
     def scene(self, spec: dict | None = None, name: str = "") -> Scene:
         """The Scene of everything drawn (untextured, exactly as ``Scene(*build())``, when nothing is textured)."""
@@ -335,6 +389,6 @@ class MeshBuilder:
             return Scene(v, f, c, spec=dict(spec or {}), name=name)
         uv = np.concatenate([np.zeros((len(fa), 3, 2), np.float32) if u is None else u
                              for u, fa in zip(self.uvs, self.faces)])
-        mat = np.concatenate([np.full(len(fa), m, np.int32) for m, fa in zip(self.mats, self.faces)])
+        mat = np.concatenate(self.mats)
         return Scene(v, f, c, spec=dict(spec or {}), name=name, face_uv=uv, face_material=mat,
                      materials=list(self.materials))
