@@ -4,7 +4,8 @@ A ``NavGrid``'s clearance is the Euclidean distance from a point to the nearest 
 cross-sections sampled every centimetre, plus floor-edge cells): hundreds of thousands of points, queried at every
 candidate cell of the grid. ``Buckets`` sorts the points by the grid cell they fall in (CSR offsets over a box of
 cells that holds every point); ``distances`` searches square rings of cells around each query, nearest ring first,
-and stops once a ring's cells cannot hold a point nearer than the best found. The distance of a point pair is
+skips a bucket whose nearest possible point is farther than the best found, and stops once a ring's cells
+cannot hold a point nearer than that. The distance of a point pair is
 computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
 root of the smallest sum), so the results are the same numbers, bit for bit, as a k-d tree query of the same points.
 
@@ -34,6 +35,7 @@ def _search(qx, qy, px, py, start, first, ox, oy, cell, nx, ny, out):
     (ox + i * cell, oy + j * cell)) are px[start[i * ny + j] : start[i * ny + j + 1]]; first[i * ny + j] is the
     chessboard distance from bucket (i, j) to the nearest non-empty one. Queries are finite
     (``Buckets.distances`` checks); a non-finite one would get NaN."""
+    half = 0.500001 * cell
     for k in range(qx.shape[0]):
         x = qx[k]
         y = qy[k]
@@ -64,7 +66,21 @@ def _search(qx, qy, px, py, start, first, ox, oy, cell, nx, ny, out):
                 while j <= j1:
                     if 0 <= j < ny:
                         b = i * ny + j
-                        for m in range(start[b], start[b + 1]):
+                        m0 = start[b]
+                        m1 = start[b + 1]
+                        if m1 > m0 and best < np.inf:
+                            # every point of the bucket lies within half a cell of its centre (less a rounding
+                            # margin): skip it when even its nearest possible point is farther than the best
+                            gx = abs(x - (ox + i * cell)) - half
+                            gy = abs(y - (oy + j * cell)) - half
+                            g2 = 0.0
+                            if gx > 0:
+                                g2 += gx * gx
+                            if gy > 0:
+                                g2 += gy * gy
+                            if g2 > best:
+                                m1 = m0
+                        for m in range(m0, m1):
                             dx = x - px[m]
                             dy = y - py[m]
                             d2 = dx * dx + dy * dy
