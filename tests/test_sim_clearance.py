@@ -35,3 +35,15 @@ def test_a_single_far_point_and_non_finite_queries():
     assert np.array_equal(b.distances(q), cKDTree(np.array([[1e9, 1e9]])).query(q)[0])
     with pytest.raises(ValueError, match="finite"):
         b.distances(np.array([[np.nan, 0.0]]))
+
+
+def test_sparse_buckets_and_queries_at_the_box_edge_equal_a_kd_tree_query():
+    # a few points far apart: long runs of empty buckets along every side of the rings, and queries up to a cell
+    # outside the box of buckets (searched, not handed to the k-d tree)
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(0, 4, (7, 2)), [[0.0, 0.0], [4.0, 4.0], [0.0, 4.0]], rng.normal(2, 0.01, (40, 2))])
+    origin, cell = np.array([0.013, -0.021]), 0.05
+    ij = np.stack(np.meshgrid(np.arange(-1, 82), np.arange(-1, 82), indexing="ij"), -1).reshape(-1, 2)
+    q = np.concatenate([origin + ij * cell, rng.uniform(-0.04, 4.04, (2000, 2))])
+    got = clearance_kernel.Buckets(pts, origin, cell).distances(q)
+    assert np.array_equal(got, cKDTree(pts).query(q)[0])

@@ -4,9 +4,9 @@ A ``NavGrid``'s clearance is the Euclidean distance from a point to the nearest 
 cross-sections sampled every centimetre, plus floor-edge cells): hundreds of thousands of points, queried at every
 candidate cell of the grid. ``Buckets`` sorts the points by the grid cell they fall in (CSR offsets over a box of
 cells that holds every point); ``distances`` searches square rings of cells around each query, nearest ring first,
-skips a bucket whose nearest possible point is farther than the best found, and stops once a ring's cells
-cannot hold a point nearer than that. The distance of a point pair is
-computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
+each side of a ring jumps from one non-empty bucket to the next (``next_j``, ``next_i``), a bucket whose nearest
+possible point is farther than the best found is skipped, and the search stops once a ring's cells cannot hold a
+point nearer than that. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
 root of the smallest sum), so the results are the same numbers, bit for bit, as a k-d tree query of the same points.
 
 Queries more than a cell outside the box of buckets, and every query where numba is unavailable (``available()``
@@ -30,11 +30,39 @@ def _jit(fn):
 
 
 @_jit
-def _search(qx, qy, px, py, start, first, ox, oy, cell, nx, ny, out):
+def _bucket(x, y, i, j, px, py, start, ox, oy, cell, ny, half, best):
+    """The smallest squared distance from (x, y) to the points of bucket (i, j), or ``best`` when smaller."""
+    b = i * ny + j
+    m0 = start[b]
+    m1 = start[b + 1]
+    if best < np.inf:
+        # every point of the bucket lies within half a cell of its centre (less a rounding margin): skip the
+        # bucket when even its nearest possible point is farther than the best
+        gx = abs(x - (ox + i * cell)) - half
+        gy = abs(y - (oy + j * cell)) - half
+        g2 = 0.0
+        if gx > 0:
+            g2 += gx * gx
+        if gy > 0:
+            g2 += gy * gy
+        if g2 > best:
+            return best
+    for m in range(m0, m1):
+        dx = x - px[m]
+        dy = y - py[m]
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best = d2
+    return best
+
+
+@_jit
+def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, out):
     """out[k] = distance from (qx[k], qy[k]) to the nearest point (px, py); points of bucket (i, j) (cell centre
     (ox + i * cell, oy + j * cell)) are px[start[i * ny + j] : start[i * ny + j + 1]]; first[i * ny + j] is the
-    chessboard distance from bucket (i, j) to the nearest non-empty one. Queries are finite
-    (``Buckets.distances`` checks); a non-finite one would get NaN."""
+    chessboard distance from bucket (i, j) to the nearest non-empty one; next_j[i * (ny + 1) + j] is the
+    smallest j' >= j with bucket (i, j') non-empty (ny: none), next_i[j * (nx + 1) + i] the same along i.
+    Queries are finite (``Buckets.distances`` checks); a non-finite one would get NaN."""
     half = 0.500001 * cell
     for k in range(qx.shape[0]):
         x = qx[k]
@@ -57,38 +85,33 @@ def _search(qx, qy, px, py, start, first, ox, oy, cell, nx, ny, out):
             lim = (r - 1.000001) * cell
             if lim > 0 and lim * lim > best:
                 break
-            for i in range(max(ci - r, 0), min(ci + r, nx - 1) + 1):
-                if i == ci - r or i == ci + r:  # a whole row of the ring
-                    j0, j1, step = max(cj - r, 0), min(cj + r, ny - 1), 1
-                else:  # its two ends
-                    j0, j1, step = cj - r, cj + r, max(2 * r, 1)
-                j = j0
-                while j <= j1:
-                    if 0 <= j < ny:
-                        b = i * ny + j
-                        m0 = start[b]
-                        m1 = start[b + 1]
-                        if m1 > m0 and best < np.inf:
-                            # every point of the bucket lies within half a cell of its centre (less a rounding
-                            # margin): skip it when even its nearest possible point is farther than the best
-                            gx = abs(x - (ox + i * cell)) - half
-                            gy = abs(y - (oy + j * cell)) - half
-                            g2 = 0.0
-                            if gx > 0:
-                                g2 += gx * gx
-                            if gy > 0:
-                                g2 += gy * gy
-                            if g2 > best:
-                                m1 = m0
-                        for m in range(m0, m1):
-                            dx = x - px[m]
-                            dy = y - py[m]
-                            d2 = dx * dx + dy * dy
-                            if d2 < best:
-                                best = d2
-                    j += step
+            # the ring's two rows (i = ci -+ r, all its j) and two columns (j = cj -+ r, the i between), each
+            # visiting only its non-empty buckets
+            j0, j1 = max(cj - r, 0), min(cj + r, ny - 1)
+            for side in range(2 if r > 0 else 1):
+                i = ci - r + 2 * r * side
+                if 0 <= i < nx:
+                    j = next_j[i * (ny + 1) + j0]
+                    while j <= j1:
+                        best = _bucket(x, y, i, j, px, py, start, ox, oy, cell, ny, half, best)
+                        j = next_j[i * (ny + 1) + j + 1]
+            i0, i1 = max(ci - r + 1, 0), min(ci + r - 1, nx - 1)
+            for j in (cj - r, cj + r):
+                if 0 <= j < ny and r > 0:
+                    i = next_i[j * (nx + 1) + i0]
+                    while i <= i1:
+                        best = _bucket(x, y, i, j, px, py, start, ox, oy, cell, ny, half, best)
+                        i = next_i[j * (nx + 1) + i + 1]
             r += 1
         out[k] = math.sqrt(best)
+
+
+def _next_nonempty(nonempty: np.ndarray) -> np.ndarray:
+    """(n, m + 1) int64: for each row, the smallest column >= c holding True (m where none), flattened."""
+    n, m = nonempty.shape
+    idx = np.where(nonempty, np.arange(m, dtype=np.int64), m)
+    idx = np.concatenate([idx, np.full((n, 1), m, np.int64)], axis=1)
+    return np.ascontiguousarray(np.minimum.accumulate(idx[:, ::-1], axis=1)[:, ::-1]).reshape(-1)
 
 
 class Buckets:
@@ -110,8 +133,11 @@ class Buckets:
         order = np.argsort(key, kind="stable")
         self.px = np.ascontiguousarray(pts[order, 0])
         self.py = np.ascontiguousarray(pts[order, 1])
-        self.start = np.searchsorted(key[order], np.arange(self.nx * self.ny + 1)).astype(np.int64)
+        self.start = np.zeros(self.nx * self.ny + 1, np.int64)
+        np.cumsum(np.bincount(key, minlength=self.nx * self.ny), out=self.start[1:])
         empty = (np.diff(self.start) == 0).reshape(self.nx, self.ny)
+        self.next_j = _next_nonempty(~empty)
+        self.next_i = _next_nonempty(np.ascontiguousarray(~empty.T))
         self.first = ndimage.distance_transform_cdt(empty, metric="chessboard").astype(np.int64).reshape(-1)
 
     def distances(self, xy: np.ndarray) -> np.ndarray:
@@ -135,7 +161,7 @@ class Buckets:
         if len(q):
             inside = out if not outside.any() else np.empty(len(q), np.float64)
             _search(np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]), self.px, self.py, self.start,
-                    self.first, self.ox, self.oy, self.cell, self.nx, self.ny, inside)
+                    self.first, self.next_j, self.next_i, self.ox, self.oy, self.cell, self.nx, self.ny, inside)
             if outside.any():
                 out[~outside] = inside
         return out
