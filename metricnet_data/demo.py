@@ -20,10 +20,10 @@ from pathlib import Path
 
 from .progress import console
 
-# `metricnet-data demo --profile small`: the sizes for a slow machine (about 15 minutes on 2 cores without AVX-512;
-# docs/results.md). Synthetic data is cheap, so the models see many distinct scenes: generalisation to unseen scenes
-# is what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features; `--scale`
-# multiplies the data sizes.
+# `metricnet-data demo --profile small`: the sizes for a slow machine (14 min 24 s on 2 cores without AVX-512 at
+# 06287e0; docs/results.md). Synthetic data is cheap, so the models see many distinct scenes: generalisation to
+# unseen scenes is what the closed loop measures. Every model trains on cached, frozen EfficientNet-Lite0 features;
+# `--scale` multiplies the data sizes.
 SMALL = {
     "image_size": "128x96",
     "scalenet_trajectories": 120,
@@ -50,7 +50,7 @@ SMALL = {
 # each doubling of MetricNet's scenes takes about 0.05 off its held-out ratio, docs/cpu-recipes.md), 16 benchmark
 # episodes x 3 seeds = 48 runs a cell, guided columns included (at 16 runs a cell the paper's ordering is within
 # the noise). The policies take as many optimiser steps as SMALL's 12 epochs (3 epochs of 4x the data), MetricNet
-# one epoch. Sized for 15 minutes on 2 quiet cores (docs/results.md has the measured time).
+# one epoch. About 25 minutes on 2 quiet cores (docs/results.md has the measured time per stage).
 PROFILE = dict(SMALL, scalenet_trajectories=240, policy_trajectories=480, bench_trajectories=16, seeds=3,
                guided_seeds=3, nomad_epochs=3, nomad_warmup_epochs=0.25)
 # `metricnet-data demo --profile full`: the default's data trained longer (10 policy epochs, 4 MetricNet epochs) and
@@ -67,7 +67,7 @@ SHOWS = ("This run exercises every stage (synthetic data, feature caches, Metric
          "closed-loop evaluation, reports) on a CPU without a download.")
 DOES_NOT_SHOW = ("It is not a reproduction of the paper's numbers: CPU recipes trained for minutes on procedural "
                  "scenes give a MetricNet whose scale works (the oracle harness) and policies that rarely reach a "
-                 "goal, and at 48 runs a cell only differences of about 0.06 or more stand out of the noise; see the "
+                 "goal, and at 48 runs a cell a paired difference's standard error is about 0.03-0.04; see the "
                  "README's Limitations.")
 
 
