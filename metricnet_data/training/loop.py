@@ -23,6 +23,7 @@ and baselines), ``distributed`` (``Dist``, DDP).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -252,6 +253,10 @@ def _train(
 
     # -- precision (CUDA: train.amp; CPU: train.autocast) and compilation (CUDA only)
     amp_ctx = autocast_context(dev, tc, say if dist.main else (lambda _m: None))
+    # the test split is scored at the precision the model is used at: `eval scalenet`, `eval sim` and the handles
+    # run a CPU checkpoint in fp32, so a CPU run's bf16 autocast covers training only (its figures are then the ones
+    # `eval scalenet` gives); on CUDA the test forward keeps train.amp, as inference there does
+    eval_ctx = amp_ctx if on_cuda else contextlib.nullcontext
     if on_cuda and bool(tc["compile"]):
         mk.compile(model)
 
@@ -406,7 +411,7 @@ def _train(
                 tb = tb[: int(tc["eval_max_batches"])]
             tl = make_loader(test_ds, tb, workers, seed, 10_000 + epoch, on_cuda)
             m.update(tk.evaluate(model, ema.model if ema is not None else None, tl, dev, seed, train_mean_phi,
-                                 constant_phi, amp_ctx, run))
+                                 constant_phi, eval_ctx, run))
         if dist.main:
             with open(run / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(m, sort_keys=True) + "\n")
