@@ -20,7 +20,7 @@ FOREIGN_FLAGS = {
     "--index-url", "--extra-index-url", "--standalone", "--nproc_per_node", "--nnodes", "--node_rank",
     "--rdzv_backend", "--rdzv_endpoint", "--head", "--num-cpus", "--address", "--logdir", "--headless",
     "--no-sandbox", "--disable-gpu", "--screenshot", "--window-size", "--version", "--upgrade", "--no-deps",
-    "--disable-background-networking", "--output_dir", "--durations",
+    "--disable-background-networking", "--output_dir", "--durations", "--dist",
 }
 # the options of the scripts in benchmarks/ (argparse), which the pages name beside their commands
 BENCHMARK_FLAGS = {m.group(1) for f in sorted((ROOT / "benchmarks").glob("*.py"))
