@@ -17,19 +17,13 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from scipy import ndimage
 
-
-def _jit(fn):
-    try:
-        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
-    except RuntimeError:  # no writable cache location: compile in memory
-        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
+from .jit import compiled
 
 
-@_jit
+@compiled
 def _bucket(x, y, i, j, px, py, start, ox, oy, cell, ny, half, best):
     """The smallest squared distance from (x, y) to the points of bucket (i, j), or ``best`` when smaller."""
     b = i * ny + j
@@ -56,7 +50,7 @@ def _bucket(x, y, i, j, px, py, start, ox, oy, cell, ny, half, best):
     return best
 
 
-@_jit
+@compiled
 def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, out):
     """out[k] = distance from (qx[k], qy[k]) to the nearest point (px, py); points of bucket (i, j) (cell centre
     (ox + i * cell, oy + j * cell)) are px[start[i * ny + j] : start[i * ny + j + 1]]; first[i * ny + j] is the

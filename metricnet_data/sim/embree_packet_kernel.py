@@ -11,9 +11,10 @@ instID, instPrimID); in 32-bit words the ray fields start at 16 k and the hit at
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numba import types
+
+from .jit import compiled
 
 _rtc_intersect16 = types.ExternalFunction("rtcIntersect16", types.void(types.intp, types.intp, types.intp,
                                                                         types.intp))
@@ -22,14 +23,7 @@ _HIT = 192  # first word of the hit
 _VALID = 512  # first word of the 16 lane-valid flags (-1 active, 0 inactive), after the ray-hit record
 
 
-def _jit(fn):
-    try:
-        return numba.njit(cache=True, nogil=True, fastmath=False)(fn)
-    except RuntimeError:  # no writable cache location: compile in memory
-        return numba.njit(cache=False, nogil=True, fastmath=False)(fn)
-
-
-@_jit
+@compiled
 def intersect16(scene, org, d, per, prim, tfar, u, v, ng):
     """Rays d[i] from org[i // per]: closest hits into prim (-1 = miss), tfar (1e37 = miss), u, v, ng
     (zero for a miss)."""
