@@ -150,13 +150,18 @@ def main() -> None:
     for name, conds in lock:
         row(f"{name}, batch 1", conds, 1, {}, seeds)
         row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
-    for name, _ in lock:
-        one, many = finals[f"{name}, batch 1"], finals[f"{name}, lockstep"]
+    def compare(name: str, base: str, new: str, what: str) -> None:
+        """The ratio of two rows' steps/s per worker, and how far apart their runs ended."""
+        one, many = finals[f"{name}, {base}"], finals[f"{name}, {new}"]
         gap = max(float(np.abs(x.path[-1][:2] - y.path[-1][:2]).max()) for x, y in zip(one, many))
+        dscore = max(abs(x.fraction - y.fraction) for x, y in zip(one, many))
         same = sum(x.steps == y.steps and x.fraction == y.fraction for x, y in zip(one, many))
-        print(f"{name}: lockstep {per_worker[name + ', lockstep'] / per_worker[name + ', batch 1']:.2f}x steps/s "
-              f"per worker over batch 1; final positions at most {gap:.3g} m apart, {same}/{len(one)} runs with the "
-              "same steps and score")
+        print(f"{name}: {what} {per_worker[f'{name}, {new}'] / per_worker[f'{name}, {base}']:.2f}x steps/s per "
+              f"worker; final positions at most {gap:.3g} m apart, scores at most {dscore:.3g} apart, "
+              f"{same}/{len(one)} runs with the same steps and score")
+
+    for name, _ in lock:
+        compare(name, "batch 1", "lockstep", "lockstep over batch 1:")
     print(f"MetricNet batched over the group vs per run, lockstep, {a.repeats} interleaved repeats (best of each):")
     scaled = [lock[1], ("harness: oracle/MetricNet/position", [Condition("oracle", f"scalenet:{scalenet}",
                                                                          "position")])]
@@ -165,26 +170,14 @@ def main() -> None:
             row(f"{name}, lockstep, MetricNet per run", conds, 1, {"batch_runs": g, "_per_run": True}, seeds)
             row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
     for name, _ in scaled:
-        one, many = finals[f"{name}, lockstep, MetricNet per run"], finals[f"{name}, lockstep"]
-        gap = max(float(np.abs(x.path[-1][:2] - y.path[-1][:2]).max()) for x, y in zip(one, many))
-        dscore = max(abs(x.fraction - y.fraction) for x, y in zip(one, many))
-        same = sum(x.steps == y.steps and x.fraction == y.fraction for x, y in zip(one, many))
-        ratio = per_worker[name + ', lockstep'] / per_worker[name + ', lockstep, MetricNet per run']
-        print(f"{name}: batched MetricNet {ratio:.2f}x steps/s per worker over MetricNet per run; final positions at "
-              f"most {gap:.3g} m apart, scores at most {dscore:.3g} apart, {same}/{len(one)} runs with the same "
-              "steps and score")
+        compare(name, "lockstep, MetricNet per run", "lockstep", "batched MetricNet over MetricNet per run:")
     print(f"sampling form vs plain U-Net, lockstep, {a.repeats} interleaved repeats (best of each):")
     for _ in range(a.repeats):
         for name, conds in lock:
             row(f"{name}, lockstep, plain U-Net", conds, 1, {"batch_runs": g, "_plain": True}, seeds)
             row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
     for name, _ in lock:
-        one, many = finals[f"{name}, lockstep, plain U-Net"], finals[f"{name}, lockstep"]
-        gap = max(float(np.abs(x.path[-1][:2] - y.path[-1][:2]).max()) for x, y in zip(one, many))
-        same = sum(x.steps == y.steps and x.fraction == y.fraction for x, y in zip(one, many))
-        print(f"{name}: sampling form {per_worker[name + ', lockstep'] / per_worker[name + ', lockstep, plain U-Net']:.2f}x "
-              f"steps/s per worker over the plain U-Net; final positions at most {gap:.3g} m apart, {same}/{len(one)} "
-              "runs with the same steps and score")
+        compare(name, "lockstep, plain U-Net", "lockstep", "sampling form over the plain U-Net:")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:

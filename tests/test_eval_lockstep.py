@@ -55,6 +55,20 @@ class _Batching:
         return [self.sample(r.context, r.goal, r.num_samples, r.guidance, r.generator) for r in requests]
 
 
+def _jobs(bench, cond, cfg) -> list[tuple]:
+    """(episode, world, topomap, condition, config, seed, camera) for every benchmark episode x seeds 0 and 1."""
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.sim_world import SimWorld
+
+    jobs = []
+    for ep in load_episodes(bench):
+        world = SimWorld(ep, render_size=32)
+        topo = ep.images(size=(world.camera.width, world.camera.height))
+        for seed in (0, 1):
+            jobs.append((ep, world, topo, cond, cfg, seed, world.camera))
+    return jobs
+
+
 def _key(r) -> tuple:
     return (r.episode_id, r.seed, r.steps, r.fraction, r.distance, r.collided, r.path.tobytes())
 
@@ -62,17 +76,10 @@ def _key(r) -> tuple:
 def test_lockstep_runs_each_episode_as_it_runs_alone(bench):
     from metricnet_data.evaluation.closed_loop import run_episode, run_lockstep
     from metricnet_data.evaluation.conditions import Condition, LoopConfig
-    from metricnet_data.evaluation.episodes import load_episodes
-    from metricnet_data.evaluation.sim_world import SimWorld
 
     cfg = LoopConfig(max_steps=12)
     cond = Condition("fake", "constant", "velocity")
-    jobs = []
-    for ep in load_episodes(bench):
-        world = SimWorld(ep, render_size=32)
-        topo = ep.images(size=(world.camera.width, world.camera.height))
-        for seed in (0, 1):
-            jobs.append((ep, world, topo, cond, cfg, seed, world.camera))
+    jobs = _jobs(bench, cond, cfg)
     pol = _Batching()
     together = run_lockstep([(*j, pol) for j in jobs])
     assert max(pol.batches) == len(jobs)  # one call served every live run
@@ -158,17 +165,10 @@ def test_lockstep_batches_metricnet_over_the_runs(bench, guidance):
     from metricnet_data.evaluation.closed_loop import run_episode, run_lockstep
     from metricnet_data.evaluation.conditions import Condition, LoopConfig
     from metricnet_data.evaluation.controllers import NetworkScale
-    from metricnet_data.evaluation.episodes import load_episodes
-    from metricnet_data.evaluation.sim_world import SimWorld
 
     cfg = LoopConfig(max_steps=6)
     cond = Condition("fake", "scalenet:fake", "position", guidance, depth="sim")
-    jobs = []
-    for ep in load_episodes(bench):
-        world = SimWorld(ep, render_size=32)
-        topo = ep.images(size=(world.camera.width, world.camera.height))
-        for seed in (0, 1):
-            jobs.append((ep, world, topo, cond, cfg, seed, world.camera))
+    jobs = _jobs(bench, cond, cfg)
     h = _Scaling()
     together = run_lockstep([(*j, _Batching(), NetworkScale(h)) for j in jobs])
     assert max(h.batches) == len(jobs)  # one predict_batch call served every live run
