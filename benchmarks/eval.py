@@ -162,22 +162,22 @@ def main() -> None:
 
     for name, _ in lock:
         compare(name, "batch 1", "lockstep", "lockstep over batch 1:")
-    print(f"MetricNet batched over the group vs per run, lockstep, {a.repeats} interleaved repeats (best of each):")
+    def interleaved(title: str, cases, base: str, base_opts: dict, what: str) -> None:
+        """Each case in a variant and in plain lockstep, alternated ``--repeats`` times (best of each), compared."""
+        print(f"{title}, lockstep, {a.repeats} interleaved repeats (best of each):")
+        for _ in range(a.repeats):
+            for name, conds in cases:
+                row(f"{name}, lockstep, {base}", conds, 1, {"batch_runs": g, **base_opts}, seeds)
+                row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
+        for name, _ in cases:
+            compare(name, f"lockstep, {base}", "lockstep", what)
+
     scaled = [lock[1], ("harness: oracle/MetricNet/position", [Condition("oracle", f"scalenet:{scalenet}",
                                                                          "position")])]
-    for _ in range(a.repeats):
-        for name, conds in scaled:
-            row(f"{name}, lockstep, MetricNet per run", conds, 1, {"batch_runs": g, "_per_run": True}, seeds)
-            row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
-    for name, _ in scaled:
-        compare(name, "lockstep, MetricNet per run", "lockstep", "batched MetricNet over MetricNet per run:")
-    print(f"sampling form vs plain U-Net, lockstep, {a.repeats} interleaved repeats (best of each):")
-    for _ in range(a.repeats):
-        for name, conds in lock:
-            row(f"{name}, lockstep, plain U-Net", conds, 1, {"batch_runs": g, "_plain": True}, seeds)
-            row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
-    for name, _ in lock:
-        compare(name, "lockstep, plain U-Net", "lockstep", "sampling form over the plain U-Net:")
+    interleaved("MetricNet batched over the group vs per run", scaled, "MetricNet per run", {"_per_run": True},
+                "batched MetricNet over MetricNet per run:")
+    interleaved("sampling form vs plain U-Net", lock, "plain U-Net", {"_plain": True},
+                "sampling form over the plain U-Net:")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:
