@@ -58,13 +58,28 @@ def toy_sources(n: int = 6, bad: tuple[int, ...] = (), sleep: float = 0.0, **ext
 TOY_CFG = {"labels": {"strides": [1, 2], "horizon": 8, "context": 4, "min_phi": 0.01}, "store": {"sources_per_shard": 2}}
 
 
-def main() -> None:  # used by the kill -9 test: python -m store_fixtures OUT SLEEP
+def main() -> None:
+    """Used by the kill -9 tests: ``python -m store_fixtures OUT SLEEP [WORKERS [KILL_AT_UNIT]]``. With
+    KILL_AT_UNIT the process kills itself (SIGKILL) as it is about to write that unit's record: after the
+    unit's shard is durable under its final name, before anything marks the unit done."""
+    import signal
     import sys
 
+    from metricnet_data.store import units
     from metricnet_data.store.builder import build_dataset
 
     out, sleep = sys.argv[1], float(sys.argv[2])
-    r = build_dataset(out, "toy", toy_sources(8, sleep=sleep), toy_read, TOY_CFG, workers=1)
+    workers = int(sys.argv[3]) if len(sys.argv) > 3 else 1
+    if len(sys.argv) > 4:
+        kill_at, real = f"part-{int(sys.argv[4]):05d}.json", units.atomic_write_json
+
+        def write(path, obj, sync_dir=True):
+            if os.path.basename(path) == kill_at:
+                os.kill(os.getpid(), signal.SIGKILL)
+            real(path, obj, sync_dir)
+
+        units.atomic_write_json = write
+    r = build_dataset(out, "toy", toy_sources(8, sleep=sleep), toy_read, TOY_CFG, workers=workers)
     os._exit(r.exit_code)
 
 

@@ -142,6 +142,96 @@ def test_kill_minus_9_then_resume_equals_clean_run(tmp_path):
     assert digest_tree(killed) == digest_tree(clean)
 
 
+def _records_name_durable_shards(root: Path) -> int:
+    """Every record on disk names a shard present under its final name with the bytes the record lists; the
+    number of records."""
+    recs = sorted((root / "shards").glob("part-*.json"))
+    for rp in recs:
+        rec = json.loads(rp.read_text())
+        if rec.get("shard"):
+            sp = root / "shards" / rec["shard"]["file"]
+            assert sp.is_file(), f"{rp.name} names a missing shard"
+            assert hashlib.sha256(sp.read_bytes()).hexdigest() == rec["shard"]["sha256"]
+    return len(recs)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_kill_between_shard_and_record_resumes(tmp_path, workers):
+    """Killed (-9) after a unit's shard is renamed and fsynced, before its record: the rerun redoes that unit
+    and the dataset equals a clean one, whether this process or pool workers converted the units."""
+    env = {**os.environ, "PYTHONPATH": str(TESTS) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "store_fixtures"]
+    clean = tmp_path / "clean"
+    assert subprocess.run(cmd + [str(clean), "0", str(workers)], env=env).returncode == 0
+    killed = tmp_path / "killed"
+    p = subprocess.run(cmd + [str(killed), "0", str(workers), "2"], env=env)
+    assert p.returncode == -signal.SIGKILL
+    assert not (killed / "manifest.json").exists() and not (killed / "shards" / "part-00002.json").exists()
+    assert _records_name_durable_shards(killed) < 4
+    assert subprocess.run(cmd + [str(killed), "0", str(workers)], env=env).returncode == 0
+    assert digest_tree(killed) == digest_tree(clean)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_commit_error_leaves_a_resumable_dataset(tmp_path, monkeypatch, workers):
+    """A commit that fails (a full disk) stops the build with the error; what is on disk resumes to the clean
+    result."""
+    from metricnet_data.store import units
+
+    clean = tmp_path / "clean"
+    build_dataset(clean, "toy", toy_sources(8), toy_read, TOY_CFG, workers=workers)
+    real = units.atomic_write_json
+
+    def full(path, obj, sync_dir=True):
+        if Path(path).name == "part-00001.json":
+            raise OSError(28, "No space left on device")
+        real(path, obj, sync_dir)
+
+    monkeypatch.setattr(units, "atomic_write_json", full)
+    with pytest.raises(OSError, match="No space left"):
+        build_dataset(tmp_path / "d", "toy", toy_sources(8), toy_read, TOY_CFG, workers=workers)
+    assert not (tmp_path / "d" / "manifest.json").exists()
+    assert _records_name_durable_shards(tmp_path / "d") < 4
+    monkeypatch.setattr(units, "atomic_write_json", real)
+    r = build_dataset(tmp_path / "d", "toy", toy_sources(8), toy_read, TOY_CFG, workers=workers)
+    assert r.complete and r.units_run >= 1 and digest_tree(tmp_path / "d") == digest_tree(clean)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_record_written_only_after_its_shard_is_durable(tmp_path, monkeypatch, workers):
+    """The order of the disk operations: a unit's shard bytes fsynced, then renamed to the final name, then the
+    folder fsynced, and only then the record renamed into place (a rerun trusts a record's shard)."""
+    events: list[tuple] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(a, b):
+        events.append(("replace", os.path.realpath(a), os.path.realpath(b)))
+        real_replace(a, b)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    root = tmp_path / "d"
+    build_dataset(root, "toy", toy_sources(8), toy_read, TOY_CFG, workers=workers)
+    shards = os.path.realpath(root / "shards")
+    checked = 0
+    for k, ev in enumerate(events):
+        if ev[0] != "replace" or not Path(ev[2]).name.startswith("part-") or not ev[2].endswith(".json"):
+            continue
+        rec = json.loads(Path(ev[2]).read_text())
+        final = os.path.join(shards, rec["shard"]["file"])
+        moved = [j for j in range(k) if events[j][0] == "replace" and events[j][2] == final]
+        assert moved, f"{ev[2]}: its shard was never renamed into place before it"
+        tmp = events[moved[-1]][1]
+        assert ("fsync", tmp) in events[: moved[-1]], f"{final}: renamed before its bytes were fsynced"
+        assert ("fsync", shards) in events[moved[-1] : k], f"{ev[2]}: renamed before the shard's rename was durable"
+        checked += 1
+    assert checked == 4
+
+
 def test_slices_then_merge_equal_single_run(tmp_path):
     whole = build_dataset(tmp_path / "whole", "toy", toy_sources(6), toy_read, TOY_CFG)
     for i in range(3):

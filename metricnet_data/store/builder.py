@@ -18,7 +18,8 @@ from ..executor import EXECUTORS, WorkerLost, run_tasks
 from ..progress import bar, console
 from .layout import DatasetError, DatasetLayout, FolderLock, atomic_write_json
 from .source_files import ReadFn, Source, config_hash, source_stamp
-from .units import FAILED, failed_record, plan_units, run_unit, run_units, unexpected_reason
+from .units import (FAILED, Committer, convert_units, failed_record, plan_units, run_unit, run_units,
+                    unexpected_reason)
 
 EXIT_OK, EXIT_USAGE, EXIT_REJECTED = 0, 2, 3
 
@@ -181,7 +182,7 @@ def _execute(todo, units, read_fn, cfg, layout, chash, workers, executor) -> lis
 
 def convert_batch(batch: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, root: str, chash: str,
                   done=None) -> int:
-    """One task of the local executor: a short run of units, pipelined by :func:`units.run_units`; their count."""
+    """The local executor in one process: a run of units, pipelined by :func:`units.run_units`; their count."""
     run_units(batch, read_fn, cfg, root, chash, done=done)
     return len(batch)
 
@@ -191,28 +192,29 @@ def convert_one(item: tuple[int, list[Source]], read_fn: ReadFn, cfg: dict, root
 
 
 def _run_local(todo, units, read_fn, cfg, layout, chash, workers, b) -> None:
-    """``todo`` in this process, or over a pool of ``workers`` processes. A worker killed from outside (the OOM
-    killer, kill -9) breaks the pool: the units still to do are then run one process each, so the one that dies
-    is known; it is recorded as failed (reason named, retried by a rerun) and every other unit still completes."""
+    """``todo`` in this process, or over a pool of ``workers`` processes. Pool workers only convert; this process
+    commits what they return (:class:`units.Committer`), so no worker ever waits on fsync. A worker killed from
+    outside (the OOM killer, kill -9) breaks the pool: the units still to do are then run one process each, so
+    the one that dies is known; it is recorded as failed (reason named, retried by a rerun) and every other unit
+    still completes."""
     root = str(layout.root)
-    pooled = workers > 1 and len(todo) > 1
-    if not pooled:
-        batches, args = [[(i, units[i]) for i in todo]], (read_fn, cfg, root, chash, lambda: b.advance())
-    else:
-        # each task is a short run of units, pipelined like the one-process path (a worker never waits on
-        # fsync); a few tasks per worker keep the load balanced and the progress bar moving
-        per = max(1, math.ceil(len(todo) / (4 * workers)))
-        batches = [[(i, units[i]) for i in todo[k : k + per]] for k in range(0, len(todo), per)]
-        args = (read_fn, cfg, root, chash)
+    if not (workers > 1 and len(todo) > 1):
+        convert_batch([(i, units[i]) for i in todo], read_fn, cfg, root, chash, lambda: b.advance())
+        return
+    # each task is a short run of units; a few tasks per worker keep the load balanced and the progress bar moving
+    per = max(1, math.ceil(len(todo) / (4 * workers)))
+    batches = [[(i, units[i]) for i in todo[k : k + per]] for k in range(0, len(todo), per)]
     start = "forkserver" if os.environ.get("METRICNET_FORKSERVER") else "fork"
     broken = False
-    for o in run_tasks(convert_batch, batches, args, workers=workers, start=start):
-        if isinstance(o.error, WorkerLost):
-            broken = True
-        elif o.error is not None:
-            raise o.error
-        elif pooled:
-            b.advance(o.result)
+    with Committer(lambda: b.advance()) as committer:  # its thread starts after the pool has forked its workers
+        for o in run_tasks(convert_units, batches, (read_fn, cfg, root, chash), workers=workers, start=start):
+            if isinstance(o.error, WorkerLost):
+                broken = True
+            elif o.error is not None:
+                raise o.error
+            else:
+                for converted in o.result:
+                    committer.submit(converted)
     if not broken:
         return
     left = [(i, units[i]) for i in todo if not _record_current(layout, i, units[i], chash)]

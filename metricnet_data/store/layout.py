@@ -66,8 +66,15 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary name in the same folder, fsync, rename: old content or new, never half."""
+def fsync_file(path: Path) -> None:
+    """Flush a written file's bytes to the disk."""
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
+
+
+def atomic_write_bytes(path: Path, data: bytes, sync_dir: bool = True) -> None:
+    """Write to a temporary name in the same folder, fsync, rename: old content or new, never half. ``sync_dir``
+    False leaves the folder's fsync (which makes the rename durable) to the caller, for a batch of files."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -81,23 +88,17 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    fsync_dir(path.parent)
+    if sync_dir:
+        fsync_dir(path.parent)
 
 
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+def atomic_write_json(path: Path, obj, sync_dir: bool = True) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), sync_dir)
 
 
 def tmp_path_for(path: Path) -> Path:
     """A temporary sibling name (same folder, so rename is atomic); unique per process."""
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def commit_file(tmp: Path, final: Path) -> None:
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    fsync_dir(final.parent)
 
 
 class FolderLock:

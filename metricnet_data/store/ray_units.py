@@ -2,8 +2,8 @@
 
 A worker runs :func:`units.convert_unit` into a temporary folder of its own and returns the record it made
 and the shard's bytes; the driver writes the bytes under the dataset's temporary shard name and runs
-:func:`units.commit_unit` (fsync, rename, sha256, then the record), in a committer thread so that receiving
-the next results overlaps the disk. HDF5 shards hold no path, so the bytes are those of the local executor.
+:func:`units.commit_units` (fsync, sha256, rename, then the record) through a :class:`units.Committer`, so that
+receiving the next results overlaps the disk. HDF5 shards hold no path, so the bytes are those of the local executor.
 """
 
 from __future__ import annotations
@@ -11,11 +11,10 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .units import commit_unit, convert_unit
 from .layout import tmp_path_for
+from .units import Committer, convert_unit
 
 
 def convert_elsewhere(item: tuple[int, list], read_fn, cfg: dict, chash: str, threads: int) -> tuple[dict, bytes]:
@@ -33,13 +32,14 @@ def convert_elsewhere(item: tuple[int, list], read_fn, cfg: dict, chash: str, th
     return converted, data
 
 
-def _commit_here(converted: dict, data: bytes, layout) -> dict:
+def _write_here(converted: dict, data: bytes, layout) -> dict:
+    """The shard's bytes under the dataset's temporary name (committed later); the conversion result for it."""
     final = layout.shard(converted["index"])
     tmp = tmp_path_for(final)
     layout.shards_dir.mkdir(parents=True, exist_ok=True)
     with open(tmp, "wb") as f:
         f.write(data)
-    return commit_unit(dict(converted, root=str(layout.root), tmp=str(tmp), final=str(final)))
+    return dict(converted, root=str(layout.root), tmp=str(tmp), final=str(final))
 
 
 def execute_ray(todo: list[int], units: list, read_fn, cfg: dict, layout, chash: str, advance) -> list[dict]:
@@ -47,8 +47,7 @@ def execute_ray(todo: list[int], units: list, read_fn, cfg: dict, layout, chash:
     from ..executor import cpus_per_task, reason, run_tasks
 
     failed: list[dict] = []
-    with ThreadPoolExecutor(max_workers=1) as committer:
-        commits = []
+    with Committer(advance) as committer:  # a driver-side disk error stops the run (as in the local executor)
         for o in run_tasks(convert_elsewhere, [(i, units[i]) for i in todo], (read_fn, cfg, chash, cpus_per_task()),
                            executor="ray", window_per_cpu=2):
             i = o.task[0]
@@ -56,9 +55,5 @@ def execute_ray(todo: list[int], units: list, read_fn, cfg: dict, layout, chash:
                 failed.append({"unit": i, "sources": [s.key for s in units[i]], "reason": reason(o.error)})
                 advance()
                 continue
-            fut = committer.submit(_commit_here, o.result[0], o.result[1], layout)
-            fut.add_done_callback(lambda f: advance())
-            commits.append(fut)
-        for f in commits:
-            f.result()  # a driver-side disk error stops the run (as in the local executor)
+            committer.submit(_write_here(o.result[0], o.result[1], layout))
     return failed

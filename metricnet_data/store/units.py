@@ -1,17 +1,20 @@
 """One unit of a dataset build: a fixed group of sources converted into one shard (``convert_unit``, the CPU
-part) and made durable with its record (``commit_unit``: fsync, rename, sha256, then ``part-NNNNN.json``).
-``builder.py`` plans and schedules the units; ``ray_units.py`` runs them on Ray."""
+part) and made durable with its record (``commit_units``: fsync, sha256, rename, then ``part-NNNNN.json``).
+A :class:`Committer` runs the commits in a background thread, so that a converting process never waits on the
+disk. ``builder.py`` plans and schedules the units; ``ray_units.py`` runs them on Ray."""
 
 
 from __future__ import annotations
 
 import os
+import queue
+import threading
 from pathlib import Path
 from typing import Callable
 
 from ..core.trajectory import SourceError
 from ..core.untrusted import plain
-from .layout import DatasetError, DatasetLayout, atomic_write_json, commit_file, tmp_path_for
+from .layout import DatasetError, DatasetLayout, atomic_write_json, fsync_dir, fsync_file, tmp_path_for
 from .shard_writer import ShardWriter
 from .source_files import SOURCE_HASH, ReadFn, Source, file_digest, source_stamp
 
@@ -27,37 +30,90 @@ def plan_units(sources: list[Source], per_unit: int) -> list[list[Source]]:
 
 def run_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
     """Convert one unit into one shard and its record. Runs in a worker process; never raises for bad data."""
-    return commit_unit(convert_unit(index, sources, read_fn, cfg, root, chash))
+    return commit_units([convert_unit(index, sources, read_fn, cfg, root, chash)])[0]
 
 
 def run_units(todo: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, root: str, chash: str,
               done: Callable[[], None] | None = None) -> list[dict]:
-    """Units one after another, unit i committing (fsync, shard hash, record) in a thread while unit i + 1
-    converts, so the disk's latency hides behind the next unit's reading and writing."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    records: list[dict] = []
-
-    def finish(pending) -> None:
-        records.append(pending.result())
-        if done is not None:
-            done()
-
-    with ThreadPoolExecutor(max_workers=1) as committer:
-        pending = None
+    """Units one after another, each handed to a :class:`Committer` as soon as it is converted, so the disk's
+    latency hides behind the next units' reading and writing; returns once every record is durable."""
+    with Committer(done) as committer:
         for i, sources in todo:
-            converted = convert_unit(i, sources, read_fn, cfg, root, chash)
-            if pending is not None:
-                finish(pending)
-            pending = committer.submit(commit_unit, converted)
-        if pending is not None:
-            finish(pending)
-    return records
+            committer.submit(convert_unit(i, sources, read_fn, cfg, root, chash))
+    return committer.records
+
+
+def convert_units(todo: list[tuple[int, list[Source]]], read_fn: ReadFn, cfg: dict, root: str,
+                  chash: str) -> list[dict]:
+    """Units converted one after another and left uncommitted (for a process that commits them elsewhere)."""
+    return [convert_unit(i, sources, read_fn, cfg, root, chash) for i, sources in todo]
+
+
+class Committer:
+    """Makes converted units durable in a background thread: :func:`commit_units` on every unit submitted, in
+    batches of those waiting (one directory fsync per batch, not one per file).
+
+    Leaving the ``with`` block (or :meth:`close`) is the barrier: it returns when every submitted unit has its
+    durable record, or raises the first commit error (after the units before it are committed). ``done`` is
+    called once per committed unit, from the thread. The thread starts at the first :meth:`submit`, so a process
+    pool forked before that never copies a running thread."""
+
+    def __init__(self, done: Callable[[], None] | None = None):
+        self.records: list[dict] = []
+        self._done = done
+        self._queue: queue.Queue = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def submit(self, converted: dict) -> None:
+        if self._error is not None:
+            raise self._error
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="shard-committer", daemon=True)
+            self._thread.start()
+        self._queue.put(converted)
+
+    def _run(self) -> None:
+        end = False
+        while not end:
+            batch = [self._queue.get()]
+            while True:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            if None in batch:
+                end = True
+                batch = batch[: batch.index(None)]
+            if not batch or self._error is not None:
+                continue  # after an error nothing more is committed: its units stay temporary, a rerun redoes them
+            try:
+                for rec in commit_units(batch):
+                    self.records.append(rec)
+                    if self._done is not None:
+                        self._done()
+            except BaseException as e:  # noqa: BLE001 - raised by close() in the submitting thread
+                self._error = e
+
+    def close(self) -> list[dict]:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            raise self._error
+        return self.records
+
+    def __enter__(self) -> "Committer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def convert_unit(index: int, sources: list[Source], read_fn: ReadFn, cfg: dict, root: str, chash: str) -> dict:
     """The CPU part of a unit: read its sources and write the shard under a temporary name (not yet durable).
-    :func:`commit_unit` then makes it durable and writes the record that marks the unit done."""
+    :func:`commit_units` then makes it durable and writes the record that marks the unit done."""
     layout = DatasetLayout(Path(root))
     final = layout.shard(index)
     tmp = tmp_path_for(final)
@@ -137,27 +193,42 @@ def failed_record(layout: DatasetLayout, index: int, sources: list[Source], chas
     return record
 
 
-def commit_unit(c: dict) -> dict:
-    """fsync and rename the shard, hash it, then write the unit's record atomically (the order resume relies on:
-    a record exists only for a durable shard)."""
-    layout = DatasetLayout(Path(c["root"]))
-    tmp, final, n_traj, summaries, index = Path(c["tmp"]), Path(c["final"]), c["n_traj"], c["summaries"], c["index"]
-    shard = None
-    if n_traj:
-        commit_file(tmp, final)
-        size, digest = file_digest(final)
-        shard = {"file": final.name, "sha256": digest, "bytes": size, "trajectories": n_traj,
-                 "frames": sum(s["frames"] for s in summaries)}
-    else:
-        os.unlink(tmp)
-        if final.exists():
-            os.unlink(final)
-    record = {
-        "unit": index,
-        "config_hash": c["chash"],
-        "sources": c["records"],
-        "shard": shard,
-        "trajectories": summaries,
-    }
-    atomic_write_json(layout.shard_record(index), record)
-    return record
+def commit_units(batch: list[dict]) -> list[dict]:
+    """Make converted units durable, in the order resume relies on (a record exists only for a durable shard):
+    every shard's bytes fsynced and hashed, then renamed to its final name, the folder fsynced, and only then
+    the records written (each fsynced, renamed), the folder fsynced again. Returns the records, in order."""
+    if not batch:
+        return []
+    layout = DatasetLayout(Path(batch[0]["root"]))
+    shards: list[dict | None] = []
+    for c in batch:
+        tmp, final = Path(c["tmp"]), Path(c["final"])
+        if c["n_traj"]:
+            fsync_file(tmp)
+            size, digest = file_digest(tmp)
+            shards.append({"file": final.name, "sha256": digest, "bytes": size, "trajectories": c["n_traj"],
+                           "frames": sum(s["frames"] for s in c["summaries"])})
+        else:
+            shards.append(None)
+    for c, shard in zip(batch, shards):
+        tmp, final = Path(c["tmp"]), Path(c["final"])
+        if shard:
+            os.replace(tmp, final)
+        else:
+            os.unlink(tmp)
+            if final.exists():
+                os.unlink(final)
+    fsync_dir(layout.shards_dir)
+    records = []
+    for c, shard in zip(batch, shards):
+        record = {
+            "unit": c["index"],
+            "config_hash": c["chash"],
+            "sources": c["records"],
+            "shard": shard,
+            "trajectories": c["summaries"],
+        }
+        atomic_write_json(layout.shard_record(c["index"]), record, sync_dir=False)
+        records.append(record)
+    fsync_dir(layout.shards_dir)
+    return records
