@@ -14,7 +14,9 @@ nothing, and a rerun encodes only the shards without a record. ``metricnet-data 
 
 Frames are encoded in batches by the frozen encoder's runtime (``models.encoders.runtime``: ONNX Runtime when
 installed), the batches spread over every core with threads, each runtime call on one intra-op thread. The
-batches are cut by a rule of the input size alone and each call is deterministic, so the same command gives the
+shards to encode form one stream of batches, so the cores stay busy across a shard's end, and a writer thread
+saves shard k's features (fsync, sha256, record) while shard k + 1 encodes. Each shard's batches are cut from
+its first frame by a rule of the input size alone and each call is deterministic, so the same command gives the
 same bytes on any number of threads or ``workers``; the cached features equal those that
 :meth:`FrameEncoder.encode_rgb` computes on the fly within one float16 ulp per value (tested; bit for bit with
 ONNX Runtime, whose output does not depend on the batch).
@@ -85,41 +87,94 @@ def _encode_shard_job(job) -> int:
         _WORKER_ENCODERS[enc_args] = FrameEncoder(*enc_args)
     reader = ds.reader(max_open=1)
     try:
-        return _encode_shard(ds, _WORKER_ENCODERS[enc_args], Path(out), reader, sh, threads=threads)
+        return _encode_shards(ds, _WORKER_ENCODERS[enc_args], Path(out), reader, [sh], threads=threads)
     finally:
         reader.close() if hasattr(reader, "close") else None
 
 
-def _encode_shard(ds: Dataset, encoder, out, reader, sh, advance=None, threads: int = 1) -> int:
-    """Encode one shard's frames and write its features and record (atomically); returns the frames encoded."""
-    name = sh["file"]
-    record = out / (Path(name).stem + ".json")
-    if record_current(out, sh):
-        return 0
-    poses = ds.poses(name)
-    from ..models.encoders.frame_encoder import FrameDecodeError
+def _encode_shards(ds: Dataset, encoder, out, reader, shards, advance=None, threads: int = 1) -> int:
+    """Encode the frames of ``shards`` (those without a current record) as one ordered stream of batches on
+    ``threads`` threads; each shard's features and record are written (atomically) by a writer thread as soon as
+    its last batch is encoded. Returns the frames encoded."""
+    from concurrent.futures import ThreadPoolExecutor
 
-    index, starts, row = {}, [], 0
-    for tp in poses:
-        index[tp.traj_id] = [row, tp.num_frames]
-        starts.append(row)
-        row += tp.num_frames
-    jpegs = (data for tp in poses for data in reader.jpegs(name, tp.traj_id, range(tp.num_frames)))
-    feats = []
-    try:
-        for batch in encoder.encode_jpeg_stream(jpegs, threads):
-            feats.append(batch)
+    from ..models.encoders.frame_encoder import FrameDecodeError, _chunks
+    from ..models.encoders.runtime import map_ordered
+
+    todo = []  # (shard entry, poses, {traj_id: [row, count]}, first row of each trajectory, frames)
+    for sh in shards:
+        if record_current(out, sh):
+            continue
+        poses = ds.poses(sh["file"])
+        index, starts, row = {}, [], 0
+        for tp in poses:
+            index[tp.traj_id] = [row, tp.num_frames]
+            starts.append(row)
+            row += tp.num_frames
+        todo.append((sh, poses, index, starts, row))
+    if not todo:
+        return 0
+
+    def batches():
+        for k, (sh, poses, _index, _starts, _rows) in enumerate(todo):
+            jpegs = (data for tp in poses for data in reader.jpegs(sh["file"], tp.traj_id, range(tp.num_frames)))
+            for start, chunk in _chunks(jpegs, encoder.batch_frames()):
+                yield k, start, chunk
+
+    def job(item):
+        k, start, chunk = item
+        try:
+            return k, start, encoder.encode_jpegs(chunk, start)
+        except FrameDecodeError as e:
+            sh, poses, _index, starts, _rows = todo[k]
+            j = int(np.searchsorted(starts, e.index, side="right")) - 1
+            raise DatasetError(f"{ds.shard_path(sh['file'])}: trajectory {poses[j].traj_id}, frame "
+                               f"{e.index - starts[j]}: {e}; run `metricnet-data verify {ds.root}`") from e
+
+    def short(k: int, got: int) -> DatasetError:
+        sh, _poses, _index, _starts, rows = todo[k]
+        return DatasetError(f"{ds.shard_path(sh['file'])}: {got} frames read, its trajectories list {rows}; run "
+                            f"`metricnet-data verify {ds.root}`")
+
+    threads = threads if getattr(encoder.runtime, "concurrent", False) else 1
+    encoded = 0
+    with ThreadPoolExecutor(1, thread_name_prefix="feature-writer") as writer:
+        writes: list = []
+
+        def write(k: int, arr: np.ndarray) -> None:
+            if writes:
+                writes[-1].result()  # one shard's write in flight at a time (bounded memory); its error raised
+            writes.append(writer.submit(_write_features, ds, out, todo[k][0], arr, todo[k][2]))
+
+        for k, item in enumerate(todo):
+            if item[4] == 0:  # a shard without frames: an empty array and its record
+                write(k, np.zeros((0, 0), dtype=np.float16))
+        arr, cur, filled = None, -1, 0
+        for k, start, feats in map_ordered(job, batches(), threads):
+            rows = todo[k][4]
+            if k != cur:
+                if cur >= 0 and filled != todo[cur][4]:
+                    raise short(cur, filled)
+                arr, cur, filled = np.empty((rows, *feats.shape[1:]), dtype=np.float16), k, 0
+            if start != filled or start + len(feats) > rows:
+                raise short(k, start + len(feats))
+            arr[start:start + len(feats)] = feats
+            filled += len(feats)
             if advance is not None:
-                advance(len(batch))
-    except FrameDecodeError as e:
-        k = int(np.searchsorted(starts, e.index, side="right")) - 1
-        tp = poses[k]
-        raise DatasetError(f"{ds.shard_path(name)}: trajectory {tp.traj_id}, frame {e.index - starts[k]}: {e}; run "
-                           f"`metricnet-data verify {ds.root}`") from e
-    arr = np.concatenate(feats) if feats else np.zeros((0, 0), dtype=np.float16)
-    if feats and len(arr) != row:
-        raise DatasetError(f"{ds.shard_path(name)}: {len(arr)} frames read, its trajectories list {row}; run "
-                           f"`metricnet-data verify {ds.root}`")
+                advance(len(feats))
+            if filled == rows:
+                write(k, arr)
+                encoded += rows
+        if cur >= 0 and filled != todo[cur][4]:
+            raise short(cur, filled)
+        for w in writes:
+            w.result()
+    return encoded
+
+
+def _write_features(ds: Dataset, out: Path, sh: dict, arr: np.ndarray, index: dict) -> None:
+    """One shard's features to ``part-NNNNN.npy`` (fsynced, renamed), then its record."""
+    name = sh["file"]
     final = out / (Path(name).stem + ".npy")
     tmp = final.with_name(final.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as f:
@@ -128,10 +183,9 @@ def _encode_shard(ds: Dataset, encoder, out, reader, sh, advance=None, threads: 
         os.fsync(f.fileno())
     os.replace(tmp, final)
     fsync_dir(out)
-    atomic_write_json(record, {"file": final.name, "bytes": final.stat().st_size,
-                               "sha256": file_sha256(final), "shape": list(arr.shape),
-                               "shard_sha256": sh.get("sha256"), "trajectories": index})
-    return row
+    atomic_write_json(out / (Path(name).stem + ".json"),
+                      {"file": final.name, "bytes": final.stat().st_size, "sha256": file_sha256(final),
+                       "shape": list(arr.shape), "shard_sha256": sh.get("sha256"), "trajectories": index})
 
 
 def _build(ds: Dataset, encoder, out, spec, todo, say, workers: int = 1):
@@ -184,9 +238,8 @@ def _build(ds: Dataset, encoder, out, spec, todo, say, workers: int = 1):
                                        f"the shards it finished are kept: rerun `metricnet-data features` (it "
                                        f"resumes), with fewer --workers if memory is short") from None
             else:
-                for sh in todo:
-                    _encode_shard(ds, encoder, out, reader, sh,
-                                  advance=(b.advance if b is not None else None), threads=available_threads())
+                _encode_shards(ds, encoder, out, reader, todo, advance=(b.advance if b is not None else None),
+                               threads=available_threads())
         reader.close() if hasattr(reader, "close") else None
     finally:
         lock.release()

@@ -214,24 +214,26 @@ class FrameEncoder:
         w, h = self.spec.input_size
         return max(1, (32 * 128 * 96) // (w * h))
 
+    def encode_jpegs(self, datas: list[bytes], start: int = 0) -> np.ndarray:
+        """JPEG bytes -> float16 (n, C, h, w), in one runtime call; a frame that does not decode raises
+        :class:`FrameDecodeError` with ``start`` + its position in ``datas``."""
+        frames = []
+        for i, data in enumerate(datas):
+            try:
+                frames.append(self._prepare(self.decode(data)))
+            except ValueError as e:
+                raise FrameDecodeError(start + i, str(e)) from None
+        return self._encode(frames)
+
     def encode_jpeg_stream(self, datas: Iterable[bytes], threads: int = 1) -> Iterator[np.ndarray]:
         """JPEG bytes -> float16 (b, C, h, w) arrays in order, ``batch_frames()`` frames each (the last fewer),
         decoded and encoded on ``threads`` threads (one when the runtime cannot be called concurrently). A frame
         that does not decode raises :class:`FrameDecodeError` with its position in ``datas``."""
         from .runtime import map_ordered
 
-        def job(item):
-            start, chunk = item
-            frames = []
-            for i, data in enumerate(chunk):
-                try:
-                    frames.append(self._prepare(self.decode(data)))
-                except ValueError as e:
-                    raise FrameDecodeError(start + i, str(e)) from None
-            return self._encode(frames)
-
         threads = threads if getattr(self.runtime, "concurrent", False) else 1
-        yield from map_ordered(job, _chunks(datas, self.batch_frames()), threads)
+        yield from map_ordered(lambda item: self.encode_jpegs(item[1], item[0]),
+                               _chunks(datas, self.batch_frames()), threads)
 
 
 class FrameDecodeError(ValueError):
@@ -243,6 +245,7 @@ class FrameDecodeError(ValueError):
 
 
 def _chunks(items: Iterable, size: int) -> Iterator[tuple[int, list]]:
+    """(position of the first, items) in runs of ``size`` (the last shorter)."""
     chunk, start, n = [], 0, 0
     for it in items:
         chunk.append(it)
