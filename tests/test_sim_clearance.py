@@ -47,3 +47,78 @@ def test_sparse_buckets_and_queries_at_the_box_edge_equal_a_kd_tree_query():
     q = np.concatenate([origin + ij * cell, rng.uniform(-0.04, 4.04, (2000, 2))])
     got = clearance_kernel.Buckets(pts, origin, cell).distances(q)
     assert np.array_equal(got, cKDTree(pts).query(q)[0])
+
+
+# ---------------------------------------------------------------------------------------------- hostile point sets
+# The compiled search has no bounds checks: every crafted point set either gives a k-d tree's numbers or a
+# ValueError when the buckets are made, never a crash or a read outside its arrays.
+
+def _kd(pts, q):
+    return cKDTree(np.asarray(pts, np.float64).reshape(-1, 2)).query(q)[0]
+
+
+def _queries(rng, lo, hi, cell):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    inside = rng.uniform(lo - 2 * cell, hi + 2 * cell, (500, 2))
+    far = np.array([[1e30, -1e30], [-1e30, 1e30], [1e300, 0.0], [0.0, -1e300], [1e6, 1e6]])
+    return np.concatenate([inside, far])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_points_origin_or_cell_are_refused(bad):
+    pts = np.array([[0.0, 0.0], [1.0, bad], [2.0, 2.0]])
+    with pytest.raises(ValueError, match="finite"):
+        clearance_kernel.Buckets(pts, np.zeros(2), 0.05)
+    with pytest.raises(ValueError, match="finite"):
+        clearance_kernel.Buckets(np.zeros((3, 2)), np.array([bad, 0.0]), 0.05)
+    with pytest.raises(ValueError, match="cell"):
+        clearance_kernel.Buckets(np.zeros((3, 2)), np.zeros(2), bad)
+    with pytest.raises(ValueError, match="cell"):
+        clearance_kernel.Buckets(np.zeros((3, 2)), np.zeros(2), 0.0)
+
+
+def test_huge_coordinates_and_huge_boxes_are_answered_as_a_kd_tree():
+    rng = np.random.default_rng(5)
+    near = rng.uniform(0, 3, (200, 2))
+    cases = {
+        "a 1e30 vertex": np.concatenate([near, [[1e30, 0.5]]]),
+        "everything at 1e30": np.array([[1e30, 1e30], [1e30 + 1e15, 1e30]]),
+        "a box of 36 M cells": np.concatenate([near, [[300.0, 300.0]]]),
+        "a thin box 1e7 m long": np.array([[0.0, 0.0], [1e7, 0.0]]),
+    }
+    for what, pts in cases.items():
+        b = clearance_kernel.Buckets(pts, np.zeros(2), 0.05)
+        assert b.tree_only, what
+        q = _queries(rng, [0, 0], [3, 3], 0.05)
+        assert np.array_equal(b.distances(q), _kd(pts, q)), what
+
+
+def test_degenerate_point_sets_equal_a_kd_tree_query():
+    rng = np.random.default_rng(7)
+    origin, cell = np.array([0.013, -0.021]), 0.05
+    edges = origin + (np.arange(-3, 30)[:, None] + 0.5) * cell  # exactly on the boundaries between buckets
+    cases = {
+        "one point": np.array([[1.0, 1.0]]),
+        "duplicates in one cell": np.repeat([[0.51, 0.49]], 50, axis=0),
+        "a cloud inside one cell": 0.5 + rng.uniform(-0.02, 0.02, (300, 2)),
+        "points on bucket edges": np.c_[edges[:, 0], edges[::-1, 1]],
+        "a grid of bucket corners": np.stack(np.meshgrid(edges[::4, 0], edges[::4, 1]), -1).reshape(-1, 2),
+        "a zero-area sliver (collinear)": np.c_[np.linspace(0, 1, 101), 0.3 + np.linspace(0, 1, 101) * 1e-12],
+        "one row of buckets": np.c_[np.linspace(-1, 2, 400), np.full(400, 0.2)],
+        "far from zero, inside the margin": 4e4 + rng.uniform(0, 2, (300, 2)),
+    }
+    for what, pts in cases.items():
+        b = clearance_kernel.Buckets(pts, origin, cell)
+        assert not b.tree_only, what
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        q = np.concatenate([_queries(rng, lo, hi, cell), pts, edges, pts + cell / 2, pts - cell / 2])
+        assert np.array_equal(b.distances(q), _kd(pts, q)), what
+
+
+def test_an_empty_point_set_and_empty_queries():
+    b = clearance_kernel.Buckets(np.zeros((0, 2)), np.zeros(2), 0.05)
+    assert b.empty and b.tree_only
+    q = np.array([[0.0, 0.0], [5.0, -3.0]])
+    assert np.array_equal(b.distances(q), _kd([[1e9, 1e9]], q))
+    assert b.distances(np.zeros((0, 2))).shape == (0,)
+    assert clearance_kernel.Buckets(np.ones((4, 2)), np.zeros(2), 0.05).distances(np.zeros((0, 2))).shape == (0,)

@@ -157,3 +157,43 @@ def test_mixed_path_cost_draws_both_kinds_per_path_and_metricnet_data_uses_it():
     assert again == kinds  # the same seed, the same draw
     with pytest.raises(ValueError, match="drawn per path"):
         grid.shortest_path((0.5, -1.0), (2.5, 2.5))
+
+
+def _crafted(v: np.ndarray, f: np.ndarray) -> Scene:
+    return Scene(np.asarray(v, float), np.asarray(f, np.int64), np.full((len(f), 3), 128, np.uint8),
+                 spec={"kind": "mesh", "path": "/scenes/crafted.glb"}, name="crafted")
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, 1e30, 1e308])
+def test_a_mesh_with_hostile_vertices_is_refused_naming_the_file(value):
+    room = box_room()
+    v = np.concatenate([room.vertices, [[value, 0.0, 0.5], [0.0, 0.1, 0.5], [0.1, 0.0, 0.5]]])
+    f = np.concatenate([room.faces, [[len(v) - 3, len(v) - 2, len(v) - 1]]])
+    v2 = v.copy()
+    v2[-3] = [-value, 0.0, 0.5]
+    for verts in (v, np.concatenate([v2, [[value, 0.0, 0.5]]])):  # one far vertex; both signs (the span overflows)
+        with pytest.raises(ValueError, match="crafted.glb") as e:
+            build_navgrids(_crafted(verts, f))
+        assert "NaN or infinite" in str(e.value) or "too large" in str(e.value)
+    with pytest.raises(ValueError, match="crafted.glb.*no triangles"):
+        build_navgrids(_crafted(np.zeros((0, 3)), np.zeros((0, 3))))
+
+
+def test_degenerate_triangles_give_a_kd_trees_clearance():
+    """Zero-area triangles (collinear, or all three corners at one point) crossing the obstacle band, and a
+    sliver inside one grid cell: the grid's clearance is a k-d tree's, bit for bit."""
+    from scipy.spatial import cKDTree
+
+    room = box_room(3.0, 2.0, 2.5)
+    extra_v = np.array([[0.5, 0.5, 0.0], [0.5, 0.5, 0.4], [0.5, 0.5, 0.8],  # collinear, vertical
+                        [-1.0, 0.3, 0.3], [-1.0, 0.3, 0.3], [-1.0, 0.3, 0.3],  # one point
+                        [1.0, -1.0, 0.05], [1.01, -1.0, 0.9], [1.0, -1.01, 0.9],  # a sliver in one cell
+                        [-2.0, -1.0, 0.2], [-2.0, -1.0, 0.6], [-1.0, -1.0, 0.4]])  # on cell edges
+    n = len(room.vertices)
+    v = np.concatenate([room.vertices, extra_v])
+    f = np.concatenate([room.faces, n + np.arange(12).reshape(4, 3)])
+    g = build_navgrids(_crafted(v, f))[0]
+    rng = np.random.default_rng(0)
+    q = np.concatenate([rng.uniform(-4, 4, (3000, 2)), g.obstacle_points[::7],
+                        g.to_world(np.argwhere(np.ones(g.shape, bool)))])
+    assert np.array_equal(g.nearest_obstacle(q), cKDTree(g.obstacle_points).query(q)[0])

@@ -11,6 +11,13 @@ root of the smallest sum), so the results are the same numbers, bit for bit, as 
 
 Queries more than a cell outside the box of buckets, and every query where numba is unavailable (``available()``
 says whether the compiled search loads), are answered by a ``cKDTree`` of the same points.
+
+The compiled search indexes its arrays without bounds checks, so ``Buckets`` validates its points once, when it
+is made: non-finite points (or origin, or cell) are refused with a ValueError; points whose box of buckets would
+exceed ``MAX_BUCKETS`` cells (memory), or that lie so far from zero (``MAX_MAGNITUDE_CELLS`` cells) that float64
+rounding would eat the half-cell margins the search relies on, are answered by the k-d tree for every query.
+Every index the search computes then lies inside its arrays: a query's cell is used only inside the box, and
+queries more than a cell outside it never reach the search.
 """
 
 from __future__ import annotations
@@ -108,17 +115,40 @@ def _next_nonempty(nonempty: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.minimum.accumulate(idx[:, ::-1], axis=1)[:, ::-1]).reshape(-1)
 
 
+MAX_BUCKETS = 1 << 24  # cells in the box of buckets (about 0.7 GB of index arrays); a larger box: the k-d tree
+MAX_MAGNITUDE_CELLS = 2.0 ** 20  # |coordinate| / cell beyond which float64 rounding nears the margins: the k-d tree
+
+
 class Buckets:
-    """Obstacle points (K, 2) sorted into grid cells of size ``cell`` centred on ``origin + (i, j) * cell``."""
+    """Obstacle points (K, 2) sorted into grid cells of size ``cell`` centred on ``origin + (i, j) * cell``.
+
+    ValueError for non-finite points, origin or cell (or a cell that is not positive). An empty point set,
+    points spread over more than ``MAX_BUCKETS`` cells, or points, origin or cell centres farther than
+    ``MAX_MAGNITUDE_CELLS`` cells from zero, give a ``Buckets`` whose every query the k-d tree answers
+    (``self.tree_only``): the same numbers."""
 
     def __init__(self, points: np.ndarray, origin: np.ndarray, cell: float):
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        origin = np.asarray(origin, dtype=np.float64).reshape(2)
         self.cell = float(cell)
         self._tree = None
+        if not (math.isfinite(self.cell) and self.cell > 0):
+            raise ValueError(f"the bucket cell size must be a positive finite number (got {cell!r})")
+        if not (np.isfinite(origin).all() and np.isfinite(pts).all()):
+            raise ValueError("obstacle points and the grid origin must be finite; the scene holds NaN or "
+                             "infinite coordinates")
         self.empty = len(pts) == 0
         if self.empty:
             pts = np.array([[1e9, 1e9]])
-        ij = np.floor((pts - np.asarray(origin, dtype=np.float64)) / self.cell + 0.5).astype(np.int64)
+        f = np.floor((pts - origin) / self.cell + 0.5)
+        lo_f, hi_f = f.min(axis=0), f.max(axis=0)
+        reach = max(float(np.abs(pts).max()), float(np.abs(origin).max())) / self.cell
+        span = hi_f - lo_f + 1
+        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or float(span[0]) * float(span[1]) > MAX_BUCKETS)
+        if self.tree_only:
+            self._tree_only(pts)
+            return
+        ij = f.astype(np.int64)
         lo = ij.min(axis=0)
         self.nx, self.ny = (ij.max(axis=0) - lo + 1).tolist()
         self.ox = float(origin[0] + lo[0] * self.cell)
@@ -134,11 +164,21 @@ class Buckets:
         self.next_i = _next_nonempty(np.ascontiguousarray(~empty.T))
         self.first = ndimage.distance_transform_cdt(empty, metric="chessboard").astype(np.int64).reshape(-1)
 
+    def _tree_only(self, pts: np.ndarray) -> None:
+        """No buckets: every query is answered by the k-d tree of ``pts``."""
+        from scipy.spatial import cKDTree
+
+        self.nx = self.ny = 0
+        self.px, self.py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+        self._tree = cKDTree(pts)
+
     def distances(self, xy: np.ndarray) -> np.ndarray:
         """(N,) distance from each of the points ``xy`` (N, 2) to the nearest obstacle point."""
         q = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if not np.isfinite(q).all():  # as a k-d tree query refuses them
             raise ValueError("'x' must be finite, check for nan or inf values")
+        if self.tree_only:
+            return self._tree.query(q)[0] if len(q) else np.empty(0, np.float64)
         out = np.empty(len(q), np.float64)
         # queries more than a cell outside the box of buckets would scan rings of empty cells: a k-d tree
         # answers those (the same distances)

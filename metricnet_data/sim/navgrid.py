@@ -364,16 +364,26 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
     from .render import Renderer
 
     c = check_nav(cfg)
-    r = renderer or Renderer(scene, threads=1)
     res = float(c["cell_m"])
+    # the scene is checked once here, before anything indexes by its coordinates (clearance_kernel has no bounds
+    # checks of its own beyond those it makes once per point set)
+    where = scene.spec.get("path") or scene.name or "the scene"
+    if not len(scene.vertices) or not len(scene.faces):
+        raise ValueError(f"{where}: the mesh holds no triangles")
     lo, hi = scene.bounds
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-        raise ValueError("the scene's bounds are not finite (a damaged mesh)")
-    nx = int(math.ceil((hi[0] - lo[0]) / res)) + 1
-    ny = int(math.ceil((hi[1] - lo[1]) / res)) + 1
+        raise ValueError(f"{where}: vertices with NaN or infinite coordinates (a damaged mesh)")
+    ext = (hi[:2] - lo[:2]) / res  # inf when the coordinates span more than a float64 holds
+    if not np.isfinite(ext).all() or float(ext[0] + 2) * float(ext[1] + 2) > 4 * MAX_GRID_CELLS:
+        raise ValueError(f"{where}: the mesh spans {hi[0] - lo[0]:.3g} m x {hi[1] - lo[1]:.3g} m, a navigation grid of "
+                         f"more than {MAX_GRID_CELLS:,} cells at nav.cell_m {res:g}: the scene is too large, or "
+                         f"cell_m too small")
+    nx = int(math.ceil(ext[0])) + 1
+    ny = int(math.ceil(ext[1])) + 1
     if nx * ny > MAX_GRID_CELLS:
-        raise ValueError(f"a navigation grid of {nx} x {ny} cells ({(hi[0] - lo[0]):.0f} m x {(hi[1] - lo[1]):.0f} m at "
+        raise ValueError(f"{where}: a navigation grid of {nx} x {ny} cells ({(hi[0] - lo[0]):.0f} m x {(hi[1] - lo[1]):.0f} m at "
                          f"nav.cell_m {res:g}) is more than {MAX_GRID_CELLS:,}: the scene is too large, or cell_m too small")
+    r = renderer or Renderer(scene, threads=1)
     origin = lo[:2].astype(np.float64)
     ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     xs = origin[0] + ix.ravel() * res
