@@ -67,12 +67,9 @@ class IngestResult:
 def recorded_warnings(root: str | Path) -> list[tuple[str, str]]:
     """Warnings the readers recorded on trajectories (e.g. most steps backwards) of the complete dataset
     ``root``, one per source."""
-    out: dict[str, str] = {}
-    for tp in open_dataset(root, any_version=True).all_poses():
-        w = tp.attrs.get("warning")
-        if w:
-            out.setdefault(str(tp.attrs.get("source", tp.traj_id)), str(w))
-    return sorted(out.items())
+    from ..store.finalize import pose_warnings
+
+    return pose_warnings(open_dataset(root, any_version=True).all_poses())
 
 
 def measured_spacing(root: str | Path) -> tuple[float | None, int]:
@@ -135,5 +132,9 @@ def ingest(kind: str, src: str | Path, out: str | Path, *, pipeline: str | None 
                            num_shards=num_shards, shard_index=shard_index, executor=executor, input_root=str(root))
     spacing, steps = measured_spacing(out) if result.complete else (None, 0)
     hand = cfg.get("card", {}).get("metric_waypoint_spacing")
-    warnings = notes + (recorded_warnings(out) if result.complete else [])
+    if not result.complete:
+        recorded = []
+    else:  # read from the poses the build just finalized with, else from the dataset
+        recorded = result.warnings if result.warnings is not None else recorded_warnings(out)
+    warnings = notes + recorded
     return IngestResult(result, spacing, None if hand is None else float(hand), steps, warnings)

@@ -60,6 +60,7 @@ class BuildResult:
     rejected: list[dict]
     manifest: dict | None
     failed: list[dict] = field(default_factory=list)  # units whose task failed (not data): a rerun retries them
+    warnings: list | None = None  # (source, warning) recorded on the trajectories, when this call finalized
 
     @property
     def exit_code(self) -> int:
@@ -131,14 +132,16 @@ def build_dataset(
     from .finalize import finalize_dataset
 
     done = sum(1 for i in range(len(units)) if _record_current(layout, i, units[i], chash))
-    manifest = None
+    manifest, warnings = None, None
     if done == len(units):
+        warnings = []
         with FolderLock(layout.lock()) if num_shards > 1 else _nullctx():
-            manifest = finalize_dataset(layout, name=name, cfg=cfg, input_root=input_root)
+            manifest = finalize_dataset(layout, name=name, cfg=cfg, input_root=input_root, warnings=warnings)
     records = [json.loads(layout.shard_record(i).read_text()) for i in range(len(units)) if layout.shard_record(i).exists()]
     records = [r for r in records if isinstance(r, dict)]
     rejected = [s for r in records for s in r["sources"] if s["status"] != "ok"]
-    return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest, failed)
+    return BuildResult(layout.root, manifest is not None, len(units), done, len(todo), rejected, manifest, failed,
+                       warnings)
 
 
 def _remove_leftovers(layout: DatasetLayout, mine: list[int]) -> None:

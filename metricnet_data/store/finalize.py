@@ -65,10 +65,26 @@ def write_trajectory_table(layout: DatasetLayout, records: list[dict], poses, la
     atomic_write_bytes(layout.trajectories, parquet_bytes(trajs))
 
 
-def finalize_dataset(layout: DatasetLayout, name: str, cfg: dict, input_root: str = "") -> dict:
+def pose_warnings(poses) -> list[tuple[str, str]]:
+    """(source, warning) of the warnings readers recorded on trajectories (e.g. most steps backwards), one per
+    source, sorted."""
+    out: dict[str, str] = {}
+    for tp in poses:
+        w = tp.attrs.get("warning")
+        if w:
+            out.setdefault(str(tp.attrs.get("source", tp.traj_id)), str(w))
+    return sorted(out.items())
+
+
+def finalize_dataset(layout: DatasetLayout, name: str, cfg: dict, input_root: str = "",
+                     warnings: list | None = None) -> dict:
+    """Segments, trajectory table and manifest of a dataset whose units are all done; its manifest. ``warnings``
+    (a list) receives :func:`pose_warnings` of the trajectories read for it (no second read of the shards)."""
     records = load_records(layout)
     labels = LabelConfig.from_dict(cfg.get("labels"))
     poses = all_poses(layout, records)
+    if warnings is not None:
+        warnings.extend(pose_warnings(poses))
     segs, sstats = write_index(layout, poses, labels)
     write_trajectory_table(layout, records, poses, labels)
     manifest = make_manifest(layout, name, cfg, records, segs, sstats, poses, labels, input_root)
