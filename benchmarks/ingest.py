@@ -17,6 +17,9 @@ them, and unbounded, to show what the bound costs. Asserts nothing.
     python benchmarks/ingest.py                 # full run (a few minutes on 2 cores)
     python benchmarks/ingest.py --quick         # smaller inputs
     python benchmarks/ingest.py --only recon    # one section: recon, bags, compressed or memory
+    python benchmarks/ingest.py --only recon --against /path/to/other/checkout
+        # also this tree's ingest against another checkout's, alternately in fresh processes on the same files,
+        # best of --repeat each (before/after figures of a change, both as ratios to the naive PIL way)
 """
 
 from __future__ import annotations
@@ -328,6 +331,46 @@ def compare(kind: str, src: Path, work: Path, naive_fn, repeat: int) -> list:
     return rows
 
 
+_TREE_CHILD = r"""
+import sys, time
+sys.path.insert(0, sys.argv[5])
+import ingest as B
+from pathlib import Path
+kind, src, out, w = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4])
+B.ours(kind, src, out.with_name(out.name + "-warm"), 1)
+t0 = time.perf_counter()
+B.ours(kind, src, out, w)
+print(time.perf_counter() - t0)
+"""
+
+
+def against(kind: str, src: Path, work: Path, other: Path, naive_fn, repeat: int) -> dict:
+    """This tree's ingest and ``other``'s (a checkout of the package), each run in a fresh process importing its
+    own tree, alternately (the order flipped every round), with the naive PIL way once a round; best of ``repeat``
+    wall times of the conversion call each (imports and a warm-up excluded)."""
+    trees = {"this tree": Path(__file__).resolve().parents[1], "other": Path(other).resolve()}
+    best: dict[str, float] = {}
+    for r in range(repeat):
+        t0 = time.perf_counter()
+        frames = naive_fn(src, work / f"{kind}_vs_naive", "pil")
+        best["naive PIL"] = min(best.get("naive PIL", 1e18), time.perf_counter() - t0)
+        for w in (2, 1):
+            for name, tree in (list(trees.items()) if r % 2 == 0 else list(trees.items())[::-1]):
+                env = {**os.environ, "PYTHONPATH": str(tree)}
+                out = subprocess.run([sys.executable, "-c", _TREE_CHILD, kind, str(src), str(work / f"{kind}_vs_{w}"),
+                                      str(w), str(Path(__file__).parent)], env=env, cwd=tree, capture_output=True,
+                                     text=True, check=True)
+                key = f"{name}, --workers {w}"
+                best[key] = min(best.get(key, 1e18), float(out.stdout.strip().splitlines()[-1]))
+    print(f"\n{kind}: this tree against {trees['other']}, alternately, best of {repeat} "
+          f"(load average {os.getloadavg()[0]:.1f} at the end)")
+    for key, sec in best.items():
+        print(f"  {key:<24} {sec:7.2f}s  {frames / sec:9.1f} frames/s  x{best['naive PIL'] / sec:5.2f} the naive PIL way")
+    for w in (2, 1):
+        print(f"  --workers {w}: this tree / other x{best[f'other, --workers {w}'] / best[f'this tree, --workers {w}']:.3f}")
+    return {k: round(v, 3) for k, v in best.items()}
+
+
 def scaling(r: dict) -> None:
     pil = r["naive, PIL like the scripts"]
     for w in (1, 2):
@@ -352,6 +395,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--only", action="append", choices=("recon", "bags", "compressed", "memory"),
                     help="run only this section (repeatable; default: all)")
+    ap.add_argument("--against", type=Path, default=None, metavar="CHECKOUT",
+                    help="recon: also compare this tree's ingest with the one in CHECKOUT, alternately")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "SRC", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -383,6 +428,8 @@ def main() -> None:
             results["recon"] = report("RECON format, 640x480 JPEG frames (naive: decode + re-encode q75, file per "
                                       "frame)", rb, compare("recon", rsrc, work, naive_recon, a.repeat))
             scaling(results["recon"])
+            if a.against:
+                results["recon_against"] = against("recon", rsrc, work, a.against, naive_recon, a.repeat)
 
         secs = 15 if q else 40
         if "bags" in sections:
