@@ -13,6 +13,9 @@ Builds a dataset of 128x96 frames with the test fixture factory, then measures:
 Prints numbers; asserts nothing.
 
     python benchmarks/features.py [--trajectories 6 --frames 120 --samples 400 --workdir DIR --keep]
+    python benchmarks/features.py --against /path/to/other/checkout [--repeat 3 --per-shard 1]
+        # only the cache build, this tree's against another checkout's: each in a fresh process on its own copy
+        # of one dataset, alternately, best of --repeat, trunk and stride 16; then whether the caches' bytes agree
 """
 
 from __future__ import annotations
@@ -45,6 +48,56 @@ def _rate(fn, idx) -> float:
     return len(idx) / (time.perf_counter() - t)
 
 
+_TREE_CHILD = r"""
+import sys, time
+from pathlib import Path
+from metricnet_data.models.encoders.frame_encoder import FrameEncoder
+from metricnet_data.training.features import build_cache
+root, layer = Path(sys.argv[1]), sys.argv[2]
+enc = FrameEncoder("lite0", (128, 96), layer=layer)
+build_cache(root, enc, progress=False, force=True)
+t = time.perf_counter()
+build_cache(root, enc, progress=False, force=True)
+print(time.perf_counter() - t)
+"""
+
+
+def against(root: Path, work: Path, other: Path, repeat: int) -> None:
+    """The cache build (encoder start-up excluded) of this tree and of ``other``, alternately; caches compared."""
+    import hashlib
+    import json
+    import os
+    import subprocess
+
+    trees = {"this tree": ROOT, "other": Path(other).resolve()}
+    copies = {}
+    for name in trees:
+        copies[name] = work / ("ds-" + name.replace(" ", "-"))
+        shutil.copytree(root, copies[name], ignore=shutil.ignore_patterns("features"))
+    frames = json.loads((root / "manifest.json").read_text())["totals"]["frames"]
+    best: dict = {}
+    for r in range(repeat):
+        for layer in ("trunk", "stride16"):
+            for name, tree in (list(trees.items()) if r % 2 == 0 else list(trees.items())[::-1]):
+                out = subprocess.run([sys.executable, "-c", _TREE_CHILD, str(copies[name]), layer], cwd=tree,
+                                     env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True,
+                                     check=True)
+                best[(layer, name)] = min(best.get((layer, name), 1e18), float(out.stdout.strip().splitlines()[-1]))
+    print(f"cache build, this tree against {trees['other']}, alternately, best of {repeat}; {frames} frames "
+          f"(load average {os.getloadavg()[0]:.1f} at the end)")
+    for layer in ("trunk", "stride16"):
+        a, b = best[(layer, "this tree")], best[(layer, "other")]
+        print(f"  {layer:<9} this tree {frames / a:7.0f} frames/s   other {frames / b:7.0f} frames/s   "
+              f"this tree / other x{b / a:.3f}")
+
+    def digests(d):
+        return {p.relative_to(d).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted((d / "features").rglob("*")) if p.is_file() and not p.name.startswith(".")}
+
+    same = digests(copies["this tree"]) == digests(copies["other"])
+    print(f"  the two trees' caches (both layers) are {'byte-identical' if same else 'DIFFERENT'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trajectories", type=int, default=6)
@@ -52,12 +105,19 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=400)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--against", type=Path, default=None, metavar="CHECKOUT",
+                    help="only compare the cache build with the one in CHECKOUT, alternately")
+    ap.add_argument("--repeat", type=int, default=3, help="--against: rounds; the best time of each is kept")
+    ap.add_argument("--per-shard", type=int, default=2, help="trajectories per shard of the generated dataset")
     a = ap.parse_args()
     torch.set_num_threads(1)
     work = a.workdir or Path(tempfile.mkdtemp(prefix="mnd-feat-"))
     try:
         root = make_dataset(work / "ds", n_traj=a.trajectories, frames=a.frames, image_size=(128, 96),
-                            strides=(1, 2, 3))
+                            strides=(1, 2, 3), sources_per_shard=a.per_shard)
+        if a.against:
+            against(root, work, a.against, a.repeat)
+            return
         enc = FrameEncoder("lite0", (128, 96))
         n_frames = a.trajectories * a.frames
         t = time.perf_counter()
