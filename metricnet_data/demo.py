@@ -36,6 +36,11 @@ SMALL = {
     "guided_seeds": 1,  # NaviDiffusor and MetricNav sample K trajectories a step: the demo's costliest stage
     "max_steps": None,
     "metricnav_samples": 8,
+    # lockstep groups of (episode, seed) units (`eval sim --batch-runs`): each closed-loop step is one network
+    # call over a group's runs x conditions, and a bigger call costs less per row (the sampling U-Net at 32 rows
+    # takes 0.8 ms a row, at 128 rows 0.4). A profile's constant, never the worker count, so the results do
+    # not depend on --workers
+    "batch_runs": 8,
     # the closed loop keeps improving with training long after the held-out action loss stops falling (about 8
     # epochs): on 8 unseen episodes x 2 seeds, NoMaD's mean goal fraction 0.15 at 8 epochs, 0.18 at 16, 0.24 at 32
     # (docs/experiments.md)
@@ -52,7 +57,7 @@ SMALL = {
 # the noise). The policies take as many optimiser steps as SMALL's 12 epochs (3 epochs of 4x the data), MetricNet
 # one epoch. About 25 minutes on 2 quiet cores (docs/results.md has the measured time per stage).
 PROFILE = dict(SMALL, scalenet_trajectories=240, policy_trajectories=480, bench_trajectories=16, seeds=3,
-               guided_seeds=3, nomad_epochs=3, nomad_warmup_epochs=0.25)
+               guided_seeds=3, nomad_epochs=3, nomad_warmup_epochs=0.25, batch_runs=24)
 # `metricnet-data demo --profile full`: the default's data trained longer (10 policy epochs, 4 MetricNet epochs) and
 # benchmark episodes up to 20 m (about 75 minutes on 2 cores, docs/results.md).
 FULL = dict(PROFILE, bench_max_geodesic_m=20.0, nomad_epochs=10, nomad_warmup_epochs=1.0, scalenet_epochs=4)
@@ -94,8 +99,8 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     d, r, e, rep = out / "data", out / "runs", out / "eval", out / "reports"
     synth = ["synth", "--scenes", "procedural", "--image-size", p["image_size"], "--workers", workers]
     steps = ["--max-steps", p["max_steps"]] if p["max_steps"] else []
-    ev = ["--seeds", p["seeds"], *steps, "--workers", workers]
-    ev_guided = ["--seeds", p["guided_seeds"], *steps, "--workers", workers]
+    ev = ["--seeds", p["seeds"], *steps, "--workers", workers, "--batch-runs", p["batch_runs"]]
+    ev_guided = ["--seeds", p["guided_seeds"], *steps, "--workers", workers, "--batch-runs", p["batch_runs"]]
     sc = f"scalenet:{r / 'scalenet'}"
     train = lambda kind, epochs: ["train", kind, "--config", f"{kind}-cpu", "--set", f"train.epochs={epochs}"]  # noqa: E731
     # the policies' warm-up in epochs: with 4x the data a quarter epoch is the same number of steps as SMALL's one

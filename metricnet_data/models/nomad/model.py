@@ -355,6 +355,7 @@ class NoMaD(nn.Module):
         self._fast = False  # fast_sampling(): the U-Net's sampling form, traced
         self._sample_net = None  # (sampling form, plain U-Net), both traced: plain objects, not submodules
         self._sample_key = None
+        self._sample_tensors = None  # the U-Net's parameters and buffers, listed once
 
     def fast_sampling(self, on: bool = True) -> "NoMaD":
         """Sample with the U-Net's sampling form (``unet1d.SamplingUnet1D``: dense convolutions, the time MLP once
@@ -362,10 +363,12 @@ class NoMaD(nn.Module):
         batch size): the function of the eager U-Net from the same weights, within float32 rounding (about 1e-6),
         2-3x faster on the closed loop's rows. ``METRICNET_FAST_UNET=0`` samples with the plain U-Net, traced per
         signature (its eager numbers, bit for bit). Inference handles turn it on; training never does. The
-        sampling form is a snapshot of the weights, rebuilt whenever a parameter changes (its version counter)."""
+        sampling form is a snapshot of the weights, rebuilt whenever a parameter changes in place (its version
+        counter)."""
         self._fast = bool(on)
         self._sample_net = None
         self._sample_key = None
+        self._sample_tensors = None
         return self
 
     def _sampling_unet(self):
@@ -375,8 +378,12 @@ class NoMaD(nn.Module):
         from ..tracing import TracedPerSignature
         from .unet1d import SamplingUnet1D
 
-        params = list(self.noise_net.parameters())
-        key = tuple((id(p), p._version) for p in params) + tuple(id(b) for b in self.noise_net.buffers())
+        # the tensors are listed once (walking the module tree every denoising step cost 3% of a closed-loop run);
+        # each call compares their version counters, which every in-place change (an optimiser step,
+        # load_state_dict, ``mul_``) bumps. A parameter replaced by another object needs ``fast_sampling()`` again.
+        if self._sample_tensors is None:
+            self._sample_tensors = list(self.noise_net.parameters()) + list(self.noise_net.buffers())
+        key = tuple(t._version for t in self._sample_tensors)
         if self._sample_key != key:
             self._sample_net = (TracedPerSignature(SamplingUnet1D(self.noise_net, self.cfg.horizon).eval(),
                                                    dynamic_batch=True),
