@@ -45,6 +45,13 @@ class KindTraining:
                  run: Path) -> dict:
         raise NotImplementedError
 
+    def compile_for_training(self, model, options: dict, restore: list):
+        """The network the training loss runs through with ``torch.compile(**options)`` applied to what this kind
+        compiles (``train.cpu_compile``); appends to ``restore`` what puts ``model`` back to eager."""
+        import torch
+
+        return torch.compile(model, **options)  # a wrapper: the model itself stays eager
+
 
 @dataclass(frozen=True)
 class MetricNetTraining(KindTraining):
@@ -89,6 +96,14 @@ class PolicyTraining(KindTraining):
 
     def encoders(self, model):
         return None, getattr(model, "depth_encoder", None)  # a B0 file loads into the GroupNorm observation encoder
+
+    def compile_for_training(self, model, options: dict, restore: list):
+        """The context encoder and the U-Net compiled in place (the loss's random draws from the run's generator
+        stay eager); the state-dict keys stay those of the model."""
+        for m in (model.encoder, model.noise_net):
+            m.compile(**options)
+            restore.append(lambda m=m: setattr(m, "_compiled_call_impl", None))
+        return model
 
     def evaluate(self, model, ema_model, loader, device, seed: int, train_mean_phi, constant_phi: float, amp_ctx,
                  run: Path) -> dict:

@@ -10,7 +10,8 @@ loader workers the loaders' own per-sample randomness, if any, is seeded per epo
 Learning rate: AdamW, linear warm-up over ``warmup_epochs`` then cosine decay to ``min_lr_ratio * lr``, stepped
 once per optimiser step. On CUDA: bf16 autocast and ``torch.compile`` (switch off with ``amp: false`` /
 ``compile: false``). On CPU: bf16 autocast of the forward with ``autocast: bf16`` on a CPU with native bf16
-(the CPU recipes; fp32 weights, optimiser and EMA). Multi-GPU:
+(the CPU recipes; fp32 weights, optimiser and EMA), and with ``cpu_compile`` the training forward's network
+compiled by TorchInductor (training/compile.py). Multi-GPU:
 ``torchrun --nproc_per_node N -m metricnet_data.cli.main train scalenet ...``; the ``WORLD_SIZE``/``RANK``/
 ``LOCAL_RANK`` variables switch on DistributedDataParallel, each rank takes every N-th sample of the epoch's
 permutation and ``batch_size`` stays the global batch; rank 0 alone writes the run.
@@ -251,7 +252,7 @@ def _train(
             _truncate_lines(run / "metrics.jsonl", metrics_lines)
         say(f"resuming {run} at epoch {epoch} step {step} from {folder.name}")
 
-    # -- precision (CUDA: train.amp; CPU: train.autocast) and compilation (CUDA only)
+    # -- precision (CUDA: train.amp; CPU: train.autocast) and compilation (CUDA: train.compile; CPU: train.cpu_compile)
     amp_ctx = autocast_context(dev, tc, say if dist.main else (lambda _m: None))
     # the test split is scored at the precision the model is used at: `eval scalenet`, `eval sim` and the handles
     # run a CPU checkpoint in fp32, so a CPU run's bf16 autocast covers training only (its figures are then the ones
@@ -259,6 +260,15 @@ def _train(
     eval_ctx = amp_ctx if on_cuda else contextlib.nullcontext
     if on_cuda and bool(tc["compile"]):
         mk.compile(model)
+    comp = None  # train.cpu_compile: the compiled training network (training/compile.py)
+    cpu_mode = tc.get("cpu_compile", "none")
+    if dev.type == "cpu" and cpu_mode != "none":
+        if dist.world > 1:
+            say("note: train.cpu_compile is not applied with several processes: training eagerly")
+        else:
+            from .compile import compiled_training
+
+            comp = compiled_training(model, tk, cpu_mode, say if dist.main else (lambda _m: None))
 
     wp_noise = float(tc.get("waypoint_noise") or 0.0)
     aux_depth = float(getattr(model.cfg, "aux_depth", 0.0) or 0.0)
@@ -268,7 +278,7 @@ def _train(
         with amp_ctx():
             return mk.loss(net, model, batch, gen, train, waypoint_noise=wp_noise)
 
-    fwd = model
+    fwd = model if comp is None else comp.net
     if dist.world > 1:
         from .distributed import wrap_model
 
@@ -361,7 +371,14 @@ def _train(
               else nullcontext(None)) as pbar:
             for batch in loader:
                 batch = to_device(batch, dev)
-                loss, parts = batch_loss(fwd, batch)
+                if comp is not None and not comp.started:  # the first step, which compiles
+                    from .compile import first_step
+
+                    loss, parts = first_step(comp, lambda net: batch_loss(net, batch), say if dist.main else
+                                             (lambda _m: None))
+                    fwd = comp.net
+                else:
+                    loss, parts = batch_loss(fwd, batch)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if tc["grad_clip"]:

@@ -37,6 +37,9 @@ TRAIN_DEFAULTS = {
     # with native bf16 (AVX-512 BF16 or AMX; elsewhere the run stays fp32 and says so); "none": fp32 throughout.
     # The weights, the optimiser and the EMA stay fp32 either way.
     "autocast": "none",
+    # CPU: "default" or "max-autotune-no-cudagraphs" compiles the training forward's network with torch.compile in
+    # that mode (TorchInductor, C++; training/compile.py); "none": eager. Where it cannot run, a note and eager.
+    "cpu_compile": "none",
     "log_every_steps": 10,
     "eval_batch_size": None,
     "eval_max_batches": None,
@@ -104,6 +107,9 @@ def resolve_recipe(kind: str, config: str | Path | None = None, overrides: dict 
 AUTOCAST = ("none", "bf16")
 """The values of ``train.autocast``."""
 
+CPU_COMPILE = ("none", "default", "max-autotune-no-cudagraphs")
+"""The values of ``train.cpu_compile``: ``none`` (eager), or the ``torch.compile`` mode (training/compile.py)."""
+
 
 def cpu_has_native_bf16() -> bool:
     """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX tiles), where bf16 autocast pays."""
@@ -168,6 +174,9 @@ def check_train_values(tc: dict, where: str) -> None:
     v = tc.get("autocast")
     if v not in AUTOCAST:
         raise ValueError(f"{where}: train.autocast must be one of {', '.join(AUTOCAST)} (got {v!r})")
+    v = tc.get("cpu_compile")
+    if v not in CPU_COMPILE:
+        raise ValueError(f"{where}: train.cpu_compile must be one of {', '.join(CPU_COMPILE)} (got {v!r})")
     for k in ("lr", "weight_decay"):
         v = tc.get(k)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
