@@ -5,7 +5,7 @@ For each recipe (``--recipes``) it trains on the first ``--samples`` training se
 own data order within it) for ``--epochs`` epochs, with the test split capped at ``--eval-batches`` batches:
 
 - **eager**: ``train.cpu_compile: none`` (the recipe's precision otherwise);
-- **compiled, cold**: ``train.cpu_compile: MODE`` with an empty Inductor cache (``TORCHINDUCTOR_CACHE_DIR`` a fresh
+- **compiled, cold**: ``train.cpu_compile: default`` with an empty Inductor cache (``TORCHINDUCTOR_CACHE_DIR`` a fresh
   folder), as a fresh machine compiles;
 - **compiled, warm**: the same again, with the cache the cold run filled (a second training on the same machine).
 
@@ -16,7 +16,7 @@ Runs are interleaved (eager, cold, warm, eager, ...) ``--repeats`` times; the be
 load average they ran under. It asserts nothing.
 
     python benchmarks/train_compile.py --data-policy DIR --data-scalenet DIR [--recipes nomad-cpu,flownav-cpu,
-        scalenet-cpu] [--samples 6400 --epochs 1 --mode default --repeats 1 --demo-steps 2073,2073,1428]
+        scalenet-cpu] [--samples 6400 --epochs 1 --repeats 1 --demo-steps 2073,2073,1428]
 """
 
 from __future__ import annotations
@@ -92,7 +92,6 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=6400)
     ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--eval-batches", type=int, default=2)
-    ap.add_argument("--mode", default="default")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--demo-steps", default="2073,2073,1428", help="the demo's steps of each recipe, in order")
     ap.add_argument("--workdir", default=None)
@@ -112,8 +111,8 @@ def main() -> None:
         for r in range(a.repeats):
             cache = work / f"inductor-{name}-{r}"
             shutil.rmtree(cache, ignore_errors=True)
-            for label, mode, cdir in (("eager", "none", None), ("compiled, cold", a.mode, cache),
-                                      ("compiled, warm", a.mode, cache)):
+            for label, mode, cdir in (("eager", "none", None), ("compiled, cold", "default", cache),
+                                      ("compiled, warm", "default", cache)):
                 out = work / f"{name}-{label.replace(', ', '-')}-{r}"
                 shutil.rmtree(out, ignore_errors=True)
                 res = one_run(kind, cfg, datasets, out, mode, cdir)

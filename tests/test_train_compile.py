@@ -43,8 +43,10 @@ def _same(a: dict, b: dict) -> bool:
 def test_cpu_compile_is_a_checked_recipe_setting():
     assert resolve_config("nomad", "nomad-cpu", {"train": {"cpu_compile": "default"}})["train"]["cpu_compile"] \
         == "default"
-    with pytest.raises(ValueError, match="train.cpu_compile must be one of none, default, max-autotune"):
+    with pytest.raises(ValueError, match="train.cpu_compile must be one of none, default "):
         resolve_config("nomad", "nomad-cpu", {"train": {"cpu_compile": "fast"}})
+    with pytest.raises(ValueError, match="train.cpu_compile must be one of"):  # autotuning picks kernels by timing
+        resolve_config("nomad", "nomad-cpu", {"train": {"cpu_compile": "max-autotune-no-cudagraphs"}})
     with pytest.raises(ValueError, match="train.cpu_compile must be text"):
         resolve_config("nomad", "nomad-cpu", {"train": {"cpu_compile": True}})
     for kind in ("scalenet", "nomad", "flownav"):  # eager by default: the compile costs more than it saves there

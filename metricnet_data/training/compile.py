@@ -56,7 +56,7 @@ class CompiledTraining:
 
     def __init__(self, model, mode: str, kind_training):
         self.model = model
-        self.mode = None if mode == "default" else mode
+        self.mode = None if mode == "default" else mode  # torch.compile's own default mode
         self.compile_seconds: float | None = None
         self.started = False  # the first step (which compiles) has run
         self._restore: list[Callable[[], None]] = []
@@ -76,6 +76,10 @@ def compiled_training(model, kind_training, mode: str, say: Callable[[str], None
     if why is not None:
         say(f"note: train.cpu_compile is {mode}, but {why}: training eagerly")
         return None
+    import warnings
+
+    # Inductor's remark on kernels that read the cached float16 features next to bf16 autocast values: expected here
+    warnings.filterwarnings("ignore", message="bf16 and fp16 are mixed in the scheduler node")
     return CompiledTraining(model, mode, kind_training)
 
 

@@ -37,8 +37,8 @@ TRAIN_DEFAULTS = {
     # with native bf16 (AVX-512 BF16 or AMX; elsewhere the run stays fp32 and says so); "none": fp32 throughout.
     # The weights, the optimiser and the EMA stay fp32 either way.
     "autocast": "none",
-    # CPU: "default" or "max-autotune-no-cudagraphs" compiles the training forward's network with torch.compile in
-    # that mode (TorchInductor, C++; training/compile.py); "none": eager. Where it cannot run, a note and eager.
+    # CPU: "default" compiles the training forward's network with torch.compile (TorchInductor, C++;
+    # training/compile.py); "none": eager. Where it cannot run, a note and eager.
     "cpu_compile": "none",
     "log_every_steps": 10,
     "eval_batch_size": None,
@@ -107,8 +107,10 @@ def resolve_recipe(kind: str, config: str | Path | None = None, overrides: dict 
 AUTOCAST = ("none", "bf16")
 """The values of ``train.autocast``."""
 
-CPU_COMPILE = ("none", "default", "max-autotune-no-cudagraphs")
-"""The values of ``train.cpu_compile``: ``none`` (eager), or the ``torch.compile`` mode (training/compile.py)."""
+CPU_COMPILE = ("none", "default")
+"""The values of ``train.cpu_compile``: ``none`` (eager) or ``default`` (``torch.compile`` in its default mode;
+training/compile.py). The autotuning modes are not offered: they pick kernels by timing them, so a run's bytes
+would depend on the machine's load."""
 
 
 def cpu_has_native_bf16() -> bool:
