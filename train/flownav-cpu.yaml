@@ -39,3 +39,7 @@ train:
   # the forward in bf16 where the CPU has it natively (AVX-512 BF16, AMX; fp32 elsewhere): faster steps, the
   # same held-out figures within their seed-to-seed spread (benchmarks/train.py)
   autocast: bf16
+  # torch.compile of the training network (--set train.cpu_compile=default) steps about 1.6-2.6x faster once
+  # compiled, but its first compile takes minutes on 2 cores (Inductor's cache makes the next run's seconds), more
+  # than it saves in a demo-length run: eager by default (benchmarks/train_compile.py)
+  cpu_compile: none

@@ -84,8 +84,9 @@ def compiled_training(model, kind_training, mode: str, say: Callable[[str], None
 
 
 def first_step(comp: CompiledTraining, step: Callable[[object], object], say: Callable[[str], None]):
-    """Runs ``step(net)`` for the first time through the compiled network (that is when Inductor compiles); on a
-    compile failure it says so, puts the modules back to eager and runs ``step`` eagerly. Returns step's result."""
+    """Runs ``step(net)`` (the forward and backward of one batch) for the first time through the compiled network,
+    when Inductor compiles the forward and then the backward; on a compile failure it says so, puts the modules
+    back to eager and runs ``step`` eagerly (its gradients set anew). Returns step's result."""
     comp.started = True
     t0 = time.perf_counter()
     try:

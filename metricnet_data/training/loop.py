@@ -357,6 +357,15 @@ def _train(
             run, step, model.state_dict(), meta, state,
             ema_weights=ema.model.state_dict() if ema is not None else None, keep=int(tc["keep_checkpoints"]))
 
+    def backward(net, batch):
+        """The loss of ``batch`` through ``net`` and its gradients (the step before the optimiser's)."""
+        loss, parts = batch_loss(net, batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if tc["grad_clip"]:
+            torch.nn.utils.clip_grad_norm_(params, float(tc["grad_clip"]))
+        return loss, parts
+
     every = int(tc["checkpoint_every_steps"] or 0)
     t_epoch = time.time()
     while epoch < epochs:
@@ -374,15 +383,11 @@ def _train(
                 if comp is not None and not comp.started:  # the first step, which compiles
                     from .compile import first_step
 
-                    loss, parts = first_step(comp, lambda net: batch_loss(net, batch), say if dist.main else
+                    loss, parts = first_step(comp, lambda net: backward(net, batch), say if dist.main else
                                              (lambda _m: None))
                     fwd = comp.net
                 else:
-                    loss, parts = batch_loss(fwd, batch)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if tc["grad_clip"]:
-                    torch.nn.utils.clip_grad_norm_(params, float(tc["grad_clip"]))
+                    loss, parts = backward(fwd, batch)
                 opt.step()
                 sched.step()
                 if ema is not None:
