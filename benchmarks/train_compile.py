@@ -7,16 +7,20 @@ own data order within it) for ``--epochs`` epochs, with the test split capped at
 - **eager**: ``train.cpu_compile: none`` (the recipe's precision otherwise);
 - **compiled, cold**: ``train.cpu_compile: default`` with an empty Inductor cache (``TORCHINDUCTOR_CACHE_DIR`` a fresh
   folder), as a fresh machine compiles;
-- **compiled, warm**: the same again, with the cache the cold run filled (a second training on the same machine).
+- **compiled, warm**: the same again in the same process, with the caches the cold run filled (a new process
+  with a filled on-disk cache still traces and loads the graphs: tens of seconds).
 
-It prints, per run, the wall time of the whole ``train()`` call, of its first step (the compile included) and the
+First, the step alone: forward + backward + AdamW on ``--steady-steps`` batches held in memory, eager against
+compiled, interleaved, the best of ``--steady-repeats`` (no loading, so no page-cache effect on either side).
+
+Then it prints, per run, the wall time of the whole ``train()`` call, of its first step (the compile included) and the
 steady-state samples/s (steps after the first), then the end-to-end ratio eager / compiled and the ratio the
 demo's run length would see (``--demo-steps`` steps: ``(compile + steps / rate)``, from the measured figures).
 Runs are interleaved (eager, cold, warm, eager, ...) ``--repeats`` times; the best of each is reported, with the
 load average they ran under. It asserts nothing.
 
     python benchmarks/train_compile.py --data-policy DIR --data-scalenet DIR [--recipes nomad-cpu,flownav-cpu,
-        scalenet-cpu] [--samples 6400 --epochs 1 --repeats 1 --demo-steps 2073,2073,1428]
+        scalenet-cpu] [--samples 6400 --epochs 1 --repeats 1 --demo-steps 2073,2073,1428] [--steady-only]
 """
 
 from __future__ import annotations
@@ -84,6 +88,56 @@ def one_run(kind: str, cfg: dict, datasets, out: Path, mode: str, cache: Path | 
             "notes": [x for x in lines if "cpu_compile" in x]}
 
 
+def steady_rates(kind: str, cfg: dict, train_ds, steps: int, repeats: int) -> dict:
+    """Samples/s of the training step alone (forward, backward, AdamW) on ``steps`` batches held in memory, eager
+    and compiled (``compile_for_training``, as the loop compiles), interleaved, the best of ``repeats``; and the
+    compiled network's first step (its compile) in seconds."""
+    from metricnet_data.training.kinds import training_of
+    from metricnet_data.training.loop import autocast_context
+    from metricnet_data.training.model_setup import build_model
+    from metricnet_data.training.run_data import action_stats_of, epoch_batches, make_loader
+    from metricnet_data.training.distributed import Dist
+
+    tk = training_of(kind)
+    bs = int(cfg["train"]["batch_size"])
+    batches = list(make_loader(train_ds, epoch_batches(len(train_ds), bs, 0, 0, Dist())[:steps + 1], 0, 0, 0,
+                               False))
+    stats = action_stats_of(train_ds) if tk.normalises_actions else None
+    amp = autocast_context(torch.device("cpu"), cfg["train"], say=lambda m: None)
+    noise = float(cfg["train"].get("waypoint_noise") or 0.0)
+
+    def make(compiled: bool):
+        torch.manual_seed(0)
+        model = build_model(kind, cfg, stats).train()
+        net = tk.compile_for_training(model, {"dynamic": False}, []) if compiled else model
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4, fused=True)
+        gen = torch.Generator().manual_seed(0)
+
+        def step(b):
+            with amp():
+                loss, _ = tk.model.loss(net, model, b, gen, True, waypoint_noise=noise)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        return step
+
+    runs = {"eager": make(False), "compiled": make(True)}
+    first = {}
+    for k, f in runs.items():
+        t0 = time.perf_counter()
+        f(batches[0])
+        first[k] = time.perf_counter() - t0
+    best = {k: float("inf") for k in runs}
+    for _ in range(repeats):
+        for k, f in runs.items():
+            t0 = time.perf_counter()
+            for b in batches[1:]:
+                f(b)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return {"eager": steps * bs / best["eager"], "compiled": steps * bs / best["compiled"],
+            "compile_s": first["compiled"] - first["eager"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--recipes", default="nomad-cpu,flownav-cpu,scalenet-cpu")
@@ -95,6 +149,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--demo-steps", default="2073,2073,1428", help="the demo's steps of each recipe, in order")
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--steady-steps", type=int, default=10, help="batches of the in-memory step comparison")
+    ap.add_argument("--steady-repeats", type=int, default=5)
+    ap.add_argument("--steady-only", action="store_true", help="only the in-memory step comparison")
     a = ap.parse_args()
     work = Path(a.workdir or tempfile.mkdtemp(prefix="train-compile-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -107,6 +164,13 @@ def main() -> None:
         fspec = prepare_features([data], cfg, say=lambda m: None)
         tr, te = build_datasets(kind, [data], cfg, fspec)
         datasets = (Slice(tr, a.samples), te)
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(work / f"inductor-{name}-steady")
+        st = steady_rates(kind, cfg, datasets[0], a.steady_steps, a.steady_repeats)
+        print(f"{name} step alone, batches in memory: eager {st['eager']:.0f}, compiled {st['compiled']:.0f} "
+              f"samples/s ({st['compiled'] / st['eager']:.2f}x), compile {st['compile_s']:.1f} s; load "
+              f"{os.getloadavg()[0]:.2f}", flush=True)
+        if a.steady_only:
+            continue
         best: dict[str, dict] = {}
         for r in range(a.repeats):
             cache = work / f"inductor-{name}-{r}"
