@@ -37,7 +37,8 @@ train:
   # the forward in bf16 where the CPU has it natively (AVX-512 BF16, AMX; fp32 elsewhere): faster steps, the
   # same held-out figures within their seed-to-seed spread (benchmarks/train.py)
   autocast: bf16
-  # torch.compile of the training network (--set train.cpu_compile=default) steps about 1.6-2.6x faster once
-  # compiled, but its first compile takes minutes on 2 cores (Inductor's cache makes the next run's seconds), more
-  # than it saves in a demo-length run: eager by default (benchmarks/train_compile.py)
+  # torch.compile of the training network (--set train.cpu_compile=default): at one thread a training (the demo's
+  # setting) its step measured 0.87-2.5x eager's (2-core machine under load), its first compile takes 4-15 min
+  # with a cold Inductor cache and about 30 s with a filled one; one epoch side by side took 424 s compiled (warm
+  # cache) against 397 s eager, the same held-out loss: eager by default (benchmarks/train_compile.py)
   cpu_compile: none

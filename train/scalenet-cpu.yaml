@@ -34,8 +34,8 @@ train:
   # the forward in bf16 where the CPU has it natively (AVX-512 BF16, AMX; fp32 elsewhere): faster steps, the
   # same held-out figures within their seed-to-seed spread (benchmarks/train.py)
   autocast: bf16
-  # torch.compile of the training network (train.cpu_compile: default) makes MetricNet's step slower here
-  # (0.6x) and costs minutes of compile: eager (benchmarks/train_compile.py)
+  # torch.compile of the training network (--set train.cpu_compile=default) gives MetricNet's step 0.56-0.97x
+  # eager's here and costs minutes of compile with a cold cache: eager (benchmarks/train_compile.py)
   cpu_compile: none
   # noise on the input waypoints, sigma ~ U(0, 0.1) per sample: the closed loop feeds a policy's (or the expert's)
   # waypoints, not recorded paths; measured on the demo benchmark (oracle policy, position control, 8 unseen
