@@ -85,25 +85,28 @@ def fit_ground_plane(
         return None, none
     rng = np.random.default_rng(seed)
     cos_tilt = math.cos(math.radians(max_tilt_deg))
-    best, best_count = None, 0
     idx = rng.integers(0, n, size=(iterations, 3))
-    for i, j, k in idx:
-        a, b, c = pts[i], pts[j], pts[k]
-        nrm = np.cross(b - a, c - a)
-        ln = float(np.linalg.norm(nrm))
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    cross = np.cross(b - a, c - a)  # the candidate planes through three points each, in draw order
+    normals, offsets = [], []
+    for m in range(len(idx)):
+        ln = float(np.linalg.norm(cross[m]))
         if ln < 1e-9:
             continue
-        nrm = nrm / ln
+        nrm = cross[m] / ln
         if nrm[2] < 0:
             nrm = -nrm
         if nrm[2] < cos_tilt:
             continue
-        off = -float(nrm @ a)
-        count = int((np.abs(pts @ nrm + off) < threshold).sum())
-        if count > best_count:
-            best, best_count = Plane(nrm, off), count
-    if best is None:
+        normals.append(nrm)
+        offsets.append(-float(nrm @ a[m]))
+    if not normals:
         return None, none
+    counts = _support(pts, np.stack(normals, axis=1), np.asarray(offsets), threshold)
+    first = int(np.argmax(counts))  # the first candidate with the most inliers
+    if counts[first] <= 0:
+        return None, none
+    best = Plane(normals[first], offsets[first])
     # refine by least squares on the inliers (z = a x + b y + c)
     inl = np.abs(best.distance(pts)) < threshold
     if inl.sum() >= 3:
@@ -115,6 +118,22 @@ def fit_ground_plane(
             best = Plane(nrm / ln, -coef[2] / ln)
             inl = np.abs(best.distance(pts)) < threshold
     return best, inl
+
+
+_SUPPORT_CELLS = 1 << 21  # point-plane distances held at once by the support count (16 MB of float64)
+
+
+def _support(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, threshold: float) -> np.ndarray:
+    """Inlier count (M,) of each candidate plane (normals (3, M), offsets (M,)) among pts (N, 3): one matrix
+    product per block of points instead of one pass over the points per candidate."""
+    counts = np.zeros(normals.shape[1], dtype=np.int64)
+    rows = max(1, _SUPPORT_CELLS // normals.shape[1])
+    for lo in range(0, len(pts), rows):
+        d = pts[lo:lo + rows] @ normals
+        d += offsets
+        np.abs(d, out=d)
+        counts += (d < threshold).sum(axis=0)
+    return counts
 
 
 def obstacle_points(points: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -> np.ndarray:
@@ -347,24 +366,48 @@ def select(
 # Depth -> robot-frame points
 
 
+_RAYS: dict = {}  # (camera geometry, image size, stride) -> the sampled pixels' rays; a few cameras at most
+
+
+def _pixel_rays(camera, h: int, w: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit camera-frame rays (P, 3) and their valid mask (P,) of the pixels ``points_from_depth`` samples
+    (rows 0, stride, ..; columns likewise; row-major), computed once per camera geometry."""
+    key = (camera.model, camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.xi,
+           camera.alpha, camera.max_fov_deg, h, w, stride)
+    hit = _RAYS.get(key)
+    if hit is None:
+        vs, us = np.mgrid[0:h:stride, 0:w:stride]
+        rays, valid = camera.rays_at(us.reshape(-1).astype(np.float64), vs.reshape(-1).astype(np.float64))
+        if len(_RAYS) >= 4:
+            _RAYS.clear()
+        hit = _RAYS[key] = (rays, valid)
+    return hit
+
+
 def points_from_depth(
     depth: np.ndarray, camera, stride: int = 1, max_depth: float = 20.0, kind: str = "range"
 ) -> np.ndarray:
     """Back-project a depth image through the camera model into robot-frame points (N, 3), z up from the floor.
 
-    Uses ``sim.camera.Camera``: ``unproject`` (pixel centres at integer coordinates, fisheye models exact) and
+    Uses ``sim.camera.Camera``: its rays (``rays_at``: pixel centres at integer coordinates, fisheye models
+    exact; computed once per camera geometry and image size) times the depth, as ``unproject`` does, then
     ``camera_to_robot`` (mounting height and pitch). ``kind`` is ``"range"`` (the renderer's depth: distance
     along the ray) or ``"z"`` (z-depth, e.g. a pinhole-trained depth network's output).
     """
+    if kind not in ("range", "z"):
+        raise ValueError(f"depth kind must be 'range' or 'z', got {kind!r}")
     d = np.asarray(depth, dtype=np.float64)
     h, w = d.shape[:2]
-    vs, us = np.mgrid[0:h:stride, 0:w:stride]
-    dd = d[vs, us].reshape(-1)
-    pix = np.stack([us.reshape(-1), vs.reshape(-1)], axis=1).astype(np.float64)
-    ok = np.isfinite(dd) & (dd > 0) & (dd < max_depth)
+    dd = d[0:h:stride, 0:w:stride].reshape(-1)
+    rays, valid = _pixel_rays(camera, h, w, stride)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(dd) & (dd > 0) & (dd < max_depth) & valid
+    if kind == "z":
+        ok &= rays[:, 2] > 0
     if not ok.any():
         return np.zeros((0, 3))
-    pc = np.asarray(camera.unproject(pix[ok], dd[ok], kind=kind), dtype=np.float64)
+    r, dep = rays[ok], dd[ok]
+    pc = r * (dep if kind == "range" else dep / r[:, 2])[:, None]
     pc = pc[np.isfinite(pc).all(axis=1)]
     return np.asarray(camera.camera_to_robot(pc), dtype=np.float64)
 
