@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
@@ -174,17 +173,48 @@ class CostMap:
     def cell(self, x: float, y: float) -> tuple[int, int]:
         return int(round((x - self.x0) / self.resolution)), int(round((y - self.y0) / self.resolution))
 
+    @property
+    def geometry(self) -> tuple:
+        """What a lookup's arithmetic depends on besides the values: origin, cell size, shape."""
+        return (self.x0, self.y0, self.resolution) + tuple(self.shape)
+
     def sample(self, xy: torch.Tensor) -> torch.Tensor:
         """Bilinear SDF at metric points xy (..., 2) (differentiable); border values outside the map."""
-        nx, ny = self.shape
-        shp = xy.shape[:-1]
-        flat = xy.reshape(1, -1, 1, 2).to(torch.float32)
-        # grid_sample's (u, v) index (width = columns = y, height = rows = x) in [-1, 1], align_corners=True
-        u = (flat[..., 1] - self.y0) / (self.resolution * max(ny - 1, 1)) * 2.0 - 1.0
-        v = (flat[..., 0] - self.x0) / (self.resolution * max(nx - 1, 1)) * 2.0 - 1.0
-        grid = torch.stack([u, v], dim=-1)
-        out = F.grid_sample(self.tensor(), grid, mode="bilinear", padding_mode="border", align_corners=True)
-        return out.reshape(shp)
+        return sample_maps([self], xy[None])[0]
+
+
+_STACKED: list = []  # [(the maps, their tensors stacked)]: the maps of the runs guided at the last steps
+
+
+def _stacked(maps: list[CostMap]) -> torch.Tensor:
+    """(G, 1, Nx, Ny): the maps' tensors in one batch, kept while the same maps are asked for (every guided
+    denoising step of one batched sampling asks for the same ones)."""
+    if len(maps) == 1:
+        return maps[0].tensor()
+    if _STACKED and len(_STACKED[0][0]) == len(maps) and all(a is b for a, b in zip(_STACKED[0][0], maps)):
+        return _STACKED[0][1]
+    out = torch.cat([m.tensor() for m in maps])
+    _STACKED[:] = [(list(maps), out)]
+    return out
+
+
+def sample_maps(maps: list[CostMap], xy: torch.Tensor) -> torch.Tensor:
+    """``CostMap.sample`` for G maps of one geometry at once: xy (G, ..., 2), map g read at xy[g]; one
+    ``grid_sample`` call (bilinear, border values outside the map, differentiable in xy)."""
+    geo = maps[0].geometry
+    if any(m.geometry != geo for m in maps[1:]):
+        raise ValueError("sample_maps: the maps differ in origin, cell size or shape")
+    if xy.shape[0] != len(maps):
+        raise ValueError(f"sample_maps: {len(maps)} maps for {xy.shape[0]} point sets")
+    x0, y0, res, nx, ny = geo
+    shp = xy.shape[:-1]
+    flat = xy.reshape(len(maps), -1, 1, 2).to(torch.float32)
+    # grid_sample's (u, v) index (width = columns = y, height = rows = x) in [-1, 1], align_corners=True
+    u = (flat[..., 1] - y0) / (res * max(ny - 1, 1)) * 2.0 - 1.0
+    v = (flat[..., 0] - x0) / (res * max(nx - 1, 1)) * 2.0 - 1.0
+    grid = torch.stack([u, v], dim=-1)
+    out = F.grid_sample(_stacked(maps), grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.reshape(shp)
 
 
 def cost_map_from_obstacles(obstacles_xy: np.ndarray, cfg: MetricNavConfig) -> CostMap:
@@ -226,26 +256,36 @@ def cost_map_from_points(points_robot: np.ndarray, cfg: MetricNavConfig, seed: i
 
 
 def boundary_points(wp: torch.Tensor, half_width: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Left and right points at +-half_width along the path normal of each waypoint (K, H, 2)."""
-    origin = torch.zeros_like(wp[:, :1])
-    full = torch.cat([origin, wp], dim=1)
-    tangent = full[:, 1:] - full[:, :-1]
+    """Left and right points at +-half_width along the path normal of each waypoint (..., H, 2)."""
+    origin = torch.zeros_like(wp[..., :1, :])
+    full = torch.cat([origin, wp], dim=-2)
+    tangent = full[..., 1:, :] - full[..., :-1, :]
     tangent = tangent / (tangent.norm(dim=-1, keepdim=True) + 1e-6)
     normal = torch.stack([-tangent[..., 1], tangent[..., 0]], dim=-1)  # left of the heading
     return wp + half_width * normal, wp - half_width * normal
 
 
+def _summed_cost(maps: list[CostMap], wp: torch.Tensor, half_width: float, middle: bool) -> torch.Tensor:
+    """(G K,): the maps' values summed over every waypoint of wp (G K, H, 2) and its left/right boundary points,
+    rows g K .. (g + 1) K - 1 read on map g; the three point sets stacked [wp, left, right] or (``middle``)
+    [left, wp, right]."""
+    G = len(maps)
+    H = wp.shape[-2]
+    left, right = boundary_points(wp, half_width)
+    pts = torch.stack([left, wp, right] if middle else [wp, left, right], dim=1)  # (G K, 3, H, 2)
+    return sample_maps(maps, pts.reshape(G, -1, 2)).reshape(-1, 3, H).sum(dim=(1, 2))
+
+
 def collision_cost(wp: torch.Tensor, cmap: CostMap, cfg: MetricNavConfig) -> torch.Tensor:
     """F_coll (K,): sum over waypoints and boundary points of the cost -SDF (high near and in obstacles)."""
-    left, right = boundary_points(wp, cfg.boundary)
-    pts = torch.stack([wp, left, right], dim=1)  # (K, 3, H, 2)
-    return -cmap.sample(pts).sum(dim=(1, 2))
+    return -_summed_cost([cmap], wp, cfg.boundary, middle=False)
 
 
 def goal_cost(wp: torch.Tensor, goal_dir: torch.Tensor, cfg: MetricNavConfig) -> torch.Tensor:
-    """F_goal (K,) = 1 - cos(waypoint N, goal direction)."""
+    """F_goal (K,) = 1 - cos(waypoint N, goal direction): waypoints (K, H, 2), one direction (2,) or one a row
+    (K, 2)."""
     v = wp[:, cfg.goal_waypoint]
-    g = goal_dir.to(v.dtype).reshape(1, 2)
+    g = goal_dir.to(v.dtype).reshape(-1, 2)
     cos = (v * g).sum(-1) / (v.norm(dim=-1) * g.norm(dim=-1) + 1e-6)
     return 1.0 - cos
 
@@ -310,32 +350,85 @@ def goal_direction(waypoints: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -
 # Guidance callback and final selection
 
 
-def make_guidance(
-    cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig
-) -> Callable[[torch.Tensor, int, int], torch.Tensor | None]:
+class BatchGuidance:
+    """A guidance callback, ``guidance(waypoints (K, 8, 2), step_index, num_steps)`` (``models.io.handles``),
+    whose calls for several runs at one denoising step can be made at once: ``guide_batch(guidances, waypoints,
+    step_index, num_steps)``, one autograd graph over the runs that share the settings and the number of samples,
+    each run keeping its own cost map and parameters. A run's correction is the one its own call gives it (the
+    same arithmetic row by row). ``models.nomad.model.NoMaD`` calls ``guide_batch`` once per class a step."""
+
+    def __call__(self, wp: torch.Tensor, step_index: int, num_steps: int) -> torch.Tensor | None:
+        return self.guide_batch([self], [wp], step_index, num_steps)[0]
+
+    def active(self, step_index: int, num_steps: int) -> bool:
+        raise NotImplementedError
+
+    def group_key(self, wp: torch.Tensor) -> tuple:
+        """Runs with equal keys are guided in one graph."""
+        raise NotImplementedError
+
+    @classmethod
+    def _guide_group(cls, guidances: list, wp: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    @classmethod
+    def guide_batch(cls, guidances: list, wps: list, step_index: int, num_steps: int) -> list:
+        """One correction (K_r, H, 2) or None a run: ``guidances[r]`` on ``wps[r]`` at this step."""
+        out: list = [None] * len(guidances)
+        groups: dict = {}
+        for r, (g, wp) in enumerate(zip(guidances, wps)):
+            if g.active(step_index, num_steps):
+                groups.setdefault(g.group_key(wp), []).append(r)
+        for rs in groups.values():
+            with torch.enable_grad():
+                wp = torch.stack([wps[r].detach().to(torch.float32) for r in rs])  # (G, K, H, 2)
+                corr = type(guidances[rs[0]])._guide_group([guidances[r] for r in rs], wp)
+            for r, c in zip(rs, corr):
+                out[r] = c.to(wps[r].dtype)
+        return out
+
+
+class MetricNavGuidance(BatchGuidance):
+    """MetricNav's guidance (``make_guidance``): one run's cost map, goal direction, scale phi and settings."""
+
+    def __init__(self, cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig):
+        self.cmap, self.cfg = cmap, cfg
+        self.goal = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
+        # "metricnav-no-goal": no goal term
+        self.use_goal = self.goal is not None and cfg.variant == "metricnav" and cfg.alpha > 0
+        self.phi = max(float(phi), 1e-6)
+
+    def active(self, step_index: int, num_steps: int) -> bool:
+        return step_index >= num_steps - self.cfg.guided_steps
+
+    def group_key(self, wp: torch.Tensor) -> tuple:
+        return (self.cfg, self.use_goal, tuple(wp.shape), self.cmap.geometry)
+
+    @classmethod
+    def _guide_group(cls, guidances: list, wp: torch.Tensor) -> torch.Tensor:
+        g0 = guidances[0]
+        cfg = g0.cfg
+        G, K, H = wp.shape[:3]
+        phi = torch.tensor([g.phi for g in guidances], dtype=torch.float32).repeat_interleave(K)[:, None, None]
+        metric = (wp.reshape(G * K, H, 2) * phi).clone().requires_grad_(True)  # every run's rows, one leaf
+        total = cfg.beta * (-_summed_cost([g.cmap for g in guidances], metric, cfg.boundary, middle=False)).sum()
+        if g0.use_goal:
+            goal = torch.stack([g.goal for g in guidances]).repeat_interleave(K, dim=0)  # (G K, 2)
+            total = total + cfg.alpha * goal_cost(metric, goal, cfg).sum()
+        (grad,) = torch.autograd.grad(total, metric)
+        return (cfg.mu * grad / phi).reshape(G, K, H, 2)
+
+
+def make_guidance(cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig) -> MetricNavGuidance:
     """The ``guidance(waypoints (K, 8, 2) normalised, step_index, num_steps)`` callback of a policy.
 
     In the last ``cfg.guided_steps`` steps (None before) it takes the gradient step of the paper on the metric
     (unnormalised) waypoints ``A = phi * A~``: ``A <- A - mu * grad_A(alpha F_goal + beta F_coll)``, and returns
     it in the policy's normalised units, ``mu * grad_A / phi``, which the policy subtracts from its clean estimate
-    (``models.io.handles`` convention: the returned tensor is subtracted).
+    (``models.io.handles`` convention: the returned tensor is subtracted). Several runs' callbacks are evaluated
+    in one graph by ``MetricNavGuidance.guide_batch``.
     """
-    g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
-    use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0  # "metricnav-no-goal": no goal term
-    phi = max(float(phi), 1e-6)
-
-    def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
-        if step_index < num_steps - cfg.guided_steps:
-            return None
-        with torch.enable_grad():
-            metric = (wp.detach().to(torch.float32) * phi).clone().requires_grad_(True)
-            total = cfg.beta * collision_cost(metric, cmap, cfg).sum()
-            if use_goal:
-                total = total + cfg.alpha * goal_cost(metric, g, cfg).sum()
-            (grad,) = torch.autograd.grad(total, metric)
-        return (cfg.mu * grad / phi).to(wp.dtype)
-
-    return guidance
+    return MetricNavGuidance(cmap, goal_dir, phi, cfg)
 
 
 def _minmax(x: np.ndarray) -> np.ndarray:
@@ -475,29 +568,41 @@ def navidiffusor_cost_map(points_robot: np.ndarray, cfg: NaviDiffusorConfig, see
 
 def navidiffusor_cost(wp_metric: torch.Tensor, cmap: CostMap, cfg: NaviDiffusorConfig) -> torch.Tensor:
     """(K,) weight * summed cost over every waypoint and its left/right points (+-robot_width / 2)."""
-    left, right = boundary_points(wp_metric, cfg.robot_width / 2.0)
-    pts = torch.stack([left, wp_metric, right], dim=1)
-    return cfg.weight * cmap.sample(pts).sum(dim=(1, 2))
+    return cfg.weight * _summed_cost([cmap], wp_metric, cfg.robot_width / 2.0, middle=True)
 
 
-def make_navidiffusor_guidance(cmap: CostMap, cfg: NaviDiffusorConfig):
+class NaviDiffusorGuidance(BatchGuidance):
+    """NaviDiffusor's guidance (``make_navidiffusor_guidance``): one run's cost map and settings."""
+
+    def __init__(self, cmap: CostMap, cfg: NaviDiffusorConfig):
+        self.cmap, self.cfg = cmap, cfg
+
+    def active(self, step_index: int, num_steps: int) -> bool:
+        return self.cfg.guided(step_index, num_steps)
+
+    def group_key(self, wp: torch.Tensor) -> tuple:
+        return (self.cfg, tuple(wp.shape), self.cmap.geometry)
+
+    @classmethod
+    def _guide_group(cls, guidances: list, wp: torch.Tensor) -> torch.Tensor:
+        cfg = guidances[0].cfg
+        G, K, H = wp.shape[:3]
+        x = wp.reshape(G * K, H, 2).clone().requires_grad_(True)  # every run's rows, one leaf
+        total = (cfg.weight * _summed_cost([g.cmap for g in guidances], x * cfg.scale, cfg.robot_width / 2.0,
+                                           middle=True)).sum()
+        (grad,) = torch.autograd.grad(total, x)
+        ramp = torch.linspace(0.0, 1.0, H, dtype=grad.dtype)[None, :, None]
+        return (ramp * grad).reshape(G, K, H, 2)
+
+
+def make_navidiffusor_guidance(cmap: CostMap, cfg: NaviDiffusorConfig) -> NaviDiffusorGuidance:
     """NaviDiffusor's ``guidance(waypoints, step_index, num_steps)`` callback.
 
     On the steps with timestep k <= ``from_timestep`` it returns the gradient of ``navidiffusor_cost`` on the
     waypoints at the fixed scale, ``d cost(scale * A~) / d A~``, ramped along the horizon by linspace(0, 1, H) as
     the released code does (the first waypoint is not moved, the last the most). The released code subtracts it
     from the noisy action deltas; our policies take the correction on the clean waypoint estimate
-    (``models.io.handles``), the one adaptation.
+    (``models.io.handles``), the one adaptation. Several runs' callbacks are evaluated in one graph by
+    ``NaviDiffusorGuidance.guide_batch``.
     """
-
-    def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
-        if not cfg.guided(step_index, num_steps):
-            return None
-        with torch.enable_grad():
-            x = wp.detach().to(torch.float32).clone().requires_grad_(True)
-            total = navidiffusor_cost(x * cfg.scale, cmap, cfg).sum()
-            (grad,) = torch.autograd.grad(total, x)
-        ramp = torch.linspace(0.0, 1.0, grad.shape[1], dtype=grad.dtype)[None, :, None]
-        return (ramp * grad).to(wp.dtype)
-
-    return guidance
+    return NaviDiffusorGuidance(cmap, cfg)

@@ -145,12 +145,10 @@ class FlowNav(NoMaD):
             v = self._denoise(x, torch.tensor(t, dtype=torch.float32), ctx, cond, counts).float()
             nxt = x + dt * v
             x1 = x + (1 - t) * v
-            if any(g is not None for g in guidances):
-                parts = []
-                for (a, b), guidance in zip(spans, guidances):
-                    corrected = self._apply_guidance(x1[a:b], guidance, i, n, clip=False)
-                    parts.append(nxt[a:b] if corrected is None else nxt[a:b] + dt / (1 - t) * (corrected - x1[a:b]))
-                nxt = torch.cat(parts) if len(parts) > 1 else parts[0]
+            guided = self._apply_guidances(x1, spans, guidances, i, n, clip=False)
+            if guided is not None:  # the velocity that points at the corrected endpoint, on the guided rows
+                rows, corrected = guided
+                nxt[rows] = nxt[rows] + dt / (1 - t) * (corrected - x1[rows])
             x = nxt
         x = x.clamp(-1.0, 1.0)
         return [x[a:b] for a, b in spans]

@@ -484,19 +484,44 @@ class NoMaD(nn.Module):
         return self.losses(batch, gen=gen, train=train)
 
     # --- sampling -----------------------------------------------------------------------------------------
-    def _apply_guidance(
-        self, x0: torch.Tensor, guidance: Guidance | None, i: int, n: int, clip: bool = True
-    ) -> torch.Tensor | None:
-        """Corrected clean actions after ``guidance`` on the clean waypoint estimate, or None."""
-        if guidance is None:
+    def _apply_guidances(
+        self, x0: torch.Tensor, spans: list, guidances: list, i: int, n: int, clip: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Every run's guidance on its clean estimate at step i of n: (rows, corrected clean actions of those
+        rows), or None when no run's guidance acts.
+
+        x0 (B, H, 2) holds every run's rows (run r: ``spans[r]``); ``guidances[r]`` (or None) is called with run
+        r's waypoints of x0 (``models.io.handles``: it returns a correction to subtract, or None). Callbacks that
+        have a batched form (``guide_batch``, e.g. ``evaluation.metricnav.BatchGuidance``) are called once per
+        form for all the runs that use it, each run keeping its own cost map and parameters; any other callback
+        is called run by run."""
+        runs = [r for r, g in enumerate(guidances) if g is not None]
+        if not runs:
             return None
-        with torch.enable_grad():
-            wp = self.normaliser.actions_to_waypoints(x0.detach().float()).clone()
-            corr = guidance(wp, i, n)
-        if corr is None:
+        dev = x0.device
+        x0 = x0.detach().float().cpu()
+        wp = self.normaliser.actions_to_waypoints(x0)
+        corr: list = [None] * len(guidances)
+        batched: dict = {}
+        for r in runs:
+            form = getattr(guidances[r], "guide_batch", None)
+            if form is not None:
+                batched.setdefault(form, []).append(r)
+            else:
+                a, b = spans[r]
+                with torch.enable_grad():
+                    corr[r] = guidances[r](wp[a:b].clone(), i, n)
+        for form, rs in batched.items():
+            for r, c in zip(rs, form([guidances[r] for r in rs], [wp[spans[r][0]:spans[r][1]] for r in rs], i, n)):
+                corr[r] = c
+        acted = [r for r in runs if corr[r] is not None]
+        if not acted:
             return None
-        corrected = self.normaliser.waypoints_to_actions(wp - corr.detach().to(wp.dtype).to(wp.device))
-        return corrected.clamp(-1.0, 1.0) if clip else corrected
+        rows = torch.cat([torch.arange(*spans[r]) for r in acted])
+        shift = torch.cat([corr[r].detach().to(wp.dtype).cpu() for r in acted])
+        corrected = self.normaliser.waypoints_to_actions(wp[rows] - shift)
+        corrected = corrected.clamp(-1.0, 1.0) if clip else corrected
+        return rows.to(dev), corrected.to(dev)
 
     @torch.no_grad()
     def sample_actions(
@@ -536,25 +561,22 @@ class NoMaD(nn.Module):
         for i, t in enumerate(sched.timesteps):
             eps = self._denoise(x, t, ctx, cond, counts).float().cpu()
             xc = x.cpu()
+            tt = int(t)
             if step_all:  # one elementwise step over every row, each run's noise from its own generator
-                prev_all, x0_all = _ddpm_step(sched, eps, int(t), xc, spans, generators)
-            parts = []
-            for (a, b), guidance, generator in zip(spans, guidances, generators):
-                if step_all:
-                    prev, x0 = prev_all[a:b].to(dev), x0_all[a:b].to(dev)
-                else:
-                    out = sched.step(eps[a:b], int(t), xc[a:b], generator=generator)
-                    prev, x0 = out.prev_sample.to(dev), out.pred_original_sample.to(dev)
-                corrected = self._apply_guidance(x0, guidance, i, n)
-                if corrected is not None:
-                    tt = int(t)
-                    prev_t = int(sched.previous_timestep(tt))
-                    a_t = sched.alphas_cumprod[tt]
-                    a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else torch.tensor(1.0)
-                    c0 = (a_prev.sqrt() * (1 - a_t / a_prev) / (1 - a_t)).item()
-                    prev = prev + c0 * (corrected - x0)
-                parts.append(prev)
-            x = torch.cat(parts) if len(parts) > 1 else parts[0]
+                prev, x0 = _ddpm_step(sched, eps, tt, xc, spans, generators)
+            else:
+                outs = [sched.step(eps[a:b], tt, xc[a:b], generator=g) for (a, b), g in zip(spans, generators)]
+                prev = torch.cat([o.prev_sample for o in outs])
+                x0 = torch.cat([o.pred_original_sample for o in outs])
+            guided = self._apply_guidances(x0, spans, guidances, i, n)
+            if guided is not None:  # the posterior mean from the corrected clean estimate, on the guided rows
+                rows, corrected = guided
+                prev_t = int(sched.previous_timestep(tt))
+                a_t = sched.alphas_cumprod[tt]
+                a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else torch.tensor(1.0)
+                c0 = (a_prev.sqrt() * (1 - a_t / a_prev) / (1 - a_t)).item()
+                prev[rows] = prev[rows] + c0 * (corrected - x0[rows])
+            x = prev.to(dev)
         x = x.clamp(-1.0, 1.0)
         return [x[a:b] for a, b in spans]
 
