@@ -19,12 +19,16 @@ on the same episodes and seeds:
   (oracle policy + MetricNet, position control) in lockstep;
 - the lockstep rows again with the plain U-Net (``METRICNET_FAST_UNET=0``: traced per batch size, no sampling
   form), interleaved with the sampling form ``--repeats`` times (best of each): the sampling form's ratio and how
-  far apart the final positions are.
+  far apart the final positions are;
+- MetricNav K = 40 and NaviDiffusor in lockstep with every run's guidance called on its own (one autograd graph a
+  run and denoising step, the naive way), interleaved with the batched guidance (``guide_batch``: one graph a
+  step over the runs) ``--repeats`` times (best of each): the batched guidance's ratio and how far apart the
+  final positions are (the same bits: 0 m).
 
 Prints steps/s (one core per worker: torch threads = 1) and the share of rendering, planning (policy, scale,
 MetricNav) and control (kinematics + collision checks). It prints numbers; it asserts nothing.
 
-    python benchmarks/eval.py [--episodes 3 --steps 60 --lockstep-seeds 4 --workdir DIR --keep]
+    python benchmarks/eval.py [--episodes 3 --steps 60 --lockstep-seeds 4 --workdir DIR --keep --only-guidance]
 """
 
 from __future__ import annotations
@@ -50,6 +54,17 @@ class _PerRun:
         return self.handle.predict(frame, waypoints_norm)
 
 
+def _one_by_one(make):
+    """A guidance factory whose callbacks lack the batched form: the policy then calls them run by run, each its
+    own autograd graph a denoising step (the naive way)."""
+
+    def build(*args, **kw):
+        guidance = make(*args, **kw)
+        return lambda wp, step_index, num_steps: guidance(wp, step_index, num_steps)
+
+    return build
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=3)
@@ -60,6 +75,8 @@ def main() -> None:
     ap.add_argument("--lockstep-seeds", type=int, default=4, help="seeds of the lockstep rows (x every episode)")
     ap.add_argument("--skip-base", action="store_true", help="only the lockstep rows")
     ap.add_argument("--repeats", type=int, default=2, help="sampling form vs plain U-Net: interleaved repeats")
+    ap.add_argument("--only-guidance", action="store_true",
+                    help="only the batched guidance vs run by run (MetricNav K = 40, NaviDiffusor; lockstep)")
     a = ap.parse_args()
 
     import torch
@@ -67,6 +84,7 @@ def main() -> None:
 
     from metricnet_data.cli.main import app
     from metricnet_data.evaluation.conditions import MODEL_CACHE, Condition, LoopConfig, make_scale
+    from metricnet_data.evaluation import metricnav as mn
     from metricnet_data.evaluation.episodes import load_episodes
     from metricnet_data.evaluation.runner import run_benchmark
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test support: untrained run folders
@@ -114,6 +132,10 @@ def main() -> None:
         if kw.pop("_plain", False):
             os.environ["METRICNET_FAST_UNET"] = "0"  # the plain U-Net, traced per batch size
         per_run = kw.pop("_per_run", False)
+        one_by_one = kw.pop("_one_by_one", False)
+        made = (mn.make_guidance, mn.make_navidiffusor_guidance)
+        if one_by_one:  # the closed loop looks the factories up at each plan
+            mn.make_guidance, mn.make_navidiffusor_guidance = (_one_by_one(m) for m in made)
         key = ("scale", str(scalenet))
         batched = MODEL_CACHE[key]
         if per_run:  # the naive way: a handle without predict_batch, so every run calls predict on its own
@@ -123,6 +145,7 @@ def main() -> None:
         res = run_benchmark(bench, ids, list(seeds), conds, cfg, workers=workers, render_size=size)
         wall = time.perf_counter() - t
         MODEL_CACHE[key] = batched
+        mn.make_guidance, mn.make_navidiffusor_guidance = made
         os.environ.pop("METRICNET_TRACE", None)
         os.environ.pop("METRICNET_FAST_UNET", None)
         steps = sum(r.steps for r in res)
@@ -134,7 +157,7 @@ def main() -> None:
         finals[name] = res
         print(f"{name:44s} {steps:6d} {wall:7.2f} {steps / wall:8.1f} {per_worker[name]:10.1f}  {share}", flush=True)
 
-    if not a.skip_base:
+    if not (a.skip_base or a.only_guidance):
         for name, conds, workers, kw in cases:
             row(name, conds, workers, kw)
         fast = per_worker["small NoMaD/constant/velocity"]
@@ -147,9 +170,11 @@ def main() -> None:
     lock = [("small NoMaD/constant/velocity", [Condition(str(nomad), "constant", "velocity")]),
             ("MetricNav K=40 (sim depth)", [Condition(str(nomad), f"scalenet:{scalenet}", "position", "metricnav",
                                                       depth="sim")])]
-    for name, conds in lock:
-        row(f"{name}, batch 1", conds, 1, {}, seeds)
-        row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
+    if not a.only_guidance:
+        for name, conds in lock:
+            row(f"{name}, batch 1", conds, 1, {}, seeds)
+            row(f"{name}, lockstep", conds, 1, {"batch_runs": g}, seeds)
+
     def compare(name: str, base: str, new: str, what: str) -> None:
         """The ratio of two rows' steps/s per worker, and how far apart their runs ended."""
         one, many = finals[f"{name}, {base}"], finals[f"{name}, {new}"]
@@ -160,8 +185,10 @@ def main() -> None:
               f"worker; final positions at most {gap:.3g} m apart, scores at most {dscore:.3g} apart, "
               f"{same}/{len(one)} runs with the same steps and score")
 
-    for name, _ in lock:
-        compare(name, "batch 1", "lockstep", "lockstep over batch 1:")
+    if not a.only_guidance:
+        for name, _ in lock:
+            compare(name, "batch 1", "lockstep", "lockstep over batch 1:")
+
     def interleaved(title: str, cases, base: str, base_opts: dict, what: str) -> None:
         """Each case in a variant and in plain lockstep, alternated ``--repeats`` times (best of each), compared."""
         print(f"{title}, lockstep, {a.repeats} interleaved repeats (best of each):")
@@ -172,12 +199,17 @@ def main() -> None:
         for name, _ in cases:
             compare(name, f"lockstep, {base}", "lockstep", what)
 
-    scaled = [lock[1], ("harness: oracle/MetricNet/position", [Condition("oracle", f"scalenet:{scalenet}",
-                                                                         "position")])]
-    interleaved("MetricNet batched over the group vs per run", scaled, "MetricNet per run", {"_per_run": True},
-                "batched MetricNet over MetricNet per run:")
-    interleaved("sampling form vs plain U-Net", lock, "plain U-Net", {"_plain": True},
-                "sampling form over the plain U-Net:")
+    if not a.only_guidance:
+        scaled = [lock[1], ("harness: oracle/MetricNet/position", [Condition("oracle", f"scalenet:{scalenet}",
+                                                                             "position")])]
+        interleaved("MetricNet batched over the group vs per run", scaled, "MetricNet per run", {"_per_run": True},
+                    "batched MetricNet over MetricNet per run:")
+        interleaved("sampling form vs plain U-Net", lock, "plain U-Net", {"_plain": True},
+                    "sampling form over the plain U-Net:")
+    guided = [lock[1], ("NaviDiffusor (sim depth)", [Condition(str(nomad), f"scalenet:{scalenet}", "position",
+                                                               "navidiffusor", depth="sim")])]
+    interleaved("guidance batched over the runs vs run by run", guided, "guidance run by run", {"_one_by_one": True},
+                "batched guidance over guidance run by run:")
     print("steps/s = steps over wall time (includes worker start-up and episode set-up); per worker = steps over "
           "the time spent inside the loop")
     if not a.keep and a.workdir is None:
