@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
@@ -85,25 +84,28 @@ def fit_ground_plane(
         return None, none
     rng = np.random.default_rng(seed)
     cos_tilt = math.cos(math.radians(max_tilt_deg))
-    best, best_count = None, 0
     idx = rng.integers(0, n, size=(iterations, 3))
-    for i, j, k in idx:
-        a, b, c = pts[i], pts[j], pts[k]
-        nrm = np.cross(b - a, c - a)
-        ln = float(np.linalg.norm(nrm))
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    cross = np.cross(b - a, c - a)  # the candidate planes through three points each, in draw order
+    normals, offsets = [], []
+    for m in range(len(idx)):
+        ln = float(np.linalg.norm(cross[m]))
         if ln < 1e-9:
             continue
-        nrm = nrm / ln
+        nrm = cross[m] / ln
         if nrm[2] < 0:
             nrm = -nrm
         if nrm[2] < cos_tilt:
             continue
-        off = -float(nrm @ a)
-        count = int((np.abs(pts @ nrm + off) < threshold).sum())
-        if count > best_count:
-            best, best_count = Plane(nrm, off), count
-    if best is None:
+        normals.append(nrm)
+        offsets.append(-float(nrm @ a[m]))
+    if not normals:
         return None, none
+    counts = _support(pts, np.stack(normals, axis=1), np.asarray(offsets), threshold)
+    first = int(np.argmax(counts))  # the first candidate with the most inliers
+    if counts[first] <= 0:
+        return None, none
+    best = Plane(normals[first], offsets[first])
     # refine by least squares on the inliers (z = a x + b y + c)
     inl = np.abs(best.distance(pts)) < threshold
     if inl.sum() >= 3:
@@ -115,6 +117,22 @@ def fit_ground_plane(
             best = Plane(nrm / ln, -coef[2] / ln)
             inl = np.abs(best.distance(pts)) < threshold
     return best, inl
+
+
+_SUPPORT_CELLS = 1 << 21  # point-plane distances held at once by the support count (16 MB of float64)
+
+
+def _support(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, threshold: float) -> np.ndarray:
+    """Inlier count (M,) of each candidate plane (normals (3, M), offsets (M,)) among pts (N, 3): one matrix
+    product per block of points instead of one pass over the points per candidate."""
+    counts = np.zeros(normals.shape[1], dtype=np.int64)
+    rows = max(1, _SUPPORT_CELLS // normals.shape[1])
+    for lo in range(0, len(pts), rows):
+        d = pts[lo:lo + rows] @ normals
+        d += offsets
+        np.abs(d, out=d)
+        counts += (d < threshold).sum(axis=0)
+    return counts
 
 
 def obstacle_points(points: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -> np.ndarray:
@@ -155,17 +173,48 @@ class CostMap:
     def cell(self, x: float, y: float) -> tuple[int, int]:
         return int(round((x - self.x0) / self.resolution)), int(round((y - self.y0) / self.resolution))
 
+    @property
+    def geometry(self) -> tuple:
+        """What a lookup's arithmetic depends on besides the values: origin, cell size, shape."""
+        return (self.x0, self.y0, self.resolution) + tuple(self.shape)
+
     def sample(self, xy: torch.Tensor) -> torch.Tensor:
         """Bilinear SDF at metric points xy (..., 2) (differentiable); border values outside the map."""
-        nx, ny = self.shape
-        shp = xy.shape[:-1]
-        flat = xy.reshape(1, -1, 1, 2).to(torch.float32)
-        # grid_sample's (u, v) index (width = columns = y, height = rows = x) in [-1, 1], align_corners=True
-        u = (flat[..., 1] - self.y0) / (self.resolution * max(ny - 1, 1)) * 2.0 - 1.0
-        v = (flat[..., 0] - self.x0) / (self.resolution * max(nx - 1, 1)) * 2.0 - 1.0
-        grid = torch.stack([u, v], dim=-1)
-        out = F.grid_sample(self.tensor(), grid, mode="bilinear", padding_mode="border", align_corners=True)
-        return out.reshape(shp)
+        return sample_maps([self], xy[None])[0]
+
+
+_STACKED: list = []  # [(the maps, their tensors stacked)]: the maps of the runs guided at the last steps
+
+
+def _stacked(maps: list[CostMap]) -> torch.Tensor:
+    """(G, 1, Nx, Ny): the maps' tensors in one batch, kept while the same maps are asked for (every guided
+    denoising step of one batched sampling asks for the same ones)."""
+    if len(maps) == 1:
+        return maps[0].tensor()
+    if _STACKED and len(_STACKED[0][0]) == len(maps) and all(a is b for a, b in zip(_STACKED[0][0], maps)):
+        return _STACKED[0][1]
+    out = torch.cat([m.tensor() for m in maps])
+    _STACKED[:] = [(list(maps), out)]
+    return out
+
+
+def sample_maps(maps: list[CostMap], xy: torch.Tensor) -> torch.Tensor:
+    """``CostMap.sample`` for G maps of one geometry at once: xy (G, ..., 2), map g read at xy[g]; one
+    ``grid_sample`` call (bilinear, border values outside the map, differentiable in xy)."""
+    geo = maps[0].geometry
+    if any(m.geometry != geo for m in maps[1:]):
+        raise ValueError("sample_maps: the maps differ in origin, cell size or shape")
+    if xy.shape[0] != len(maps):
+        raise ValueError(f"sample_maps: {len(maps)} maps for {xy.shape[0]} point sets")
+    x0, y0, res, nx, ny = geo
+    shp = xy.shape[:-1]
+    flat = xy.reshape(len(maps), -1, 1, 2).to(torch.float32)
+    # grid_sample's (u, v) index (width = columns = y, height = rows = x) in [-1, 1], align_corners=True
+    u = (flat[..., 1] - y0) / (res * max(ny - 1, 1)) * 2.0 - 1.0
+    v = (flat[..., 0] - x0) / (res * max(nx - 1, 1)) * 2.0 - 1.0
+    grid = torch.stack([u, v], dim=-1)
+    out = F.grid_sample(_stacked(maps), grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.reshape(shp)
 
 
 def cost_map_from_obstacles(obstacles_xy: np.ndarray, cfg: MetricNavConfig) -> CostMap:
@@ -207,26 +256,36 @@ def cost_map_from_points(points_robot: np.ndarray, cfg: MetricNavConfig, seed: i
 
 
 def boundary_points(wp: torch.Tensor, half_width: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Left and right points at +-half_width along the path normal of each waypoint (K, H, 2)."""
-    origin = torch.zeros_like(wp[:, :1])
-    full = torch.cat([origin, wp], dim=1)
-    tangent = full[:, 1:] - full[:, :-1]
+    """Left and right points at +-half_width along the path normal of each waypoint (..., H, 2)."""
+    origin = torch.zeros_like(wp[..., :1, :])
+    full = torch.cat([origin, wp], dim=-2)
+    tangent = full[..., 1:, :] - full[..., :-1, :]
     tangent = tangent / (tangent.norm(dim=-1, keepdim=True) + 1e-6)
     normal = torch.stack([-tangent[..., 1], tangent[..., 0]], dim=-1)  # left of the heading
     return wp + half_width * normal, wp - half_width * normal
 
 
+def _summed_cost(maps: list[CostMap], wp: torch.Tensor, half_width: float, middle: bool) -> torch.Tensor:
+    """(G K,): the maps' values summed over every waypoint of wp (G K, H, 2) and its left/right boundary points,
+    rows g K .. (g + 1) K - 1 read on map g; the three point sets stacked [wp, left, right] or (``middle``)
+    [left, wp, right]."""
+    G = len(maps)
+    H = wp.shape[-2]
+    left, right = boundary_points(wp, half_width)
+    pts = torch.stack([left, wp, right] if middle else [wp, left, right], dim=1)  # (G K, 3, H, 2)
+    return sample_maps(maps, pts.reshape(G, -1, 2)).reshape(-1, 3, H).sum(dim=(1, 2))
+
+
 def collision_cost(wp: torch.Tensor, cmap: CostMap, cfg: MetricNavConfig) -> torch.Tensor:
     """F_coll (K,): sum over waypoints and boundary points of the cost -SDF (high near and in obstacles)."""
-    left, right = boundary_points(wp, cfg.boundary)
-    pts = torch.stack([wp, left, right], dim=1)  # (K, 3, H, 2)
-    return -cmap.sample(pts).sum(dim=(1, 2))
+    return -_summed_cost([cmap], wp, cfg.boundary, middle=False)
 
 
 def goal_cost(wp: torch.Tensor, goal_dir: torch.Tensor, cfg: MetricNavConfig) -> torch.Tensor:
-    """F_goal (K,) = 1 - cos(waypoint N, goal direction)."""
+    """F_goal (K,) = 1 - cos(waypoint N, goal direction): waypoints (K, H, 2), one direction (2,) or one a row
+    (K, 2)."""
     v = wp[:, cfg.goal_waypoint]
-    g = goal_dir.to(v.dtype).reshape(1, 2)
+    g = goal_dir.to(v.dtype).reshape(-1, 2)
     cos = (v * g).sum(-1) / (v.norm(dim=-1) * g.norm(dim=-1) + 1e-6)
     return 1.0 - cos
 
@@ -291,32 +350,85 @@ def goal_direction(waypoints: np.ndarray, cfg: MetricNavConfig, seed: int = 0) -
 # Guidance callback and final selection
 
 
-def make_guidance(
-    cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig
-) -> Callable[[torch.Tensor, int, int], torch.Tensor | None]:
+class BatchGuidance:
+    """A guidance callback, ``guidance(waypoints (K, 8, 2), step_index, num_steps)`` (``models.io.handles``),
+    whose calls for several runs at one denoising step can be made at once: ``guide_batch(guidances, waypoints,
+    step_index, num_steps)``, one autograd graph over the runs that share the settings and the number of samples,
+    each run keeping its own cost map and parameters. A run's correction is the one its own call gives it (the
+    same arithmetic row by row). ``models.nomad.model.NoMaD`` calls ``guide_batch`` once per class a step."""
+
+    def __call__(self, wp: torch.Tensor, step_index: int, num_steps: int) -> torch.Tensor | None:
+        return self.guide_batch([self], [wp], step_index, num_steps)[0]
+
+    def active(self, step_index: int, num_steps: int) -> bool:
+        raise NotImplementedError
+
+    def group_key(self, wp: torch.Tensor) -> tuple:
+        """Runs with equal keys are guided in one graph."""
+        raise NotImplementedError
+
+    @classmethod
+    def _guide_group(cls, guidances: list, wp: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    @classmethod
+    def guide_batch(cls, guidances: list, wps: list, step_index: int, num_steps: int) -> list:
+        """One correction (K_r, H, 2) or None a run: ``guidances[r]`` on ``wps[r]`` at this step."""
+        out: list = [None] * len(guidances)
+        groups: dict = {}
+        for r, (g, wp) in enumerate(zip(guidances, wps)):
+            if g.active(step_index, num_steps):
+                groups.setdefault(g.group_key(wp), []).append(r)
+        for rs in groups.values():
+            with torch.enable_grad():
+                wp = torch.stack([wps[r].detach().to(torch.float32) for r in rs])  # (G, K, H, 2)
+                corr = type(guidances[rs[0]])._guide_group([guidances[r] for r in rs], wp)
+            for r, c in zip(rs, corr):
+                out[r] = c.to(wps[r].dtype)
+        return out
+
+
+class MetricNavGuidance(BatchGuidance):
+    """MetricNav's guidance (``make_guidance``): one run's cost map, goal direction, scale phi and settings."""
+
+    def __init__(self, cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig):
+        self.cmap, self.cfg = cmap, cfg
+        self.goal = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
+        # "metricnav-no-goal": no goal term
+        self.use_goal = self.goal is not None and cfg.variant == "metricnav" and cfg.alpha > 0
+        self.phi = max(float(phi), 1e-6)
+
+    def active(self, step_index: int, num_steps: int) -> bool:
+        return step_index >= num_steps - self.cfg.guided_steps
+
+    def group_key(self, wp: torch.Tensor) -> tuple:
+        return (self.cfg, self.use_goal, tuple(wp.shape), self.cmap.geometry)
+
+    @classmethod
+    def _guide_group(cls, guidances: list, wp: torch.Tensor) -> torch.Tensor:
+        g0 = guidances[0]
+        cfg = g0.cfg
+        G, K, H = wp.shape[:3]
+        phi = torch.tensor([g.phi for g in guidances], dtype=torch.float32).repeat_interleave(K)[:, None, None]
+        metric = (wp.reshape(G * K, H, 2) * phi).clone().requires_grad_(True)  # every run's rows, one leaf
+        total = cfg.beta * (-_summed_cost([g.cmap for g in guidances], metric, cfg.boundary, middle=False)).sum()
+        if g0.use_goal:
+            goal = torch.stack([g.goal for g in guidances]).repeat_interleave(K, dim=0)  # (G K, 2)
+            total = total + cfg.alpha * goal_cost(metric, goal, cfg).sum()
+        (grad,) = torch.autograd.grad(total, metric)
+        return (cfg.mu * grad / phi).reshape(G, K, H, 2)
+
+
+def make_guidance(cmap: CostMap, goal_dir: np.ndarray | None, phi: float, cfg: MetricNavConfig) -> MetricNavGuidance:
     """The ``guidance(waypoints (K, 8, 2) normalised, step_index, num_steps)`` callback of a policy.
 
     In the last ``cfg.guided_steps`` steps (None before) it takes the gradient step of the paper on the metric
     (unnormalised) waypoints ``A = phi * A~``: ``A <- A - mu * grad_A(alpha F_goal + beta F_coll)``, and returns
     it in the policy's normalised units, ``mu * grad_A / phi``, which the policy subtracts from its clean estimate
-    (``models.io.handles`` convention: the returned tensor is subtracted).
+    (``models.io.handles`` convention: the returned tensor is subtracted). Several runs' callbacks are evaluated
+    in one graph by ``MetricNavGuidance.guide_batch``.
     """
-    g = None if goal_dir is None else torch.as_tensor(np.asarray(goal_dir, dtype=np.float32))
-    use_goal = g is not None and cfg.variant == "metricnav" and cfg.alpha > 0  # "metricnav-no-goal": no goal term
-    phi = max(float(phi), 1e-6)
-
-    def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
-        if step_index < num_steps - cfg.guided_steps:
-            return None
-        with torch.enable_grad():
-            metric = (wp.detach().to(torch.float32) * phi).clone().requires_grad_(True)
-            total = cfg.beta * collision_cost(metric, cmap, cfg).sum()
-            if use_goal:
-                total = total + cfg.alpha * goal_cost(metric, g, cfg).sum()
-            (grad,) = torch.autograd.grad(total, metric)
-        return (cfg.mu * grad / phi).to(wp.dtype)
-
-    return guidance
+    return MetricNavGuidance(cmap, goal_dir, phi, cfg)
 
 
 def _minmax(x: np.ndarray) -> np.ndarray:
@@ -347,24 +459,48 @@ def select(
 # Depth -> robot-frame points
 
 
+_RAYS: dict = {}  # (camera geometry, image size, stride) -> the sampled pixels' rays; a few cameras at most
+
+
+def _pixel_rays(camera, h: int, w: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit camera-frame rays (P, 3) and their valid mask (P,) of the pixels ``points_from_depth`` samples
+    (rows 0, stride, ..; columns likewise; row-major), computed once per camera geometry."""
+    key = (camera.model, camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.xi,
+           camera.alpha, camera.max_fov_deg, h, w, stride)
+    hit = _RAYS.get(key)
+    if hit is None:
+        vs, us = np.mgrid[0:h:stride, 0:w:stride]
+        rays, valid = camera.rays_at(us.reshape(-1).astype(np.float64), vs.reshape(-1).astype(np.float64))
+        if len(_RAYS) >= 4:
+            _RAYS.clear()
+        hit = _RAYS[key] = (rays, valid)
+    return hit
+
+
 def points_from_depth(
     depth: np.ndarray, camera, stride: int = 1, max_depth: float = 20.0, kind: str = "range"
 ) -> np.ndarray:
     """Back-project a depth image through the camera model into robot-frame points (N, 3), z up from the floor.
 
-    Uses ``sim.camera.Camera``: ``unproject`` (pixel centres at integer coordinates, fisheye models exact) and
+    Uses ``sim.camera.Camera``: its rays (``rays_at``: pixel centres at integer coordinates, fisheye models
+    exact; computed once per camera geometry and image size) times the depth, as ``unproject`` does, then
     ``camera_to_robot`` (mounting height and pitch). ``kind`` is ``"range"`` (the renderer's depth: distance
     along the ray) or ``"z"`` (z-depth, e.g. a pinhole-trained depth network's output).
     """
+    if kind not in ("range", "z"):
+        raise ValueError(f"depth kind must be 'range' or 'z', got {kind!r}")
     d = np.asarray(depth, dtype=np.float64)
     h, w = d.shape[:2]
-    vs, us = np.mgrid[0:h:stride, 0:w:stride]
-    dd = d[vs, us].reshape(-1)
-    pix = np.stack([us.reshape(-1), vs.reshape(-1)], axis=1).astype(np.float64)
-    ok = np.isfinite(dd) & (dd > 0) & (dd < max_depth)
+    dd = d[0:h:stride, 0:w:stride].reshape(-1)
+    rays, valid = _pixel_rays(camera, h, w, stride)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(dd) & (dd > 0) & (dd < max_depth) & valid
+    if kind == "z":
+        ok &= rays[:, 2] > 0
     if not ok.any():
         return np.zeros((0, 3))
-    pc = np.asarray(camera.unproject(pix[ok], dd[ok], kind=kind), dtype=np.float64)
+    r, dep = rays[ok], dd[ok]
+    pc = r * (dep if kind == "range" else dep / r[:, 2])[:, None]
     pc = pc[np.isfinite(pc).all(axis=1)]
     return np.asarray(camera.camera_to_robot(pc), dtype=np.float64)
 
@@ -432,29 +568,41 @@ def navidiffusor_cost_map(points_robot: np.ndarray, cfg: NaviDiffusorConfig, see
 
 def navidiffusor_cost(wp_metric: torch.Tensor, cmap: CostMap, cfg: NaviDiffusorConfig) -> torch.Tensor:
     """(K,) weight * summed cost over every waypoint and its left/right points (+-robot_width / 2)."""
-    left, right = boundary_points(wp_metric, cfg.robot_width / 2.0)
-    pts = torch.stack([left, wp_metric, right], dim=1)
-    return cfg.weight * cmap.sample(pts).sum(dim=(1, 2))
+    return cfg.weight * _summed_cost([cmap], wp_metric, cfg.robot_width / 2.0, middle=True)
 
 
-def make_navidiffusor_guidance(cmap: CostMap, cfg: NaviDiffusorConfig):
+class NaviDiffusorGuidance(BatchGuidance):
+    """NaviDiffusor's guidance (``make_navidiffusor_guidance``): one run's cost map and settings."""
+
+    def __init__(self, cmap: CostMap, cfg: NaviDiffusorConfig):
+        self.cmap, self.cfg = cmap, cfg
+
+    def active(self, step_index: int, num_steps: int) -> bool:
+        return self.cfg.guided(step_index, num_steps)
+
+    def group_key(self, wp: torch.Tensor) -> tuple:
+        return (self.cfg, tuple(wp.shape), self.cmap.geometry)
+
+    @classmethod
+    def _guide_group(cls, guidances: list, wp: torch.Tensor) -> torch.Tensor:
+        cfg = guidances[0].cfg
+        G, K, H = wp.shape[:3]
+        x = wp.reshape(G * K, H, 2).clone().requires_grad_(True)  # every run's rows, one leaf
+        total = (cfg.weight * _summed_cost([g.cmap for g in guidances], x * cfg.scale, cfg.robot_width / 2.0,
+                                           middle=True)).sum()
+        (grad,) = torch.autograd.grad(total, x)
+        ramp = torch.linspace(0.0, 1.0, H, dtype=grad.dtype)[None, :, None]
+        return (ramp * grad).reshape(G, K, H, 2)
+
+
+def make_navidiffusor_guidance(cmap: CostMap, cfg: NaviDiffusorConfig) -> NaviDiffusorGuidance:
     """NaviDiffusor's ``guidance(waypoints, step_index, num_steps)`` callback.
 
     On the steps with timestep k <= ``from_timestep`` it returns the gradient of ``navidiffusor_cost`` on the
     waypoints at the fixed scale, ``d cost(scale * A~) / d A~``, ramped along the horizon by linspace(0, 1, H) as
     the released code does (the first waypoint is not moved, the last the most). The released code subtracts it
     from the noisy action deltas; our policies take the correction on the clean waypoint estimate
-    (``models.io.handles``), the one adaptation.
+    (``models.io.handles``), the one adaptation. Several runs' callbacks are evaluated in one graph by
+    ``NaviDiffusorGuidance.guide_batch``.
     """
-
-    def guidance(wp: torch.Tensor, step_index: int, num_steps: int):
-        if not cfg.guided(step_index, num_steps):
-            return None
-        with torch.enable_grad():
-            x = wp.detach().to(torch.float32).clone().requires_grad_(True)
-            total = navidiffusor_cost(x * cfg.scale, cmap, cfg).sum()
-            (grad,) = torch.autograd.grad(total, x)
-        ramp = torch.linspace(0.0, 1.0, grad.shape[1], dtype=grad.dtype)[None, :, None]
-        return (ramp * grad).to(wp.dtype)
-
-    return guidance
+    return NaviDiffusorGuidance(cmap, cfg)
