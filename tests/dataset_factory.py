@@ -153,3 +153,14 @@ def make_dataset(
     if not result.complete or result.rejected:
         raise RuntimeError(f"fixture dataset {path} not built: {result.rejected}")
     return Path(path)
+
+
+def small_cached_run(root, size=(128, 96)):
+    """A few dozen segments (3 trajectories of 24 frames at 64x48, stride 1, a third held out) with their
+    stride-16 Lite0 feature cache at ``size``: a training run of a few steps."""
+    from metricnet_data.models.encoders.frame_encoder import FrameEncoder
+    from metricnet_data.training.features import build_cache
+
+    root = make_dataset(root, n_traj=3, frames=24, image_size=(64, 48), strides=(1,), test_fraction=0.34)
+    build_cache(root, FrameEncoder("lite0", size, layer="stride16"), say=lambda m: None)
+    return root

@@ -5,12 +5,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dataset_factory import make_dataset
-from metricnet_data.models.encoders.frame_encoder import FrameEncoder
+from dataset_factory import small_cached_run
 from metricnet_data.models.io import checkpoint as ckpt
 from metricnet_data.training import compile as compile_mod
 from metricnet_data.training import kinds as kinds_mod
-from metricnet_data.training.features import build_cache
 from metricnet_data.training.loop import train
 from metricnet_data.training.recipe import resolve_config
 
@@ -20,10 +18,7 @@ SIZE = (128, 96)
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     """A few dozen segments: a training run of a few steps."""
-    root = make_dataset(tmp_path_factory.mktemp("compile-run") / "ds", n_traj=3, frames=24, image_size=(64, 48),
-                        strides=(1,), test_fraction=0.34)
-    build_cache(root, FrameEncoder("lite0", SIZE, layer="stride16"), say=lambda m: None)
-    return root
+    return small_cached_run(tmp_path_factory.mktemp("compile-run") / "ds", SIZE)
 
 
 def _run(root, out, kind: str, cpu_compile: str, say=lambda m: None) -> dict:

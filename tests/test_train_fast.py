@@ -7,7 +7,7 @@ import torch
 from safetensors.torch import load_file
 from torch.utils.data import default_collate
 
-from dataset_factory import make_dataset
+from dataset_factory import make_dataset, small_cached_run
 from metricnet_data.models.encoders.frame_encoder import FrameEncoder
 from metricnet_data.models.io import checkpoint as ckpt
 from metricnet_data.training import recipe as recipe_mod
@@ -33,10 +33,7 @@ def cached(tmp_path_factory):
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     """A few dozen segments: a training run of a few steps."""
-    root = make_dataset(tmp_path_factory.mktemp("fast-run") / "ds", n_traj=3, frames=24, image_size=(64, 48),
-                        strides=(1,), test_fraction=0.34)
-    build_cache(root, FrameEncoder("lite0", SIZE, layer="stride16"), say=lambda m: None)
-    return root
+    return small_cached_run(tmp_path_factory.mktemp("fast-run") / "ds", SIZE)
 
 
 def _same_bytes(a: dict, b: dict) -> None:

@@ -98,7 +98,7 @@ def _encode_shards(ds: Dataset, encoder, out, reader, shards, advance=None, thre
     its last batch is encoded. Returns the frames encoded."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from ..models.encoders.frame_encoder import FrameDecodeError, _chunks
+    from ..models.encoders.frame_encoder import FrameDecodeError, chunks
     from ..models.encoders.runtime import map_ordered
 
     todo = []  # (shard entry, poses, {traj_id: [row, count]}, first row of each trajectory, frames)
@@ -118,7 +118,7 @@ def _encode_shards(ds: Dataset, encoder, out, reader, shards, advance=None, thre
     def batches():
         for k, (sh, poses, _index, _starts, _rows) in enumerate(todo):
             jpegs = (data for tp in poses for data in reader.jpegs(sh["file"], tp.traj_id, range(tp.num_frames)))
-            for start, chunk in _chunks(jpegs, encoder.batch_frames()):
+            for start, chunk in chunks(jpegs, encoder.batch_frames()):
                 yield k, start, chunk
 
     def job(item):

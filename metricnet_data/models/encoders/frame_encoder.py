@@ -233,7 +233,7 @@ class FrameEncoder:
 
         threads = threads if getattr(self.runtime, "concurrent", False) else 1
         yield from map_ordered(lambda item: self.encode_jpegs(item[1], item[0]),
-                               _chunks(datas, self.batch_frames()), threads)
+                               chunks(datas, self.batch_frames()), threads)
 
 
 class FrameDecodeError(ValueError):
@@ -244,7 +244,7 @@ class FrameDecodeError(ValueError):
         self.index = int(index)
 
 
-def _chunks(items: Iterable, size: int) -> Iterator[tuple[int, list]]:
+def chunks(items: Iterable, size: int) -> Iterator[tuple[int, list]]:
     """(position of the first, items) in runs of ``size`` (the last shorter)."""
     chunk, start, n = [], 0, 0
     for it in items:
