@@ -14,7 +14,7 @@ Prints numbers; asserts nothing.
 
     python benchmarks/features.py [--trajectories 6 --frames 120 --samples 400 --workdir DIR --keep]
     python benchmarks/features.py --against /path/to/other/checkout [--repeat 3 --per-shard 1]
-        # only the cache build, this tree's against another checkout's: each in a fresh process on its own copy
+        # only the cache build, this checkout's against another checkout's: each in a fresh process on its own copy
         # of one dataset, alternately, best of --repeat, trunk and stride 16; then whether the caches' bytes agree
 """
 
@@ -63,13 +63,13 @@ print(time.perf_counter() - t)
 
 
 def against(root: Path, work: Path, other: Path, repeat: int) -> None:
-    """The cache build (encoder start-up excluded) of this tree and of ``other``, alternately; caches compared."""
+    """The cache build (encoder start-up excluded) of this checkout and of ``other``, alternately; caches compared."""
     import hashlib
     import json
     import os
     import subprocess
 
-    trees = {"this tree": ROOT, "other": Path(other).resolve()}
+    trees = {"this checkout": ROOT, "other": Path(other).resolve()}
     copies = {}
     for name in trees:
         copies[name] = work / ("ds-" + name.replace(" ", "-"))
@@ -83,18 +83,18 @@ def against(root: Path, work: Path, other: Path, repeat: int) -> None:
                                      env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True,
                                      check=True)
                 best[(layer, name)] = min(best.get((layer, name), 1e18), float(out.stdout.strip().splitlines()[-1]))
-    print(f"cache build, this tree against {trees['other']}, alternately, best of {repeat}; {frames} frames "
+    print(f"cache build, this checkout against {trees['other']}, alternately, best of {repeat}; {frames} frames "
           f"(load average {os.getloadavg()[0]:.1f} at the end)")
     for layer in ("trunk", "stride16"):
-        a, b = best[(layer, "this tree")], best[(layer, "other")]
-        print(f"  {layer:<9} this tree {frames / a:7.0f} frames/s   other {frames / b:7.0f} frames/s   "
-              f"this tree / other x{b / a:.3f}")
+        a, b = best[(layer, "this checkout")], best[(layer, "other")]
+        print(f"  {layer:<9} this checkout {frames / a:7.0f} frames/s   other {frames / b:7.0f} frames/s   "
+              f"this checkout / other x{b / a:.3f}")
 
     def digests(d):
         return {p.relative_to(d).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
                 for p in sorted((d / "features").rglob("*")) if p.is_file() and not p.name.startswith(".")}
 
-    same = digests(copies["this tree"]) == digests(copies["other"])
+    same = digests(copies["this checkout"]) == digests(copies["other"])
     print(f"  the two trees' caches (both layers) are {'byte-identical' if same else 'DIFFERENT'}")
 
 

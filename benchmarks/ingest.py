@@ -18,7 +18,7 @@ them, and unbounded, to show what the bound costs. Asserts nothing.
     python benchmarks/ingest.py --quick         # smaller inputs
     python benchmarks/ingest.py --only recon    # one section: recon, bags, compressed or memory
     python benchmarks/ingest.py --only recon --against /path/to/other/checkout
-        # also this tree's ingest against another checkout's, alternately in fresh processes on the same files,
+        # also this checkout's ingest against another checkout's, alternately in fresh processes on the same files,
         # best of --repeat each (before/after figures of a change, both as ratios to the naive PIL way)
 """
 
@@ -348,7 +348,7 @@ def against(kind: str, src: Path, work: Path, other: Path, naive_fn, repeat: int
     """This tree's ingest and ``other``'s (a checkout of the package), each run in a fresh process importing its
     own tree, alternately (the order flipped every round), with the naive PIL way once a round; best of ``repeat``
     wall times of the conversion call each (imports and a warm-up excluded)."""
-    trees = {"this tree": Path(__file__).resolve().parents[1], "other": Path(other).resolve()}
+    trees = {"this checkout": Path(__file__).resolve().parents[1], "other": Path(other).resolve()}
     best: dict[str, float] = {}
     for r in range(repeat):
         t0 = time.perf_counter()
@@ -362,12 +362,12 @@ def against(kind: str, src: Path, work: Path, other: Path, naive_fn, repeat: int
                                      text=True, check=True)
                 key = f"{name}, --workers {w}"
                 best[key] = min(best.get(key, 1e18), float(out.stdout.strip().splitlines()[-1]))
-    print(f"\n{kind}: this tree against {trees['other']}, alternately, best of {repeat} "
+    print(f"\n{kind}: this checkout against {trees['other']}, alternately, best of {repeat} "
           f"(load average {os.getloadavg()[0]:.1f} at the end)")
     for key, sec in best.items():
         print(f"  {key:<24} {sec:7.2f}s  {frames / sec:9.1f} frames/s  x{best['naive PIL'] / sec:5.2f} the naive PIL way")
     for w in (2, 1):
-        print(f"  --workers {w}: this tree / other x{best[f'other, --workers {w}'] / best[f'this tree, --workers {w}']:.3f}")
+        print(f"  --workers {w}: this checkout / other x{best[f'other, --workers {w}'] / best[f'this checkout, --workers {w}']:.3f}")
     return {k: round(v, 3) for k, v in best.items()}
 
 
@@ -396,7 +396,7 @@ def main() -> None:
     ap.add_argument("--only", action="append", choices=("recon", "bags", "compressed", "memory"),
                     help="run only this section (repeatable; default: all)")
     ap.add_argument("--against", type=Path, default=None, metavar="CHECKOUT",
-                    help="recon: also compare this tree's ingest with the one in CHECKOUT, alternately")
+                    help="recon: also compare this checkout's ingest with the one in CHECKOUT, alternately")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "SRC", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:

@@ -181,3 +181,28 @@ def test_points_from_depth_per_camera(kind):
                 assert got.shape == want.shape and np.array_equal(got, want)
     with pytest.raises(ValueError, match="depth kind"):
         mn.points_from_depth(depth, cams[0], kind="disparity")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("flow", [False, True])
+def test_guided_sampling_runs_on_cuda_and_matches_the_cpu(flow):
+    """A policy on the GPU with guidance: the waypoints are normalised on the policy's device, the cost maps are
+    read on the CPU, and the samples equal the CPU's within float rounding."""
+    from metricnet_data.models.encoders.backbones import EfficientNetConfig
+    from metricnet_data.models.nomad.flownav import FlowNav
+    from metricnet_data.models.nomad.model import NoMaD, PolicyConfig
+
+    torch.manual_seed(0)
+    cls = FlowNav if flow else NoMaD
+    model = cls(PolicyConfig(down_dims=(16, 32), encoding=32, time_embed_dim=32, num_layers=1, num_heads=2,
+                             image_size=32, effnet=EfficientNetConfig(width_coefficient=0.25,
+                                                                      depth_coefficient=0.25))).eval()
+    guides, _ = _runs()
+    ctx = torch.randn(2, model.cfg.encoding, generator=torch.Generator().manual_seed(0))
+    counts, runs = [4, 3], [guides[0], guides[1]]
+    cpu = model.sample_actions_batch(ctx, counts, runs, [torch.Generator().manual_seed(s) for s in range(2)])
+    model.cuda()
+    gpu = model.sample_actions_batch(ctx.cuda(), counts, runs, [torch.Generator().manual_seed(s) for s in range(2)])
+    for a, b in zip(cpu, gpu):
+        assert b.device.type == "cuda"
+        torch.testing.assert_close(b.cpu(), a, atol=1e-3, rtol=0)

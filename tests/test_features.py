@@ -518,3 +518,37 @@ def test_metricnet_fine_tunes_lite0s_last_stages_on_the_stride16_cache(cached, t
     wp = np.cumsum(np.tile([[1.0, 0.0]], (8, 1)), 0)[None]
     phi = h.predict(rgb, wp)
     assert phi.shape == (1,) and np.isfinite(phi).all() and phi[0] > 0
+
+
+def test_a_full_disk_while_writing_features_names_the_shard_and_a_rerun_resumes(cached, encoder, tmp_path,
+                                                                                  monkeypatch):
+    """The writer thread's OSError reaches the user as one sentence naming the shard and the cache folder; the
+    shards written before it keep their records and a rerun writes the same bytes as a clean build."""
+    import errno
+    import shutil
+
+    from metricnet_data.store.layout import DatasetError
+    from metricnet_data.training import features as features_mod
+
+    work = tmp_path / "disk"
+    shutil.copytree(cached, work, ignore=shutil.ignore_patterns("features"))
+    real_save, calls = np.save, []
+
+    def save(f, arr, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(f, arr, **kw)
+
+    monkeypatch.setattr(features_mod.np, "save", save)
+    with pytest.raises(DatasetError, match="writing the features of .*part-00001.h5 failed \\(No space left on "
+                                           "device\\); the shards cached before it are kept"):
+        build_cache(work, encoder)
+    d = cache_dir(work, encoder.spec)
+    assert (d / "part-00000.json").exists() and not (d / "part-00001.json").exists()
+    assert not list(d.glob("*.tmp*"))
+    monkeypatch.setattr(features_mod.np, "save", real_save)
+    build_cache(work, encoder)
+    one = cache_dir(cached, encoder.spec)
+    for p in sorted(one.glob("part-*.npy")):
+        assert (d / p.name).read_bytes() == p.read_bytes(), p.name

@@ -79,6 +79,26 @@ def test_a_failing_compile_falls_back_to_eager_with_a_note(small, tmp_path, monk
                "eagerly" in n for n in notes), notes
 
 
+def test_a_compile_failing_after_the_random_draws_retries_from_the_same_draws(small, tmp_path, monkeypatch):
+    """A backward compile fails after the forward drew its noise: the eager retry draws the same again, so the run
+    equals an eager run (and a resumed run repeats it)."""
+    import torch._dynamo.exc as dexc
+
+    eager = _run(small, tmp_path / "eager", "nomad", "none")
+
+    def failing(self, model, options, restore):
+        def net(batch, gen=None, train=True):
+            model(batch, gen=gen, train=train)  # the forward's draws, from the run's generator
+            torch.rand(16)  # and torch's global one (dropout)
+            raise dexc.TorchDynamoException("the backward graph could not be compiled")
+        return net
+
+    monkeypatch.setattr(kinds_mod.PolicyTraining, "compile_for_training", failing)
+    notes: list[str] = []
+    assert _same(_run(small, tmp_path / "c", "nomad", "default", notes.append), eager)
+    assert any("torch.compile failed (TorchDynamoException" in n for n in notes), notes
+
+
 def test_the_policy_compiles_in_place_and_keeps_its_state_dict_keys():
     from metricnet_data.models.kinds import kind_of
 

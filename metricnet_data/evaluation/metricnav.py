@@ -381,10 +381,11 @@ class BatchGuidance:
                 groups.setdefault(g.group_key(wp), []).append(r)
         for rs in groups.values():
             with torch.enable_grad():
-                wp = torch.stack([wps[r].detach().to(torch.float32) for r in rs])  # (G, K, H, 2)
+                # on the CPU, where the cost maps are, whatever device the policy samples on
+                wp = torch.stack([wps[r].detach().to("cpu", torch.float32) for r in rs])  # (G, K, H, 2)
                 corr = type(guidances[rs[0]])._guide_group([guidances[r] for r in rs], wp)
             for r, c in zip(rs, corr):
-                out[r] = c.to(wps[r].dtype)
+                out[r] = c.to(wps[r].device, wps[r].dtype)
         return out
 
 

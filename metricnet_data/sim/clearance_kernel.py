@@ -144,7 +144,8 @@ class Buckets:
         lo_f, hi_f = f.min(axis=0), f.max(axis=0)
         reach = max(float(np.abs(pts).max()), float(np.abs(origin).max())) / self.cell
         span = hi_f - lo_f + 1
-        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or float(span[0]) * float(span[1]) > MAX_BUCKETS)
+        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or not np.isfinite(f).all()
+                              or not float(span[0]) * float(span[1]) <= MAX_BUCKETS)  # NaN spans: the tree
         if self.tree_only:
             self._tree_only(pts)
             return

@@ -54,8 +54,10 @@ class Committer:
     batches of those waiting (one directory fsync per batch, not one per file).
 
     Leaving the ``with`` block (or :meth:`close`) is the barrier: it returns when every submitted unit has its
-    durable record, or raises the first commit error (after the units before it are committed). ``done`` is
-    called once per committed unit, from the thread. The thread starts at the first :meth:`submit`, so a process
+    durable record, or raises the first commit error. The units of earlier batches are committed then; those of
+    the failing batch, and everything after it, are left without a record (a rerun redoes them). An interrupt
+    while waiting stops the thread after the batch in hand, so no commit outlives the call. ``done`` is called
+    once per committed unit, from the thread. The thread starts at the first :meth:`submit`, so a process
     pool forked before that never copies a running thread."""
 
     def __init__(self, done: Callable[[], None] | None = None):
@@ -64,6 +66,7 @@ class Committer:
         self._queue: queue.Queue = queue.Queue()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._stop = threading.Event()
 
     def submit(self, converted: dict) -> None:
         if self._error is not None:
@@ -85,7 +88,7 @@ class Committer:
             if None in batch:
                 end = True
                 batch = batch[: batch.index(None)]
-            if not batch or self._error is not None:
+            if not batch or self._error is not None or self._stop.is_set():
                 continue  # after an error nothing more is committed: its units stay temporary, a rerun redoes them
             try:
                 for rec in commit_units(batch):
@@ -98,8 +101,14 @@ class Committer:
     def close(self) -> list[dict]:
         if self._thread is not None:
             self._queue.put(None)
-            self._thread.join()
-            self._thread = None
+            try:
+                self._thread.join()
+            except KeyboardInterrupt:  # finish the batch in hand, start no other, then let the interrupt through
+                self._stop.set()
+                self._thread.join()
+                raise
+            finally:
+                self._thread = None
         if self._error is not None:
             raise self._error
         return self.records

@@ -16,6 +16,7 @@ this Python, or where the compile fails, the run says so in one line and trains 
 
 from __future__ import annotations
 
+import subprocess
 import time
 from typing import Callable
 
@@ -83,18 +84,30 @@ def compiled_training(model, kind_training, mode: str, say: Callable[[str], None
     return CompiledTraining(model, mode, kind_training)
 
 
-def first_step(comp: CompiledTraining, step: Callable[[object], object], say: Callable[[str], None]):
+def first_step(comp: CompiledTraining, step: Callable[[object], object], say: Callable[[str], None],
+               generators: tuple = ()):
     """Runs ``step(net)`` (the forward and backward of one batch) for the first time through the compiled network,
     when Inductor compiles the forward and then the backward; on a compile failure it says so, puts the modules
-    back to eager and runs ``step`` eagerly (its gradients set anew). Returns step's result."""
+    back to eager and runs ``step`` eagerly (its gradients set anew). The eager retry starts from the state the
+    failed attempt found: torch's global generator, ``generators`` (the run's own) and the model's buffers are
+    put back, so the run draws what an eager run draws and a resumed run repeats it. Returns step's result."""
     comp.started = True
+    rng = torch.get_rng_state()
+    gens = [(g, g.get_state()) for g in generators]
+    bufs = [(b, b.detach().clone()) for b in comp.model.buffers()]
     t0 = time.perf_counter()
     try:
         out = step(comp.net)
-    except _compile_errors() as e:
+    except (*_compile_errors(), RuntimeError, OSError, subprocess.CalledProcessError) as e:
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
         say(f"note: train.cpu_compile: torch.compile failed ({type(e).__name__}: {first}); training eagerly")
         comp.undo()
+        torch.set_rng_state(rng)
+        for g, s in gens:
+            g.set_state(s)
+        with torch.no_grad():
+            for b, saved in bufs:
+                b.copy_(saved)
         return step(comp.net)
     comp.compile_seconds = time.perf_counter() - t0
     say(f"train.cpu_compile: the first step, compiling the training network, took {comp.compile_seconds:.1f} s")

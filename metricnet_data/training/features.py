@@ -173,19 +173,26 @@ def _encode_shards(ds: Dataset, encoder, out, reader, shards, advance=None, thre
 
 
 def _write_features(ds: Dataset, out: Path, sh: dict, arr: np.ndarray, index: dict) -> None:
-    """One shard's features to ``part-NNNNN.npy`` (fsynced, renamed), then its record."""
+    """One shard's features to ``part-NNNNN.npy`` (fsynced, renamed), then its record; a failed write (a full
+    disk) is a DatasetError naming the shard and the cache folder, and leaves that shard without a record."""
     name = sh["file"]
     final = out / (Path(name).stem + ".npy")
     tmp = final.with_name(final.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.save(f, arr, allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    fsync_dir(out)
-    atomic_write_json(out / (Path(name).stem + ".json"),
-                      {"file": final.name, "bytes": final.stat().st_size, "sha256": file_sha256(final),
-                       "shape": list(arr.shape), "shard_sha256": sh.get("sha256"), "trajectories": index})
+    try:
+        with open(tmp, "wb") as f:
+            np.save(f, arr, allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+        fsync_dir(out)
+        atomic_write_json(out / (Path(name).stem + ".json"),
+                          {"file": final.name, "bytes": final.stat().st_size, "sha256": file_sha256(final),
+                           "shape": list(arr.shape), "shard_sha256": sh.get("sha256"), "trajectories": index})
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise DatasetError(f"{out}: writing the features of {ds.shard_path(name)} failed "
+                           f"({e.strerror or type(e).__name__}); the shards cached before it are kept, a rerun "
+                           "resumes") from None
 
 
 def _build(ds: Dataset, encoder, out, spec, todo, say, workers: int = 1):

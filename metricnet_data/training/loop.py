@@ -384,7 +384,7 @@ def _train(
                     from .compile import first_step
 
                     loss, parts = first_step(comp, lambda net: backward(net, batch), say if dist.main else
-                                             (lambda _m: None))
+                                             (lambda _m: None), generators=(gen,))
                     fwd = comp.net
                 else:
                     loss, parts = backward(fwd, batch)

@@ -380,10 +380,11 @@ class NoMaD(nn.Module):
 
         # the tensors are listed once (walking the module tree every denoising step cost 3% of a closed-loop run);
         # each call compares their version counters, which every in-place change (an optimiser step,
-        # load_state_dict, ``mul_``) bumps. A parameter replaced by another object needs ``fast_sampling()`` again.
+        # load_state_dict, ``mul_``) bumps, and their storage, which a move (``.to``, ``.double()``) changes. A
+        # parameter replaced by another object needs ``fast_sampling()`` again.
         if self._sample_tensors is None:
             self._sample_tensors = list(self.noise_net.parameters()) + list(self.noise_net.buffers())
-        key = tuple(t._version for t in self._sample_tensors)
+        key = tuple((t._version, t.data_ptr()) for t in self._sample_tensors)
         if self._sample_key != key:
             self._sample_net = (TracedPerSignature(SamplingUnet1D(self.noise_net, self.cfg.horizon).eval(),
                                                    dynamic_batch=True),
@@ -505,8 +506,8 @@ class NoMaD(nn.Module):
         runs = [r for r, g in enumerate(guidances) if g is not None]
         if not runs:
             return None
-        dev = x0.device
-        x0 = x0.detach().float().cpu()
+        dev = x0.device  # the normaliser's device: the rows and corrections come back on it
+        x0 = x0.detach().float()
         wp = self.normaliser.actions_to_waypoints(x0)
         corr: list = [None] * len(guidances)
         batched: dict = {}
@@ -524,11 +525,11 @@ class NoMaD(nn.Module):
         acted = [r for r in runs if corr[r] is not None]
         if not acted:
             return None
-        rows = torch.cat([torch.arange(*spans[r]) for r in acted])
-        shift = torch.cat([corr[r].detach().to(wp.dtype).cpu() for r in acted])
+        rows = torch.cat([torch.arange(*spans[r]) for r in acted]).to(dev)
+        shift = torch.cat([corr[r].detach().to(dev, wp.dtype) for r in acted])
         corrected = self.normaliser.waypoints_to_actions(wp[rows] - shift)
         corrected = corrected.clamp(-1.0, 1.0) if clip else corrected
-        return rows.to(dev), corrected.to(dev)
+        return rows, corrected
 
     @torch.no_grad()
     def sample_actions(
@@ -575,9 +576,9 @@ class NoMaD(nn.Module):
                 outs = [sched.step(eps[a:b], tt, xc[a:b], generator=g) for (a, b), g in zip(spans, generators)]
                 prev = torch.cat([o.prev_sample for o in outs])
                 x0 = torch.cat([o.pred_original_sample for o in outs])
-            guided = self._apply_guidances(x0, spans, guidances, i, n)
+            guided = self._apply_guidances(x0.to(dev), spans, guidances, i, n)  # the step runs on the CPU
             if guided is not None:  # the posterior mean from the corrected clean estimate, on the guided rows
-                rows, corrected = guided
+                rows, corrected = guided[0].cpu(), guided[1].cpu()
                 prev_t = int(sched.previous_timestep(tt))
                 a_t = sched.alphas_cumprod[tt]
                 a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else torch.tensor(1.0)
