@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 import torch
@@ -92,13 +93,26 @@ def _encode_shard_job(job) -> int:
         reader.close() if hasattr(reader, "close") else None
 
 
+def _chunks(items: Iterable, size: int) -> Iterator[tuple[int, list]]:
+    """(position of the first, items) in runs of ``size`` (the last shorter)."""
+    chunk, start, n = [], 0, 0
+    for it in items:
+        chunk.append(it)
+        n += 1
+        if len(chunk) == size:
+            yield start, chunk
+            chunk, start = [], n
+    if chunk:
+        yield start, chunk
+
+
 def _encode_shards(ds: Dataset, encoder, out, reader, shards, advance=None, threads: int = 1) -> int:
     """Encode the frames of ``shards`` (those without a current record) as one ordered stream of batches on
     ``threads`` threads; each shard's features and record are written (atomically) by a writer thread as soon as
     its last batch is encoded. Returns the frames encoded."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from ..models.encoders.frame_encoder import FrameDecodeError, chunks
+    from ..models.encoders.frame_encoder import FrameDecodeError
     from ..models.encoders.runtime import map_ordered
 
     todo = []  # (shard entry, poses, {traj_id: [row, count]}, first row of each trajectory, frames)
@@ -118,7 +132,7 @@ def _encode_shards(ds: Dataset, encoder, out, reader, shards, advance=None, thre
     def batches():
         for k, (sh, poses, _index, _starts, _rows) in enumerate(todo):
             jpegs = (data for tp in poses for data in reader.jpegs(sh["file"], tp.traj_id, range(tp.num_frames)))
-            for start, chunk in chunks(jpegs, encoder.batch_frames()):
+            for start, chunk in _chunks(jpegs, encoder.batch_frames()):
                 yield k, start, chunk
 
     def job(item):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import re
 from dataclasses import asdict, dataclass, field, replace
-from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -225,16 +224,6 @@ class FrameEncoder:
                 raise FrameDecodeError(start + i, str(e)) from None
         return self._encode(frames)
 
-    def encode_jpeg_stream(self, datas: Iterable[bytes], threads: int = 1) -> Iterator[np.ndarray]:
-        """JPEG bytes -> float16 (b, C, h, w) arrays in order, ``batch_frames()`` frames each (the last fewer),
-        decoded and encoded on ``threads`` threads (one when the runtime cannot be called concurrently). A frame
-        that does not decode raises :class:`FrameDecodeError` with its position in ``datas``."""
-        from .runtime import map_ordered
-
-        threads = threads if getattr(self.runtime, "concurrent", False) else 1
-        yield from map_ordered(lambda item: self.encode_jpegs(item[1], item[0]),
-                               chunks(datas, self.batch_frames()), threads)
-
 
 class FrameDecodeError(ValueError):
     """A frame of a batch that does not decode; ``index`` is its position in the frames given."""
@@ -242,19 +231,6 @@ class FrameDecodeError(ValueError):
     def __init__(self, index: int, reason: str):
         super().__init__(reason)
         self.index = int(index)
-
-
-def chunks(items: Iterable, size: int) -> Iterator[tuple[int, list]]:
-    """(position of the first, items) in runs of ``size`` (the last shorter)."""
-    chunk, start, n = [], 0, 0
-    for it in items:
-        chunk.append(it)
-        n += 1
-        if len(chunk) == size:
-            yield start, chunk
-            chunk, start = [], n
-    if chunk:
-        yield start, chunk
 
 
 class _Trunk(torch.nn.Module):
