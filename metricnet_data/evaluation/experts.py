@@ -116,6 +116,35 @@ def _expert_mcp(grid, cfg: ExpertConfig, cost: np.ndarray):
     return m
 
 
+PLAN_MEMO = 4096
+"""Plans a grid remembers (``_expert_plan``); beyond that many it forgets them all and starts again."""
+
+
+def _expert_plan(grid, cfg: ExpertConfig, cost: np.ndarray, s: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+    """The cells (M, 2) of the minimum-cost path from cell ``s`` to cell ``g`` over ``cost`` (None: unreachable).
+
+    A plan depends only on the cost array and the two cells, and the search is deterministic, so each grid keeps
+    the plans it has made: the runs of one episode (its seeds, scales and controls) start from the same cells and
+    often retrace one another's poses, and a repeated query returns the same cells without a search."""
+    key = (cfg.robot_radius, cfg.prefer_m, cfg.weight, int(s[0]), int(s[1]), int(g[0]), int(g[1]))
+    memo = getattr(grid, "_expert_plan_memo", None)
+    if memo is None or memo[0] is not cost:
+        memo = (cost, {})
+        grid._expert_plan_memo = memo
+    plans = memo[1]
+    if key in plans:
+        return plans[key]
+    m = _expert_mcp(grid, cfg, cost)
+    cum, _ = m.find_costs([(key[3], key[4])], [(key[5], key[6])])
+    ij = np.array(m.traceback((key[5], key[6])), dtype=np.int64) if np.isfinite(cum[key[5], key[6]]) else None
+    if ij is not None:
+        ij.setflags(write=False)
+    if len(plans) >= PLAN_MEMO:
+        plans.clear()
+    plans[key] = ij
+    return ij
+
+
 def _free_cell_near(grid, cost: np.ndarray, xy: np.ndarray, reach: int = 3):
     """The finite-cost cell within ``reach`` cells of ``xy``'s cell nearest to ``xy`` (ties: the first in row-major
     order of the offsets), or None."""
@@ -148,11 +177,10 @@ def planned_path_ahead(
     g = _free_cell_near(grid, cost, nodes[target])
     if s is None or g is None:
         return None
-    m = _expert_mcp(grid, cfg, cost)
-    cum, _ = m.find_costs([tuple(int(v) for v in s)], [tuple(int(v) for v in g)])
-    if not np.isfinite(cum[g[0], g[1]]):
+    ij = _expert_plan(grid, cfg, cost, s, g)
+    if ij is None:
         return None
-    cells = grid.to_world(np.array(m.traceback(tuple(int(v) for v in g))))
+    cells = grid.to_world(ij)
     path = np.concatenate([p[None], cells[1:], nodes[target + 1:]], axis=0)
     w = max(1, int(round(cfg.smoothing_m / grid.cell)))
     if len(path) > 2 * w + 1:  # the grid's 8-connected staircase, smoothed where that keeps the clearance

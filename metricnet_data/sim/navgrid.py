@@ -99,12 +99,17 @@ def _multi_hits(renderer, xs, ys, ztop, max_layers=24):
     return zs[:used], faces[:used]
 
 
-def mesh_sections(scene: Scene, height: float) -> np.ndarray:
-    """Cross-section of the mesh with the plane z = height: (S, 2, 2) segments in x, y."""
-    tri = scene.vertices[scene.faces]
+def mesh_sections(scene: Scene, height: float, tri: np.ndarray | None = None) -> np.ndarray:
+    """Cross-section of the mesh with the plane z = height: (S, 2, 2) segments in x, y. ``tri``: the mesh's
+    triangles, ``scene.vertices[scene.faces]`` (F, 3, 3), where the caller cuts the mesh at several heights."""
+    if tri is None:
+        tri = scene.vertices[scene.faces]
     s = tri[:, :, 2] - height
     s = np.where(s == 0.0, 1e-9, s)
-    cross = (s.min(axis=1) < 0) & (s.max(axis=1) > 0)
+    # the three corners compared one by one: a reduction over the short axis of an (F, 3) array is far slower
+    lo = np.minimum(np.minimum(s[:, 0], s[:, 1]), s[:, 2])
+    hi = np.maximum(np.maximum(s[:, 0], s[:, 1]), s[:, 2])
+    cross = (lo < 0) & (hi > 0)
     tri, s = tri[cross], s[cross]
     pts = []
     masks = []
@@ -409,6 +414,7 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
         if all(abs(z - L) > 2 * c["level_window_m"] for L in levels):
             levels.append(z)
 
+    tri = scene.vertices[scene.faces]  # cut at every level's section heights
     grids = []
     for L in levels:
         win = is_floor & (np.abs(zs - L) <= c["level_window_m"])
@@ -422,7 +428,7 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
         blocked = (~has | col).reshape(nx, ny)
         heights = L + c["floor_clearance_m"] + (np.arange(c["section_heights"]) + 0.5) / c["section_heights"] * (
             c["obstacle_top_m"] - c["floor_clearance_m"]) + 0.00137
-        segs = np.concatenate([mesh_sections(scene, h) for h in heights]) if len(heights) else np.zeros((0, 2, 2))
+        segs = np.concatenate([mesh_sections(scene, h, tri) for h in heights]) if len(heights) else np.zeros((0, 2, 2))
         sec_pts = _sample_segments(segs, 0.01)
         sec_ij = np.rint((sec_pts - origin) / res).astype(np.int64)
         ok = (sec_ij[:, 0] >= 0) & (sec_ij[:, 1] >= 0) & (sec_ij[:, 0] < nx) & (sec_ij[:, 1] < ny)
