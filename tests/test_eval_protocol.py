@@ -449,3 +449,55 @@ def test_two_metricnet_runs_in_one_report_keep_their_own_columns():
     assert t.loc["Pos. control", "oracle (MetricNet run-plain)"] == pytest.approx(0.5)
     one = summary_table(pd.DataFrame(rows[:1]), "navigation")
     assert list(one.columns) == ["oracle (MetricNet)"]  # one run: the plain name
+
+
+def test_the_expert_remembers_its_plans_and_they_equal_a_fresh_search(tmp_path, monkeypatch):
+    """A plan repeated on one grid (the seeds of an episode retrace one another) is answered from the grid's memo,
+    without a search, and every plan equals that of a new search from the same cells; the memo is bounded."""
+    from skimage.graph import MCP_Geometric
+    from test_eval_closed_loop import make_benchmark
+
+    from metricnet_data.evaluation import experts
+    from metricnet_data.evaluation.episodes import load_episodes
+    from metricnet_data.evaluation.sim_world import SimWorld
+
+    ep = load_episodes(make_benchmark(tmp_path / "bench", episodes=1, size=16, seed=2))[0]
+    grid = SimWorld(ep, render_size=(16, 16)).grid
+    cfg = experts.ExpertConfig()
+    cost = experts._expert_cost(grid, cfg)
+    nodes = ep.positions
+    searches = []
+    real = experts._expert_mcp
+
+    class Counted:  # the grid's search, counting its calls
+        def __init__(self, m):
+            self.m = m
+
+        def find_costs(self, *a, **k):
+            searches.append(1)
+            return self.m.find_costs(*a, **k)
+
+        def traceback(self, end):
+            return self.m.traceback(end)
+
+    monkeypatch.setattr(experts, "_expert_mcp", lambda *a: Counted(real(*a)))
+    poses = []
+    for i in range(0, len(nodes) - 1, 3):
+        d = nodes[i + 1] - nodes[i]
+        poses.append((i, np.array([*nodes[i], math.atan2(d[1], d[0])])))
+    first = [experts.planned_path_ahead(grid, nodes, i, pose, 0.25) for i, pose in poses]
+    made = len(searches)
+    assert made == len(poses)
+    again = [experts.planned_path_ahead(grid, nodes, i, pose, 0.25) for i, pose in poses]
+    assert len(searches) == made  # all from the memo
+    assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    for i, pose in poses:
+        s = experts._free_cell_near(grid, cost, pose[:2])
+        g = experts._free_cell_near(grid, cost, nodes[min(i + 9, len(nodes) - 1)])
+        m = MCP_Geometric(cost, fully_connected=True)
+        m.find_costs([tuple(s)], [tuple(g)])
+        assert np.array_equal(experts._expert_plan(grid, cfg, cost, s, g), np.array(m.traceback(tuple(g))))
+    monkeypatch.setattr(experts, "PLAN_MEMO", 2)
+    for i, pose in poses[:4]:
+        experts.planned_path_ahead(grid, nodes, i, pose + [0.05, 0.0, 0.0], 0.25)
+    assert len(grid._expert_plan_memo[1]) <= 2

@@ -197,3 +197,29 @@ def test_degenerate_triangles_give_a_kd_trees_clearance():
     q = np.concatenate([rng.uniform(-4, 4, (3000, 2)), g.obstacle_points[::7],
                         g.to_world(np.argwhere(np.ones(g.shape, bool)))])
     assert np.array_equal(g.nearest_obstacle(q), cKDTree(g.obstacle_points).query(q)[0])
+
+
+def test_the_grids_geodesic_search_gives_a_new_searchs_numbers_between_paths_of_every_kind():
+    """A grid keeps one search for its geodesic fields; interleaved with paths of both cost kinds (searches that
+    stop at their goal), every field and path equals a new search's, and mesh sections cut with the triangles
+    gathered once equal those cut from the scene."""
+    from skimage.graph import MCP_Geometric
+
+    scene = generate_scene(4)
+    g = build_navgrids(scene)[0]
+    assert g._geodesic_search() is g._geodesic_search()
+    rng = np.random.default_rng(0)
+    cells = np.argwhere(g.components == g.components[tuple(np.argwhere(g.free)[0])])
+    for k in range(6):
+        s, t = cells[rng.integers(len(cells))], cells[rng.integers(len(cells))]
+        fresh = MCP_Geometric(np.where(g.free, 1.0, np.inf), fully_connected=True)
+        cum, _ = fresh.find_costs([tuple(s)])
+        assert np.array_equal(g.geodesic_from(s), cum * g.cell), k
+        kind = ("clearance", "geodesic")[k % 2]
+        fresh = MCP_Geometric(g._cost(kind), fully_connected=True)
+        fresh.find_costs([tuple(s)], [tuple(t)])
+        want = g.to_world(np.array(fresh.traceback(tuple(t))))
+        assert np.array_equal(g.shortest_path(g.to_world(s), g.to_world(t), kind), want), k
+    tri = scene.vertices[scene.faces]
+    for h in (0.2, 0.55, 1.0):
+        assert np.array_equal(mesh_sections(scene, h, tri), mesh_sections(scene, h))

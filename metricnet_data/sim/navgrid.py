@@ -151,6 +151,7 @@ class NavGrid:
     cfg: dict = field(default_factory=dict)
     _tree: object = None
     _buckets: object = None
+    _searches: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ queries
     @property
@@ -247,12 +248,24 @@ class NavGrid:
         cost = 1.0 + c["cost_weight"] * extra
         return np.where(self.free, cost, np.inf)
 
-    def geodesic_from(self, start_ij) -> np.ndarray:
-        """Geodesic distance (m) over navigable cells from one cell to every cell (inf where unreachable)."""
+    def _geodesic_search(self):
+        """The minimum-cost-path search (skimage ``MCP_Geometric``) over the navigable cells at unit cost, made once
+        per grid: making one walks the whole grid. It serves ``geodesic_from`` alone, whose searches run until no
+        cell is left to visit, so each one starts from an empty queue and gives the numbers a new search would
+        (a search stopped at an end point leaves entries in skimage's queue that a later full search would pop:
+        paths get a new search each)."""
         from skimage.graph import MCP_Geometric
 
+        hit = self._searches.get("geodesic")
+        if hit is not None and hit[0] is self.free:
+            return hit[1]
         m = MCP_Geometric(np.where(self.free, 1.0, np.inf), fully_connected=True)
-        cum, _ = m.find_costs([tuple(int(v) for v in start_ij)])
+        self._searches["geodesic"] = (self.free, m)
+        return m
+
+    def geodesic_from(self, start_ij) -> np.ndarray:
+        """Geodesic distance (m) over navigable cells from one cell to every cell (inf where unreachable)."""
+        cum, _ = self._geodesic_search().find_costs([tuple(int(v) for v in start_ij)])
         return cum * self.cell
 
     def shortest_path(self, start_xy, goal_xy, path_cost: str | None = None) -> np.ndarray:
