@@ -24,8 +24,11 @@ segments, manifest) of a few trajectories in one scene, as trajectories/minute a
 bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores), wall-clock
 and per CPU-second. ``--pipeline-only``: that comparison alone.
 
+Before rendering: CPU milliseconds per procedural scene of making it, its navigation grids and planning two
+trajectories, and a grid's kept geodesic search against a new search per field. ``--grids-only``: that alone.
+
     python benchmarks/synth.py [--frames 200] [--trajectories 20] [--size 224] [--workdir DIR]
-                               [--textured-only] [--large] [--pipeline-only] [--kernels-only]
+                               [--textured-only] [--large] [--pipeline-only] [--kernels-only] [--grids-only]
 
 It prints numbers; it asserts nothing.
 """
@@ -398,6 +401,58 @@ def build_navgrids_first(scene):
     return build_navgrids(scene)[0]
 
 
+def grids_and_plans(seeds, per_scene: int = 2, repeat: int = 3) -> None:
+    """CPU time per procedural scene of what ``synth`` does before it renders (policy settings): making the scene,
+    its navigation grids (down rays, sections, clearance, components) and floor checks, and planning ``per_scene``
+    trajectories; then the geodesic fields that planning draws start/goal pairs from, with the grid's kept search
+    against a new search per field (the same numbers, checked), interleaved, best of ``repeat``."""
+    from skimage.graph import MCP_Geometric
+
+    from metricnet_data.sim.navgrid import build_navgrids, check_floor, plan_episode
+    from metricnet_data.sim.procedural import generate_scene
+    from metricnet_data.sim.render import Renderer
+    from metricnet_data.sim.synth import resolve_config
+
+    cfg = resolve_config(None, {}, purpose="policy")
+    t = {"scene": 0.0, "grids": 0.0, "plans": 0.0}
+    starts = []
+    for seed in seeds:
+        c0 = time.process_time()
+        scene = generate_scene(seed)
+        c1 = time.process_time()
+        r = Renderer(scene, threads=1)
+        grids = [g for g in build_navgrids(scene, cfg["nav"], r) if g.free_area_m2 >= 2.0]
+        grids = [g for g in grids if check_floor(g, r).problem is None]
+        c2 = time.process_time()
+        rng = np.random.default_rng(seed)
+        for _ in range(per_scene):
+            plan_episode(grids[0], rng, cfg["spacing_m"])
+        c3 = time.process_time()
+        r.close()
+        t["scene"] += c1 - c0
+        t["grids"] += c2 - c1
+        t["plans"] += c3 - c2
+        free = np.argwhere(grids[0].free)
+        starts.append((grids[0], free[np.linspace(0, len(free) - 1, 4).astype(int)]))
+    n = len(seeds)
+    print(f"\nbefore rendering, {n} procedural scenes (policy settings), one thread: scene {1e3 * t['scene'] / n:.0f} ms, "
+          f"navigation grids and floor checks {1e3 * t['grids'] / n:.0f} ms, {per_scene} planned trajectories "
+          f"{1e3 * t['plans'] / n:.0f} ms per scene")
+    kept = new = np.inf
+    same = True
+    for _ in range(repeat):
+        c0 = time.process_time()
+        a = [g.geodesic_from(s) for g, ss in starts for s in ss]
+        c1 = time.process_time()
+        b = [MCP_Geometric(np.where(g.free, 1.0, np.inf), fully_connected=True).find_costs([tuple(s)])[0] * g.cell
+             for g, ss in starts for s in ss]
+        c2 = time.process_time()
+        kept, new = min(kept, c1 - c0), min(new, c2 - c1)
+        same &= all(np.array_equal(x, y) for x, y in zip(a, b))
+    print(f"geodesic fields ({len(a)}): the grid's kept search {1e3 * kept / len(a):.1f} ms each, a new search "
+          f"{1e3 * new / len(a):.1f} ms; ratio {new / kept:.2f}; identical: {same}")
+
+
 def pipeline_vs_bare(scene, grid, work: Path, args, cores: int) -> None:
     """The pipeline's frames/s and its ratio to bare rendering with the same settings, wall-clock and per
     CPU-second (the CPU time of this process and its children)."""
@@ -427,6 +482,8 @@ def main() -> None:
                     help="only the ray-order and obstacle-distance comparisons")
     ap.add_argument("--pipeline-only", action="store_true",
                     help="only the pipeline and bare rendering with the pipeline's settings")
+    ap.add_argument("--grids-only", action="store_true",
+                    help="only the scene, navigation-grid and planning costs before rendering")
     args = ap.parse_args()
     cores = os.cpu_count() or 1
     work = args.workdir or Path(tempfile.mkdtemp(prefix="synth-bench-"))
@@ -450,6 +507,9 @@ def main() -> None:
             for size in (224, 128):
                 ray_order(scene, grid, args.frames // 2, size)
             obstacle_distances((3, 4, 5))
+            return
+        if args.grids_only:
+            grids_and_plans(range(3, 11))
             return
         if args.pipeline_only:
             from metricnet_data.sim.navgrid import build_navgrids

@@ -49,6 +49,20 @@ def test_sparse_buckets_and_queries_at_the_box_edge_equal_a_kd_tree_query():
     assert np.array_equal(got, cKDTree(pts).query(q)[0])
 
 
+def test_queries_in_path_order_repeated_and_on_the_points_equal_a_kd_tree_query():
+    # each query starts from a bound given by the one before it (its distance plus the step): steps of a few
+    # millimetres, repeats, queries on obstacle points (distance 0) and jumps across the grid
+    rng = np.random.default_rng(5)
+    pts = _points(rng)
+    origin, cell = np.array([0.01, -0.02]), 0.05
+    walk = np.cumsum(np.concatenate([[[3.0, 3.0]], rng.normal(0, 0.004, (3000, 2))]), axis=0)
+    on = pts[rng.integers(len(pts), size=300)]
+    q = np.concatenate([walk, walk[::-1], np.repeat(walk[:50], 3, axis=0), on, np.repeat(on[:20], 2, axis=0),
+                        rng.permutation(np.concatenate([walk[:500], on]))])
+    got = clearance_kernel.Buckets(pts, origin, cell).distances(q)
+    assert np.array_equal(got, cKDTree(pts).query(q)[0])
+
+
 # ---------------------------------------------------------------------------------------------- hostile point sets
 # The compiled search has no bounds checks: every crafted point set either gives a k-d tree's numbers or a
 # ValueError when the buckets are made, never a crash or a read outside its arrays.

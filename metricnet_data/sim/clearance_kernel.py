@@ -6,7 +6,9 @@ candidate cell of the grid. ``Buckets`` sorts the points by the grid cell they f
 cells that holds every point); ``distances`` searches square rings of cells around each query, nearest ring first,
 each side of a ring jumps from one non-empty bucket to the next (``next_j``, ``next_i``), a bucket whose nearest
 possible point is farther than the best found is skipped, and the search stops once a ring's cells cannot hold a
-point nearer than that. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
+point nearer than that. The best starts at a bound from the query before (its distance plus the step between the
+two, a little enlarged against rounding): queries come in grid or path order, so most buckets beyond the bound
+are skipped without reading their points, and the nearest point, below the bound, is found as before. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
 root of the smallest sum), so the results are the same numbers, bit for bit, as a k-d tree query of the same points.
 
 Queries more than a cell outside the box of buckets, and every query where numba is unavailable (``available()``
@@ -65,6 +67,7 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
     smallest j' >= j with bucket (i, j') non-empty (ny: none), next_i[j * (nx + 1) + i] the same along i.
     Queries are finite (``Buckets.distances`` checks); a non-finite one would get NaN."""
     half = 0.500001 * cell
+    prev_x = prev_y = prev_d = np.nan
     for k in range(qx.shape[0]):
         x = qx[k]
         y = qy[k]
@@ -80,6 +83,12 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
             r = first[ci * ny + cj]
         far = max(max(ci, nx - 1 - ci), max(cj, ny - 1 - cj))
         best = np.inf
+        if math.isfinite(prev_d):
+            # the previous query's nearest point is at most its distance plus the step away (queries come in
+            # grid or path order, a cell apart): a bound a little above that skips the buckets beyond it from the
+            # start and leaves the nearest point, and so the result, as it is
+            bound = (prev_d + math.sqrt((x - prev_x) * (x - prev_x) + (y - prev_y) * (y - prev_y))) * 1.000001
+            best = bound * bound * 1.000001
         while r <= far:
             # the query and every point lie within half a cell of their buckets' centres, so the points of ring r
             # are at least r - 1 cells away along x or y (less a rounding margin)
@@ -105,6 +114,7 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
                         i = next_i[j * (nx + 1) + i + 1]
             r += 1
         out[k] = math.sqrt(best)
+        prev_x, prev_y, prev_d = x, y, out[k]
 
 
 def _next_nonempty(nonempty: np.ndarray) -> np.ndarray:

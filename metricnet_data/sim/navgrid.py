@@ -407,8 +407,8 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
     xs = origin[0] + ix.ravel() * res
     ys = origin[1] + iy.ravel() * res
     zs, faces = _multi_hits(r, xs, ys, hi[2] + 0.5)
-    normals = scene.face_normals()
-    nz = np.where(faces >= 0, normals[np.maximum(faces, 0), 2], 0.0)
+    normal_z = np.ascontiguousarray(scene.face_normals()[:, 2])  # gathered from one column, not (F, 3) rows
+    nz = np.where(faces >= 0, normal_z[np.maximum(faces, 0)], 0.0)
     is_floor = (faces >= 0) & (nz > c["floor_normal_z"])
 
     # floor levels: heights (0.1 m bins) covering enough area, merged within the window
