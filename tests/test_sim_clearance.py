@@ -136,3 +136,25 @@ def test_an_empty_point_set_and_empty_queries():
     assert np.array_equal(b.distances(q), _kd([[1e9, 1e9]], q))
     assert b.distances(np.zeros((0, 2))).shape == (0,)
     assert clearance_kernel.Buckets(np.ones((4, 2)), np.zeros(2), 0.05).distances(np.zeros((0, 2))).shape == (0,)
+
+
+def test_compiled_section_samples_and_bucket_order_equal_numpys():
+    """The compiled loops that sample cross-sections and sort points into buckets give numpy's arrays: the same
+    samples (zero-length and centimetre-long segments too), a stable sort's order and the bucket offsets."""
+    from metricnet_data.sim.navgrid import _sample_segments
+
+    rng = np.random.default_rng(2)
+    seg = rng.uniform(-3, 7, (500, 2, 2))
+    seg[:20, 1] = seg[:20, 0]  # zero length
+    seg[20:40, 1] = seg[20:40, 0] + 0.004
+    assert np.array_equal(_sample_segments(seg, 0.01), _sample_segments(seg, 0.01, compiled=False))
+    assert _sample_segments(seg[:0], 0.01).shape == (0, 2)
+    pts = np.concatenate([_points(rng), np.repeat(_points(rng)[:30], 3, axis=0)])
+    origin, cell = np.array([-0.3, -0.2]), 0.05
+    b = clearance_kernel.Buckets(pts, origin, cell)
+    ij = np.floor((pts - origin) / cell + 0.5).astype(np.int64)
+    lo = ij.min(axis=0)
+    key = (ij[:, 0] - lo[0]) * b.ny + (ij[:, 1] - lo[1])
+    order = np.argsort(key, kind="stable")
+    assert np.array_equal(b.px, pts[order, 0]) and np.array_equal(b.py, pts[order, 1])
+    assert np.array_equal(b.start, np.concatenate([[0], np.cumsum(np.bincount(key, minlength=b.nx * b.ny))]))

@@ -117,6 +117,59 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
         prev_x, prev_y, prev_d = x, y, out[k]
 
 
+@compiled
+def _cells_of(x, y, ox, oy, cell, f0, f1):
+    """f0, f1 = floor((x - ox) / cell + 0.5), floor((y - oy) / cell + 0.5): each point's cell, as floats."""
+    for m in range(x.shape[0]):
+        f0[m] = np.floor((x[m] - ox) / cell + 0.5)
+        f1[m] = np.floor((y[m] - oy) / cell + 0.5)
+
+
+@compiled
+def _sort_into_buckets(f0, f1, lo0, lo1, ny, x, y, start, px, py):
+    """A stable counting sort of the points (x, y) by bucket (f0 - lo0) * ny + (f1 - lo1): ``start`` (n + 1,) the
+    CSR offsets, px, py the points in bucket order (within a bucket, in their input order): what
+    ``argsort(key, kind="stable")`` gives."""
+    n = start.shape[0] - 1
+    for m in range(x.shape[0]):
+        start[(np.int64(f0[m]) - lo0) * ny + (np.int64(f1[m]) - lo1) + 1] += 1
+    for b in range(n):
+        start[b + 1] += start[b]
+    fill = start[:n].copy()
+    for m in range(x.shape[0]):
+        b = (np.int64(f0[m]) - lo0) * ny + (np.int64(f1[m]) - lo1)
+        px[fill[b]] = x[m]
+        py[fill[b]] = y[m]
+        fill[b] += 1
+
+
+@compiled
+def _sample_segments(seg, k, out):
+    """Points along each segment ``seg[i]`` (S, 2, 2) at fractions 0, 1/k[i], ..., 1 of its length into ``out``,
+    in order, computed as ``navgrid._sample_segments`` computes them in numpy (a + t * (b - a), t = j / k)."""
+    m = 0
+    for i in range(seg.shape[0]):
+        ki = k[i]
+        ax = seg[i, 0, 0]
+        ay = seg[i, 0, 1]
+        dx = seg[i, 1, 0] - ax
+        dy = seg[i, 1, 1] - ay
+        for j in range(ki + 1):
+            t = j / ki
+            out[m, 0] = ax + t * dx
+            out[m, 1] = ay + t * dy
+            m += 1
+
+
+def sample_segments(seg: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """(sum(k + 1), 2) points: k[i] + 1 evenly spaced along segment i, both ends included (k >= 1)."""
+    seg = np.ascontiguousarray(seg, dtype=np.float64)
+    k = np.ascontiguousarray(k, dtype=np.int64)
+    out = np.empty((int((k + 1).sum()), 2), np.float64)
+    _sample_segments(seg, k, out)
+    return out
+
+
 def _next_nonempty(nonempty: np.ndarray) -> np.ndarray:
     """(n, m + 1) int64: for each row, the smallest column >= c holding True (m where none), flattened."""
     n, m = nonempty.shape
@@ -150,28 +203,27 @@ class Buckets:
         self.empty = len(pts) == 0
         if self.empty:
             pts = np.array([[1e9, 1e9]])
-        f = np.floor((pts - origin) / self.cell + 0.5)
-        # column by column: a reduction over axis 0 of an (N, 2) array walks it with a stride, 40 times slower
-        lo_f = np.array([f[:, 0].min(), f[:, 1].min()])
-        hi_f = np.array([f[:, 0].max(), f[:, 1].max()])
-        reach = max(float(np.abs(pts).max()), float(np.abs(origin).max())) / self.cell
+        # each point's cell, floor((p - origin) / cell + 0.5), column by column (compiled: one pass, no temporaries)
+        x, y = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+        f0, f1 = np.empty(len(pts)), np.empty(len(pts))
+        _cells_of(x, y, float(origin[0]), float(origin[1]), self.cell, f0, f1)
+        lo_f = np.array([f0.min(), f1.min()])
+        hi_f = np.array([f0.max(), f1.max()])
+        reach = max(float(np.abs(x).max()), float(np.abs(y).max()), float(np.abs(origin).max())) / self.cell
         span = hi_f - lo_f + 1
-        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or not np.isfinite(f).all()
+        finite = bool(np.isfinite(lo_f).all() and np.isfinite(hi_f).all())  # min and max carry any inf or NaN
+        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or not finite
                               or not float(span[0]) * float(span[1]) <= MAX_BUCKETS)  # NaN spans: the tree
         if self.tree_only:
             self._tree_only(pts)
             return
-        ij = f.astype(np.int64)
         lo = lo_f.astype(np.int64)
         self.nx, self.ny = (hi_f.astype(np.int64) - lo + 1).tolist()
         self.ox = float(origin[0] + lo[0] * self.cell)
         self.oy = float(origin[1] + lo[1] * self.cell)
-        key = (ij[:, 0] - lo[0]) * self.ny + (ij[:, 1] - lo[1])
-        order = np.argsort(key, kind="stable")
-        self.px = np.ascontiguousarray(pts[order, 0])
-        self.py = np.ascontiguousarray(pts[order, 1])
+        self.px, self.py = np.empty(len(pts)), np.empty(len(pts))
         self.start = np.zeros(self.nx * self.ny + 1, np.int64)
-        np.cumsum(np.bincount(key, minlength=self.nx * self.ny), out=self.start[1:])
+        _sort_into_buckets(f0, f1, int(lo[0]), int(lo[1]), self.ny, x, y, self.start, self.px, self.py)
         empty = (np.diff(self.start) == 0).reshape(self.nx, self.ny)
         self.next_j = _next_nonempty(~empty)
         self.next_i = _next_nonempty(np.ascontiguousarray(~empty.T))
@@ -228,4 +280,4 @@ def available() -> bool:
     return _OK[0]
 
 
-__all__ = ["Buckets", "available"]
+__all__ = ["Buckets", "available", "sample_segments"]

@@ -126,11 +126,20 @@ def mesh_sections(scene: Scene, height: float, tri: np.ndarray | None = None) ->
     return pts[ok][masks[ok]].reshape(-1, 2, 2)
 
 
-def _sample_segments(seg: np.ndarray, step: float) -> np.ndarray:
+def _sample_segments(seg: np.ndarray, step: float, compiled: bool = True) -> np.ndarray:
+    """Points at most ``step`` apart along each segment (S, 2, 2), both ends included: the compiled loop of
+    ``clearance_kernel`` where it loads (``compiled``), else numpy (the same numbers)."""
     if len(seg) == 0:
         return np.zeros((0, 2))
     ln = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
     k = np.maximum(1, np.ceil(ln / step).astype(int))
+    if compiled:
+        try:
+            from . import clearance_kernel
+        except ImportError:  # no numba
+            clearance_kernel = None
+        if clearance_kernel is not None and clearance_kernel.available():
+            return clearance_kernel.sample_segments(seg, k)
     rep = np.repeat(np.arange(len(seg)), k + 1)
     starts = np.cumsum(k + 1) - (k + 1)
     t = (np.arange(rep.size) - np.repeat(starts, k + 1)) / np.repeat(k, k + 1)
