@@ -416,9 +416,10 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
     xs = origin[0] + ix.ravel() * res
     ys = origin[1] + iy.ravel() * res
     zs, faces = _multi_hits(r, xs, ys, hi[2] + 0.5)
-    normal_z = np.ascontiguousarray(scene.face_normals()[:, 2])  # gathered from one column, not (F, 3) rows
-    nz = np.where(faces >= 0, normal_z[np.maximum(faces, 0)], 0.0)
-    is_floor = (faces >= 0) & (nz > c["floor_normal_z"])
+    # up-facing hits, the normals gathered from one column (not (F, 3) rows); a miss (-1) reads the last face's
+    # and is masked
+    normal_z = np.ascontiguousarray(scene.face_normals()[:, 2])
+    is_floor = (faces >= 0) & (normal_z[faces] > c["floor_normal_z"])
 
     # floor levels: heights (0.1 m bins) covering enough area, merged within the window
     fz = zs[is_floor]
