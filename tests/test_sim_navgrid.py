@@ -201,8 +201,9 @@ def test_degenerate_triangles_give_a_kd_trees_clearance():
 
 def test_the_grids_geodesic_search_gives_a_new_searchs_numbers_between_paths_of_every_kind():
     """A grid keeps one search for its geodesic fields; interleaved with paths of both cost kinds (searches that
-    stop at their goal), every field and path equals a new search's, and mesh sections cut with the triangles
-    gathered once equal those cut from the scene."""
+    stop at their goal), every field and path equals a new search's; the component cells it keeps for start
+    draws equal a fresh lookup's, and mesh sections cut with the triangles gathered once equal those cut from the
+    scene."""
     from skimage.graph import MCP_Geometric
 
     scene = generate_scene(4)
@@ -220,6 +221,11 @@ def test_the_grids_geodesic_search_gives_a_new_searchs_numbers_between_paths_of_
         fresh.find_costs([tuple(s)], [tuple(t)])
         want = g.to_world(np.array(fresh.traceback(tuple(t))))
         assert np.array_equal(g.shortest_path(g.to_world(s), g.to_world(t), kind), want), k
+    ids, share, cells_of = g._component_cells()
+    assert g._component_cells()[2] is cells_of and len(ids) == len(cells_of)
+    for i in ids:  # the cells a start is drawn from, in the order a fresh np.argwhere gives them
+        assert np.array_equal(cells_of[int(i)], np.argwhere(g.components == i))
+    assert np.isclose(share.sum(), 1.0)
     tri = scene.vertices[scene.faces]
     for h in (0.2, 0.55, 1.0):
         assert np.array_equal(mesh_sections(scene, h, tri), mesh_sections(scene, h))

@@ -116,8 +116,9 @@ def _expert_mcp(grid, cfg: ExpertConfig, cost: np.ndarray):
     return m
 
 
-PLAN_MEMO = 4096
-"""Plans a grid remembers (``_expert_plan``); beyond that many it forgets them all and starts again."""
+PLAN_MEMO = 2048
+"""Plans a grid remembers (``_expert_plan``; a plan is a few dozen cells, about 1 kB); beyond that many it forgets
+them all and starts again."""
 
 
 def _expert_plan(grid, cfg: ExpertConfig, cost: np.ndarray, s: np.ndarray, g: np.ndarray) -> np.ndarray | None:

@@ -8,7 +8,8 @@ each side of a ring jumps from one non-empty bucket to the next (``next_j``, ``n
 possible point is farther than the best found is skipped, and the search stops once a ring's cells cannot hold a
 point nearer than that. The best starts at a bound from the query before (its distance plus the step between the
 two, a little enlarged against rounding): queries come in grid or path order, so most buckets beyond the bound
-are skipped without reading their points, and the nearest point, below the bound, is found as before. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
+are skipped without reading their points, while the nearest point, which lies below the bound, is found: the
+distance is exact. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
 root of the smallest sum), so the results are the same numbers, bit for bit, as a k-d tree query of the same points.
 
 Queries more than a cell outside the box of buckets, and every query where numba is unavailable (``available()``

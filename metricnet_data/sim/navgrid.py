@@ -160,7 +160,7 @@ class NavGrid:
     cfg: dict = field(default_factory=dict)
     _tree: object = None
     _buckets: object = None
-    _searches: dict = field(default_factory=dict, repr=False, compare=False)
+    _memo: dict = field(default_factory=dict, repr=False, compare=False)  # searches and draws made once per grid
 
     # ------------------------------------------------------------------ queries
     @property
@@ -265,11 +265,11 @@ class NavGrid:
         paths get a new search each)."""
         from skimage.graph import MCP_Geometric
 
-        hit = self._searches.get("geodesic")
+        hit = self._memo.get("geodesic")
         if hit is not None and hit[0] is self.free:
             return hit[1]
         m = MCP_Geometric(np.where(self.free, 1.0, np.inf), fully_connected=True)
-        self._searches["geodesic"] = (self.free, m)
+        self._memo["geodesic"] = (self.free, m)
         return m
 
     def geodesic_from(self, start_ij) -> np.ndarray:
@@ -303,18 +303,31 @@ class NavGrid:
         ok = self.clearance(sm[:, 0], sm[:, 1]) >= need
         return np.where(ok[:, None], sm, path)
 
+    def _component_cells(self):
+        """(ids, shares, {id: cells (K, 2) in row-major order}) of the navigable components, made once per
+        components array: every start/goal draw on the grid picks from them."""
+        hit = self._memo.get("components")
+        if hit is not None and hit[0] is self.components:
+            return hit[1]
+        ids, counts = np.unique(self.components[self.components > 0], return_counts=True)
+        cells = np.argwhere(self.components > 0)
+        order = np.argsort(self.components[cells[:, 0], cells[:, 1]], kind="stable")  # row-major within each id
+        split = np.split(cells[order], np.cumsum(counts)[:-1]) if len(ids) else []
+        out = (ids, counts / counts.sum() if len(ids) else counts, {int(i): c for i, c in zip(ids, split)})
+        self._memo["components"] = (self.components, out)
+        return out
+
     def sample_pair(self, rng: np.random.Generator, min_geodesic: float | None = None, tries: int = 30):
         """A (start_xy, goal_xy, geodesic_m) pair in one component, at least ``min_geodesic`` apart."""
         c = self.cfg
         lo = c["min_geodesic_m"] if min_geodesic is None else float(min_geodesic)
         hi = max(lo, c["max_geodesic_m"])
-        ids, counts = np.unique(self.components[self.components > 0], return_counts=True)
+        ids, prob, cells_of = self._component_cells()
         if len(ids) == 0:
             raise PathError("no navigable cells on this floor")
-        prob = counts / counts.sum()
         for _ in range(tries):
             comp = ids[rng.choice(len(ids), p=prob)]
-            cells = np.argwhere(self.components == comp)
+            cells = cells_of[int(comp)]
             s = cells[rng.integers(len(cells))]
             geo = self.geodesic_from(s)
             cand = np.argwhere((geo >= lo) & (geo <= hi) & np.isfinite(geo))
