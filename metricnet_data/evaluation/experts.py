@@ -104,7 +104,11 @@ def _expert_cost(grid, cfg: ExpertConfig) -> np.ndarray:
 
 def _expert_mcp(grid, cfg: ExpertConfig, cost: np.ndarray):
     """The minimum-cost-path search over the expert's cost, built once per grid and settings: building it walks
-    the whole grid, and ``find_costs`` resets its state on every call, so one object serves every plan."""
+    the whole grid, and ``find_costs`` resets its state on every call, so one object serves every plan. A search
+    stopped at its goal leaves entries in skimage's queue (its reset keeps their count); they hold infinite
+    costs ahead of every new entry, so a later search that reaches its goal pops the cells a new object would, in
+    the same order, and one that runs out of reachable cells finds no plan either way: every plan is the one a new
+    object gives, whatever the plans before it (and whichever of them ``_expert_plan`` remembered)."""
     from skimage.graph import MCP_Geometric
 
     key = (cfg.robot_radius, cfg.prefer_m, cfg.weight)
