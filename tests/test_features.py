@@ -118,6 +118,16 @@ def test_the_runtime_matches_torch_eager_within_one_float16_ulp(monkeypatch, lay
     for r, v, b in zip(ref, live, batched):
         assert _ulps(v, r) <= 1.0
         assert _ulps(b, v) <= 1.0
+    # many frames: runtime calls of at most batch_frames() each (the runtime's memory follows the call), the same
+    # bits as one frame at a time
+    calls = []
+    run = enc.runtime.run
+    monkeypatch.setattr(enc.runtime, "run", lambda x: calls.append(len(x)) or run(x))
+    many = frames * 15
+    chunked = enc.encode_rgbs(many)
+    assert sum(calls) == len(many) and max(calls) <= enc.batch_frames() < len(many)
+    assert torch.equal(chunked, torch.cat([batched] * 15))
+    assert torch.equal(enc.encode_rgbs([]), torch.zeros((0, enc.spec.channels, *enc.spec.grid()), dtype=torch.float16))
     monkeypatch.setenv("METRICNET_ENCODER_RUNTIME", "torch")
     fallback = FrameEncoder("lite0", SIZE, layer=layer)
     assert isinstance(fallback.runtime, TorchRuntime)

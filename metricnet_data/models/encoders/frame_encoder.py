@@ -187,11 +187,16 @@ class FrameEncoder:
         return torch.from_numpy(self._encode([self._prepare(rgb)])[0])
 
     def encode_rgbs(self, frames: list[np.ndarray]) -> torch.Tensor:
-        """RGB uint8 frames -> float16 (n, C, h, w), in one runtime call (equal to ``encode_rgb`` of each within
-        the runtime's tolerance; bit for bit with ONNX Runtime, whose output does not depend on the batch)."""
-        if not len(frames):
-            return torch.zeros((0, self.spec.channels, *self.spec.grid()), dtype=torch.float16)
-        return torch.from_numpy(self._encode([self._prepare(f) for f in frames]))
+        """RGB uint8 frames -> float16 (n, C, h, w), in runtime calls of at most ``batch_frames()`` frames (equal
+        to ``encode_rgb`` of each within the runtime's tolerance; bit for bit with ONNX Runtime, whose output does
+        not depend on the batch). A closed-loop step can bring hundreds of new frames: in one call, ONNX Runtime's
+        arena would grow to hold all of their activations (2.3 GB for 768 frames to stride 16 at 128x96, against
+        0.5 GB in calls of 32) and keep that size, and the bigger call is slower too."""
+        out = np.empty((len(frames), self.spec.channels, *self.spec.grid()), dtype=np.float16)
+        n = self.batch_frames()
+        for i in range(0, len(frames), n):
+            out[i:i + n] = self._encode([self._prepare(f) for f in frames[i:i + n]])
+        return torch.from_numpy(out)
 
     def decode(self, data: bytes) -> np.ndarray:
         """JPEG bytes -> RGB uint8 HxWx3, as the cache's spec says (EXIF orientation ignored); ValueError if it
