@@ -41,6 +41,11 @@ SMALL = {
     # takes 0.8 ms a row, at 128 rows 0.4). A profile's constant, never the worker count, so the results do
     # not depend on --workers
     "batch_runs": 8,
+    # each evaluation runs as this many slices of the benchmark episodes (`eval sim --num-shards`), one process of
+    # one worker each, queued with the reports at most --workers at a time: a slice that ends early frees its core
+    # for the next evaluation's, where two workers of one evaluation would wait for its slower group. A profile's
+    # constant, so the lockstep groups (one a slice) and the results do not depend on --workers
+    "eval_slices": 2,
     # the closed loop keeps improving with training long after the held-out action loss stops falling (about 8
     # epochs): on 8 unseen episodes x 2 seeds, NoMaD's mean goal fraction 0.15 at 8 epochs, 0.18 at 16, 0.24 at 32
     # (docs/experiments.md)
@@ -64,7 +69,7 @@ FULL = dict(PROFILE, bench_max_geodesic_m=20.0, nomad_epochs=10, nomad_warmup_ep
 # A minute-long run of the same stages (tests/test_demo.py, `metricnet-data demo --quick`).
 QUICK = dict(SMALL, image_size="64x48", scalenet_trajectories=4, policy_trajectories=4, per_scene=2,
              bench_trajectories=2, bench_per_scene=1, seeds=1, guided_seeds=1, max_steps=15, metricnav_samples=4,
-             nomad_epochs=1, scalenet_epochs=1)
+             nomad_epochs=1, scalenet_epochs=1, eval_slices=1)
 PROFILES = {"default": PROFILE, "small": SMALL, "full": FULL, "quick": QUICK}
 
 # What a demo run shows and what it does not (the README's "Limitations" says the same).
@@ -87,6 +92,8 @@ class Stage:
     # consecutive stages of one group run at the same time, each on one thread (the three trainings: one core
     # each beats three processes fighting over every core, and the demo's wall time is the longest of them)
     group: str | None = None
+    # at most this many stages of the group at once, started in plan order as others end (None: all at once)
+    slots: int | None = None
 
 
 def _cli(*args) -> list[str]:
@@ -99,8 +106,21 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     d, r, e, rep = out / "data", out / "runs", out / "eval", out / "reports"
     synth = ["synth", "--scenes", "procedural", "--image-size", p["image_size"], "--workers", workers]
     steps = ["--max-steps", p["max_steps"]] if p["max_steps"] else []
-    ev = ["--seeds", p["seeds"], *steps, "--workers", workers, "--batch-runs", p["batch_runs"]]
-    ev_guided = ["--seeds", p["guided_seeds"], *steps, "--workers", workers, "--batch-runs", p["batch_runs"]]
+    ev = ["--seeds", p["seeds"], *steps, "--batch-runs", p["batch_runs"]]
+    ev_guided = ["--seeds", p["guided_seeds"], *steps, "--batch-runs", p["batch_runs"]]
+    slices = int(p["eval_slices"])
+    slots = max(1, int(workers))
+
+    def sliced(name: str, args: list, folder: str) -> list[Stage]:
+        """An evaluation as ``slices`` slices of the episodes, each one process of one worker in the queue."""
+        if slices == 1:
+            return [Stage(name, args + ["--workers", 1, "--out", e / folder], e / folder / "results.csv",
+                          group="queue", slots=slots)]
+        return [Stage(f"{name}, slice {i + 1} of {slices}",
+                      args + ["--workers", 1, "--num-shards", slices, "--shard-index", i, "--out", e / f"{folder}-{i}"],
+                      e / f"{folder}-{i}" / "results.csv", group="queue", slots=slots) for i in range(slices)]
+
+    parts = [f"{f}-{i}" if slices > 1 else f for f in ("oracle", "policies", "guided") for i in range(slices)]
     sc = f"scalenet:{r / 'scalenet'}"
     train = lambda kind, epochs: ["train", kind, "--config", f"{kind}-cpu", "--set", f"train.epochs={epochs}"]  # noqa: E731
     # the policies' warm-up in epochs: with 4x the data a quarter epoch is the same number of steps as SMALL's one
@@ -133,26 +153,27 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
         Stage("train FlowNav (CPU recipe, Lite0 features)",
               train("flownav", p["nomad_epochs"]) + warmup + ["--data", d / "sim-policy", "--out", r / "flownav"],
               r / "flownav" / "DONE", group="train"),
-        Stage("eval: oracle policy with oracle / constant / MetricNet scale (the harness, and the scale alone)",
-              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
-               "--scale", "constant", "--scale", sc, "--control", "position", "--control", "velocity", *ev,
-               "--out", e / "oracle"], e / "oracle" / "results.csv"),
-        Stage("eval: NoMaD and FlowNav, constant vs MetricNet scale, velocity vs position control",
-              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--policy", r / "flownav",
-               "--scale", "constant", "--scale", sc, "--control", "velocity", "--control", "position",
-               *ev, "--out", e / "policies"], e / "policies" / "results.csv"),
-        Stage("eval: NaviDiffusor and MetricNav (NoMaD + guidance; simulator depth, no depth weights here)",
-              ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", sc,
-               "--guidance", "navidiffusor", "--guidance", "metricnav", "--control", "velocity", "--control", "position",
-               "--depth-source", "sim", "--samples", p["metricnav_samples"], *ev_guided, "--out", e / "guided"],
-              e / "guided" / "results.csv"),
+        # the queue: the costliest evaluation first, so the cheap ones and the reports fill the cores at the end
+        *sliced("eval: NaviDiffusor and MetricNav (NoMaD + guidance; simulator depth, no depth weights here)",
+                ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--scale", sc,
+                 "--guidance", "navidiffusor", "--guidance", "metricnav", "--control", "velocity", "--control",
+                 "position", "--depth-source", "sim", "--samples", p["metricnav_samples"], *ev_guided], "guided"),
+        *sliced("eval: NoMaD and FlowNav, constant vs MetricNet scale, velocity vs position control",
+                ["eval", "sim", "--episodes", d / "sim-bench", "--policy", r / "nomad", "--policy", r / "flownav",
+                 "--scale", "constant", "--scale", sc, "--control", "velocity", "--control", "position", *ev],
+                "policies"),
+        *sliced("eval: oracle policy with oracle / constant / MetricNet scale (the harness, and the scale alone)",
+                ["eval", "sim", "--episodes", d / "sim-bench", "--policy", "oracle", "--scale", "oracle",
+                 "--scale", "constant", "--scale", sc, "--control", "position", "--control", "velocity", *ev],
+                "oracle"),
+        *[Stage(name, args, None, group="queue", slots=slots) for name, args in [
+            ("report: MetricNet dataset", ["report", d / "sim-scalenet", "--out", rep / "dataset-scalenet"]),
+            ("report: benchmark episodes", ["report", d / "sim-bench", "--out", rep / "dataset-bench"]),
+            ("report: MetricNet run", ["report", r / "scalenet", "--out", rep / "run-scalenet"]),
+            ("report: NoMaD run", ["report", r / "nomad", "--out", rep / "run-nomad"]),
+            ("report: FlowNav run", ["report", r / "flownav", "--out", rep / "run-flownav"])]],
         Stage("combine the evaluations into the paper's table",
-              ["eval", "combine", e / "oracle", e / "policies", e / "guided", "--out", e / "all"], None),
-        Stage("report: MetricNet dataset", ["report", d / "sim-scalenet", "--out", rep / "dataset-scalenet"], None),
-        Stage("report: benchmark episodes", ["report", d / "sim-bench", "--out", rep / "dataset-bench"], None),
-        Stage("report: MetricNet run", ["report", r / "scalenet", "--out", rep / "run-scalenet"], None),
-        Stage("report: NoMaD run", ["report", r / "nomad", "--out", rep / "run-nomad"], None),
-        Stage("report: FlowNav run", ["report", r / "flownav", "--out", rep / "run-flownav"], None),
+              ["eval", "combine", *[e / f for f in parts], "--out", e / "all"], None),
     ]
 
 
@@ -219,35 +240,49 @@ def _finish(st: Stage, rc: int) -> int:
 
 
 def _run_stages(run: list[Stage], env: dict) -> int:
-    """Run one stage, or a group at once (one thread each, their output to a log beside the run); the first
-    failure's exit status, else 0."""
-    if len(run) == 1:
+    """Run one stage, or a group (one thread each, their output to a log beside the run; at most the group's
+    ``slots`` at once, started in order as others end); the first failure's exit status, else 0. After a failure
+    no further stage of the group starts: a rerun resumes from what finished."""
+    if len(run) == 1 and run[0].group is None:
         st = run[0]
         t0 = time.perf_counter()
         rc = subprocess.run(_cli(*st.args), env=env).returncode
         st.seconds = time.perf_counter() - t0
         return _finish(st, rc)
     one = {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "METRICNET_PROGRESS": "0"}
-    procs = []
-    for st in run:
+    slots = run[0].slots or len(run)
+    pending, live, first = list(run), [], 0
+
+    def start(st: Stage):
         out = Path(st.args[st.args.index("--out") + 1]) if "--out" in st.args else None
         log_path = (out.parent / f"{out.name}.log") if out is not None else None
         if log_path is not None:
             log_path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(log_path, "w") if log_path is not None else None
-        console.print(f"started in parallel: {st.name}" + (f" (log: {log_path})" if log_path else ""), highlight=False)
-        procs.append((st, subprocess.Popen(_cli(*st.args), env=one, stdout=fh, stderr=subprocess.STDOUT), fh,
-                      time.perf_counter(), log_path))
-    first = 0
-    for st, proc, fh, t0, log_path in procs:
-        rc = proc.wait()
-        st.seconds = time.perf_counter() - t0
-        if fh is not None:
-            fh.close()
-        if rc not in (0, 3) and log_path is not None:
-            tail = log_path.read_text(errors="replace").splitlines()[-15:]
-            console.print("\n".join(tail), highlight=False, markup=False)
-        first = first or _finish(st, rc)
+        console.print(f"started: {st.name}" + (f" (log: {log_path})" if log_path else ""), highlight=False)
+        live.append((st, subprocess.Popen(_cli(*st.args), env=one, stdout=fh, stderr=subprocess.STDOUT), fh,
+                     time.perf_counter(), log_path))
+
+    while live or (pending and not first):
+        while pending and not first and len(live) < slots:
+            start(pending.pop(0))
+        ended = [x for x in live if x[1].poll() is not None]
+        if not ended:
+            time.sleep(0.05)
+            continue
+        for item in ended:
+            live.remove(item)
+            st, proc, fh, t0, log_path = item
+            rc = proc.returncode
+            st.seconds = time.perf_counter() - t0
+            if fh is not None:
+                fh.close()
+            if rc not in (0, 3) and log_path is not None:
+                tail = log_path.read_text(errors="replace").splitlines()[-15:]
+                console.print("\n".join(tail), highlight=False, markup=False)
+            first = first or _finish(st, rc)
+            if not first:
+                console.print(f"finished in {st.seconds:.0f} s: {st.name}", highlight=False)
     return first
 
 
