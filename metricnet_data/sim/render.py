@@ -37,6 +37,7 @@ BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
 _TILE = 4  # pixels a side of the block of rays cast as one 16-ray packet
 _AA_THRESHOLD = 48  # difference of R+G+B (0..765) between neighbours that marks a visible edge
+_NO_PA = np.zeros(1, np.float32)
 
 
 def tile_order(valid: np.ndarray, tile: int = _TILE) -> np.ndarray:
@@ -60,6 +61,56 @@ def shade_faces(scene: Scene, ambient: float = 0.38) -> np.ndarray:
     k = ambient + (1.0 - ambient) * (0.62 * np.abs(n @ l1) + 0.38 * np.abs(n @ l2))
     lit = np.clip(scene.face_colors.astype(np.float64) * k[:, None], 0, 255)
     return np.concatenate([np.rint(lit).astype(np.uint8), np.array([BACKGROUND], np.uint8)])
+
+
+_GEOMETRY = ("fx", "fy", "cx", "cy", "xi", "alpha", "pitch", "max_fov_deg")
+
+
+def _geometry_key(camera: Camera) -> tuple:
+    """What a camera's rays depend on (not its height or notes), exactly (floats by their hex form: -0.0 and 0.0
+    differ)."""
+    return (camera.model, camera.width, camera.height) + tuple(float(getattr(camera, k)).hex() for k in _GEOMETRY)
+
+
+class _CameraRays:
+    """A camera's rays, computed once: robot-frame directions of the valid pixels in tile order and their flat
+    pixel indices; on demand the per-pixel angles (mip selection), tiled for k frames, and the S sub-pixel rays
+    of anti-aliasing with their valid mask."""
+
+    def __init__(self, camera: Camera):
+        self.camera = camera
+        d, valid = camera.rays()
+        self.idx = tile_order(valid)
+        self.dirs = (d.reshape(-1, 3)[self.idx] @ camera.robot_from_camera().T).astype(np.float32)
+        P, idx = len(self.idx), self.idx
+        self.identity = P == camera.width * camera.height and (P == 0 or (bool(idx[-1] == P - 1)
+                                                                         and bool((np.diff(idx) == 1).all())))
+        self._pa = None
+        self._pat = None
+        self._sub = None
+
+    def pixel_angles(self) -> np.ndarray:
+        """(H*W,) float32 angular size of every pixel (radians)."""
+        if self._pa is None:
+            u, v = self.camera.pixel_grid()
+            self._pa = pixel_angles(self.camera, u, v).reshape(-1)
+        return self._pa
+
+    def tiled_pixel_angles(self, k: int) -> np.ndarray:
+        """(k * P,) float32 pixel angles of the valid pixels of k frames."""
+        if self._pat is None or len(self._pat) < k * len(self.idx):
+            self._pat = np.tile(self.pixel_angles()[self.idx], max(k, 1))
+        return self._pat[:k * len(self.idx)]
+
+    def sub_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H*W, S, 3) float32 robot-frame directions of S sub-pixel rays per pixel, and their (H*W, S) valid
+        mask."""
+        if self._sub is None:
+            u, v = self.camera.pixel_grid()
+            offs = np.array([[-0.3, -0.3], [0.3, 0.3]])
+            d, ok = self.camera.rays_at(u.reshape(-1, 1) + offs[None, :, 0], v.reshape(-1, 1) + offs[None, :, 1])
+            self._sub = ((d @ self.camera.robot_from_camera().T).astype(np.float32), ok)
+        return self._sub
 
 
 class Renderer:
@@ -109,7 +160,8 @@ class Renderer:
             if self._kernel is None and texture_kernel == "numba":
                 raise RuntimeError("texture_kernel='numba' but the compiled kernel is unavailable (is numba "
                                    "installed?)")
-        self._ray_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._ray_cache: dict[tuple, _CameraRays] = {}
+        self._aa = _aa_kernels() if self.antialias else None
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def close(self):
@@ -135,33 +187,14 @@ class Renderer:
             pass
 
     # ------------------------------------------------------------------ rays
-    def _camera_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """(P, 3) float32 robot-frame directions of the valid pixels and their flat pixel indices, in tile order
-        (``tile_order``: each run of 16 rays, one packet, covers a 4 x 4 block of pixels)."""
-        import json
-
-        key = json.dumps(camera.to_dict(), sort_keys=True)
+    def _rays(self, camera: Camera) -> "_CameraRays":
+        """The cached ray geometry of ``camera`` (directions, pixel order, pixel angles, sub-pixel rays)."""
+        key = _geometry_key(camera)
         hit = self._ray_cache.get(key)
         if hit is None:
-            d, valid = camera.rays()
-            idx = tile_order(valid)
-            dr = (d.reshape(-1, 3)[idx] @ camera.robot_from_camera().T).astype(np.float32)
-            hit = (dr, idx)
-            if len(self._ray_cache) > 32:
+            if len(self._ray_cache) >= 32:
                 self._ray_cache.clear()
-            self._ray_cache[key] = hit
-        return hit
-
-    def _pixel_angles(self, camera: Camera) -> np.ndarray:
-        """(H*W,) float32 angular size of every pixel (radians; mip selection on textured scenes)."""
-        import json
-
-        key = "pa:" + json.dumps(camera.to_dict(), sort_keys=True)
-        hit = self._ray_cache.get(key)
-        if hit is None:
-            u, v = camera.pixel_grid()
-            hit = pixel_angles(camera, u, v).reshape(-1)
-            self._ray_cache[key] = hit
+            hit = self._ray_cache[key] = _CameraRays(camera)
         return hit
 
     def _shade_hits(self, res: dict, d: np.ndarray, pa: np.ndarray) -> np.ndarray:
@@ -211,17 +244,6 @@ class Renderer:
             lod = footprint_log2(np.asarray(res["tfar"], dtype=np.float32), pa, cos)
         self.sampler.shade_into(out, prim, res["u"], res["v"], lod, BACKGROUND, idx=idx, hw=hw)
 
-    def _tiled_pixel_angles(self, camera: Camera, idx: np.ndarray, k: int) -> np.ndarray:
-        """(k * P,) float32 pixel angles of the valid pixels ``idx`` of k frames (cached per camera)."""
-        import json
-
-        key = "pat:" + json.dumps(camera.to_dict(), sort_keys=True)
-        hit = self._ray_cache.get(key)
-        if hit is None or len(hit) < k * len(idx):
-            hit = np.tile(self._pixel_angles(camera)[idx], max(k, 1))
-            self._ray_cache[key] = hit
-        return hit[:k * len(idx)]
-
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame rays (N, 3) -> (face index or -1, range in metres; inf for a miss). Directions must be unit."""
         o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64) - self.origin, dtype=np.float32)
@@ -250,12 +272,18 @@ class Renderer:
         depth = np.empty((n, H * W), np.float32)
         if n == 0:
             return rgb.reshape(n, H, W, 3), depth.reshape(n, H, W)
-        dirs, idx = self._camera_rays(camera)
-        per_call = max(1, _FRAME_RAYS // max(1, len(idx)))
+        rays = self._rays(camera)
+        per_call = max(1, _FRAME_RAYS // max(1, len(rays.idx)))
         groups = [list(range(i, min(n, i + per_call))) for i in range(0, n, per_call)]
+        if self.sampler is not None:  # what the workers read, built here once
+            rays.tiled_pixel_angles(min(n, per_call))
+        if self.antialias:
+            rays.sub_rays()
+            if self.sampler is not None:
+                rays.pixel_angles()
 
         def work(frames):
-            self._render_frames(frames, poses, fz, camera, dirs, idx, rgb, depth)
+            self._render_frames(frames, poses, fz, camera, rays, rgb, depth)
 
         if self._pool is None or len(groups) == 1:
             for g in groups:
@@ -264,7 +292,8 @@ class Renderer:
             list(self._pool.map(work, groups))
         return rgb.reshape(n, H, W, 3), depth.reshape(n, H, W)
 
-    def _render_frames(self, frames, poses, fz, camera, dirs, idx, rgb, depth):
+    def _render_frames(self, frames, poses, fz, camera, rays, rgb, depth):
+        dirs, idx = rays.dirs, rays.idx
         P = len(idx)
         f0, f1 = frames[0], frames[-1] + 1  # groups are contiguous
         k = f1 - f0
@@ -276,7 +305,7 @@ class Renderer:
         res = self._intersect(org.astype(np.float32), d_all.reshape(-1, 3), per_origin=P)
         prim = np.asarray(res["primID"]).reshape(k, P)
         tfar = np.asarray(res["tfar"], dtype=np.float32).reshape(k, P)
-        identity = P == rgb.shape[1] and bool(idx[-1] == P - 1) and bool((np.diff(idx) == 1).all())
+        identity = rays.identity and P == rgb.shape[1]
         if identity:
             pf = prim
             depth[f0:f1] = tfar
@@ -288,32 +317,62 @@ class Renderer:
             for j in range(k):
                 np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
         else:
-            full = identity
-            if not full:
+            if not identity:
                 rgb[f0:f1] = BACKGROUND
-            self._shade_rays(res, d_all.reshape(-1, 3), self._tiled_pixel_angles(camera, idx, k),
-                             rgb[f0:f1].reshape(-1, 3), idx=None if full else idx, hw=rgb.shape[1])
+            self._shade_rays(res, d_all.reshape(-1, 3), rays.tiled_pixel_angles(k),
+                             rgb[f0:f1].reshape(-1, 3), idx=None if identity else idx, hw=rgb.shape[1])
         np.copyto(depth[f0:f1], np.float32(0.0), where=pf < 0)
         if self.antialias:
-            lum = self.lum[pf] if self.sampler is None else rgb[f0:f1].sum(axis=2, dtype=np.int16)
-            self._antialias(f0, f1, rt, org, camera, rgb, lum)
+            if self._aa is not None:
+                self._antialias(f0, f1, rt, org, camera, rays, rgb, pf)
+            else:
+                lum = self.lum[pf] if self.sampler is None else rgb[f0:f1].sum(axis=2, dtype=np.int16)
+                self._antialias_numpy(f0, f1, rt, org, camera, rays, rgb, lum)
 
-    def _sub_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """(H*W, S, 3) float32 robot-frame directions of S sub-pixel rays per pixel, and their (H*W, S) valid mask."""
-        import json
+    def _antialias(self, f0, f1, rt, org, camera, rays, rgb, pf):
+        """Re-cast pixels on a visible edge (brightness differs from a 4-neighbour's) with 2 more sub-pixel rays:
+        edge detection, the sub-rays' gathers and the averaging compiled (``render_kernel``), the bytes of
+        ``_antialias_numpy``."""
+        H, W = camera.height, camera.width
+        k = f1 - f0
+        sub, ok = rays.sub_rays()
+        ns = sub.shape[1]
+        flat = rgb[f0:f1]
+        textured = self.sampler is not None
+        pa = rays.pixel_angles() if textured else _NO_PA
+        cap = k * H * W
+        fr = np.empty(cap, np.int64)
+        pix = np.empty(cap, np.int64)
+        d = np.empty((cap, ns, 3), np.float32)
+        okd = np.empty((cap, ns), np.bool_)
+        pad = np.empty((cap, ns), np.float32)
+        pf = np.ascontiguousarray(pf, dtype=np.int32)
+        E = self._aa.edge_rays(flat, self.lum, pf, textured, H, W, _AA_THRESHOLD, sub, ok, pa, fr, pix, d, okd,
+                               pad)
+        if E == 0:
+            return
+        fr, pix, d, okd, pad = fr[:E], pix[:E], d[:E], okd[:E], pad[:E]
+        if k == 1:
+            d = d @ rt[0]
+        else:
+            bounds = np.searchsorted(fr, np.arange(k + 1))
+            for j in range(k):
+                a, b = bounds[j], bounds[j + 1]
+                if b > a:
+                    d[a:b] = d[a:b] @ rt[j]
+        o = org.astype(np.float32)[fr]
+        res = self._intersect(o, d.reshape(-1, 3), per_origin=ns)
+        if not textured:
+            self._aa.average_lut_into(flat, fr, pix, np.asarray(res["primID"], dtype=np.int32).reshape(-1, ns), okd,
+                                     self.lut)
+            return
+        res["primID"] = np.where(okd.reshape(-1), np.asarray(res["primID"]), -1)
+        col = np.empty((E * ns, 3), np.uint8)
+        self._shade_rays(res, d.reshape(-1, 3), pad.reshape(-1), col)
+        self._aa.average_into(flat, fr, pix, col.reshape(E, ns, 3))
 
-        key = "aa:" + json.dumps(camera.to_dict(), sort_keys=True)
-        hit = self._ray_cache.get(key)
-        if hit is None:
-            u, v = camera.pixel_grid()
-            offs = np.array([[-0.3, -0.3], [0.3, 0.3]])
-            d, ok = camera.rays_at(u.reshape(-1, 1) + offs[None, :, 0], v.reshape(-1, 1) + offs[None, :, 1])
-            hit = ((d @ camera.robot_from_camera().T).astype(np.float32), ok)
-            self._ray_cache[key] = hit
-        return hit
-
-    def _antialias(self, f0, f1, rt, org, camera, rgb, lum):
-        """Re-cast pixels on a visible edge (brightness differs from a 4-neighbour's) with 2 more sub-pixel rays."""
+    def _antialias_numpy(self, f0, f1, rt, org, camera, rays, rgb, lum):
+        """``_antialias`` in numpy (where numba is unavailable): the same bytes."""
         H, W = camera.height, camera.width
         lum = lum.reshape(-1, H, W)
         dh = np.abs(lum[:, :, 1:] - lum[:, :, :-1]) > _AA_THRESHOLD
@@ -326,7 +385,7 @@ class Renderer:
         fr, pix = np.nonzero(edge.reshape(len(lum), -1))
         if len(fr) == 0:
             return
-        sub, ok = self._sub_rays(camera)
+        sub, ok = rays.sub_rays()
         d = sub[pix]  # (E, 4, 3)
         bounds = np.searchsorted(fr, np.arange(len(lum) + 1))
         for j in range(len(lum)):
@@ -344,9 +403,29 @@ class Renderer:
             d = d.reshape(-1, 3)
             res = self._intersect(o, d, per_origin=ns)
             res["primID"] = np.where(ok[pix].reshape(-1), np.asarray(res["primID"]), -1)
-            pa = np.repeat(self._pixel_angles(camera)[pix], ns)
+            pa = np.repeat(rays.pixel_angles()[pix], ns)
             sub = np.empty((len(d), 3), np.uint8)
             self._shade_rays(res, d, pa, sub)
             sub = sub.reshape(-1, ns, 3)
             col = sub.sum(axis=1, dtype=np.uint16) + flat[fr, pix]
         flat[fr, pix] = ((col + (ns + 1) // 2) // (ns + 1)).astype(np.uint8)
+
+
+_AA_KERNELS: list = []
+
+
+def _aa_kernels():
+    """The compiled anti-aliasing passes (``render_kernel``), compiled or loaded from numba's cache on first use;
+    None where numba is unavailable or compiling fails (the numpy passes then run, the same bytes)."""
+    if not _AA_KERNELS:
+        k = None
+        if os.environ.get("METRICNET_TEXTURE_KERNEL", "").strip().lower() != "numpy":
+            try:
+                from . import render_kernel
+
+                render_kernel.warm()
+                k = render_kernel
+            except Exception:  # no numba, a broken LLVM: the numpy passes
+                k = None
+        _AA_KERNELS.append(k)
+    return _AA_KERNELS[0]

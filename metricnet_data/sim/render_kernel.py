@@ -1,0 +1,124 @@
+"""Compiled (numba) passes of the renderer's anti-aliasing: edge detection with the gathers of the sub-pixel rays,
+and the averaging of the sub-samples into the frame.
+
+``edge_rays`` finds the pixels on a visible edge (brightness R+G+B, or the lit face colour's, differs from a
+4-neighbour's by more than the threshold) in the order ``np.nonzero`` gives them (frame by frame, row-major) and
+gathers, per edge pixel, its sub-ray directions, their valid flags and its pixel angle, in one pass without
+temporary arrays. ``average_into`` writes each edge pixel's rounded mean of the centre sample and its sub-samples.
+All of it is integer arithmetic and copies, so the frames are the bytes of the numpy passes they replace
+(``Renderer._antialias_numpy``, used where numba is unavailable).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .jit import compiled
+
+
+@compiled
+def _lum_at(rgb, face_lum, pf, textured, f, p):
+    if textured:
+        return np.int32(rgb[f, p, 0]) + np.int32(rgb[f, p, 1]) + np.int32(rgb[f, p, 2])
+    q = pf[f, p]
+    if q < 0:
+        q = face_lum.shape[0] - 1  # index -1: the background row
+    return np.int32(face_lum[q])
+
+
+@compiled
+def edge_rays(rgb, face_lum, pf, textured, H, W, threshold, sub, ok, pa, out_fr, out_pix, out_d, out_ok,
+              out_pa):
+    """Edge pixels of frames rgb (k, H*W, 3) uint8 (``textured``) or of face ids pf (k, H*W) through
+    face_lum (F + 1,) (untextured): their frame (out_fr) and pixel (out_pix), their S sub-ray directions
+    sub[pix] (out_d (., S, 3)), valid flags ok[pix] (out_ok (., S)) and pixel angle pa[pix] repeated S times
+    (out_pa (., S)). The out arrays hold at least k*H*W rows; returns the number of edge pixels."""
+    k = pf.shape[0]
+    S = sub.shape[1]
+    lum = np.empty(H * W, np.int32)
+    n = 0
+    for f in range(k):
+        for p in range(H * W):
+            lum[p] = _lum_at(rgb, face_lum, pf, textured, f, p)
+        for y in range(H):
+            for x in range(W):
+                p = y * W + x
+                c = lum[p]
+                e = False
+                if x > 0 and abs(c - lum[p - 1]) > threshold:
+                    e = True
+                elif x + 1 < W and abs(c - lum[p + 1]) > threshold:
+                    e = True
+                elif y > 0 and abs(c - lum[p - W]) > threshold:
+                    e = True
+                elif y + 1 < H and abs(c - lum[p + W]) > threshold:
+                    e = True
+                if e:
+                    out_fr[n] = f
+                    out_pix[n] = p
+                    for s in range(S):
+                        out_d[n, s, 0] = sub[p, s, 0]
+                        out_d[n, s, 1] = sub[p, s, 1]
+                        out_d[n, s, 2] = sub[p, s, 2]
+                        out_ok[n, s] = ok[p, s]
+                        out_pa[n, s] = pa[p]
+                    n += 1
+    return n
+
+
+@compiled
+def average_into(rgb, fr, pix, samples):
+    """rgb[fr[e], pix[e]] = the rounded mean of itself and samples[e, 0..S-1] (uint8 (E, S, 3)), per channel:
+    (sum + (S + 1) // 2) // (S + 1)."""
+    E = fr.shape[0]
+    S = samples.shape[1]
+    half = (S + 1) // 2
+    for e in range(E):
+        f = fr[e]
+        p = pix[e]
+        for c in range(3):
+            t = np.int32(rgb[f, p, c])
+            for s in range(S):
+                t += np.int32(samples[e, s, c])
+            rgb[f, p, c] = np.uint8((t + half) // (S + 1))
+
+
+@compiled
+def average_lut_into(rgb, fr, pix, prim, ok, lut):
+    """The untextured ``average_into``: sample s of edge pixel e is the lit colour lut[prim[e, s]] where
+    ok[e, s], else the background (lut's last row)."""
+    E = fr.shape[0]
+    S = prim.shape[1]
+    half = (S + 1) // 2
+    bg = lut.shape[0] - 1
+    for e in range(E):
+        f = fr[e]
+        p = pix[e]
+        for c in range(3):
+            t = np.int32(rgb[f, p, c])
+            for s in range(S):
+                q = prim[e, s] if ok[e, s] else -1
+                if q < 0:
+                    q = bg
+                t += np.int32(lut[q, c])
+            rgb[f, p, c] = np.uint8((t + half) // (S + 1))
+
+
+def warm():
+    """Compile (or load) for the argument types the renderer passes."""
+    u8, f32, i64 = np.uint8, np.float32, np.int64
+    rgb = np.zeros((1, 4, 3), u8)
+    pf = np.full((1, 4), -1, np.int32)
+    lum = np.zeros(2, np.int16)
+    sub = np.zeros((4, 2, 3), f32)
+    ok = np.ones((4, 2), np.bool_)
+    pa = np.zeros(4, f32)
+    fr, pix = np.zeros(4, i64), np.zeros(4, i64)
+    od, ook, opa = np.zeros((4, 2, 3), f32), np.zeros((4, 2), np.bool_), np.zeros((4, 2), f32)
+    for textured in (True, False):
+        edge_rays(rgb, lum, pf, textured, 2, 2, 48, sub, ok, pa, fr, pix, od, ook, opa)
+    average_into(rgb, fr[:0], pix[:0], np.zeros((0, 2, 3), u8))
+    average_lut_into(rgb, fr[:0], pix[:0], np.zeros((0, 2), np.int32), ook[:0], np.zeros((2, 3), u8))
+
+
+__all__ = ["edge_rays", "average_into", "average_lut_into", "warm"]
