@@ -1,0 +1,71 @@
+"""The renderer's bytes are pinned: digests of textured (rooms-v2) and lit (rooms-v1) anti-aliased frames from
+several poses through a sampled double-sphere fisheye, a 180-degree fisheye and a pitched pinhole, one frame per
+call and in batches, on 1 and 2 threads; and the compiled anti-aliasing passes give the numpy passes' bytes."""
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from metricnet_data.sim.camera import Camera, sample_camera
+from metricnet_data.sim.procedural import generate_scene
+from metricnet_data.sim.render import Renderer
+
+POSES = np.array([[7.98, 3.38, 1.68], [1.73, 1.23, 1.54], [15.23, 7.13, 3.14], [8.15, 5.75, 2.36],
+                  [12.06, 3.94, -0.53]])
+CAMERAS = {
+    "ds-sampled": sample_camera(np.random.default_rng(5), None, 64, 48),
+    "fisheye180": Camera.fisheye_180(48, 48, height_m=0.5),
+    "pinhole-pitched": Camera.pinhole_fov(48, 40, 80.0, height_m=0.6, pitch=0.15),
+}
+# sha256 of rgb then depth bytes of render_batch(POSES, camera)
+DIGESTS = {
+    ("rooms-v2", "trilinear", "ds-sampled"):
+        "3a9ab6a8e4052fea08f42d8363bb1b304b04f5d21fd28b735338e3965e7989c3",
+    ("rooms-v2", "trilinear", "fisheye180"):
+        "978166b53e9078f2e8af3a4f31fc58defc391286ebe90610d7ad4ad0b01d71f4",
+    ("rooms-v2", "trilinear", "pinhole-pitched"):
+        "431970823ec2a71a67cdc406682798941b0a57a424a9e6ce3e93570676aac281",
+    ("rooms-v2", "nearest", "ds-sampled"):
+        "584bbecdb5c9661f745f14ec10b6dc049868b00c04eaba5a2066c73778c0b5f0",
+    ("rooms-v1", "trilinear", "ds-sampled"):
+        "61f2cba09a5619c974256ab6009edf5a6706de0c536b5fe6550b063c781c7cdc",
+    ("rooms-v1", "trilinear", "pinhole-pitched"):
+        "48f373f45d7cfec9301ad641b22a366f72377f587ca3e817d8b503a5038558aa",
+}
+
+
+def _digest(rgb, depth) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(rgb).tobytes())
+    h.update(np.ascontiguousarray(depth).tobytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {g: generate_scene(3, generator=g) for g in ("rooms-v2", "rooms-v1")}
+
+
+@pytest.mark.parametrize("key", list(DIGESTS), ids=["-".join(k) for k in DIGESTS])
+def test_antialiased_frames_are_pinned(scenes, key):
+    gen, mip, cam_name = key
+    cam = CAMERAS[cam_name]
+    one = Renderer(scenes[gen], antialias=True, threads=1, mip=mip)
+    rgb, depth = one.render_batch(POSES, cam)
+    assert _digest(rgb, depth) == DIGESTS[key]
+    two = Renderer(scenes[gen], antialias=True, threads=2, mip=mip)
+    frames = [two.render_batch(p[None], cam) for p in POSES]
+    assert _digest(np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames])) == DIGESTS[key]
+
+
+@pytest.mark.parametrize("gen", ["rooms-v2", "rooms-v1"])
+def test_compiled_antialiasing_gives_the_numpy_bytes(scenes, gen):
+    cam = CAMERAS["ds-sampled"]
+    fast = Renderer(scenes[gen], antialias=True, threads=1)
+    assert fast._aa is not None, "numba is installed but the anti-aliasing kernels did not compile"
+    ref = Renderer(scenes[gen], antialias=True, threads=1)
+    ref._aa = None  # the numpy passes
+    for poses in (POSES, POSES[2:3]):
+        a, b = fast.render_batch(poses, cam), ref.render_batch(poses, cam)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
