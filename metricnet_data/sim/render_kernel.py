@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import compiled
+from .jit import compiled, inlined
 
 
-@compiled
+@inlined
 def _lum_at(rgb, face_lum, pf, textured, f, p):
     if textured:
         return np.int32(rgb[f, p, 0]) + np.int32(rgb[f, p, 1]) + np.int32(rgb[f, p, 2])

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import compiled
+from .jit import compiled, inlined
 from .scene_mesh import CLAMP_TO_EDGE, REPEAT
 
 _INT_MIN = -2147483648
 
 
-@compiled
+@inlined
 def to_i32(x):
     """float64 -> int32 as numpy's astype does on x86: out of range and NaN give INT_MIN."""
     if x >= -2147483648.0 and x < 2147483648.0:
@@ -35,7 +35,7 @@ def to_i32(x):
     return np.int64(_INT_MIN)
 
 
-@compiled
+@inlined
 def _mod(i, n):
     """i mod n in [0, n) (floor division as numpy's np.mod), without a division for i in [-n, 2n)."""
     if i >= 0:
@@ -48,7 +48,7 @@ def _mod(i, n):
     return i % n
 
 
-@compiled
+@inlined
 def wrap(i, n, mode):
     if mode == REPEAT:
         return _mod(i, n)
@@ -58,7 +58,7 @@ def wrap(i, n, mode):
     return m if m < n else 2 * n - 1 - m
 
 
-@compiled
+@inlined
 def texels(w, h, o, ws, wt_, u, v):
     """Atlas indices of the 2 x 2 texels around (u, v) in the w x h level at offset o (wrapped, clamped into the
     level) and the bilinear weights fx, fy, as numpy computes them (float64: float32 UV times the int size)."""
@@ -79,7 +79,7 @@ def texels(w, h, o, ws, wt_, u, v):
     return ya + xa, ya + xb, yb + xa, yb + xb, fx, fy
 
 
-@compiled
+@inlined
 def lerp2(t00, t01, t10, t11, s, fx, fy):
     """One channel (the byte at bit s) of four RGBX texels blended as numpy does: differences in float32, the
     float64 weight products added in float64, each result rounded to float32."""
@@ -164,14 +164,14 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
         out[d, 2] = to_u8(bl)
 
 
-@compiled
+@inlined
 def vmix(vcol, f, c, w0, a, b):
     """Channel c of face f's vertex colours at barycentrics (w0, a, b), / 255, in float32 as numpy sums it."""
     return ((w0 * np.float32(vcol[f, 0, c]) + a * np.float32(vcol[f, 1, c])) + b * np.float32(vcol[f, 2, c])) \
         * np.float32(1.0 / 255.0)
 
 
-@compiled
+@inlined
 def to_u8(x):
     """float32 colour -> uint8: + 0.5, clipped to [0, 255], truncated (NaN -> 0)."""
     x = x + np.float32(0.5)
