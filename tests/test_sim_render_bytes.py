@@ -69,3 +69,41 @@ def test_compiled_antialiasing_gives_the_numpy_bytes(scenes, gen):
     for poses in (POSES, POSES[2:3]):
         a, b = fast.render_batch(poses, cam), ref.render_batch(poses, cam)
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_compiled_footprint_gives_numpy_mip_levels(scenes):
+    """The mip selection's log2 footprint computed by ``texture_kernel.footprint_into`` equals numpy's einsum /
+    ``footprint_log2`` on every ray of frames (hits and misses)."""
+    from metricnet_data.sim.texture import footprint_log2
+    from metricnet_data.sim.texture_kernel import footprint_into
+
+    r = Renderer(scenes["rooms-v2"], threads=1)
+    for cam in CAMERAS.values():
+        rays = r._rays(cam)
+        for x, y, yaw in POSES:
+            c, s = np.cos(yaw), np.sin(yaw)
+            rt = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], np.float32)
+            d = rays.dirs @ rt
+            org = (np.array([[x, y, cam.height_m]]) - r.origin).astype(np.float32)
+            res = r._intersect(org, d, per_origin=len(d))
+            pa = rays.tiled_pixel_angles(1)
+            ng, tfar = res["Ng"], res["tfar"]
+            with np.errstate(all="ignore"):
+                cos = np.einsum("ij,ij->i", d, ng) / np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng),
+                                                                        np.float32(1e-30)))
+                ref = footprint_log2(tfar, pa, cos)
+            got = np.empty(len(d), np.float32)
+            footprint_into(d, ng, tfar, pa, got)
+            assert np.array_equal(np.log2(got), ref, equal_nan=True)
+    rng = np.random.default_rng(0)  # oblique normals and ranges of every magnitude, a few degenerate normals
+    d = rng.normal(size=(200_000, 3)).astype(np.float32)
+    ng = (rng.normal(size=(200_000, 3)) * 10.0 ** rng.uniform(-3, 3, (200_000, 1))).astype(np.float32)
+    ng[::97] = 0.0
+    tfar = (10.0 ** rng.uniform(-2, 2, 200_000)).astype(np.float32)
+    pa = rng.uniform(1e-3, 5e-2, 200_000).astype(np.float32)
+    with np.errstate(all="ignore"):
+        cos = np.einsum("ij,ij->i", d, ng) / np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng), np.float32(1e-30)))
+        ref = footprint_log2(tfar, pa, cos)
+    got = np.empty(len(d), np.float32)
+    footprint_into(d, ng, tfar, pa, got)
+    assert np.array_equal(np.log2(got), ref, equal_nan=True)

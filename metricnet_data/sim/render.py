@@ -157,6 +157,10 @@ class Renderer:
         self._kernel = None
         if self.sampler is not None and texture_kernel != "numpy":
             self._kernel = compiled_kernel()
+            if self._kernel is not None:
+                from .texture_kernel import footprint_into
+
+                self._footprint = footprint_into
             if self._kernel is None and texture_kernel == "numba":
                 raise RuntimeError("texture_kernel='numba' but the compiled kernel is unavailable (is numba "
                                    "installed?)")
@@ -236,13 +240,12 @@ class Renderer:
                 o3 = out.reshape(-1, hw, 3)
                 o3[:len(col) // P, idx] = col.reshape(-1, P, 3)
             return
-        prim = np.asarray(res["primID"])
-        ng = np.asarray(res["Ng"], dtype=np.float32)
-        with np.errstate(all="ignore"):  # rays that missed have no normal; their footprint is not used
-            cos = np.einsum("ij,ij->i", d, ng) / np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng),
-                                                                    np.float32(1e-30)))
-            lod = footprint_log2(np.asarray(res["tfar"], dtype=np.float32), pa, cos)
-        self.sampler.shade_into(out, prim, res["u"], res["v"], lod, BACKGROUND, idx=idx, hw=hw)
+        c = np.ascontiguousarray
+        f32 = np.float32
+        lod = np.empty(len(d), f32)  # the footprint's log2 argument (compiled, numpy's float32 arithmetic), then log2
+        self._footprint(c(d, dtype=f32), c(res["Ng"], dtype=f32), c(res["tfar"], dtype=f32), c(pa, dtype=f32), lod)
+        np.log2(lod, out=lod)
+        self.sampler.shade_into(out, res["primID"], res["u"], res["v"], lod, BACKGROUND, idx=idx, hw=hw)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame rays (N, 3) -> (face index or -1, range in metres; inf for a miss). Directions must be unit."""

@@ -182,12 +182,38 @@ def to_u8(x):
     return np.uint8(x)
 
 
+@inlined
+def _maximum(x, y):
+    """np.maximum of two float32 scalars (NaN propagates)."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x >= y else y
+
+
+@compiled
+def footprint_into(d, ng, tfar, pa, out):
+    """The argument of ``footprint_log2``'s log2 for rays d (N, 3) with hit normals ng (N, 3), ranges tfar and
+    pixel angles pa: max(tfar * pa / max(|cos incidence|, 1/64), 1e-30), cos incidence = d . ng / |ng|, all in
+    float32 with numpy's order of operations (``np.einsum("ij,ij->i")`` sums the three products left to
+    right)."""
+    tiny = np.float32(1e-30)
+    graze = np.float32(1.0 / 64.0)
+    for i in range(d.shape[0]):
+        n0, n1, n2 = ng[i, 0], ng[i, 1], ng[i, 2]
+        dn = (d[i, 0] * n0 + d[i, 1] * n1) + d[i, 2] * n2
+        nn = _maximum((n0 * n0 + n1 * n1) + n2 * n2, tiny)
+        c = _maximum(np.abs(dn / np.sqrt(nn)), graze)
+        out[i] = _maximum(tfar[i] * pa[i] / c, tiny)
+
+
 def without_cache():
     """Stop using numba's on-disk cache for this module's functions (after a cache file failed to load): they
     compile in memory from here on."""
     from numba.core.caching import NullCache
 
-    for fn in (to_i32, _mod, wrap, texels, lerp2, vmix, to_u8, shade_into):
+    for fn in (to_i32, _mod, wrap, texels, lerp2, vmix, to_u8, shade_into, _maximum, footprint_into):
         fn._cache = NullCache()
 
 
@@ -200,6 +226,8 @@ def warm():
                np.zeros((1, 3, 2), f32), np.zeros(1, f32), np.zeros(1, f32), np.ones((2, 3), f32),
                np.zeros((1, 3, 3), np.uint8), False, np.zeros(2, np.uint32), np.zeros(2, i32), np.ones(2, i32),
                np.ones(2, i32), 2, np.full(1, REPEAT, i32), np.full(1, REPEAT, i32), True, False)
+    footprint_into(np.zeros((1, 3), f32), np.zeros((1, 3), f32), np.zeros(1, f32), np.zeros(1, f32),
+                   np.zeros(1, f32))
 
 
-__all__ = ["shade_into", "warm", "without_cache"]
+__all__ = ["shade_into", "footprint_into", "warm", "without_cache"]
