@@ -1,6 +1,7 @@
 """The renderer's bytes are pinned: digests of textured (rooms-v2) and lit (rooms-v1) anti-aliased frames from
 several poses through a sampled double-sphere fisheye, a 180-degree fisheye and a pitched pinhole, one frame per
-call and in batches, on 1 and 2 threads; and the compiled anti-aliasing passes give the numpy passes' bytes."""
+call and in batches, on 1 and 2 threads; the compiled scatter and anti-aliasing passes give the numpy passes'
+bytes, and the compiled mip footprint numpy's mip levels."""
 
 import hashlib
 
@@ -60,12 +61,12 @@ def test_antialiased_frames_are_pinned(scenes, key):
 
 
 @pytest.mark.parametrize("gen", ["rooms-v2", "rooms-v1"])
-def test_compiled_antialiasing_gives_the_numpy_bytes(scenes, gen):
+def test_compiled_passes_give_the_numpy_bytes(scenes, gen):
     cam = CAMERAS["ds-sampled"]
     fast = Renderer(scenes[gen], antialias=True, threads=1)
-    assert fast._aa is not None, "numba is installed but the anti-aliasing kernels did not compile"
+    assert fast._rk is not None, "numba is installed but the render kernels did not compile"
     ref = Renderer(scenes[gen], antialias=True, threads=1)
-    ref._aa = None  # the numpy passes
+    ref._rk = None  # the numpy passes
     for poses in (POSES, POSES[2:3]):
         a, b = fast.render_batch(poses, cam), ref.render_batch(poses, cam)
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])

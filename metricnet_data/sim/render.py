@@ -38,6 +38,7 @@ _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are 
 _TILE = 4  # pixels a side of the block of rays cast as one 16-ray packet
 _AA_THRESHOLD = 48  # difference of R+G+B (0..765) between neighbours that marks a visible edge
 _NO_PA = np.zeros(1, np.float32)
+_BG = np.array(BACKGROUND, np.uint8)
 
 
 def tile_order(valid: np.ndarray, tile: int = _TILE) -> np.ndarray:
@@ -74,7 +75,7 @@ def _geometry_key(camera: Camera) -> tuple:
 
 class _CameraRays:
     """A camera's rays, computed once: robot-frame directions of the valid pixels in tile order and their flat
-    pixel indices; on demand the per-pixel angles (mip selection), tiled for k frames, and the S sub-pixel rays
+    pixel indices, the pixels outside the field of view (``invalid``); on demand the per-pixel angles (mip selection), tiled for k frames, and the S sub-pixel rays
     of anti-aliasing with their valid mask."""
 
     def __init__(self, camera: Camera):
@@ -85,6 +86,7 @@ class _CameraRays:
         P, idx = len(self.idx), self.idx
         self.identity = P == camera.width * camera.height and (P == 0 or (bool(idx[-1] == P - 1)
                                                                          and bool((np.diff(idx) == 1).all())))
+        self.invalid = np.setdiff1d(np.arange(camera.width * camera.height, dtype=np.int64), self.idx)
         self._pa = None
         self._pat = None
         self._sub = None
@@ -165,7 +167,7 @@ class Renderer:
                 raise RuntimeError("texture_kernel='numba' but the compiled kernel is unavailable (is numba "
                                    "installed?)")
         self._ray_cache: dict[tuple, _CameraRays] = {}
-        self._aa = _aa_kernels() if self.antialias else None
+        self._rk = _render_kernels()
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def close(self):
@@ -309,24 +311,29 @@ class Renderer:
         prim = np.asarray(res["primID"]).reshape(k, P)
         tfar = np.asarray(res["tfar"], dtype=np.float32).reshape(k, P)
         identity = rays.identity and P == rgb.shape[1]
-        if identity:
+        if self._rk is not None:
+            pf = np.empty((k, rgb.shape[1]), np.int32)
+            self._rk.scatter_hits(np.asarray(prim, dtype=np.int32), tfar, idx, rays.invalid, pf, depth[f0:f1],
+                                  rgb[f0:f1], _BG, self.sampler is not None)
+        elif identity:
             pf = prim
             depth[f0:f1] = tfar
         else:  # scatter the 4-byte face ids once, then gather colours for whole frames (cheaper than RGB scatter)
             pf = np.full((k, rgb.shape[1]), -1, np.int32)
             pf[:, idx] = prim
             depth[f0:f1, idx] = tfar
+        if self._rk is None:
+            np.copyto(depth[f0:f1], np.float32(0.0), where=pf < 0)
         if self.sampler is None:
             for j in range(k):
                 np.take(self.lut, pf[j], axis=0, out=rgb[f0 + j])  # index -1 (miss / outside the FOV) = background
         else:
-            if not identity:
+            if not identity and self._rk is None:
                 rgb[f0:f1] = BACKGROUND
             self._shade_rays(res, d_all.reshape(-1, 3), rays.tiled_pixel_angles(k),
                              rgb[f0:f1].reshape(-1, 3), idx=None if identity else idx, hw=rgb.shape[1])
-        np.copyto(depth[f0:f1], np.float32(0.0), where=pf < 0)
         if self.antialias:
-            if self._aa is not None:
+            if self._rk is not None:
                 self._antialias(f0, f1, rt, org, camera, rays, rgb, pf)
             else:
                 lum = self.lum[pf] if self.sampler is None else rgb[f0:f1].sum(axis=2, dtype=np.int16)
@@ -350,7 +357,7 @@ class Renderer:
         okd = np.empty((cap, ns), np.bool_)
         pad = np.empty((cap, ns), np.float32)
         pf = np.ascontiguousarray(pf, dtype=np.int32)
-        E = self._aa.edge_rays(flat, self.lum, pf, textured, H, W, _AA_THRESHOLD, sub, ok, pa, fr, pix, d, okd,
+        E = self._rk.edge_rays(flat, self.lum, pf, textured, H, W, _AA_THRESHOLD, sub, ok, pa, fr, pix, d, okd,
                                pad)
         if E == 0:
             return
@@ -366,13 +373,13 @@ class Renderer:
         o = org.astype(np.float32)[fr]
         res = self._intersect(o, d.reshape(-1, 3), per_origin=ns)
         if not textured:
-            self._aa.average_lut_into(flat, fr, pix, np.asarray(res["primID"], dtype=np.int32).reshape(-1, ns), okd,
+            self._rk.average_lut_into(flat, fr, pix, np.asarray(res["primID"], dtype=np.int32).reshape(-1, ns), okd,
                                      self.lut)
             return
         res["primID"] = np.where(okd.reshape(-1), np.asarray(res["primID"]), -1)
         col = np.empty((E * ns, 3), np.uint8)
         self._shade_rays(res, d.reshape(-1, 3), pad.reshape(-1), col)
-        self._aa.average_into(flat, fr, pix, col.reshape(E, ns, 3))
+        self._rk.average_into(flat, fr, pix, col.reshape(E, ns, 3))
 
     def _antialias_numpy(self, f0, f1, rt, org, camera, rays, rgb, lum):
         """``_antialias`` in numpy (where numba is unavailable): the same bytes."""
@@ -414,13 +421,14 @@ class Renderer:
         flat[fr, pix] = ((col + (ns + 1) // 2) // (ns + 1)).astype(np.uint8)
 
 
-_AA_KERNELS: list = []
+_RENDER_KERNELS: list = []
 
 
-def _aa_kernels():
-    """The compiled anti-aliasing passes (``render_kernel``), compiled or loaded from numba's cache on first use;
-    None where numba is unavailable or compiling fails (the numpy passes then run, the same bytes)."""
-    if not _AA_KERNELS:
+def _render_kernels():
+    """The compiled pixel scatter and anti-aliasing passes (``render_kernel``), compiled or loaded from numba's
+    cache on first use; None where numba is unavailable or compiling fails (the numpy passes then run, the same
+    bytes)."""
+    if not _RENDER_KERNELS:
         k = None
         if os.environ.get("METRICNET_TEXTURE_KERNEL", "").strip().lower() != "numpy":
             try:
@@ -430,5 +438,5 @@ def _aa_kernels():
                 k = render_kernel
             except Exception:  # no numba, a broken LLVM: the numpy passes
                 k = None
-        _AA_KERNELS.append(k)
-    return _AA_KERNELS[0]
+        _RENDER_KERNELS.append(k)
+    return _RENDER_KERNELS[0]

@@ -1,12 +1,14 @@
-"""Compiled (numba) passes of the renderer's anti-aliasing: edge detection with the gathers of the sub-pixel rays,
-and the averaging of the sub-samples into the frame.
+"""Compiled (numba) passes of the renderer: the scatter of a frame's ray hits into its pixels, and anti-aliasing's
+edge detection with the gathers of the sub-pixel rays and the averaging of the sub-samples into the frame.
+
+``scatter_hits`` writes face ids and range depth of the rays cast in tile order into their pixels, in one pass.
 
 ``edge_rays`` finds the pixels on a visible edge (brightness R+G+B, or the lit face colour's, differs from a
 4-neighbour's by more than the threshold) in the order ``np.nonzero`` gives them (frame by frame, row-major) and
 gathers, per edge pixel, its sub-ray directions, their valid flags and its pixel angle, in one pass without
 temporary arrays. ``average_into`` writes each edge pixel's rounded mean of the centre sample and its sub-samples.
 All of it is integer arithmetic and copies, so the frames are the bytes of the numpy passes they replace
-(``Renderer._antialias_numpy``, used where numba is unavailable).
+(in ``Renderer._render_frames`` and ``Renderer._antialias_numpy``, used where numba is unavailable).
 """
 
 from __future__ import annotations
@@ -104,6 +106,27 @@ def average_lut_into(rgb, fr, pix, prim, ok, lut):
             rgb[f, p, c] = np.uint8((t + half) // (S + 1))
 
 
+@compiled
+def scatter_hits(prim, tfar, idx, invalid, pf, depth, rgb, bg, fill_rgb):
+    """Rays of k frames (prim, tfar (k, P), ray j of a frame at pixel idx[j]) into face ids pf (k, H*W) (-1 =
+    none) and range depth (k, H*W) (0 where a ray missed); the pixels ``invalid`` (outside the field of view)
+    get -1 and 0, and with ``fill_rgb`` the background colour bg in rgb (k, H*W, 3)."""
+    k, P = prim.shape
+    for f in range(k):
+        for j in range(P):
+            p = idx[j]
+            q = prim[f, j]
+            pf[f, p] = q
+            depth[f, p] = tfar[f, j] if q >= 0 else np.float32(0.0)
+        for p in invalid:
+            pf[f, p] = -1
+            depth[f, p] = np.float32(0.0)
+            if fill_rgb:
+                rgb[f, p, 0] = bg[0]
+                rgb[f, p, 1] = bg[1]
+                rgb[f, p, 2] = bg[2]
+
+
 def warm():
     """Compile (or load) for the argument types the renderer passes."""
     u8, f32, i64 = np.uint8, np.float32, np.int64
@@ -119,6 +142,8 @@ def warm():
         edge_rays(rgb, lum, pf, textured, 2, 2, 48, sub, ok, pa, fr, pix, od, ook, opa)
     average_into(rgb, fr[:0], pix[:0], np.zeros((0, 2, 3), u8))
     average_lut_into(rgb, fr[:0], pix[:0], np.zeros((0, 2), np.int32), ook[:0], np.zeros((2, 3), u8))
+    scatter_hits(np.zeros((1, 2), np.int32), np.zeros((1, 2), f32), np.arange(2), np.arange(2, 4), pf,
+                 np.zeros((1, 4), f32), rgb, np.zeros(3, u8), True)
 
 
-__all__ = ["edge_rays", "average_into", "average_lut_into", "warm"]
+__all__ = ["edge_rays", "average_into", "average_lut_into", "scatter_hits", "warm"]
