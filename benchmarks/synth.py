@@ -19,13 +19,18 @@ Ray order: cast-only frames/s with each 16-ray packet a 4 x 4 block of pixels (w
 16 x 1 strip of a row. Obstacle distances: the clearance of every candidate cell of a navigation grid by the
 compiled bucket search against a scipy k-d tree, and whether they agree bit for bit. ``--kernels-only``: these two.
 
+Rendering passes: frames/s of textured, anti-aliased rendering with the renderer's compiled pixel passes
+(``sim/render_kernel.py``: hit scatter, edge detection, sub-ray gathers, averaging; the mip footprint) against
+the same passes in numpy, the same bytes: 128x96 one frame per call and in batches, 224x224 batches.
+``--render-only``: that table.
+
 Pipeline: ``synthesize`` (navigable grid, planning, rendering with sampled cameras, JPEG, depth, HDF5 shards,
 segments, manifest) of a few trajectories in one scene, as trajectories/minute and frames/s, and its ratio to
 bare rendering with the same settings (sampled double-sphere cameras, anti-aliasing on, all cores), wall-clock
 and per CPU-second. ``--pipeline-only``: that comparison alone.
 
     python benchmarks/synth.py [--frames 200] [--trajectories 20] [--size 224] [--workdir DIR]
-                               [--textured-only] [--large] [--pipeline-only] [--kernels-only]
+                               [--textured-only] [--large] [--pipeline-only] [--kernels-only] [--render-only]
 
 It prints numbers; it asserts nothing.
 """
@@ -197,6 +202,49 @@ def textured_render(scene, grid, frames: int, cores: int, size: int = 224):
                         r.close()
                         cells.append(f"{w1:9.1f} {w1 / w0:6.2f} {c1 / c0:7.2f}")
                     print(f"{name:>10} {'on' if aa else 'off':>3} {threads:>7} {mip:>9} {w0:10.1f} " + " ".join(cells))
+
+
+def render_passes(scene, grid, frames: int, cores: int) -> None:
+    """frames/s of textured, anti-aliased rendering with the renderer's compiled pixel passes (hit scatter, mip
+    footprint, edge detection, sub-ray gathers, averaging; ``sim/render_kernel.py``) against the same passes in
+    numpy (the same bytes): the demo's 128x96 sampled double-sphere camera one frame per call (the closed loop)
+    and in batches (synth), and 224x224 fisheye and pinhole batches; wall-clock and per CPU-second."""
+    from metricnet_data.sim.camera import Camera, sample_camera
+    from metricnet_data.sim.render import Renderer
+
+    poses = _poses(grid, frames)
+    cases = [("ds 128x96", sample_camera(np.random.default_rng(5), None, 128, 96), 1),
+             ("ds 128x96", sample_camera(np.random.default_rng(5), None, 128, 96), frames),
+             ("fisheye180 224", Camera.fisheye_180(224, 224, height_m=0.5), frames),
+             ("pinhole90 224", Camera.pinhole_fov(224, 224, 90.0, height_m=0.5), frames)]
+    print(f"\nrendering passes, {scene.name or 'scene'} textured, anti-aliased, trilinear: compiled vs numpy "
+          f"(the same bytes); frames/s wall-clock (per CPU-second), best of 3")
+    print(f"{'camera':>15} {'per call':>8} {'threads':>7} {'numpy':>15} {'compiled':>15} {'ratio':>6} {'(CPU-s)':>7}")
+    for threads in sorted({1, cores}):
+        for name, cam, per in cases:
+            if per == 1 and threads > 1:
+                continue  # one frame per call runs on one thread
+            rs = {"numpy": Renderer(scene, threads=threads, antialias=True),
+                  "compiled": Renderer(scene, threads=threads, antialias=True)}
+            if rs["compiled"]._rk is None:
+                print("compiled passes unavailable (numba)")
+                return
+            rs["numpy"]._rk = None
+            best = {k: (0.0, 0.0) for k in rs}
+            for r in rs.values():
+                r.render_batch(poses[:4], cam)
+            for _ in range(3):  # interleaved: both see the same machine load
+                for k, r in rs.items():
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    for i in range(0, len(poses), per):
+                        r.render_batch(poses[i:i + per], cam)
+                    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                    best[k] = (max(best[k][0], len(poses) / wall), max(best[k][1], len(poses) / max(cpu, 1e-9)))
+            for r in rs.values():
+                r.close()
+            (w0, c0), (w1, c1) = best["numpy"], best["compiled"]
+            print(f"{name:>15} {per:>8} {threads:>7} {w0:7.1f} ({c0:5.1f}) {w1:7.1f} ({c1:5.1f}) {w1 / w0:6.2f} "
+                  f"{c1 / c0:7.2f}")
 
 
 def kernel_startup():
@@ -425,6 +473,8 @@ def main() -> None:
     ap.add_argument("--large", action="store_true", help="also the peak memory of a 1.3 M-triangle textured scene")
     ap.add_argument("--kernels-only", action="store_true",
                     help="only the ray-order and obstacle-distance comparisons")
+    ap.add_argument("--render-only", action="store_true",
+                    help="only the compiled-vs-numpy rendering passes (textured, anti-aliased)")
     ap.add_argument("--pipeline-only", action="store_true",
                     help="only the pipeline and bare rendering with the pipeline's settings")
     args = ap.parse_args()
@@ -451,6 +501,13 @@ def main() -> None:
                 ray_order(scene, grid, args.frames // 2, size)
             obstacle_distances((3, 4, 5))
             return
+        if args.render_only:
+            from metricnet_data.sim.navgrid import build_navgrids
+            from metricnet_data.sim.procedural import generate_scene
+
+            scene = generate_scene(3)
+            render_passes(scene, build_navgrids(scene)[0], args.frames, cores)
+            return
         if args.pipeline_only:
             from metricnet_data.sim.navgrid import build_navgrids
             from metricnet_data.sim.procedural import generate_scene
@@ -466,6 +523,7 @@ def main() -> None:
         for size in (224, 128):
             ray_order(scene, grid, args.frames // 2, size)
         obstacle_distances((3, 4, 5))
+        render_passes(scene, grid, args.frames, cores)
         kernel_startup()
         textured_render(scene, grid, args.frames, cores)
         if args.large:
