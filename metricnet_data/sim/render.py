@@ -75,8 +75,8 @@ def _geometry_key(camera: Camera) -> tuple:
 
 class _CameraRays:
     """A camera's rays, computed once: robot-frame directions of the valid pixels in tile order and their flat
-    pixel indices, the pixels outside the field of view (``invalid``); on demand the per-pixel angles (mip selection), tiled for k frames, and the S sub-pixel rays
-    of anti-aliasing with their valid mask."""
+    pixel indices, the pixels outside the field of view (``invalid``); on demand the per-pixel angles (mip
+    selection), tiled for k frames, and the S sub-pixel rays of anti-aliasing with their valid mask."""
 
     def __init__(self, camera: Camera):
         self.camera = camera
@@ -356,12 +356,13 @@ class Renderer:
         d = np.empty((cap, ns, 3), np.float32)
         okd = np.empty((cap, ns), np.bool_)
         pad = np.empty((cap, ns), np.float32)
+        o = np.empty((cap, 3), np.float32)
         pf = np.ascontiguousarray(pf, dtype=np.int32)
-        E = self._rk.edge_rays(flat, self.lum, pf, textured, H, W, _AA_THRESHOLD, sub, ok, pa, fr, pix, d, okd,
-                               pad)
+        E = self._rk.edge_rays(flat, self.lum, pf, textured, H, W, _AA_THRESHOLD, sub, ok, pa, org.astype(np.float32),
+                               fr, pix, d, okd, pad, o)
         if E == 0:
             return
-        fr, pix, d, okd, pad = fr[:E], pix[:E], d[:E], okd[:E], pad[:E]
+        fr, pix, d, okd, pad, o = fr[:E], pix[:E], d[:E], okd[:E], pad[:E], o[:E]
         if k == 1:
             d = d @ rt[0]
         else:
@@ -370,7 +371,6 @@ class Renderer:
                 a, b = bounds[j], bounds[j + 1]
                 if b > a:
                     d[a:b] = d[a:b] @ rt[j]
-        o = org.astype(np.float32)[fr]
         res = self._intersect(o, d.reshape(-1, 3), per_origin=ns)
         if not textured:
             self._rk.average_lut_into(flat, fr, pix, np.asarray(res["primID"], dtype=np.int32).reshape(-1, ns), okd,

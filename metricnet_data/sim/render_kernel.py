@@ -29,12 +29,13 @@ def _lum_at(rgb, face_lum, pf, textured, f, p):
 
 
 @compiled
-def edge_rays(rgb, face_lum, pf, textured, H, W, threshold, sub, ok, pa, out_fr, out_pix, out_d, out_ok,
-              out_pa):
+def edge_rays(rgb, face_lum, pf, textured, H, W, threshold, sub, ok, pa, org, out_fr, out_pix, out_d, out_ok,
+              out_pa, out_org):
     """Edge pixels of frames rgb (k, H*W, 3) uint8 (``textured``) or of face ids pf (k, H*W) through
     face_lum (F + 1,) (untextured): their frame (out_fr) and pixel (out_pix), their S sub-ray directions
-    sub[pix] (out_d (., S, 3)), valid flags ok[pix] (out_ok (., S)) and pixel angle pa[pix] repeated S times
-    (out_pa (., S)). The out arrays hold at least k*H*W rows; returns the number of edge pixels."""
+    sub[pix] (out_d (., S, 3)), valid flags ok[pix] (out_ok (., S)), pixel angle pa[pix] repeated S times
+    (out_pa (., S)) and the frame's ray origin org[frame] (out_org (., 3)). The out arrays hold at least k*H*W
+    rows; returns the number of edge pixels."""
     k = pf.shape[0]
     S = sub.shape[1]
     lum = np.empty(H * W, np.int32)
@@ -64,6 +65,9 @@ def edge_rays(rgb, face_lum, pf, textured, H, W, threshold, sub, ok, pa, out_fr,
                         out_d[n, s, 2] = sub[p, s, 2]
                         out_ok[n, s] = ok[p, s]
                         out_pa[n, s] = pa[p]
+                    out_org[n, 0] = org[f, 0]
+                    out_org[n, 1] = org[f, 1]
+                    out_org[n, 2] = org[f, 2]
                     n += 1
     return n
 
@@ -139,7 +143,8 @@ def warm():
     fr, pix = np.zeros(4, i64), np.zeros(4, i64)
     od, ook, opa = np.zeros((4, 2, 3), f32), np.zeros((4, 2), np.bool_), np.zeros((4, 2), f32)
     for textured in (True, False):
-        edge_rays(rgb, lum, pf, textured, 2, 2, 48, sub, ok, pa, fr, pix, od, ook, opa)
+        edge_rays(rgb, lum, pf, textured, 2, 2, 48, sub, ok, pa, np.zeros((1, 3), f32), fr, pix, od, ook, opa,
+                  np.zeros((4, 3), f32))
     average_into(rgb, fr[:0], pix[:0], np.zeros((0, 2, 3), u8))
     average_lut_into(rgb, fr[:0], pix[:0], np.zeros((0, 2), np.int32), ook[:0], np.zeros((2, 3), u8))
     scatter_hits(np.zeros((1, 2), np.int32), np.zeros((1, 2), f32), np.arange(2), np.arange(2, 4), pf,
