@@ -18,8 +18,13 @@ above.
 
 Anti-aliasing (``antialias=True``): pixels on a visible edge (R+G+B differs from a 4-neighbour's by more than
 ``_AA_THRESHOLD``) get two more rays at sub-pixel offsets (-0.3, -0.3) and (+0.3, +0.3), averaged with the centre
-sample; typically ~10% of the pixels, so it costs about a third more, not 3x. Depth always comes from the pixel-centre ray.
-On textured scenes the sub-rays sample the textures too.
+sample; typically ~10% of the pixels, so it costs about a third more, not 3x. Depth always comes from the
+pixel-centre ray. On textured scenes the sub-rays sample the textures too.
+
+Per-frame work outside Embree and the texture kernel is compiled too (``render_kernel.py``): the scatter of the
+hits into pixels, and anti-aliasing's edge detection, sub-ray gathers and averaging, integer arithmetic and copies
+with the bytes of the numpy passes kept for where numba is unavailable. A camera's rays, pixel angles and
+sub-pixel rays are computed once per camera geometry (model, size, intrinsics, pitch, field of view) and reused.
 """
 
 from __future__ import annotations
