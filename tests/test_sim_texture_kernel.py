@@ -161,7 +161,7 @@ def test_numpy_fallback_without_numba():
         "from metricnet_data.sim.camera import Camera\n"
         "from metricnet_data.sim.render import Renderer\n"
         "r = Renderer(textured_room(), threads=1, antialias=True)\n"
-        "assert r._kernel is None\n"
+        "assert r._kernel is None and r._rk is None\n"
         "rgb, _ = r.render(-3.0, -2.0, 0.5, Camera.pinhole_fov(32, 24, 90.0, height_m=0.5))\n"
         "sys.stdout.write(rgb.tobytes().hex())\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
