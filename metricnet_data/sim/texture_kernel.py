@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import compiled
+from .jit import compiled, inlined
 from .scene_mesh import CLAMP_TO_EDGE, REPEAT
 
 _INT_MIN = -2147483648
 
 
-@compiled
+@inlined
 def to_i32(x):
     """float64 -> int32 as numpy's astype does on x86: out of range and NaN give INT_MIN."""
     if x >= -2147483648.0 and x < 2147483648.0:
@@ -35,7 +35,7 @@ def to_i32(x):
     return np.int64(_INT_MIN)
 
 
-@compiled
+@inlined
 def _mod(i, n):
     """i mod n in [0, n) (floor division as numpy's np.mod), without a division for i in [-n, 2n)."""
     if i >= 0:
@@ -48,7 +48,7 @@ def _mod(i, n):
     return i % n
 
 
-@compiled
+@inlined
 def wrap(i, n, mode):
     if mode == REPEAT:
         return _mod(i, n)
@@ -58,7 +58,7 @@ def wrap(i, n, mode):
     return m if m < n else 2 * n - 1 - m
 
 
-@compiled
+@inlined
 def texels(w, h, o, ws, wt_, u, v):
     """Atlas indices of the 2 x 2 texels around (u, v) in the w x h level at offset o (wrapped, clamped into the
     level) and the bilinear weights fx, fy, as numpy computes them (float64: float32 UV times the int size)."""
@@ -79,7 +79,7 @@ def texels(w, h, o, ws, wt_, u, v):
     return ya + xa, ya + xb, yb + xa, yb + xb, fx, fy
 
 
-@compiled
+@inlined
 def lerp2(t00, t01, t10, t11, s, fx, fy):
     """One channel (the byte at bit s) of four RGBX texels blended as numpy does: differences in float32, the
     float64 weight products added in float64, each result rounded to float32."""
@@ -164,14 +164,14 @@ def shade_into(out, idx, P, HW, bg, prim, bu, bv, lod,
         out[d, 2] = to_u8(bl)
 
 
-@compiled
+@inlined
 def vmix(vcol, f, c, w0, a, b):
     """Channel c of face f's vertex colours at barycentrics (w0, a, b), / 255, in float32 as numpy sums it."""
     return ((w0 * np.float32(vcol[f, 0, c]) + a * np.float32(vcol[f, 1, c])) + b * np.float32(vcol[f, 2, c])) \
         * np.float32(1.0 / 255.0)
 
 
-@compiled
+@inlined
 def to_u8(x):
     """float32 colour -> uint8: + 0.5, clipped to [0, 255], truncated (NaN -> 0)."""
     x = x + np.float32(0.5)
@@ -182,12 +182,38 @@ def to_u8(x):
     return np.uint8(x)
 
 
+@inlined
+def _maximum(x, y):
+    """np.maximum of two float32 scalars (NaN propagates)."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x >= y else y
+
+
+@compiled
+def footprint_into(d, ng, tfar, pa, out):
+    """The argument of ``footprint_log2``'s log2 for rays d (N, 3) with hit normals ng (N, 3), ranges tfar and
+    pixel angles pa: max(tfar * pa / max(|cos incidence|, 1/64), 1e-30), cos incidence = d . ng / |ng|, all in
+    float32 with numpy's order of operations (``np.einsum("ij,ij->i")`` sums the three products left to
+    right)."""
+    tiny = np.float32(1e-30)
+    graze = np.float32(1.0 / 64.0)
+    for i in range(d.shape[0]):
+        n0, n1, n2 = ng[i, 0], ng[i, 1], ng[i, 2]
+        dn = (d[i, 0] * n0 + d[i, 1] * n1) + d[i, 2] * n2
+        nn = _maximum((n0 * n0 + n1 * n1) + n2 * n2, tiny)
+        c = _maximum(np.abs(dn / np.sqrt(nn)), graze)
+        out[i] = _maximum(tfar[i] * pa[i] / c, tiny)
+
+
 def without_cache():
     """Stop using numba's on-disk cache for this module's functions (after a cache file failed to load): they
     compile in memory from here on."""
     from numba.core.caching import NullCache
 
-    for fn in (to_i32, _mod, wrap, texels, lerp2, vmix, to_u8, shade_into):
+    for fn in (to_i32, _mod, wrap, texels, lerp2, vmix, to_u8, shade_into, _maximum, footprint_into):
         fn._cache = NullCache()
 
 
@@ -200,6 +226,8 @@ def warm():
                np.zeros((1, 3, 2), f32), np.zeros(1, f32), np.zeros(1, f32), np.ones((2, 3), f32),
                np.zeros((1, 3, 3), np.uint8), False, np.zeros(2, np.uint32), np.zeros(2, i32), np.ones(2, i32),
                np.ones(2, i32), 2, np.full(1, REPEAT, i32), np.full(1, REPEAT, i32), True, False)
+    footprint_into(np.zeros((1, 3), f32), np.zeros((1, 3), f32), np.zeros(1, f32), np.zeros(1, f32),
+                   np.zeros(1, f32))
 
 
-__all__ = ["shade_into", "warm", "without_cache"]
+__all__ = ["shade_into", "footprint_into", "warm", "without_cache"]
