@@ -460,8 +460,9 @@ def grids_and_plans(seeds, per_scene: int = 2, repeat: int = 3) -> None:
     from metricnet_data.sim.navgrid import build_navgrids, check_floor, plan_episode
     from metricnet_data.sim.procedural import generate_scene
     from metricnet_data.sim.render import Renderer
-    from metricnet_data.sim.synth import resolve_config
+    from metricnet_data.sim.synth import preload_renderer, resolve_config
 
+    preload_renderer()  # the compiled kernels loaded (or compiled) before the clock starts, as synth's workers have them
     cfg = resolve_config(None, {}, purpose="policy")
     t = {"scene": 0.0, "grids": 0.0, "plans": 0.0}
     starts = []
