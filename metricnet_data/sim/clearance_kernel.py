@@ -6,7 +6,10 @@ candidate cell of the grid. ``Buckets`` sorts the points by the grid cell they f
 cells that holds every point); ``distances`` searches square rings of cells around each query, nearest ring first,
 each side of a ring jumps from one non-empty bucket to the next (``next_j``, ``next_i``), a bucket whose nearest
 possible point is farther than the best found is skipped, and the search stops once a ring's cells cannot hold a
-point nearer than that. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
+point nearer than that. The best starts at a bound from the query before (its distance plus the step between the
+two, a little enlarged against rounding): queries come in grid or path order, so most buckets beyond the bound
+are skipped without reading their points, while the nearest point, which lies below the bound, is found: the
+distance is exact. The distance of a point pair is computed as scipy's ``cKDTree.query`` computes it (the squared differences of x then y, summed in float64, square
 root of the smallest sum), so the results are the same numbers, bit for bit, as a k-d tree query of the same points.
 
 Queries more than a cell outside the box of buckets, and every query where numba is unavailable (``available()``
@@ -65,6 +68,7 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
     smallest j' >= j with bucket (i, j') non-empty (ny: none), next_i[j * (nx + 1) + i] the same along i.
     Queries are finite (``Buckets.distances`` checks); a non-finite one would get NaN."""
     half = 0.500001 * cell
+    prev_x = prev_y = prev_d = np.nan
     for k in range(qx.shape[0]):
         x = qx[k]
         y = qy[k]
@@ -80,6 +84,12 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
             r = first[ci * ny + cj]
         far = max(max(ci, nx - 1 - ci), max(cj, ny - 1 - cj))
         best = np.inf
+        if math.isfinite(prev_d):
+            # the previous query's nearest point is at most its distance plus the step away (queries come in
+            # grid or path order, a cell apart): a bound a little above that skips the buckets beyond it from the
+            # start and leaves the nearest point, and so the result, as it is
+            bound = (prev_d + math.sqrt((x - prev_x) * (x - prev_x) + (y - prev_y) * (y - prev_y))) * 1.000001
+            best = bound * bound * 1.000001
         while r <= far:
             # the query and every point lie within half a cell of their buckets' centres, so the points of ring r
             # are at least r - 1 cells away along x or y (less a rounding margin)
@@ -105,6 +115,60 @@ def _search(qx, qy, px, py, start, first, next_j, next_i, ox, oy, cell, nx, ny, 
                         i = next_i[j * (nx + 1) + i + 1]
             r += 1
         out[k] = math.sqrt(best)
+        prev_x, prev_y, prev_d = x, y, out[k]
+
+
+@compiled
+def _cells_of(x, y, ox, oy, cell, f0, f1):
+    """f0, f1 = floor((x - ox) / cell + 0.5), floor((y - oy) / cell + 0.5): each point's cell, as floats."""
+    for m in range(x.shape[0]):
+        f0[m] = np.floor((x[m] - ox) / cell + 0.5)
+        f1[m] = np.floor((y[m] - oy) / cell + 0.5)
+
+
+@compiled
+def _sort_into_buckets(f0, f1, lo0, lo1, ny, x, y, start, px, py):
+    """A stable counting sort of the points (x, y) by bucket (f0 - lo0) * ny + (f1 - lo1): ``start`` (n + 1,) the
+    CSR offsets, px, py the points in bucket order (within a bucket, in their input order): what
+    ``argsort(key, kind="stable")`` gives."""
+    n = start.shape[0] - 1
+    for m in range(x.shape[0]):
+        start[(np.int64(f0[m]) - lo0) * ny + (np.int64(f1[m]) - lo1) + 1] += 1
+    for b in range(n):
+        start[b + 1] += start[b]
+    fill = start[:n].copy()
+    for m in range(x.shape[0]):
+        b = (np.int64(f0[m]) - lo0) * ny + (np.int64(f1[m]) - lo1)
+        px[fill[b]] = x[m]
+        py[fill[b]] = y[m]
+        fill[b] += 1
+
+
+@compiled
+def _sample_segments(seg, k, out):
+    """Points along each segment ``seg[i]`` (S, 2, 2) at fractions 0, 1/k[i], ..., 1 of its length into ``out``,
+    in order, computed as ``navgrid._sample_segments`` computes them in numpy (a + t * (b - a), t = j / k)."""
+    m = 0
+    for i in range(seg.shape[0]):
+        ki = k[i]
+        ax = seg[i, 0, 0]
+        ay = seg[i, 0, 1]
+        dx = seg[i, 1, 0] - ax
+        dy = seg[i, 1, 1] - ay
+        for j in range(ki + 1):
+            t = j / ki
+            out[m, 0] = ax + t * dx
+            out[m, 1] = ay + t * dy
+            m += 1
+
+
+def sample_segments(seg: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """(sum(k + 1), 2) points: k[i] + 1 evenly spaced along segment i, both ends included (k >= 1)."""
+    seg = np.ascontiguousarray(seg, dtype=np.float64)
+    k = np.ascontiguousarray(k, dtype=np.int64)
+    out = np.empty((int((k + 1).sum()), 2), np.float64)
+    _sample_segments(seg, k, out)
+    return out
 
 
 def _next_nonempty(nonempty: np.ndarray) -> np.ndarray:
@@ -140,26 +204,27 @@ class Buckets:
         self.empty = len(pts) == 0
         if self.empty:
             pts = np.array([[1e9, 1e9]])
-        f = np.floor((pts - origin) / self.cell + 0.5)
-        lo_f, hi_f = f.min(axis=0), f.max(axis=0)
-        reach = max(float(np.abs(pts).max()), float(np.abs(origin).max())) / self.cell
+        # each point's cell, floor((p - origin) / cell + 0.5), column by column (compiled: one pass, no temporaries)
+        x, y = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+        f0, f1 = np.empty(len(pts)), np.empty(len(pts))
+        _cells_of(x, y, float(origin[0]), float(origin[1]), self.cell, f0, f1)
+        lo_f = np.array([f0.min(), f1.min()])
+        hi_f = np.array([f0.max(), f1.max()])
+        reach = max(float(np.abs(x).max()), float(np.abs(y).max()), float(np.abs(origin).max())) / self.cell
         span = hi_f - lo_f + 1
-        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or not np.isfinite(f).all()
+        finite = bool(np.isfinite(lo_f).all() and np.isfinite(hi_f).all())  # min and max carry any inf or NaN
+        self.tree_only = bool(self.empty or reach > MAX_MAGNITUDE_CELLS or not finite
                               or not float(span[0]) * float(span[1]) <= MAX_BUCKETS)  # NaN spans: the tree
         if self.tree_only:
             self._tree_only(pts)
             return
-        ij = f.astype(np.int64)
-        lo = ij.min(axis=0)
-        self.nx, self.ny = (ij.max(axis=0) - lo + 1).tolist()
+        lo = lo_f.astype(np.int64)
+        self.nx, self.ny = (hi_f.astype(np.int64) - lo + 1).tolist()
         self.ox = float(origin[0] + lo[0] * self.cell)
         self.oy = float(origin[1] + lo[1] * self.cell)
-        key = (ij[:, 0] - lo[0]) * self.ny + (ij[:, 1] - lo[1])
-        order = np.argsort(key, kind="stable")
-        self.px = np.ascontiguousarray(pts[order, 0])
-        self.py = np.ascontiguousarray(pts[order, 1])
+        self.px, self.py = np.empty(len(pts)), np.empty(len(pts))
         self.start = np.zeros(self.nx * self.ny + 1, np.int64)
-        np.cumsum(np.bincount(key, minlength=self.nx * self.ny), out=self.start[1:])
+        _sort_into_buckets(f0, f1, int(lo[0]), int(lo[1]), self.ny, x, y, self.start, self.px, self.py)
         empty = (np.diff(self.start) == 0).reshape(self.nx, self.ny)
         self.next_j = _next_nonempty(~empty)
         self.next_i = _next_nonempty(np.ascontiguousarray(~empty.T))
@@ -216,4 +281,4 @@ def available() -> bool:
     return _OK[0]
 
 
-__all__ = ["Buckets", "available"]
+__all__ = ["Buckets", "available", "sample_segments"]

@@ -99,12 +99,17 @@ def _multi_hits(renderer, xs, ys, ztop, max_layers=24):
     return zs[:used], faces[:used]
 
 
-def mesh_sections(scene: Scene, height: float) -> np.ndarray:
-    """Cross-section of the mesh with the plane z = height: (S, 2, 2) segments in x, y."""
-    tri = scene.vertices[scene.faces]
+def mesh_sections(scene: Scene, height: float, tri: np.ndarray | None = None) -> np.ndarray:
+    """Cross-section of the mesh with the plane z = height: (S, 2, 2) segments in x, y. ``tri``: the mesh's
+    triangles, ``scene.vertices[scene.faces]`` (F, 3, 3), where the caller cuts the mesh at several heights."""
+    if tri is None:
+        tri = scene.vertices[scene.faces]
     s = tri[:, :, 2] - height
     s = np.where(s == 0.0, 1e-9, s)
-    cross = (s.min(axis=1) < 0) & (s.max(axis=1) > 0)
+    # the three corners compared one by one: a reduction over the short axis of an (F, 3) array is far slower
+    lo = np.minimum(np.minimum(s[:, 0], s[:, 1]), s[:, 2])
+    hi = np.maximum(np.maximum(s[:, 0], s[:, 1]), s[:, 2])
+    cross = (lo < 0) & (hi > 0)
     tri, s = tri[cross], s[cross]
     pts = []
     masks = []
@@ -121,11 +126,20 @@ def mesh_sections(scene: Scene, height: float) -> np.ndarray:
     return pts[ok][masks[ok]].reshape(-1, 2, 2)
 
 
-def _sample_segments(seg: np.ndarray, step: float) -> np.ndarray:
+def _sample_segments(seg: np.ndarray, step: float, compiled: bool = True) -> np.ndarray:
+    """Points at most ``step`` apart along each segment (S, 2, 2), both ends included: the compiled loop of
+    ``clearance_kernel`` where it loads (``compiled``), else numpy (the same numbers)."""
     if len(seg) == 0:
         return np.zeros((0, 2))
     ln = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
     k = np.maximum(1, np.ceil(ln / step).astype(int))
+    if compiled:
+        try:
+            from . import clearance_kernel
+        except ImportError:  # no numba
+            clearance_kernel = None
+        if clearance_kernel is not None and clearance_kernel.available():
+            return clearance_kernel.sample_segments(seg, k)
     rep = np.repeat(np.arange(len(seg)), k + 1)
     starts = np.cumsum(k + 1) - (k + 1)
     t = (np.arange(rep.size) - np.repeat(starts, k + 1)) / np.repeat(k, k + 1)
@@ -146,6 +160,7 @@ class NavGrid:
     cfg: dict = field(default_factory=dict)
     _tree: object = None
     _buckets: object = None
+    _memo: dict = field(default_factory=dict, repr=False, compare=False)  # searches and draws made once per grid
 
     # ------------------------------------------------------------------ queries
     @property
@@ -242,12 +257,24 @@ class NavGrid:
         cost = 1.0 + c["cost_weight"] * extra
         return np.where(self.free, cost, np.inf)
 
-    def geodesic_from(self, start_ij) -> np.ndarray:
-        """Geodesic distance (m) over navigable cells from one cell to every cell (inf where unreachable)."""
+    def _geodesic_search(self):
+        """The minimum-cost-path search (skimage ``MCP_Geometric``) over the navigable cells at unit cost, made once
+        per grid: making one walks the whole grid. It serves ``geodesic_from`` alone, whose searches run until no
+        cell is left to visit, so each one starts from an empty queue and gives the numbers a new search would
+        (a search stopped at an end point leaves entries in skimage's queue that a later full search would pop:
+        paths get a new search each)."""
         from skimage.graph import MCP_Geometric
 
+        hit = self._memo.get("geodesic")
+        if hit is not None and hit[0] is self.free:
+            return hit[1]
         m = MCP_Geometric(np.where(self.free, 1.0, np.inf), fully_connected=True)
-        cum, _ = m.find_costs([tuple(int(v) for v in start_ij)])
+        self._memo["geodesic"] = (self.free, m)
+        return m
+
+    def geodesic_from(self, start_ij) -> np.ndarray:
+        """Geodesic distance (m) over navigable cells from one cell to every cell (inf where unreachable)."""
+        cum, _ = self._geodesic_search().find_costs([tuple(int(v) for v in start_ij)])
         return cum * self.cell
 
     def shortest_path(self, start_xy, goal_xy, path_cost: str | None = None) -> np.ndarray:
@@ -276,18 +303,31 @@ class NavGrid:
         ok = self.clearance(sm[:, 0], sm[:, 1]) >= need
         return np.where(ok[:, None], sm, path)
 
+    def _component_cells(self):
+        """(ids, shares, {id: cells (K, 2) in row-major order}) of the navigable components, made once per
+        components array: every start/goal draw on the grid picks from them."""
+        hit = self._memo.get("components")
+        if hit is not None and hit[0] is self.components:
+            return hit[1]
+        ids, counts = np.unique(self.components[self.components > 0], return_counts=True)
+        cells = np.argwhere(self.components > 0)
+        order = np.argsort(self.components[cells[:, 0], cells[:, 1]], kind="stable")  # row-major within each id
+        split = np.split(cells[order], np.cumsum(counts)[:-1]) if len(ids) else []
+        out = (ids, counts / counts.sum() if len(ids) else counts, {int(i): c for i, c in zip(ids, split)})
+        self._memo["components"] = (self.components, out)
+        return out
+
     def sample_pair(self, rng: np.random.Generator, min_geodesic: float | None = None, tries: int = 30):
         """A (start_xy, goal_xy, geodesic_m) pair in one component, at least ``min_geodesic`` apart."""
         c = self.cfg
         lo = c["min_geodesic_m"] if min_geodesic is None else float(min_geodesic)
         hi = max(lo, c["max_geodesic_m"])
-        ids, counts = np.unique(self.components[self.components > 0], return_counts=True)
+        ids, prob, cells_of = self._component_cells()
         if len(ids) == 0:
             raise PathError("no navigable cells on this floor")
-        prob = counts / counts.sum()
         for _ in range(tries):
             comp = ids[rng.choice(len(ids), p=prob)]
-            cells = np.argwhere(self.components == comp)
+            cells = cells_of[int(comp)]
             s = cells[rng.integers(len(cells))]
             geo = self.geodesic_from(s)
             cand = np.argwhere((geo >= lo) & (geo <= hi) & np.isfinite(geo))
@@ -389,9 +429,10 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
     xs = origin[0] + ix.ravel() * res
     ys = origin[1] + iy.ravel() * res
     zs, faces = _multi_hits(r, xs, ys, hi[2] + 0.5)
-    normals = scene.face_normals()
-    nz = np.where(faces >= 0, normals[np.maximum(faces, 0), 2], 0.0)
-    is_floor = (faces >= 0) & (nz > c["floor_normal_z"])
+    # up-facing hits, the normals gathered from one column (not (F, 3) rows); a miss (-1) reads the last face's
+    # and is masked
+    normal_z = np.ascontiguousarray(scene.face_normals()[:, 2])
+    is_floor = (faces >= 0) & (normal_z[faces] > c["floor_normal_z"])
 
     # floor levels: heights (0.1 m bins) covering enough area, merged within the window
     fz = zs[is_floor]
@@ -409,6 +450,7 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
         if all(abs(z - L) > 2 * c["level_window_m"] for L in levels):
             levels.append(z)
 
+    tri = scene.vertices[scene.faces]  # cut at every level's section heights
     grids = []
     for L in levels:
         win = is_floor & (np.abs(zs - L) <= c["level_window_m"])
@@ -422,7 +464,7 @@ def build_navgrids(scene: Scene, cfg: dict | None = None, renderer=None) -> list
         blocked = (~has | col).reshape(nx, ny)
         heights = L + c["floor_clearance_m"] + (np.arange(c["section_heights"]) + 0.5) / c["section_heights"] * (
             c["obstacle_top_m"] - c["floor_clearance_m"]) + 0.00137
-        segs = np.concatenate([mesh_sections(scene, h) for h in heights]) if len(heights) else np.zeros((0, 2, 2))
+        segs = np.concatenate([mesh_sections(scene, h, tri) for h in heights]) if len(heights) else np.zeros((0, 2, 2))
         sec_pts = _sample_segments(segs, 0.01)
         sec_ij = np.rint((sec_pts - origin) / res).astype(np.int64)
         ok = (sec_ij[:, 0] >= 0) & (sec_ij[:, 1] >= 0) & (sec_ij[:, 0] < nx) & (sec_ij[:, 1] < ny)
