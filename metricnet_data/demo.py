@@ -114,11 +114,11 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     def sliced(name: str, args: list, folder: str) -> list[Stage]:
         """An evaluation as ``slices`` slices of the episodes, each one process of one worker in the queue."""
         if slices == 1:
-            return [Stage(name, args + ["--workers", 1, "--out", e / folder], e / folder / "results.csv",
+            return [Stage(name, args + ["--workers", 1, "--out", e / folder], e / folder / "DONE",
                           group="queue", slots=slots)]
         return [Stage(f"{name}, slice {i + 1} of {slices}",
                       args + ["--workers", 1, "--num-shards", slices, "--shard-index", i, "--out", e / f"{folder}-{i}"],
-                      e / f"{folder}-{i}" / "results.csv", group="queue", slots=slots) for i in range(slices)]
+                      e / f"{folder}-{i}" / "DONE", group="queue", slots=slots) for i in range(slices)]
 
     parts = [f"{f}-{i}" if slices > 1 else f for f in ("oracle", "policies", "guided") for i in range(slices)]
     sc = f"scalenet:{r / 'scalenet'}"
@@ -234,7 +234,8 @@ def _finish(st: Stage, rc: int) -> int:
         console.print(f"[red]stage failed with exit status {rc}[/red]: {_shown(st)}", highlight=False)
         return rc
     st.status = "ok" if rc == 0 else "ok (some sources rejected)"
-    if st.args[0] == "train":
+    if st.args[0] == "train" or st.args[:2] == ["eval", "sim"]:
+        # the resume marker, written once the command has written everything (an interrupted one leaves none)
         (Path(st.args[st.args.index("--out") + 1]) / "DONE").write_text("finished\n")
     return 0
 
@@ -263,26 +264,38 @@ def _run_stages(run: list[Stage], env: dict) -> int:
         live.append((st, subprocess.Popen(_cli(*st.args), env=one, stdout=fh, stderr=subprocess.STDOUT), fh,
                      time.perf_counter(), log_path))
 
-    while live or (pending and not first):
-        while pending and not first and len(live) < slots:
-            start(pending.pop(0))
-        ended = [x for x in live if x[1].poll() is not None]
-        if not ended:
-            time.sleep(0.05)
-            continue
-        for item in ended:
-            live.remove(item)
-            st, proc, fh, t0, log_path = item
-            rc = proc.returncode
-            st.seconds = time.perf_counter() - t0
+    try:
+        while live or (pending and not first):
+            while pending and not first and len(live) < slots:
+                start(pending.pop(0))
+            ended = [x for x in live if x[1].poll() is not None]
+            if not ended:
+                time.sleep(0.05)
+                continue
+            for item in ended:
+                live.remove(item)
+                st, proc, fh, t0, log_path = item
+                rc = proc.returncode
+                st.seconds = time.perf_counter() - t0
+                if fh is not None:
+                    fh.close()
+                if rc not in (0, 3) and log_path is not None:
+                    tail = log_path.read_text(errors="replace").splitlines()[-15:]
+                    console.print("\n".join(tail), highlight=False, markup=False)
+                status = _finish(st, rc)  # every stage's own status, also after another failed
+                first = first or status
+                if not status:
+                    console.print(f"finished in {st.seconds:.0f} s: {st.name}", highlight=False)
+    finally:  # interrupted (Ctrl-C, a signal): no stage of the group outlives the demo
+        for st, proc, fh, _, _ in live:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             if fh is not None:
                 fh.close()
-            if rc not in (0, 3) and log_path is not None:
-                tail = log_path.read_text(errors="replace").splitlines()[-15:]
-                console.print("\n".join(tail), highlight=False, markup=False)
-            first = first or _finish(st, rc)
-            if not first:
-                console.print(f"finished in {st.seconds:.0f} s: {st.name}", highlight=False)
     return first
 
 

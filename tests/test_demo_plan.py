@@ -79,10 +79,19 @@ def _fake_queue(tmp_path, monkeypatch, codes, slots):
 
     monkeypatch.setattr(demo, "_cli", lambda *a: [sys.executable, "-c", _FAKE, str(a[a.index("--out") + 1]),
                                                    str(a[a.index("--rc") + 1])])
+    started, popen = [], demo.subprocess.Popen
+
+    def record(cmd, **kw):
+        started.append(Path(cmd[3]).name)
+        return popen(cmd, **kw)
+
+    monkeypatch.setattr(demo.subprocess, "Popen", record)
     stages = [demo.Stage(f"s{i}", ["x", "--rc", rc, "--out", tmp_path / f"s{i}"], group="queue", slots=slots)
               for i, rc in enumerate(codes)]
     rc = demo._run_stages(stages, {})
-    return rc, stages, __import__("json").loads((tmp_path / "book.json").read_text())
+    book = __import__("json").loads((tmp_path / "book.json").read_text())
+    book["order"] = started  # the order the queue started them in
+    return rc, stages, book
 
 
 def test_a_queued_group_runs_at_most_its_slots_at_once_in_plan_order(tmp_path, monkeypatch):
@@ -96,3 +105,21 @@ def test_after_a_failure_no_further_stage_of_the_queue_starts(tmp_path, monkeypa
     rc, stages, book = _fake_queue(tmp_path, monkeypatch, [0, 5, 0, 0], slots=1)
     assert rc == 5 and [s.status for s in stages] == ["ok", "failed (exit 5)", "pending", "pending"]
     assert book["order"] == ["s0", "s1"]
+
+
+def test_every_stage_of_a_queue_gets_its_own_status_and_resume_marker(tmp_path, monkeypatch):
+    """A stage that ends after another failed is still marked (its status, and DONE for an evaluation slice)."""
+    import sys
+
+    from metricnet_data import demo
+
+    slow = _FAKE.replace("time.sleep(0.3)", "time.sleep(0.3 if rc else 1.5)")
+    monkeypatch.setattr(demo, "_cli", lambda *a: [sys.executable, "-c", slow, str(a[a.index("--out") + 1]),
+                                                   str(a[a.index("--rc") + 1])])
+    stages = [demo.Stage(f"s{i}", ["eval", "sim", "--rc", rc, "--out", tmp_path / f"s{i}"], group="queue", slots=2)
+              for i, rc in enumerate([0, 4, 0])]
+    for s in stages:
+        (tmp_path / s.name).mkdir()
+    assert demo._run_stages(stages, {}) == 4
+    assert [s.status for s in stages] == ["ok", "failed (exit 4)", "pending"]
+    assert (tmp_path / "s0" / "DONE").exists() and not (tmp_path / "s1" / "DONE").exists()
