@@ -175,12 +175,42 @@ class FrameEncoder:
             crop = cv2.resize(crop, (tw, th), interpolation=interp)
         return crop.transpose(2, 0, 1)
 
-    def _encode(self, frames: list[np.ndarray]) -> np.ndarray:
-        """Prepared uint8 (3, h, w) frames -> float16 (n, C, h', w'), Lite0's normalisation (x - 127) / 128."""
+    def _encode(self, frames: list[np.ndarray], float32: bool = False) -> np.ndarray:
+        """Prepared uint8 (3, h, w) frames -> float16 (n, C, h', w') (``float32``: the runtime's own output, before
+        the cast), Lite0's normalisation (x - 127) / 128."""
         from .lite0 import LITE0_MEAN, LITE0_STD
 
         x = (np.stack(frames).astype(np.float32) - np.float32(LITE0_MEAN)) / np.float32(LITE0_STD)
-        return self.runtime.run(x).astype(np.float16)
+        y = self.runtime.run(x)
+        return y if float32 else y.astype(np.float16)
+
+    def encode_rgbs_float32(self, frames: list[np.ndarray]) -> np.ndarray:
+        """RGB uint8 frames -> the runtime's float32 (n, C, h, w) maps, in one call: ``encode_rgbs`` before its
+        cast to float16 (what a ``continuation`` of this encoder takes)."""
+        if not len(frames):
+            return np.zeros((0, self.spec.channels, *self.spec.grid()), dtype=np.float32)
+        return self._encode([self._prepare(f) for f in frames], float32=True)
+
+    def continuation(self, source: "FrameEncoder") -> "Continuation | None":
+        """The rest of the network from ``source``'s layer to this encoder's: ``source``'s float32 maps of frames
+        -> this encoder's float16 features of the same frames, bit for bit what ``encode_rgbs`` gives, at the cost
+        of the later blocks only (a frame that both encoders see, such as the closed loop's current frame for a
+        stride-16 policy and the trunk of MetricNet, runs Lite0's first 11 blocks once). None unless ``source`` is
+        the same network (weights, input size, mirroring) cut at an earlier layer and the continuation, run in
+        this encoder's runtime, reproduces its output exactly on probe frames (checked once per process)."""
+        from .lite0 import layer_info
+
+        if (source.spec.weights_sha256 != self.spec.weights_sha256 or source.spec.input_size != self.spec.input_size
+                or source.mirror != self.mirror or source.spec.encoder != self.spec.encoder):
+            return None
+        first, last = layer_info(source.layer)[0], layer_info(self.layer)[0]
+        if first >= last:
+            return None
+        key = (self.spec.weights_sha256, tuple(self.spec.input_size), source.layer, self.layer,
+               self.runtime.name, source.runtime.name)
+        if key not in _CONTINUATIONS:
+            _CONTINUATIONS[key] = _make_continuation(source, self, first, last)
+        return _CONTINUATIONS[key]
 
     def encode_rgb(self, rgb: np.ndarray) -> torch.Tensor:
         """One RGB uint8 frame -> float16 (C, h, w) (what the closed loop calls)."""
@@ -225,6 +255,45 @@ class FrameEncoder:
         return self._encode(frames)
 
 
+_CONTINUATIONS: dict = {}
+
+
+class Continuation:
+    """Lite0's blocks from one cached layer to a later one in an inference runtime (``FrameEncoder.continuation``):
+    float32 (n, C, h, w) maps of the earlier layer -> float16 features of the later one."""
+
+    def __init__(self, runtime, channels: int, grid: tuple[int, int]):
+        self.runtime, self.channels, self.grid = runtime, int(channels), tuple(grid)
+
+    def run(self, maps: np.ndarray) -> np.ndarray:
+        if not len(maps):
+            return np.zeros((0, self.channels, *self.grid), dtype=np.float16)
+        return self.runtime.run(np.ascontiguousarray(maps, dtype=np.float32)).astype(np.float16)
+
+
+def _make_continuation(source: FrameEncoder, target: FrameEncoder, first: int, last: int) -> Continuation | None:
+    """The continuation's runtime, of the target's kind (ONNX Runtime or OpenVINO; none for the torch fallback,
+    whose oneDNN kernels depend on the shapes), kept only if it gives the target's features bit for bit."""
+    from .runtime import OnnxRuntime, OpenVinoRuntime, probe_frames
+
+    kinds = {"onnxruntime": OnnxRuntime, "openvino": OpenVinoRuntime}
+    if target.runtime.name not in kinds or source.runtime.name not in kinds:
+        return None
+    w, h = target.spec.input_size
+    gh, gw = source.spec.grid()
+    example = torch.zeros(1, source.spec.channels, gh, gw)
+    try:
+        rt = kinds[target.runtime.name](_Blocks(target.net, first, last).eval(), example)
+        probe = probe_frames((h, w), 3)
+        whole = target.runtime.run(probe)
+        split = rt.run(source.runtime.run(probe))
+    except Exception:  # noqa: BLE001 - any export or runtime failure: no continuation, each encoder runs whole
+        return None
+    if whole.shape != split.shape or not np.array_equal(whole, split):
+        return None
+    return Continuation(rt, target.spec.channels, target.spec.grid())
+
+
 class FrameDecodeError(ValueError):
     """A frame of a batch that does not decode; ``index`` is its position in the frames given."""
 
@@ -244,3 +313,16 @@ class _Trunk(torch.nn.Module):
         from .lite0 import lite0_trunk
 
         return lite0_trunk(self.net, x, self.layer)
+
+
+class _Blocks(torch.nn.Module):
+    """Lite0's MBConv blocks ``first`` to ``last`` - 1 (no stem): one cached layer's maps -> a later layer's."""
+
+    def __init__(self, net: torch.nn.Module, first: int, last: int):
+        super().__init__()
+        self.net, self.first, self.last = net, int(first), int(last)
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        for block in self.net._blocks[self.first:self.last]:
+            y = block(y)  # eval mode: no drop-connect, as in lite0_trunk
+        return y

@@ -44,11 +44,74 @@ def _preprocessors():
 
 _ENCODERS: dict = {}
 
+MEMO_BYTES = 64 << 20  # features a _FeatureFrames keeps beyond what its current call needs
+KEY_COPY_BYTES = 64 << 20  # frame bytes _FrameKeys keeps to recognise frames it has seen
+
+
+class _FrameKeys:
+    """Content keys of frames (blake2b of the pixels, plus the shape), remembered per array object.
+
+    The closed loop passes each frame in several consecutive steps' contexts and to several models; comparing its
+    bytes with a kept copy costs a twentieth of hashing them again. The key stays the content's: an array changed
+    in place since (other bytes, another shape or dtype) is hashed anew, and an entry goes with its array (a weak
+    reference) or once the copies exceed KEY_COPY_BYTES, oldest first."""
+
+    def __init__(self, max_bytes: int = KEY_COPY_BYTES):
+        from collections import OrderedDict
+
+        self._by_id: OrderedDict = OrderedDict()  # id(array) -> (weakref, bytes, shape, dtype, key)
+        self._bytes = 0
+        self.max_bytes = int(max_bytes)
+
+    @staticmethod
+    def digest(data: bytes, shape) -> bytes:
+        import hashlib
+
+        return hashlib.blake2b(data, digest_size=16).digest() + bytes(str(tuple(shape)), "ascii")
+
+    def __call__(self, frame: np.ndarray) -> bytes:
+        import weakref
+
+        data = np.ascontiguousarray(frame).tobytes()
+        i = id(frame)
+        e = self._by_id.get(i)
+        if e is not None and e[0]() is frame and e[2] == frame.shape and e[3] == frame.dtype and e[1] == data:
+            self._by_id.move_to_end(i)
+            return e[4]
+        key = self.digest(data, frame.shape)
+        if e is not None:
+            self._drop(i)
+        try:
+            ref = weakref.ref(frame, lambda r, i=i: self._dead(i, r))
+        except TypeError:  # an object without weak references: nothing to remember it by
+            return key
+        self._by_id[i] = (ref, data, frame.shape, frame.dtype, key)
+        self._bytes += len(data)
+        while self._bytes > self.max_bytes and len(self._by_id) > 1:
+            self._drop(next(iter(self._by_id)))
+        return key
+
+    def _drop(self, i: int) -> None:
+        e = self._by_id.pop(i, None)
+        if e is not None:
+            self._bytes -= len(e[1])
+
+    def _dead(self, i: int, ref) -> None:
+        e = self._by_id.get(i)
+        if e is not None and e[0] is ref:
+            self._drop(i)
+
+
+frame_key = _FrameKeys()
+
 
 class _FeatureFrames:
     """Frames -> cached-encoder features for a checkpoint trained on a feature cache (one per process and spec).
 
-    The closed loop passes the same frame in 4 consecutive contexts; each distinct frame is encoded once."""
+    The closed loop passes the same frame in 4 consecutive contexts, to every policy of a spec and to MetricNet;
+    each distinct frame is encoded once while it is in use. An encoder whose layer continues from another's (the
+    trunk after the policies' stride-16 layer, same weights) encodes a frame the other has already encoded from
+    the other's float32 maps, Lite0's later blocks only (``FrameEncoder.continuation``: the same bits)."""
 
     def __init__(self, spec: dict, what: str):
         from ..encoders.frame_encoder import FeatureSpec, FrameEncoder
@@ -67,13 +130,13 @@ class _FeatureFrames:
 
         self._memo: OrderedDict = OrderedDict()  # least recently used first
         self.capacity = 17
+        self._maps: OrderedDict = OrderedDict()  # float32 maps of recent frames, while another encoder continues
+        self.keep_maps = False
+        self.sources: list = []  # (_FeatureFrames, Continuation): earlier layers this one continues from
 
     @staticmethod
     def _key(frame: np.ndarray) -> bytes:
-        import hashlib
-
-        return hashlib.blake2b(np.ascontiguousarray(frame).tobytes(), digest_size=16).digest() + bytes(
-            str(frame.shape), "ascii")
+        return frame_key(frame)
 
     def _keep(self, key: bytes, f: torch.Tensor) -> torch.Tensor:
         self._memo[key] = f
@@ -81,29 +144,64 @@ class _FeatureFrames:
             self._memo.popitem(last=False)
         return f
 
-    def __call__(self, frame: np.ndarray) -> torch.Tensor:
-        key = self._key(frame)
-        f = self._memo.get(key)
-        if f is None:
-            return self._keep(key, self.encoder.encode_rgb(frame))
-        self._memo.move_to_end(key)
-        return f
+    def _keep_map(self, key: bytes, m: np.ndarray) -> None:
+        self._maps[key] = m
+        self._maps.move_to_end(key)
+        while len(self._maps) > self.capacity:
+            self._maps.popitem(last=False)
 
-    def prefetch(self, frames: list[np.ndarray]) -> None:
-        """Encode the frames not yet memoised in one runtime call (the memo grows to hold all of ``frames``).
-        With ONNX Runtime (its output does not depend on the batch) each feature is the one ``__call__`` gives; the
-        torch fallback agrees within its tolerance."""
-        self.capacity = max(self.capacity, len(frames) + 1)
+    def link(self, other: "_FeatureFrames") -> None:
+        """Continue from ``other``'s maps where its layer is earlier (and the continuation exact), or let it
+        continue from ours."""
+        for a, b in ((self, other), (other, self)):
+            c = a.encoder.continuation(b.encoder)
+            if c is not None and all(s is not b for s, _ in a.sources):
+                a.sources.append((b, c))
+                b.keep_maps = True
+
+    def __call__(self, frame: np.ndarray) -> torch.Tensor:
+        return self.features([frame], grow=False)[0]
+
+    def features(self, frames: list[np.ndarray], keys: list | None = None, grow: bool = True) -> list[torch.Tensor]:
+        """float16 (C, h, w) features of ``frames`` (``keys``: their ``frame_key``s, when known), in order: the
+        ones not memoised encoded in one runtime call. With ``grow`` the memo grows to hold the frames of several
+        such calls (every policy sharing this encoder asks in turn each step), within MEMO_BYTES. With ONNX Runtime
+        (its output does not depend on the batch) each feature is the one a call with that frame alone gives; the
+        torch fallback runs frame by frame."""
+        keys = [self._key(f) for f in frames] if keys is None else list(keys)
+        if grow:
+            per = max(1, self.encoder.spec.channels * int(np.prod(self.encoder.spec.grid())) * 2)
+            want = max(17, 8 * (len(frames) + 1))
+            self.capacity = max(self.capacity, len(frames) + 1, min(want, MEMO_BYTES // per))
         todo: dict = {}
-        for f in frames:
-            k = self._key(f)
+        for k, f in zip(keys, frames):
             if k in self._memo:
                 self._memo.move_to_end(k)
             elif k not in todo:
                 todo[k] = f
         if todo:
-            for k, feat in zip(todo, self.encoder.encode_rgbs(list(todo.values()))):
-                self._keep(k, feat)
+            for k, feat in zip(todo, self._encode(todo)):
+                self._keep(k, torch.from_numpy(feat))
+        return [self._memo[k] for k in keys]
+
+    def _encode(self, todo: dict) -> list[np.ndarray]:
+        """float16 features of the frames ``todo`` (key -> frame), in its order."""
+        out: dict = {}
+        for src, cont in self.sources:
+            have = [k for k in todo if k not in out and k in src._maps]
+            if have:
+                out.update(zip(have, cont.run(np.stack([src._maps[k] for k in have]))))
+        rest = [k for k in todo if k not in out]
+        if rest:
+            frames = [todo[k] for k in rest]
+            if self.keep_maps:
+                maps = self.encoder.encode_rgbs_float32(frames)
+                for k, m in zip(rest, maps):
+                    self._keep_map(k, m)
+                out.update(zip(rest, maps.astype(np.float16)))
+            else:
+                out.update(zip(rest, self.encoder.encode_rgbs(frames).numpy()))
+        return [out[k] for k in todo]
 
 
 def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
@@ -119,7 +217,10 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
         raise ValueError(f"{what}: meta.json's features entry is not a feature spec ({type(e).__name__}: {e}); "
                          "the checkpoint is damaged") from None
     if k not in _ENCODERS:
-        _ENCODERS[k] = _FeatureFrames(spec, what)
+        made = _FeatureFrames(spec, what)
+        for other in _ENCODERS.values():
+            made.link(other)
+        _ENCODERS[k] = made
     return _ENCODERS[k]
 
 
@@ -188,6 +289,32 @@ class PolicyHandle:
             mask = torch.zeros(1, device=self.device)
         return obs, g, mask
 
+    def _feature_inputs(self, enc: _FeatureFrames, requests: list[SampleRequest]):
+        """``_inputs`` of a cached-feature policy for several requests: every context frame and goal image of all
+        of them through ``enc.features`` in one call (each distinct frame hashed and encoded once)."""
+        frames, goals = [], []
+        for r in requests:
+            if len(r.context) != self.context_size:
+                raise ValueError(f"expected {self.context_size} context frames (oldest first, current last), "
+                                 f"got {len(r.context)}")
+            frames += [_check_frame(f, f"context frame {i}") for i, f in enumerate(r.context)]
+            if r.goal is not None:
+                goals.append(_check_frame(r.goal, "goal image"))
+        feats = enc.features(frames + goals)
+        n = self.context_size
+        obs = torch.stack(feats[:len(frames)]).unflatten(0, (len(requests), n))
+        g, mask, j = [], [], len(frames)
+        for i, r in enumerate(requests):
+            if r.goal is None:
+                g.append(torch.zeros_like(obs[i, -1]))
+                mask.append(1.0)
+            else:
+                g.append(feats[j])
+                j += 1
+                mask.append(0.0)
+        return (obs.float().to(self.device), torch.stack(g).float().to(self.device),
+                torch.tensor(mask).to(self.device))
+
     @torch.no_grad()
     def sample(
         self,
@@ -214,12 +341,12 @@ class PolicyHandle:
             return []
         enc = _feature_frames(self.meta, str(self.checkpoint))
         if enc is not None:  # every run's new frames through the frozen encoder in one call
-            enc.prefetch([_check_frame(f, "context frame") for r in requests for f in r.context]
-                         + [_check_frame(r.goal, "goal image") for r in requests if r.goal is not None])
-        parts = [self._inputs(r.context, r.goal) for r in requests]
-        obs = torch.cat([p[0] for p in parts])
-        g = torch.cat([p[1] for p in parts])
-        mask = torch.cat([p[2] for p in parts])
+            obs, g, mask = self._feature_inputs(enc, requests)
+        else:
+            parts = [self._inputs(r.context, r.goal) for r in requests]
+            obs = torch.cat([p[0] for p in parts])
+            g = torch.cat([p[1] for p in parts])
+            mask = torch.cat([p[2] for p in parts])
         ctx = self.model.context(obs, g, mask)
         acts = self.model.sample_actions_batch(ctx, [int(r.num_samples) for r in requests],
                                                [r.guidance for r in requests], [r.generator for r in requests])
@@ -279,14 +406,14 @@ class MetricNetHandle:
                 raise ValueError(f"waypoints_norm: expected (K, H, 2), got {tuple(wp.shape)}")
             wps.append(wp)
         # one encoder row per distinct frame (a run's MetricNav step asks twice about the same frame)
+        keys = [frame_key(f) for f in frames]
         slot: dict = {}
-        rows = [slot.setdefault(_FeatureFrames._key(f), len(slot)) for f in frames]
-        distinct = list({_FeatureFrames._key(f): f for f in frames}.values())
+        rows = [slot.setdefault(k, len(slot)) for k in keys]
+        by_key = dict(zip(keys, frames))
+        distinct = list(by_key.values())
         enc = _feature_frames(self.meta, str(self.checkpoint))
         if enc is not None:
-            if len(distinct) > 1:
-                enc.prefetch(distinct)
-            img = torch.stack([enc(f) for f in distinct]).float().to(self.device)
+            img = torch.stack(enc.features(distinct, list(by_key), grow=len(distinct) > 1)).float().to(self.device)
         else:
             prep, _ = _preprocessors()
             size = int(self.meta["preprocessing"]["image_size"])
