@@ -224,6 +224,17 @@ def _feature_frames(meta: dict, what: str) -> "_FeatureFrames | None":
     return _ENCODERS[k]
 
 
+def _handle_features(handle) -> "_FeatureFrames | None":
+    """``_feature_frames`` of a handle's checkpoint, looked up once per handle (every closed-loop step asks)."""
+    spec = handle.meta.get("features")
+    got = handle.__dict__.get("_features")
+    if got is not None and got[0] is spec:
+        return got[1]
+    enc = _feature_frames(handle.meta, str(handle.checkpoint))
+    handle.__dict__["_features"] = (spec, enc)
+    return enc
+
+
 def _check_frame(frame, what: str) -> np.ndarray:
     a = np.asarray(frame)
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
@@ -271,7 +282,7 @@ class PolicyHandle:
         if len(context) != self.context_size:
             raise ValueError(f"expected {self.context_size} context frames (oldest first, current last), "
                              f"got {len(context)}")
-        enc = _feature_frames(self.meta, str(self.checkpoint))
+        enc = _handle_features(self)
         if enc is not None:  # a cached-feature policy: the frozen encoder runs here, frame by frame
             obs = torch.stack([enc(_check_frame(f, f"context frame {i}")) for i, f in enumerate(context)])[None]
             if goal is None:
@@ -339,7 +350,7 @@ class PolicyHandle:
         of the batched matmuls. Returns one (K_r, 8, 2) float32 array a request, in order."""
         if not requests:
             return []
-        enc = _feature_frames(self.meta, str(self.checkpoint))
+        enc = _handle_features(self)
         if enc is not None:  # every run's new frames through the frozen encoder in one call
             obs, g, mask = self._feature_inputs(enc, requests)
         else:
@@ -411,7 +422,7 @@ class MetricNetHandle:
         rows = [slot.setdefault(k, len(slot)) for k in keys]
         by_key = dict(zip(keys, frames))
         distinct = list(by_key.values())
-        enc = _feature_frames(self.meta, str(self.checkpoint))
+        enc = _handle_features(self)
         if enc is not None:
             img = torch.stack(enc.features(distinct, list(by_key), grow=len(distinct) > 1)).float().to(self.device)
         else:
