@@ -20,6 +20,12 @@ on the same episodes and seeds:
 - the lockstep rows again with the plain U-Net (``METRICNET_FAST_UNET=0``: traced per batch size, no sampling
   form), interleaved with the sampling form ``--repeats`` times (best of each): the sampling form's ratio and how
   far apart the final positions are;
+- the per-step encoding of a lockstep group on its own (``--encoding-runs`` runs, 128x96 frames): two policies
+  sharing the stride-16 encoder (each run's 4 context frames, one new a step, and its goal) and MetricNet's trunk
+  on every run's current frame, shared (one memo for both policies, frames keyed once per array, the trunk
+  continued from the policies' stride-16 maps) against each call encoding its distinct frames afresh with the
+  trunk from pixels (the naive way), interleaved ``--repeats`` times: ms per step, frames encoded, the ratio and
+  whether the features are the same bits;
 - MetricNav K = 40 and NaviDiffusor in lockstep with every run's guidance called on its own (one autograd graph a
   run and denoising step, the naive way), interleaved with the batched guidance (``guide_batch``: one graph a
   step over the runs) ``--repeats`` times (best of each): the batched guidance's ratio and how far apart the
@@ -65,6 +71,77 @@ def _one_by_one(make):
     return build
 
 
+def encoding_row(runs: int, steps: int, repeats: int) -> None:
+    """The per-step encoding of a lockstep group, shared against afresh (see the module docstring)."""
+    import torch
+
+    from metricnet_data.models.encoders.frame_encoder import FrameEncoder
+    from metricnet_data.models.io.handles import _FeatureFrames
+
+    specs = [FrameEncoder("lite0", (128, 96), layer=layer).spec.to_dict() for layer in ("stride16", "trunk")]
+    rng = np.random.default_rng(0)
+    seq = [[rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(steps)] for _ in range(runs)]
+    goals = [[rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(steps // 5 + 1)]
+             for _ in range(runs)]
+    halves = (range(0, runs // 2), range(runs // 2, runs))  # two policies of one feature spec (NoMaD, FlowNav)
+
+    def one(shared: bool):
+        count = {"whole": 0, "continued": 0}
+
+        def counting(ff):
+            for name in ("encode_rgbs", "encode_rgbs_float32"):
+                orig = getattr(ff.encoder, name)
+
+                def counted(frames, _orig=orig):
+                    count["whole"] += len(frames)
+                    return _orig(frames)
+
+                setattr(ff.encoder, name, counted)
+            for i, (src, cont) in enumerate(ff.sources):
+                class Counted:
+                    def run(self, maps, _cont=cont):
+                        count["continued"] += len(maps)
+                        return _cont.run(maps)
+
+                ff.sources[i] = (src, Counted())
+            return ff
+
+        pol, met = _FeatureFrames(specs[0], "benchmark"), _FeatureFrames(specs[1], "benchmark")
+        if shared:
+            met.link(pol)
+        counting(pol), counting(met)
+
+        def fresh(ff):
+            ff._memo.clear()  # the naive way: nothing kept from the calls before
+            return ff
+
+        feats = []
+        t = time.perf_counter()
+        for step in range(steps):
+            for half in halves:
+                ctx = [seq[r][max(0, step - k)] for r in half for k in (3, 2, 1, 0)] + [goals[r][step // 5]
+                                                                                      for r in half]
+                feats.append((pol if shared else fresh(pol)).features(ctx))
+            feats.append((met if shared else fresh(met)).features([seq[r][step] for r in range(runs)]))
+        return time.perf_counter() - t, count, feats
+
+    best: dict = {}
+    torch.set_num_threads(1)
+    one(True)  # warm: the runtimes' sessions and the continuation check
+    for _ in range(max(1, repeats)):
+        for shared in (False, True):
+            got = one(shared)
+            if shared not in best or got[0] < best[shared][0]:
+                best[shared] = got
+    same = all(torch.equal(x, y) for a, b in zip(best[False][2], best[True][2]) for x, y in zip(a, b))
+    (naive, nc, _), (fast, fc, _) = best[False], best[True]
+    print(f"per-step encoding, {runs} runs x {steps} steps (2 policies on stride 16 + MetricNet's trunk), best of "
+          f"{max(1, repeats)} interleaved: afresh {1e3 * naive / steps:.1f} ms/step ({nc['whole'] / steps:.1f} "
+          f"frames/step), shared {1e3 * fast / steps:.1f} ms/step ({fc['whole'] / steps:.1f} frames/step whole + "
+          f"{fc['continued'] / steps:.1f} trunks continued from stride 16): {naive / fast:.2f}x; the same "
+          f"features bit for bit: {same}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=3)
@@ -77,7 +154,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2, help="sampling form vs plain U-Net: interleaved repeats")
     ap.add_argument("--only-guidance", action="store_true",
                     help="only the batched guidance vs run by run (MetricNav K = 40, NaviDiffusor; lockstep)")
+    ap.add_argument("--encoding-runs", type=int, default=24, help="runs of the per-step encoding row")
+    ap.add_argument("--only-encoding", action="store_true", help="only the per-step encoding row")
     a = ap.parse_args()
+    encoding_row(a.encoding_runs, 20, a.repeats)
+    if a.only_encoding:
+        return
 
     import torch
     from typer.testing import CliRunner
