@@ -127,6 +127,10 @@ def test_the_runtime_matches_torch_eager_within_one_float16_ulp(monkeypatch, lay
     chunked = enc.encode_rgbs(many)
     assert sum(calls) == len(many) and max(calls) <= enc.batch_frames() < len(many)
     assert torch.equal(chunked, torch.cat([batched] * 15))
+    calls.clear()
+    maps = enc.encode_rgbs_float32(many)  # the float32 maps a continuation takes: the same bounded calls
+    assert sum(calls) == len(many) and max(calls) <= enc.batch_frames()
+    assert np.array_equal(maps.astype(np.float16), chunked.numpy())
     assert torch.equal(enc.encode_rgbs([]), torch.zeros((0, enc.spec.channels, *enc.spec.grid()), dtype=torch.float16))
     monkeypatch.setenv("METRICNET_ENCODER_RUNTIME", "torch")
     fallback = FrameEncoder("lite0", SIZE, layer=layer)

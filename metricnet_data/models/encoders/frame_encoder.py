@@ -185,11 +185,14 @@ class FrameEncoder:
         return y if float32 else y.astype(np.float16)
 
     def encode_rgbs_float32(self, frames: list[np.ndarray]) -> np.ndarray:
-        """RGB uint8 frames -> the runtime's float32 (n, C, h, w) maps, in one call: ``encode_rgbs`` before its
-        cast to float16 (what a ``continuation`` of this encoder takes)."""
-        if not len(frames):
-            return np.zeros((0, self.spec.channels, *self.spec.grid()), dtype=np.float32)
-        return self._encode([self._prepare(f) for f in frames], float32=True)
+        """RGB uint8 frames -> the runtime's float32 (n, C, h, w) maps, in calls of at most ``batch_frames()``
+        frames as ``encode_rgbs``: its output before the cast to float16 (what a ``continuation`` of this
+        encoder takes)."""
+        out = np.empty((len(frames), self.spec.channels, *self.spec.grid()), dtype=np.float32)
+        n = self.batch_frames()
+        for i in range(0, len(frames), n):
+            out[i:i + n] = self._encode([self._prepare(f) for f in frames[i:i + n]], float32=True)
+        return out
 
     def continuation(self, source: "FrameEncoder") -> "Continuation | None":
         """The rest of the network from ``source``'s layer to this encoder's: ``source``'s float32 maps of frames
@@ -267,13 +270,15 @@ class Continuation:
     """Lite0's blocks from one cached layer to a later one in an inference runtime (``FrameEncoder.continuation``):
     float32 (n, C, h, w) maps of the earlier layer -> float16 features of the later one."""
 
-    def __init__(self, runtime, channels: int, grid: tuple[int, int]):
-        self.runtime, self.channels, self.grid = runtime, int(channels), tuple(grid)
+    def __init__(self, runtime, channels: int, grid: tuple[int, int], batch: int):
+        self.runtime, self.channels, self.grid, self.batch = runtime, int(channels), tuple(grid), max(1, int(batch))
 
     def run(self, maps: np.ndarray) -> np.ndarray:
-        if not len(maps):
-            return np.zeros((0, self.channels, *self.grid), dtype=np.float16)
-        return self.runtime.run(np.ascontiguousarray(maps, dtype=np.float32)).astype(np.float16)
+        """In calls of at most ``batch`` frames (the runtime's memory follows its biggest call)."""
+        out = np.empty((len(maps), self.channels, *self.grid), dtype=np.float16)
+        for i in range(0, len(maps), self.batch):
+            out[i:i + self.batch] = self.runtime.run(np.ascontiguousarray(maps[i:i + self.batch], dtype=np.float32))
+        return out
 
 
 def _make_continuation(source: FrameEncoder, target: FrameEncoder, first: int, last: int) -> Continuation | None:
@@ -296,7 +301,7 @@ def _make_continuation(source: FrameEncoder, target: FrameEncoder, first: int, l
         return None
     if whole.shape != split.shape or not np.array_equal(whole, split):
         return None
-    return Continuation(rt, target.spec.channels, target.spec.grid())
+    return Continuation(rt, target.spec.channels, target.spec.grid(), target.batch_frames())
 
 
 class FrameDecodeError(ValueError):
