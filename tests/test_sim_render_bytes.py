@@ -72,6 +72,23 @@ def test_compiled_passes_give_the_numpy_bytes(scenes, gen):
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
 
 
+def test_antialiasing_in_chunks_of_frames_gives_the_same_bytes(scenes, monkeypatch):
+    """The compiled anti-aliasing pass bounds its buffers by taking a call's frames a few at a time: the frames
+    are the pinned ones, whatever the chunk."""
+    import metricnet_data.sim.render as render
+
+    key = ("rooms-v2", "trilinear", "ds-sampled")
+    cam = CAMERAS[key[2]]
+    seen = []
+    chunk = render.Renderer._antialias_chunk
+    monkeypatch.setattr(render.Renderer, "_antialias_chunk", lambda self, f0, f1, *a: seen.append(f1 - f0) or
+                        chunk(self, f0, f1, *a))
+    monkeypatch.setattr(render, "_AA_PIXELS", 2 * cam.height * cam.width)
+    rgb, depth = Renderer(scenes[key[0]], antialias=True, threads=1).render_batch(POSES, cam)
+    assert seen == [2, 2, 1]
+    assert _digest(rgb, depth) == DIGESTS[key]
+
+
 def test_compiled_footprint_gives_numpy_mip_levels(scenes):
     """The mip selection's log2 footprint computed by ``texture_kernel.footprint_into`` equals numpy's einsum /
     ``footprint_log2`` on every ray of frames (hits and misses)."""

@@ -41,6 +41,7 @@ from .texture import TextureSampler, compiled_kernel, footprint_log2, pixel_angl
 BACKGROUND = (0, 0, 0)
 _FRAME_RAYS = 1 << 16  # rays sent to Embree per call (several small frames are grouped to reach it)
 _TILE = 4  # pixels a side of the block of rays cast as one 16-ray packet
+_AA_PIXELS = 1 << 20  # pixels per compiled anti-aliasing pass (its buffers: about 62 bytes a pixel)
 _AA_THRESHOLD = 48  # difference of R+G+B (0..765) between neighbours that marks a visible edge
 _NO_PA = np.zeros(1, np.float32)
 _BG = np.array(BACKGROUND, np.uint8)
@@ -347,7 +348,14 @@ class Renderer:
     def _antialias(self, f0, f1, rt, org, camera, rays, rgb, pf):
         """Re-cast pixels on a visible edge (brightness differs from a 4-neighbour's) with 2 more sub-pixel rays:
         edge detection, the sub-rays' gathers and the averaging compiled (``render_kernel``), the bytes of
-        ``_antialias_numpy``."""
+        ``_antialias_numpy``. Frames go through in chunks of at most ``_AA_PIXELS`` pixels: the edge buffers are
+        sized for every pixel of a chunk (a camera with few valid pixels puts many frames in one call)."""
+        per = max(1, _AA_PIXELS // (camera.height * camera.width))
+        for j in range(0, f1 - f0, per):
+            j1 = min(f1 - f0, j + per)
+            self._antialias_chunk(f0 + j, f0 + j1, rt[j:j1], org[j:j1], camera, rays, rgb, pf[j:j1])
+
+    def _antialias_chunk(self, f0, f1, rt, org, camera, rays, rgb, pf):
         H, W = camera.height, camera.width
         k = f1 - f0
         sub, ok = rays.sub_rays()
