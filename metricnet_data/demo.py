@@ -139,7 +139,6 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
               synth + ["--purpose", "benchmark", "--trajectories", n("bench_trajectories"), "--per-scene", p["bench_per_scene"],
                        "--set", f"nav.max_geodesic_m={p['bench_max_geodesic_m']}",
                        "--seed", 2, "--out", d / "sim-bench"], d / "sim-bench" / "manifest.json"),
-        Stage("verify the datasets", ["verify", d / "sim-scalenet"], None),
         Stage("cache frozen EfficientNet-Lite0 features for MetricNet (each frame encoded once)",
               ["features", d / "sim-scalenet", "--workers", workers], None),
         Stage("cache the policies' stride-16 Lite0 features",
@@ -167,6 +166,8 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
                  "--scale", "constant", "--scale", sc, "--control", "position", "--control", "velocity", *ev],
                 "oracle"),
         *[Stage(name, args, None, group="queue", slots=slots) for name, args in [
+            # nothing waits for it: the integrity check fills a core at the end
+            ("verify the datasets", ["verify", d / "sim-scalenet"]),
             ("report: MetricNet dataset", ["report", d / "sim-scalenet", "--out", rep / "dataset-scalenet"]),
             ("report: benchmark episodes", ["report", d / "sim-bench", "--out", rep / "dataset-bench"]),
             ("report: MetricNet run", ["report", r / "scalenet", "--out", rep / "run-scalenet"]),

@@ -43,7 +43,7 @@ def test_the_queue_holds_the_evaluations_and_reports_at_most_workers_at_a_time()
         stages = plan(Path("out"), w)
         queue = [s for s in stages if s.group == "queue"]
         assert {s.slots for s in queue} == {w}
-        assert [s.args[0] for s in queue] == ["eval"] * 6 + ["report"] * 5
+        assert [s.args[0] for s in queue] == ["eval"] * 6 + ["verify"] + ["report"] * 5
         assert "NaviDiffusor" in queue[0].name
         combine = [s for s in stages if s.args[:2] == ["eval", "combine"]]
         assert len(combine) == 1 and stages.index(combine[0]) > stages.index(queue[-1])
