@@ -32,6 +32,42 @@ def test_unet_shapes_and_conditioning():
     assert not torch.allclose(y, net(x, torch.tensor([5, 5, 5]), c))  # and the step
 
 
+
+def _unet_block_by_block(net, x, t, c):
+    """ConditionalUnet1D's forward with each block applying its own FiLM Mish (the unshared form)."""
+    from metricnet_data.models.nomad.unet1d import timestep_embedding
+
+    c = torch.cat([net.time_mlp(timestep_embedding(t.float() * net.time_scale, net.time_embed_dim)), c], dim=-1)
+    h, skips = x.transpose(1, 2), []
+    for res1, res2, down in net.down:
+        h = res2(res1(h, c), c)
+        skips.append(h)
+        h = down(h)
+    for block in net.mid:
+        h = block(h, c)
+    for res1, res2, up in net.up:
+        h = up(res2(res1(torch.cat([h, skips.pop()], dim=1), c), c))
+    return net.final(h).transpose(1, 2)
+
+
+@pytest.mark.parametrize("scale", [True, False])
+def test_unet_shared_film_mish_is_the_per_block_function(scale):
+    """The U-Net computes Mish(cond) once for its blocks' FiLM projections: the same outputs bit for bit as every
+    block applying its own, the same gradients within rounding (autocast bf16 included)."""
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(input_dim=2, cond_dim=16, down_dims=(16, 32, 64), time_embed_dim=16, groups=4,
+                            cond_predict_scale=scale)
+    x, t = torch.randn(4, 8, 2), torch.tensor([0, 3, 7, 9])
+    c = torch.randn(4, 16, requires_grad=True)
+    for amp in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            y, ref = net(x, t, c), _unet_block_by_block(net, x, t, c)
+        assert torch.equal(y, ref)
+        g, = torch.autograd.grad(y.float().square().sum(), c)
+        g_ref, = torch.autograd.grad(ref.float().square().sum(), c)
+        assert torch.allclose(g, g_ref, rtol=1e-3 if amp else 1e-5, atol=1e-4 if amp else 1e-6)
+
+
 def test_paper_policy_config():
     cfg = PolicyConfig()
     assert (cfg.context, cfg.encoding, cfg.num_layers, cfg.num_heads, cfg.num_steps) == (4, 256, 4, 4, 10)

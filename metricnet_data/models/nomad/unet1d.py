@@ -54,13 +54,15 @@ class FiLMResBlock(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, (2 if self.predict_scale else 1) * cout))
         self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, film_in: torch.Tensor | None = None) -> torch.Tensor:
+        """``film_in``: ``Mish(cond)`` where the caller has it (the U-Net computes it once for all its blocks)."""
         h = self.block1(x)
+        f = self.film(cond) if film_in is None else self.film[1](film_in)
         if self.predict_scale:
-            scale, shift = self.film(cond).chunk(2, dim=-1)
+            scale, shift = f.chunk(2, dim=-1)
             h = h * (1 + scale[:, :, None]) + shift[:, :, None]
         else:
-            h = h + self.film(cond)[:, :, None]
+            h = h + f[:, :, None]
         return self.block2(h) + self.skip(x)
 
 
@@ -128,17 +130,18 @@ class ConditionalUnet1D(nn.Module):
         if t.ndim == 0:
             t = t.expand(B)
         c = torch.cat([self.time_mlp(timestep_embedding(t * self.time_scale, self.time_embed_dim)), cond], dim=-1)
+        m = self.down[0][0].film[0](c)  # every block's FiLM starts with the same Mish(c): computed once
         x = sample.transpose(1, 2)
         skips = []
         for res1, res2, down in self.down:
-            x = res2(res1(x, c), c)
+            x = res2(res1(x, c, m), c, m)
             skips.append(x)
             x = down(x)
         for block in self.mid:
-            x = block(x, c)
+            x = block(x, c, m)
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = upsample(res2(res1(x, c), c))
+            x = upsample(res2(res1(x, c, m), c, m))
         return self.final(x).transpose(1, 2)
 
 
