@@ -60,7 +60,7 @@ SMALL = {
 # each doubling of MetricNet's scenes takes about 0.05 off its held-out ratio, docs/cpu-recipes.md), 16 benchmark
 # episodes x 3 seeds = 48 runs a cell, guided columns included (at 16 runs a cell the paper's ordering is within
 # the noise). The policies take as many optimiser steps as SMALL's 12 epochs (3 epochs of 4x the data), MetricNet
-# one epoch. About 20 minutes on 2 quiet cores (docs/results.md has the measured time per stage).
+# one epoch. About 15 minutes on 2 quiet cores (docs/results.md has the measured time per stage).
 PROFILE = dict(SMALL, scalenet_trajectories=240, policy_trajectories=480, bench_trajectories=16, seeds=3,
                guided_seeds=3, nomad_epochs=3, nomad_warmup_epochs=0.25, batch_runs=24)
 # `metricnet-data demo --profile full`: the default's data trained longer (10 policy epochs, 4 MetricNet epochs) and

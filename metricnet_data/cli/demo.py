@@ -13,7 +13,7 @@ def demo(out: Path = typer.Option(Path("demo-out"), "--out", help="Folder for da
          scale: float = typer.Option(1.0, "--scale", help="Multiply the amount of synthetic data."),
          quick: bool = typer.Option(False, "--quick", help="Tiny sizes (about a minute): check the stages work."),
          profile: str = typer.Option("default", "--profile",
-                                     help="default (about 20 min on 2 cores) | small (the default's data / 2-4, "
+                                     help="default (about 15 min on 2 cores) | small (the default's data / 2-4, "
                                           "16 runs a cell) | full (the default trained longer, about 75 min) | quick.")):
     """procedural scenes -> synth -> features -> train scalenet + nomad + flownav (CPU recipes) -> eval sim -> reports."""
     from ..demo import run_demo
