@@ -77,7 +77,7 @@ SHOWS = ("This run exercises every stage (synthetic data, feature caches, Metric
          "closed-loop evaluation, reports) on a CPU without a download.")
 DOES_NOT_SHOW = ("It is not a reproduction of the paper's numbers: CPU recipes trained for minutes on procedural "
                  "scenes give a MetricNet whose scale works (the oracle harness) and policies that rarely reach a "
-                 "goal, and at 48 runs a cell a paired difference's standard error is about 0.03-0.04; see the "
+                 "goal, and at 48 runs a cell a paired difference's standard error is about 0.03-0.05; see the "
                  "README's Limitations.")
 
 
@@ -332,7 +332,9 @@ def _write_index(out: Path, stages: list[Stage], total: float) -> Path:
         "<!doctype html><html><head><meta charset='utf-8'><title>metricnet-data demo</title>"
         f"<style>{CSS}</style></head><body><h1>metricnet-data demo</h1>"
         f"<p>{html.escape(SHOWS)} {html.escape(DOES_NOT_SHOW)}</p>"
-        f"<p>Total {total / 60:.1f} min.</p><table><tr><th>stage</th><th>status</th><th>time</th></tr>{rows}</table>"
+        f"<p>Total {total / 60:.1f} min. The trainings run side by side, and the evaluation slices, verify and the "
+        "reports in a queue, as many at once as there are workers: their times overlap.</p>"
+        f"<table><tr><th>stage</th><th>status</th><th>time</th></tr>{rows}</table>"
         f"{table}<h2>Reports</h2><ul>{''.join(links)}</ul></body></html>"
     )
     (out / "demo.json").write_text(json.dumps([{"stage": s.name, "status": s.status, "seconds": round(s.seconds, 1),
