@@ -111,16 +111,18 @@ def plan(out: Path, workers: int, scale: float = 1.0, quick: bool = False, profi
     slices = int(p["eval_slices"])
     slots = max(1, int(workers))
 
+    def folders(name: str) -> list[str]:
+        """An evaluation's output folders under eval/, one a slice."""
+        return [f"{name}-{i}" for i in range(slices)] if slices > 1 else [name]
+
     def sliced(name: str, args: list, folder: str) -> list[Stage]:
         """An evaluation as ``slices`` slices of the episodes, each one process of one worker in the queue."""
-        if slices == 1:
-            return [Stage(name, args + ["--workers", 1, "--out", e / folder], e / folder / "DONE",
-                          group="queue", slots=slots)]
-        return [Stage(f"{name}, slice {i + 1} of {slices}",
-                      args + ["--workers", 1, "--num-shards", slices, "--shard-index", i, "--out", e / f"{folder}-{i}"],
-                      e / f"{folder}-{i}" / "DONE", group="queue", slots=slots) for i in range(slices)]
+        return [Stage(name + (f", slice {i + 1} of {slices}" if slices > 1 else ""),
+                      args + ["--workers", 1, *(["--num-shards", slices, "--shard-index", i] if slices > 1 else []),
+                              "--out", e / sub], e / sub / "DONE", group="queue", slots=slots)
+                for i, sub in enumerate(folders(folder))]
 
-    parts = [f"{f}-{i}" if slices > 1 else f for f in ("oracle", "policies", "guided") for i in range(slices)]
+    parts = [sub for f in ("oracle", "policies", "guided") for sub in folders(f)]
     sc = f"scalenet:{r / 'scalenet'}"
     train = lambda kind, epochs: ["train", kind, "--config", f"{kind}-cpu", "--set", f"train.epochs={epochs}"]  # noqa: E731
     # the policies' warm-up in epochs: with 4x the data a quarter epoch is the same number of steps as SMALL's one
