@@ -78,6 +78,19 @@ def test_a_frame_seen_by_the_policy_is_not_encoded_again_for_metricnet(s16, trun
     assert all(torch.equal(p, w) for p, w in zip(pol, s16.encode_rgbs(frames)))
 
 
+def test_the_kept_maps_stay_within_the_memo_budget_and_a_dropped_one_is_encoded_whole(s16, trunk, monkeypatch):
+    a, b = _pair(s16, trunk, monkeypatch)
+    frames = _frames(6, 11)
+    one = s16.encode_rgbs_float32(frames[:1]).nbytes
+    monkeypatch.setattr(handles, "MEMO_BYTES", 2 * one)  # room for the maps of two frames
+    a.features(frames)
+    assert len(a._maps) == 2
+    cb = _Counting(b, monkeypatch)
+    got = b.features(frames)
+    assert cb.frames == 4  # the two frames with maps continued, the other four encoded whole
+    assert all(torch.equal(g, w) for g, w in zip(got, trunk.encode_rgbs(frames)))
+
+
 def test_the_memo_holds_the_frames_of_every_policy_sharing_an_encoder(s16, monkeypatch):
     """Two policies of one feature spec ask in turn each step, each with its own runs' frames: the second step
     encodes nothing (an LRU memo sized for one call's frames evicted the other policy's and encoded them again)."""

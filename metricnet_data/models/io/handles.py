@@ -145,9 +145,12 @@ class _FeatureFrames:
         return f
 
     def _keep_map(self, key: bytes, m: np.ndarray) -> None:
+        """Keep a frame's float32 maps for an encoder that continues from them, within MEMO_BYTES (a frame whose
+        maps were dropped is encoded whole there: the same bits)."""
         self._maps[key] = m
         self._maps.move_to_end(key)
-        while len(self._maps) > self.capacity:
+        keep = min(self.capacity, max(1, MEMO_BYTES // max(1, m.nbytes)))
+        while len(self._maps) > keep:
             self._maps.popitem(last=False)
 
     def link(self, other: "_FeatureFrames") -> None:
