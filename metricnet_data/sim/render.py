@@ -385,13 +385,12 @@ class Renderer:
                 if b > a:
                     d[a:b] = d[a:b] @ rt[j]
         res = self._intersect(o, d.reshape(-1, 3), per_origin=ns)
-        if not textured:
-            self._rk.average_lut_into(flat, fr, pix, np.asarray(res["primID"], dtype=np.int32).reshape(-1, ns), okd,
-                                     self.lut)
-            return
         res["primID"] = np.where(okd.reshape(-1), np.asarray(res["primID"]), -1)
-        col = np.empty((E * ns, 3), np.uint8)
-        self._shade_rays(res, d.reshape(-1, 3), pad.reshape(-1), col)
+        if textured:
+            col = np.empty((E * ns, 3), np.uint8)
+            self._shade_rays(res, d.reshape(-1, 3), pad.reshape(-1), col)
+        else:  # the lit face colours; -1 (a miss, or a sub-ray outside the field of view) is the background row
+            col = self.lut[res["primID"]]
         self._rk.average_into(flat, fr, pix, col.reshape(E, ns, 3))
 
     def _antialias_numpy(self, f0, f1, rt, org, camera, rays, rgb, lum):

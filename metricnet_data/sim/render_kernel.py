@@ -90,27 +90,6 @@ def average_into(rgb, fr, pix, samples):
 
 
 @compiled
-def average_lut_into(rgb, fr, pix, prim, ok, lut):
-    """The untextured ``average_into``: sample s of edge pixel e is the lit colour lut[prim[e, s]] where
-    ok[e, s], else the background (lut's last row)."""
-    E = fr.shape[0]
-    S = prim.shape[1]
-    half = (S + 1) // 2
-    bg = lut.shape[0] - 1
-    for e in range(E):
-        f = fr[e]
-        p = pix[e]
-        for c in range(3):
-            t = np.int32(rgb[f, p, c])
-            for s in range(S):
-                q = prim[e, s] if ok[e, s] else -1
-                if q < 0:
-                    q = bg
-                t += np.int32(lut[q, c])
-            rgb[f, p, c] = np.uint8((t + half) // (S + 1))
-
-
-@compiled
 def scatter_hits(prim, tfar, idx, invalid, pf, depth, rgb, bg, fill_rgb):
     """Rays of k frames (prim, tfar (k, P), ray j of a frame at pixel idx[j]) into face ids pf (k, H*W) (-1 =
     none) and range depth (k, H*W) (0 where a ray missed); the pixels ``invalid`` (outside the field of view)
@@ -146,9 +125,8 @@ def warm():
         edge_rays(rgb, lum, pf, textured, 2, 2, 48, sub, ok, pa, np.zeros((1, 3), f32), fr, pix, od, ook, opa,
                   np.zeros((4, 3), f32))
     average_into(rgb, fr[:0], pix[:0], np.zeros((0, 2, 3), u8))
-    average_lut_into(rgb, fr[:0], pix[:0], np.zeros((0, 2), np.int32), ook[:0], np.zeros((2, 3), u8))
     scatter_hits(np.zeros((1, 2), np.int32), np.zeros((1, 2), f32), np.arange(2), np.arange(2, 4), pf,
                  np.zeros((1, 4), f32), rgb, np.zeros(3, u8), True)
 
 
-__all__ = ["edge_rays", "average_into", "average_lut_into", "scatter_hits", "warm"]
+__all__ = ["edge_rays", "average_into", "scatter_hits", "warm"]
